@@ -1,0 +1,122 @@
+"""``kls-fusion`` command line: the parsers only; each subcommand runs ``kls_fusion.commands.<name>.run``.
+
+Heavy imports happen inside the commands.  Every :class:`~kls_fusion.errors.KlsError`
+is caught here and printed as one paragraph (exit code 1); ``--debug`` shows the traceback.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+import textwrap
+from collections.abc import Sequence
+
+PLATFORMS = ("car", "bike", "foot")
+STEPS = ("kalman", "gnss_imu", "georeference", "features", "joint", "cloud")
+
+
+def _add_config(p: argparse.ArgumentParser, required: bool = False) -> None:
+    p.add_argument("--config", required=required, help="ROS 2 parameter YAML (kls_fusion: ros__parameters: ...)")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="kls-fusion",
+        description="Holistic GNSS/IMU/LiDAR trajectory and calibration for kinematic laser scanning.",
+    )
+    parser.add_argument("--debug", action="store_true", help="show tracebacks")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub.required = True
+
+    p = sub.add_parser("simulate", help="write a simulated dataset with exact truth")
+    p.add_argument("--platform", choices=PLATFORMS, default="car")
+    p.add_argument("--duration", type=float, default=None, help="seconds (default: the platform's full run)")
+    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--points-per-second", type=float, default=None)
+    p.add_argument("--time-convention", default="relative_s",
+                   choices=("relative_s", "relative_ns", "absolute_s"),
+                   help="per-point time convention of the PointCloud2 messages")
+    p.add_argument("--imu-delay", type=float, default=None, help="true IMU delay in s (default: platform's)")
+    p.add_argument("--outage", type=float, nargs=2, action="append", metavar=("START", "LENGTH"),
+                   help="GNSS outage START s after the beginning, LENGTH s long (repeatable)")
+    p.add_argument("--out", required=True)
+
+    p = sub.add_parser("info", help="topics, rates, gaps, fix status and clock checks of a bag")
+    p.add_argument("bag")
+    _add_config(p)
+
+    p = sub.add_parser("process", help="run the workflow (steps 2-7) on a bag")
+    p.add_argument("bag")
+    _add_config(p, required=True)
+    p.add_argument("--out", required=True)
+    p.add_argument("--until", choices=STEPS, default="cloud", help="last step to run")
+    p.add_argument("--resume", action="store_true", help="reuse saved outputs of earlier steps")
+    p.add_argument("--reference", help="reference cloud or mesh to evaluate against")
+    p.add_argument("--truth", help="truth folder of a simulated dataset (DIR/truth)")
+
+    p = sub.add_parser("evaluate", help="cloud accuracy/precision vs a reference (paper Tables 1, 2)")
+    p.add_argument("--cloud", required=True)
+    p.add_argument("--reference", required=True)
+    p.add_argument("--voxel", type=float, default=0.25)
+    p.add_argument("--min-points", type=int, default=16)
+    p.add_argument("--max-distance", type=float, default=0.25)
+    p.add_argument("--trajectory")
+    p.add_argument("--truth")
+    p.add_argument("--out", help="folder for tables, coloured cloud and plots")
+
+    p = sub.add_parser("calibrate", help="IMU delay, gyro scale/bias from the frame rotation")
+    p.add_argument("bag")
+    _add_config(p, required=True)
+    p.add_argument("--out", help="config fragment to write")
+
+    p = sub.add_parser("allan", help="Allan deviation of a static IMU recording")
+    p.add_argument("bag")
+    p.add_argument("--topic", default="/imu/data")
+    p.add_argument("--out", help="folder for the plot and the config fragment")
+
+    p = sub.add_parser("replay", help="the live engine fed from a bag, no ROS needed")
+    p.add_argument("bag")
+    _add_config(p, required=True)
+    p.add_argument("--out", required=True)
+
+    p = sub.add_parser("demo", help="simulate + process + evaluate on an embedded default")
+    p.add_argument("--platform", choices=PLATFORMS, default="car")
+    p.add_argument("--duration", type=float, default=60.0)
+    p.add_argument("--out", default="kls_demo")
+
+    p = sub.add_parser("node", help="run a node without ROS, over a direct DDS transport")
+    p.add_argument("which", choices=("fusion", "recorder"))
+    p.add_argument("--transport", choices=("dds",), default="dds")
+    _add_config(p)
+    p.add_argument("--out", help="recorder output folder")
+
+    p = sub.add_parser("play", help="publish a bag's topics on the wire")
+    p.add_argument("bag")
+    p.add_argument("--transport", choices=("dds",), default="dds")
+    p.add_argument("--rate", type=float, default=1.0, help="playback speed factor (0 = as fast as possible)")
+
+    p = sub.add_parser("repair", help="make an unfinished recording split readable")
+    p.add_argument("bag")
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    from kls_fusion.errors import KlsError
+
+    try:
+        module = importlib.import_module(f"kls_fusion.commands.{args.command}")
+        return int(module.run(args) or 0)
+    except KlsError as exc:
+        if args.debug:
+            raise
+        print(textwrap.fill(f"kls-fusion {args.command}: error: {exc}", width=100), file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print(f"kls-fusion {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

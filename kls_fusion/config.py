@@ -1,0 +1,323 @@
+"""The one configuration: a ROS 2 parameter YAML ``kls_fusion: ros__parameters: {...}``.
+
+Sections are frozen dataclasses with defaults.  :func:`load_config` validates names,
+types and shapes and names the offending key (``imu.gyro_noise_density``) on error;
+:func:`dump_config` writes the effective configuration back in the same layout, so
+every output folder carries the config that produced it.  Units are in the field names'
+docs: SI units throughout (m, s, rad/s, m/s^2) except where a name says ``_deg`` or ``_ppm``.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from kls_fusion.errors import ConfigError
+
+ROOT_KEY = "kls_fusion"
+PARAMS_KEY = "ros__parameters"
+
+
+@dataclass(frozen=True)
+class TopicsConfig:
+    """Input topic names."""
+
+    imu: str = "/imu/data"
+    gnss: str = "/gnss/fix"
+    frame_angle: str = "/scanner/frame_angle"
+    points: str = "/scanner/points"
+    frame_joint_name: str = "frame"  # JointState name of the rotating head
+
+
+@dataclass(frozen=True)
+class FrameConfig:
+    """Map frame: local ENU at origin_lla (deg, deg, m); empty list = first RTK-fixed fix."""
+
+    origin_lla: list[float] = field(default_factory=list)
+    output_crs: int = 0  # EPSG code for output clouds; 0 = map ENU
+
+
+@dataclass(frozen=True)
+class ExtrinsicsConfig:
+    """Mounting: x_imu = M_s x_scanner + l_s (l_s in imu axes); antenna at l_g in imu axes.
+
+    ``boresight_rpy_deg`` gives M_s = Rz(yaw) Ry(pitch) Rx(roll).  The head angle from the
+    encoder relates base_link to imu: R_base_imu = Rz(angle + encoder_offset_deg).
+    ``*_sigma`` are the prior 1-sigma of the nominal values when estimated.
+    """
+
+    l_gnss: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.3])
+    l_gnss_sigma: float = 0.05
+    estimate_l_gnss: bool = True
+    l_scanner: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.1])
+    l_scanner_sigma: float = 0.05
+    estimate_l_scanner: bool = False
+    boresight_rpy_deg: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
+    boresight_sigma_deg: float = 0.5
+    estimate_boresight: bool = False
+    encoder_offset_deg: float = 0.0
+    l_base_imu: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
+
+
+@dataclass(frozen=True)
+class ImuConfig:
+    """IMU error model as Allan-variance parameters (IEEE 952), plus calibration priors.
+
+    gyro_noise_density: angle random walk N, rad/s/sqrt(Hz); accel_noise_density: velocity
+    random walk, m/s^2/sqrt(Hz); *_bias_random_walk: rate random walk K, rad/s^2/sqrt(Hz) and
+    m/s^3/sqrt(Hz); *_bias_instability: B, rad/s and m/s^2; *_turn_on_bias_sigma: prior
+    1-sigma of the initial bias; *_scale_sigma_ppm: prior 1-sigma of the scale factors;
+    delay_s: prior/initial IMU time delay (stamp minus physical time), delay_sigma_s its sigma.
+    """
+
+    rate_hz: float = 0.0  # 0 = measured from the stamps
+    gyro_noise_density: float = 1.0e-4
+    accel_noise_density: float = 1.0e-3
+    gyro_bias_random_walk: float = 2.0e-6
+    accel_bias_random_walk: float = 2.0e-5
+    gyro_bias_instability: float = 2.0e-5
+    accel_bias_instability: float = 2.0e-4
+    gyro_turn_on_bias_sigma: float = 5.0e-3
+    accel_turn_on_bias_sigma: float = 5.0e-2
+    gyro_scale_sigma_ppm: float = 1000.0
+    accel_scale_sigma_ppm: float = 1000.0
+    estimate_scale: bool = True
+    delay_s: float = 0.0
+    delay_sigma_s: float = 0.01
+    estimate_delay: bool = True
+    gyro_saturation: float = 8.7  # rad/s; samples at or above are dropped
+    accel_saturation: float = 78.0  # m/s^2
+
+
+@dataclass(frozen=True)
+class GnssConfig:
+    """GNSS classification and weighting.
+
+    An epoch is 'fixed' when status >= fixed_min_status and horizontal sigma <=
+    fixed_max_sigma_h (m); 'float' when sigma <= float_max_sigma_h; otherwise 'single'.
+    float_weight scales the information of float epochs (0 drops them); single epochs and
+    status -1 are dropped.  Covariances with a sigma below cov_floor_sigma (m) are raised to it.
+    """
+
+    fixed_min_status: int = 2
+    fixed_max_sigma_h: float = 0.05
+    float_max_sigma_h: float = 0.5
+    float_weight: float = 0.1
+    cov_floor_sigma: float = 0.005
+    robust_loss: str = "huber"  # huber | cauchy | none
+    robust_threshold: float = 3.0  # in sigma units
+
+
+@dataclass(frozen=True)
+class LidarConfig:
+    """Point cloud handling, plane features and correspondences."""
+
+    time_convention: str = "auto"  # auto | relative_s | relative_ns | absolute_s | header
+    time_field: str = ""  # empty = detect
+    min_range: float = 1.0
+    max_range: float = 80.0
+    range_noise: float = 0.005  # m, 1-sigma
+    beam_divergence: float = 0.35e-3  # rad, full angle
+    segment: str = "half"  # half | full head rotation per segment
+    feature_voxel: float = 1.0  # m, seed neighbourhood size
+    feature_min_points: int = 30
+    feature_max_thickness: float = 0.02  # m, robust sigma normal to the plane
+    match_max_angle_deg: float = 3.0
+    match_max_distance: float = 0.15
+    plane_robust_loss: str = "cauchy"
+    plane_robust_threshold: float = 3.0
+    output_voxel: float = 0.0  # m, 0 = keep every point
+
+
+@dataclass(frozen=True)
+class SolverConfig:
+    """Batch adjustment settings."""
+
+    knot_spacing_s: float = 0.0  # 0 = IMU period
+    bias_knot_spacing_s: float = 1.0
+    max_iterations: int = 20
+    tolerance: float = 1.0e-6  # relative cost decrease to stop
+    outer_iterations: int = 1  # steps 4-6 repetitions
+    output_rate_hz: float = 200.0  # trajectory.tum sampling
+
+
+@dataclass(frozen=True)
+class LiveConfig:
+    """Sliding-window smoother."""
+
+    lag_s: float = 5.0
+    keyframe_rate_hz: float = 7.0
+    reorder_buffer_s: float = 0.2
+    path_decimation: int = 10
+    publish_rate_hz: float = 50.0
+
+
+@dataclass(frozen=True)
+class RecorderConfig:
+    """Recorder node."""
+
+    output_dir: str = "recordings"
+    topics: list[str] = field(default_factory=list)  # empty = the four input topics
+    split_size_mb: float = 2048.0
+    split_duration_s: float = 600.0
+    min_free_space_mb: float = 1024.0
+    process_on_stop: bool = False
+
+
+@dataclass(frozen=True)
+class Config:
+    """The whole configuration."""
+
+    topics: TopicsConfig = field(default_factory=TopicsConfig)
+    frame: FrameConfig = field(default_factory=FrameConfig)
+    extrinsics: ExtrinsicsConfig = field(default_factory=ExtrinsicsConfig)
+    imu: ImuConfig = field(default_factory=ImuConfig)
+    gnss: GnssConfig = field(default_factory=GnssConfig)
+    lidar: LidarConfig = field(default_factory=LidarConfig)
+    solver: SolverConfig = field(default_factory=SolverConfig)
+    live: LiveConfig = field(default_factory=LiveConfig)
+    recorder: RecorderConfig = field(default_factory=RecorderConfig)
+
+
+# fixed list lengths; every other list is free length
+_LIST_LENGTHS = {
+    "frame.origin_lla": (0, 3),
+    "extrinsics.l_gnss": (3,),
+    "extrinsics.l_scanner": (3,),
+    "extrinsics.boresight_rpy_deg": (3,),
+    "extrinsics.l_base_imu": (3,),
+}
+_CHOICES = {
+    "gnss.robust_loss": ("huber", "cauchy", "none"),
+    "lidar.plane_robust_loss": ("huber", "cauchy", "none"),
+    "lidar.time_convention": ("auto", "relative_s", "relative_ns", "absolute_s", "header"),
+    "lidar.segment": ("half", "full"),
+}
+_NON_NEGATIVE_SUFFIXES = ("_sigma", "_density", "_random_walk", "_instability", "_ppm", "_hz", "_s", "_mb")
+
+
+def _convert(key: str, value: Any, annotation: Any) -> Any:
+    origin = typing.get_origin(annotation)
+    if annotation is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"config key '{key}': expected true/false, got {value!r}")
+        return value
+    if annotation is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"config key '{key}': expected an integer, got {value!r}")
+        return value
+    if annotation is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"config key '{key}': expected a number, got {value!r}")
+        if not math.isfinite(float(value)):
+            raise ConfigError(f"config key '{key}': expected a finite number, got {value!r}")
+        return float(value)
+    if annotation is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"config key '{key}': expected a string, got {value!r}")
+        return value
+    if origin is list:
+        (item,) = typing.get_args(annotation)
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"config key '{key}': expected a list, got {value!r}")
+        items = [_convert(f"{key}[{i}]", v, item) for i, v in enumerate(value)]
+        lengths = _LIST_LENGTHS.get(key)
+        if lengths is not None and len(items) not in lengths:
+            want = " or ".join(str(n) for n in lengths)
+            raise ConfigError(f"config key '{key}': expected {want} numbers, got {len(items)}: {value!r}")
+        return items
+    raise ConfigError(f"config key '{key}': unsupported type {annotation!r}")  # pragma: no cover
+
+
+def _build(cls: type, data: Any, prefix: str) -> Any:
+    if not isinstance(data, dict):
+        raise ConfigError(f"config key '{prefix.rstrip('.') or ROOT_KEY}': expected a mapping, got {data!r}")
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - names)
+    if unknown:
+        raise ConfigError(
+            f"unknown config key '{prefix}{unknown[0]}' (known in this section: {', '.join(sorted(names))})"
+        )
+    kwargs = {}
+    for f in dataclasses.fields(cls):
+        if f.name not in data:
+            continue
+        key = prefix + f.name
+        ann = hints[f.name]
+        if dataclasses.is_dataclass(ann):
+            kwargs[f.name] = _build(ann, data[f.name], key + ".")
+        else:
+            value = _convert(key, data[f.name], ann)
+            kwargs[f.name] = value
+            _check_value(key, value)
+    return cls(**kwargs)
+
+
+def _check_value(key: str, value: Any) -> None:
+    if key in _CHOICES and value not in _CHOICES[key]:
+        raise ConfigError(f"config key '{key}': expected one of {', '.join(_CHOICES[key])}, got {value!r}")
+    if isinstance(value, float) and key.endswith(_NON_NEGATIVE_SUFFIXES) and value < 0 and key != "imu.delay_s":
+        raise ConfigError(f"config key '{key}': must not be negative, got {value!r}")
+
+
+def config_from_dict(data: Any) -> Config:
+    """Config from the parsed YAML (with or without the ``kls_fusion/ros__parameters`` wrapper)."""
+    if isinstance(data, dict) and ROOT_KEY in data:
+        node = data[ROOT_KEY]
+        if not isinstance(node, dict) or PARAMS_KEY not in node:
+            raise ConfigError(f"config key '{ROOT_KEY}': expected '{PARAMS_KEY}' under it")
+        data = node[PARAMS_KEY]
+    if data is None:
+        data = {}
+    cfg = _build(Config, data, "")
+    lat = cfg.frame.origin_lla
+    if lat and not (-90.0 <= lat[0] <= 90.0 and -180.0 <= lat[1] <= 180.0):
+        raise ConfigError(f"config key 'frame.origin_lla': latitude/longitude out of range: {lat!r}")
+    return cfg
+
+
+def load_config(path: str | Path | None) -> Config:
+    """Load and validate a parameter YAML; ``None`` gives the defaults."""
+    import yaml
+
+    if path is None:
+        return Config()
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise ConfigError(f"cannot read config file {path}: {exc.strerror}") from exc
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"config file {path} is not valid YAML: {exc}") from exc
+    try:
+        return config_from_dict(data)
+    except ConfigError as exc:
+        raise ConfigError(f"{path}: {exc}") from exc
+
+
+def config_to_dict(cfg: Config) -> dict[str, Any]:
+    """The ROS 2 parameter layout of ``cfg``."""
+    return {ROOT_KEY: {PARAMS_KEY: dataclasses.asdict(cfg)}}
+
+
+def dump_config(cfg: Config, path: str | Path) -> None:
+    """Write ``cfg`` as a ROS 2 parameter YAML that :func:`load_config` reads back."""
+    import yaml
+
+    Path(path).write_text(yaml.safe_dump(config_to_dict(cfg), sort_keys=False))
+
+
+def replace(cfg: Config, **sections: dict[str, Any]) -> Config:
+    """A copy of ``cfg`` with fields of sections replaced: replace(cfg, imu={"delay_s": 0.003})."""
+    out = cfg
+    for name, values in sections.items():
+        section = getattr(out, name)
+        merged = dataclasses.asdict(section) | values
+        out = dataclasses.replace(out, **{name: _build(type(section), merged, name + ".")})
+    return out
