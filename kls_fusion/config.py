@@ -107,6 +107,8 @@ class GnssConfig:
     float_max_sigma_h: float = 0.5
     float_weight: float = 0.1
     cov_floor_sigma: float = 0.005
+    default_sigma_h: float = 0.02  # used when a fix has no usable covariance (type unknown, zero, NaN)
+    default_sigma_v: float = 0.04
     robust_loss: str = "huber"  # huber | cauchy | none
     robust_threshold: float = 3.0  # in sigma units
 

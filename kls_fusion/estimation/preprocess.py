@@ -1,0 +1,193 @@
+"""Input hygiene for the estimators: IMU and GNSS rules, documented and reported.
+
+IMU (``prepare_imu``): samples are sorted by stamp; repeated stamps keep the first sample;
+samples with a non-finite value are dropped; samples whose magnitude on any axis reaches
+``imu.gyro_saturation`` / ``imu.accel_saturation`` are dropped (a clipped sample is a wrong
+sample); gaps longer than 3 nominal periods are reported with their start and length (the
+estimators bridge them through the trajectory model, the report says where).
+
+GNSS (``prepare_gnss``): epochs are sorted, repeated stamps keep the first; each epoch is
+classified from NavSatStatus and covariance (NavSatStatus has no RTK fixed/float flag):
+
+- ``none``   status -1 or a non-finite position;
+- ``fixed``  status >= gnss.fixed_min_status and horizontal sigma <= gnss.fixed_max_sigma_h;
+- ``float``  horizontal sigma <= gnss.float_max_sigma_h;
+- ``single`` otherwise.
+
+Horizontal sigma = sqrt of the largest eigenvalue of the EN block.  A covariance that is
+unknown (type 0), non-finite, or not positive semi-definite is replaced by
+diag(default_sigma_h^2, default_sigma_h^2, default_sigma_v^2) and the epoch is counted as
+``cov_replaced``; an epoch with a replaced covariance is at best ``float`` unless its status
+says RTK.  Eigenvalues below gnss.cov_floor_sigma^2 are raised to it.  Weights: fixed 1,
+float gnss.float_weight, single and none 0; ``keep`` = weight > 0.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from kls_fusion.config import Config
+from kls_fusion.errors import DataError
+from kls_fusion.io.geodesy import LocalFrame
+from msg_adapters.containers import GnssFixes, ImuSamples
+
+QUALITY_NONE, QUALITY_SINGLE, QUALITY_FLOAT, QUALITY_FIXED = 0, 1, 2, 3
+QUALITY_NAMES = {QUALITY_NONE: "none", QUALITY_SINGLE: "single", QUALITY_FLOAT: "float", QUALITY_FIXED: "fixed"}
+
+
+@dataclass(frozen=True, eq=False)
+class GnssEpochs:
+    """GNSS epochs in the map frame.
+
+    t_ns (n,) int64; enu (n, 3) antenna position in map ENU m; cov (n, 3, 3) m^2 (cleaned);
+    quality (n,) int8 QUALITY_*; weight (n,) information scale; keep (n,) bool;
+    report: counts per class and per rule.
+    """
+
+    t_ns: np.ndarray
+    enu: np.ndarray
+    cov: np.ndarray
+    quality: np.ndarray
+    weight: np.ndarray
+    keep: np.ndarray
+    report: dict[str, Any] = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return int(self.t_ns.shape[0])
+
+    def kept(self) -> "GnssEpochs":
+        """Only the epochs with keep = True."""
+        k = self.keep
+        return GnssEpochs(self.t_ns[k], self.enu[k], self.cov[k], self.quality[k], self.weight[k], self.keep[k], self.report)
+
+
+def _sort_unique(t_ns: np.ndarray) -> tuple[np.ndarray, int, int]:
+    """Index that sorts stamps and keeps the first of repeated stamps; counts of both problems."""
+    non_monotonic = int(np.count_nonzero(np.diff(t_ns) < 0))
+    order = np.argsort(t_ns, kind="stable")
+    ts = t_ns[order]
+    first = np.ones(ts.shape[0], dtype=bool)
+    first[1:] = ts[1:] != ts[:-1]
+    return order[first], non_monotonic, int(np.count_nonzero(~first))
+
+
+def prepare_imu(imu: ImuSamples, cfg: Config) -> tuple[ImuSamples, dict[str, Any]]:
+    """Clean IMU samples by the rules in the module docstring; returns (samples, report)."""
+    if len(imu) < 2:
+        raise DataError(f"topic {cfg.topics.imu}: only {len(imu)} IMU samples")
+    index, non_monotonic, duplicates = _sort_unique(imu.t_ns)
+    imu = imu.select(index)
+    finite = np.all(np.isfinite(imu.gyro), axis=1) & np.all(np.isfinite(imu.accel), axis=1)
+    saturated = (np.max(np.abs(imu.gyro), axis=1) >= cfg.imu.gyro_saturation) | (
+        np.max(np.abs(imu.accel), axis=1) >= cfg.imu.accel_saturation
+    )
+    good = finite & ~saturated
+    imu = imu.select(good)
+    if len(imu) < 2:
+        raise DataError(f"topic {cfg.topics.imu}: no usable IMU samples after cleaning")
+    dt = np.diff(imu.t_ns)
+    nominal = float(np.median(dt))
+    rate = cfg.imu.rate_hz if cfg.imu.rate_hz > 0 else 1e9 / nominal
+    gap_idx = np.flatnonzero(dt > 3.0 * 1e9 / rate)
+    gaps = [{"t_start_ns": int(imu.t_ns[i]), "length_s": float(dt[i] * 1e-9)} for i in gap_idx[:100]]
+    report = {
+        "samples_in": int(index.shape[0] + duplicates),
+        "samples_used": len(imu),
+        "non_monotonic_stamps": non_monotonic,
+        "duplicate_stamps": duplicates,
+        "non_finite": int(np.count_nonzero(~finite)),
+        "saturated": int(np.count_nonzero(saturated & finite)),
+        "rate_hz": float(rate),
+        "gaps": gaps,
+        "n_gaps": int(gap_idx.shape[0]),
+    }
+    return imu, report
+
+
+def _clean_covariances(gnss: GnssFixes, cfg: Config) -> tuple[np.ndarray, np.ndarray]:
+    """Cleaned covariances (n, 3, 3) and a mask of replaced ones."""
+    cov = np.array(gnss.cov, dtype=float)
+    finite = np.all(np.isfinite(cov.reshape(-1, 9)), axis=1)
+    cov = np.where(finite[:, None, None], cov, 0.0)
+    cov = 0.5 * (cov + np.swapaxes(cov, 1, 2))
+    w, v = np.linalg.eigh(cov)
+    scale = np.maximum(np.abs(cov).max(axis=(1, 2)), 1e-30)
+    psd = w[:, 0] >= -1e-9 * scale
+    positive = w[:, 2] > 0.0
+    replaced = (gnss.cov_type == 0) | ~finite | ~psd | ~positive
+    floor = cfg.gnss.cov_floor_sigma**2
+    w = np.maximum(w, floor)
+    cov = np.einsum("nij,nj,nkj->nik", v, w, v)
+    default = np.diag([cfg.gnss.default_sigma_h**2, cfg.gnss.default_sigma_h**2, cfg.gnss.default_sigma_v**2])
+    cov[replaced] = default
+    return cov, replaced
+
+
+def classify_fixes(gnss: GnssFixes, cfg: Config) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(quality (n,) int8, cleaned cov (n,3,3), replaced (n,) bool) by the rules of the module docstring."""
+    cov, replaced = _clean_covariances(gnss, cfg)
+    sigma_h = np.sqrt(np.linalg.eigvalsh(cov[:, :2, :2])[:, 1])
+    finite = np.all(np.isfinite(gnss.lla), axis=1)
+    status = gnss.status.astype(int)
+    g = cfg.gnss
+    quality = np.full(len(gnss), QUALITY_SINGLE, dtype=np.int8)
+    quality[sigma_h <= g.float_max_sigma_h] = QUALITY_FLOAT
+    fixed = (status >= g.fixed_min_status) & (sigma_h <= g.fixed_max_sigma_h)
+    quality[fixed] = QUALITY_FIXED
+    quality[(status < 0) | ~finite] = QUALITY_NONE
+    return quality, cov, replaced
+
+
+def choose_origin(gnss: GnssFixes, cfg: Config) -> LocalFrame:
+    """frame.origin_lla if set, else the first RTK-fixed fix (else the first float fix)."""
+    if cfg.frame.origin_lla:
+        return LocalFrame(cfg.frame.origin_lla)
+    if len(gnss) == 0:
+        raise DataError(f"topic {cfg.topics.gnss}: no GNSS fixes to place the map origin")
+    order = np.argsort(gnss.t_ns, kind="stable")
+    quality, _, _ = classify_fixes(gnss.select(order), cfg)
+    for q in (QUALITY_FIXED, QUALITY_FLOAT):
+        idx = np.flatnonzero(quality == q)
+        if idx.size:
+            return LocalFrame(gnss.lla[order[idx[0]]])
+    raise DataError(
+        f"topic {cfg.topics.gnss}: no fixed or float fix to place the map origin; set frame.origin_lla in the config"
+    )
+
+
+def prepare_gnss(gnss: GnssFixes, cfg: Config, frame: LocalFrame) -> GnssEpochs:
+    """Sort, deduplicate, classify and weight GNSS epochs; positions in map ENU."""
+    if len(gnss) == 0:
+        raise DataError(f"topic {cfg.topics.gnss}: no GNSS fixes")
+    index, non_monotonic, duplicates = _sort_unique(gnss.t_ns)
+    gnss = gnss.select(index)
+    quality, cov, replaced = classify_fixes(gnss, cfg)
+    enu = np.full((len(gnss), 3), np.nan)
+    ok = quality != QUALITY_NONE
+    if np.any(ok):
+        enu[ok] = frame.lla_to_enu(gnss.lla[ok])
+    weight = np.zeros(len(gnss))
+    weight[quality == QUALITY_FIXED] = 1.0
+    weight[quality == QUALITY_FLOAT] = cfg.gnss.float_weight
+    keep = weight > 0.0
+    counts = {name: int(np.count_nonzero(quality == q)) for q, name in QUALITY_NAMES.items()}
+    report = {
+        "epochs_in": int(index.shape[0] + duplicates),
+        "classes": counts,
+        "used": int(np.count_nonzero(keep)),
+        "non_monotonic_stamps": non_monotonic,
+        "duplicate_stamps": duplicates,
+        "cov_replaced": int(np.count_nonzero(replaced)),
+        "rules": {
+            "fixed": f"status >= {cfg.gnss.fixed_min_status} and sigma_h <= {cfg.gnss.fixed_max_sigma_h} m",
+            "float": f"sigma_h <= {cfg.gnss.float_max_sigma_h} m (weight {cfg.gnss.float_weight})",
+        },
+    }
+    if not np.any(keep):
+        raise DataError(
+            f"topic {cfg.topics.gnss}: none of {len(gnss)} fixes is usable ({counts}); "
+            "check gnss.fixed_max_sigma_h / gnss.float_max_sigma_h / gnss.float_weight"
+        )
+    return GnssEpochs(gnss.t_ns, enu, cov, quality, weight, keep, report)

@@ -1,0 +1,101 @@
+"""Trajectory exchange formats for other tools: geodetic CSV and Applanix-style SBET.
+
+Both take poses of the imu frame in the map (ENU) frame and convert them to geodetic
+position and navigation angles: roll, pitch, heading of the body (x forward, y right,
+z down) in the local North-East-Down frame at the point, heading clockwise from true
+north (the map frame's north is corrected by the meridian convergence at each point).
+
+SBET: little-endian records of 17 float64: GPS seconds of week, latitude (rad),
+longitude (rad), ellipsoidal height (m), velocity x/y/z (m/s, the SBET wander-frame
+convention with wander angle 0: x north, y east, z down), roll, pitch, platform heading
+(rad), wander angle (0), body acceleration x/y/z (m/s^2), body angular rate x/y/z (rad/s).
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from kls_fusion.geometry import so3
+from kls_fusion.io.geodesy import LocalFrame
+from msg_adapters.containers import PoseSamples
+
+GPS_EPOCH_UNIX = 315964800
+GPS_LEAP_SECONDS = 18  # GPS - UTC since 2017-01-01
+_T_NED_ENU = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
+_T_FLU_FRD = np.diag([1.0, -1.0, -1.0])
+
+
+def unix_ns_to_gps_seconds(t_ns: np.ndarray) -> np.ndarray:
+    """ROS/Unix time (UTC, ns) -> GPS time in seconds since the GPS epoch (float64)."""
+    return (np.asarray(t_ns, dtype=np.int64) - GPS_EPOCH_UNIX * 10**9) * 1e-9 + GPS_LEAP_SECONDS
+
+
+def navigation_angles(poses: PoseSamples, frame: LocalFrame) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Geodetic (n,3) lat/lon deg, h; NED roll/pitch/heading (n,3) rad; meridian convergence (n,) rad."""
+    lla = frame.enu_to_lla(poses.p)
+    lat0, lon0 = np.radians(frame.origin_lla[:2])
+    # rotation of the point's ENU frame relative to the origin's: about the local up axis by
+    # the convergence gamma = (lon - lon0) sin(lat) (plus tilt, irrelevant for angles here)
+    gamma = (np.radians(lla[:, 1]) - lon0) * np.sin(np.radians(lla[:, 0]))
+    R_map_imu = so3.quat_to_matrix(poses.q)
+    R_local_map = so3.exp(np.stack([np.zeros_like(gamma), np.zeros_like(gamma), gamma], axis=1))
+    R_ned_frd = _T_NED_ENU @ R_local_map @ R_map_imu @ _T_FLU_FRD
+    roll, pitch, heading = so3.matrix_to_euler_zyx(R_ned_frd)
+    return lla, np.stack([roll, pitch, np.mod(heading, 2 * np.pi)], axis=1), gamma
+
+
+def write_geodetic_csv(
+    path: str | Path, poses: PoseSamples, frame: LocalFrame, sigma: np.ndarray | None = None
+) -> None:
+    """CSV: gps_time_s, lat_deg, lon_deg, h_m, roll_deg, pitch_deg, heading_deg[, 6 sigmas].
+
+    sigma: optional (n, 6) 1-sigma of east, north, up (m) and roll, pitch, heading (deg).
+    """
+    lla, ang, _ = navigation_angles(poses, frame)
+    cols = [unix_ns_to_gps_seconds(poses.t_ns)[:, None], lla, np.degrees(ang)]
+    header = "gps_time_s,lat_deg,lon_deg,h_m,roll_deg,pitch_deg,heading_deg"
+    fmt = ["%.6f", "%.10f", "%.10f", "%.4f", "%.5f", "%.5f", "%.5f"]
+    if sigma is not None:
+        cols.append(np.asarray(sigma, dtype=float))
+        header += ",sigma_e_m,sigma_n_m,sigma_u_m,sigma_roll_deg,sigma_pitch_deg,sigma_heading_deg"
+        fmt += ["%.4f"] * 3 + ["%.5f"] * 3
+    np.savetxt(path, np.hstack(cols), delimiter=",", header=header, comments="", fmt=fmt)
+
+
+def write_sbet(
+    path: str | Path,
+    poses: PoseSamples,
+    frame: LocalFrame,
+    velocity_map: np.ndarray | None = None,
+    accel_body: np.ndarray | None = None,
+    rate_body: np.ndarray | None = None,
+) -> None:
+    """Write an SBET file (see module docstring).  velocity_map (n,3) ENU; body vectors in imu (FLU) axes."""
+    n = len(poses)
+    lla, ang, gamma = navigation_angles(poses, frame)
+    rec = np.zeros((n, 17))
+    rec[:, 0] = np.mod(unix_ns_to_gps_seconds(poses.t_ns), 604800.0)
+    rec[:, 1] = np.radians(lla[:, 0])
+    rec[:, 2] = np.radians(lla[:, 1])
+    rec[:, 3] = lla[:, 2]
+    if velocity_map is not None:
+        R_local_map = so3.exp(np.stack([np.zeros(n), np.zeros(n), gamma], axis=1))
+        v_ned = np.einsum("ij,njk,nk->ni", _T_NED_ENU, R_local_map, velocity_map)
+        rec[:, 4:7] = v_ned
+    rec[:, 7:10] = ang
+    if accel_body is not None:
+        rec[:, 11:14] = np.asarray(accel_body) @ _T_FLU_FRD
+    if rate_body is not None:
+        rec[:, 14:17] = np.asarray(rate_body) @ _T_FLU_FRD
+    rec.astype("<f8").tofile(path)
+
+
+def read_sbet(path: str | Path) -> np.ndarray:
+    """SBET records as an (n, 17) float64 array."""
+    data = np.fromfile(path, dtype="<f8")
+    if data.size % 17:
+        from kls_fusion.errors import DataError
+
+        raise DataError(f"{path}: size is not a multiple of the 136-byte SBET record")
+    return data.reshape(-1, 17)

@@ -1,0 +1,73 @@
+"""Rules of kls_fusion.estimation.preprocess on inputs with known defects."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from kls_fusion.config import Config, replace
+from kls_fusion.errors import DataError
+from kls_fusion.estimation import preprocess as pp
+from msg_adapters.containers import GnssFixes, ImuSamples
+
+
+def _imu(n: int = 400) -> ImuSamples:
+    t = np.arange(n, dtype=np.int64) * 2_500_000
+    gyro = np.zeros((n, 3))
+    accel = np.tile([0.0, 0.0, 9.81], (n, 1))
+    return ImuSamples(t, gyro, accel)
+
+
+def _gnss(status: list[int], covs: list[np.ndarray]) -> GnssFixes:
+    n = len(status)
+    lla = np.tile([48.1, 11.6, 520.0], (n, 1)) + np.arange(n)[:, None] * [1e-6, 0, 0]
+    return GnssFixes(np.arange(n, dtype=np.int64) * 142_857_143, lla, np.array(covs),
+                     np.array(status, np.int8), np.full(n, 2, np.int8))
+
+
+def test_imu_rules_sort_duplicates_saturation_nan_gap() -> None:
+    imu = _imu()
+    t = imu.t_ns.copy()
+    t[10], t[11] = t[11], t[10]  # swapped pair
+    t[20] = t[19]  # duplicate stamp
+    gyro = imu.gyro.copy()
+    gyro[30, 2] = 20.0  # saturated
+    accel = imu.accel.copy()
+    accel[40, 0] = np.nan
+    keep = np.ones(len(imu), bool)
+    keep[100:120] = False  # a 50 ms gap
+    raw = ImuSamples(t, gyro, accel).select(keep)
+    out, rep = pp.prepare_imu(raw, Config())
+    assert np.all(np.diff(out.t_ns) > 0)
+    assert rep["duplicate_stamps"] == 1
+    assert rep["non_monotonic_stamps"] == 1
+    assert rep["saturated"] == 1 and rep["non_finite"] == 1
+    assert len(out) == len(raw) - 3
+    assert rep["n_gaps"] == 1 and rep["gaps"][0]["length_s"] == pytest.approx(0.0525, abs=1e-9)
+
+
+def test_gnss_classification_and_covariance_rules() -> None:
+    good = np.diag([1e-4, 1e-4, 4e-4])
+    fl = np.diag([0.04, 0.04, 0.09])
+    neg = good.copy()
+    neg[0, 0] = -1.0
+    fixes = _gnss([2, 2, 2, 1, 0, -1], [good, fl, neg, good * 1e4, np.zeros((3, 3)), good])
+    cfg = Config()
+    frame = pp.choose_origin(fixes, cfg)
+    assert np.allclose(frame.origin_lla, fixes.lla[0])
+    ep = pp.prepare_gnss(fixes, cfg, frame)
+    names = [pp.QUALITY_NAMES[q] for q in ep.quality]
+    # 0 fixed; 1 float by sigma; 2 negative variance -> default sigma, status RTK -> fixed;
+    # 3 sigma 1 m -> single; 4 zero covariance -> default sigma but status 0 < 2 -> float; 5 no fix
+    assert names == ["fixed", "float", "fixed", "single", "float", "none"]
+    assert ep.report["cov_replaced"] == 2
+    assert np.allclose(ep.weight, [1, cfg.gnss.float_weight, 1, 0, cfg.gnss.float_weight, 0])
+    assert np.allclose(ep.enu[0], 0.0, atol=1e-6)
+    assert np.all(np.linalg.eigvalsh(ep.cov)[:, 0] >= cfg.gnss.cov_floor_sigma**2 * (1 - 1e-9))
+
+
+def test_gnss_nothing_usable_names_topic() -> None:
+    bad = np.diag([4.0, 4.0, 9.0])
+    fixes = _gnss([0, 0], [bad, bad])
+    cfg = replace(Config(), frame={"origin_lla": [48.1, 11.6, 520.0]})
+    with pytest.raises(DataError, match="/gnss/fix"):
+        pp.prepare_gnss(fixes, cfg, pp.choose_origin(fixes, cfg))
