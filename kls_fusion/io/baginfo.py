@@ -1,0 +1,286 @@
+"""Statistics of a bag for ``kls-fusion info``: rates, jitter, gaps, fix status, clock checks.
+
+One streaming pass over the serialized messages.  Only headers are parsed (stamp,
+PointCloud2 width*height, NavSatFix status) - no message is deserialized when its type
+starts with a std_msgs/Header - and per-topic statistics are updated chunk-wise, so
+memory stays bounded whatever the bag size.  Rates and gaps use the header stamps
+(sensor time) when a topic has them, else the log time.  Computing lives here; printing
+lives in :mod:`kls_fusion.commands.info`.
+"""
+from __future__ import annotations
+
+import math
+import struct
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from kls_fusion.config import Config
+from kls_fusion.errors import BagError
+from kls_fusion.io.bags import BagReader
+
+CLOCK_TOLERANCE_S = 1.0
+STATUS_NAMES = {-2: "unknown", -1: "no fix", 0: "fix", 1: "SBAS", 2: "GBAS/RTK"}
+_CHUNK = 65536
+
+
+@dataclass
+class TopicStats:
+    """Per-topic figures.  Times in s unless the name says ``_ns``; NaN where undefined.
+
+    stamp_source: 'header' (sensor stamps) or 'log'; rate_hz: (count-1)/span;
+    dt_std_s: rate jitter (std of consecutive stamp differences); max_gap_s and
+    max_gap_at_ns: the largest difference and the stamp where it ends; n_backwards /
+    n_duplicates: header stamps that go backwards / repeat; clock_offset_*_s: header stamp
+    minus log time; fix_status: NavSatFix status -> count; total_points: PointCloud2 sum of
+    width*height.
+    """
+
+    name: str
+    msgtype: str
+    count: int = 0
+    stamp_source: str = "log"
+    first_ns: int = 0
+    last_ns: int = 0
+    rate_hz: float = math.nan
+    dt_mean_s: float = math.nan
+    dt_std_s: float = math.nan
+    max_gap_s: float = math.nan
+    max_gap_at_ns: int = 0
+    n_backwards: int = 0
+    n_duplicates: int = 0
+    clock_offset_mean_s: float = math.nan
+    clock_offset_min_s: float = math.nan
+    clock_offset_max_s: float = math.nan
+    fix_status: dict[int, int] | None = None
+    total_points: int | None = None
+
+    @property
+    def span_s(self) -> float:
+        """Time between the earliest and the latest stamp."""
+        return (self.last_ns - self.first_ns) * 1e-9 if self.count else math.nan
+
+
+@dataclass
+class BagInfo:
+    """Result of :func:`bag_info`: bag-level figures, per-topic stats, detected problems.
+
+    roles: configured role ('imu', 'gnss', 'frame_angle', 'points') -> topic name;
+    issues: clock problems and missing configured topics, one sentence each.
+    """
+
+    path: Path
+    format: str
+    start_ns: int
+    end_ns: int
+    message_count: int
+    topics: list[TopicStats]
+    roles: dict[str, str] = field(default_factory=dict)
+    issues: list[str] = field(default_factory=list)
+
+    @property
+    def duration_s(self) -> float:
+        return max(self.end_ns - self.start_ns, 0) * 1e-9
+
+    def topic(self, name: str) -> TopicStats:
+        """Stats of topic ``name``; BagError listing the topics if absent."""
+        for t in self.topics:
+            if t.name == name:
+                return t
+        raise BagError(f"bag {self.path} has no topic {name}; it has: {', '.join(t.name for t in self.topics)}")
+
+
+class _Accumulator:
+    """Streaming per-topic statistics over (stamp, log time) pairs, vectorized per chunk."""
+
+    def __init__(self, stats: TopicStats, header: bool) -> None:
+        self.stats = stats
+        self.header = header
+        self.stamps: list[int] = []
+        self.prefixes: list[bytes] = []  # first bytes of plain headered messages, decoded per chunk
+        self.fmt = "cdr"
+        self.logs: list[int] = []
+        self.prev: int | None = None
+        self.n = 0
+        self.n_dt = 0
+        self.sum_dt = 0.0
+        self.sum_dt2 = 0.0
+        self.first: int | None = None
+        self.last: int | None = None
+        self.max_gap = -1
+        self.max_gap_at = 0
+        self.off_sum = 0.0
+        self.off_min = math.inf
+        self.off_max = -math.inf
+        self.statuses: list[int] = []
+        self.status_counts: dict[int, int] = {}
+        self.points = 0
+
+    def add(self, stamp: int, log: int) -> None:
+        self.stamps.append(stamp)
+        self.logs.append(log)
+        if len(self.logs) >= _CHUNK:
+            self.flush()
+
+    def add_prefix(self, prefix: bytes, log: int) -> None:
+        self.prefixes.append(prefix)
+        self.logs.append(log)
+        if len(self.logs) >= _CHUNK:
+            self.flush()
+
+    def flush(self) -> None:
+        if not self.logs:
+            return
+        from msg_adapters.raw import stamps_from_prefixes
+
+        if self.prefixes:
+            try:
+                t = stamps_from_prefixes(self.prefixes, self.fmt)
+            except ValueError as exc:
+                raise BagError(f"topic {self.stats.name}: {exc}") from exc
+        else:
+            t = np.asarray(self.stamps, dtype=np.int64)
+        log = np.asarray(self.logs, dtype=np.int64)
+        self.stamps, self.prefixes, self.logs = [], [], []
+        seq = t if self.prev is None else np.concatenate([[self.prev], t])
+        dt = np.diff(seq)
+        if dt.size:
+            dts = dt * 1e-9
+            self.n_dt += dt.size
+            self.sum_dt += float(dts.sum())
+            self.sum_dt2 += float((dts * dts).sum())
+            k = int(np.argmax(dt))
+            if dt[k] > self.max_gap:
+                self.max_gap = int(dt[k])
+                self.max_gap_at = int(seq[k + 1])
+            self.stats.n_backwards += int(np.count_nonzero(dt < 0))
+            self.stats.n_duplicates += int(np.count_nonzero(dt == 0))
+        self.prev = int(t[-1])
+        lo, hi = int(t.min()), int(t.max())
+        self.first = lo if self.first is None else min(self.first, lo)
+        self.last = hi if self.last is None else max(self.last, hi)
+        self.n += t.size
+        if self.header:
+            off = (t - log) * 1e-9
+            self.off_sum += float(off.sum())
+            self.off_min = min(self.off_min, float(off.min()))
+            self.off_max = max(self.off_max, float(off.max()))
+        if self.statuses:
+            values, counts = np.unique(np.asarray(self.statuses), return_counts=True)
+            for v, c in zip(values.tolist(), counts.tolist()):
+                self.status_counts[int(v)] = self.status_counts.get(int(v), 0) + int(c)
+            self.statuses = []
+
+    def finish(self) -> TopicStats:
+        self.flush()
+        s = self.stats
+        s.count = self.n
+        s.stamp_source = "header" if self.header else "log"
+        if not self.header:
+            s.n_backwards = s.n_duplicates = 0  # log times are sorted by construction
+        if self.n:
+            s.first_ns, s.last_ns = int(self.first or 0), int(self.last or 0)
+        if self.n_dt:
+            mean = self.sum_dt / self.n_dt
+            s.dt_mean_s = mean
+            s.dt_std_s = math.sqrt(max(self.sum_dt2 / self.n_dt - mean * mean, 0.0))
+            s.max_gap_s = self.max_gap * 1e-9
+            s.max_gap_at_ns = self.max_gap_at
+            span = (s.last_ns - s.first_ns) * 1e-9
+            s.rate_hz = (self.n - 1) / span if span > 0 else math.inf
+        if self.header and self.n:
+            s.clock_offset_mean_s = self.off_sum / self.n
+            s.clock_offset_min_s = self.off_min
+            s.clock_offset_max_s = self.off_max
+        if s.msgtype == "sensor_msgs/msg/NavSatFix":
+            s.fix_status = dict(sorted(self.status_counts.items()))
+        if s.msgtype == "sensor_msgs/msg/PointCloud2":
+            s.total_points = self.points
+        return s
+
+
+def _issues(topics: list[TopicStats]) -> list[str]:
+    out = []
+    for s in topics:
+        if s.n_backwards:
+            out.append(f"{s.name}: {s.n_backwards} header stamps go backwards (non-monotonic)")
+        if s.n_duplicates:
+            out.append(f"{s.name}: {s.n_duplicates} duplicate header stamps")
+        if s.stamp_source == "header" and s.count and s.clock_offset_max_s - s.clock_offset_min_s > CLOCK_TOLERANCE_S:
+            out.append(
+                f"{s.name}: header stamp minus log time varies by "
+                f"{s.clock_offset_max_s - s.clock_offset_min_s:.3f} s within the topic (clock jump?)"
+            )
+    timed = [s for s in topics if s.stamp_source == "header" and s.count]
+    if len(timed) >= 2:
+        lo = min(timed, key=lambda s: s.clock_offset_mean_s)
+        hi = max(timed, key=lambda s: s.clock_offset_mean_s)
+        spread = hi.clock_offset_mean_s - lo.clock_offset_mean_s
+        if spread > CLOCK_TOLERANCE_S:
+            out.append(
+                f"topic clocks disagree: header stamp minus log time is {lo.clock_offset_mean_s:+.3f} s on "
+                f"{lo.name} but {hi.clock_offset_mean_s:+.3f} s on {hi.name} (differs by {spread:.3f} s > "
+                f"{CLOCK_TOLERANCE_S:g} s)"
+            )
+    return out
+
+
+def bag_info(path: str | Path, cfg: Config | None = None) -> BagInfo:
+    """Statistics of every topic of the bag at ``path`` (see :class:`TopicStats`).
+
+    ``cfg`` (default: the default config) names the IMU/GNSS/encoder/points topics: a
+    missing IMU or GNSS topic is reported in ``issues`` (not raised: info describes any bag).
+    """
+    from msg_adapters.raw import STAMP_PREFIX, cloud_size, navsat_status
+
+    cfg = cfg if cfg is not None else Config()
+    roles = {
+        "imu": cfg.topics.imu,
+        "gnss": cfg.topics.gnss,
+        "frame_angle": cfg.topics.frame_angle,
+        "points": cfg.topics.points,
+    }
+    with BagReader(path) as reader:
+        fmt = reader.format
+        accs: dict[str, _Accumulator] = {}
+        for name, info in reader.topics.items():
+            accs[name] = _Accumulator(TopicStats(name=name, msgtype=info.msgtype), reader.has_header(info.msgtype))
+            accs[name].fmt = fmt
+        for topic, log_ns, raw, msgtype in reader.raw_messages(None):
+            acc = accs[topic]
+            if not acc.header:
+                acc.add(log_ns, log_ns)
+                continue
+            if msgtype not in ("sensor_msgs/msg/PointCloud2", "sensor_msgs/msg/NavSatFix"):
+                acc.add_prefix(raw[:STAMP_PREFIX], log_ns)  # stamps decoded per chunk, vectorized
+                continue
+            try:
+                if msgtype == "sensor_msgs/msg/PointCloud2":
+                    stamp, npts = cloud_size(raw, fmt)
+                    acc.points += npts
+                else:
+                    stamp, status = navsat_status(raw, fmt)
+                    acc.statuses.append(status)
+            except (ValueError, struct.error) as exc:
+                raise BagError(
+                    f"bag {reader.path}: topic {topic}: cannot read the header of a {msgtype} at log time "
+                    f"{log_ns}: {exc}"
+                ) from exc
+            acc.add(stamp, log_ns)
+        topics = [a.finish() for a in accs.values()]
+        info = BagInfo(
+            path=Path(path),
+            format=fmt,
+            start_ns=reader.start_ns if reader.message_count else 0,
+            end_ns=reader.end_ns if reader.message_count else 0,
+            message_count=sum(t.count for t in topics),
+            topics=topics,
+            roles=roles,
+        )
+    info.issues = _issues(topics)
+    names = {t.name for t in topics}
+    for role in ("imu", "gnss"):
+        if roles[role] not in names:
+            info.issues.append(f"configured {role} topic {roles[role]} is not in the bag")
+    return info

@@ -1,0 +1,254 @@
+"""The workflow (paper Fig. 4): load -> Kalman/RTS -> GNSS/IMU adjustment -> georeference ->
+features and correspondences -> GNSS/IMU/LiDAR adjustment -> final cloud.
+
+Each step writes its outputs into ``OUT/<step>/`` with a ``done.json`` stamp; ``--resume``
+reuses a step whose inputs and settings are unchanged (:mod:`kls_fusion.pipeline.workspace`).
+The user-facing results go to ``OUT/`` itself: trajectory.tum, calibration.yaml, cloud.laz,
+trajectory.csv, trajectory.sbet, trajectory_bag/, report.json, report.html, config.yaml.
+"""
+from __future__ import annotations
+
+import pickle
+import sys
+import time
+import warnings
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from kls_fusion.config import Config, dump_config
+from kls_fusion.errors import DataError
+from kls_fusion.pipeline.workspace import Workspace, write_json
+
+STEPS = ("kalman", "gnss_imu", "georeference", "features", "joint", "cloud")
+
+# config sections each step's result depends on (beyond the steps before it)
+STEP_SECTIONS: dict[str, tuple[str, ...]] = {
+    "kalman": ("topics", "frame", "extrinsics", "imu", "gnss"),
+    "gnss_imu": ("extrinsics", "imu", "gnss", "solver"),
+    "georeference": ("lidar",),
+    "features": ("lidar",),
+    "joint": ("lidar", "solver", "extrinsics"),
+    "cloud": ("lidar", "frame", "solver"),
+}
+
+
+@dataclass
+class Run:
+    """State shared by the steps of one ``process`` run."""
+
+    bag: Path
+    cfg: Config
+    ws: Workspace
+    until: str
+    log: Callable[[str], None]
+    report: dict[str, Any] = field(default_factory=dict)
+    warnings: list[str] = field(default_factory=list)
+    data: Any = None
+    frame: Any = None
+    imu: Any = None
+    epochs: Any = None
+    results: dict[str, Any] = field(default_factory=dict)
+
+    def wants(self, step: str) -> bool:
+        return STEPS.index(step) <= STEPS.index(self.until)
+
+    def warn(self, text: str) -> None:
+        self.warnings.append(text)
+        self.log(f"warning: {text}")
+
+
+def _stderr(text: str) -> None:
+    print(text, file=sys.stderr, flush=True)
+
+
+def run_step(run: Run, step: str, compute: Callable[[], Any], save: Callable[[Any, Path], dict[str, Any]]) -> Any:
+    """Run or reuse one step; its result object is pickled into OUT/<step>/result.pkl."""
+    ws = run.ws
+    fp = ws.fingerprint(step, STEP_SECTIONS[step])
+    folder = ws.step_dir(step)
+    pkl = folder / "result.pkl"
+    if ws.is_done(step, fp) and pkl.exists():
+        with open(pkl, "rb") as fh:
+            result = pickle.load(fh)
+        ws.reused.append(step)
+        run.log(f"[{step}] reused from {folder}")
+        ws.timings[step] = 0.0
+    else:
+        run.log(f"[{step}] running")
+        t0 = time.perf_counter()
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            result = compute()
+        for w in caught:
+            run.warn(f"{step}: {w.message}")
+        with open(pkl.with_suffix(".tmp"), "wb") as fh:
+            pickle.dump(result, fh, protocol=pickle.HIGHEST_PROTOCOL)
+        pkl.with_suffix(".tmp").replace(pkl)
+        summary = save(result, folder)
+        seconds = time.perf_counter() - t0
+        ws.timings[step] = seconds
+        ws.mark_done(step, fp, seconds, summary)
+        run.log(f"[{step}] done in {seconds:.1f} s")
+    ws.advance(fp)
+    run.results[step] = result
+    return result
+
+
+# ------------------------------------------------------------------------ steps
+
+
+def load_inputs(run: Run) -> None:
+    """Step 1: sensor data from the bag, cleaned (rules in estimation.preprocess)."""
+    from kls_fusion.estimation.preprocess import choose_origin, prepare_gnss, prepare_imu
+    from kls_fusion.io.sensor_data import load_sensor_data
+
+    t0 = time.perf_counter()
+    data = load_sensor_data(run.bag, run.cfg)
+    for w in data.warnings:
+        run.warn(w)
+    run.imu, imu_report = prepare_imu(data.imu, run.cfg)
+    run.frame = choose_origin(data.gnss, run.cfg)
+    run.epochs = prepare_gnss(data.gnss, run.cfg, run.frame)
+    run.data = data
+    if data.frame_angles is None:
+        run.warn(f"no encoder topic {run.cfg.topics.frame_angle}: processing as an IMU that does not rotate")
+    run.report["inputs"] = {
+        "bag": str(run.bag),
+        "imu": imu_report,
+        "gnss": run.epochs.report,
+        "encoder_samples": 0 if data.frame_angles is None else len(data.frame_angles),
+        "map_origin_lla": run.frame.origin_lla.tolist(),
+    }
+    run.ws.timings["load"] = time.perf_counter() - t0
+    run.log(f"[load] {len(run.imu)} IMU samples, {len(run.epochs)} GNSS epochs "
+            f"({run.epochs.report['classes']}), origin {run.frame.origin_lla.round(7).tolist()}")
+
+
+def step_kalman(run: Run) -> Any:
+    from kls_fusion.estimation.kalman import kalman_initialise
+    from kls_fusion.io.tum import write_tum
+
+    def compute() -> Any:
+        return kalman_initialise(run.imu, run.epochs, run.data.frame_angles, run.cfg, run.frame)
+
+    def save(res: Any, folder: Path) -> dict[str, Any]:
+        write_tum(folder / "trajectory.tum", res.poses)
+        return {"alignment": _jsonable(res.alignment), "stats": _jsonable(res.stats)}
+
+    res = run_step(run, "kalman", compute, save)
+    run.report["kalman"] = {"alignment": _jsonable(res.alignment), "stats": _jsonable(res.stats)}
+    return res
+
+
+def step_gnss_imu(run: Run, kf: Any) -> Any:
+    from kls_fusion.estimation.gnss_imu import adjust_gnss_imu
+
+    def compute() -> Any:
+        return adjust_gnss_imu(run.imu, run.epochs, run.cfg, run.frame, kf)
+
+    def save(res: Any, folder: Path) -> dict[str, Any]:
+        write_trajectory_outputs(run, res, folder, full=False)
+        return {"lm": _jsonable(res.lm)}
+
+    res = run_step(run, "gnss_imu", compute, save)
+    run.report["gnss_imu"] = _jsonable(res.to_report())
+    return res
+
+
+def output_times(run: Run, res: Any) -> np.ndarray:
+    """Sample times of trajectory outputs: solver.output_rate_hz over the adjusted range."""
+    t0, t1 = res.time_range_ns()
+    step = int(round(1e9 / run.cfg.solver.output_rate_hz))
+    return np.arange(t0, t1 + 1, step, dtype=np.int64)
+
+
+def write_trajectory_outputs(run: Run, res: Any, folder: Path, *, full: bool) -> None:
+    """trajectory.tum and calibration.yaml (and, with ``full``, CSV, SBET, trajectory_bag)."""
+    import yaml
+
+    from kls_fusion.io.trajectory_formats import write_geodetic_csv, write_sbet
+    from kls_fusion.io.tum import write_tum
+
+    t = output_times(run, res)
+    poses = res.poses(t)
+    write_tum(folder / "trajectory.tum", poses)
+    calib = _jsonable(res.to_report()["calibration"])
+    calib = {k: v for k, v in calib.items() if not (isinstance(v, list) and len(v) > 3 and k.startswith(("bias", "gyro_bias", "accel_bias")))}
+    (folder / "calibration.yaml").write_text(yaml.safe_dump(calib, sort_keys=False))
+    if not full:
+        return
+    write_geodetic_csv(folder / "trajectory.csv", poses, run.frame)
+    write_sbet(folder / "trajectory.sbet", poses, run.frame, velocity_map=res.velocity(t),
+               rate_body=res.angular_velocity(t))
+    write_trajectory_bag(folder / "trajectory_bag", poses, res.velocity(t), res.angular_velocity(t), run)
+
+
+def write_trajectory_bag(path: Path, poses: Any, velocity_map: np.ndarray, omega_body: np.ndarray, run: Run) -> None:
+    """rosbag2 (MCAP) with nav_msgs/Odometry on /kls/odometry and /tf (map -> imu) for ROS consumers."""
+    import shutil
+
+    from kls_fusion.io.bags import BagWriter
+    from msg_adapters.builders import odometry_msg, tf_message
+
+    if path.exists():
+        shutil.rmtree(path)
+    R = _quat_to_matrix(poses.q)
+    v_body = np.einsum("nji,nj->ni", R, velocity_map)
+    with BagWriter(path) as writer:
+        writer.add_topic("/kls/odometry", "nav_msgs/msg/Odometry")
+        writer.add_topic("/tf", "tf2_msgs/msg/TFMessage")
+        for i in range(len(poses)):
+            t = int(poses.t_ns[i])
+            writer.write("/kls/odometry", t, odometry_msg(t, poses.p[i], poses.q[i], v_body[i], omega_body[i],
+                                                           frame_id="map", child_frame_id="imu"))
+            writer.write("/tf", t, tf_message([(t, "map", "imu", poses.p[i], poses.q[i])]))
+
+
+def _quat_to_matrix(q: np.ndarray) -> np.ndarray:
+    from kls_fusion.geometry.so3 import quat_to_matrix
+
+    return quat_to_matrix(q)
+
+
+def _jsonable(obj: Any) -> Any:
+    """Plain JSON types: numpy arrays to lists, numpy scalars to Python numbers."""
+    if isinstance(obj, dict):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, np.generic):
+        return obj.item()
+    return obj
+
+
+# ------------------------------------------------------------------------ driver
+
+
+def process(bag: str | Path, cfg: Config, out: str | Path, *, until: str = "cloud", resume: bool = False,
+            log: Callable[[str], None] = _stderr) -> dict[str, Any]:
+    """Run the workflow up to step ``until``; returns the report dict (also in OUT/report.json)."""
+    if until not in STEPS:
+        raise DataError(f"--until must be one of {', '.join(STEPS)}, got {until!r}")
+    bag = Path(bag)
+    out = Path(out)
+    ws = Workspace(out, bag, cfg, resume)
+    dump_config(cfg, out / "config.yaml")
+    run = Run(bag=bag, cfg=cfg, ws=ws, until=until, log=log)
+    t_start = time.perf_counter()
+    load_inputs(run)
+    kf = step_kalman(run)
+    final = kf
+    if run.wants("gnss_imu"):
+        final = step_gnss_imu(run, kf)
+        write_trajectory_outputs(run, final, out, full=False)
+    run.report["timings_s"] = dict(ws.timings) | {"total": time.perf_counter() - t_start}
+    run.report["reused_steps"] = ws.reused
+    run.report["warnings"] = run.warnings
+    write_json(out / "report.json", run.report)
+    return run.report

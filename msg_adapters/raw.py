@@ -1,0 +1,315 @@
+"""Fast paths that read serialized messages without deserializing them one by one.
+
+A 400 Hz IMU gives 1.4 million messages an hour; deserializing each costs ~15 us in
+Python.  Messages of one topic nearly always share a byte layout (same frame_id, same
+joint names), so here the layout is parsed once from a template message and every
+message of the same length whose layout-defining bytes are identical is read through one
+numpy structured dtype: one ``frombuffer`` per group instead of a Python loop.  Messages
+that differ are parsed individually (still without the typestore), so the result is the
+same as deserializing, only faster.
+
+``fmt`` is ``'cdr'`` (ROS 2, either endianness, 4-byte encapsulation header, alignment
+relative to the payload) or ``'ros1'`` (little endian, packed, header with ``seq``).
+Header-only readers (:func:`header_stamp`, :func:`cloud_size`, :func:`navsat_status`)
+serve ``kls-fusion info``.
+"""
+from __future__ import annotations
+
+import struct
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from kls_fusion.errors import MessageError
+from msg_adapters.common import where
+from msg_adapters.containers import FrameAngles, ImuSamples
+from msg_adapters.imu import check_imu
+
+RAW_FORMATS = ("cdr", "ros1")
+_MAX_GROUPS = 16  # distinct layouts handled group-wise; beyond that, message by message
+Buffer = bytes | bytearray | memoryview
+
+
+class _Cursor:
+    """Reads primitives from one serialized message, honouring CDR alignment."""
+
+    def __init__(self, raw: Buffer, fmt: str) -> None:
+        self.raw = raw
+        self.fmt = fmt
+        if fmt == "cdr":
+            if len(raw) < 4 or raw[0] != 0 or raw[1] not in (0, 1):
+                raise ValueError("not a plain CDR message (bad encapsulation header)")
+            self.base = 4
+            self.end = "<" if raw[1] == 1 else ">"
+        elif fmt == "ros1":
+            self.base = 0
+            self.end = "<"
+        else:
+            raise ValueError(f"unknown raw format {fmt!r}")
+        self.pos = self.base
+
+    def align(self, n: int) -> None:
+        if self.fmt == "cdr":
+            self.pos += (-(self.pos - self.base)) % n
+
+    def unpack(self, code: str) -> int | float:
+        size = struct.calcsize(code)
+        self.align(size)
+        (value,) = struct.unpack_from(self.end + code, self.raw, self.pos)
+        self.pos += size
+        return value  # type: ignore[no-any-return]
+
+    def string(self) -> str:
+        n = int(self.unpack("I"))
+        if self.pos + n > len(self.raw):
+            raise ValueError("string runs past the end of the message")
+        data = bytes(self.raw[self.pos : self.pos + n])
+        self.pos += n
+        if self.fmt == "cdr":
+            data = data[:-1] if data.endswith(b"\x00") else data
+        return data.decode("utf-8", errors="replace")
+
+    def header(self) -> tuple[int, str, int]:
+        """std_msgs/Header -> (stamp ns, frame_id, byte offset where the stamp's nanosec ends)."""
+        if self.fmt == "ros1":
+            self.unpack("I")  # seq
+            sec = int(self.unpack("I"))
+        else:
+            sec = int(self.unpack("i"))
+        nsec = int(self.unpack("I"))
+        stamp_end = self.pos
+        frame_id = self.string()
+        return sec * 1_000_000_000 + nsec, frame_id, stamp_end
+
+
+def _bad(topic: str, index: int, what: str, exc: Exception) -> MessageError:
+    return MessageError(f"{where(topic, index)}: cannot read serialized {what}: {exc}")
+
+
+def header_stamp(raw: Buffer, fmt: str = "cdr") -> tuple[int, str]:
+    """(stamp ns, frame_id) of a serialized message whose first field is std_msgs/Header."""
+    t, frame, _ = _Cursor(raw, fmt).header()
+    return t, frame
+
+
+STAMP_PREFIX = 12  # bytes of a serialized message that hold its header stamp (CDR and ROS 1)
+
+
+def stamps_from_prefixes(prefixes: Sequence[Buffer], fmt: str = "cdr") -> np.ndarray:
+    """(n,) int64 header stamps from the first :data:`STAMP_PREFIX` bytes of n serialized messages.
+
+    Vectorized (one ``frombuffer``): CDR rows may mix endiannesses; ROS 1 skips ``seq``.
+    ValueError if a prefix is shorter than 12 bytes.
+    """
+    n = len(prefixes)
+    if n == 0:
+        return np.zeros(0, np.int64)
+    buf = b"".join(prefixes)
+    if len(buf) != n * STAMP_PREFIX:
+        raise ValueError(f"a serialized message is shorter than its {STAMP_PREFIX}-byte header stamp")
+    rows = np.frombuffer(buf, dtype=np.uint8).reshape(n, STAMP_PREFIX)
+    if fmt == "ros1":
+        sec = rows[:, 4:8].copy().view("<u4").reshape(-1).astype(np.int64)
+        nsec = rows[:, 8:12].copy().view("<u4").reshape(-1).astype(np.int64)
+    elif fmt == "cdr":
+        body = rows[:, 4:12].copy()
+        sec = body[:, 0:4].copy().view("<i4").reshape(-1).astype(np.int64)
+        nsec = body[:, 4:8].copy().view("<u4").reshape(-1).astype(np.int64)
+        big = rows[:, 1] == 0
+        if big.any():
+            sec[big] = body[big, 0:4].copy().view(">i4").reshape(-1)
+            nsec[big] = body[big, 4:8].copy().view(">u4").reshape(-1)
+    else:
+        raise ValueError(f"unknown raw format {fmt!r}")
+    return sec * 1_000_000_000 + nsec
+
+
+def cloud_size(raw: Buffer, fmt: str = "cdr") -> tuple[int, int]:
+    """(stamp ns, width*height) of a serialized PointCloud2, without touching its data."""
+    cur = _Cursor(raw, fmt)
+    t, _, _ = cur.header()
+    height = int(cur.unpack("I"))
+    width = int(cur.unpack("I"))
+    return t, height * width
+
+
+def navsat_status(raw: Buffer, fmt: str = "cdr") -> tuple[int, int]:
+    """(stamp ns, status.status) of a serialized NavSatFix."""
+    cur = _Cursor(raw, fmt)
+    t, _, _ = cur.header()
+    return t, int(cur.unpack("b"))
+
+
+@dataclass(frozen=True)
+class _Layout:
+    """Where the values sit in one message layout; ``dtype=None``: message carries no value."""
+
+    length: int
+    sig: tuple[int, int]  # byte range that fixes the layout (must be equal within a group)
+    dtype: np.dtype | None
+
+
+def _grouped(
+    raws: Sequence[Buffer], layout_of: Callable[[Buffer, int], _Layout], fmt: str
+) -> Iterator[tuple[np.ndarray, np.ndarray | None]]:
+    """Yield (message indices, records) per layout group, covering every message once."""
+    n = len(raws)
+    lens = np.fromiter(map(len, raws), dtype=np.int64, count=n)
+    remaining = np.arange(n)
+    groups = 0
+    while remaining.size:
+        k0 = int(remaining[0])
+        lay = layout_of(raws[k0], k0)
+        if groups >= _MAX_GROUPS:
+            cand = remaining[:1]
+        else:
+            cand = remaining[lens[remaining] == lay.length]
+        groups += 1
+        if cand.size == 1:
+            rows = np.frombuffer(bytes(raws[k0]), dtype=np.uint8).reshape(1, -1)
+        elif cand.size == n and cand[-1] == n - 1:
+            rows = np.frombuffer(b"".join(raws), dtype=np.uint8).reshape(n, lay.length)
+        else:
+            rows = np.frombuffer(b"".join([raws[i] for i in cand.tolist()]), dtype=np.uint8).reshape(
+                cand.size, lay.length
+            )
+        lo, hi = lay.sig
+        same = (rows[:, lo:hi] == rows[0, lo:hi]).all(axis=1)
+        if fmt == "cdr":
+            same &= (rows[:, :2] == rows[0, :2]).all(axis=1)  # CDR encapsulation (endianness)
+        idx = cand[same]
+        if lay.dtype is None:
+            yield idx, None
+        else:
+            sel = rows if same.all() else rows[same]
+            yield idx, np.ascontiguousarray(sel).view(lay.dtype).reshape(-1)
+        remaining = np.setdiff1d(remaining, idx, assume_unique=True)
+
+
+def _stamp_dtype_fields(fmt: str, end: str) -> tuple[list[str], list[str], list[int]]:
+    if fmt == "ros1":
+        return ["sec", "nsec"], [end + "u4", end + "u4"], [4, 8]
+    return ["sec", "nsec"], [end + "i4", end + "u4"], [4, 8]
+
+
+def _records_to_ns(rec: np.ndarray) -> np.ndarray:
+    return rec["sec"].astype(np.int64) * 1_000_000_000 + rec["nsec"].astype(np.int64)
+
+
+def imu_from_raw(
+    raws: Sequence[Buffer], *, fmt: str = "cdr", topic: str = "", first_index: int = 0
+) -> ImuSamples:
+    """Serialized sensor_msgs/Imu messages -> ImuSamples (same result as :func:`imu_from_msgs`)."""
+    n = len(raws)
+    if n == 0:
+        return ImuSamples(t_ns=np.zeros(0, np.int64), gyro=np.zeros((0, 3)), accel=np.zeros((0, 3)))
+    frame_ids: list[str] = []
+
+    def layout_of(raw: Buffer, k: int) -> _Layout:
+        try:
+            cur = _Cursor(raw, fmt)
+            _, frame, stamp_end = cur.header()
+            cur.align(8)
+            start = cur.pos
+            if start + 37 * 8 > len(raw) or len(raw) - (start + 37 * 8) > 7:
+                raise ValueError(f"length {len(raw)} does not fit an Imu with frame_id {frame!r}")
+        except (ValueError, struct.error) as exc:
+            raise _bad(topic, first_index + k, "sensor_msgs/msg/Imu", exc) from None
+        if not frame_ids:
+            frame_ids.append(frame)
+        names, formats, offsets = _stamp_dtype_fields(fmt, cur.end)
+        dt = np.dtype(
+            {
+                "names": names + ["d"],
+                "formats": formats + [(np.dtype(cur.end + "f8"), (37,))],
+                "offsets": offsets + [start],
+                "itemsize": len(raw),
+            }
+        )
+        return _Layout(length=len(raw), sig=(stamp_end, start), dtype=dt)
+
+    t_ns = np.empty(n, dtype=np.int64)
+    gyro = np.empty((n, 3))
+    accel = np.empty((n, 3))
+    for idx, rec in _grouped(raws, layout_of, fmt):
+        assert rec is not None
+        t_ns[idx] = _records_to_ns(rec)
+        d = rec["d"]
+        gyro[idx] = d[:, 13:16]
+        accel[idx] = d[:, 25:28]
+    samples = ImuSamples(t_ns=t_ns, gyro=gyro, accel=accel, frame_id=frame_ids[0] if frame_ids else "imu")
+    return check_imu(samples, topic=topic, first_index=first_index)
+
+
+def frame_angles_from_raw(
+    raws: Sequence[Buffer],
+    joint_name: str = "frame",
+    *,
+    fmt: str = "cdr",
+    topic: str = "",
+    first_index: int = 0,
+    allow_missing: bool = False,
+) -> FrameAngles:
+    """Serialized JointState messages -> FrameAngles of ``joint_name``.
+
+    Same result and errors as :func:`msg_adapters.joint_state.frame_angles_from_msgs`:
+    messages without the joint are skipped; MessageError if none names it (unless
+    ``allow_missing``).
+    """
+    n = len(raws)
+    if n == 0:
+        return FrameAngles(t_ns=np.zeros(0, np.int64), angle=np.zeros(0))
+    seen: set[str] = set()
+
+    def layout_of(raw: Buffer, k: int) -> _Layout:
+        try:
+            cur = _Cursor(raw, fmt)
+            t, _, stamp_end = cur.header()
+            names = [cur.string() for _ in range(int(cur.unpack("I")))]
+            seen.update(names)
+            count = int(cur.unpack("I"))
+            if joint_name not in names:
+                return _Layout(length=len(raw), sig=(stamp_end, cur.pos), dtype=None)
+            col = names.index(joint_name)
+            if count <= col:
+                raise MessageError(
+                    f"{where(topic, first_index + k, t)}: JointState names {joint_name!r} but has {count} positions"
+                )
+            sig_end = cur.pos
+            cur.align(8)
+            offset = cur.pos + 8 * col
+            if offset + 8 > len(raw):
+                raise ValueError("position array runs past the end of the message")
+        except (ValueError, struct.error) as exc:
+            raise _bad(topic, first_index + k, "sensor_msgs/msg/JointState", exc) from None
+        names_, formats, offsets = _stamp_dtype_fields(fmt, cur.end)
+        dt = np.dtype(
+            {
+                "names": names_ + ["angle"],
+                "formats": formats + [cur.end + "f8"],
+                "offsets": offsets + [offset],
+                "itemsize": len(raw),
+            }
+        )
+        return _Layout(length=len(raw), sig=(stamp_end, sig_end), dtype=dt)
+
+    t_ns = np.zeros(n, dtype=np.int64)
+    angle = np.zeros(n)
+    present = np.zeros(n, dtype=bool)
+    for idx, rec in _grouped(raws, layout_of, fmt):
+        if rec is None:
+            continue
+        t_ns[idx] = _records_to_ns(rec)
+        angle[idx] = rec["angle"]
+        present[idx] = True
+    if not present.any() and not allow_missing:
+        raise MessageError(
+            f"{'topic ' + topic if topic else 'JointState messages'}: no message names joint "
+            f"{joint_name!r} (names seen: {', '.join(sorted(seen)) or 'none'}); set topics.frame_joint_name"
+        )
+    ok = np.isfinite(angle) | ~present
+    if not ok.all():
+        i = int(np.flatnonzero(~ok)[0])
+        raise MessageError(f"{where(topic, first_index + i, int(t_ns[i]))}: non-finite joint position")
+    return FrameAngles(t_ns=t_ns[present], angle=angle[present])

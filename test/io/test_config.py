@@ -1,0 +1,131 @@
+"""The configuration loader: load/dump round trips, errors naming the key, shipped files."""
+from __future__ import annotations
+
+import dataclasses
+import typing
+from pathlib import Path
+from typing import Any
+
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from kls_fusion import config as config_module
+from kls_fusion.config import Config, config_from_dict, config_to_dict, dump_config, load_config, replace
+from kls_fusion.errors import ConfigError
+
+CONFIG_DIR = Path(__file__).resolve().parents[2] / "config"
+TEXT = st.text(st.characters(codec="ascii", exclude_categories=["Cc"]), max_size=12)
+
+
+def _value(key: str, ann: Any, default: Any) -> st.SearchStrategy[Any]:
+    """Valid values for one field, near its default so that range rules keep holding."""
+    if key in config_module._CHOICES:
+        return st.sampled_from(config_module._CHOICES[key])
+    if key == "frame.origin_lla":
+        return st.one_of(st.just([]), st.tuples(st.floats(-90, 90), st.floats(-180, 180),
+                                                st.floats(-500, 5000)).map(list))
+    if ann is bool:
+        return st.booleans()
+    if ann is int:
+        return st.integers(max(default, 0), max(default, 0) + 50)
+    if ann is float:
+        return st.floats(0.5, 2.0).map(lambda f: default * f)
+    if ann is str:
+        return TEXT
+    if typing.get_origin(ann) is list:
+        (item,) = typing.get_args(ann)
+        lengths = config_module._LIST_LENGTHS.get(key)
+        elems = TEXT if item is str else st.floats(-1e3, 1e3)
+        if lengths:
+            return st.sampled_from(lengths).flatmap(lambda n: st.lists(elems, min_size=n, max_size=n))
+        return st.lists(elems, max_size=4)
+    raise AssertionError(f"no strategy for {key}: {ann}")
+
+
+@st.composite
+def config_dicts(draw: st.DrawFn) -> dict[str, Any]:
+    """A random partial parameter dict over every section (each field drawn with p = 1/2)."""
+    out: dict[str, Any] = {}
+    hints = typing.get_type_hints(Config)
+    for section in dataclasses.fields(Config):
+        cls = hints[section.name]
+        sub_hints = typing.get_type_hints(cls)
+        defaults = cls()
+        values = {}
+        for f in dataclasses.fields(cls):
+            if draw(st.booleans()):
+                key = f"{section.name}.{f.name}"
+                values[f.name] = draw(_value(key, sub_hints[f.name], getattr(defaults, f.name)))
+        if values:
+            out[section.name] = values
+    return out
+
+
+@settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(config_dicts())
+def test_load_dump_roundtrip(tmp_path: Path, data: dict[str, Any]) -> None:
+    cfg = config_from_dict(data)
+    for section, values in data.items():
+        for name, value in values.items():
+            assert getattr(getattr(cfg, section), name) == value
+    path = tmp_path / "cfg.yaml"
+    dump_config(cfg, path)
+    assert load_config(path) == cfg
+    assert config_from_dict(config_to_dict(cfg)) == cfg
+    assert config_from_dict({"kls_fusion": {"ros__parameters": data}}) == cfg
+
+
+@pytest.mark.parametrize(
+    ("data", "key"),
+    [
+        ({"imu": {"gyro_noise_densty": 1e-4}}, "imu.gyro_noise_densty"),  # typo
+        ({"imuu": {}}, "imuu"),
+        ({"extrinsics": {"l_gnss": [0.1, 0.2]}}, "extrinsics.l_gnss"),  # 2-number lever arm
+        ({"imu": {"rate_hz": "fast"}}, "imu.rate_hz"),  # wrong type
+        ({"solver": {"max_iterations": 2.5}}, "solver.max_iterations"),
+        ({"imu": {"estimate_delay": 1}}, "imu.estimate_delay"),
+        ({"topics": {"imu": 5}}, "topics.imu"),
+        ({"extrinsics": {"l_scanner": [0.0, "a", 0.0]}}, "extrinsics.l_scanner[1]"),
+        ({"gnss": {"robust_loss": "l1"}}, "gnss.robust_loss"),
+        ({"imu": {"gyro_noise_density": -1.0}}, "imu.gyro_noise_density"),
+        ({"imu": {"gyro_noise_density": float("nan")}}, "imu.gyro_noise_density"),
+        ({"frame": {"origin_lla": [95.0, 0.0, 0.0]}}, "frame.origin_lla"),
+        ({"lidar": 3}, "lidar"),
+    ],
+)
+def test_errors_name_the_key(data: dict[str, Any], key: str) -> None:
+    with pytest.raises(ConfigError) as err:
+        config_from_dict(data)
+    assert f"'{key}'" in str(err.value)
+
+
+def test_file_errors(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match="cannot read config file"):
+        load_config(tmp_path / "missing.yaml")
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("kls_fusion: [unclosed")
+    with pytest.raises(ConfigError, match="not valid YAML"):
+        load_config(bad)
+    wrong = tmp_path / "wrong.yaml"
+    wrong.write_text("kls_fusion:\n  ros__parameters:\n    extrinsics:\n      l_gnss: [1, 2]\n")
+    with pytest.raises(ConfigError, match=r"wrong.yaml.*'extrinsics.l_gnss'"):
+        load_config(wrong)
+    assert load_config(None) == Config()
+
+
+def test_replace_validates() -> None:
+    cfg = replace(Config(), imu={"delay_s": -0.003})  # a negative delay is allowed
+    assert cfg.imu.delay_s == -0.003 and cfg.imu.gyro_noise_density == Config().imu.gyro_noise_density
+    with pytest.raises(ConfigError, match="'imu.gyro_noise_density'"):
+        replace(Config(), imu={"gyro_noise_density": "x"})
+
+
+@pytest.mark.parametrize("name", ["vz600i_car.yaml", "vz600i_bike.yaml", "vz600i_backpack.yaml"])
+def test_shipped_config_files_load(name: str) -> None:
+    path = CONFIG_DIR / name
+    if not path.exists():
+        pytest.skip(f"{path} not written yet")
+    cfg = load_config(path)
+    assert len(cfg.extrinsics.l_gnss) == 3
+    assert cfg.topics.imu.startswith("/")

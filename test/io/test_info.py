@@ -1,0 +1,120 @@
+"""``kls-fusion info``: bag statistics against known streams, clock checks, command output."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from kls_io_helpers import T0, TYPES, sensor_truth, write_ros1, write_truth
+
+import kls_fusion.io.baginfo as baginfo
+from kls_fusion.cli import main
+from kls_fusion.config import Config, dump_config, replace
+from kls_fusion.io.bags import write_bag
+from kls_fusion.io.baginfo import bag_info
+from msg_adapters.builders import tf_message
+from msg_adapters.containers import ImuSamples
+from msg_adapters.imu import imu_to_msgs
+
+
+@pytest.fixture(scope="module")
+def truth():  # type: ignore[no-untyped-def]
+    return sensor_truth(seconds=2.0, points=30)
+
+
+@pytest.fixture(scope="module")
+def bag(tmp_path_factory, truth) -> Path:  # type: ignore[no-untyped-def]
+    return write_truth(tmp_path_factory.mktemp("info") / "bag", truth)
+
+
+def test_stats_of_regular_streams(bag: Path, truth) -> None:  # type: ignore[no-untyped-def]
+    info = bag_info(bag)
+    assert info.format == "cdr" and info.message_count == len(truth.messages)
+    imu, gnss = info.topic("/imu/data"), info.topic("/gnss/fix")
+    ang, pts = info.topic("/scanner/frame_angle"), info.topic("/scanner/points")
+    assert (imu.count, gnss.count, ang.count, pts.count) == (800, 14, 200, 20)
+    assert imu.rate_hz == pytest.approx(400.0, rel=1e-9)
+    assert gnss.rate_hz == pytest.approx(7.0, rel=1e-7)
+    assert ang.rate_hz == pytest.approx(100.0) and pts.rate_hz == pytest.approx(10.0)
+    assert imu.dt_std_s < 1e-9 and gnss.dt_std_s < 1e-9  # stamps rounded to 1 ns
+    assert imu.max_gap_s == pytest.approx(0.0025) and imu.span_s == pytest.approx(799 * 0.0025)
+    assert imu.stamp_source == "header"
+    assert imu.clock_offset_mean_s == pytest.approx(-0.0002) and gnss.clock_offset_mean_s == pytest.approx(-0.04)
+    assert gnss.fix_status == {-1: 1, 2: 13}
+    assert pts.total_points == 20 * 30 and imu.total_points is None and imu.fix_status is None
+    assert info.issues == []
+    assert info.roles["imu"] == "/imu/data"
+
+
+def _imu_bag(path: Path, t_ns: np.ndarray, log_offset_ns: int = 100_000) -> Path:
+    n = len(t_ns)
+    imu = ImuSamples(t_ns=np.asarray(t_ns, np.int64), gyro=np.zeros((n, 3)), accel=np.zeros((n, 3)))
+    msgs = [("/imu/data", T0 + k * 2_500_000 + log_offset_ns, m) for k, m in enumerate(imu_to_msgs(imu))]
+    return write_bag(path, {"/imu/data": TYPES["/imu/data"]}, msgs)
+
+
+def test_jitter_gap_and_chunking(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    dt = np.tile([2_000_000, 3_000_000], 50)  # mean 2.5 ms, std 0.5 ms
+    dt[60] = 100_000_000  # one 0.1 s gap
+    t = T0 + np.concatenate([[0], np.cumsum(dt)])
+    bag = _imu_bag(tmp_path / "b", t)
+    for chunk in (65536, 7):  # streaming statistics agree whatever the chunk size
+        monkeypatch.setattr(baginfo, "_CHUNK", chunk)
+        s = bag_info(bag).topic("/imu/data")
+        d = np.diff(t) * 1e-9
+        assert s.count == 101
+        assert s.dt_mean_s == pytest.approx(d.mean(), rel=1e-12)
+        assert s.dt_std_s == pytest.approx(d.std(), rel=1e-9)
+        assert s.max_gap_s == pytest.approx(0.1) and s.max_gap_at_ns == int(t[61])
+        assert s.rate_hz == pytest.approx(100 / ((t[-1] - t[0]) * 1e-9))
+
+
+def test_clock_problems_are_flagged(tmp_path: Path) -> None:
+    t = T0 + np.arange(20, dtype=np.int64) * 2_500_000
+    t[5] = t[4]  # duplicate
+    t[10] = t[9] - 1_000_000  # goes backwards
+    info = bag_info(_imu_bag(tmp_path / "b", t))
+    s = info.topic("/imu/data")
+    assert (s.n_duplicates, s.n_backwards) == (1, 1)
+    text = " ".join(info.issues)
+    assert "1 header stamps go backwards" in text and "1 duplicate header stamps" in text
+    assert "configured gnss topic /gnss/fix is not in the bag" in text
+
+
+def test_topic_clocks_disagree(tmp_path: Path) -> None:
+    skewed = sensor_truth(seconds=1.0, gnss_log_delay_ns=-2_500_000_000)
+    info = bag_info(write_truth(tmp_path / "b", skewed))
+    msg = [i for i in info.issues if "clocks disagree" in i]
+    assert len(msg) == 1 and "/gnss/fix" in msg[0] and "2.500 s" in msg[0]
+
+
+def test_ros1_bag_and_headerless_topic(tmp_path: Path, truth) -> None:  # type: ignore[no-untyped-def]
+    info = bag_info(write_ros1(tmp_path / "r.bag", truth))
+    assert info.format == "ros1"
+    assert info.topic("/imu/data").rate_hz == pytest.approx(400.0)
+    assert info.topic("/gnss/fix").fix_status == {-1: 1, 2: 13}
+    assert info.topic("/scanner/points").total_points == 600
+    tf = [("/tf", T0 + k * 10_000_000, tf_message([(T0 + k, "map", "imu", [0, 0, 0], [0, 0, 0, 1])]))
+          for k in range(5)]
+    s = bag_info(write_bag(tmp_path / "tf", {"/tf": "tf2_msgs/msg/TFMessage"}, tf)).topic("/tf")
+    assert s.stamp_source == "log" and s.rate_hz == pytest.approx(100.0)
+
+
+def test_info_command_output(bag: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["info", str(bag)]) == 0
+    out = capsys.readouterr().out
+    for text in ("/imu/data [imu]", "sensor_msgs/msg/Imu", "400.00", "/gnss/fix: fix status: GBAS/RTK 13, no fix 1",
+                 "/scanner/points: 600 points in total", "checks: ok"):
+        assert text in out, text
+    cfg = tmp_path / "cfg.yaml"
+    dump_config(replace(Config(), topics={"imu": "/other/imu"}), cfg)
+    assert main(["info", str(bag), "--config", str(cfg)]) == 0
+    out = capsys.readouterr().out
+    assert "/imu/data [imu]" not in out and "configured imu topic /other/imu is not in the bag" in out
+
+
+def test_info_command_bad_bag(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    junk = tmp_path / "x.mcap"
+    junk.write_bytes(b"\x89MCAP0\r\n" + b"\x00" * 64)
+    assert main(["info", str(junk)]) == 1
+    assert "cannot open bag" in capsys.readouterr().err
