@@ -88,6 +88,12 @@ class ImuConfig:
     delay_s: float = 0.0
     delay_sigma_s: float = 0.01
     estimate_delay: bool = True
+    # priors from `kls-fusion calibrate` (rotating head) per gyro axis x, y, z; empty sigma
+    # lists mean gyro_scale_sigma_ppm / gyro_turn_on_bias_sigma for every axis
+    gyro_scale_prior_ppm: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])  # prior mean of S, ppm
+    gyro_scale_prior_sigma_ppm: list[float] = field(default_factory=list)  # prior 1-sigma of S, ppm
+    gyro_bias_prior: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])  # prior mean turn-on bias, rad/s
+    gyro_bias_prior_sigma: list[float] = field(default_factory=list)  # its 1-sigma, rad/s
     gyro_saturation: float = 8.7  # rad/s; samples at or above are dropped
     accel_saturation: float = 78.0  # m/s^2
 
@@ -124,11 +130,26 @@ class LidarConfig:
     range_noise: float = 0.005  # m, 1-sigma
     beam_divergence: float = 0.35e-3  # rad, full angle
     segment: str = "half"  # half | full head rotation per segment
+    segment_static_window_s: float = 1.2  # segment length while the head does not rotate (or no encoder)
+    segment_min_rate_deg_s: float = 5.0  # head rate below which the head counts as not rotating
+    segment_min_fraction: float = 0.25  # a sweep tail shorter than this (of a half/full turn) joins the segment before
+    segment_max_gap_s: float = 0.5  # encoder gaps longer than this close a segment (static windows fill them)
     feature_voxel: float = 1.0  # m, seed neighbourhood size
+    feature_min_voxel: float = 0.25  # m, finest cell of the octree split (cells halve down to it)
     feature_min_points: int = 30
     feature_max_thickness: float = 0.02  # m, robust sigma normal to the plane
+    feature_inlier_sigma: float = 2.5  # inlier band of the robust refit, in robust sigmas
+    feature_min_ratio: float = 0.05  # minimum l2/l1 of a plane feature (rejects scan-line slivers)
+    feature_min_extent: float = 0.3  # minimum 2-D extent sqrt(12 l2) as a fraction of the cell size
+    feature_min_contrast: float = 0.8  # inliers / points within 3x the inlier band (rejects noisy volumes)
+    feature_max_incidence_deg: float = 80.0  # planes seen at a larger incidence angle are rejected
+    feature_min_solidity: float = 0.7  # inliers whose acquisition neighbour is an inlier too (rejects see-through fences); 0 = off
     match_max_angle_deg: float = 3.0
     match_max_distance: float = 0.15
+    match_local_distance: float = 0.03  # m, distance gate between features of one segment (same trajectory error)
+    match_radius: float = 0.0  # m, kd-tree search radius between feature centres; 0 = 1.5 x feature_voxel
+    match_min_segments: int = 2  # object planes need features from at least this many segments
+    plane_reject_sigma: float = 5.0  # correspondences with a whitened residual above this are dropped between iterations
     plane_robust_loss: str = "cauchy"
     plane_robust_threshold: float = 3.0
     output_voxel: float = 0.0  # m, 0 = keep every point
@@ -144,17 +165,58 @@ class SolverConfig:
     tolerance: float = 1.0e-6  # relative cost decrease to stop
     outer_iterations: int = 1  # steps 4-6 repetitions
     output_rate_hz: float = 200.0  # trajectory.tum sampling
+    # weak white-noise smoothness priors on the splines (regularize the near-null modes of
+    # knots at the IMU rate; far above the IMU noise at every frequency below Nyquist)
+    jerk_prior_density: float = 100.0  # m/s^3/sqrt(Hz); 0 = off
+    angular_acceleration_prior_density: float = 10.0  # rad/s^2/sqrt(Hz); 0 = off
+    max_bias_sigma_knots: int = 24  # bias knots (evenly spread) whose marginal 1-sigma is computed
+    # step 1, GNSS/INS Kalman filter + RTS smoother (estimation/kalman.py)
+    kf_alignment_window_s: float = 30.0  # span over which the heading hypotheses are scored
+    kf_heading_hypotheses: int = 24  # filters in the heading bank (evenly spaced); 1 = coarse heading only
+    kf_gate_chi2: float = 16.27  # NIS gate of GNSS epochs (chi-square, 3 dof, 99.9 %)
+    kf_max_rejections: int = 7  # consecutive gated epochs before one is forced in (position covariance += nu nu^T)
+    kf_max_interval_s: float = 0.5  # longest prediction between filter nodes (outages are split)
+    kf_static_accel_std: float = 0.1  # m/s^2, RMS of the gyro-compensated accelerometer of a static start
 
 
 @dataclass(frozen=True)
 class LiveConfig:
-    """Sliding-window smoother."""
+    """Sliding-window smoother (kls_fusion.live.engine) and the fusion node.
+
+    Keyframes sit at GNSS epochs (at most keyframe_rate_hz; without GNSS one every
+    1/keyframe_rate_hz); lag_s is the smoother window.  reorder_buffer_s: GNSS waits until
+    the IMU is that much later, older IMU samples are inserted in order.  The smoother uses
+    the imu.* noise densities times noise_inflation and the bias random walks times
+    bias_random_walk_factor (unmodelled scale/temperature effects; also keeps GTSAM's
+    Cholesky well conditioned).  Initial alignment: a window of init_min_s..init_max_s s,
+    accepted when the heading sigma is below init_max_heading_sigma_deg.  GNSS epochs with
+    an innovation chi^2 (3 dof) above gnss_gate_chi2 are rejected; after gnss_reset_s s of
+    rejections one is forced in.  outage_s without accepted GNSS = dead reckoning.
+    estimate_imu_timing: IMU delay and gyro-z scale from the head's reversals (encoder).
+    restart_keyframes: restart the smoother from its marginal every N keyframes (0 = only
+    when needed); max_factor_slots: restart when its graph holds more factor slots.
+    Node: odometry per IMU sample, /tf at publish_rate_hz (0 = per sample), /kls/path every
+    path_decimation-th published tf pose, at most path_max_poses poses; diagnostics_rate_hz.
+    """
 
     lag_s: float = 5.0
     keyframe_rate_hz: float = 7.0
     reorder_buffer_s: float = 0.2
     path_decimation: int = 10
     publish_rate_hz: float = 50.0
+    noise_inflation: float = 1.5
+    bias_random_walk_factor: float = 10.0
+    init_min_s: float = 3.0
+    init_max_s: float = 30.0
+    init_max_heading_sigma_deg: float = 2.0
+    gnss_gate_chi2: float = 30.0
+    gnss_reset_s: float = 3.0
+    outage_s: float = 1.0
+    estimate_imu_timing: bool = True
+    restart_keyframes: int = 0
+    max_factor_slots: int = 5000
+    path_max_poses: int = 5000
+    diagnostics_rate_hz: float = 1.0
 
 
 @dataclass(frozen=True)
@@ -191,6 +253,10 @@ _LIST_LENGTHS = {
     "extrinsics.l_scanner": (3,),
     "extrinsics.boresight_rpy_deg": (3,),
     "extrinsics.l_base_imu": (3,),
+    "imu.gyro_scale_prior_ppm": (3,),
+    "imu.gyro_scale_prior_sigma_ppm": (0, 3),
+    "imu.gyro_bias_prior": (3,),
+    "imu.gyro_bias_prior_sigma": (0, 3),
 }
 _CHOICES = {
     "gnss.robust_loss": ("huber", "cauchy", "none"),

@@ -12,10 +12,10 @@ from typing import Any, TypeVar
 
 import numpy as np
 
-T = TypeVar("T", bound="_Container")
+T = TypeVar("T", bound="Container")
 
 
-class _Container:
+class Container:
     """Shared helpers: length, masking, concatenation and a shape check."""
 
     def __len__(self) -> int:
@@ -62,7 +62,7 @@ class _Container:
 
 
 @dataclass(frozen=True, eq=False)
-class ImuSamples(_Container):
+class ImuSamples(Container):
     """IMU samples, REP-145: ``gyro`` rad/s and ``accel`` specific force m/s^2 in the imu frame.
 
     t_ns: (n,) int64 stamps; gyro, accel: (n, 3) float64.
@@ -78,7 +78,7 @@ class ImuSamples(_Container):
 
 
 @dataclass(frozen=True, eq=False)
-class GnssFixes(_Container):
+class GnssFixes(Container):
     """GNSS fixes (sensor_msgs/NavSatFix).
 
     t_ns: (n,) int64; lla: (n, 3) latitude deg, longitude deg, ellipsoidal height m;
@@ -98,7 +98,7 @@ class GnssFixes(_Container):
 
 
 @dataclass(frozen=True, eq=False)
-class FrameAngles(_Container):
+class FrameAngles(Container):
     """Encoder angle of the rotating head relative to the base (rad, about the base z axis).
 
     t_ns: (n,) int64; angle: (n,) float64 as published (may wrap at +-pi).
@@ -112,7 +112,7 @@ class FrameAngles(_Container):
 
 
 @dataclass(frozen=True, eq=False)
-class Scan(_Container):
+class Scan(Container):
     """Points of one or more PointCloud2 messages in the scanner frame.
 
     t_ns: (n,) int64 absolute per-point acquisition time (header stamp plus offset);
@@ -134,7 +134,7 @@ class Scan(_Container):
 
 
 @dataclass(frozen=True, eq=False)
-class PoseSamples(_Container):
+class PoseSamples(Container):
     """Sampled trajectory: pose of ``child`` (imu) in ``frame`` (map).
 
     t_ns: (n,) int64; p: (n, 3) float64 position m; q: (n, 4) unit quaternion
