@@ -60,6 +60,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--voxel", type=float, default=0.25)
     p.add_argument("--min-points", type=int, default=16)
     p.add_argument("--max-distance", type=float, default=0.25)
+    p.add_argument("--mesh", help="truth mesh (.ply) for exact true-surface distances besides a reference cloud")
     p.add_argument("--trajectory")
     p.add_argument("--truth")
     p.add_argument("--out", help="folder for tables, coloured cloud and plots")
@@ -68,6 +69,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("bag")
     _add_config(p, required=True)
     p.add_argument("--out", help="config fragment to write")
+    p.add_argument("--base-motion", choices=("auto", "static", "moving"), default="auto",
+                   help="base during the recording (auto: decided from the gyro residuals)")
 
     p = sub.add_parser("allan", help="Allan deviation of a static IMU recording")
     p.add_argument("bag")

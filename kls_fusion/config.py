@@ -153,6 +153,8 @@ class LidarConfig:
     plane_robust_loss: str = "cauchy"
     plane_robust_threshold: float = 3.0
     output_voxel: float = 0.0  # m, 0 = keep every point
+    feature_point_stride: int = 1  # use every k-th point for plane features (the cloud keeps all)
+    trajectory_sample_hz: float = 1000.0  # dense pose grid the points are georeferenced through
 
 
 @dataclass(frozen=True)
@@ -221,7 +223,17 @@ class LiveConfig:
 
 @dataclass(frozen=True)
 class RecorderConfig:
-    """Recorder node."""
+    """Recorder node (kls_fusion.nodes.recorder_node).
+
+    topics: empty = the four input topics; an entry is a topic name (type known for the
+    input and live output topics) or ``name:pkg/msg/Type``.  A session folder
+    output_dir/kls_<UTC time>/ holds one rosbag2 (MCAP) per split, split by size or
+    duration.  flush_interval_s: the open split is flushed (chunk closed, fsync) this
+    often, which bounds what a hard kill loses (``kls-fusion repair`` recovers the rest).
+    Recording stops when the disk has less than min_free_space_mb free.  reliable: subscribe
+    reliably (only matches reliable publishers) instead of best effort.  process_on_stop:
+    start ``kls-fusion process`` on each split when the recorder stops.
+    """
 
     output_dir: str = "recordings"
     topics: list[str] = field(default_factory=list)  # empty = the four input topics
@@ -229,6 +241,8 @@ class RecorderConfig:
     split_duration_s: float = 600.0
     min_free_space_mb: float = 1024.0
     process_on_stop: bool = False
+    flush_interval_s: float = 1.0
+    reliable: bool = False
 
 
 @dataclass(frozen=True)

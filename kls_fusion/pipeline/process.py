@@ -159,6 +159,143 @@ def step_gnss_imu(run: Run, kf: Any) -> Any:
     return res
 
 
+def pose_grid(run: Run, res: Any) -> Any:
+    """A PoseInterpolator over ``res`` sampled at lidar.trajectory_sample_hz (step 4's dense grid)."""
+    from kls_fusion.lidar.georeference import PoseInterpolator
+
+    t0, t1 = res.time_range_ns()
+    step = int(round(1e9 / run.cfg.lidar.trajectory_sample_hz))
+    t = np.arange(t0, t1 + 1, step, dtype=np.int64)
+    return PoseInterpolator(res.poses(t), out_of_range="nan")
+
+
+def _scans_in(run: Run, res: Any) -> Any:
+    """Streaming scans of the points topic within the trajectory's time range."""
+    from kls_fusion.io.sensor_data import iter_scans
+
+    return iter_scans(run.bag, run.cfg)
+
+
+def _bag_point_count(run: Run) -> int:
+    from kls_fusion.io.bags import BagReader
+
+    with BagReader(run.bag) as reader:
+        info = reader.topics.get(run.cfg.topics.points)
+        return 0 if info is None else int(info.count)
+
+
+def step_features(run: Run, traj_res: Any) -> Any:
+    """Steps 4-5: georeference each segment's points through the step-3 trajectory, extract plane features."""
+    from kls_fusion.lidar.features import PlaneFeatures, extract_features
+    from kls_fusion.lidar.georeference import ScannerMount
+    from kls_fusion.lidar.segments import make_segments, split_by_segment
+    from kls_fusion.pipeline.progress import Progress
+
+    def compute() -> Any:
+        cfg = run.cfg
+        traj = pose_grid(run, traj_res)
+        mount = ScannerMount.from_config(cfg)
+        t0, t1 = traj_res.time_range_ns()
+        segments = make_segments(run.data.frame_angles, cfg.lidar, t_start_ns=t0, t_end_ns=t1)
+        scans = _scans_in(run, traj_res)
+        parts = []
+        n_points = 0
+        stride = max(1, cfg.lidar.feature_point_stride)
+        with Progress("features", total=max(_bag_point_count(run), 1), unit="msg") as bar:
+            last = 0
+            for sid, scan in split_by_segment(scans, segments):
+                bar.update(scans.n_messages - last)
+                last = scans.n_messages
+                inside = (scan.t_ns >= t0) & (scan.t_ns <= t1)
+                if stride > 1:
+                    inside[np.arange(len(scan)) % stride != 0] = False
+                if np.count_nonzero(inside) < cfg.lidar.feature_min_points:
+                    continue
+                feats, _ = extract_features(scan.select(inside), traj, mount, cfg.lidar, segment=sid)
+                n_points += int(np.count_nonzero(inside))
+                if len(feats):
+                    parts.append(feats)
+        for w in scans.warnings:
+            run.warn(w)
+        features = PlaneFeatures.concat(parts) if parts else PlaneFeatures.empty()
+        return {"features": features, "n_segments": len(segments), "n_points": n_points,
+                "time_source": scans.time_source}
+
+    def save(res: Any, folder: Path) -> dict[str, Any]:
+        return {"n_features": len(res["features"]), "n_segments": res["n_segments"]}
+
+    res = run_step(run, "features", compute, save)
+    run.report["features"] = {"n_features": len(res["features"]), "n_segments": res["n_segments"],
+                              "points_used": res["n_points"], "point_time_source": res["time_source"]}
+    if len(res["features"]) == 0:
+        run.warn("no plane features were found: the LiDAR cannot constrain the trajectory (open field?)")
+    return res["features"]
+
+
+def step_joint(run: Run, traj_res: Any, features: Any) -> Any:
+    """Step 6: GNSS, IMU and plane constraints in one adjustment."""
+    from kls_fusion.estimation.joint import adjust_joint
+
+    def compute() -> Any:
+        return adjust_joint(run.imu, run.epochs, features, run.cfg, run.frame, traj_res,
+                            frame_angles=run.data.frame_angles)
+
+    def save(res: Any, folder: Path) -> dict[str, Any]:
+        write_trajectory_outputs(run, res, folder, full=False)
+        return {"lidar": _jsonable(res.lidar_report)}
+
+    res = run_step(run, "joint", compute, save)
+    run.report["joint"] = _jsonable(res.to_report())
+    run.report["lidar"] = _jsonable(res.lidar_report)
+    return res
+
+
+def mount_of(run: Run, res: Any) -> Any:
+    """The scanner mount of a result (estimated in step 6) or from the config."""
+    from kls_fusion.lidar.georeference import ScannerMount
+
+    return getattr(res, "mount", None) or ScannerMount.from_config(run.cfg)
+
+
+def step_cloud(run: Run, res: Any, name: str = "cloud.laz") -> Path:
+    """Step 7: every point through the final trajectory into a LAS 1.4 / LAZ file with time, intensity, rotation id."""
+    from kls_fusion.io.clouds import CloudCRS, CloudWriter
+    from kls_fusion.lidar.georeference import georeference
+    from kls_fusion.lidar.segments import assign_segments, make_segments
+    from kls_fusion.pipeline.progress import Progress
+
+    cfg = run.cfg
+    traj = pose_grid(run, res)
+    mount = mount_of(run, res)
+    t0, t1 = res.time_range_ns()
+    segments = make_segments(run.data.frame_angles, cfg.lidar, t_start_ns=t0, t_end_ns=t1)
+    epsg = cfg.frame.output_crs
+    crs = CloudCRS(epsg=epsg) if epsg else CloudCRS(origin_lla=tuple(run.frame.origin_lla))
+    path = run.ws.out / name
+    n = 0
+    t_start = time.perf_counter()
+    scans = _scans_in(run, res)
+    with CloudWriter(path, crs=crs, rotation_id=True) as writer, \
+            Progress("cloud", total=max(_bag_point_count(run), 1), unit="msg") as bar:
+        for scan in scans:
+            bar.update(1)
+            rng = np.linalg.norm(scan.xyz, axis=1)
+            keep = (scan.t_ns >= t0) & (scan.t_ns <= t1) & (rng >= cfg.lidar.min_range) & (rng <= cfg.lidar.max_range)
+            if not np.any(keep):
+                continue
+            scan = scan.select(keep)
+            xyz = np.ascontiguousarray(georeference(scan.t_ns, scan.xyz, traj, mount))
+            if epsg:
+                xyz = run.frame.enu_to_crs(xyz, epsg)
+            writer.write(xyz, t_ns=scan.t_ns, intensity=scan.intensity,
+                         rotation_id=assign_segments(scan.t_ns, segments).astype(np.uint32))
+            n += len(scan)
+    run.report.setdefault("cloud", {})[name] = {"points": n, "crs": crs.describe(),
+                                                "seconds": time.perf_counter() - t_start}
+    run.log(f"[cloud] {n} points -> {path}")
+    return path
+
+
 def output_times(run: Run, res: Any) -> np.ndarray:
     """Sample times of trajectory outputs: solver.output_rate_hz over the adjusted range."""
     t0, t1 = res.time_range_ns()
@@ -231,8 +368,12 @@ def _jsonable(obj: Any) -> Any:
 
 
 def process(bag: str | Path, cfg: Config, out: str | Path, *, until: str = "cloud", resume: bool = False,
-            log: Callable[[str], None] = _stderr) -> dict[str, Any]:
-    """Run the workflow up to step ``until``; returns the report dict (also in OUT/report.json)."""
+            gnss_imu_cloud: bool = False, log: Callable[[str], None] = _stderr) -> dict[str, Any]:
+    """Run the workflow up to step ``until``; returns the report dict (also in OUT/report.json).
+
+    ``until='georeference'`` (or ``gnss_imu_cloud``) also writes OUT/cloud_gnss_imu.laz: the
+    points through the step-3 (GNSS/IMU only) trajectory, for comparison with the final cloud.
+    """
     if until not in STEPS:
         raise DataError(f"--until must be one of {', '.join(STEPS)}, got {until!r}")
     bag = Path(bag)
@@ -246,7 +387,20 @@ def process(bag: str | Path, cfg: Config, out: str | Path, *, until: str = "clou
     final = kf
     if run.wants("gnss_imu"):
         final = step_gnss_imu(run, kf)
-        write_trajectory_outputs(run, final, out, full=False)
+    if run.wants("georeference") and (gnss_imu_cloud or until == "georeference"):
+        t0 = time.perf_counter()
+        step_cloud(run, final, "cloud_gnss_imu.laz")
+        ws.timings["georeference"] = time.perf_counter() - t0
+    if run.wants("features"):
+        features = step_features(run, final)
+        if run.wants("joint") and len(features):
+            final = step_joint(run, final, features)
+    if run.wants("gnss_imu"):
+        write_trajectory_outputs(run, final, out, full=run.wants("cloud"))
+    if run.wants("cloud"):
+        t0 = time.perf_counter()
+        step_cloud(run, final)
+        ws.timings["cloud"] = time.perf_counter() - t0
     run.report["timings_s"] = dict(ws.timings) | {"total": time.perf_counter() - t_start}
     run.report["reused_steps"] = ws.reused
     run.report["warnings"] = run.warnings
