@@ -97,6 +97,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("bag")
     p.add_argument("--transport", choices=("dds",), default="dds")
     p.add_argument("--rate", type=float, default=1.0, help="playback speed factor (0 = as fast as possible)")
+    p.add_argument("--start-delay", type=float, default=1.0, help="seconds for DDS discovery before the first message")
 
     p = sub.add_parser("repair", help="make an unfinished recording split readable")
     p.add_argument("bag")

@@ -152,6 +152,10 @@ class LidarConfig:
     plane_reject_sigma: float = 5.0  # correspondences with a whitened residual above this are dropped between iterations
     plane_robust_loss: str = "cauchy"
     plane_robust_threshold: float = 3.0
+    # joint GNSS/IMU/LiDAR adjustment (estimation/joint.py): rounds of solve -> reject outliers
+    # (-> re-associate); the last round only solves, so 1 = a single solve without rejection
+    plane_outer_iterations: int = 3
+    plane_reassociate_shift: float = 0.02  # m; re-associate when feature centres moved more (95th pct.) in a round; 0 = never
     output_voxel: float = 0.0  # m, 0 = keep every point
     feature_point_stride: int = 1  # use every k-th point for plane features (the cloud keeps all)
     trajectory_sample_hz: float = 1000.0  # dense pose grid the points are georeferenced through

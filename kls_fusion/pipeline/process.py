@@ -275,6 +275,8 @@ def step_cloud(run: Run, res: Any, name: str = "cloud.laz") -> Path:
     n = 0
     t_start = time.perf_counter()
     scans = _scans_in(run, res)
+    sample_xyz, sample_t = [], []
+    every = 997  # a prime stride: about 0.1 % of the points for the report's top view
     with CloudWriter(path, crs=crs, rotation_id=True) as writer, \
             Progress("cloud", total=max(_bag_point_count(run), 1), unit="msg") as bar:
         for scan in scans:
@@ -289,7 +291,12 @@ def step_cloud(run: Run, res: Any, name: str = "cloud.laz") -> Path:
                 xyz = run.frame.enu_to_crs(xyz, epsg)
             writer.write(xyz, t_ns=scan.t_ns, intensity=scan.intensity,
                          rotation_id=assign_segments(scan.t_ns, segments).astype(np.uint32))
+            pick = slice((-n) % every, None, every)
+            sample_xyz.append(xyz[pick])
+            sample_t.append(scan.t_ns[pick])
             n += len(scan)
+    if sample_xyz:
+        run.results["cloud_sample"] = (np.concatenate(sample_xyz), np.concatenate(sample_t))
     run.report.setdefault("cloud", {})[name] = {"points": n, "crs": crs.describe(),
                                                 "seconds": time.perf_counter() - t_start}
     run.log(f"[cloud] {n} points -> {path}")
@@ -364,6 +371,102 @@ def _jsonable(obj: Any) -> Any:
     return obj
 
 
+# ------------------------------------------------------------------------ report
+
+
+def gnss_residuals(run: Run, res: Any) -> tuple[np.ndarray, np.ndarray]:
+    """(t_s, residual (n,3) ENU m) of the used GNSS epochs within the trajectory: measured - modelled antenna."""
+    ep = run.epochs
+    t0, t1 = res.time_range_ns()
+    m = ep.keep & (ep.t_ns >= t0) & (ep.t_ns <= t1)
+    t = ep.t_ns[m]
+    R = res.rotation_matrices(t)
+    p = res.poses(t).p
+    lever = np.asarray(res.to_report()["calibration"]["l_gnss_m"], dtype=float)
+    return (t - run.imu.t_ns[0]) * 1e-9, ep.enu[m] - (p + R @ lever)
+
+
+def write_report(run: Run, final: Any) -> None:
+    """report.json and the self-contained report.html with the figures of the run."""
+    from kls_fusion.pipeline.report import Figures, render_html
+
+    figs = Figures()
+    t_ref = run.imu.t_ns[0]
+    if final is not None and hasattr(final, "time_range_ns"):
+        t = output_times(run, final)[::10]
+        traj = final.poses(t).p
+        sample = run.results.get("cloud_sample")
+        if sample is not None:
+            figs.trajectory_topview(traj, sample[0], (sample[1] - t_ref) * 1e-9)
+        else:
+            figs.trajectory_topview(traj, None, None)
+        tg, rg = gnss_residuals(run, final)
+        ep = run.epochs
+        figs.gnss((ep.t_ns - t_ref) * 1e-9, ep.quality, None)
+        figs.series("GNSS residuals (measured - modelled antenna)", tg, 100 * rg, ["E", "N", "U"], "cm")
+        t_s = (t - t_ref) * 1e-9
+        calib = final.to_report()["calibration"]
+        figs.series("Gyroscope bias", t_s, np.degrees(final.gyro_bias(t)) * 3600, ["x", "y", "z"], "deg/h")
+        figs.series("Accelerometer bias", t_s, final.accel_bias(t) * 1e3, ["x", "y", "z"], "mm/s^2")
+        kt = calib.get("bias_knot_times_s")
+        if kt is not None and calib.get("gyro_bias_sigma") is not None:
+            kt = np.asarray(kt) - (t_ref - getattr(final.model, "t_ref_ns", t_ref)) * 1e-9
+            figs.series("Gyroscope bias at knots with 1-sigma", kt, np.degrees(np.asarray(calib["gyro_bias"])) * 3600,
+                        ["x", "y", "z"], "deg/h", sigma=np.degrees(np.asarray(calib["gyro_bias_sigma"])) * 3600)
+        run.report["summary"] = final_summary(run, final)
+    (run.ws.out / "report.html").write_text(render_html(run.report, figs))
+
+
+def final_summary(run: Run, final: Any) -> dict[str, Any]:
+    """The one-screen summary: calibration with 1-sigma, residual RMS, counts, time."""
+    rep = final.to_report()
+    cal = rep["calibration"]
+    out: dict[str, Any] = {
+        "imu_delay_ms": _pm(cal.get("imu_delay_s"), cal.get("imu_delay_sigma_s"), 1e3),
+        "gyro_scale_ppm": _pm(cal.get("gyro_scale_ppm"), cal.get("gyro_scale_sigma_ppm")),
+        "accel_scale_ppm": _pm(cal.get("accel_scale_ppm"), cal.get("accel_scale_sigma_ppm")),
+        "l_gnss_mm": _pm(cal.get("l_gnss_m"), cal.get("l_gnss_sigma_m"), 1e3),
+    }
+    for key in ("l_scanner_m", "boresight_deg"):
+        if key in cal:
+            scale = 1e3 if key.endswith("_m") else 1.0
+            out[key.replace("_m", "_mm") if scale == 1e3 else key] = _pm(cal[key], cal.get(key.replace("_m", "_sigma_m").replace("_deg", "_sigma_deg")), scale)
+    for sensor, st in rep.get("residuals", {}).items():
+        if isinstance(st, dict) and "rms" in st:
+            out[f"residual_rms_{sensor}"] = st["rms"]
+    feats = run.report.get("features", {})
+    if feats:
+        out["plane_features"] = feats.get("n_features")
+    lidar = run.report.get("lidar", {})
+    for k in ("n_planes", "n_correspondences", "n_rejected"):
+        if k in lidar:
+            out[k] = lidar[k]
+    return out
+
+
+def _pm(value: Any, sigma: Any, scale: float = 1.0) -> str:
+    """'v +- s' text (element-wise for vectors)."""
+    if value is None:
+        return "n/a"
+    v = np.atleast_1d(np.asarray(value, dtype=float)) * scale
+    s = None if sigma is None else np.atleast_1d(np.asarray(sigma, dtype=float)) * scale
+    if s is None:
+        return ", ".join(f"{x:.3f} (fixed)" for x in v)
+    return ", ".join(f"{x:.3f} +- {e:.3f}" for x, e in zip(v, s))
+
+
+def print_summary(report: dict[str, Any], out: Path) -> None:
+    """The one-screen summary at the end of a run."""
+    lines = ["", "kls-fusion process summary", "-" * 60]
+    for k, v in report.get("summary", {}).items():
+        lines.append(f"  {k:<28} {v}")
+    lines.append(f"  {'timings (s)':<28} " + ", ".join(f"{k} {v:.1f}" for k, v in report.get("timings_s", {}).items()))
+    for w in report.get("warnings", [])[:10]:
+        lines.append(f"  warning: {w}")
+    lines.append(f"  results in {out} (report.html, report.json)")
+    print("\n".join(lines), file=sys.stderr)
+
+
 # ------------------------------------------------------------------------ driver
 
 
@@ -404,5 +507,8 @@ def process(bag: str | Path, cfg: Config, out: str | Path, *, until: str = "clou
     run.report["timings_s"] = dict(ws.timings) | {"total": time.perf_counter() - t_start}
     run.report["reused_steps"] = ws.reused
     run.report["warnings"] = run.warnings
+    write_report(run, final if run.wants("gnss_imu") else None)
+    run.report["timings_s"]["total"] = time.perf_counter() - t_start
     write_json(out / "report.json", run.report)
+    print_summary(run.report, out)
     return run.report
