@@ -432,8 +432,9 @@ def final_summary(run: Run, final: Any) -> dict[str, Any]:
             scale = 1e3 if key.endswith("_m") else 1.0
             out[key.replace("_m", "_mm") if scale == 1e3 else key] = _pm(cal[key], cal.get(key.replace("_m", "_sigma_m").replace("_deg", "_sigma_deg")), scale)
     for sensor, st in rep.get("residuals", {}).items():
-        if isinstance(st, dict) and "rms" in st:
-            out[f"residual_rms_{sensor}"] = st["rms"]
+        if sensor in ("gyro", "accel", "gnss", "plane") and isinstance(st, dict) and "rms" in st:
+            rms = ", ".join(f"{x:.3f}" for x in np.atleast_1d(np.asarray(st["rms"], dtype=float)))
+            out[f"normalized_residual_rms_{sensor}"] = rms
     feats = run.report.get("features", {})
     if feats:
         out["plane_features"] = feats.get("n_features")

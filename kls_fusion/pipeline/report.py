@@ -129,8 +129,15 @@ def render_html(report: dict[str, Any], figures: Figures) -> str:
         parts.append("<h2>Summary</h2>" + _table(_dict_rows(summary), ["item", "value"]))
     for w in report.get("warnings", []):
         parts.append(f"<p class='warn'>&#9888; {html.escape(str(w))}</p>")
+    if figures.items:
+        parts.append("<h2>Figures</h2>")
+    for title, png in figures.items:
+        b64 = base64.b64encode(png).decode()
+        parts.append(f"<h3>{html.escape(title)}</h3><img alt='{html.escape(title)}' src='data:image/png;base64,{b64}'>")
     if "timings_s" in report:
-        parts.append("<h2>Step timings</h2>" + _table([[k, v] for k, v in report["timings_s"].items()], ["step", "seconds"]))
+        reused = set(report.get("reused_steps", []))
+        rows = [[k, "reused (--resume)" if k in reused else v] for k, v in report["timings_s"].items()]
+        parts.append("<h2>Step timings</h2>" + _table(rows, ["step", "seconds"]))
     for key, value in report.items():
         if key in ("summary", "warnings", "timings_s"):
             continue
@@ -139,10 +146,5 @@ def render_html(report: dict[str, Any], figures: Figures) -> str:
             parts.append(_table(_dict_rows(value), ["item", "value"]))
         else:
             parts.append(f"<p>{html.escape(_fmt(value))}</p>")
-    if figures.items:
-        parts.append("<h2>Figures</h2>")
-    for title, png in figures.items:
-        b64 = base64.b64encode(png).decode()
-        parts.append(f"<h3>{html.escape(title)}</h3><img alt='{html.escape(title)}' src='data:image/png;base64,{b64}'>")
     parts.append("</body></html>")
     return "\n".join(parts)
