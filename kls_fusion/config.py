@@ -175,7 +175,7 @@ class SolverConfig:
     # knots at the IMU rate; far above the IMU noise at every frequency below Nyquist)
     jerk_prior_density: float = 100.0  # m/s^3/sqrt(Hz); 0 = off
     angular_acceleration_prior_density: float = 10.0  # rad/s^2/sqrt(Hz); 0 = off
-    max_bias_sigma_knots: int = 24  # bias knots (evenly spread) whose marginal 1-sigma is computed
+    max_bias_sigma_knots: int = 12  # bias knots (evenly spread) whose marginal 1-sigma (and pose 1-sigma) is computed
     # step 1, GNSS/INS Kalman filter + RTS smoother (estimation/kalman.py)
     kf_alignment_window_s: float = 30.0  # span over which the heading hypotheses are scored
     kf_heading_hypotheses: int = 24  # filters in the heading bank (evenly spaced); 1 = coarse heading only
@@ -211,7 +211,7 @@ class LiveConfig:
     path_decimation: int = 10
     publish_rate_hz: float = 50.0
     noise_inflation: float = 1.5
-    bias_random_walk_factor: float = 10.0
+    bias_random_walk_factor: float = 2.0
     init_min_s: float = 3.0
     init_max_s: float = 30.0
     init_max_heading_sigma_deg: float = 2.0

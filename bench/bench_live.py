@@ -1,0 +1,193 @@
+"""Live engine figures on the simulated car run (kls_fusion.sim), printed as a table.
+
+    .venv/bin/python bench/bench_live.py                       # full car run (~7 min), 30 s outage
+    .venv/bin/python bench/bench_live.py --duration 120 --outage 60 30
+    .venv/bin/python bench/bench_live.py --long-minutes 30     # + memory over a long synthetic replay
+
+Figures: live position RMSE and heading RMSE against the truth (all poses, and after the
+first 30 s of convergence; outage and float-GNSS periods + 2 s excluded, float periods
+reported apart), the error at the end of the GNSS
+outage and its max during it, replay throughput (x real time, total incl. bag decoding and
+engine only), per-IMU-message processing time median/p99, smoother update per GNSS epoch
+median/p99, peak RSS and RSS growth over the replay.  Targets (brief): position <= 5 cm,
+heading <= 0.3 deg, outage 30 s <= 50 cm, replay >= 20x, per IMU median <= 0.2 ms /
+p99 <= 2 ms, update p99 <= 20 ms.  Note the machine it runs on: the figures scale with
+the load of other processes (``os.getloadavg()`` is printed).
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+NS = 1_000_000_000
+
+
+class RssSampler:
+    """Samples the process RSS (MB) every ``period`` s in a thread."""
+
+    def __init__(self, period: float = 0.5) -> None:
+        import psutil
+
+        self.proc = psutil.Process()
+        self.samples: list[tuple[float, float]] = []
+        self.period = period
+        self._stop = threading.Event()
+        self._t = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self) -> None:
+        t0 = time.monotonic()
+        while not self._stop.is_set():
+            self.samples.append((time.monotonic() - t0, self.proc.memory_info().rss / 1e6))
+            self._stop.wait(self.period)
+
+    def __enter__(self) -> RssSampler:
+        self._t.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._t.join()
+
+    def growth(self) -> tuple[float, float]:
+        """(peak MB, MB growth from 25 % of the run to its end)."""
+        rss = np.array([s[1] for s in self.samples])
+        if rss.size < 4:
+            return float(rss.max(initial=0.0)), 0.0
+        return float(rss.max()), float(rss[-1] - rss[len(rss) // 4])
+
+
+def simulate_car(out: Path, duration: float | None, outage: tuple[float, float] | None, seed: int) -> Path:
+    from kls_fusion.sim.dataset import SimSettings, simulate
+
+    settings = SimSettings(platform="car", duration=duration, seed=seed, points_per_second=1000.0,
+                           outages=(outage,) if outage else None, reference_cloud=False, write_scene=False)
+    simulate(settings, out)
+    return out
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--duration", type=float, default=None, help="seconds of the car run (default: full run)")
+    ap.add_argument("--outage", type=float, nargs=2, default=[200.0, 30.0], metavar=("START", "LENGTH"))
+    ap.add_argument("--no-outage", action="store_true")
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--dataset", help="use this simulated dataset folder instead of simulating")
+    ap.add_argument("--keep", help="keep the dataset and replay outputs here")
+    ap.add_argument("--long-minutes", type=float, default=0.0, help="also replay a long synthetic run (memory)")
+    args = ap.parse_args()
+
+    from kls_fusion.commands.replay import replay_bag
+    from kls_fusion.config import load_config
+    from kls_fusion.io.tum import read_tum
+    from kls_fusion.live.feed import pose_errors
+
+    work = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="bench_live_"))
+    work.mkdir(parents=True, exist_ok=True)
+    outage = None if args.no_outage else (float(args.outage[0]), float(args.outage[1]))
+    if args.dataset:
+        data = Path(args.dataset)
+    else:
+        data = work / "car"
+        if not (data / "bag").exists():
+            t0 = time.perf_counter()
+            simulate_car(data, args.duration, outage, args.seed)
+            print(f"simulated {data} in {time.perf_counter() - t0:.0f} s")
+    cfg = load_config(data / "config.yaml")
+    out = work / "replay"
+    with RssSampler() as rss:
+        rep = replay_bag(data / "bag", cfg, out)
+    peak, growth = rss.growth()
+    est = read_tum(out / "trajectory.tum")
+    truth = read_tum(data / "truth" / "trajectory.tum")
+    inside = (est.t_ns >= truth.t_ns[0]) & (est.t_ns <= truth.t_ns[-1])
+    est = est.select(inside)
+    err, heading = pose_errors(est, truth)
+    heading = np.degrees(heading)
+    rel = (est.t_ns - truth.t_ns[0]) / NS
+    # outages and float-GNSS periods from the simulation's truth (truth/gnss.npz)
+    in_outage = np.zeros(rel.shape, dtype=bool)
+    in_float = np.zeros(rel.shape, dtype=bool)
+    end_err = max_err = float("nan")
+    outage_len = 0.0
+    g = np.load(data / "truth" / "gnss.npz")
+    tg = (g["t_ns"] - truth.t_ns[0]) / NS
+    missing = ~g["published"].astype(bool)
+    if missing.any():  # the longest run of unpublished epochs is the outage
+        idx = np.flatnonzero(missing)
+        runs = np.split(idx, np.flatnonzero(np.diff(idx) > 1) + 1)
+        longest = max(runs, key=len)
+        o0, o1 = tg[longest[0]], tg[min(longest[-1] + 1, tg.size - 1)]
+        outage_len = o1 - o0
+        in_outage = (rel >= o0) & (rel < o1 + 2.0)  # + 2 s of recovery
+        during = (rel >= o0) & (rel < o1)
+        if during.any():
+            end_err, max_err = float(err[during][-1]), float(err[during].max())
+    tf = tg[g["floating"].astype(bool)]
+    if tf.size:
+        j = np.clip(np.searchsorted(tf, rel), 1, tf.size - 1)
+        in_float = np.minimum(np.abs(rel - tf[j - 1]), np.abs(tf[j] - rel)) < 2.0
+    ok = ~in_outage & ~in_float
+    conv = ok & (rel > 30.0)
+
+    def rmse(x: np.ndarray) -> float:
+        return float(np.sqrt(np.mean(x**2))) if x.size else float("nan")
+
+    im, up = rep["imu_message"], rep["smoother_update_gnss_epoch"]
+    rows = [
+        ("position RMSE fixed GNSS (all / after 30 s)", f"{rmse(err[ok]) * 100:.1f} / {rmse(err[conv]) * 100:.1f} cm",
+         "<= 5 cm"),
+        ("position RMSE in float-GNSS periods", f"{rmse(err[in_float]) * 100:.1f} cm" if in_float.any() else "-", ""),
+        ("heading RMSE fixed GNSS (all / after 30 s)", f"{rmse(heading[ok]):.3f} / {rmse(heading[conv]):.3f} deg",
+         "<= 0.3 deg"),
+        (f"GNSS outage {outage_len:.0f} s: error at end / max", f"{end_err * 100:.0f} / {max_err * 100:.0f} cm",
+         "<= 50 cm (30 s)"),
+        ("replay throughput wall (total / engine only)",
+         f"{rep['throughput_x_realtime']:.1f}x / {rep['engine_throughput_x_realtime']:.1f}x", ">= 20x"),
+        ("replay throughput per CPU second (total)", f"{rep['cpu_throughput_x_realtime']:.1f}x", "(load-free)"),
+        ("per IMU message median / p99", f"{im['median_ms']:.3f} / {im['p99_ms']:.3f} ms", "<= 0.2 / 2 ms"),
+        ("smoother update per GNSS epoch median / p99", f"{up['median_ms']:.2f} / {up['p99_ms']:.2f} ms", "p99 <= 20 ms"),
+        ("RSS peak / growth over the last 3/4", f"{peak:.0f} / {growth:+.1f} MB", "bounded"),
+        ("run length / first pose after", f"{rep['duration_s']:.0f} s / {rel[0]:.1f} s", ""),
+        ("IMU delay / gyro-z scale estimated",
+         f"{rep['health']['imu_delay_s'] * 1e3:.2f} ms / {(rep['health']['gyro_z_scale'] - 1) * 1e6:.0f} ppm", ""),
+        ("smoother factor slots / values at the end",
+         f"{rep['health']['factor_slots']} / {rep['health']['values']}", "bounded"),
+    ]
+    print(f"\nlive engine on {data} (load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores)")
+    w = max(len(r[0]) for r in rows)
+    for name, value, target in rows:
+        print(f"  {name:<{w}}  {value:<22} {target}")
+
+    if args.long_minutes > 0:
+        long_replay(work, args.long_minutes)
+    return 0
+
+
+def long_replay(work: Path, minutes: float) -> None:
+    """Memory over a long replay: a synthetic run of ``minutes`` through the engine."""
+    from kls_fusion.live.engine import LiveEngine
+    from kls_fusion.live.feed import run_engine
+    from kls_fusion.live.synthetic import SyntheticSettings, synthesize
+
+    run = synthesize(SyntheticSettings(duration_s=minutes * 60.0, seed=3))
+    eng = LiveEngine(run.config, auto_update=False)
+    with RssSampler(1.0) as rss:
+        res = run_engine(eng, run.imu, run.gnss, run.frame_angles, collect=False)
+    peak, growth = rss.growth()
+    h = res.health
+    print(f"\nlong synthetic replay: {minutes:.0f} min in {res.wall_s:.0f} s ({minutes * 60 / res.wall_s:.1f}x), "
+          f"{h['keyframes']} keyframes, {h['restarts']} restarts; RSS peak {peak:.0f} MB, growth over the last "
+          f"3/4 {growth:+.1f} MB; smoother {h['factor_slots']} factor slots / {h['values']} values at the end")
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,116 @@
+"""A small publish/subscribe interface the nodes are written against (rclpy or plain DDS).
+
+Messages are objects of ``transport.types`` (rclpy-generated classes, or rosbags
+dataclasses for the DDS transport); ``raw=True`` subscriptions hand over the serialized
+CDR bytes untouched (the recorder), ``publish_raw`` sends such bytes.  Time comes from
+``now_ns()`` (the node clock: ROS time / sim time under rclpy, wall clock over DDS).
+Callbacks and timers run in the thread that calls ``spin``/``spin_once`` (one at a time,
+like rclpy's single-threaded executor).
+"""
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from typing import Any
+
+from kls_fusion.config import Config
+
+
+@dataclass(frozen=True)
+class QosProfile:
+    """reliability: 'reliable' | 'best_effort'; durability: 'volatile' | 'transient_local'."""
+
+    reliability: str = "reliable"
+    depth: int = 50
+    durability: str = "volatile"
+
+
+SENSOR_QOS = QosProfile("best_effort", 100)  # like rclpy's qos_profile_sensor_data, deeper queue
+DEFAULT_QOS = QosProfile("reliable", 50)
+LATCHED_QOS = QosProfile("reliable", 1, "transient_local")
+
+
+class Publisher(ABC):
+    """Publishes one topic."""
+
+    topic: str
+    msgtype: str
+
+    @abstractmethod
+    def publish(self, msg: Any) -> None:
+        """Publish a message object of ``transport.types[msgtype]``."""
+
+    @abstractmethod
+    def publish_raw(self, data: bytes | memoryview) -> None:
+        """Publish serialized CDR bytes (with the 4-byte encapsulation header)."""
+
+
+class Subscription(ABC):
+    """A live subscription; ``close()`` ends it."""
+
+    topic: str
+    msgtype: str
+
+    @abstractmethod
+    def close(self) -> None: ...
+
+
+class Timer(ABC):
+    """A periodic callback; ``cancel()`` stops it."""
+
+    @abstractmethod
+    def cancel(self) -> None: ...
+
+
+class Transport(ABC):
+    """The interface; see the module docstring."""
+
+    types: Mapping[str, Any]
+
+    @abstractmethod
+    def create_publisher(self, topic: str, msgtype: str, qos: QosProfile = DEFAULT_QOS) -> Publisher: ...
+
+    @abstractmethod
+    def create_subscription(
+        self,
+        topic: str,
+        msgtype: str,
+        callback: Callable[[Any], None],
+        qos: QosProfile = SENSOR_QOS,
+        raw: bool = False,
+    ) -> Subscription:
+        """``callback(msg)``, or ``callback(data: bytes)`` when ``raw``."""
+
+    @abstractmethod
+    def now_ns(self) -> int:
+        """The node clock, int64 ns."""
+
+    @abstractmethod
+    def create_timer(self, period_s: float, callback: Callable[[], None]) -> Timer: ...
+
+    @abstractmethod
+    def spin_once(self, timeout_s: float = 0.1) -> None:
+        """Wait up to ``timeout_s`` for data or a timer, then run what is due."""
+
+    def spin(self, until: Callable[[], bool] | None = None) -> None:
+        """Run callbacks until ``shutdown()`` (or until ``until()`` is true)."""
+        while self.ok() and not (until is not None and until()):
+            self.spin_once(0.1)
+
+    @abstractmethod
+    def ok(self) -> bool: ...
+
+    @abstractmethod
+    def shutdown(self) -> None:
+        """Stop spinning and release the middleware (idempotent)."""
+
+    def config(self, default: Config) -> Config:
+        """The configuration in effect: ``default`` here; rclpy declares it as parameters."""
+        return default
+
+    def log(self, level: str, text: str) -> None:
+        """Log a line (``level``: debug, info, warn, error)."""
+        import logging
+
+        getattr(logging.getLogger("kls_fusion"), "warning" if level == "warn" else level)(text)

@@ -1,0 +1,120 @@
+"""The fusion node's logic over the in-memory transport: outputs, frames, covariance, health."""
+from __future__ import annotations
+
+from functools import lru_cache
+
+import numpy as np
+
+from kls_fusion.geometry import so3
+from kls_fusion.live.feed import pose_errors
+from kls_fusion.live.synthetic import SyntheticRun, SyntheticSettings, head_angle, synthesize
+from kls_fusion.nodes.fusion_node import FusionNode, imu_from_cdr
+from kls_fusion.transport.memory_transport import MemoryTransport
+from msg_adapters.containers import PoseSamples
+from msg_adapters.imu import imu_to_msgs
+from msg_adapters.joint_state import frame_angles_to_msgs
+from msg_adapters.navsatfix import gnss_to_msgs
+from msg_adapters.typesys import jazzy_typestore
+
+
+@lru_cache(maxsize=1)
+def _run() -> SyntheticRun:
+    return synthesize(SyntheticSettings(duration_s=14.0, seed=11, initial_yaw_deg=-80.0))
+
+
+def _drive(node_tr: MemoryTransport, run: SyntheticRun) -> None:
+    ts = jazzy_typestore()
+    events = []
+    for t, m in zip(run.imu.t_ns.tolist(), imu_to_msgs(run.imu)):
+        events.append((t, 0, "/imu/data", ts.serialize_cdr(m, "sensor_msgs/msg/Imu")))
+    for t, m in zip(run.gnss.t_ns.tolist(), gnss_to_msgs(run.gnss)):
+        events.append((t + 60_000_000, 2, "/gnss/fix", ts.serialize_cdr(m, "sensor_msgs/msg/NavSatFix")))
+    for t, m in zip(run.frame_angles.t_ns.tolist(), frame_angles_to_msgs(run.frame_angles)):
+        events.append((t, 1, "/scanner/frame_angle", ts.serialize_cdr(m, "sensor_msgs/msg/JointState")))
+    events.sort(key=lambda e: (e[0], e[1]))
+    pubs = {}
+    for topic, msgtype in (("/imu/data", "sensor_msgs/msg/Imu"), ("/gnss/fix", "sensor_msgs/msg/NavSatFix"),
+                           ("/scanner/frame_angle", "sensor_msgs/msg/JointState")):
+        pubs[topic] = node_tr.create_publisher(topic, msgtype)
+    for t, _, topic, raw in events:
+        node_tr.set_time_ns(t)
+        pubs[topic].publish_raw(raw)
+        node_tr.spin_once()
+
+
+def test_imu_cdr_decoder_matches_the_typestore() -> None:
+    run = _run()
+    ts = jazzy_typestore()
+    for m, t, g, a in zip(imu_to_msgs(run.imu.select(slice(0, 5)), frame_id="imu_link"), run.imu.t_ns, run.imu.gyro,
+                          run.imu.accel):
+        for little in (True, False):
+            raw = ts.serialize_cdr(m, "sensor_msgs/msg/Imu", little_endian=little)
+            t_ns, gyro, accel = imu_from_cdr(raw)
+            assert t_ns == t and np.array_equal(gyro, g) and np.array_equal(accel, a)
+
+
+def test_fusion_node_publishes_odometry_tf_path_diagnostics() -> None:
+    run = _run()
+    tr = MemoryTransport()
+    tr.keep = False
+    node = FusionNode(tr, run.config)
+    tr.keep = True
+    _drive(tr, run)
+    ts = tr.ts
+    odom = [ts.deserialize_cdr(d, "nav_msgs/msg/Odometry") for _, d in tr.published["/kls/odometry"]]
+    assert len(odom) > 0.7 * len(run.imu)  # one per IMU sample once aligned
+    assert {m.header.frame_id for m in odom} == {"map"} and {m.child_frame_id for m in odom} == {"imu"}
+    t = np.array([m.header.stamp.sec * 10**9 + m.header.stamp.nanosec for m in odom], dtype=np.int64)
+    p = np.array([[m.pose.pose.position.x, m.pose.pose.position.y, m.pose.pose.position.z] for m in odom])
+    q = np.array([[m.pose.pose.orientation.x, m.pose.pose.orientation.y, m.pose.pose.orientation.z,
+                   m.pose.pose.orientation.w] for m in odom])
+    err, _ = pose_errors(PoseSamples(t_ns=t, p=p, q=q), run.truth)
+    assert np.sqrt(np.mean(err[len(err) // 2:] ** 2)) < 0.05
+    cov = np.array(odom[-1].pose.covariance).reshape(6, 6)
+    # ROS order: position (cm^2-level) first, rotation (small) last, symmetric positive definite
+    assert 1e-6 < cov[0, 0] < 1e-2 and cov[5, 5] < 1e-3 and np.allclose(cov, cov.T)
+    assert np.all(np.linalg.eigvalsh(cov) > 0)
+    # twist in the imu frame: |v| equals the map speed
+    v_body = np.array([odom[-1].twist.twist.linear.x, odom[-1].twist.twist.linear.y, odom[-1].twist.twist.linear.z])
+    assert abs(np.linalg.norm(v_body) - np.linalg.norm(run.truth_velocity[-1])) < 0.1
+
+    tfs = [ts.deserialize_cdr(d, "tf2_msgs/msg/TFMessage") for _, d in tr.published["/tf"]]
+    assert 0.8 * 50 * (t[-1] - t[0]) / 1e9 < len(tfs) < 1.2 * 50 * (t[-1] - t[0]) / 1e9 + 2  # 50 Hz
+    last = {x.child_frame_id: x for x in tfs[-1].transforms}
+    assert set(last) == {"imu", "base_link"}
+    # base_link = imu turned back by the encoder angle: their headings differ by theta
+    rot = last["imu"].transform.rotation
+    R_imu = so3.quat_to_matrix(np.array([rot.x, rot.y, rot.z, rot.w]))
+    rb = last["base_link"].transform.rotation
+    R_base = so3.quat_to_matrix(np.array([rb.x, rb.y, rb.z, rb.w]))
+    stamp = last["imu"].header.stamp
+    theta = head_angle(run.settings, np.array([(stamp.sec * 10**9 + stamp.nanosec - run.settings.start_ns) / 1e9]))[0]
+    d = so3.log(R_base.T @ R_imu)
+    assert abs(np.arctan2(np.sin(d[2] - theta), np.cos(d[2] - theta))) < 1e-3 and np.linalg.norm(d[:2]) < 1e-6
+
+    paths = [ts.deserialize_cdr(d, "nav_msgs/msg/Path") for _, d in tr.published["/kls/path"]]
+    assert paths and 0 < len(paths[-1].poses) <= run.config.live.path_max_poses
+    diags = [ts.deserialize_cdr(d, "diagnostic_msgs/msg/DiagnosticArray") for _, d in tr.published["/diagnostics"]]
+    assert len(diags) >= 10
+    status = {s.name: s for s in diags[-1].status}
+    smoother = status["kls_fusion: smoother"]
+    values = {kv.key: kv.value for kv in smoother.values}
+    assert smoother.level == 0 and values["state"] == "tracking"
+    assert float(values["rate /imu/data Hz"]) > 350 and "NavSatFix status 2" in smoother.message
+    assert int(values["factor_slots"]) > 0 and float(values["imu_ms_p99"]) > 0
+    assert node.published == len(odom)
+
+
+def test_fusion_node_survives_bad_messages() -> None:
+    tr = MemoryTransport()
+    node = FusionNode(tr, _run().config)
+    pub = tr.create_publisher("/imu/data", "sensor_msgs/msg/Imu")
+    pub.publish_raw(b"\x00\x01\x00\x00\x01")  # truncated
+    gps = tr.create_publisher("/gnss/fix", "sensor_msgs/msg/NavSatFix")
+    fix = gnss_to_msgs(_run().gnss.select(slice(0, 1)))[0]
+    fix.status.status = 0
+    fix.latitude = float("nan")
+    gps.publish(fix)
+    tr.spin_once()
+    diag = node.diagnostics()
+    assert diag[0].level >= 1 and "NavSatFix" in diag[0].message
