@@ -27,6 +27,7 @@ setup(
         "pyproj>=3.6",
         "gtsam>=4.2",
         "matplotlib>=3.8",
+        "cvxopt>=1.3",  # CHOLMOD sparse Cholesky for the batch adjustment (wheel bundles SuiteSparse)
     ],
     extras_require={
         "dds": ["cyclonedds>=0.10"],

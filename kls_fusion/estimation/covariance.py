@@ -1,0 +1,37 @@
+"""Marginal covariances of selected unknowns from the final information matrix H = J^T W J.
+
+``marginal_covariance(H, cols)`` returns ``(H^-1)[cols][:, cols]``, which equals the inverse of
+the Schur complement of everything else onto ``cols``.  It factorizes the Jacobi-scaled H once
+with ``cols`` eliminated last; with CHOLMOD the covariance is then the inverse of the trailing
+k x k block of the Cholesky factor, ``(L_ZZ L_ZZ^T)^-1`` (no extra solves); with SuperLU it
+solves one right-hand side per column.  Meant for the calibration parameters (scales, delay,
+lever arms) and a selection of bias knots, not for the whole trajectory.
+"""
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as sp
+
+from kls_fusion.estimation.lm import jacobi_scale
+from kls_fusion.estimation.sparse_solver import SpdFactorizer
+
+
+def marginal_covariance(H: sp.spmatrix, cols: np.ndarray, *, backend: str = "auto",
+                        factorizer: SpdFactorizer | None = None) -> np.ndarray:
+    """(k, k) block of H^-1 at columns ``cols`` (k,) (distinct) of the free unknowns.
+
+    factorizer: the LM's factorizer (its cached pattern is reused; only the ordering changes).
+    """
+    H = sp.csc_matrix(H)
+    cols = np.asarray(cols, dtype=np.int64)
+    if cols.shape[0] == 0:
+        return np.zeros((0, 0))
+    S = jacobi_scale(H)
+    f = factorizer.with_last(cols) if factorizer is not None else SpdFactorizer(last=cols, backend=backend)
+    Cs = f.factor_scaled(H, S).trailing_covariance()
+    return Cs * np.outer(S[cols], S[cols])  # H^-1 = S (S H S)^-1 S
+
+
+def sigmas(cov: np.ndarray) -> np.ndarray:
+    """1-sigma (k,) of a covariance (k, k)."""
+    return np.sqrt(np.maximum(np.diag(cov), 0.0))

@@ -1,0 +1,568 @@
+"""Step 3: the batch GNSS/IMU adjustment (paper eqs. 2.1-2.4) on continuous-time splines.
+
+``adjust_gnss_imu(imu, epochs, cfg, local_frame, init)`` builds the problem (cubic position
+B-spline and quadratic cumulative rotation B-spline with knots at the IMU period, bias
+random walks, scale factors, IMU delay, GNSS lever arm), initializes the control points by
+a least-squares fit to the initial trajectory (not by copying samples), solves it with
+sparse Levenberg-Marquardt and returns a :class:`GnssImuResult` that samples poses at any
+time (rotation from the exact spline), gives biases over time, the calibration with
+marginal 1-sigma, residual statistics per sensor and the convergence history.
+
+For step 6 (planes), :func:`build_gnss_imu_problem` returns the problem before solving, so
+further parameter blocks (planes, l_s, boresight) and residual blocks can be added, then
+:func:`solve_gnss_imu` / :func:`kls_fusion.estimation.lm.solve` runs it.
+
+The encoder is not needed.  Any IMU rate / GNSS rate works (knot spacing defaults to the IMU
+period from ``imu.rate_hz`` or the median stamp interval).
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any, Mapping
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+from kls_fusion.config import Config
+from kls_fusion.errors import DataError, EstimationError
+from kls_fusion.estimation import covariance as cov_mod
+from kls_fusion.estimation import lm
+from kls_fusion.estimation.bias_model import bias_grid, random_walk_prior, turn_on_prior
+from kls_fusion.estimation.bspline import RdSpline, basis_weights, fit_grid
+from kls_fusion.estimation.gnss_residuals import GnssResidual, whitening
+from kls_fusion.estimation.imu_residuals import ImuResidual
+from kls_fusion.estimation.motion_prior import AngularAccelerationPrior, JerkPrior
+from kls_fusion.estimation.problem import (
+    JacobianBlock,
+    Linearization,
+    ParameterBlock,
+    PriorResidual,
+    Problem,
+    RobustLoss,
+    make_loss,
+)
+from kls_fusion.estimation.so3_spline import fit_control_rotations
+from kls_fusion.estimation.trajectory import (
+    ACCEL_BIAS,
+    ACCEL_SCALE,
+    BIAS_ORDER,
+    GYRO_BIAS,
+    GYRO_SCALE,
+    IMU_DELAY,
+    L_GNSS,
+    POSITION,
+    POSITION_ORDER,
+    ROTATION,
+    ROTATION_ORDER,
+    TrajectoryModel,
+    spline_columns,
+)
+from kls_fusion.geometry import so3
+from kls_fusion.geometry.earth import earth_rate_enu
+from msg_adapters.containers import ImuSamples, PoseSamples
+
+GLOBALS = (GYRO_SCALE, ACCEL_SCALE, IMU_DELAY, L_GNSS)
+
+
+# ----------------------------------------------------------------- initial fit residuals
+
+
+class _PositionSamples:
+    """r = (p(t_k) - p_k)/sigma_p (and (v(t_k) - v_k)/sigma_v when velocities are given)."""
+
+    loss: RobustLoss | None = None
+
+    def __init__(self, model: TrajectoryModel, t_s: np.ndarray, p: np.ndarray, v: np.ndarray | None,
+                 sigma_p: float, sigma_v: float) -> None:
+        self.model, self.t_s, self.p, self.v = model, t_s, p, v
+        self.sp, self.sv = sigma_p, sigma_v
+        self.dim = 3 if v is None else 6
+        self.name = "init_position"
+
+    def linearize(self, params: Mapping[str, ParameterBlock], jacobians: bool) -> Linearization:
+        spl = self.model.position(params)
+        start, ws, vals = spl.evaluate_all(self.t_s, 1)
+        parts = [(vals[0] - self.p) / self.sp]
+        if self.v is not None:
+            parts.append((vals[1] - self.v) / self.sv)
+        r = np.concatenate(parts, axis=1)
+        blocks = []
+        if jacobians:
+            cols = spline_columns(start, POSITION_ORDER)
+            eye = np.eye(3)
+            vp = np.concatenate([ws[0][:, l, None, None] * eye for l in range(POSITION_ORDER)], axis=2) / self.sp
+            blocks.append(JacobianBlock(POSITION, cols, vp))
+            if self.v is not None:
+                vv = np.concatenate([ws[1][:, l, None, None] * eye for l in range(POSITION_ORDER)], axis=2) / self.sv
+                blocks.append(JacobianBlock(POSITION, cols, vv, row_offset=3))
+        return Linearization(r, blocks)
+
+
+class _RotationSamples:
+    """r = Log(R_k^T R(t_k)) / sigma (rad)."""
+
+    loss: RobustLoss | None = None
+    dim = 3
+
+    def __init__(self, model: TrajectoryModel, t_s: np.ndarray, R: np.ndarray, sigma: float) -> None:
+        self.model, self.t_s, self.R, self.sigma = model, t_s, R, sigma
+        self.name = "init_rotation"
+
+    def linearize(self, params: Mapping[str, ParameterBlock], jacobians: bool) -> Linearization:
+        ev = self.model.rotation(params).evaluate(self.t_s, derivatives=0, jacobians=jacobians)
+        e = so3.log(np.swapaxes(self.R, 1, 2) @ ev.R)
+        blocks = []
+        if jacobians:
+            Ji = so3.right_jacobian_inv(e) / self.sigma
+            vals = np.concatenate([Ji @ ev.J_R[:, l] for l in range(ROTATION_ORDER)], axis=2)
+            blocks.append(JacobianBlock(ROTATION, spline_columns(ev.start, ROTATION_ORDER), vals))
+        return Linearization(e / self.sigma, blocks)
+
+
+def fit_position_control(model: TrajectoryModel, t_s: np.ndarray, p: np.ndarray, v: np.ndarray | None,
+                         jerk_density: float, sigma_p: float = 0.01, sigma_v: float = 0.01) -> np.ndarray:
+    """Cubic control points (m_p, 3) by linear least squares on the spline basis.
+
+    Rows: positions at t_s (sigma_p), velocities if given (sigma_v), and the white-noise
+    jerk prior (which carries the fit across gaps).  The three axes share the banded
+    normal matrix, solved once with three right-hand sides.
+    """
+    grid = model.grid
+    m = grid.n_control(POSITION_ORDER)
+    k = np.arange(POSITION_ORDER)
+    start, ws, _ = RdSpline(grid, np.zeros((m, 1)), POSITION_ORDER).evaluate_all(t_s, 1)
+    n = t_s.shape[0]
+    rows = [np.repeat(np.arange(n), POSITION_ORDER)]
+    cols = [(start[:, None] + k).reshape(-1)]
+    vals = [ws[0].reshape(-1) / sigma_p]
+    rhs = [p / sigma_p]
+    r0 = n
+    if v is not None:
+        rows.append(r0 + np.repeat(np.arange(n), POSITION_ORDER))
+        cols.append(cols[0])
+        vals.append(ws[1].reshape(-1) / sigma_v)
+        rhs.append(v / sigma_v)
+        r0 += n
+    ns = grid.n_segments
+    w3 = basis_weights(np.array([0.5]), POSITION_ORDER, 3, grid.dt_s)[0]
+    scale = np.sqrt(grid.dt_s) / (jerk_density if jerk_density > 0 else 100.0)
+    rows.append(r0 + np.repeat(np.arange(ns), POSITION_ORDER))
+    cols.append((np.arange(ns)[:, None] + k).reshape(-1))
+    vals.append(np.tile(w3 * scale, ns))
+    rhs.append(np.zeros((ns, 3)))
+    r0 += ns
+    A = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(r0, m))
+    Y = np.concatenate(rhs)
+    At = A.T.tocsr()
+    N = (At @ A).tocsc()
+    return spla.splu(N, permc_spec="NATURAL", diag_pivot_thresh=0.0).solve(At @ Y)
+
+
+def fit_rotation_control(model: TrajectoryModel, t_s: np.ndarray, R: np.ndarray, alpha_density: float) -> np.ndarray:
+    """Quadratic cumulative control rotations (m_r, 3, 3) by least squares to rotations at t_s."""
+    prob = Problem()
+    start = fit_control_rotations(model.grid, t_s, R, ROTATION_ORDER)
+    tc = model.grid.control_times(ROTATION_ORDER)
+    prob.add_parameter(ParameterBlock(ROTATION, start, manifold="so3", time_key=np.repeat(tc, 3)))
+    prob.add_residual(_RotationSamples(model, t_s, R, 1e-3))
+    prob.add_residual(AngularAccelerationPrior(model.grid, alpha_density if alpha_density > 0 else 10.0))
+    # the slerped start is already close (curvature error only): one Gauss-Newton step
+    lm.solve(prob, lm.LmOptions(max_iterations=1, final_normal_equations=False))
+    return prob.params[ROTATION].value
+
+
+# ----------------------------------------------------------------- problem assembly
+
+
+@dataclass
+class GnssImuSetup:
+    """What :func:`build_gnss_imu_problem` made: the problem, the trajectory model and
+    information for the report (rates, counts, dropped epochs)."""
+
+    problem: Problem
+    model: TrajectoryModel
+    local_frame: Any
+    info: dict[str, Any] = field(default_factory=dict)
+
+
+def _imu_rate(imu: ImuSamples, cfg: Config) -> float:
+    if cfg.imu.rate_hz > 0:
+        return float(cfg.imu.rate_hz)
+    d = np.diff(imu.t_ns)
+    return 1e9 / float(np.median(d))
+
+
+def _as_per_sample(x: Any, n: int, what: str) -> np.ndarray | None:
+    if x is None:
+        return None
+    a = np.asarray(x, dtype=float)
+    if a.shape == (3,):
+        return np.broadcast_to(a, (n, 3))
+    if a.shape != (n, 3):
+        raise DataError(f"initial trajectory: {what} has shape {a.shape}, expected (3,) or ({n}, 3)")
+    return a
+
+
+def build_gnss_imu_problem(imu: ImuSamples, epochs: Any, cfg: Config, local_frame: Any, init: Any) -> GnssImuSetup:
+    """The GNSS/IMU problem, initialized from ``init`` (see :func:`adjust_gnss_imu`)."""
+    poses: PoseSamples = init.poses
+    if len(poses) < 2:
+        raise DataError("initial trajectory: fewer than 2 poses")
+    # the adjustment covers the initial trajectory's time span (e.g. the Kalman filter
+    # starts at the first usable GNSS epoch): IMU samples outside it are left out
+    delay0 = float(cfg.imu.delay_s)
+    t_phys = imu.t_ns - np.int64(round(delay0 * 1e9))
+    covered = (t_phys >= poses.t_ns.min()) & (t_phys <= poses.t_ns.max())
+    n_outside = int(np.count_nonzero(~covered))
+    if n_outside:
+        imu = imu.select(covered)
+    n_imu = len(imu)
+    if n_imu < 20:
+        raise DataError(f"topic {cfg.topics.imu}: {n_imu} IMU samples within the initial trajectory's time "
+                        "span, too few for the adjustment")
+    if np.any(np.diff(imu.t_ns) <= 0):
+        bad = int(np.flatnonzero(np.diff(imu.t_ns) <= 0)[0])
+        raise DataError(f"topic {cfg.topics.imu}: stamps not strictly increasing at t = {int(imu.t_ns[bad + 1])} ns "
+                        "(run prepare_imu first)")
+    rate = _imu_rate(imu, cfg)
+    dt = cfg.solver.knot_spacing_s if cfg.solver.knot_spacing_s > 0 else 1.0 / rate
+    t_ref = int(imu.t_ns[0])
+    margin = int(np.ceil(min(4.0 * cfg.imu.delay_sigma_s, 0.05) / dt)) + 1 if cfg.imu.estimate_delay else 1
+    t_imu = (imu.t_ns - np.int64(t_ref)).astype(float) * 1e-9
+    # IMU-clock time base: knots on the IMU stamps (samples at u = 0), margins for the delay
+    grid = fit_grid(t_imu[0], t_imu[-1], dt, margin_segments=margin)
+    bgrid = bias_grid(grid.t0_s, grid.t_end_s, cfg.solver.bias_knot_spacing_s)
+    model = TrajectoryModel(t_ref, grid, bgrid, time_base="imu")
+
+    # GNSS epochs inside the spline range with positive weight
+    keep = np.asarray(epochs.keep, bool) & (np.asarray(epochs.weight, float) > 0)
+    t_g = model.seconds(epochs.t_ns)
+    inside = (t_g + delay0 >= t_imu[0]) & (t_g + delay0 <= t_imu[-1])
+    use = keep & inside
+    if np.count_nonzero(use) < 3:
+        raise DataError(f"topic {cfg.topics.gnss}: {int(np.count_nonzero(use))} usable GNSS epochs within the IMU "
+                        "time range; at least 3 are needed")
+    sqrt_info = whitening(epochs.cov[use], epochs.weight[use], epochs.t_ns[use])
+
+    # initial trajectory -> control points by least squares
+    t_init = model.seconds(poses.t_ns) + delay0  # physical -> IMU-clock spline time
+    order = np.argsort(t_init, kind="stable")
+    t_init = t_init[order]
+    p_init = np.asarray(poses.p, float)[order]
+    R_init = so3.quat_to_matrix(np.asarray(poses.q, float)[order])
+    v_init = _as_per_sample(getattr(init, "velocity", None), len(poses), "velocity")
+    v_init = None if v_init is None else np.asarray(v_init)[order]
+    t0 = time.perf_counter()
+    ctrl_p = fit_position_control(model, t_init, p_init, v_init, cfg.solver.jerk_prior_density)
+    ctrl_R = fit_rotation_control(model, t_init, R_init, cfg.solver.angular_acceleration_prior_density)
+    t_fit = time.perf_counter() - t0
+    tb = bgrid.control_times(BIAS_ORDER)
+
+    def bias_init(attr: str) -> np.ndarray:
+        b = _as_per_sample(getattr(init, attr, None), len(poses), attr)
+        if b is None:
+            return np.zeros((tb.shape[0], 3))
+        b = np.asarray(b)[order]
+        return np.column_stack([np.interp(tb, t_init, b[:, k]) for k in range(3)])
+
+    keys = model.time_keys()
+    prob = Problem()
+    prob.add_parameter(ParameterBlock(POSITION, ctrl_p, time_key=keys[POSITION]))
+    prob.add_parameter(ParameterBlock(ROTATION, ctrl_R, manifold="so3", time_key=keys[ROTATION]))
+    prob.add_parameter(ParameterBlock(GYRO_BIAS, bias_init("gyro_bias"), time_key=keys[GYRO_BIAS]))
+    prob.add_parameter(ParameterBlock(ACCEL_BIAS, bias_init("accel_bias"), time_key=keys[ACCEL_BIAS]))
+    est_scale = bool(cfg.imu.estimate_scale)
+
+    def start_value(attr: str, default: np.ndarray, estimated: bool) -> np.ndarray:
+        """An estimate the initializer made (e.g. KalmanResult.gyro_scale) as the starting
+        value of an estimated parameter; the prior stays at the configured value."""
+        x = getattr(init, attr, None)
+        if not estimated or x is None:
+            return default
+        x = np.asarray(x, dtype=float).reshape(default.shape)
+        return x if np.all(np.isfinite(x)) else default
+
+    prob.add_parameter(ParameterBlock(GYRO_SCALE, start_value("gyro_scale", np.zeros(3), est_scale), fixed=not est_scale))
+    prob.add_parameter(ParameterBlock(ACCEL_SCALE, start_value("accel_scale", np.zeros(3), est_scale), fixed=not est_scale))
+    prob.add_parameter(ParameterBlock(IMU_DELAY, np.array([delay0]), fixed=not cfg.imu.estimate_delay))
+    l_g0 = np.array(cfg.extrinsics.l_gnss, float)
+    prob.add_parameter(ParameterBlock(L_GNSS, start_value("lever_arm", l_g0, cfg.extrinsics.estimate_l_gnss),
+                                      fixed=not cfg.extrinsics.estimate_l_gnss))
+
+    sigma_g = cfg.imu.gyro_noise_density * np.sqrt(rate)
+    sigma_a = cfg.imu.accel_noise_density * np.sqrt(rate)
+    lat0 = np.radians(local_frame.origin_lla[0])
+    prob.add_residual(ImuResidual(model, t_imu, imu.gyro, imu.accel, sigma_g, sigma_a, earth_rate_enu(lat0),
+                                  local_frame.origin_lla))
+    prob.add_residual(GnssResidual(model, t_g[use], epochs.enu[use], sqrt_info,
+                                   make_loss(cfg.gnss.robust_loss, cfg.gnss.robust_threshold)))
+    prob.add_residual(random_walk_prior("gyro_bias_random_walk", GYRO_BIAS, bgrid, cfg.imu.gyro_bias_random_walk))
+    prob.add_residual(random_walk_prior("accel_bias_random_walk", ACCEL_BIAS, bgrid, cfg.imu.accel_bias_random_walk))
+    prob.add_residual(turn_on_prior("gyro_bias_turn_on", GYRO_BIAS, cfg.imu.gyro_turn_on_bias_sigma))
+    prob.add_residual(turn_on_prior("accel_bias_turn_on", ACCEL_BIAS, cfg.imu.accel_turn_on_bias_sigma))
+    if est_scale:
+        prob.add_residual(PriorResidual("gyro_scale_prior", GYRO_SCALE, np.arange(3), np.zeros(3),
+                                        np.full(3, max(cfg.imu.gyro_scale_sigma_ppm, 1e-3) * 1e-6)))
+        prob.add_residual(PriorResidual("accel_scale_prior", ACCEL_SCALE, np.arange(3), np.zeros(3),
+                                        np.full(3, max(cfg.imu.accel_scale_sigma_ppm, 1e-3) * 1e-6)))
+    if cfg.imu.estimate_delay:
+        prob.add_residual(PriorResidual("imu_delay_prior", IMU_DELAY, np.arange(1), np.array([delay0]),
+                                        np.array([max(cfg.imu.delay_sigma_s, 1e-9)])))
+    if cfg.extrinsics.estimate_l_gnss:
+        prob.add_residual(PriorResidual("l_gnss_prior", L_GNSS, np.arange(3), np.array(cfg.extrinsics.l_gnss, float),
+                                        np.full(3, max(cfg.extrinsics.l_gnss_sigma, 1e-9))))
+    if cfg.solver.jerk_prior_density > 0:
+        prob.add_residual(JerkPrior(grid, cfg.solver.jerk_prior_density))
+    if cfg.solver.angular_acceleration_prior_density > 0:
+        prob.add_residual(AngularAccelerationPrior(grid, cfg.solver.angular_acceleration_prior_density))
+    info = {
+        "imu_rate_hz": rate,
+        "knot_spacing_s": dt,
+        "n_imu": int(n_imu),
+        "n_imu_outside_initial_trajectory": n_outside,
+        "n_knots_position": int(grid.n_control(POSITION_ORDER)),
+        "n_knots_rotation": int(grid.n_control(ROTATION_ORDER)),
+        "n_bias_knots": int(bgrid.n_control(BIAS_ORDER)),
+        "bias_knot_spacing_s": bgrid.dt_s,
+        "n_gnss_used": int(np.count_nonzero(use)),
+        "n_gnss_dropped_outside": int(np.count_nonzero(keep & ~inside)),
+        "n_gnss_not_kept": int(np.count_nonzero(~keep)),
+        "sigma_gyro_per_sample": sigma_g,
+        "sigma_accel_per_sample": sigma_a,
+        "initial_fit_s": t_fit,
+    }
+    return GnssImuSetup(prob, model, local_frame, info)
+
+
+# ----------------------------------------------------------------- result
+
+
+@dataclass
+class GnssImuResult:
+    """The adjusted trajectory and calibration.
+
+    model: grids and reference epoch; params: final parameter blocks; sigmas: 1-sigma of
+    the globals ('gyro_scale', 'accel_scale' (unitless), 'imu_delay' s, 'l_gnss' m) and of
+    the selected bias knots ('bias_knot_times_s', 'gyro_bias', 'accel_bias' (k, 3));
+    covariance: joint covariance of the free globals (ordered as ``covariance_names``);
+    stats: normalized residual statistics per sensor; lm: convergence summary; info.
+    """
+
+    model: TrajectoryModel
+    params: dict[str, ParameterBlock]
+    local_frame: Any
+    sigmas: dict[str, Any]
+    covariance: np.ndarray
+    covariance_names: list[str]
+    stats: dict[str, Any]
+    lm: dict[str, Any]
+    info: dict[str, Any]
+
+    # -- trajectory
+    def _t(self, t_ns: np.ndarray) -> np.ndarray:
+        """Spline time of physical times t_ns; raises DataError outside the adjusted range."""
+        t = self.model.spline_time(self.model.seconds(np.atleast_1d(np.asarray(t_ns, dtype=np.int64))), self.params)
+        g = self.model.grid
+        if t.size and (t.min() < g.t0_s - 1e-9 or t.max() > g.t_end_s + 1e-9):
+            lo, hi = self.time_range_ns()
+            raise DataError(f"trajectory requested at {int(np.min(t_ns) if t.min() < g.t0_s else np.max(t_ns))} ns, "
+                            f"outside the adjusted range [{lo}, {hi}] ns")
+        return t
+
+    def time_range_ns(self) -> tuple[int, int]:
+        """Physical time range (ns) where the trajectory is defined."""
+        g = self.model.grid
+        off = self.model.spline_time(np.zeros(1), self.params)[0]
+        return (self.model.t_ref_ns + int(np.ceil((g.t0_s - off) * 1e9)),
+                self.model.t_ref_ns + int(np.floor((g.t_end_s - off) * 1e9)))
+
+    def poses(self, t_ns: np.ndarray) -> PoseSamples:
+        """Poses of imu in map at physical times t_ns (n,) int64 (rotation from the exact spline)."""
+        t_ns = np.atleast_1d(np.asarray(t_ns, dtype=np.int64))
+        t = self._t(t_ns)
+        p = self.model.position(self.params).evaluate(t)
+        R = self.model.rotation(self.params).evaluate(t, derivatives=0).R
+        return PoseSamples(t_ns, p, so3.matrix_to_quat(R))
+
+    def rotation_matrices(self, t_ns: np.ndarray) -> np.ndarray:
+        """(n, 3, 3) R imu -> map at t_ns."""
+        return self.model.rotation(self.params).evaluate(self._t(t_ns), derivatives=0).R
+
+    def velocity(self, t_ns: np.ndarray) -> np.ndarray:
+        """(n, 3) velocity of the imu origin in map (m/s)."""
+        return self.model.position(self.params).evaluate(self._t(t_ns), 1)
+
+    def angular_velocity(self, t_ns: np.ndarray) -> np.ndarray:
+        """(n, 3) body angular velocity w.r.t. the map frame (rad/s, imu axes)."""
+        return self.model.rotation(self.params).evaluate(self._t(t_ns)).omega
+
+    def gyro_bias(self, t_ns: np.ndarray) -> np.ndarray:
+        """(n, 3) gyro bias (rad/s) at physical times t_ns (the bias spline runs on the IMU clock)."""
+        return self.model.bias(self.params, GYRO_BIAS).evaluate(self._t(t_ns))
+
+    def accel_bias(self, t_ns: np.ndarray) -> np.ndarray:
+        """(n, 3) accelerometer bias (m/s^2) at physical times t_ns."""
+        return self.model.bias(self.params, ACCEL_BIAS).evaluate(self._t(t_ns))
+
+    # -- calibration
+    @property
+    def gyro_scale(self) -> np.ndarray:
+        return self.params[GYRO_SCALE].value.copy()
+
+    @property
+    def accel_scale(self) -> np.ndarray:
+        return self.params[ACCEL_SCALE].value.copy()
+
+    @property
+    def delay_s(self) -> float:
+        return float(self.params[IMU_DELAY].value[0])
+
+    @property
+    def l_gnss(self) -> np.ndarray:
+        return self.params[L_GNSS].value.copy()
+
+    def to_report(self) -> dict[str, Any]:
+        """Plain-JSON dict: calibration with 1-sigma, statistics, convergence, info."""
+        def arr(x: Any) -> Any:
+            return None if x is None else np.asarray(x, dtype=float).tolist()
+
+        s = self.sigmas
+        return {
+            "calibration": {
+                "gyro_scale_ppm": arr(self.gyro_scale * 1e6),
+                "gyro_scale_sigma_ppm": arr(None if s.get(GYRO_SCALE) is None else s[GYRO_SCALE] * 1e6),
+                "accel_scale_ppm": arr(self.accel_scale * 1e6),
+                "accel_scale_sigma_ppm": arr(None if s.get(ACCEL_SCALE) is None else s[ACCEL_SCALE] * 1e6),
+                "imu_delay_s": self.delay_s,
+                "imu_delay_sigma_s": None if s.get(IMU_DELAY) is None else float(s[IMU_DELAY][0]),
+                "l_gnss_m": arr(self.l_gnss),
+                "l_gnss_sigma_m": arr(s.get(L_GNSS)),
+                "bias_knot_times_s": arr(s.get("bias_knot_times_s")),
+                "gyro_bias": arr(s.get("gyro_bias_at_knots")),
+                "gyro_bias_sigma": arr(s.get(GYRO_BIAS)),
+                "accel_bias": arr(s.get("accel_bias_at_knots")),
+                "accel_bias_sigma": arr(s.get(ACCEL_BIAS)),
+                "pose_sigma_times_s": arr(s.get("pose_sigma_times_s")),
+                "position_sigma_m": arr(s.get("position_sigma_m")),
+                "attitude_sigma_deg_about_map_enu": arr(s.get("attitude_sigma_deg")),
+            },
+            "residuals": self.stats,
+            "convergence": self.lm,
+            "info": self.info,
+        }
+
+
+def solve_gnss_imu(setup: GnssImuSetup, cfg: Config, *, global_names: tuple[str, ...] = GLOBALS) -> GnssImuResult:
+    """Solve a (possibly extended) GNSS/IMU problem and compute sigmas and statistics.
+
+    global_names: the global parameter blocks whose marginal 1-sigma and joint covariance
+    are reported (step 6 adds the scanner lever arm and boresight).
+    """
+    prob = setup.problem
+    t0 = time.perf_counter()
+    res = lm.solve(prob, lm.LmOptions(max_iterations=cfg.solver.max_iterations, tolerance=cfg.solver.tolerance))
+    t_solve = time.perf_counter() - t0
+    if not np.isfinite(res.cost):
+        raise EstimationError("GNSS/IMU adjustment diverged (non-finite cost)")
+    t1 = time.perf_counter()
+    # marginal covariances: free globals + a selection of bias knots
+    order = prob.ordering()
+    names: list[str] = []
+    cols: list[np.ndarray] = []
+    for name in global_names:
+        if name in prob.params and not prob.params[name].fixed:
+            names.append(name)
+            cols.append(order[name])
+    n_glob = int(sum(c.shape[0] for c in cols))
+    mb = setup.model.bias_grid.n_control(BIAS_ORDER)
+    kmax = max(int(cfg.solver.max_bias_sigma_knots), 0)
+    knots = np.unique(np.linspace(0, mb - 1, min(kmax, mb)).round().astype(int)) if kmax else np.zeros(0, int)
+    bias_cols = [order[GYRO_BIAS].reshape(-1, 3)[knots], order[ACCEL_BIAS].reshape(-1, 3)[knots]]
+    # pose 1-sigma at the same times: the control points the pose there depends on
+    model = setup.model
+    g = model.grid
+    t_sig = np.clip(model.bias_grid.control_times(BIAS_ORDER)[knots], g.t0_s + 1e-6, g.t_end_s - 1e-6)
+    sp_start, sp_w = model.position(prob.params).weights(t_sig, 0)
+    rot_ev = model.rotation(prob.params).evaluate(t_sig, derivatives=0, jacobians=True)
+    pose_cols: list[np.ndarray] = []
+    if not prob.params[POSITION].fixed and not prob.params[ROTATION].fixed and t_sig.size:
+        pose_cols = [order[POSITION][spline_columns(sp_start, POSITION_ORDER)].reshape(-1),
+                     order[ROTATION][spline_columns(rot_ev.start, ROTATION_ORDER)].reshape(-1)]
+        # a column may appear for two neighbouring times only if they share control points
+        if np.unique(np.concatenate(pose_cols)).size != sum(c.size for c in pose_cols):
+            pose_cols = []
+    parts = cols + [bc.reshape(-1) for bc in bias_cols] + pose_cols
+    allcols = np.concatenate(parts) if parts else np.zeros(0, int)
+    C = cov_mod.marginal_covariance(res.H, allcols, factorizer=res.factorizer) if allcols.size else np.zeros((0, 0))
+    sig = cov_mod.sigmas(C)
+    sigmas: dict[str, Any] = {}
+    pos = 0
+    for name, c in zip(names, cols):
+        sigmas[name] = sig[pos : pos + c.shape[0]]
+        pos += c.shape[0]
+    nk = knots.shape[0]
+    sigmas[GYRO_BIAS] = sig[pos : pos + 3 * nk].reshape(nk, 3)
+    sigmas[ACCEL_BIAS] = sig[pos + 3 * nk : pos + 6 * nk].reshape(nk, 3)
+    sigmas["bias_knot_times_s"] = setup.model.bias_grid.control_times(BIAS_ORDER)[knots]
+    sigmas["gyro_bias_at_knots"] = prob.params[GYRO_BIAS].value[knots]
+    sigmas["accel_bias_at_knots"] = prob.params[ACCEL_BIAS].value[knots]
+    if pose_cols:
+        # pose at PHYSICAL time t is the spline at t + delta: the delay's uncertainty enters
+        # through v (position) and omega (rotation); columns [control points..., delay]
+        nt = t_sig.shape[0]
+        i0 = pos + 6 * nk
+        i1 = i0 + 12 * nt
+        d_idx = None
+        if IMU_DELAY in names:
+            d_idx = sum(c.shape[0] for nm, c in zip(names, cols) if names.index(nm) < names.index(IMU_DELAY))
+        spl_t = t_sig
+        v_t = model.position(prob.params).evaluate(spl_t, 1)
+        w_t = model.rotation(prob.params).evaluate(spl_t).omega
+        ip = i0 + 12 * np.arange(nt)[:, None] + np.arange(12)[None, :]
+        ir = i1 + 9 * np.arange(nt)[:, None] + np.arange(9)[None, :]
+        Wp = np.swapaxes(sp_w[:, :, None, None] * np.eye(3)[None, None], 1, 2).reshape(nt, 3, 12)
+        Jr = np.concatenate([rot_ev.J_R[:, l] for l in range(ROTATION_ORDER)], axis=2)  # (nt, 3, 9)
+        if d_idx is not None:
+            ip = np.concatenate([ip, np.full((nt, 1), d_idx)], axis=1)
+            ir = np.concatenate([ir, np.full((nt, 1), d_idx)], axis=1)
+            Wp = np.concatenate([Wp, v_t[:, :, None]], axis=2)
+            Jr = np.concatenate([Jr, w_t[:, :, None]], axis=2)
+        Cp = C[ip[:, :, None], ip[:, None, :]]
+        Cr = C[ir[:, :, None], ir[:, None, :]]
+        cov_p = Wp @ Cp @ np.swapaxes(Wp, 1, 2)
+        cov_body = Jr @ Cr @ np.swapaxes(Jr, 1, 2)
+        cov_map = rot_ev.R @ cov_body @ np.swapaxes(rot_ev.R, 1, 2)  # rotation about map E, N, U
+        sigmas["pose_sigma_times_s"] = t_sig - model.delay(prob.params)  # physical time
+        sigmas["position_sigma_m"] = np.sqrt(np.maximum(np.diagonal(cov_p, axis1=1, axis2=2), 0))
+        sigmas["attitude_sigma_deg"] = np.degrees(np.sqrt(np.maximum(np.diagonal(cov_map, axis1=1, axis2=2), 0)))
+    t_cov = time.perf_counter() - t1
+    stats = prob.statistics(res.evaluation)
+    info = dict(setup.info)
+    info.update({"solve_s": t_solve, "covariance_s": t_cov, "n_unknowns": int(prob.n_free)})
+    params = {k: ParameterBlock(v.name, v.value.copy(), v.manifold, v.time_key, v.fixed) for k, v in prob.params.items()}
+    return GnssImuResult(setup.model, params, setup.local_frame, sigmas, C[:n_glob, :n_glob], names, stats,
+                         res.summary(), info)
+
+
+def adjust_gnss_imu(imu: ImuSamples, epochs: Any, cfg: Config, local_frame: Any, init: Any) -> GnssImuResult:
+    """Batch GNSS/IMU adjustment.
+
+    Args:
+        imu: prepared IMU samples (sorted, unique stamps; ``prepare_imu``), imu axes.
+        epochs: ``GnssEpochs`` from ``prepare_gnss`` (t_ns, enu (n,3) antenna in map, cov
+            (n,3,3) m^2, weight, keep).
+        cfg: the configuration (imu, gnss, extrinsics, solver sections).
+        local_frame: the map frame (``LocalFrame``; its ``origin_lla`` sets gravity and Earth rate).
+        init: initial trajectory with ``poses`` (PoseSamples, imu in map, at PHYSICAL times
+            = IMU stamp - imu.delay_s) and optionally ``velocity`` (n,3), ``gyro_bias``/
+            ``accel_bias`` ((n,3) or (3,)), ``gyro_scale``/``accel_scale``/``lever_arm`` (3,)
+            starting values -- e.g. a KalmanResult.  The adjustment covers the poses' time
+            span; the control points are fitted to them by least squares.
+
+    Returns:
+        GnssImuResult.
+    """
+    setup = build_gnss_imu_problem(imu, epochs, cfg, local_frame, init)
+    return solve_gnss_imu(setup, cfg)

@@ -1,0 +1,260 @@
+"""Sparse symmetric positive definite solves for LM and covariances.
+
+Two back ends behind one class:
+
+* CHOLMOD (supernodal sparse Cholesky, AMD ordering) through ``cvxopt`` when that package
+  is importable (a pip wheel with SuiteSparse inside; no system packages needed) --
+  about 10x faster than SuperLU on the GNSS/IMU normal matrices;
+* scipy's SuperLU (``splu`` with a symmetric minimum-degree ordering and no pivoting)
+  otherwise.
+
+``SpdFactorizer(last=idx).factor(A)`` puts the unknowns ``idx`` at the end of the elimination
+order; then the marginal covariance of exactly those unknowns,
+``(A^-1)[idx][:, idx] = (L_ZZ L_ZZ^T)^-1``, comes from the trailing block of the Cholesky
+factor at no extra cost (CHOLMOD back end; SuperLU solves one right-hand side per index).
+"""
+from __future__ import annotations
+
+import zlib
+from typing import Any
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+from kls_fusion.errors import EstimationError
+
+try:  # optional fast back end
+    import cvxopt  # type: ignore[import-not-found]
+    import cvxopt.amd  # type: ignore[import-not-found]
+    import cvxopt.cholmod  # type: ignore[import-not-found]
+
+    HAVE_CHOLMOD = True
+except ImportError:  # pragma: no cover - depends on the environment
+    HAVE_CHOLMOD = False
+
+
+def lower_keys(A: sp.csc_matrix) -> tuple[np.ndarray, np.ndarray]:
+    """Sorted keys ``col * n + row`` (int64) and values of the lower triangle of a CSC matrix."""
+    A = sp.csc_matrix(A)
+    A.sort_indices()
+    n = A.shape[0]
+    cols = np.repeat(np.arange(n, dtype=np.int64), np.diff(A.indptr))
+    rows = A.indices.astype(np.int64)
+    low = rows >= cols
+    return cols[low] * n + rows[low], A.data[low]
+
+
+def _cvxopt_from_keys(keys: np.ndarray, vals: np.ndarray, n: int) -> Any:
+    # build the triplets one at a time so that the numpy temporaries are freed early
+    I = cvxopt.matrix(keys % n)
+    J = cvxopt.matrix(keys // n)
+    V = cvxopt.matrix(np.ascontiguousarray(vals, dtype=float))
+    return cvxopt.spmatrix(V, I, J, (n, n))
+
+
+class SpdFactorizer:
+    """Factorizes a sequence of SPD matrices; with CHOLMOD the symbolic analysis is reused
+    while each new matrix's pattern is a subset of the cached one (LM iterations: the
+    pattern flickers where products are exactly zero or GNSS epochs cross knots as the
+    delay changes; the cached pattern grows to the union).
+
+    Elimination order: CHOLMOD's AMD (the natural time-major order is 20x slower: the bias
+    knots widen its band); the ``last`` unknowns, when given, are moved to the end of the
+    AMD order.
+    """
+
+    def __init__(self, *, last: np.ndarray | None = None, backend: str = "auto") -> None:
+        if backend == "auto":
+            backend = "cholmod" if HAVE_CHOLMOD else "superlu"
+        if backend == "cholmod" and not HAVE_CHOLMOD:
+            raise EstimationError("the CHOLMOD back end needs the 'cvxopt' package")
+        self.backend = backend
+        self.last = np.zeros(0, np.int64) if last is None else np.asarray(last, dtype=np.int64)
+        self._keys: np.ndarray | None = None  # lower-triangle keys of the cvxopt matrix
+        self._M: Any = None
+        self._F: Any = None
+        # the last full CSC pattern seen (indptr + a checksum of indices) and where its
+        # lower entries go in _M.V (int32 positions; dst None = identity)
+        self._indptr: np.ndarray | None = None
+        self._indices_crc: tuple[int, int] | None = None
+        self._src: np.ndarray | None = None  # positions in A.data of the lower entries
+        self._rows_src: np.ndarray | None = None  # their rows and columns (int32)
+        self._cols_src: np.ndarray | None = None
+        self._diag_src: np.ndarray | None = None  # positions (in src order) of the diagonal
+        self._dst: np.ndarray | None = None  # their positions in _keys
+        self.n_symbolic = 0
+
+    def with_last(self, last: np.ndarray) -> "SpdFactorizer":
+        """A factorizer for the same pattern with ``last`` eliminated last (reuses the
+        cvxopt matrix and the pattern maps; only the symbolic analysis is redone).  This
+        factorizer's own numeric factor is released (memory), so it refactors on next use."""
+        self._F = None
+        f = SpdFactorizer(last=last, backend=self.backend)
+        f._keys, f._M = self._keys, self._M
+        f._indptr, f._indices_crc, f._src, f._dst = self._indptr, self._indices_crc, self._src, self._dst
+        f._rows_src, f._cols_src, f._diag_src = self._rows_src, self._cols_src, self._diag_src
+        return f
+
+    @staticmethod
+    def _crc(indices: np.ndarray) -> tuple[int, int]:
+        return (indices.shape[0], zlib.crc32(np.ascontiguousarray(indices).view(np.uint8)))
+
+    def _same_pattern(self, A: sp.csc_matrix) -> bool:
+        return (
+            self._indptr is not None
+            and self._indptr.shape == A.indptr.shape
+            and np.array_equal(self._indptr, A.indptr)
+            and self._indices_crc == self._crc(A.indices)
+        )
+
+    def _scatter(self, vals_lower: np.ndarray) -> Any:
+        """cvxopt value vector of _M from the lower-entry values (in _src order)."""
+        if self._dst is None:
+            return cvxopt.matrix(np.ascontiguousarray(vals_lower, dtype=float))
+        full = np.zeros(self._keys.shape[0])
+        full[self._dst] = vals_lower
+        return cvxopt.matrix(full)
+
+    def _symbolic(self) -> None:
+        cm = cvxopt.cholmod
+        n = self._M.size[0]
+        self.n_symbolic += 1
+        if self.last.size:
+            p_all = np.array(cvxopt.amd.order(self._M, "L"), dtype=np.int64).ravel()
+            is_last = np.zeros(n, bool)
+            is_last[self.last] = True
+            perm = np.concatenate([p_all[~is_last[p_all]], self.last]).astype(np.int64)
+            cm.options["nmethods"] = 1  # exactly this order (CHOLMOD would also try AMD)
+            cm.options["postorder"] = False  # keep the trailing block last, in its order
+            self._F = cm.symbolic(self._M, p=cvxopt.matrix(perm), uplo="L")
+        else:
+            self._F = cm.symbolic(self._M, uplo="L")  # AMD
+
+    def _pattern(self, A: sp.csc_matrix) -> None:
+        """Make _M's pattern cover A's lower triangle; cache where A's entries go."""
+        if self._same_pattern(A):
+            return
+        n = A.shape[0]
+        A.sort_indices()
+        cols = np.repeat(np.arange(n, dtype=np.int32), np.diff(A.indptr))
+        src = np.flatnonzero(A.indices >= cols)
+        rows_src = A.indices[src].astype(np.int32)
+        cols_src = cols[src]
+        del cols
+        keys = cols_src.astype(np.int64) * n + rows_src
+        dst = None
+        if self._keys is not None and keys.shape[0] <= self._keys.shape[0]:
+            dst = np.minimum(np.searchsorted(self._keys, keys), self._keys.shape[0] - 1)
+            if not np.array_equal(self._keys[dst], keys):
+                dst = None
+        if dst is None:  # new or grown pattern: rebuild the cvxopt matrix
+            if self._keys is not None:  # grow to the union of the patterns
+                allk = np.concatenate([self._keys, keys])
+                allk.sort(kind="stable")
+                allk = allk[np.concatenate([[True], allk[1:] != allk[:-1]])]
+                dst = np.searchsorted(allk, keys)
+            else:
+                allk = keys
+            self._M = None
+            self._F = None
+            self._keys = allk
+            self._M = _cvxopt_from_keys(allk, np.zeros(allk.shape[0]), n)
+        del keys
+        self._indptr, self._indices_crc = A.indptr.copy(), self._crc(A.indices)
+        self._src = src.astype(np.int32) if A.nnz < 2**31 else src
+        self._rows_src, self._cols_src = rows_src, cols_src
+        self._diag_src = np.flatnonzero(rows_src == cols_src)
+        self._dst = None if dst is None else dst.astype(np.int32)
+
+    def _numeric(self, V: Any, n: int) -> "SpdSolver":
+        cm = cvxopt.cholmod
+        old = dict(cm.options)
+        try:
+            cm.options["supernodal"] = 2
+            self._M.V = V
+            if self._F is None:
+                self._symbolic()
+            cm.numeric(self._M, self._F)
+        except ArithmeticError as exc:
+            raise EstimationError(f"normal matrix is not positive definite ({exc}); a parameter is not observable") from exc
+        finally:
+            cm.options.clear()
+            cm.options.update(old)
+        return SpdSolver(n, self.last, "cholmod", F=self._F)
+
+    def factor(self, A: sp.spmatrix) -> "SpdSolver":
+        """Factorize A (CSC with sorted indices preferred)."""
+        A = sp.csc_matrix(A)
+        n = A.shape[0]
+        if self.backend == "superlu":
+            return SpdSolver(n, self.last, "superlu", lu=_superlu(A))
+        self._pattern(A)
+        return self._numeric(self._scatter(A.data[self._src]), n)
+
+    def factor_scaled(self, H: sp.csc_matrix, S: np.ndarray, lam: float = 0.0) -> "SpdSolver":
+        """Factorize ``S H S + lam I`` without forming it (only the lower values are gathered)."""
+        H = sp.csc_matrix(H)
+        n = H.shape[0]
+        if self.backend == "superlu":
+            data = H.data * S[H.indices] * np.repeat(S, np.diff(H.indptr))
+            A = sp.csc_matrix((data, H.indices, H.indptr), shape=H.shape)
+            if lam:
+                A.setdiag(A.diagonal() + lam)
+            return SpdSolver(n, self.last, "superlu", lu=_superlu(A))
+        self._pattern(H)
+        vals = H.data[self._src]
+        vals *= S[self._rows_src]
+        vals *= S[self._cols_src]
+        if lam:
+            vals[self._diag_src] += lam
+        return self._numeric(self._scatter(vals), n)
+
+
+def _superlu(A: sp.csc_matrix) -> Any:
+    try:
+        return spla.splu(A, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
+    except RuntimeError as exc:
+        raise EstimationError(f"normal matrix is singular ({exc}); a parameter is not observable") from exc
+
+
+class SpdSolver:
+    """A factorization of a symmetric positive definite matrix (n, n); see :class:`SpdFactorizer`."""
+
+    def __init__(self, n: int, last: np.ndarray, backend: str, *, lu: Any = None, F: Any = None) -> None:
+        self.n = n
+        self.last = last
+        self.backend = backend
+        self._lu = lu
+        self._F = F
+
+    def solve(self, b: np.ndarray) -> np.ndarray:
+        """A^-1 b for b (n,) or (n, k)."""
+        b = np.asarray(b, dtype=float)
+        if self.backend == "superlu":
+            return self._lu.solve(b)
+        x = cvxopt.matrix(np.array(b.reshape(self.n, -1), dtype=float, order="F"))
+        cvxopt.cholmod.solve(self._F, x)
+        out = np.array(x)
+        return out.ravel() if b.ndim == 1 else out
+
+    def trailing_covariance(self) -> np.ndarray:
+        """(k, k) ``(A^-1)[last][:, last]`` for the ``last`` unknowns (in their given order)."""
+        k = self.last.size
+        if k == 0:
+            return np.zeros((0, 0))
+        if self.backend == "cholmod":
+            L = cvxopt.cholmod.getfactor(self._F)
+            n = self.n
+            Lz = np.array(cvxopt.matrix(L[n - k :, n - k :]))  # the trailing block only
+            del L
+            Linv = np.linalg.solve(Lz, np.eye(k))
+            C = Linv.T @ Linv
+        else:
+            C = np.empty((k, k))
+            for b0 in range(0, k, 64):
+                sel = self.last[b0 : b0 + 64]
+                E = np.zeros((self.n, sel.shape[0]))
+                E[sel, np.arange(sel.shape[0])] = 1.0
+                C[:, b0 : b0 + sel.shape[0]] = self._lu.solve(E)[self.last]
+        return 0.5 * (C + C.T)

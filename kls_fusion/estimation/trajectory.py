@@ -1,0 +1,98 @@
+"""The continuous-time trajectory as parameter blocks of a Problem.
+
+Position ``p(t)`` (imu origin in map ENU, m): uniform cubic B-spline, block ``position``
+(m_p, 3); orientation ``R(t)`` (imu -> map): quadratic cumulative rotation B-spline, block
+``rotation`` (m_r, 3, 3); both on one knot grid (spacing = IMU period by default).  IMU
+biases: piecewise-linear (order-2) splines ``gyro_bias``/``accel_bias`` (m_b, 3) on a
+coarser grid.  Globals: ``gyro_scale``/``accel_scale`` (3,) diagonal of S, ``imu_delay``
+(1,) s, ``l_gnss`` (3,) m in imu axes.
+
+:class:`TrajectoryModel` knows the grids and the reference epoch and turns the parameter
+values into spline objects; residual blocks (IMU, GNSS, and later planes) use it to
+evaluate poses with Jacobian blocks at their measurement times.
+
+Time base.  ``time_base='imu'`` (default): the splines run on the IMU clock, i.e. spline
+time = physical time + delay.  IMU residuals are then evaluated at their stamps and do not
+depend on the delay at all, while every other sensor stamped in physical time (GNSS, and
+the scanner in step 6) is evaluated at ``t + delta`` (:meth:`TrajectoryModel.spline_time`).
+This is the same model as eq. 2.4, but the delay enters through smooth quantities (v, R
+omega l_g at the GNSS epochs): with knots at the IMU rate the splines reproduce every IMU
+sample, so in the other parameterization (``time_base='physical'``, IMU evaluated at
+``s - delta``) the IMU cost as a function of delta has the sample-noise autocorrelation's
+width (one IMU period) and LM steps in delta larger than ~dt/4 fail.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Mapping
+
+import numpy as np
+
+from kls_fusion.estimation.bspline import KnotGrid, RdSpline
+from kls_fusion.estimation.problem import ParameterBlock
+from kls_fusion.estimation.so3_spline import So3Spline
+
+POSITION = "position"
+ROTATION = "rotation"
+GYRO_BIAS = "gyro_bias"
+ACCEL_BIAS = "accel_bias"
+GYRO_SCALE = "gyro_scale"
+ACCEL_SCALE = "accel_scale"
+IMU_DELAY = "imu_delay"
+L_GNSS = "l_gnss"
+
+POSITION_ORDER = 4
+ROTATION_ORDER = 3
+BIAS_ORDER = 2
+
+
+@dataclass(frozen=True)
+class TrajectoryModel:
+    """Reference epoch ``t_ref_ns`` (int64 ns; maths time = seconds after it), the
+    trajectory knot grid and the bias knot grid (seconds after t_ref_ns)."""
+
+    t_ref_ns: int
+    grid: KnotGrid
+    bias_grid: KnotGrid
+    time_base: str = "imu"  # 'imu': spline time = physical time + delay; 'physical'
+
+    def delay(self, params: Mapping[str, ParameterBlock]) -> float:
+        """Current IMU delay (s); 0 when there is no delay block."""
+        blk = params.get(IMU_DELAY)
+        return 0.0 if blk is None else float(blk.value.reshape(-1)[0])
+
+    def spline_time(self, t_phys_s: np.ndarray, params: Mapping[str, ParameterBlock]) -> np.ndarray:
+        """Spline time (s) of physical times t_phys_s (s after the reference epoch)."""
+        t = np.asarray(t_phys_s, dtype=float)
+        return t + self.delay(params) if self.time_base == "imu" else t
+
+    def imu_time(self, t_stamp_s: np.ndarray, params: Mapping[str, ParameterBlock]) -> np.ndarray:
+        """Spline time (s) of IMU stamps t_stamp_s."""
+        t = np.asarray(t_stamp_s, dtype=float)
+        return t if self.time_base == "imu" else t - self.delay(params)
+
+    def seconds(self, t_ns: np.ndarray) -> np.ndarray:
+        """float64 seconds after the reference epoch of int64 ns stamps."""
+        return (np.asarray(t_ns, dtype=np.int64) - np.int64(self.t_ref_ns)).astype(np.float64) * 1e-9
+
+    def position(self, params: Mapping[str, ParameterBlock]) -> RdSpline:
+        return RdSpline(self.grid, params[POSITION].value, POSITION_ORDER)
+
+    def rotation(self, params: Mapping[str, ParameterBlock]) -> So3Spline:
+        return So3Spline(self.grid, params[ROTATION].value, ROTATION_ORDER)
+
+    def bias(self, params: Mapping[str, ParameterBlock], name: str) -> RdSpline:
+        return RdSpline(self.bias_grid, params[name].value, BIAS_ORDER)
+
+    def time_keys(self) -> dict[str, np.ndarray]:
+        """Per tangent coordinate ordering keys (s) of the time-dependent blocks."""
+        tp = np.repeat(self.grid.control_times(POSITION_ORDER), 3)
+        tr = np.repeat(self.grid.control_times(ROTATION_ORDER), 3)
+        tb = np.repeat(self.bias_grid.control_times(BIAS_ORDER), 3)
+        return {POSITION: tp, ROTATION: tr, GYRO_BIAS: tb, ACCEL_BIAS: tb + 1e-9}
+
+
+def spline_columns(start: np.ndarray, order: int, dim: int = 3) -> np.ndarray:
+    """(n, order*dim) local tangent columns of control points start..start+order-1."""
+    cols = (start[:, None, None] + np.arange(order)[None, :, None]) * dim + np.arange(dim)[None, None, :]
+    return cols.reshape(start.shape[0], order * dim)

@@ -1,0 +1,163 @@
+"""Sparse LM, the SPD solvers and marginal covariances on small problems with known answers."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+
+from kls_fusion.estimation import covariance as cov_mod
+from kls_fusion.estimation import lm
+from kls_fusion.estimation.bspline import KnotGrid
+from kls_fusion.estimation.numdiff import numerical_jacobian, so3_local, so3_retract
+from kls_fusion.estimation.problem import (
+    JacobianBlock,
+    Linearization,
+    ParameterBlock,
+    PriorResidual,
+    Problem,
+    RobustLoss,
+)
+from kls_fusion.estimation.so3_spline import So3Spline
+from kls_fusion.estimation.sparse_solver import HAVE_CHOLMOD, SpdFactorizer
+from kls_fusion.estimation.trajectory import ROTATION, TrajectoryModel, spline_columns
+from kls_fusion.geometry import so3
+
+BACKENDS = ["superlu"] + (["cholmod"] if HAVE_CHOLMOD else [])
+
+
+def test_numerical_jacobian_of_exp_is_right_jacobian() -> None:
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        phi = rng.normal(size=3)
+        J = numerical_jacobian(lambda p: so3.exp(p), phi, local=so3_local)
+        assert np.allclose(J, so3.right_jacobian(phi), atol=1e-8)
+    R = so3.exp(rng.normal(size=(2, 3)))
+    J = numerical_jacobian(lambda X: X, R, retract=so3_retract, local=so3_local)
+    assert np.allclose(J, np.eye(6), atol=1e-8)
+
+
+def _random_spd(n: int, seed: int) -> sp.csc_matrix:
+    rng = np.random.default_rng(seed)
+    A = sp.random(n, n, density=4.0 / n, random_state=rng) + sp.diags(rng.uniform(1, 2, n))
+    H = (A.T @ A + sp.diags(np.full(n, 0.1))).tocsc()
+    # a dense border, like the global calibration parameters
+    B = sp.lil_matrix((n, n))
+    B[:, -3:] = rng.normal(size=(n, 3)) * 0.1
+    H = (H + B.T @ B + sp.diags(np.r_[np.zeros(n - 3), np.ones(3)])).tocsc()
+    H.sort_indices()
+    return H
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_spd_solver_and_trailing_covariance_match_dense(backend: str) -> None:
+    H = _random_spd(300, 1)
+    dense = np.linalg.inv(H.toarray())
+    b = np.random.default_rng(2).normal(size=300)
+    f = SpdFactorizer(backend=backend)
+    x = f.factor(H).solve(b)
+    assert np.allclose(H @ x, b, atol=1e-9)
+    # refactor with new values and the same pattern (symbolic reused with CHOLMOD)
+    H2 = H.copy()
+    H2.data = H2.data * 1.5
+    x2 = f.factor(H2).solve(b)
+    assert np.allclose(H2 @ x2, b, atol=1e-9)
+    cols = np.array([297, 298, 299, 5, 150])
+    C = cov_mod.marginal_covariance(H, cols, backend=backend)
+    assert np.allclose(C, dense[np.ix_(cols, cols)], rtol=1e-8, atol=1e-12)
+
+
+def test_marginal_covariance_is_inverse_schur_complement() -> None:
+    H = _random_spd(120, 3).toarray()
+    sel = np.array([10, 119, 40])
+    rest = np.setdiff1d(np.arange(120), sel)
+    S = H[np.ix_(sel, sel)] - H[np.ix_(sel, rest)] @ np.linalg.solve(H[np.ix_(rest, rest)], H[np.ix_(rest, sel)])
+    C = cov_mod.marginal_covariance(sp.csc_matrix(H), sel)
+    assert np.allclose(C, np.linalg.inv(S), rtol=1e-8)
+
+
+class _RotationSamples:
+    """r = Log(R_k^T R(t_k)) / sigma: fitting a rotation spline (a nonlinear manifold problem)."""
+
+    dim = 3
+    loss = None
+    name = "rot"
+
+    def __init__(self, model: TrajectoryModel, t: np.ndarray, R: np.ndarray, sigma: float) -> None:
+        self.model, self.t, self.R, self.sigma = model, t, R, sigma
+
+    def linearize(self, params, jacobians):
+        ev = self.model.rotation(params).evaluate(self.t, derivatives=0, jacobians=jacobians)
+        e = so3.log(np.swapaxes(self.R, 1, 2) @ ev.R)
+        blocks = []
+        if jacobians:
+            Ji = so3.right_jacobian_inv(e) / self.sigma
+            vals = np.concatenate([Ji @ ev.J_R[:, l] for l in range(3)], axis=2)
+            blocks.append(JacobianBlock(ROTATION, spline_columns(ev.start, 3), vals))
+        return Linearization(e / self.sigma, blocks)
+
+
+def test_lm_fits_rotation_spline_from_far_start_monotonic_history() -> None:
+    grid = KnotGrid(0.0, 0.1, 20)
+    model = TrajectoryModel(0, grid, grid)
+    t = np.linspace(0.0, 2.0, 200)
+    R_true = so3.exp(np.stack([0.3 * np.sin(t), 0.5 * t, 0.2 * np.cos(2 * t)], axis=1))
+    prob = Problem()
+    m = grid.n_control(3)
+    start = np.broadcast_to(so3.exp(np.array([0.4, -0.3, 0.2])), (m, 3, 3)).copy()  # 30 deg off
+    prob.add_parameter(ParameterBlock(ROTATION, start, manifold="so3", time_key=np.repeat(grid.control_times(3), 3)))
+    prob.add_residual(_RotationSamples(model, t, R_true, 1e-3))
+    res = lm.solve(prob, lm.LmOptions(max_iterations=30, tolerance=1e-12))
+    costs = [h["cost"] for h in res.history]
+    assert all(b <= a for a, b in zip(costs, costs[1:]))
+    err = so3.log(np.swapaxes(R_true, 1, 2) @ So3Spline(grid, prob.params[ROTATION].value).evaluate(t, derivatives=0).R)
+    assert np.abs(err).max() < 2e-3  # the spline's approximation error at 10 Hz knots
+    assert res.history[-1]["cost"] < 1e-3 * res.initial_cost
+    for h in res.history[1:]:
+        assert {"cost", "lambda", "step_norm", "time_s"} <= set(h)
+
+
+class _LineFit:
+    """y = a + b x with whitened residuals; a robust loss on each point."""
+
+    dim = 1
+    name = "line"
+
+    def __init__(self, x: np.ndarray, y: np.ndarray, loss: RobustLoss | None) -> None:
+        self.x, self.y, self.loss = x, y, loss
+
+    def linearize(self, params, jacobians):
+        a, b = params["ab"].value
+        r = ((a + b * self.x) - self.y)[:, None] / 0.01
+        blocks = []
+        if jacobians:
+            n = self.x.shape[0]
+            vals = np.stack([np.ones(n), self.x], axis=1)[:, None, :] / 0.01
+            blocks.append(JacobianBlock("ab", np.broadcast_to(np.arange(2), (n, 2)), vals))
+        return Linearization(r, blocks)
+
+
+@pytest.mark.parametrize("kind", ["huber", "cauchy"])
+def test_robust_loss_irls_rejects_outliers(kind: str) -> None:
+    rng = np.random.default_rng(4)
+    x = np.linspace(0, 10, 200)
+    y = 1.0 + 0.5 * x + 0.01 * rng.normal(size=200)
+    y[::25] += 2.0  # 8 gross outliers (200 sigma)
+    est = {}
+    for loss in (None, RobustLoss(kind, 3.0)):
+        prob = Problem()
+        prob.add_parameter(ParameterBlock("ab", np.zeros(2)))
+        prob.add_residual(_LineFit(x, y, loss))
+        lm.solve(prob, lm.LmOptions(max_iterations=50, tolerance=1e-12))
+        est[loss is None] = prob.params["ab"].value
+    assert np.abs(est[False] - [1.0, 0.5]).max() < 5e-3  # robust
+    assert np.abs(est[True] - [1.0, 0.5]).max() > 2e-2  # plain least squares is pulled away
+
+
+def test_prior_only_problem_covariance_equals_prior() -> None:
+    prob = Problem()
+    prob.add_parameter(ParameterBlock("x", np.zeros(3)))
+    prob.add_residual(PriorResidual("p", "x", np.arange(3), np.array([1.0, 2.0, 3.0]), np.array([0.1, 0.2, 0.3])))
+    res = lm.solve(prob)
+    assert np.allclose(prob.params["x"].value, [1, 2, 3])
+    C = cov_mod.marginal_covariance(res.H, prob.columns("x"))
+    assert np.allclose(np.sqrt(np.diag(C)), [0.1, 0.2, 0.3])
