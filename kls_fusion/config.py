@@ -158,7 +158,7 @@ class LidarConfig:
     plane_reassociate_shift: float = 0.02  # m; re-associate when feature centres moved more (95th pct.) in a round; 0 = never
     plane_max_extent: float = 8.0  # m; object planes are cut into cubes of this size (curved terrain is planar only locally); 0 = no cut
     output_voxel: float = 0.0  # m, 0 = keep every point
-    feature_point_stride: int = 1  # use every k-th point for plane features (the cloud keeps all)
+    feature_max_points: int = 200000  # per segment: denser segments are thinned evenly for plane features (the cloud keeps all)
     trajectory_sample_hz: float = 1000.0  # dense pose grid the points are georeferenced through
 
 

@@ -200,13 +200,13 @@ def step_features(run: Run, traj_res: Any) -> Any:
         scans = _scans_in(run, traj_res)
         parts = []
         n_points = 0
-        stride = max(1, cfg.lidar.feature_point_stride)
         with Progress("features", total=max(_bag_point_count(run), 1), unit="msg") as bar:
             last = 0
             for sid, scan in split_by_segment(scans, segments):
                 bar.update(scans.n_messages - last)
                 last = scans.n_messages
                 inside = (scan.t_ns >= t0) & (scan.t_ns <= t1)
+                stride = -(-int(np.count_nonzero(inside)) // max(cfg.lidar.feature_max_points, 1))
                 if stride > 1:
                     inside[np.arange(len(scan)) % stride != 0] = False
                 if np.count_nonzero(inside) < cfg.lidar.feature_min_points:
@@ -347,7 +347,7 @@ def write_trajectory_bag(path: Path, poses: Any, velocity_map: np.ndarray, omega
         writer.add_topic("/tf", "tf2_msgs/msg/TFMessage")
         for i in range(len(poses)):
             t = int(poses.t_ns[i])
-            writer.write("/kls/odometry", t, odometry_msg(t, poses.p[i], poses.q[i], v_body[i], omega_body[i],
+            writer.write("/kls/odometry", t, odometry_msg(t, poses.p[i], poses.q[i], v=v_body[i], w=omega_body[i],
                                                            frame_id="map", child_frame_id="imu"))
             writer.write("/tf", t, tf_message([(t, "map", "imu", poses.p[i], poses.q[i])]))
 
