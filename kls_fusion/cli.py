@@ -51,6 +51,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True)
     p.add_argument("--until", choices=STEPS, default="cloud", help="last step to run")
     p.add_argument("--resume", action="store_true", help="reuse saved outputs of earlier steps")
+    p.add_argument("--gnss-imu-cloud", action="store_true",
+                   help="also write cloud_gnss_imu.laz through the step-3 trajectory (for comparison)")
     p.add_argument("--reference", help="reference cloud or mesh to evaluate against")
     p.add_argument("--truth", help="truth folder of a simulated dataset (DIR/truth)")
 

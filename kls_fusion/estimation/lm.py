@@ -159,7 +159,19 @@ def solve(problem: Problem, options: LmOptions | None = None) -> LmResult:
             def matvec(v: np.ndarray, lam: float = lam) -> np.ndarray:  # (S H S + lam I) v
                 return S * (H @ (S * v)) + lam * v
 
-            y = solve_refined(matvec, factorizer.factor_scaled(H, S, lam), -gs, opt.refinement_steps)
+            try:
+                chol = factorizer.factor_scaled(H, S, lam)
+            except EstimationError:
+                # numerically indefinite at this damping (near-null directions in a Gauss-Newton
+                # step): damp more and retry, as for a rejected step
+                if rejections >= opt.max_rejections:
+                    raise
+                lam = min(opt.lambda_max, max(lam * nu, opt.lambda_restart))
+                nu *= 2.0
+                rejections += 1
+                t_fact += time.perf_counter() - tf
+                continue
+            y = solve_refined(matvec, chol, -gs, opt.refinement_steps)
             t_fact += time.perf_counter() - tf
             dx = S * y
             pred = float(-(g @ dx) - 0.5 * dx @ (H @ dx))

@@ -472,11 +472,14 @@ def print_summary(report: dict[str, Any], out: Path) -> None:
 
 
 def process(bag: str | Path, cfg: Config, out: str | Path, *, until: str = "cloud", resume: bool = False,
-            gnss_imu_cloud: bool = False, log: Callable[[str], None] = _stderr) -> dict[str, Any]:
+            gnss_imu_cloud: bool = False, evaluate: Callable[[Path, Path], dict[str, Any]] | None = None,
+            log: Callable[[str], None] = _stderr) -> dict[str, Any]:
     """Run the workflow up to step ``until``; returns the report dict (also in OUT/report.json).
 
     ``until='georeference'`` (or ``gnss_imu_cloud``) also writes OUT/cloud_gnss_imu.laz: the
     points through the step-3 (GNSS/IMU only) trajectory, for comparison with the final cloud.
+    ``evaluate(cloud_path, trajectory_path) -> dict``: called on the final outputs when given
+    (e.g. against a reference cloud); its result goes into the report under 'evaluation'.
     """
     if until not in STEPS:
         raise DataError(f"--until must be one of {', '.join(STEPS)}, got {until!r}")
@@ -508,6 +511,10 @@ def process(bag: str | Path, cfg: Config, out: str | Path, *, until: str = "clou
     run.report["timings_s"] = dict(ws.timings) | {"total": time.perf_counter() - t_start}
     run.report["reused_steps"] = ws.reused
     run.report["warnings"] = run.warnings
+    if evaluate is not None and run.wants("cloud"):
+        t0 = time.perf_counter()
+        run.report["evaluation"] = _jsonable(evaluate(out / "cloud.laz", out / "trajectory.tum"))
+        run.report["timings_s"]["evaluation"] = time.perf_counter() - t0
     write_report(run, final if run.wants("gnss_imu") else None)
     run.report["timings_s"]["total"] = time.perf_counter() - t_start
     write_json(out / "report.json", run.report)

@@ -1,0 +1,75 @@
+"""``kls-fusion process`` on a short simulated car run: every output, accuracy against the truth, resume."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from kls_fusion.cli import main
+from kls_fusion.config import load_config
+from kls_fusion.evaluation.trajectory_errors import trajectory_errors
+from kls_fusion.io.clouds import read_cloud
+from kls_fusion.io.tum import read_tum
+from kls_fusion.pipeline.process import process
+from kls_fusion.sim.dataset import SimSettings, simulate
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("sim") / "car"
+    simulate(SimSettings(platform="car", duration=16.0, seed=3, points_per_second=40_000.0,
+                         reference_cloud=False), out)
+    return out
+
+
+@pytest.fixture(scope="module")
+def processed(dataset: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
+    out = tmp_path_factory.mktemp("run")
+    report = process(dataset / "bag", load_config(dataset / "config.yaml"), out, gnss_imu_cloud=True,
+                     log=lambda s: None)
+    return out, report
+
+
+def test_outputs_exist_and_are_consistent(processed: tuple[Path, dict]) -> None:
+    out, report = processed
+    for name in ("trajectory.tum", "calibration.yaml", "cloud.laz", "cloud_gnss_imu.laz", "trajectory.csv",
+                 "trajectory.sbet", "report.json", "report.html", "config.yaml", "trajectory_bag/metadata.yaml"):
+        assert (out / name).exists(), name
+    on_disk = json.loads((out / "report.json").read_text())
+    assert on_disk["inputs"]["gnss"]["classes"]["fixed"] > 0
+    assert report["features"]["n_features"] > 100
+    assert report["lidar"]["n_planes"] > 5
+    cloud = read_cloud(out / "cloud.laz")
+    assert len(cloud) == report["cloud"]["cloud.laz"]["points"] > 10_000
+    assert cloud.crs is not None and cloud.crs.origin_lla is not None
+    assert cloud.source_id is not None and len(np.unique(cloud.source_id)) > 3  # rotation ids
+
+
+def test_trajectory_accuracy_against_truth(processed: tuple[Path, dict], dataset: Path) -> None:
+    out, _ = processed
+    truth = read_tum(dataset / "truth" / "trajectory.tum")
+    final = trajectory_errors(read_tum(out / "trajectory.tum"), truth).summary()
+    kalman = trajectory_errors(read_tum(out / "kalman" / "trajectory.tum"), truth).summary()
+    # a 16 s run inherits the GNSS's slowly varying error (a few cm): bound it loosely, but the
+    # attitude must be far better than the Kalman filter's with the rotating head
+    assert final["position_3d"]["rmse"] < 0.10
+    assert final["roll_deg"]["rmse"] < 0.03 and final["pitch_deg"]["rmse"] < 0.03
+    assert final["heading_deg"]["rmse"] < 0.1
+    assert final["heading_deg"]["rmse"] < 0.5 * kalman["heading_deg"]["rmse"]
+
+
+def test_resume_reuses_every_step(processed: tuple[Path, dict], dataset: Path) -> None:
+    out, _ = processed
+    again = process(dataset / "bag", load_config(dataset / "config.yaml"), out, resume=True, until="joint",
+                    log=lambda s: None)
+    assert again["reused_steps"] == ["kalman", "gnss_imu", "features", "joint"]
+
+
+def test_missing_topic_is_a_clear_error(dataset: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text((dataset / "config.yaml").read_text().replace("/imu/data", "/imu/missing"))
+    rc = main(["process", str(dataset / "bag"), "--config", str(cfg), "--out", str(tmp_path / "o")])
+    err = capsys.readouterr().err
+    assert rc == 1 and "/imu/missing" in err and "Traceback" not in err
