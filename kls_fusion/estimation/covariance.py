@@ -12,6 +12,9 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 
+import warnings
+
+from kls_fusion.errors import EstimationError
 from kls_fusion.estimation.lm import jacobi_scale
 from kls_fusion.estimation.sparse_solver import SpdFactorizer
 
@@ -28,7 +31,19 @@ def marginal_covariance(H: sp.spmatrix, cols: np.ndarray, *, backend: str = "aut
         return np.zeros((0, 0))
     S = jacobi_scale(H)
     f = factorizer.with_last(cols) if factorizer is not None else SpdFactorizer(last=cols, backend=backend)
-    Cs = f.factor_scaled(H, S).trailing_covariance()
+    # the Jacobi-scaled H has a unit diagonal; a numerically indefinite factorization (rounding in
+    # near-null directions of ~1e6 unknowns) is retried with a ridge of that relative size, which
+    # changes the sigmas of well-determined parameters by far less than their own precision
+    for ridge in (0.0, 1e-12, 1e-9, 1e-6):
+        try:
+            Cs = f.factor_scaled(H, S, ridge).trailing_covariance()
+            break
+        except EstimationError:
+            if ridge == 1e-6:
+                raise
+    if ridge > 0.0:
+        warnings.warn(f"information matrix numerically indefinite: marginal covariances computed with a "
+                      f"relative ridge of {ridge:g}", stacklevel=2)
     return Cs * np.outer(S[cols], S[cols])  # H^-1 = S (S H S)^-1 S
 
 
