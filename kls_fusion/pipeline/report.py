@@ -53,22 +53,24 @@ class Figures:
         self.add("Trajectory over the cloud (coloured by time)", fig)
 
     def gnss(self, t: np.ndarray, quality: np.ndarray, residual_enu: np.ndarray | None) -> None:
-        """Fix status over time and GNSS residuals (m)."""
+        """Fix classification over time, and GNSS residuals (m) when given."""
         plt = _pyplot()
-        fig, axes = plt.subplots(2, 1, figsize=(10, 5), sharex=True)
+        rows = 1 if residual_enu is None else 2
+        fig, axes = plt.subplots(rows, 1, figsize=(10, 2.5 * rows), sharex=True, squeeze=False)
+        ax0 = axes[0, 0]
         for q, colour in QUALITY_COLOURS.items():
             m = quality == q
             if np.any(m):
-                axes[0].scatter(t[m], np.full(m.sum(), q), s=4, c=colour, label=QUALITY_LABELS[q])
-        axes[0].set_yticks(list(QUALITY_LABELS), list(QUALITY_LABELS.values()))
-        axes[0].set_title("GNSS fix classification")
+                ax0.scatter(t[m], np.full(m.sum(), q), s=4, c=colour, label=QUALITY_LABELS[q])
+        ax0.set_yticks(list(QUALITY_LABELS), list(QUALITY_LABELS.values()))
+        ax0.set_title("GNSS fix classification")
         if residual_enu is not None:
             for k, name in enumerate("ENU"):
-                axes[1].plot(t, 100 * residual_enu[:, k], lw=0.6, label=name)
-            axes[1].set_ylabel("residual [cm]")
-            axes[1].legend(ncol=3)
-        axes[1].set_xlabel("time [s]")
-        self.add("GNSS fix status and residuals", fig)
+                axes[1, 0].plot(t, 100 * residual_enu[:, k], lw=0.6, label=name)
+            axes[1, 0].set_ylabel("residual [cm]")
+            axes[1, 0].legend(ncol=3)
+        axes[-1, 0].set_xlabel("time [s]")
+        self.add("GNSS fix status" + ("" if residual_enu is None else " and residuals"), fig)
 
     def series(self, title: str, t: np.ndarray, values: np.ndarray, labels: list[str], unit: str,
                sigma: np.ndarray | None = None, truth: np.ndarray | None = None) -> None:
