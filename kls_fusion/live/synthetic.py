@@ -118,7 +118,12 @@ def _base_position(s: SyntheticSettings, t: np.ndarray) -> np.ndarray:
     for axis in range(3):
         for k in range(amp.shape[1]):
             local[..., axis] += amp[axis, k] * (np.sin(w[axis, k] * t + ph[axis, k]) - np.sin(ph[axis, k]))
-    yaw0 = np.radians(s.initial_yaw_deg)
+    return _rotate_yaw(local, s.initial_yaw_deg)
+
+
+def _rotate_yaw(local: np.ndarray, yaw_deg: float) -> np.ndarray:
+    """Vectors (..., 3) rotated about z by yaw_deg (the run's initial heading)."""
+    yaw0 = np.radians(yaw_deg)
     c, sn = np.cos(yaw0), np.sin(yaw0)
     out = np.empty_like(local)
     out[..., 0] = c * local[..., 0] - sn * local[..., 1]
@@ -134,13 +139,7 @@ def _base_velocity(s: SyntheticSettings, t: np.ndarray) -> np.ndarray:
     for axis in range(3):
         for k in range(amp.shape[1]):
             local[..., axis] += amp[axis, k] * w[axis, k] * np.cos(w[axis, k] * t + ph[axis, k])
-    yaw0 = np.radians(s.initial_yaw_deg)
-    c, sn = np.cos(yaw0), np.sin(yaw0)
-    out = np.empty_like(local)
-    out[..., 0] = c * local[..., 0] - sn * local[..., 1]
-    out[..., 1] = sn * local[..., 0] + c * local[..., 1]
-    out[..., 2] = local[..., 2]
-    return out
+    return _rotate_yaw(local, s.initial_yaw_deg)
 
 
 def head_angle(s: SyntheticSettings, t: np.ndarray) -> np.ndarray:
