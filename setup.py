@@ -38,7 +38,6 @@ setup(
     maintainer_email="kls-fusion@example.org",
     description="Holistic GNSS/IMU/LiDAR adjustment for kinematic laser scanning",
     license="Apache-2.0",
-    tests_require=["pytest"],
     entry_points={
         "console_scripts": [
             "kls-fusion = kls_fusion.cli:main",

@@ -31,7 +31,7 @@ STEP_SECTIONS: dict[str, tuple[str, ...]] = {
     "gnss_imu": ("extrinsics", "imu", "gnss", "solver"),
     "georeference": ("lidar",),
     "features": ("lidar",),
-    "joint": ("lidar", "solver", "extrinsics"),
+    "joint": ("lidar", "solver", "extrinsics"),  # "features.2", "joint.2": outer iterations
     "cloud": ("lidar", "frame", "solver"),
 }
 
@@ -68,7 +68,7 @@ def _stderr(text: str) -> None:
 def run_step(run: Run, step: str, compute: Callable[[], Any], save: Callable[[Any, Path], dict[str, Any]]) -> Any:
     """Run or reuse one step; its result object is pickled into OUT/<step>/result.pkl."""
     ws = run.ws
-    fp = ws.fingerprint(step, STEP_SECTIONS[step])
+    fp = ws.fingerprint(step, STEP_SECTIONS[step.split(".")[0]])
     folder = ws.step_dir(step)
     pkl = folder / "result.pkl"
     if ws.is_done(step, fp) and pkl.exists():
@@ -184,17 +184,17 @@ def _bag_point_count(run: Run) -> int:
         return 0 if info is None else int(info.count)
 
 
-def step_features(run: Run, traj_res: Any) -> Any:
-    """Steps 4-5: georeference each segment's points through the step-3 trajectory, extract plane features."""
+def step_features(run: Run, traj_res: Any, name: str = "features") -> Any:
+    """Steps 4-5: georeference each segment's points through ``traj_res`` (step 3, or the previous
+    step 6 with its scanner mount), extract plane features."""
     from kls_fusion.lidar.features import PlaneFeatures, extract_features
-    from kls_fusion.lidar.georeference import ScannerMount
     from kls_fusion.lidar.segments import make_segments, split_by_segment
     from kls_fusion.pipeline.progress import Progress
 
     def compute() -> Any:
         cfg = run.cfg
         traj = pose_grid(run, traj_res)
-        mount = ScannerMount.from_config(cfg)
+        mount = mount_of(run, traj_res)
         t0, t1 = traj_res.time_range_ns()
         segments = make_segments(run.data.frame_angles, cfg.lidar, t_start_ns=t0, t_end_ns=t1)
         scans = _scans_in(run, traj_res)
@@ -224,16 +224,16 @@ def step_features(run: Run, traj_res: Any) -> Any:
     def save(res: Any, folder: Path) -> dict[str, Any]:
         return {"n_features": len(res["features"]), "n_segments": res["n_segments"]}
 
-    res = run_step(run, "features", compute, save)
-    run.report["features"] = {"n_features": len(res["features"]), "n_segments": res["n_segments"],
+    res = run_step(run, name, compute, save)
+    run.report[name] = {"n_features": len(res["features"]), "n_segments": res["n_segments"],
                               "points_used": res["n_points"], "point_time_source": res["time_source"]}
     if len(res["features"]) == 0:
         run.warn("no plane features were found: the LiDAR cannot constrain the trajectory (open field?)")
     return res["features"]
 
 
-def step_joint(run: Run, traj_res: Any, features: Any) -> Any:
-    """Step 6: GNSS, IMU and plane constraints in one adjustment."""
+def step_joint(run: Run, traj_res: Any, features: Any, name: str = "joint") -> Any:
+    """Step 6: GNSS, IMU and plane constraints in one adjustment (from step 3 or a previous step 6)."""
     from kls_fusion.estimation.joint import adjust_joint
 
     def compute() -> Any:
@@ -244,8 +244,8 @@ def step_joint(run: Run, traj_res: Any, features: Any) -> Any:
         write_trajectory_outputs(run, res, folder, full=False)
         return {"lidar": _jsonable(res.lidar_report)}
 
-    res = run_step(run, "joint", compute, save)
-    run.report["joint"] = _jsonable(res.to_report())
+    res = run_step(run, name, compute, save)
+    run.report[name] = _jsonable(res.to_report())
     run.report["lidar"] = _jsonable(res.lidar_report)
     return res
 
@@ -502,6 +502,12 @@ def process(bag: str | Path, cfg: Config, out: str | Path, *, until: str = "clou
         features = step_features(run, final)
         if run.wants("joint") and len(features):
             final = step_joint(run, final, features)
+            # solver.outer_iterations > 1: steps 4-6 again through the adjusted trajectory and mount
+            for k in range(2, run.cfg.solver.outer_iterations + 1):
+                features = step_features(run, final, f"features.{k}")
+                if not len(features):
+                    break
+                final = step_joint(run, final, features, f"joint.{k}")
     if run.wants("gnss_imu"):
         write_trajectory_outputs(run, final, out, full=run.wants("cloud"))
     if run.wants("cloud"):

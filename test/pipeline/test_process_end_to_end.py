@@ -73,3 +73,19 @@ def test_missing_topic_is_a_clear_error(dataset: Path, tmp_path: Path, capsys: p
     rc = main(["process", str(dataset / "bag"), "--config", str(cfg), "--out", str(tmp_path / "o")])
     err = capsys.readouterr().err
     assert rc == 1 and "/imu/missing" in err and "Traceback" not in err
+
+
+def test_outer_iteration_repeats_steps_4_to_6(processed: tuple[Path, dict], dataset: Path, tmp_path: Path) -> None:
+    out, _ = processed
+    import shutil
+
+    from kls_fusion.config import replace
+
+    work = tmp_path / "outer"
+    shutil.copytree(out, work)
+    cfg = replace(load_config(dataset / "config.yaml"), solver={"outer_iterations": 2})
+    rep = process(dataset / "bag", cfg, work, resume=True, until="joint", log=lambda s: None)
+    # the solver section changed, so step 3 on is recomputed; steps 4-6 run twice
+    assert "features.2" in rep and "joint.2" in rep
+    assert (work / "joint.2" / "done.json").exists()
+    assert rep["features.2"]["n_features"] > 100
