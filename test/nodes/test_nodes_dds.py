@@ -153,7 +153,7 @@ def test_end_to_end_player_fusion_node_and_recorders(tmp_path: Path, dds_env: di
         player = _spawn(["play", str(bag), "--transport", "dds", "--rate", "1", "--start-delay", "1.5"], dds_env,
                         tmp_path / "play.log")
         procs.append(player)
-        t_kill = time.monotonic() + 1.5 + 3.0  # about 3 s of bag time into the playback
+        t_kill = time.monotonic() + 1.5 + 5.0  # about 5 s of bag time into the 10 s playback
         killed_rc = None
         while player.poll() is None and time.monotonic() < end + 60.0:
             scorer.spin_once(0.05)
