@@ -159,19 +159,20 @@ def solve(problem: Problem, options: LmOptions | None = None) -> LmResult:
             def matvec(v: np.ndarray, lam: float = lam) -> np.ndarray:  # (S H S + lam I) v
                 return S * (H @ (S * v)) + lam * v
 
-            try:
-                chol = factorizer.factor_scaled(H, S, lam)
-            except EstimationError:
-                # numerically indefinite at this damping (near-null directions in a Gauss-Newton
-                # step): damp more and retry, as for a rejected step
-                if rejections >= opt.max_rejections:
-                    raise
-                lam = min(opt.lambda_max, max(lam * nu, opt.lambda_restart))
-                nu *= 2.0
-                rejections += 1
-                t_fact += time.perf_counter() - tf
-                continue
-            y = solve_refined(matvec, chol, -gs, opt.refinement_steps)
+            # a numerically indefinite factorization (rounding in the near-null, GNSS-held directions
+            # of ~1e6 unknowns at condition 1e10-1e12) is redone with a tiny ridge and used only as a
+            # preconditioner: iterative refinement against the undamped operator recovers the step
+            chol, ridge = None, 0.0
+            for ridge in (0.0, 1e-12, 1e-10, 1e-8):
+                try:
+                    chol = factorizer.factor_scaled(H, S, lam + ridge)
+                    break
+                except EstimationError:
+                    continue
+            if chol is None:
+                raise EstimationError("normal matrix is not positive definite even with a ridge of 1e-8; "
+                                      "a parameter is not observable")
+            y = solve_refined(matvec, chol, -gs, opt.refinement_steps if ridge == 0.0 else 10 * opt.refinement_steps + 10)
             t_fact += time.perf_counter() - tf
             dx = S * y
             pred = float(-(g @ dx) - 0.5 * dx @ (H @ dx))
