@@ -6,7 +6,8 @@
 simulate (or reuse ``--data DIR`` written by ``kls-fusion simulate``) -> load_sensor_data ->
 prepare_imu / choose_origin / prepare_gnss -> kalman_initialise -> adjust_gnss_imu (step 3)
 -> segments from the encoder -> extract_features per segment from iter_scans (georeferenced
-with the step-3 trajectory) -> adjust_joint (step 6).  Prints the timing of every stage,
+with the step-3 trajectory) -> adjust_joint (step 6); ``--passes N``: features re-extracted
+through the previous pass's trajectory and mount and step 6 run again (N - 1 times).  Prints the timing of every stage,
 the position / roll / pitch / heading RMSE of step 3 and step 6 against the simulator's
 truth (truth/trajectory.tum, physical time), and the scanner calibration (truth,
 estimate, 1-sigma) when ``--estimate-mount`` (optionally started ``--mount-error-*`` off
@@ -41,15 +42,52 @@ def _errors(res, truth):  # type: ignore[no-untyped-def]
     }
 
 
+def _pass_summary(joint, truth, true_cal, with_mount):  # type: ignore[no-untyped-def]
+    from kls_fusion.geometry import so3
+
+    e = _errors(joint, truth)
+    out = {"position_3d_rmse_mm": round(e["position_3d_rmse_mm"], 2),
+           "heading_rmse_deg": round(e["roll_pitch_heading_rmse_deg"][2], 5),
+           "chi2_plane": round(joint.lidar_report["whitened_chi2_per_dof"], 3)}
+    if with_mount:
+        cal = joint.to_report()["calibration"]
+        out["l_scanner_err_mm"] = np.round((joint.l_scanner - np.array(true_cal["l_scanner"])) * 1e3, 2).tolist()
+        out["l_scanner_sigma_mm"] = np.round(np.array(cal["l_scanner_sigma_m"]) * 1e3, 2).tolist()
+        out["boresight_err_deg"] = np.round(np.degrees(so3.log(np.array(true_cal["M_scanner"]).T @ joint.boresight)), 4).tolist()
+        out["boresight_sigma_deg"] = np.round(cal["boresight_sigma_deg"], 4).tolist()
+    return out
+
+
+def _features(bag, cfg, res, mount, frame_angles):  # type: ignore[no-untyped-def]
+    """Steps 4-5: plane features of every segment, georeferenced through ``res`` and ``mount``."""
+    from kls_fusion.io.sensor_data import iter_scans
+    from kls_fusion.lidar.features import PlaneFeatures, extract_features
+    from kls_fusion.lidar.georeference import PoseInterpolator
+    from kls_fusion.lidar.segments import make_segments, split_by_segment
+
+    lo, hi = res.time_range_ns()
+    traj = PoseInterpolator(res.poses(np.arange(lo, hi, 1_000_000, dtype=np.int64)))
+    segments = make_segments(frame_angles, cfg.lidar, t_start_ns=lo, t_end_ns=traj.t_end_ns)
+    feats, n_points = [], 0
+    for sid, scan in split_by_segment(iter_scans(bag, cfg), segments):
+        inside = (scan.t_ns >= traj.t0_ns) & (scan.t_ns <= traj.t_end_ns)
+        if not inside.all():
+            scan = scan.select(inside)
+        if len(scan) < cfg.lidar.feature_min_points:
+            continue
+        n_points += len(scan)
+        f, _ = extract_features(scan, traj, mount, cfg.lidar, segment=sid)
+        feats.append(f)
+    return PlaneFeatures.concat(feats), n_points, len(segments)
+
+
 def _inputs(bag, cfg, times):  # type: ignore[no-untyped-def]
     """Everything up to step 6: sensor data, Kalman, step 3, features per segment."""
     from kls_fusion.estimation.gnss_imu import adjust_gnss_imu
     from kls_fusion.estimation.kalman import kalman_initialise
     from kls_fusion.estimation.preprocess import choose_origin, prepare_gnss, prepare_imu
-    from kls_fusion.io.sensor_data import iter_scans, load_sensor_data
-    from kls_fusion.lidar.features import PlaneFeatures, extract_features
-    from kls_fusion.lidar.georeference import PoseInterpolator, ScannerMount
-    from kls_fusion.lidar.segments import make_segments, split_by_segment
+    from kls_fusion.io.sensor_data import load_sensor_data
+    from kls_fusion.lidar.georeference import ScannerMount
 
     t0 = time.perf_counter()
     data = load_sensor_data(bag, cfg)
@@ -65,24 +103,10 @@ def _inputs(bag, cfg, times):  # type: ignore[no-untyped-def]
     times["gnss_imu"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
-    lo, hi = step3.time_range_ns()
-    traj = PoseInterpolator(step3.poses(np.arange(lo, hi, 1_000_000, dtype=np.int64)))
-    mount = ScannerMount.from_config(cfg)
-    segments = make_segments(data.frame_angles, cfg.lidar, t_start_ns=lo, t_end_ns=traj.t_end_ns)
-    feats, n_points = [], 0
-    for sid, scan in split_by_segment(iter_scans(bag, cfg), segments):
-        inside = (scan.t_ns >= traj.t0_ns) & (scan.t_ns <= traj.t_end_ns)
-        if not inside.all():
-            scan = scan.select(inside)
-        if len(scan) < cfg.lidar.feature_min_points:
-            continue
-        n_points += len(scan)
-        f, _ = extract_features(scan, traj, mount, cfg.lidar, segment=sid)
-        feats.append(f)
-    features = PlaneFeatures.concat(feats)
+    features, n_points, n_segments = _features(bag, cfg, step3, ScannerMount.from_config(cfg), data.frame_angles)
     times["features"] = time.perf_counter() - t0
 
-    return imu, epochs, frame, data.frame_angles, step3, features, n_points, len(segments)
+    return imu, epochs, frame, data.frame_angles, step3, features, n_points, n_segments
 
 
 def main() -> int:
@@ -95,6 +119,7 @@ def main() -> int:
     ap.add_argument("--estimate-mount", action="store_true", help="estimate l_scanner and the boresight")
     ap.add_argument("--mount-error-cm", type=float, default=0.0, help="start l_scanner this far off in every axis")
     ap.add_argument("--mount-error-deg", type=float, default=0.0, help="start the boresight this far off in every axis")
+    ap.add_argument("--passes", type=int, default=2, help="feature extraction + step 6 passes (2nd through the 1st's result)")
     ap.add_argument("--json", help="write the figures into this file")
     ap.add_argument("--cache", help="pickle of the inputs of step 6 (step 3, features) of this data and "
                     "these options: reused when it exists")
@@ -145,9 +170,17 @@ def main() -> int:
                 pickle.dump(cached, fh, protocol=pickle.HIGHEST_PROTOCOL)
     imu, epochs, frame, frame_angles, step3, features, n_points, n_segments = cached
 
-    t0 = time.perf_counter()
-    joint = adjust_joint(imu, epochs, features, cfg, frame, step3, frame_angles=frame_angles)
-    times["joint"] = time.perf_counter() - t0
+    joint, passes = step3, []
+    for k in range(max(1, args.passes)):
+        if k:  # re-extract through the previous pass's trajectory and mount
+            t0 = time.perf_counter()
+            features, n_points, n_segments = _features(bag, cfg, joint, joint.mount, frame_angles)
+            times[f"features_{k + 1}"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        joint = adjust_joint(imu, epochs, features, cfg, frame, joint, frame_angles=frame_angles)
+        times[f"joint_{k + 1}"] = time.perf_counter() - t0
+        passes.append(_pass_summary(joint, truth, true_cal, args.estimate_mount))
+        print(f"pass {k + 1}: {passes[-1]}", flush=True)
 
     rep = joint.to_report()
     cal = rep["calibration"]
@@ -163,6 +196,7 @@ def main() -> int:
         "lidar": {k: rep["lidar"][k] for k in ("n_correspondences_initial", "n_correspondences", "n_planes",
                                                 "n_rejected", "offset_rms_mm", "tilt_rms_mrad",
                                                 "whitened_chi2_per_dof", "n_segments_with_weak_direction")},
+        "passes": passes,
         "outer_rounds": [{k: r.get(k) for k in ("round", "n_correspondences", "lm_iterations", "n_rejected",
                                                 "reassociated", "feature_shift_m")} for r in joint.outer],
         "n_unknowns": joint.info["n_unknowns"],

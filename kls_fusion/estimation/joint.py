@@ -26,6 +26,18 @@ planes can observe -- such directions of l_scanner (along the head's rotation ax
 boresight (about it) are held by their priors and by the GNSS/IMU heading; their marginal
 1-sigma says so.
 
+Known limitation (measured on the simulator's 60 s car run).  A feature's scanner-frame
+centre and normal come from points acquired while the head turns (a 1 m ground patch near the
+scanner spans 0.1-0.3 rad of azimuth), georeferenced with the extraction-time mount.  For such
+swept patches the map-frame normal hardly depends on the boresight roll/yaw, so the
+scanner-frame normal absorbs the extraction mount's error and the tilt residuals hold the
+boresight at whatever value the features were extracted with: features extracted through the
+true trajectory with a roll 0.023 deg off make the adjustment return that roll (0.021 deg off,
+formal sigma 0.0005 deg); extracted with the true mount the error is 0.0002 deg.  Re-extracting
+in passes (see :func:`adjust_joint`) fixes the lever arm and boresight yaw, not the roll.  The
+remedy belongs to feature extraction: per feature, the sensitivity of its map-frame centre and
+normal to the mount (from its points) for the plane block to use instead of the rigid model.
+
 Outer loop (``lidar.plane_outer_iterations`` rounds; the last one only solves):
 solve (sparse LM) -> if the georeferenced feature centres moved by more than
 ``lidar.plane_reassociate_shift`` (95th percentile), re-associate with the updated trajectory
@@ -384,9 +396,19 @@ def adjust_joint(
             ``lidar.features.extract_features`` per segment, concatenated).
         cfg: configuration (imu, gnss, extrinsics, lidar, solver sections).
         local_frame: the map frame (``LocalFrame``).
-        init: the step-3 result; its parameter values are the starting point (copied when
-            the knot grids agree, otherwise its trajectory is refitted), its trajectory and
-            the configured mount give the first association.
+        init: the step-3 result (or the JointResult of a previous pass); its parameter values
+            are the starting point (copied when the knot grids agree, otherwise its trajectory
+            is refitted), its trajectory and mount (``init.mount`` of a previous pass, else
+            the configured one) give the first association.  The priors of l_scanner and the
+            boresight are always the configured values.
+
+    Features must be extracted through the trajectory and mount they are adjusted with to
+    better than their noise: the points of a feature are acquired while the head turns
+    (~0.05 rad per patch), so a mount or rotation error during extraction does not cancel
+    in the scanner-frame normal (measured on the simulator's car run: a 0.023 deg boresight
+    roll error at extraction biases the estimated roll by 0.022 deg, 48 sigma).  Run
+    extraction -> :func:`adjust_joint` in passes (the pipeline's ``solver.outer_iterations``),
+    re-extracting with the previous pass's ``poses`` and ``mount`` and passing it as ``init``.
         frame_angles: the encoder angles; not needed by the adjustment (features carry
             their segment index), accepted so that callers can pass what they have.
 
@@ -404,10 +426,13 @@ def adjust_joint(
     base = setup.problem
 
     ext = cfg.extrinsics
-    mount0 = ScannerMount.from_config(cfg)
-    base.add_parameter(ParameterBlock(L_SCANNER, mount0.l_imu_scanner.copy(), fixed=not ext.estimate_l_scanner))
-    base.add_parameter(ParameterBlock(BORESIGHT, mount0.M_imu_scanner[None].copy(), manifold="so3",
-                                      fixed=not ext.estimate_boresight))
+    mount0 = ScannerMount.from_config(cfg)  # the prior
+    start = init.mount if isinstance(getattr(init, "mount", None), ScannerMount) else mount0  # a previous pass
+    base.add_parameter(ParameterBlock(
+        L_SCANNER, (start if ext.estimate_l_scanner else mount0).l_imu_scanner.copy(), fixed=not ext.estimate_l_scanner))
+    base.add_parameter(ParameterBlock(
+        BORESIGHT, (start if ext.estimate_boresight else mount0).M_imu_scanner[None].copy(), manifold="so3",
+        fixed=not ext.estimate_boresight))
     if ext.estimate_l_scanner:
         base.add_residual(PriorResidual("l_scanner_prior", L_SCANNER, np.arange(3), mount0.l_imu_scanner.copy(),
                                         np.full(3, max(ext.l_scanner_sigma, 1e-9))))

@@ -183,3 +183,40 @@ def test_rotation_prior_jacobian() -> None:
     r = prior.linearize(params, False)
     np.testing.assert_allclose(r.raw[0], [0.05, -0.1, 0.2], atol=1e-12)
     np.testing.assert_allclose(r.r[0], np.array([0.05, -0.1, 0.2]) / np.radians([0.5, 0.4, 0.3]), rtol=1e-12)
+
+
+def test_tile_planes_cuts_a_curved_surface_into_planar_pieces() -> None:
+    """A 60 m 'road' bent like the simulator's terrain (sag 5 cm) grouped into one object
+    plane is cut into cubes of lidar.plane_max_extent; each piece is planar to < 1 mm."""
+    from kls_fusion.estimation.joint import tile_planes
+    from kls_fusion.lidar.correspondences import ObjectPlanes, PlaneAssociation
+    from kls_fusion.lidar.features import PlaneFeatures
+
+    rng = np.random.default_rng(3)
+    m = 600
+    x = rng.uniform(-30, 30, m)
+    y = rng.uniform(-4, 4, m)
+    kappa = 1e-4  # 1/m: z = kappa x^2 / 2
+    c_map = np.column_stack([x, y, 0.5 * kappa * x**2])
+    n_map = _unit(np.column_stack([-kappa * x, np.zeros(m), np.ones(m)]))
+    seg = rng.integers(0, 3, m)
+    z3 = np.zeros((m, 3))
+    ev = np.tile([0.08, 0.06, 1e-6], (m, 1))
+    feats = PlaneFeatures(np.arange(m, dtype=np.int64), c_map, n_map, z3, z3, ev, np.full(m, 200, np.int64),
+                          np.full(m, 1e-3), seg.astype(np.int64), np.ones(m), np.full(m, 1e-3))
+    one = PlaneAssociation(ObjectPlanes(np.zeros((1, 3)), np.array([[0.0, 0.0, 1.0]]), np.array([[1.0, 0, 0]]),
+                                        np.array([[0.0, 1, 0]]), np.array([m]), np.array([3])),
+                           np.arange(m, dtype=np.int64), np.zeros(m, np.int64))
+    tiled = tile_planes(one, feats, c_map, n_map, 8.0, 2)
+    P = tiled.planes
+    assert 8 <= len(P) <= 16 and len(tiled) > 0.95 * m
+    off = np.einsum("ij,ij->i", c_map[tiled.feature] - P.c0[tiled.plane], P.n0[tiled.plane])
+    assert np.abs(off).max() < 1e-3  # planar pieces (the single plane is off by cm)
+    for k in range(len(P)):
+        pts = c_map[tiled.feature[tiled.plane == k]]
+        assert np.all(np.ptp(pts, axis=0) < 8.0)
+        assert np.unique(seg[tiled.feature[tiled.plane == k]]).size >= 2
+        assert P.n_features[k] == pts.shape[0]
+    np.testing.assert_allclose(np.cross(P.k1, P.k2), P.n0, atol=1e-12)
+    assert np.all(np.diff(tiled.plane) >= 0)  # rows sorted by plane, as PlaneAssociation promises
+    assert tile_planes(one, feats, c_map, n_map, 0.0, 2) is one  # 0 = no cut
