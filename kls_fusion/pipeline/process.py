@@ -326,9 +326,9 @@ def write_trajectory_outputs(run: Run, res: Any, folder: Path, *, full: bool) ->
     if not full:
         return
     write_geodetic_csv(folder / "trajectory.csv", poses, run.frame)
-    write_sbet(folder / "trajectory.sbet", poses, run.frame, velocity_map=res.velocity(t),
-               rate_body=res.angular_velocity(t))
-    write_trajectory_bag(folder / "trajectory_bag", poses, res.velocity(t), res.angular_velocity(t), run)
+    velocity, omega = res.velocity(t), res.angular_velocity(t)
+    write_sbet(folder / "trajectory.sbet", poses, run.frame, velocity_map=velocity, rate_body=omega)
+    write_trajectory_bag(folder / "trajectory_bag", poses, velocity, omega, run)
 
 
 def write_trajectory_bag(path: Path, poses: Any, velocity_map: np.ndarray, omega_body: np.ndarray, run: Run) -> None:
@@ -340,7 +340,9 @@ def write_trajectory_bag(path: Path, poses: Any, velocity_map: np.ndarray, omega
 
     if path.exists():
         shutil.rmtree(path)
-    R = _quat_to_matrix(poses.q)
+    from kls_fusion.geometry.so3 import quat_to_matrix
+
+    R = quat_to_matrix(poses.q)
     v_body = np.einsum("nji,nj->ni", R, velocity_map)
     with BagWriter(path) as writer:
         writer.add_topic("/kls/odometry", "nav_msgs/msg/Odometry")
@@ -350,12 +352,6 @@ def write_trajectory_bag(path: Path, poses: Any, velocity_map: np.ndarray, omega
             writer.write("/kls/odometry", t, odometry_msg(t, poses.p[i], poses.q[i], v=v_body[i], w=omega_body[i],
                                                            frame_id="map", child_frame_id="imu"))
             writer.write("/tf", t, tf_message([(t, "map", "imu", poses.p[i], poses.q[i])]))
-
-
-def _quat_to_matrix(q: np.ndarray) -> np.ndarray:
-    from kls_fusion.geometry.so3 import quat_to_matrix
-
-    return quat_to_matrix(q)
 
 
 def _jsonable(obj: Any) -> Any:
