@@ -170,6 +170,9 @@ class SolverConfig:
     bias_knot_spacing_s: float = 1.0
     max_iterations: int = 20
     tolerance: float = 1.0e-6  # relative cost decrease to stop
+    # absolute cost decrease (cost = chi^2 / 2) below which a step ends the iterations: 0.01 means
+    # the correction still missed is ~0.14 sigma jointly over all unknowns; 0 = only `tolerance`
+    min_cost_decrease: float = 0.01
     outer_iterations: int = 1  # steps 4-6 repetitions
     output_rate_hz: float = 200.0  # trajectory.tum sampling
     # weak white-noise smoothness priors on the splines (regularize the near-null modes of

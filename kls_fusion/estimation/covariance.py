@@ -20,10 +20,11 @@ from kls_fusion.estimation.sparse_solver import SpdFactorizer
 
 
 def marginal_covariance(H: sp.spmatrix, cols: np.ndarray, *, backend: str = "auto",
-                        factorizer: SpdFactorizer | None = None) -> np.ndarray:
+                        factorizer: SpdFactorizer | None = None, min_ridge: float = 0.0) -> np.ndarray:
     """(k, k) block of H^-1 at columns ``cols`` (k,) (distinct) of the free unknowns.
 
-    factorizer: the LM's factorizer (its cached pattern is reused; only the ordering changes).
+    factorizer: the LM's factorizer (its cached pattern is reused; only the ordering changes);
+    min_ridge: the relative ridge to start with (the one the LM's factorizations needed).
     """
     H = sp.csc_matrix(H)
     cols = np.asarray(cols, dtype=np.int64)
@@ -34,14 +35,14 @@ def marginal_covariance(H: sp.spmatrix, cols: np.ndarray, *, backend: str = "aut
     # the Jacobi-scaled H has a unit diagonal; a numerically indefinite factorization (rounding in
     # near-null directions of ~1e6 unknowns) is retried with a ridge of that relative size, which
     # changes the sigmas of well-determined parameters by far less than their own precision
-    for ridge in (0.0, 1e-12, 1e-9, 1e-6):
+    for ridge in (r for r in (0.0, 1e-12, 1e-9, 1e-6) if r >= min_ridge):
         try:
             Cs = f.factor_scaled(H, S, ridge).trailing_covariance()
             break
         except EstimationError:
             if ridge == 1e-6:
                 raise
-    if ridge > 0.0:
+    if ridge > 1e-12:  # 1e-12 is rounding level for ~1e6 unknowns at condition 1e12: not worth a warning
         warnings.warn(f"information matrix numerically indefinite: marginal covariances computed with a "
                       f"relative ridge of {ridge:g}", stacklevel=2)
     return Cs * np.outer(S[cols], S[cols])  # H^-1 = S (S H S)^-1 S

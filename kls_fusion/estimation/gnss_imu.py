@@ -454,15 +454,18 @@ class GnssImuResult:
         }
 
 
-def solve_gnss_imu(setup: GnssImuSetup, cfg: Config, *, global_names: tuple[str, ...] = GLOBALS) -> GnssImuResult:
+def solve_gnss_imu(setup: GnssImuSetup, cfg: Config, *, global_names: tuple[str, ...] = GLOBALS,
+                   on_iteration: Any = None) -> GnssImuResult:
     """Solve a (possibly extended) GNSS/IMU problem and compute sigmas and statistics.
 
     global_names: the global parameter blocks whose marginal 1-sigma and joint covariance
-    are reported (step 6 adds the scanner lever arm and boresight).
+    are reported (step 6 adds the scanner lever arm and boresight); on_iteration: passed to
+    :func:`kls_fusion.estimation.lm.solve` (progress).
     """
     prob = setup.problem
     t0 = time.perf_counter()
-    res = lm.solve(prob, lm.LmOptions(max_iterations=cfg.solver.max_iterations, tolerance=cfg.solver.tolerance))
+    res = lm.solve(prob, lm.LmOptions(max_iterations=cfg.solver.max_iterations, tolerance=cfg.solver.tolerance,
+                                      min_decrease=cfg.solver.min_cost_decrease), on_iteration)
     t_solve = time.perf_counter() - t0
     if not np.isfinite(res.cost):
         raise EstimationError("GNSS/IMU adjustment diverged (non-finite cost)")
@@ -495,7 +498,8 @@ def solve_gnss_imu(setup: GnssImuSetup, cfg: Config, *, global_names: tuple[str,
             pose_cols = []
     parts = cols + [bc.reshape(-1) for bc in bias_cols] + pose_cols
     allcols = np.concatenate(parts) if parts else np.zeros(0, int)
-    C = cov_mod.marginal_covariance(res.H, allcols, factorizer=res.factorizer) if allcols.size else np.zeros((0, 0))
+    C = cov_mod.marginal_covariance(res.H, allcols, factorizer=res.factorizer,
+                                                                    min_ridge=res.ridge) if allcols.size else np.zeros((0, 0))
     sig = cov_mod.sigmas(C)
     sigmas: dict[str, Any] = {}
     pos = 0
@@ -546,7 +550,8 @@ def solve_gnss_imu(setup: GnssImuSetup, cfg: Config, *, global_names: tuple[str,
                          res.summary(), info)
 
 
-def adjust_gnss_imu(imu: ImuSamples, epochs: Any, cfg: Config, local_frame: Any, init: Any) -> GnssImuResult:
+def adjust_gnss_imu(imu: ImuSamples, epochs: Any, cfg: Config, local_frame: Any, init: Any,
+                    on_iteration: Any = None) -> GnssImuResult:
     """Batch GNSS/IMU adjustment.
 
     Args:
@@ -560,9 +565,10 @@ def adjust_gnss_imu(imu: ImuSamples, epochs: Any, cfg: Config, local_frame: Any,
             ``accel_bias`` ((n,3) or (3,)), ``gyro_scale``/``accel_scale``/``lever_arm`` (3,)
             starting values -- e.g. a KalmanResult.  The adjustment covers the poses' time
             span; the control points are fitted to them by least squares.
+        on_iteration: called with each LM iteration's history entry (progress display).
 
     Returns:
         GnssImuResult.
     """
     setup = build_gnss_imu_problem(imu, epochs, cfg, local_frame, init)
-    return solve_gnss_imu(setup, cfg)
+    return solve_gnss_imu(setup, cfg, on_iteration=on_iteration)

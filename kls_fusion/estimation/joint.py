@@ -386,6 +386,7 @@ def adjust_joint(
     init: GnssImuResult,
     *,
     frame_angles: FrameAngles | None = None,
+    on_iteration: Any = None,
 ) -> JointResult:
     """GNSS/IMU/LiDAR batch adjustment (step 6).
 
@@ -401,6 +402,7 @@ def adjust_joint(
             is refitted), its trajectory and mount (``init.mount`` of a previous pass, else
             the configured one) give the first association.  The priors of l_scanner and the
             boresight are always the configured values.
+        on_iteration: called with each LM iteration's history entry (progress display).
 
     Features must be extracted through the trajectory and mount they are adjusted with to
     better than their noise: the points of a feature are acquired while the head turns
@@ -451,6 +453,7 @@ def adjust_joint(
 
     loss = make_loss(lcfg.plane_robust_loss, lcfg.plane_robust_threshold)
     lm_opts = lm.LmOptions(max_iterations=cfg.solver.max_iterations, tolerance=cfg.solver.tolerance,
+                           min_decrease=cfg.solver.min_cost_decrease,
                            final_normal_equations=False)  # intermediate rounds need no information matrix
     t0 = time.perf_counter()
     if len(feats):
@@ -475,10 +478,10 @@ def adjust_joint(
         setup.problem = prob
         entry: dict[str, Any] = {"round": k, "n_correspondences": int(len(assoc)), "n_planes": int(len(assoc.planes))}
         if last:
-            gres = solve_gnss_imu(setup, cfg, global_names=JOINT_GLOBALS)
+            gres = solve_gnss_imu(setup, cfg, global_names=JOINT_GLOBALS, on_iteration=on_iteration)
             summary = gres.lm
         else:
-            summary = lm.solve(prob, lm_opts).summary()
+            summary = lm.solve(prob, lm_opts, on_iteration).summary()
         entry.update({"cost": summary["final_cost"], "initial_cost": summary["initial_cost"],
                       "lm_iterations": summary["iterations"], "converged": summary["converged"]})
         if last:

@@ -4,8 +4,9 @@ Each iteration solves ``(J^T W J + lambda D) dx = -J^T W r`` with ``D = diag(J^T
 (MATH.md, "Solving"); W are the IRLS weights of the robust losses at the linearization
 point.  The system is Jacobi-scaled first (``S H S + lambda I`` with ``S = D^-1/2``, the
 same step) and factorized by sparse Cholesky (CHOLMOD via cvxopt when installed, else
-SuperLU; :mod:`kls_fusion.estimation.sparse_solver`) with AMD ordering, plus one step of
-iterative refinement (the matrices have condition numbers near 1e12); rotations
+SuperLU; :mod:`kls_fusion.estimation.sparse_solver`) with AMD ordering and used as the
+preconditioner of conjugate gradients (the matrices have condition numbers near 1e12;
+a factorization that is numerically indefinite gets a tiny ridge and CG removes its effect); rotations
 are updated by right perturbations (``ParameterBlock.retracted``).  lambda follows
 Nielsen's gain-ratio rule.  The history (cost, lambda, step norm, gain ratio, timings per
 iteration) is kept as plain dicts for report.json.
@@ -14,7 +15,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 import scipy.sparse as sp
@@ -27,20 +28,25 @@ from kls_fusion.estimation.sparse_solver import SpdFactorizer
 @dataclass(frozen=True)
 class LmOptions:
     """max_iterations; tolerance: stop when the relative cost decrease is below it;
+    min_decrease: stop after a step whose predicted cost decrease is below this absolute
+    amount (in chi^2/2 units: 0.01 leaves a correction of ~0.14 sigma; 0 = off);
     lambda_init: initial damping relative to the Jacobi-scaled diagonal (which is 1).  The
     default 0 starts with Gauss-Newton steps: Marquardt's diag(H) damping shrinks the soft
     global directions (a common offset of thousands of control points held only by GNSS)
     by factors of thousands even at lambda = 1e-9, so damping starts only after a rejected
-    step (at lambda_restart) and returns to 0 below lambda_min; refinement_steps: iterative
-    refinement of each linear solve; max_rejections: consecutive rejected steps before
+    step (at lambda_restart) and returns to 0 below lambda_min; cg_tolerance / cg_max_iterations: the
+    step is solved by conjugate gradients preconditioned with the Cholesky factor, to this
+    relative accuracy of the model decrease (see :func:`solve_pcg`); max_rejections: consecutive rejected steps before
     giving up; final_normal_equations: return H and g (for covariances)."""
 
     max_iterations: int = 20
     tolerance: float = 1e-6
+    min_decrease: float = 0.0
     lambda_init: float = 0.0
     lambda_min: float = 1e-14
     lambda_restart: float = 1e-12
-    refinement_steps: int = 1
+    cg_tolerance: float = 1e-12
+    cg_max_iterations: int = 50
     lambda_max: float = 1e8
     max_rejections: int = 8
     final_normal_equations: bool = True
@@ -64,6 +70,7 @@ class LmResult:
     H: sp.csc_matrix | None = None
     g: np.ndarray | None = None
     factorizer: Any = None  # the SpdFactorizer of the iterations (pattern of the scaled H)
+    ridge: float = 0.0  # the relative ridge the factorizations needed (0: none)
 
     def summary(self) -> dict[str, Any]:
         return {
@@ -101,21 +108,56 @@ def factorize(A: sp.spmatrix) -> Any:
     return SpdFactorizer().factor(A)  # noqa: used by tests and other modules
 
 
-def solve_refined(A: Any, lu: Any, b: np.ndarray, steps: int) -> np.ndarray:
-    """x with A x = b from the factorization ``lu``, improved by iterative refinement.
+def solve_pcg(A: Any, M: Any, b: np.ndarray, *, tol: float = 1e-12, abs_tol: float = 0.0,
+              max_iter: int = 50) -> tuple[np.ndarray, int]:
+    """x with A x = b by conjugate gradients preconditioned with the factorization ``M``.
 
     The GNSS/IMU normal matrix is ill-conditioned (position from double-integrated
-    accelerations: condition numbers of 1e10-1e12 after Jacobi scaling), so a few
-    refinement steps recover the accuracy of the soft (GNSS-determined) directions.
+    accelerations: condition numbers of 1e10-1e12 after Jacobi scaling, smallest eigenvalues
+    near 1e-14).  Its Cholesky factor is then exact only up to rounding that acts like a
+    ridge of about 1e-13: the step ``M.solve(b)`` misses most of the soft, GNSS-held
+    directions (a common time shift of the trajectory with the IMU delay, a slow heading
+    wave), and stationary iterative refinement recovers them at a rate ridge/(eigenvalue +
+    ridge) per step -- on the full car run 5 % per LM iteration, a linear convergence of the
+    whole adjustment.  CG with the same factor as preconditioner needs a few iterations.
+    The same holds for a factorization that needed an explicit ridge (numerically indefinite).
+
+    Stopping: CG increases the quadratic model's decrease ``q = b.x - x.A.x / 2``
+    monotonically, by ``rz^2 / (2 p.A.p)`` per iteration; iterations stop when an increment
+    is below ``tol`` times the decrease reached or below ``abs_tol`` (the increments of a
+    well-preconditioned CG fall geometrically, so the decrease still missed is of their order).  A residual-norm
+    test would stop too early: a soft mode's error hardly shows in the residual.
+    Returns (x, iterations).
     """
     matvec = A if callable(A) else (lambda v: A @ v)
-    x = lu.solve(b)
-    for _ in range(steps):
-        res = b - matvec(x)
-        if not np.all(np.isfinite(res)):
+    x = M.solve(b)
+    Ax = matvec(x)
+    r = b - Ax
+    q = float(b @ x - 0.5 * (x @ Ax))
+    z = M.solve(r)
+    rz = float(r @ z)
+    it = 0
+    if not (np.isfinite(rz) and np.isfinite(q)) or q <= 0.0:
+        return x, it
+    pvec = z
+    while it < max_iter and rz > 0.0:
+        Ap = matvec(pvec)
+        pAp = float(pvec @ Ap)
+        if not pAp > 0.0:  # the operator is not positive definite along pvec (rounding): stop
             break
-        x = x + lu.solve(res)
-    return x
+        a = rz / pAp
+        x = x + a * pvec
+        r = r - a * Ap
+        gain = 0.5 * a * rz
+        q += gain
+        it += 1
+        if gain <= max(tol * q, abs_tol):
+            break
+        z = M.solve(r)
+        rz_new = float(r @ z)
+        pvec = z + (rz_new / rz) * pvec
+        rz = rz_new
+    return x, it
 
 
 def jacobi_scale(H: sp.csc_matrix) -> np.ndarray:
@@ -125,8 +167,12 @@ def jacobi_scale(H: sp.csc_matrix) -> np.ndarray:
     return 1.0 / np.sqrt(np.maximum(dg, floor))
 
 
-def solve(problem: Problem, options: LmOptions | None = None) -> LmResult:
-    """Minimize the problem's cost from its current parameter values (updated in place)."""
+def solve(problem: Problem, options: LmOptions | None = None,
+          on_iteration: Callable[[dict[str, Any]], None] | None = None) -> LmResult:
+    """Minimize the problem's cost from its current parameter values (updated in place).
+
+    on_iteration: called with each iteration's history entry (progress display).
+    """
     opt = options or LmOptions()
     t_start = time.perf_counter()
     ev = problem.evaluate(jacobians=True)
@@ -136,11 +182,14 @@ def solve(problem: Problem, options: LmOptions | None = None) -> LmResult:
     history: list[dict[str, Any]] = [
         {"iteration": 0, "cost": cost, "lambda": None, "step_norm": None, "time_s": time.perf_counter() - t_start}
     ]
+    if on_iteration is not None:
+        on_iteration(history[0])
     converged = False
     reason = "max_iterations"
     it = 0
     H = g = None
     factorizer = SpdFactorizer()
+    ridge0 = 0.0  # a ridge once needed (numerically indefinite) is kept: the next matrices are alike
     for it in range(1, opt.max_iterations + 1):
         t0 = time.perf_counter()
         H = g = None  # free the previous normal matrix before building the next
@@ -161,9 +210,9 @@ def solve(problem: Problem, options: LmOptions | None = None) -> LmResult:
 
             # a numerically indefinite factorization (rounding in the near-null, GNSS-held directions
             # of ~1e6 unknowns at condition 1e10-1e12) is redone with a tiny ridge and used only as a
-            # preconditioner: iterative refinement against the undamped operator recovers the step
+            # preconditioner: conjugate gradients on the undamped-by-ridge operator recover the step
             chol, ridge = None, 0.0
-            for ridge in (0.0, 1e-12, 1e-10, 1e-8):
+            for ridge in (r for r in (0.0, 1e-12, 1e-10, 1e-8) if r >= ridge0):
                 try:
                     chol = factorizer.factor_scaled(H, S, lam + ridge)
                     break
@@ -172,7 +221,9 @@ def solve(problem: Problem, options: LmOptions | None = None) -> LmResult:
             if chol is None:
                 raise EstimationError("normal matrix is not positive definite even with a ridge of 1e-8; "
                                       "a parameter is not observable")
-            y = solve_refined(matvec, chol, -gs, opt.refinement_steps if ridge == 0.0 else 10 * opt.refinement_steps + 10)
+            ridge0 = ridge
+            y, n_cg = solve_pcg(matvec, chol, -gs, tol=opt.cg_tolerance, abs_tol=1e-3 * opt.min_decrease,
+                                max_iter=opt.cg_max_iterations)
             t_fact += time.perf_counter() - tf
             dx = S * y
             pred = float(-(g @ dx) - 0.5 * dx @ (H @ dx))
@@ -206,6 +257,8 @@ def solve(problem: Problem, options: LmOptions | None = None) -> LmResult:
                 "scaled_step_norm": float(np.linalg.norm(y)),
                 "gain_ratio": float(rho) if accepted else None,
                 "rejected_steps": rejections,
+                "ridge": ridge,
+                "cg_iterations": n_cg,
                 "time_s": time.perf_counter() - t0,
                 "assemble_s": t_asm,
                 "solve_s": t_fact,
@@ -214,6 +267,8 @@ def solve(problem: Problem, options: LmOptions | None = None) -> LmResult:
                 "nnz_H": int(H.nnz),
             }
         )
+        if on_iteration is not None:
+            on_iteration(history[-1])
         if not accepted:
             reason = "no_decrease"
             converged = bool(np.linalg.norm(y) < 1e-6)
@@ -225,6 +280,10 @@ def solve(problem: Problem, options: LmOptions | None = None) -> LmResult:
             converged = True
             reason = "relative_decrease_below_tolerance"
             break
+        if pred < opt.min_decrease:
+            converged = True
+            reason = "decrease_below_min_decrease"
+            break
     if opt.final_normal_equations and (H is None or not converged or opt.exact_final_information):
         J, r = problem.assemble(ev, release=True)
         H, g = normal_equations(J, r)
@@ -234,4 +293,4 @@ def solve(problem: Problem, options: LmOptions | None = None) -> LmResult:
     for _, lin, _ in ev.parts:  # residuals are kept for statistics, Jacobians are not
         lin.blocks = []
     # else: the normal matrix of the last iteration, one converged (tiny) step before the final point
-    return LmResult(converged, reason, cost, cost0, it, history, ev, H, g, factorizer)
+    return LmResult(converged, reason, cost, cost0, it, history, ev, H, g, factorizer, ridge0)

@@ -65,6 +65,21 @@ def _stderr(text: str) -> None:
     print(text, file=sys.stderr, flush=True)
 
 
+def lm_printer(run: Run, step: str) -> Callable[[dict[str, Any]], None]:
+    """A callback for :func:`kls_fusion.estimation.lm.solve` logging one line per iteration."""
+    last: list[float] = []
+
+    def show(h: dict[str, Any]) -> None:
+        cost = float(h["cost"])
+        change = f" ({100.0 * (cost - last[0]) / max(last[0], 1e-300):+.4f} %)" if last else ""
+        last[:] = [cost]
+        lam = h.get("lambda") or 0.0
+        run.log(f"[{step}] LM iteration {h['iteration']}: cost {cost:.6g}{change}, lambda {lam:.1e}, "
+                f"{h['time_s']:.1f} s")
+
+    return show
+
+
 def run_step(run: Run, step: str, compute: Callable[[], Any], save: Callable[[Any, Path], dict[str, Any]]) -> Any:
     """Run or reuse one step; its result object is pickled into OUT/<step>/result.pkl."""
     ws = run.ws
@@ -148,7 +163,7 @@ def step_gnss_imu(run: Run, kf: Any) -> Any:
     from kls_fusion.estimation.gnss_imu import adjust_gnss_imu
 
     def compute() -> Any:
-        return adjust_gnss_imu(run.imu, run.epochs, run.cfg, run.frame, kf)
+        return adjust_gnss_imu(run.imu, run.epochs, run.cfg, run.frame, kf, lm_printer(run, "gnss_imu"))
 
     def save(res: Any, folder: Path) -> dict[str, Any]:
         write_trajectory_outputs(run, res, folder, full=False)
@@ -238,7 +253,7 @@ def step_joint(run: Run, traj_res: Any, features: Any, name: str = "joint") -> A
 
     def compute() -> Any:
         return adjust_joint(run.imu, run.epochs, features, run.cfg, run.frame, traj_res,
-                            frame_angles=run.data.frame_angles)
+                            frame_angles=run.data.frame_angles, on_iteration=lm_printer(run, name))
 
     def save(res: Any, folder: Path) -> dict[str, Any]:
         write_trajectory_outputs(run, res, folder, full=False)

@@ -66,6 +66,38 @@ def test_spd_solver_and_trailing_covariance_match_dense(backend: str) -> None:
     assert np.allclose(C, dense[np.ix_(cols, cols)], rtol=1e-8, atol=1e-12)
 
 
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_pcg_recovers_soft_directions_a_ridge_preconditioner_shrinks(backend: str) -> None:
+    # a smoothing problem like position from accelerations: second differences (stiff) plus a few
+    # absolute observations (soft); Jacobi-scaled condition near 1e13.  The step to find lies in
+    # the soft directions (a drift held only by the absolute observations), as a common time shift
+    # of the trajectory with the IMU delay does on a long run.
+    n = 2000
+    D2 = sp.diags([np.ones(n - 2), -2 * np.ones(n - 2), np.ones(n - 2)], [0, 1, 2], shape=(n - 2, n)) * 1e5
+    E = sp.csr_matrix((np.ones(20), (np.arange(20), np.linspace(0, n - 1, 20).astype(int))), shape=(20, n))
+    J = sp.vstack([D2, E]).tocsr()
+    H = (J.T @ J).tocsc()
+    H.sort_indices()
+    S = lm.jacobi_scale(H)
+    A = lm.scaled(H, S)
+    u = np.linspace(0.0, 1.0, n)
+    b = A @ ((1e3 * (u - 0.3) + 1e-3 * np.random.default_rng(4).normal(size=n)) / S)
+    exact = np.linalg.solve(A.toarray(), b)
+
+    def rel(x: np.ndarray) -> float:
+        return float(np.linalg.norm(x - exact) / np.linalg.norm(exact))
+
+    for ridge in (1e-12, 1e-9):  # rounding acts like the first, an explicit ridge like the second
+        M = SpdFactorizer(backend=backend).factor_scaled(H, S, ridge)
+        x, iters = lm.solve_pcg(A, M, b, max_iter=200)
+        assert rel(M.solve(b)) > 0.5  # the preconditioner alone misses most of the step
+        assert rel(x) < 1e-3  # the accuracy a condition number near 1e13 allows
+        assert 0 < iters < 100
+    # with an exact factorization CG stops at once
+    x0, it0 = lm.solve_pcg(A, SpdFactorizer(backend=backend).factor_scaled(H, S, 0.0), b)
+    assert it0 <= 3 and rel(x0) < 1e-3
+
+
 def test_marginal_covariance_is_inverse_schur_complement() -> None:
     H = _random_spd(120, 3).toarray()
     sel = np.array([10, 119, 40])
