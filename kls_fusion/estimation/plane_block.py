@@ -122,7 +122,8 @@ class PlaneBlock:
         M, lever = self.mount(params)
         prm = params[PLANES].value[rows.plane]
         pr = plane_residuals(rot.R, p, rows.c_scanner, rows.n_scanner, M, lever, prm,
-                             rows.c0, rows.n0, rows.k1_0, rows.k2_0, whitening=None, jacobians=jacobians)
+                             rows.c0, rows.n0, rows.k1_0, rows.k2_0, whitening=None, jacobians=jacobians,
+                             mount_terms=rows.mount_terms)
         W = self.whitening
         raw = pr.r
         r = _mv(W, raw)

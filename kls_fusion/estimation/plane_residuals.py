@@ -2,9 +2,13 @@
 
 Per correspondence (feature i observed in the scanner frame at time t, object plane j):
 
-    c~ = R (M c_s + l) + p,        n~ = R M n_s                 (eq. 2.6, R = R_map_imu(t), p = p_map_imu(t))
+    c~ = R (M c_s + l + K_c dm) + p,   n~ = R (M n_s + K_n dm)   (eq. 2.6, R = R_map_imu(t), p = p_map_imu(t))
     n  = Exp(alpha k1_0 + beta k2_0) n0,   c = c0 + d n0,   (k1, k2) rotated alike
     r_d = (c - c~) . n,   r_1 = n~ . k1,   r_2 = n~ . k2      (eq. 2.5)
+
+``K = [K_c; K_n]`` (6 x 6) is the feature's mount sensitivity beyond the rigid model and
+``dm = (l - l_0, Log(M_0^T M))`` the mount's departure from the one the feature was extracted
+with (:mod:`kls_fusion.lidar.mount_sensitivity`; K = 0 is the rigid model of eq. 2.6).
 
 Jacobian blocks (m, 3, 3), rows (r_d, r_1, r_2), w.r.t.
 
@@ -41,7 +45,9 @@ class PlaneRows:
 
     t_ns: (K,) int64 feature times (evaluate the trajectory there); c_scanner, n_scanner:
     (K, 3); sigma_d: (K,) m; cov_n_scanner: (K, 3, 3) normal covariance, scanner frame;
-    feature, plane: (K,) int64 indices; c0, n0, k1_0, k2_0: (K, 3) the rows' object planes.
+    feature, plane: (K,) int64 indices; c0, n0, k1_0, k2_0: (K, 3) the rows' object planes;
+    sensitivity (K, 6, 6), M_extraction (K, 3, 3), l_extraction (K, 3): the features' mount
+    sensitivity and extraction mount (``PlaneFeatures``).
     """
 
     t_ns: np.ndarray
@@ -55,9 +61,19 @@ class PlaneRows:
     n0: np.ndarray
     k1_0: np.ndarray
     k2_0: np.ndarray
+    sensitivity: np.ndarray | None = None
+    M_extraction: np.ndarray | None = None
+    l_extraction: np.ndarray | None = None
 
     def __len__(self) -> int:
         return int(self.t_ns.shape[0])
+
+    @property
+    def mount_terms(self) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """(sensitivity, M_extraction, l_extraction) for :func:`plane_residuals`, or None."""
+        if self.sensitivity is None or not np.any(self.sensitivity):
+            return None
+        return self.sensitivity, self.M_extraction, self.l_extraction
 
     @classmethod
     def from_association(cls, features: PlaneFeatures, assoc: PlaneAssociation) -> PlaneRows:
@@ -77,6 +93,9 @@ class PlaneRows:
             n0=P.n0[pl],
             k1_0=P.k1[pl],
             k2_0=P.k2[pl],
+            sensitivity=sub.mount_sensitivity,
+            M_extraction=sub.M_extraction,
+            l_extraction=sub.l_extraction,
         )
 
 
@@ -139,6 +158,7 @@ def plane_residuals(
     *,
     whitening: np.ndarray | None = None,
     jacobians: bool = True,
+    mount_terms: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
 ) -> PlaneResiduals:
     """Residuals of eq. 2.5 and their Jacobian blocks, vectorized over m correspondences.
 
@@ -150,6 +170,8 @@ def plane_residuals(
         c0, n0, k1_0, k2_0: (m, 3) the object planes' initial centre, normal and in-plane axes.
         whitening: optional (m, 3, 3) matrices W (see :func:`plane_whitening`): returns W r, W J.
         jacobians: compute the Jacobian blocks.
+        mount_terms: optional (K (m, 6, 6), M_0 (m, 3, 3), l_0 (m, 3)): the features' mount
+            sensitivity and extraction mount (module docstring); None = rigid model.
     """
     R = np.asarray(R_map_imu, dtype=float)
     m = R.shape[0]
@@ -166,6 +188,12 @@ def plane_residuals(
     c = c0 + prm[:, 0:1] * n0
     y = np.einsum("nij,nj->ni", M, cs) + lever  # imu frame
     nu = np.einsum("nij,nj->ni", M, ns)
+    if mount_terms is not None:
+        Ks, M0, l0 = (np.asarray(a, dtype=float) for a in mount_terms)
+        db = so3.log(np.swapaxes(M0, 1, 2) @ M)
+        dm = np.concatenate([lever - l0, db], axis=1)
+        y = y + np.einsum("nij,nj->ni", Ks[:, :3], dm)
+        nu = nu + np.einsum("nij,nj->ni", Ks[:, 3:], dm)
     c_t = np.einsum("nij,nj->ni", R, y) + p
     n_t = np.einsum("nij,nj->ni", R, nu)
     dc = c - c_t
@@ -206,6 +234,17 @@ def plane_residuals(
         ],
         axis=1,
     )
+    if mount_terms is not None:
+        # y += K_c dm, nu += K_n dm with d(dl)/dl = I and d(db)/d(eps) = Jr^-1(db) for M Exp(eps)
+        Jri = so3.right_jacobian_inv(db)
+        Kc_b = Ks[:, :3, 3:] @ Jri
+        Kn_b = Ks[:, 3:, 3:] @ Jri
+        J_lever[:, 0, :] -= np.einsum("nj,njk->nk", nR, Ks[:, :3, :3])
+        J_lever[:, 1, :] += np.einsum("nj,njk->nk", k1R, Ks[:, 3:, :3])
+        J_lever[:, 2, :] += np.einsum("nj,njk->nk", k2R, Ks[:, 3:, :3])
+        J_b[:, 0, :] -= np.einsum("nj,njk->nk", nR, Kc_b)
+        J_b[:, 1, :] += np.einsum("nj,njk->nk", k1R, Kn_b)
+        J_b[:, 2, :] += np.einsum("nj,njk->nk", k2R, Kn_b)
     # d(Q v)/dw = -Q hat(v) Jr(w); w = alpha k1_0 + beta k2_0
     Jr = so3.right_jacobian(w)
     A = np.stack([k1_0, k2_0], axis=2)  # (m, 3, 2) dw/d(alpha, beta)
@@ -286,7 +325,7 @@ def evaluate_plane_rows(
         W = plane_whitening(R_map_imu, M_imu_scanner, rows.sigma_d, rows.cov_n_scanner, k1, k2)
     return plane_residuals(
         R_map_imu, p_map_imu, rows.c_scanner, rows.n_scanner, M_imu_scanner, l_imu_scanner, prm,
-        rows.c0, rows.n0, rows.k1_0, rows.k2_0, whitening=W, jacobians=jacobians,
+        rows.c0, rows.n0, rows.k1_0, rows.k2_0, whitening=W, jacobians=jacobians, mount_terms=rows.mount_terms,
     )
 
 

@@ -50,6 +50,7 @@ from scipy.special import erf
 
 from kls_fusion.errors import DataError
 from kls_fusion.lidar.georeference import PoseInterpolator, ScannerMount, georeference, vectors_to_scanner
+from kls_fusion.lidar.mount_sensitivity import mount_sensitivity
 from msg_adapters.containers import Scan, Container
 
 if TYPE_CHECKING:
@@ -73,6 +74,12 @@ class PlaneFeatures(Container):
     points' covariance, m^2; n_points: (m,) int64; sigma_fp: (m,) footprint sigma along the
     normal, m; segment: (m,) int64 segment index; cell_size: (m,) m; thickness: (m,) robust
     sigma of the normal distances, m.
+
+    mount_sensitivity: (m, 6, 6) first-order change of the centre (rows 0-2) and normal (rows
+    3-5), imu frame at t, with the mount (lever arm, boresight right perturbation) beyond the
+    rigid scanner-frame model (:mod:`kls_fusion.lidar.mount_sensitivity`); M_extraction (m, 3, 3)
+    and l_extraction (m, 3): the mount the feature was extracted with.  Defaults: zero
+    sensitivity (the rigid model) and the identity mount.
     """
 
     t_ns: np.ndarray
@@ -86,11 +93,28 @@ class PlaneFeatures(Container):
     segment: np.ndarray
     cell_size: np.ndarray
     thickness: np.ndarray
+    mount_sensitivity: np.ndarray | None = None
+    M_extraction: np.ndarray | None = None
+    l_extraction: np.ndarray | None = None
+
+    def __setstate__(self, state: dict) -> None:
+        """Unpickling (``--resume``) a result saved before the mount fields existed: the defaults."""
+        self.__dict__.update(state)
+        for name in ("mount_sensitivity", "M_extraction", "l_extraction"):
+            self.__dict__.setdefault(name, None)
+        self.__post_init__()
 
     def __post_init__(self) -> None:
+        m = int(self.t_ns.shape[0])
+        for name, default in (("mount_sensitivity", lambda: np.zeros((m, 6, 6))),
+                              ("M_extraction", lambda: np.broadcast_to(np.eye(3), (m, 3, 3)).copy()),
+                              ("l_extraction", lambda: np.zeros((m, 3)))):
+            if getattr(self, name) is None:
+                object.__setattr__(self, name, default())
         self._check(
             c_scanner=(3,), n_scanner=(3,), e1_scanner=(3,), e2_scanner=(3,), eigenvalues=(3,),
             n_points=(), sigma_fp=(), segment=(), cell_size=(), thickness=(),
+            mount_sensitivity=(6, 6), M_extraction=(3, 3), l_extraction=(3,),
         )
 
     @classmethod
@@ -511,6 +535,8 @@ def extract_features(
     flip = np.einsum("ij,ij->i", n_s, c_s) > 0.0  # towards the scanner origin: n . c < 0
     n_s = np.where(flip[:, None], -n_s, n_s)
     n_s /= np.linalg.norm(n_s, axis=1, keepdims=True)
+    K = mount_sensitivity(planes.labels[idx], scan.t_ns[idx], scan.xyz[idx], X, planes.t_ns, c_s, n_s,
+                          planes.e1, planes.e2, planes.eigenvalues, trajectory, mount)
     feats = PlaneFeatures(
         t_ns=planes.t_ns,
         c_scanner=c_s,
@@ -523,5 +549,8 @@ def extract_features(
         segment=np.full(m, int(segment), np.int64),
         cell_size=planes.cell_size,
         thickness=planes.thickness,
+        mount_sensitivity=K,
+        M_extraction=np.broadcast_to(mount.M_imu_scanner, (m, 3, 3)).copy(),
+        l_extraction=np.broadcast_to(mount.l_imu_scanner, (m, 3)).copy(),
     )
     return feats, planes

@@ -90,6 +90,33 @@ def test_jacobian_blocks_match_central_differences(seed: int) -> None:
     assert _res(s, jacobians=False).J_rot is None
 
 
+@pytest.mark.parametrize("seed", [3, 4])
+def test_mount_jacobians_with_sensitivity_terms_match_central_differences(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    m = 4
+    s = _state(rng, m)
+    terms = (rng.normal(size=(m, 6, 6)) * 0.3, so3.exp(rng.normal(size=(m, 3)) * 0.05) @ s["M"],
+             s["l"] + rng.normal(size=(m, 3)) * 0.02)
+    W = np.eye(3) + 0.1 * rng.normal(size=(m, 3, 3))
+    out = _res(s, whitening=W, mount_terms=terms)
+    J_l = numerical_jacobian(lambda v: _res({**s, "l": v}, whitening=W, mount_terms=terms).r.ravel(), s["l"])
+    np.testing.assert_allclose(out.J_lever.reshape(3 * m, 3), J_l, atol=1e-6)
+    J_b = numerical_jacobian(lambda M: _res({**s, "M": M}, whitening=W, mount_terms=terms).r.ravel(), s["M"],
+                             retract=so3_retract, dim=3)
+    np.testing.assert_allclose(out.J_boresight.reshape(3 * m, 3), J_b, atol=1e-6)
+    for k in range(m):
+        def f_rot(Rk: np.ndarray, k: int = k) -> np.ndarray:
+            R = s["R"].copy()
+            R[k] = Rk
+            return _res({**s, "R": R}, whitening=W, mount_terms=terms).r[k]
+
+        np.testing.assert_allclose(out.J_rot[k], numerical_jacobian(f_rot, s["R"][k], retract=so3_retract, dim=3),
+                                   atol=1e-6)
+    # at the extraction mount the terms vanish: the rigid model
+    at0 = (terms[0], np.broadcast_to(s["M"], (m, 3, 3)), np.broadcast_to(s["l"], (m, 3)))
+    np.testing.assert_allclose(_res(s, mount_terms=at0).r, _res(s).r, atol=1e-12)
+
+
 def test_plane_jacobian_at_zero_parameters_and_large_tilts() -> None:
     rng = np.random.default_rng(9)
     s = _state(rng, 3)
