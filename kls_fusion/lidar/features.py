@@ -536,7 +536,7 @@ def extract_features(
     n_s = np.where(flip[:, None], -n_s, n_s)
     n_s /= np.linalg.norm(n_s, axis=1, keepdims=True)
     K = mount_sensitivity(planes.labels[idx], scan.t_ns[idx], scan.xyz[idx], X, planes.t_ns, c_s, n_s,
-                          planes.e1, planes.e2, planes.eigenvalues, trajectory, mount)
+                          trajectory, mount)
     feats = PlaneFeatures(
         t_ns=planes.t_ns,
         c_scanner=c_s,

@@ -27,6 +27,12 @@ and the plane constraints use ``y = M c_s + l + K_c dm`` and ``nu = M n_s + K_n 
 ``dm`` the mount's departure from the extraction mount
 (:func:`kls_fusion.estimation.plane_residuals.plane_residuals`).  At the extraction mount
 the model is unchanged; its derivative w.r.t. the mount is the swept fit's.
+
+K is a geometric property of the patch (its extent and the sweep of the head across it), so
+it is computed on at most ``max_points`` points per feature, evenly spaced in acquisition
+order, with the centroid, axes and eigenvalues of that subset (a consistent PCA
+perturbation; the rigid reference is taken at the subset's centroid): the cost stays a
+fraction of the plane detection's.
 """
 from __future__ import annotations
 
@@ -47,6 +53,21 @@ def _group_mean(labels: np.ndarray, values: np.ndarray, counts: np.ndarray) -> n
     return out.reshape((m, *values.shape[1:]))
 
 
+def _even_subset(labels: np.ndarray, m: int, max_points: int) -> np.ndarray:
+    """Indices of at most ~max_points points per label (>= 0), evenly spaced in index order."""
+    sel = np.flatnonzero(labels >= 0)
+    if sel.size == 0:
+        return sel
+    lab = labels[sel]
+    order = np.argsort(lab, kind="stable")  # by label, acquisition order within
+    counts = np.bincount(lab, minlength=m)
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    rank = np.arange(sel.size) - starts[lab[order]]
+    stride = np.maximum(1, -(-counts // max_points))  # ceil
+    keep = order[rank % stride[lab[order]] == 0]
+    return np.sort(sel[keep])
+
+
 def mount_sensitivity(
     labels: np.ndarray,
     t_ns: np.ndarray,
@@ -55,11 +76,10 @@ def mount_sensitivity(
     t_feature_ns: np.ndarray,
     c_scanner: np.ndarray,
     n_scanner: np.ndarray,
-    e1_map: np.ndarray,
-    e2_map: np.ndarray,
-    eigenvalues: np.ndarray,
     trajectory: PoseInterpolator,
     mount: ScannerMount,
+    *,
+    max_points: int = 64,
 ) -> np.ndarray:
     """(m, 6, 6) sensitivity K of m features (see the module docstring).
 
@@ -68,18 +88,18 @@ def mount_sensitivity(
             x_scanner, x_map: (n, 3) the points in the scanner frame and georeferenced.
         t_feature_ns: (m,) feature times; c_scanner, n_scanner: (m, 3) the features (oriented
             normal) in the scanner frame at those times, as the plane constraints use them.
-        e1_map, e2_map: (m, 3) in-plane principal axes (map); eigenvalues: (m, 3) descending, m^2.
         trajectory, mount: what the points were georeferenced with (the extraction state).
+        max_points: points per feature the sensitivity is computed from (evenly spaced).
     """
     m = int(t_feature_ns.shape[0])
     K = np.zeros((m, 6, 6))
-    sel = np.flatnonzero(labels >= 0)
+    sel = _even_subset(np.asarray(labels), m, max_points)
     if m == 0 or sel.size == 0:
         return K
     lab = labels[sel]
     counts = np.bincount(lab, minlength=m).astype(float)
     M0 = mount.M_imu_scanner
-    R_t, _ = trajectory.pose_at(t_feature_ns)
+    R_t, p_t = trajectory.pose_at(t_feature_ns)
     B_t = R_t @ M0
     n_map = np.einsum("nij,nj->ni", B_t, n_scanner)  # oriented normal in map
     R_i, _ = trajectory.pose_at(t_ns[sel])
@@ -93,20 +113,24 @@ def mount_sensitivity(
     centre = _group_mean(lab, x_map[sel], counts)
     d = x_map[sel] - centre[lab]
     G = _group_mean(lab, d[:, :, None] * u[:, None, :], counts)  # (m, 3, 6)
+    C = _group_mean(lab, d[:, :, None] * d[:, None, :], counts)  # the subset's PCA
     mean_R = _group_mean(lab, R_i, counts)
     mean_Bc = _group_mean(lab, B_i @ hc_i, counts)
     del R_i, B_i, hc_i, u, d
-    l1, l2, l3 = eigenvalues[:, 0], eigenvalues[:, 1], eigenvalues[:, 2]
-    g1 = 1.0 / np.maximum(l1 - l3, 1e-12)
-    g2 = 1.0 / np.maximum(l2 - l3, 1e-12)
-    P = (g1[:, None, None] * e1_map[:, :, None] * e1_map[:, None, :]
-         + g2[:, None, None] * e2_map[:, :, None] * e2_map[:, None, :])
+    w, V = np.linalg.eigh(C)  # ascending
+    g1 = 1.0 / np.maximum(w[:, 2] - w[:, 0], 1e-12)
+    g2 = 1.0 / np.maximum(w[:, 1] - w[:, 0], 1e-12)
+    e1, e2 = V[:, :, 2], V[:, :, 1]
+    P = g1[:, None, None] * e1[:, :, None] * e1[:, None, :] + g2[:, None, None] * e2[:, :, None] * e2[:, None, :]
     A_c = np.concatenate([mean_R, -mean_Bc], axis=2)
     A_n = -P @ G
-    A_c_rigid = np.concatenate([R_t, -B_t @ so3.hat(c_scanner)], axis=2)
+    # the rigid model at the subset's own centroid: the swept-minus-rigid difference is a smooth
+    # function of the patch, the centroid's own position is not (4 cm off for 64 of 1000 points)
+    c_sub = mount.imu_to_scanner(np.einsum("nji,nj->ni", R_t, centre - p_t))
+    A_c_rigid = np.concatenate([R_t, -B_t @ so3.hat(c_sub)], axis=2)
     A_n_rigid = np.concatenate([np.zeros((m, 3, 3)), -B_t @ so3.hat(n_scanner)], axis=2)
     Rt_T = np.swapaxes(R_t, 1, 2)
     K[:, :3] = Rt_T @ (A_c - A_c_rigid)
     K[:, 3:] = Rt_T @ (A_n - A_n_rigid)
-    K[counts == 0] = 0.0
+    K[counts < 5] = 0.0  # too few points for a plane: the rigid model
     return K

@@ -39,9 +39,11 @@ def _swept_patches(rng: np.random.Generator):  # type: ignore[no-untyped-def]
         a /= np.linalg.norm(a)
         b = np.cross(n, a)
         k = 400
+        # the scan line sweeps across the patch along a: acquisition time follows that coordinate
         uv = rng.uniform(-0.5, 0.5, size=(k, 2))
+        uv = uv[np.argsort(uv[:, 0])]
         xs.append(c + uv[:, :1] * a + uv[:, 1:] * b + 1e-4 * rng.normal(size=(k, 1)) * n)
-        ts_pts.append(np.sort(rng.integers(100_000_000 * j, 100_000_000 * j + 100_000_000, k)).astype(np.int64))
+        ts_pts.append((100_000_000 * j + (uv[:, 0] + 0.5) * 99_000_000).astype(np.int64))
         labels.append(np.full(k, j))
     x_map, t_pts, labels = np.concatenate(xs), np.concatenate(ts_pts), np.concatenate(labels)
     Ri, pi = traj.pose_at(t_pts)
@@ -74,10 +76,11 @@ def test_sensitivity_predicts_the_refitted_plane_of_swept_points() -> None:
     t_f = np.concatenate([f[0] for f in feats])
     c_s = np.stack([f[1] for f in feats])
     n_s = np.stack([f[2] for f in feats])
-    E = np.stack([f[3] for f in feats])
-    ev = np.stack([f[4] for f in feats])
-    K = mount_sensitivity(labels, t_pts, x_scanner, x0, t_f, c_s, n_s, E[:, 0], E[:, 1], ev, traj, mount)
+    K = mount_sensitivity(labels, t_pts, x_scanner, x0, t_f, c_s, n_s, traj, mount, max_points=10**6)
     assert K.shape == (m, 6, 6)
+    # from 64 of the 400 points per feature: the same sensitivity to a few percent
+    K64 = mount_sensitivity(labels, t_pts, x_scanner, x0, t_f, c_s, n_s, traj, mount)
+    assert np.abs(K64 - K).max() < 0.1 * np.abs(K).max()
     R_t, p_t = traj.pose_at(t_f)
     terms = (K, np.broadcast_to(mount.M_imu_scanner, (m, 3, 3)), np.broadcast_to(mount.l_imu_scanner, (m, 3)))
     err_rigid, err_model = [], []
