@@ -155,6 +155,9 @@ class LidarConfig:
     # joint GNSS/IMU/LiDAR adjustment (estimation/joint.py): rounds of solve -> reject outliers
     # (-> re-associate); the last round only solves, so 1 = a single solve without rejection
     plane_outer_iterations: int = 3
+    # LM iterations of the rounds before the last (their state only feeds re-association and
+    # outlier rejection; the robust loss makes LM converge linearly, so full convergence there is wasted)
+    plane_round_max_iterations: int = 5
     plane_reassociate_shift: float = 0.02  # m; re-associate when feature centres moved more (95th pct.) in a round; 0 = never
     plane_max_extent: float = 8.0  # m; object planes are cut into cubes of this size (curved terrain is planar only locally); 0 = no cut
     output_voxel: float = 0.0  # m, 0 = keep every point

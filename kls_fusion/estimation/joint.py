@@ -39,7 +39,7 @@ remedy belongs to feature extraction: per feature, the sensitivity of its map-fr
 normal to the mount (from its points) for the plane block to use instead of the rigid model.
 
 Outer loop (``lidar.plane_outer_iterations`` rounds; the last one only solves):
-solve (sparse LM) -> if the georeferenced feature centres moved by more than
+solve (sparse LM, at most ``lidar.plane_round_max_iterations`` iterations) -> if the georeferenced feature centres moved by more than
 ``lidar.plane_reassociate_shift`` (95th percentile), re-associate with the updated trajectory
 and mount -> whitened residuals at the new state -> :func:`reject_outliers` (``lidar.plane_reject_sigma``,
 planes keep their parameters through the plane map) -> solve again.  A round that changes
@@ -452,8 +452,8 @@ def adjust_joint(
                       "and are ignored", JointWarning, stacklevel=2)
 
     loss = make_loss(lcfg.plane_robust_loss, lcfg.plane_robust_threshold)
-    lm_opts = lm.LmOptions(max_iterations=cfg.solver.max_iterations, tolerance=cfg.solver.tolerance,
-                           min_decrease=cfg.solver.min_cost_decrease,
+    lm_opts = lm.LmOptions(max_iterations=min(cfg.solver.max_iterations, max(1, lcfg.plane_round_max_iterations)),
+                           tolerance=cfg.solver.tolerance, min_decrease=cfg.solver.min_cost_decrease,
                            final_normal_equations=False)  # intermediate rounds need no information matrix
     t0 = time.perf_counter()
     if len(feats):
