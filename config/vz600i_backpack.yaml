@@ -44,3 +44,7 @@ kls_fusion:
       knot_spacing_s: 0.0      # 0 = IMU period
       bias_knot_spacing_s: 1.0
       max_iterations: 20
+    live:
+      # no vehicle motion constraints on foot: a walker's base sways sideways and bobs up
+      # and down (0.1-0.2 m/s, simulated walker), and may step sideways
+      nhc_enabled: false

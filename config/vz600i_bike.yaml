@@ -44,3 +44,14 @@ kls_fusion:
       knot_spacing_s: 0.0      # 0 = IMU period
       bias_knot_spacing_s: 1.0
       max_iterations: 20
+    live:
+      # vehicle motion constraints (non-holonomic): the point nhc_point_base moves along
+      # base_link x; its lateral / vertical velocity in base_link axes is ~0 (1-sigma m/s)
+      nhc_enabled: true
+      nhc_sigma_lateral_mps: 0.1    # side slip, steering sway, mount yaw misalignment
+      nhc_sigma_vertical_mps: 0.1   # frame pitch (braking, bumps) times speed
+      nhc_min_speed_mps: 0.5        # below this (estimated speed) no constraint
+      # the rear wheel's ground contact from the head's axis (base_link origin), base_link
+      # axes, m: measure it on the bike (here: 0.35 m behind and 1.55 m below the head, the
+      # simulated cargo bike); the ground point keeps the lean's roll rate out of the constraint
+      nhc_point_base: [-0.35, 0.0, -1.55]

@@ -44,3 +44,14 @@ kls_fusion:
       knot_spacing_s: 0.0      # 0 = IMU period
       bias_knot_spacing_s: 1.0
       max_iterations: 20
+    live:
+      # vehicle motion constraints (non-holonomic): the point nhc_point_base moves along
+      # base_link x; its lateral / vertical velocity in base_link axes is ~0 (1-sigma m/s)
+      nhc_enabled: true
+      nhc_sigma_lateral_mps: 0.1    # side slip, mount yaw misalignment
+      nhc_sigma_vertical_mps: 0.1   # suspension pitch (dive, bounce) times speed
+      nhc_min_speed_mps: 0.5        # below this (estimated speed) no constraint
+      # the rear-axle centre from the head's axis (base_link origin), base_link axes, m:
+      # measure it on the car (here: the axle 0.6 m ahead of and 1.75 m below the head,
+      # the simulated car); at 0.9 rad/s of yaw every 0.1 m of error is 0.09 m/s sideways
+      nhc_point_base: [0.6, 0.0, -1.75]

@@ -59,7 +59,7 @@ class ExtrinsicsConfig:
     boresight_sigma_deg: float = 0.5
     estimate_boresight: bool = False
     encoder_offset_deg: float = 0.0
-    l_base_imu: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
+    l_base_imu: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])  # imu origin from the base origin on the head's axis, imu axes (fixed on the head)
 
 
 @dataclass(frozen=True)
@@ -210,6 +210,19 @@ class LiveConfig:
     when needed); max_factor_slots: restart when its graph holds more factor slots.
     Node: odometry per IMU sample, /tf at publish_rate_hz (0 = per sample), /kls/path every
     path_decimation-th published tf pose, at most path_max_poses poses; diagnostics_rate_hz.
+
+    Vehicle motion constraints (wheeled platforms: car, bike; off for a backpack or a
+    walker, whose base sways sideways and bobs up and down):
+    nhc_enabled: at every keyframe with a known encoder angle and an estimated speed above
+    nhc_min_speed_mps (m/s), the velocity of the point nhc_point_base (m, base_link axes,
+    from the base_link origin on the head's axis) in base_link axes has zero lateral (y) and
+    vertical (z) components, with 1-sigma nhc_sigma_lateral_mps and nhc_sigma_vertical_mps
+    (m/s; > 0).  That point is the one that moves along the vehicle's x axis: the rear-axle
+    centre of a car, the rear wheel's contact point of a bike; elsewhere the yaw rate makes a
+    lateral velocity (0.6 m ahead of the rear axle at 0.9 rad/s: 0.55 m/s).  The sigmas
+    cover side slip, suspension motion (dive, bounce) and the yaw/roll-rate terms of a
+    mis-measured nhc_point_base.  The velocity of the imu origin (on the rotating head,
+    extrinsics.l_base_imu off the axis) is converted with the measured body rate.
     """
 
     lag_s: float = 5.0
@@ -230,6 +243,11 @@ class LiveConfig:
     max_factor_slots: int = 5000
     path_max_poses: int = 5000
     diagnostics_rate_hz: float = 1.0
+    nhc_enabled: bool = False
+    nhc_sigma_lateral_mps: float = 0.1
+    nhc_sigma_vertical_mps: float = 0.1
+    nhc_min_speed_mps: float = 0.5
+    nhc_point_base: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
 
 
 @dataclass(frozen=True)
@@ -282,6 +300,7 @@ _LIST_LENGTHS = {
     "imu.gyro_scale_prior_sigma_ppm": (0, 3),
     "imu.gyro_bias_prior": (3,),
     "imu.gyro_bias_prior_sigma": (0, 3),
+    "live.nhc_point_base": (3,),
 }
 _CHOICES = {
     "gnss.robust_loss": ("huber", "cauchy", "none"),
@@ -289,6 +308,8 @@ _CHOICES = {
     "lidar.time_convention": ("auto", "relative_s", "relative_ns", "absolute_s", "header"),
     "lidar.segment": ("half", "full"),
 }
+_POSITIVE = {"live.nhc_sigma_lateral_mps", "live.nhc_sigma_vertical_mps"}  # > 0
+_NON_NEGATIVE = {"live.nhc_min_speed_mps"}  # >= 0, beside the suffixes below
 _NON_NEGATIVE_SUFFIXES = ("_sigma", "_density", "_random_walk", "_instability", "_ppm", "_hz", "_s", "_mb")
 
 
@@ -353,8 +374,11 @@ def _build(cls: type, data: Any, prefix: str) -> Any:
 def _check_value(key: str, value: Any) -> None:
     if key in _CHOICES and value not in _CHOICES[key]:
         raise ConfigError(f"config key '{key}': expected one of {', '.join(_CHOICES[key])}, got {value!r}")
-    if isinstance(value, float) and key.endswith(_NON_NEGATIVE_SUFFIXES) and value < 0 and key != "imu.delay_s":
+    non_negative = key.endswith(_NON_NEGATIVE_SUFFIXES) or key in _NON_NEGATIVE
+    if isinstance(value, float) and non_negative and value < 0 and key != "imu.delay_s":
         raise ConfigError(f"config key '{key}': must not be negative, got {value!r}")
+    if key in _POSITIVE and not value > 0:
+        raise ConfigError(f"config key '{key}': must be positive, got {value!r}")
 
 
 def config_from_dict(data: Any) -> Config:

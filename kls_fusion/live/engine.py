@@ -54,6 +54,33 @@ newest state (a ``LinearContainerFactor``) when the graph exceeds
 ``live.max_factor_slots``, every ``live.restart_keyframes`` keyframes if set, after a
 timing change, and when an update throws (indeterminant system).
 
+Vehicle motion constraints (``live.nhc_enabled``, wheeled platforms): at every keyframe
+with an encoder angle and an estimated speed above ``live.nhc_min_speed_mps``, a
+:func:`~kls_fusion.live.factors.velocity_constraint_factor` on (X, V) says that the point
+P = ``live.nhc_point_base`` of the vehicle (base_link axes; the rear-axle centre of a car)
+moves along base x: the y and z components of its velocity in base_link axes are
+N(0, ``nhc_sigma_lateral_mps``^2) and N(0, ``nhc_sigma_vertical_mps``^2).  With
+R_base_imu = Rz(encoder angle + extrinsics.encoder_offset_deg), the imu origin at
+l = ``extrinsics.l_base_imu`` (imu axes) from the base origin on the head's axis, omega the
+imu's rate w.r.t. map (imu axes: gyro at the keyframe, scale- and bias-corrected, minus the
+Earth rate) and the base's rate omega_b = R_base_imu omega - theta_dot e_z (theta_dot from
+the encoder over +-10 ms):
+
+    R_map_base^T v_P = R_base_imu R_map_imu^T v_imu - R_base_imu (omega x l) + omega_b x P.
+
+The two lever terms are constants of the factor.  They matter: the head turns at 2.6 rad/s,
+so a 4 cm offset of the imu from the axis moves it at 0.1 m/s, and at 0.9 rad/s of yaw a
+point 0.6 m ahead of the rear axle slides sideways at 0.55 m/s.  Keyframes keep coming at
+``live.keyframe_rate_hz`` without GNSS, so the constraint acts through an outage.  The
+constraint ties the velocity's direction to the base's heading, so it also turns a heading
+error into cross-track drift: measured on the simulated bike, an IMU delay estimated 6 ms
+off (0.9 deg of heading at 150 deg/s) makes a 30 s outage worse with it (2.15 m against
+0.29 m), while with the right delay it helps (0.08 m against 0.29 m).  No zero-velocity
+constraint at standstill: on the rotating head a standstill test needs the head's own
+motion removed (encoder rate, the offset imu's centripetal and reversal accelerations) and
+thresholds that depend on the vehicle's idle vibration; below the speed gate only the IMU
+factors act.
+
 Out-of-order input: a reorder buffer of ``live.reorder_buffer_s``: GNSS epochs wait
 until the newest IMU sample is that much later; IMU samples older than the newest but
 newer than the last keyframe are inserted in order (the output propagation is redone);
@@ -62,6 +89,7 @@ older ones, and GNSS epochs older than the last keyframe, are dropped and counte
 from __future__ import annotations
 
 import heapq
+import itertools
 import math
 import time
 from collections import deque
@@ -76,7 +104,7 @@ from kls_fusion.geometry.earth import earth_rate_enu, gravity_enu
 from kls_fusion.io.geodesy import LocalFrame
 from kls_fusion.live.alignment import AlignmentResult, align_in_motion
 from kls_fusion.live.covariance import propagate_pose_cov
-from kls_fusion.live.factors import _bias, joint_prior_factor, scaled_imu_factor
+from kls_fusion.live.factors import _bias, joint_prior_factor, scaled_imu_factor, velocity_constraint_factor
 from kls_fusion.live.gnss import FIXED, FLOAT, classify_fixes
 from kls_fusion.live.imu_timing import ReversalCalibrator, TimingEstimate
 from msg_adapters.containers import FrameAngles, GnssFixes, ImuSamples, PoseSamples
@@ -115,6 +143,13 @@ def _trapezoid_accel(a0: np.ndarray, a1: np.ndarray, phi: np.ndarray) -> np.ndar
         return 0.5 * (a0 + np.array([x + c0 + 0.5 * d0, y + c1 + 0.5 * d1, z + c2 + 0.5 * d2]))
     c = np.cross(phi, a1)
     return 0.5 * (a0 + a1 + c + 0.5 * np.cross(phi, c))
+
+
+def _cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a x b for two 3-vectors (np.cross costs ~20 us on 3-vectors, this ~2 us)."""
+    a0, a1, a2 = a.tolist()
+    b0, b1, b2 = b.tolist()
+    return np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
 
 
 def _bounded(cov: np.ndarray, lo: float, hi: float) -> np.ndarray:
@@ -182,16 +217,20 @@ class EngineCounters:
     update_failures: int = 0
     alignments: int = 0
     timing_updates: int = 0
+    nhc_factors: int = 0
 
 
 @dataclass
 class KeyframeRecord:
-    """One smoother update: physical time, wall duration (s), whether it carried a GNSS factor."""
+    """One smoother update: physical time, wall duration (s), whether it carried a GNSS factor,
+    the GNSS innovation chi^2, and the update's CPU time in this thread (s; unlike the wall
+    time not inflated by other processes on a loaded machine)."""
 
     t_ns: int
     duration_s: float
     gnss: bool
     nis: float = float("nan")
+    cpu_s: float = float("nan")
 
 
 class _ImuStore:
@@ -297,8 +336,17 @@ class LiveEngine:
         # part trades off against the (slowly varying) GNSS height error: kept nominal (1 mm)
         self._l_var = np.diag([cfg.extrinsics.l_gnss_sigma**2] * 2 + [1e-6])
         self._dim = 19 if self._est_lever else 16  # X(6) V(3) B(6) S(1) [L(3)]
-        self._l_base_imu = np.asarray(cfg.extrinsics.l_base_imu, dtype=float)
+        self._l_base_imu = np.asarray(cfg.extrinsics.l_base_imu, dtype=float)  # imu origin, imu axes
         self._encoder_offset = math.radians(cfg.extrinsics.encoder_offset_deg)
+        self._nhc = bool(live.nhc_enabled)
+        for key in ("nhc_sigma_lateral_mps", "nhc_sigma_vertical_mps"):
+            if self._nhc and not getattr(live, key) > 0:
+                raise ConfigError(f"config key 'live.{key}' must be positive, got {getattr(live, key)}")
+        if len(live.nhc_point_base) != 3:
+            raise ConfigError(f"config key 'live.nhc_point_base': expected 3 numbers, got {live.nhc_point_base!r}")
+        self._nhc_sigmas = np.array([live.nhc_sigma_lateral_mps, live.nhc_sigma_vertical_mps], dtype=float)
+        self._nhc_min_speed2 = float(live.nhc_min_speed_mps) ** 2
+        self._nhc_point = np.asarray(live.nhc_point_base, dtype=float)
         imu = cfg.imu
         k = live.noise_inflation
         self._acc_cov = (k * imu.accel_noise_density) ** 2 * np.eye(3)
@@ -504,16 +552,43 @@ class LiveEngine:
                 return None
             a1, a0 = self._enc_a[-1], self._enc_a[-2]
             return a1 + (a1 - a0) * (t_ns - t1) / max(t1 - t0, 1)
-        ts = np.fromiter(self._enc_t, dtype=np.int64)
+        ts, angles = self._encoder_arrays(t_ns)
         if t_ns < ts[0]:
             return None
-        return float(np.interp(t_ns, ts, np.fromiter(self._enc_a, dtype=float)))
+        return float(np.interp(t_ns, ts, angles))
+
+    def _encoder_arrays(self, t_ns: int) -> tuple[np.ndarray, np.ndarray]:
+        """(stamps, unwrapped angles) of the stored encoder samples, the newest 256 when they
+        reach back before t_ns (the usual case: keyframes trail the newest input by < 0.5 s)."""
+        n = len(self._enc_t)
+        if n > 256 and self._enc_t[-256] < t_ns:
+            ts = np.fromiter(itertools.islice(reversed(self._enc_t), 256), dtype=np.int64, count=256)[::-1]
+            angles = np.fromiter(itertools.islice(reversed(self._enc_a), 256), dtype=float, count=256)[::-1]
+            return ts, angles
+        return np.fromiter(self._enc_t, dtype=np.int64, count=n), np.fromiter(self._enc_a, dtype=float, count=n)
+
+    def _encoder_rate_at(self, t_ns: int, half_ns: int = NS // 100) -> tuple[float, float] | None:
+        """(angle rad, rate rad/s) of the head at physical t: the angle as :meth:`frame_angle_at`
+        (linear, extrapolated <= 0.1 s), the rate as the central difference over +-half_ns."""
+        if len(self._enc_t) < 2 or t_ns - half_ns < self._enc_t[0] or t_ns - self._enc_t[-1] > NS // 10:
+            return None
+        ts, angles = self._encoder_arrays(t_ns - half_ns)
+        n = ts.shape[0]
+        qs = (t_ns - half_ns, t_ns, t_ns + half_ns)
+        out = []
+        for q, i in zip(qs, np.searchsorted(ts, qs, side="right").tolist()):
+            i = min(max(i, 1), n - 1)  # segment [i - 1, i]; past the newest sample, extrapolated
+            t0, t1, a0, a1 = int(ts[i - 1]), int(ts[i]), float(angles[i - 1]), float(angles[i])
+            out.append(a0 + (a1 - a0) * (q - t0) / max(t1 - t0, 1))
+        return out[1], (out[2] - out[0]) / (2.0 * half_ns / NS)
 
     def base_pose(self, pose: LivePose) -> tuple[np.ndarray, np.ndarray] | None:
         """(p_map_base (3,), R_map_base (3, 3)) from the imu pose and the encoder angle, or None.
 
         R_base_imu = Rz(angle + extrinsics.encoder_offset_deg), p_map_base = p_map_imu -
-        R_map_base l_base_imu (extrinsics.l_base_imu: imu origin in base_link axes).
+        R_map_imu l_base_imu (extrinsics.l_base_imu: the imu origin from the base origin on
+        the head's axis, in imu axes -- the vector that is fixed on the rotating head; the
+        simulator's convention, truth/calibration.yaml).
         """
         ang = self.frame_angle_at(pose.t_ns)
         if ang is None:
@@ -522,7 +597,7 @@ class LiveEngine:
         c, s = math.cos(a), math.sin(a)
         Rz = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
         R_map_base = pose.R_map_imu @ Rz.T
-        return pose.p - R_map_base @ self._l_base_imu, R_map_base
+        return pose.p - pose.R_map_imu @ self._l_base_imu, R_map_base
 
     def smoother_size(self) -> tuple[int, int]:
         """(factor slots, values) held by the smoother now (0, 0) before it starts."""
@@ -983,6 +1058,7 @@ class LiveEngine:
         kf = self._kf
         assert kf is not None
         wall0 = time.perf_counter()
+        cpu0 = time.thread_time()
         k, k1 = kf.index, kf.index + 1
         pim = gtsam.PreintegratedCombinedMeasurements(self._params(kf.pose.translation()), kf.bias)
         w_z = self._integrate(pim, kf.t_ns, t_new)
@@ -993,6 +1069,11 @@ class LiveEngine:
         pred = pim.predict(kf.nav, b_eff)
         graph = gtsam.NonlinearFactorGraph()
         graph.add(scaled_imu_factor((X(k), V(k), X(k1), V(k1), B(k), B(k1), S(0)), pim, w_z))
+        if self._nhc:
+            nhc = self._motion_constraint(X(k1), V(k1), t_new, pred, kf.bias)
+            if nhc is not None:
+                graph.add(nhc)
+                self.counters.nhc_factors += 1
         nis = float("nan")
         used = False
         if gnss is not None:
@@ -1059,7 +1140,8 @@ class LiveEngine:
                 cov[16:19, 16:19] = _bounded(self._l_var * 2.0, 1e-8, self.cfg.extrinsics.l_gnss_sigma**2)
             self._start_smoother(t_new, pred.pose(), pred.velocity(), kf.bias, self._s_hat, cov, index=k1)
             self.counters.keyframes += 1
-            self.keyframe_log.append(KeyframeRecord(t_new, time.perf_counter() - wall0, used, nis))
+            self.keyframe_log.append(KeyframeRecord(t_new, time.perf_counter() - wall0, used, nis,
+                                                    time.thread_time() - cpu0))
             return
         self._s_hat = s_hat
         self.l_imu_gnss = np.asarray(l_hat, dtype=float)
@@ -1085,7 +1167,34 @@ class LiveEngine:
         ):
             self._restart()
         self._rebuild_fast()
-        self.keyframe_log.append(KeyframeRecord(t_new, time.perf_counter() - wall0, used, nis))
+        self.keyframe_log.append(KeyframeRecord(t_new, time.perf_counter() - wall0, used, nis,
+                                                time.thread_time() - cpu0))
+
+    def _motion_constraint(self, kx: int, kv: int, t_ns: int, pred: Any, bias: Any) -> Any:
+        """The NHC factor of the keyframe at physical t_ns (see the module doc), or None when
+        the encoder angle is unknown or the predicted speed is below live.nhc_min_speed_mps."""
+        v = pred.velocity()
+        if float(v @ v) < self._nhc_min_speed2:
+            return None
+        enc = self._encoder_rate_at(t_ns)
+        if enc is None:
+            return None
+        ang, theta_dot = enc
+        a = ang + self._encoder_offset
+        c, s = math.cos(a), math.sin(a)
+        R_bi = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+        traw, graw, _ = self._store.view()
+        if traw.shape[0] < 2:
+            return None
+        j = min(max(int(np.searchsorted(traw, t_ns + self._delay_ns)), 1), traw.shape[0] - 1)
+        w = (t_ns + self._delay_ns - traw[j - 1]) / max(int(traw[j] - traw[j - 1]), 1)
+        gyro = (graw[j - 1] + w * (graw[j] - graw[j - 1])) * self._fast_inv_scale  # at t_ns, linear
+        R = pred.attitude().matrix()
+        omega = gyro - bias.gyroscope() - R.T @ self._w_ie  # imu w.r.t. map, imu axes
+        omega_b = R_bi @ omega
+        omega_b[2] -= theta_dot  # base w.r.t. map, base axes
+        u = _cross3(omega_b, self._nhc_point) - R_bi @ _cross3(omega, self._l_base_imu)
+        return velocity_constraint_factor((kx, kv), R_bi, u, (1, 2), self._nhc_sigmas)
 
     def _timing_differs(self, est: TimingEstimate) -> bool:
         return abs(est.delay_s - self.delay_s) > max(3.0 * est.delay_sigma_s, 5e-5)

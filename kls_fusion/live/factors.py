@@ -17,7 +17,17 @@ three keys).  Error ``L^T [Log(X0^-1 X); V - V0; B - B0; S - S0; ...]`` with
 ``L L^T = Sigma^-1`` (unit noise); the Pose3 part's Jacobian comes from
 ``Pose3.localCoordinates``.
 
-Both are checked against central differences through GTSAM's retract in the tests.
+``velocity_constraint_factor``: vehicle motion constraints on a keyframe's (X, V).  The
+velocity of a point P of the vehicle (the no-side-slip point of ``live.nhc_point_base``),
+expressed in ``base_link`` axes, is ``w_P = R_base_imu R_map_imu^T v_map + u`` where ``u``
+(base axes, m/s) is the lever-arm velocity of P relative to the imu origin, computed by the
+engine from the measured body rate and held constant in the factor.  The error is the
+selected components of ``w_P``: rows (1, 2) -- lateral and vertical -- are the
+non-holonomic constraint (NHC) of a wheeled vehicle, rows (0, 1, 2) a zero-velocity
+constraint (not used by the engine: see its module doc).  Jacobians (Pose3 retract R Exp(dtheta), body (rot, trans) order):
+``d w_P / d dtheta = R_base_imu [R^T v]_x``, ``d w_P / d dt = 0``, ``d w_P / d v = R_base_imu R^T``.
+
+All are checked against central differences through GTSAM's retract in the tests.
 """
 from __future__ import annotations
 
@@ -114,3 +124,38 @@ def joint_prior_factor(keys: tuple[int, int, int], pose: Any, vel: np.ndarray, b
         return A @ delta
 
     return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(n), [kx, kv, kb] + [k for k, _ in extra], error)
+
+
+def velocity_constraint_factor(keys: tuple[int, int], R_base_imu: np.ndarray, u_base: np.ndarray,
+                               rows: tuple[int, ...], sigmas: np.ndarray | list[float]) -> Any:
+    """CustomFactor on (X, V): selected base-axes components of the vehicle point's velocity.
+
+    keys: (Pose3 of imu in map, map velocity of the imu origin (3,) m/s); R_base_imu (3, 3)
+    at the keyframe (from the encoder); u_base (3,) m/s: velocity of the constrained point
+    relative to the imu origin, base axes; rows: components kept (1 = lateral y, 2 =
+    vertical z, 0 = forward x); sigmas: one 1-sigma (m/s) per row.  Error (len(rows),) m/s
+    before whitening: ``(R_base_imu R_map_imu^T v + u_base)[rows]``.
+    """
+    import gtsam
+
+    sig = np.asarray(sigmas, dtype=float).reshape(-1)
+    if sig.shape[0] != len(rows) or not np.all(sig > 0):
+        raise ValueError(f"velocity constraint: need {len(rows)} positive sigmas, got {sigmas!r}")
+    A = np.ascontiguousarray(np.asarray(R_base_imu, dtype=float)[list(rows)])  # (m, 3)
+    u = np.asarray(u_base, dtype=float)[list(rows)].copy()
+    kx, kv = keys
+    m = len(rows)
+
+    def error(this: Any, values: Any, H: Any) -> np.ndarray:
+        R = values.atPose3(kx).rotation().matrix()
+        v = values.atVector(kv)
+        w = R.T @ v  # imu origin velocity, imu axes
+        if H is not None:
+            wx = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+            Hx = np.zeros((m, 6), order="F")
+            Hx[:, 0:3] = A @ wx
+            H[0] = Hx
+            H[1] = A @ R.T
+        return A @ w + u
+
+    return gtsam.CustomFactor(gtsam.noiseModel.Diagonal.Sigmas(sig), [kx, kv], error)

@@ -6,7 +6,7 @@ fast enough for unit tests (30 s in well under a second) and with exact truth.
 
 Kinematics (MATH.md conventions): the base (``base_link``) drives a smooth wiggly road
 (position = straight line + sinusoids, analytic in t), yaw along the velocity, small
-roll/pitch oscillations; the head turns about the base z axis at +-``head_rate_deg_s``
+roll/pitch oscillations (optionally on top of the road's slope, ``pitch_follows_road``); the head turns about the base z axis at +-``head_rate_deg_s``
 with raised-cosine reversal ramps; ``R_map_imu(t) = R_map_base(t) Rz(theta(t))`` and
 ``p_map_imu = p_base + R_map_base (l_base_axis + Rz(theta) r_axis_imu)``.  The IMU is
 computed from the pose function by 5-point finite differences (h = 1 ms, errors
@@ -49,6 +49,10 @@ class SyntheticSettings:
     initial_yaw_deg: float = 30.0  # direction of travel at t = 0 (ENU, from east)
     wiggle_amplitude: float = 25.0  # m, lateral sinusoid amplitudes
     roll_pitch_amplitude_deg: float = 1.5
+    # the body pitches with the road's slope (a wheeled vehicle: the base's velocity in its own
+    # axes has no vertical part but the oscillations); False: pitch is the oscillation alone,
+    # and the road's climb rate (up to 0.045 m/s) is a vertical velocity in base axes
+    pitch_follows_road: bool = False
     rotate_head: bool = True
     head_rate_deg_s: float = 150.0
     reversal_period_s: float = 15.0
@@ -187,6 +191,8 @@ def _base_rotation(s: SyntheticSettings, t: np.ndarray) -> np.ndarray:
     amp = np.radians(s.roll_pitch_amplitude_deg)
     roll = amp * (0.6 * np.sin(2.1 * t + 0.3) + 0.4 * np.sin(5.3 * t))
     pitch = amp * (0.5 * np.sin(1.3 * t + 1.0) + 0.3 * np.sin(7.1 * t + 0.2))
+    if s.pitch_follows_road:  # nose up on a climb: Ry(pitch) turns x towards -z for pitch > 0
+        pitch = pitch - np.arctan2(v[..., 2], np.hypot(v[..., 0], v[..., 1]))
     return so3.euler_zyx_to_matrix(roll, pitch, yaw)
 
 

@@ -534,6 +534,12 @@ def nominal_config_dict(run: SimRun) -> dict[str, Any]:
             "time_convention": st.time_convention,
             "range_noise": float(st.range_noise),
         },
+        # wheeled platforms: the live smoother's motion constraint at the no-slip point p_ref
+        # (p_base = p_ref + R_map_base l_ref_axis, so p_ref sits at -l_ref_axis in base axes)
+        "live": {
+            "nhc_enabled": st.platform != "foot",
+            "nhc_point_base": (-np.asarray(run.truth.base.l_ref_axis, dtype=float)).tolist(),
+        },
     }
 
 

@@ -1,5 +1,6 @@
 """The live engine on synthetic car runs: accuracy against truth, any initial heading, GNSS
-outage, out-of-order and late input, bounded memory, and that the core needs no ROS."""
+outage (with and without vehicle motion constraints), out-of-order and late input, bounded
+memory, and that the core needs no ROS."""
 from __future__ import annotations
 
 import subprocess
@@ -9,10 +10,11 @@ from functools import lru_cache
 import numpy as np
 import pytest
 
-from kls_fusion.config import replace
-from kls_fusion.live.engine import DEAD_RECKONING, STATE_CODES, LiveEngine
+from kls_fusion.config import Config, config_from_dict, replace
+from kls_fusion.errors import ConfigError
+from kls_fusion.live.engine import DEAD_RECKONING, STATE_CODES, LiveEngine, LivePose
 from kls_fusion.live.feed import IMU, merge_events, pose_errors, run_engine
-from kls_fusion.live.synthetic import SyntheticRun, SyntheticSettings, synthesize
+from kls_fusion.live.synthetic import SyntheticRun, SyntheticSettings, _base_position, _base_rotation, synthesize
 
 NS = 1_000_000_000
 
@@ -139,3 +141,69 @@ def test_imu_without_gnss_keeps_memory_bounded() -> None:
         assert eng.add_imu(t, g, a) is None
     assert eng.state == "waiting"
     assert len(eng._store) <= (run.config.live.init_max_s + 2.0) * 100 + 1024
+
+
+def _car_in_curves_with_outage() -> SyntheticRun:
+    """A car in city-like curves (+-60 m wiggles, up to ~1.5 m/s^2 lateral), body pitch
+    following the road with +-0.4 deg of suspension pitch, seed 3, GNSS out at 30-60 s."""
+    return _run(duration_s=64.0, seed=3, initial_yaw_deg=-150.0, outages=((30.0, 30.0),), wiggle_amplitude=60.0,
+                pitch_follows_road=True, roll_pitch_amplitude_deg=0.5)
+
+
+def _nhc_config(run: SyntheticRun, enabled: bool) -> Config:
+    s = run.settings
+    # the imu origin from the base origin (on the head's axis, l_base_axis below it), imu axes
+    l_base_imu = (np.asarray(s.r_axis_imu) + np.asarray(s.l_base_axis)).tolist()
+    return replace(run.config, extrinsics={"l_base_imu": l_base_imu}, live={"nhc_enabled": enabled})
+
+
+def test_vehicle_motion_constraints_reduce_outage_drift() -> None:
+    run = _car_in_curves_with_outage()
+    end_err, sigma_end, engines = {}, {}, {}
+    t_end = run.settings.start_ns + int(59.99 * NS)
+    for enabled in (False, True):
+        eng = LiveEngine(_nhc_config(run, enabled), auto_update=False)
+        last: list[LivePose] = []  # the last pose of the outage (covariance computed for it only)
+
+        def keep(pose: LivePose) -> None:
+            if pose.t_ns <= t_end:
+                last[:] = [pose]
+
+        res = run_engine(eng, run.imu, run.gnss, run.frame_angles, gnss_latency_ns=50_000_000, on_pose=keep)
+        err, _ = pose_errors(res.poses, run.truth)
+        rel = _rel(run, res.poses.t_ns)
+        end = np.searchsorted(res.poses.t_ns, last[-1].t_ns)
+        end_err[enabled] = err[end]
+        sigma_end[enabled] = np.sqrt(np.trace(last[-1].cov[0:3, 0:3]))
+        engines[enabled] = eng
+        assert res.health["update_failures"] == 0
+        assert np.all(err[rel > 63.0] < 0.05)  # recovered either way
+        if enabled:  # an NHC factor at (nearly) every keyframe, with GNSS and without
+            assert res.health["nhc_factors"] >= res.health["keyframes"] - 40
+        else:
+            assert res.health["nhc_factors"] == 0
+    # measured: 1.99 m without, 0.61 m with the constraints
+    assert end_err[True] < 0.5 * end_err[False]
+    assert end_err[True] < 3.0 * sigma_end[True]  # the covariance stays honest with them
+    assert sigma_end[True] < sigma_end[False]
+    # base_link from the encoder: the imu origin sits at l_base_imu (imu axes) from it
+    eng = engines[True]
+    pose = eng._last_pose
+    assert pose is not None
+    p_base, R_map_base = eng.base_pose(pose)  # type: ignore[misc]
+    t = (pose.t_ns - run.settings.start_ns) / NS
+    assert np.linalg.norm(p_base - _base_position(run.settings, np.array([t]))[0]) < 0.05
+    R_true = _base_rotation(run.settings, np.array([t]))[0]
+    assert np.degrees(np.arccos(np.clip((np.trace(R_true.T @ R_map_base) - 1.0) / 2.0, -1.0, 1.0))) < 0.5
+
+
+@pytest.mark.parametrize(("key", "value", "match"), [
+    ("nhc_sigma_lateral_mps", 0.0, "must be positive"),
+    ("nhc_sigma_vertical_mps", -0.1, "must be positive"),
+    ("nhc_min_speed_mps", -1.0, "must not be negative"),
+    ("nhc_point_base", [0.1, 0.2], "expected 3 numbers"),
+    ("nhc_enabled", "yes", "expected true/false"),
+])
+def test_bad_nhc_config_names_the_key(key: str, value: object, match: str) -> None:
+    with pytest.raises(ConfigError, match=rf"'live\.{key}'.*{match}"):
+        config_from_dict({"live": {key: value}})

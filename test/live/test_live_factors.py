@@ -3,10 +3,11 @@ from __future__ import annotations
 
 import gtsam
 import numpy as np
+import pytest
 from gtsam.symbol_shorthand import B, L, S, V, X
 
 from kls_fusion.estimation.numdiff import numerical_jacobian
-from kls_fusion.live.factors import joint_prior_factor, scaled_imu_factor
+from kls_fusion.live.factors import joint_prior_factor, scaled_imu_factor, velocity_constraint_factor
 
 
 def _pim(scale_z: float = 0.0, bias_gz: float = 0.0) -> gtsam.PreintegratedCombinedMeasurements:
@@ -127,3 +128,34 @@ def test_joint_prior_factor_jacobians_and_mahalanobis() -> None:
     d = np.r_[pose0.localCoordinates(vals.atPose3(X(0))), -0.1 * np.ones(3), np.zeros(6), 4e-4 - 1e-4,
               vals.atVector(L(0)) - lever0]
     assert np.isclose(2.0 * f.error(vals), d @ np.linalg.solve(cov, d), rtol=1e-8)
+
+
+def _rz(a: float) -> np.ndarray:
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+@pytest.mark.parametrize("rows", [(1, 2), (0, 1, 2)])
+def test_velocity_constraint_factor_jacobians(rows: tuple[int, ...]) -> None:
+    vals = _values()
+    f = velocity_constraint_factor((X(1), V(1)), _rz(0.7), np.array([0.05, -0.12, 0.03]), rows,
+                                   [0.1, 0.05, 0.2][:len(rows)])
+    _check_jacobians(f, vals, [6, 3])
+
+
+def test_velocity_constraint_factor_error_is_the_base_velocity() -> None:
+    """A base moving along its x axis with the head at theta: zero NHC error; a lateral
+    velocity of the base shows up as e_y, a vertical one as e_z (m/s, unwhitened)."""
+    theta = 1.3
+    R_map_base = gtsam.Rot3.RzRyRx(0.02, -0.01, 0.4).matrix()
+    R_map_imu = R_map_base @ _rz(theta)  # R_base_imu = Rz(theta)
+    vals = gtsam.Values()
+    vals.insert(X(0), gtsam.Pose3(gtsam.Rot3(R_map_imu), np.array([3.0, 1.0, 0.0])))
+    v_base = np.array([7.0, 0.0, 0.0])
+    vals.insert(V(0), R_map_base @ v_base)
+    f = velocity_constraint_factor((X(0), V(0)), _rz(theta), np.zeros(3), (1, 2), [0.1, 0.1])
+    assert np.allclose(f.unwhitenedError(vals), 0.0, atol=1e-12)
+    vals.update(V(0), R_map_base @ np.array([7.0, 0.3, -0.2]))
+    assert np.allclose(f.unwhitenedError(vals), [0.3, -0.2], atol=1e-12)
+    with pytest.raises(ValueError, match="positive sigmas"):
+        velocity_constraint_factor((X(0), V(0)), np.eye(3), np.zeros(3), (1, 2), [0.1, 0.0])
