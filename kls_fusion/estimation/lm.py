@@ -190,6 +190,7 @@ def solve(problem: Problem, options: LmOptions | None = None,
     H = g = None
     factorizer = SpdFactorizer()
     ridge0 = 0.0  # a ridge once needed (numerically indefinite) is kept: the next matrices are alike
+    damped_before = False  # an undamped (Gauss-Newton) step was rejected in this solve
     for it in range(1, opt.max_iterations + 1):
         t0 = time.perf_counter()
         H = g = None  # free the previous normal matrix before building the next
@@ -240,10 +241,15 @@ def solve(problem: Problem, options: LmOptions | None = None,
                 factor = 0.1 if rho > 0.75 else max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
                 lam = lam * factor
                 if lam < opt.lambda_min:
-                    lam = 0.0
+                    # back to Gauss-Newton -- unless an undamped step was rejected before: then the
+                    # next one would likely be too (a robust loss's IRLS step overshooting along a
+                    # soft direction), and keeping the smallest damping saves a factorization
+                    lam = opt.lambda_restart if damped_before else 0.0
                 nu = 2.0
                 accepted = True
                 break
+            if lam == 0.0:
+                damped_before = True
             lam = min(opt.lambda_max, max(lam * nu, opt.lambda_restart))
             nu *= 2.0
             rejections += 1
