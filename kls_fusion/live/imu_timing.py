@@ -4,21 +4,54 @@ The head turns about the base z axis; the encoder reports its angle theta(t) wit
 stamps, the gyroscope's z axis sees ``omega_z~(s) = A (theta_dot(s - delay) + omega_base_z(s - delay)) + b_z``
 (``s`` the IMU stamp, ``A = 1 + S_z`` the scale factor; A also contains cos(tilt) of the
 gyro z axis w.r.t. the rotation axis, which is the factor the live engine must undo for
-rotations about that axis).  The base yaw rate is unknown but smooth, the head's rate
-jumps by 2 x 150 deg/s in under a second at a reversal: in a window of a few seconds
-around a reversal ``A``, ``delay`` and a quadratic polynomial (base yaw rate + bias) are
-fitted, the delay by a grid search over the residual sum of squares refined by a
-parabola, A and the polynomial by linear least squares at each candidate delay.
+rotations about that axis).  The head's rate jumps by 2 x 150 deg/s in under a second at a
+reversal, so a delay error d leaves ``A d theta_ddot`` in the residual: a pulse of about
+10 rad/s^2 x d (0.03 rad/s for 3 ms) over the ramp.
+
+The base's own yaw rate ``omega_base_z`` is unknown and as large as that pulse in the same
+frequency band on a bicycle: measured on the simulated bike, 0.03 rad/s RMS (the sway of
+the rider at ~0.6 Hz, frame vibration up to 3.5 Hz, the lean-in of curves), which moved
+the single-reversal delay estimates by -15 .. +10 ms (and the scale by +-2 %) when it was
+modelled as a quadratic polynomial over the window; the fusion of the two reversals that
+passed the scale gate gave 8.9 ms for a true 3 ms.  Removing the true base rate gives
+3.00 +- 0.015 ms, so the base motion is the whole error.  It is not observable from the
+gyro's x/y axes (regressing on the base roll/pitch rates did not help), but it is observed
+directly wherever the head turns at a constant rate: there ``omega_z~ - theta_dot`` is the
+base rate (plus bias) whatever the delay.  The fit therefore treats it as coloured noise:
+
+1. the gyro z and the model are averaged into bins of ``bin_s`` (20 ms; the base rate and
+   the reversal pulse lie below 5 Hz);
+2. an autoregressive model of order ``ar_order_s / bin_s`` (default 0.48 s) is fitted by
+   least squares to ``omega_z~ - theta_dot_enc`` on the bins where the head's acceleration
+   is zero (and a quadratic trend), i.e. to the base rate itself, from the same window;
+3. gyro, encoder-rate regressor and trend are whitened with that filter and ``A``,
+   ``delay`` and the quadratic trend (base yaw rate + bias) fitted by generalized least
+   squares: a grid search over the delay on the whitened residual sum of squares,
+   refined by a parabola, A and the trend by linear least squares at each candidate.
+
+Measured on the simulated bike (/work/data/bike, 515 s, 34 reversals, true delay 3 ms,
+``half_window_s`` 3.5): single-reversal errors 0.80 ms RMS with honest formal sigmas
+(RMS of error/sigma 1.01), inverse-variance mean +0.04 +- 0.13 ms; before (white noise,
++-1.6 s windows) 5.2 ms RMS with sigmas ~20x too small.  On the simulated car 0.27 ms RMS
+(before: mostly rejected by the scale gate, fused 3.27 ms).  Tried and dropped: the same
+fit on the integrated gyro (angle domain: better against a pure sway sinusoid, worse on
+the simulator's bike and car), a cubic-spline base-rate trend with 1.5-3 s knots (absorbs
+the reversal pulse: 2-4x worse), regressing the base rate on the base roll/pitch rates
+from gyro x/y (no gain).  Where too few constant-rate bins exist for the AR model, its
+order is lowered, down to the white model (order 0).
 
 What a rotation pattern makes observable: reversals -> delay and A (and not the bias:
 it is absorbed with the base rate); a constant rate without reversals -> neither (the
 delay shifts nothing, the scale mixes with the bias); no rotation -> nothing.  So the
 estimator only reports after a reversal and the engine keeps the configured prior
-(``imu.delay_s``, no scale correction) until then.
+(``imu.delay_s``, no scale correction) until then.  The scale from one reversal stays
+coarse (on the bike +-2 %, with a formal sigma that says so); the engine estimates it as
+a smoother state and uses only the delay from here.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -37,6 +70,43 @@ class TimingEstimate:
     t_ns: int  # time of the (last) reversal used
 
 
+def _bin_average(t: np.ndarray, h: float) -> tuple[np.ndarray, Any]:
+    """Uniform time bins of width h over t (n,) s: (bin index per sample (n,), averaging
+    matrix (m, n) sparse, rows sum to one; an empty bin averages the nearest full bins' samples)."""
+    from scipy.sparse import csr_matrix
+
+    k = np.floor((t - t[0]) / h).astype(np.int64)
+    m = int(k[-1]) + 1
+    counts = np.bincount(k, minlength=m).astype(float)
+    rows, cols = [k], [np.arange(t.size)]
+    full = np.flatnonzero(counts > 0)
+    for e in np.flatnonzero(counts == 0).tolist():  # rare (dropped IMU samples): the nearest full bins' samples
+        j = int(np.searchsorted(full, e))
+        near = np.flatnonzero(np.isin(k, full[max(j - 1, 0): j + 1]))
+        rows.append(np.full(near.size, e))
+        cols.append(near)
+    r, c = np.concatenate(rows), np.concatenate(cols)
+    n_row = np.bincount(r, minlength=m).astype(float)
+    avg = csr_matrix((1.0 / n_row[r], (r, c)), shape=(m, t.size))
+    return k, avg
+
+
+def _fit_ar(r: np.ndarray, quiet: np.ndarray, nuisance: np.ndarray, order: int) -> np.ndarray:
+    """AR coefficients a (p,) of ``r_k = sum_j a_j r_(k-j) + nuisance_k . c + e_k`` by least
+    squares over the rows whose lags all lie in ``quiet`` bins; the order is lowered until
+    there are >= 6 rows per coefficient (empty: the white model)."""
+    p = order
+    while p > 0:
+        ok = np.convolve(quiet.astype(float), np.ones(p + 1), mode="valid") > p + 0.5  # bins k-p..k quiet
+        rows = np.flatnonzero(ok) + p
+        if rows.size >= 6 * (p + nuisance.shape[1]):
+            lags = np.stack([r[rows - j] for j in range(1, p + 1)], axis=1)
+            coef, *_ = np.linalg.lstsq(np.column_stack([lags, nuisance[rows]]), r[rows], rcond=None)
+            return np.asarray(coef[:p])
+        p //= 2
+    return np.zeros(0)
+
+
 def fit_reversal(
     t_imu_s: np.ndarray,
     gyro_z: np.ndarray,
@@ -45,14 +115,21 @@ def fit_reversal(
     *,
     max_delay_s: float = 0.02,
     step_s: float = 0.0005,
+    bin_s: float = 0.02,
+    ar_order_s: float = 0.48,
 ) -> TimingEstimate | None:
-    """Fit delay and scale on one window around a reversal.
+    """Fit delay and scale on one window around a reversal (generalized least squares, see the module doc).
 
     t_imu_s (n,) IMU stamps and gyro_z (n,) rad/s; t_enc_s (k,) encoder stamps and theta
-    (k,) UNWRAPPED angle (rad); all times in seconds relative to a common epoch.  Returns
-    None when the window does not contain a usable reversal.
+    (k,) UNWRAPPED angle (rad); all times in seconds relative to a common epoch.  The window
+    should reach well into the constant-rate stretches on both sides of the reversal (the
+    base-rate noise model is fitted there; 3.5 s either side by default in
+    :class:`ReversalCalibrator`).  ``bin_s``: averaging bin; ``ar_order_s``: memory of the
+    base-rate AR model (0: white noise, the plain least squares fit).  Returns None when the
+    window does not contain a usable reversal.
     """
     from scipy.interpolate import CubicSpline
+    from scipy.signal import lfilter
 
     t_e = np.asarray(t_enc_s, dtype=float)
     th = np.asarray(theta, dtype=float)
@@ -63,8 +140,11 @@ def fit_reversal(
     if t_e.size < 20:
         return None
     rate = CubicSpline(t_e, th).derivative()
+    accel = rate.derivative()
     s = np.asarray(t_imu_s, dtype=float)
     w = np.asarray(gyro_z, dtype=float)
+    srt = np.argsort(s, kind="stable")
+    s, w = s[srt], w[srt]
     inside = (s - max_delay_s > t_e[0] + 0.05) & (s + max_delay_s < t_e[-1] - 0.05)
     s, w = s[inside], w[inside]
     if s.size < 50:
@@ -72,20 +152,45 @@ def fit_reversal(
     r0 = rate(s)
     if r0.max() < 0.5 or r0.min() > -0.5:  # no sign change of a real rotation: no reversal
         return None
-    tau = s - s.mean()
+    h = max(bin_s, float(np.median(np.diff(s))))
+    k, avg = _bin_average(s, h)
+    nb = avg.shape[0]
+    sb = avg @ s
+    wb = avg @ w
+    tau = sb - sb.mean()
     tau = tau / max(np.abs(tau).max(), 1e-9)
+    trend = np.stack([np.ones(nb), tau, tau * tau], axis=1)  # base yaw rate + bias, slow part
+
+    # the base-rate noise model, from the bins where the head's rate is constant (widened by
+    # the candidate delays' shift of the encoder, max_delay_s, rounded up to whole bins)
+    acc = np.abs(accel(s))
+    acc_bin = np.zeros(nb)
+    np.maximum.at(acc_bin, k, acc)
+    quiet = (acc_bin < max(0.05 * float(acc.max()), 0.2)) & (np.bincount(k, minlength=nb) > 0)  # no filled bins
+    for _ in range(int(np.ceil(max_delay_s / h))):
+        quiet[1:] &= quiet[:-1].copy()
+        quiet[:-1] &= quiet[1:].copy()
+    p_max = int(round(ar_order_s / h))
+    a = _fit_ar(wb - avg @ r0, quiet, trend, p_max) if p_max > 0 else np.zeros(0)
+    p = a.size
+    filt = np.concatenate([[1.0], -a])
+
+    def white(x: np.ndarray) -> np.ndarray:
+        return lfilter(filt, [1.0], x, axis=0)[p:]
+
     delays = np.arange(-max_delay_s, max_delay_s + 0.5 * step_s, step_s)
-    enc = rate(s[None, :] - delays[:, None])  # (d, n)
-    X = np.empty((delays.size, s.size, 4))
-    X[..., 0] = enc
-    X[..., 1] = 1.0
-    X[..., 2] = tau
-    X[..., 3] = tau * tau
-    XtX = np.einsum("dni,dnj->dij", X, X)
-    Xty = np.einsum("dni,n->di", X, w)
-    beta = np.linalg.solve(XtX, Xty[..., None])[..., 0]
-    resid = w[None, :] - np.einsum("dni,di->dn", X, beta)
-    rss = np.einsum("dn,dn->d", resid, resid)
+    enc = np.asarray(avg @ rate(s[:, None] - delays[None, :]))  # (nb, d)
+    enc_f = white(enc)  # (nb - p, d)
+    trend_f = white(trend)
+    y_f = white(wb)
+    nf = y_f.size
+    # per candidate delay: y_f ~ A enc_f[:, i] + trend_f c; solve through the trend's projection
+    q, _ = np.linalg.qr(trend_f)
+    y_r = y_f - q @ (q.T @ y_f)
+    e_r = enc_f - q @ (q.T @ enc_f)
+    see = np.einsum("nd,nd->d", e_r, e_r)
+    sey = e_r.T @ y_r
+    rss = float(y_r @ y_r) - sey**2 / see
     i = int(np.argmin(rss))
     if i == 0 or i == delays.size - 1:
         return None  # minimum on the border: delay outside the search range or no signal
@@ -94,12 +199,12 @@ def fit_reversal(
     if curv <= 0:
         return None
     delay = delays[i] + 0.5 * step_s * (y0 - y2) / (y0 - 2.0 * y1 + y2)
-    Xd = np.stack([rate(s - delay), np.ones_like(s), tau, tau * tau], axis=1)
-    b, res, *_ = np.linalg.lstsq(Xd, w, rcond=None)
-    dof = max(s.size - 5, 1)
-    sigma2 = float(np.sum((w - Xd @ b) ** 2) / dof)
+    x = white(np.asarray(avg @ rate(s - delay)))
+    Xd = np.column_stack([x, trend_f])
+    b, *_ = np.linalg.lstsq(Xd, y_f, rcond=None)
+    dof = max(nf - Xd.shape[1] - 1, 1)
+    sigma2 = float(np.sum((y_f - Xd @ b) ** 2) / dof)
     cov = sigma2 * np.linalg.inv(Xd.T @ Xd)
-    # floors: the formal sigmas ignore the base-rate model error (measured: ~3x too small)
     return TimingEstimate(
         delay_s=float(delay),
         delay_sigma_s=float(max(np.sqrt(2.0 * sigma2 / curv), 2e-5)),
@@ -141,21 +246,26 @@ class ReversalCalibrator:
 
     ``add_imu`` / ``add_encoder`` take raw stamps (int64 ns) and raw values; ``poll()``
     returns a new fused :class:`TimingEstimate` once per analysed reversal (else None).
-    Estimates further than 5 sigma from the running fusion are rejected (``rejected``).
-    Memory is bounded by ``buffer_s`` of data.
+    A window is analysed ``half_window_s`` after its crossing (the base-rate noise model
+    needs the constant-rate stretches on both sides).  Estimates whose scale is further
+    from 1 than ``max_scale_error`` + 3 of their own sigmas (a broken fit), or further than
+    5 sigma from the running fusion (after two), are rejected (``rejected``).  The fusion
+    is the inverse-variance mean of the last 50 accepted reversals.  Memory is bounded by
+    ``buffer_s`` of data (at least 2 x ``half_window_s`` + 1 s).
     """
 
     def __init__(
         self,
         *,
         imu_rate_hz: float = 400.0,
-        half_window_s: float = 1.6,
+        half_window_s: float = 3.5,
         min_rate: float = 1.0,
-        buffer_s: float = 6.0,
+        buffer_s: float = 9.0,
         max_delay_s: float = 0.02,
         max_scale_error: float = 0.003,
     ) -> None:
         self.half_window_ns = int(half_window_s * NS)
+        buffer_s = max(buffer_s, 2.0 * half_window_s + 1.0)
         self.max_scale_error = max_scale_error
         self.min_rate = min_rate
         self.max_delay_s = max_delay_s
@@ -202,7 +312,7 @@ class ReversalCalibrator:
         est = fit_reversal(
             (ti - t_cross) / NS, wz, (te - t_cross) / NS, th, max_delay_s=self.max_delay_s
         )
-        if est is None or abs(est.gyro_z_scale - 1.0) > self.max_scale_error:
+        if est is None or abs(est.gyro_z_scale - 1.0) > self.max_scale_error + 3.0 * est.gyro_z_scale_sigma:
             self.rejected += int(est is not None)
             return
         f = self.fused
@@ -213,7 +323,7 @@ class ReversalCalibrator:
                 self.rejected += 1
                 return
         self._estimates.append(est)
-        self._estimates = self._estimates[-20:]
+        self._estimates = self._estimates[-50:]
         wd = np.array([1.0 / e.delay_sigma_s**2 for e in self._estimates])
         ws = np.array([1.0 / e.gyro_z_scale_sigma**2 for e in self._estimates])
         d = float(np.sum(wd * [e.delay_s for e in self._estimates]) / wd.sum())

@@ -40,7 +40,7 @@ def test_fit_reversal_recovers_delay_and_scale() -> None:
 
 
 def test_calibrator_streams_and_fuses_reversals() -> None:
-    run = synthesize(SyntheticSettings(duration_s=47.0, seed=6, imu_delay_s=0.003))
+    run = synthesize(SyntheticSettings(duration_s=50.0, seed=6, imu_delay_s=0.003))  # 3.5 s after the 3rd
     ests = _stream(run, ReversalCalibrator())
     assert [e.n_reversals for e in ests] == [1, 2, 3]
     assert abs(ests[-1].delay_s - 0.003) < 1e-4
