@@ -68,7 +68,7 @@ from kls_fusion.estimation.gnss_imu import (
 from kls_fusion.estimation.plane_block import BORESIGHT, L_SCANNER, PLANES, PlaneBlock, RotationPrior
 from kls_fusion.estimation.plane_residuals import PlaneRows, evaluate_plane_rows, object_plane
 from kls_fusion.estimation.problem import ParameterBlock, PriorResidual, Problem, RobustLoss, make_loss
-from kls_fusion.estimation.trajectory import IMU_DELAY, TrajectoryModel
+from kls_fusion.estimation.trajectory import IMU_DELAY, L_GNSS, TrajectoryModel
 from kls_fusion.geometry import so3
 from kls_fusion.lidar.correspondences import (
     ObjectPlanes,
@@ -83,6 +83,8 @@ from kls_fusion.lidar.degeneracy import position_information, weak_directions
 from kls_fusion.lidar.features import PlaneFeatures
 from kls_fusion.lidar.georeference import PoseInterpolator, ScannerMount
 from msg_adapters.containers import FrameAngles, ImuSamples, PoseSamples
+
+AXIS_HOLD_SIGMA = 1e-4  # m, the GNSS lever arm's vertical component is held at its step-3 value
 
 JOINT_GLOBALS = GLOBALS + (L_SCANNER, BORESIGHT)
 _INIT_SAMPLE_RATE_HZ = 100.0  # initial-trajectory samples handed to build_gnss_imu_problem
@@ -427,6 +429,16 @@ def adjust_joint(
     model = setup.model
     base = setup.problem
 
+    # The GNSS lever arm's vertical component stays at its step-3 estimate (held to 0.1 mm): the
+    # planes carry no information on it, and estimating it again leaves a vertical gauge mode -- the
+    # whole trajectory up, the antenna lever down, every ground plane's offset along -- that only
+    # its prior holds; in Jacobi-scaled coordinates that mode's eigenvalue is ~1e-16 (one prior
+    # against ~1e5 control points), so rounding in each step moves along it (measured on the
+    # simulator's full car run: 0.3-3 m).  Its horizontal components rotate with the head and
+    # stay estimated.
+    if L_GNSS in base.params and not base.params[L_GNSS].fixed:
+        base.add_residual(PriorResidual("l_gnss_vertical_hold", L_GNSS, np.array([2]),
+                                        base.params[L_GNSS].value[2:3].copy(), np.array([AXIS_HOLD_SIGMA])))
     ext = cfg.extrinsics
     mount0 = ScannerMount.from_config(cfg)  # the prior
     start = init.mount if isinstance(getattr(init, "mount", None), ScannerMount) else mount0  # a previous pass
