@@ -54,10 +54,10 @@ class ExtrinsicsConfig:
     estimate_l_gnss: bool = True
     l_scanner: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.1])
     l_scanner_sigma: float = 0.05
-    estimate_l_scanner: bool = False
+    estimate_l_scanner: bool = True
     boresight_rpy_deg: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
     boresight_sigma_deg: float = 0.5
-    estimate_boresight: bool = False
+    estimate_boresight: bool = True
     encoder_offset_deg: float = 0.0
     l_base_imu: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])  # imu origin from the base origin on the head's axis, imu axes (fixed on the head)
 
