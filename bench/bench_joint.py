@@ -149,6 +149,9 @@ def main() -> int:
             "estimate_l_scanner": True, "estimate_boresight": True,
             "l_scanner": (np.array(ext.l_scanner) + args.mount_error_cm * 1e-2).tolist(),
             "boresight_rpy_deg": (np.array(ext.boresight_rpy_deg) + args.mount_error_deg).tolist(),
+            # a prior that covers the deliberate error
+            "l_scanner_sigma": max(ext.l_scanner_sigma, 2e-2 * args.mount_error_cm),
+            "boresight_sigma_deg": max(ext.boresight_sigma_deg, 2.0 * args.mount_error_deg),
         })
         if args.mount_error_cm or args.mount_error_deg:  # the gate must cover the initial error
             cfg = replace(cfg, lidar={"match_max_distance": max(cfg.lidar.match_max_distance, 0.3)})

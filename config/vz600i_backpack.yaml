@@ -16,7 +16,7 @@ kls_fusion:
       l_gnss_sigma: 0.05
       estimate_l_gnss: true
       l_scanner: [0.0, 0.0, 0.12]
-      l_scanner_sigma: 0.05
+      l_scanner_sigma: 0.005
       estimate_l_scanner: true
       boresight_rpy_deg: [0.0, 0.0, 0.0]
       boresight_sigma_deg: 0.5

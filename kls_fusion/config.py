@@ -53,7 +53,7 @@ class ExtrinsicsConfig:
     l_gnss_sigma: float = 0.05
     estimate_l_gnss: bool = True
     l_scanner: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.1])
-    l_scanner_sigma: float = 0.05
+    l_scanner_sigma: float = 0.005  # m, prior of the mount's lever arm (a surveyed or manufacturer's value); along the head axis the planes hardly see it
     estimate_l_scanner: bool = True
     boresight_rpy_deg: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
     boresight_sigma_deg: float = 0.5
