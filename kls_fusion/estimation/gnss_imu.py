@@ -498,8 +498,8 @@ def solve_gnss_imu(setup: GnssImuSetup, cfg: Config, *, global_names: tuple[str,
             pose_cols = []
     parts = cols + [bc.reshape(-1) for bc in bias_cols] + pose_cols
     allcols = np.concatenate(parts) if parts else np.zeros(0, int)
-    C = cov_mod.marginal_covariance(res.H, allcols, factorizer=res.factorizer,
-                                                                    min_ridge=res.ridge) if allcols.size else np.zeros((0, 0))
+    C = (cov_mod.marginal_covariance(res.H, allcols, factorizer=res.factorizer, min_ridge=res.ridge)
+         if allcols.size else np.zeros((0, 0)))
     sig = cov_mod.sigmas(C)
     sigmas: dict[str, Any] = {}
     pos = 0

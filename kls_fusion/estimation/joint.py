@@ -26,17 +26,14 @@ planes can observe -- such directions of l_scanner (along the head's rotation ax
 boresight (about it) are held by their priors and by the GNSS/IMU heading; their marginal
 1-sigma says so.
 
-Known limitation (measured on the simulator's 60 s car run).  A feature's scanner-frame
-centre and normal come from points acquired while the head turns (a 1 m ground patch near the
-scanner spans 0.1-0.3 rad of azimuth), georeferenced with the extraction-time mount.  For such
-swept patches the map-frame normal hardly depends on the boresight roll/yaw, so the
-scanner-frame normal absorbs the extraction mount's error and the tilt residuals hold the
-boresight at whatever value the features were extracted with: features extracted through the
-true trajectory with a roll 0.023 deg off make the adjustment return that roll (0.021 deg off,
-formal sigma 0.0005 deg); extracted with the true mount the error is 0.0002 deg.  Re-extracting
-in passes (see :func:`adjust_joint`) fixes the lever arm and boresight yaw, not the roll.  The
-remedy belongs to feature extraction: per feature, the sensitivity of its map-frame centre and
-normal to the mount (from its points) for the plane block to use instead of the rigid model.
+Swept features.  A feature's scanner-frame centre and normal come from points acquired while
+the head turns (a 1 m ground patch near the scanner spans 0.1-0.3 rad of azimuth),
+georeferenced with the extraction-time mount.  For such patches the map-frame plane moves with
+the mount differently from a rigid scanner-frame feature; with the rigid model the tilt
+residuals held the boresight roll at the value the features were extracted with (measured on
+the simulator's 60 s car run: 0.48 deg off from a 0.5 deg wrong start).  Each feature therefore
+carries its mount sensitivity (:mod:`kls_fusion.lidar.mount_sensitivity`), which the plane
+constraints use; from that start the roll now ends 0.002 deg off.
 
 Outer loop (``lidar.plane_outer_iterations`` rounds; the last one only solves):
 solve (sparse LM, at most ``lidar.plane_round_max_iterations`` iterations) -> if the georeferenced feature centres moved by more than

@@ -125,8 +125,9 @@ def solve_pcg(A: Any, M: Any, b: np.ndarray, *, tol: float = 1e-12, abs_tol: flo
     Stopping: CG increases the quadratic model's decrease ``q = b.x - x.A.x / 2``
     monotonically, by ``rz^2 / (2 p.A.p)`` per iteration; iterations stop when an increment
     is below ``tol`` times the decrease reached or below ``abs_tol`` (the increments of a
-    well-preconditioned CG fall geometrically, so the decrease still missed is of their order).  A residual-norm
-    test would stop too early: a soft mode's error hardly shows in the residual.
+    well-preconditioned CG fall geometrically, so the decrease still missed is of their
+    order).  A residual-norm test would stop too early: a soft mode's error hardly shows in
+    the residual.
     Returns (x, iterations).
     """
     matvec = A if callable(A) else (lambda v: A @ v)

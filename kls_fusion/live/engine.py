@@ -338,12 +338,7 @@ class LiveEngine:
         self._dim = 19 if self._est_lever else 16  # X(6) V(3) B(6) S(1) [L(3)]
         self._l_base_imu = np.asarray(cfg.extrinsics.l_base_imu, dtype=float)  # imu origin, imu axes
         self._encoder_offset = math.radians(cfg.extrinsics.encoder_offset_deg)
-        self._nhc = bool(live.nhc_enabled)
-        for key in ("nhc_sigma_lateral_mps", "nhc_sigma_vertical_mps"):
-            if self._nhc and not getattr(live, key) > 0:
-                raise ConfigError(f"config key 'live.{key}' must be positive, got {getattr(live, key)}")
-        if len(live.nhc_point_base) != 3:
-            raise ConfigError(f"config key 'live.nhc_point_base': expected 3 numbers, got {live.nhc_point_base!r}")
+        self._nhc = bool(live.nhc_enabled)  # its keys are validated on config load (config._POSITIVE)
         self._nhc_sigmas = np.array([live.nhc_sigma_lateral_mps, live.nhc_sigma_vertical_mps], dtype=float)
         self._nhc_min_speed2 = float(live.nhc_min_speed_mps) ** 2
         self._nhc_point = np.asarray(live.nhc_point_base, dtype=float)

@@ -7,21 +7,26 @@ from kls_fusion.live.imu_timing import ReversalCalibrator, fit_reversal
 from kls_fusion.live.synthetic import SyntheticSettings, head_angle, synthesize
 
 
-def _stream(run, cal: ReversalCalibrator) -> list:
+def stream_arrays(cal: ReversalCalibrator, t_imu_ns: np.ndarray, gyro_z: np.ndarray, t_enc_ns: np.ndarray,
+                  angle: np.ndarray) -> list:
+    """Feed IMU gyro-z and encoder samples to ``cal`` in stamp order; the estimates it emits."""
     out = []
-    imu, enc = run.imu, run.frame_angles
     i = j = 0
-    while i < len(imu) or j < len(enc):
-        if j >= len(enc) or (i < len(imu) and imu.t_ns[i] <= enc.t_ns[j]):
-            cal.add_imu(int(imu.t_ns[i]), float(imu.gyro[i, 2]))
+    while i < t_imu_ns.size or j < t_enc_ns.size:
+        if j >= t_enc_ns.size or (i < t_imu_ns.size and t_imu_ns[i] <= t_enc_ns[j]):
+            cal.add_imu(int(t_imu_ns[i]), float(gyro_z[i]))
             i += 1
         else:
-            cal.add_encoder(int(enc.t_ns[j]), float(enc.angle[j]))
+            cal.add_encoder(int(t_enc_ns[j]), float(angle[j]))
             j += 1
         e = cal.poll()
         if e is not None:
             out.append(e)
     return out
+
+
+def _stream(run, cal: ReversalCalibrator) -> list:
+    return stream_arrays(cal, run.imu.t_ns, run.imu.gyro[:, 2], run.frame_angles.t_ns, run.frame_angles.angle)
 
 
 def test_fit_reversal_recovers_delay_and_scale() -> None:

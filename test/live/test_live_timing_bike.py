@@ -14,6 +14,7 @@ from scipy.signal import butter, sosfiltfilt
 
 from kls_fusion.live.imu_timing import ReversalCalibrator, fit_reversal
 from kls_fusion.live.synthetic import SyntheticSettings, head_angle
+from test_live_timing import stream_arrays
 
 NS = 1_000_000_000
 G = 9.81
@@ -75,20 +76,7 @@ def bicycle_stream(duration_s: float, delay_s: float, seed: int, *, period_s: fl
 
 
 def _stream(run: dict[str, np.ndarray], cal: ReversalCalibrator) -> list:
-    out = []
-    ti, wz, te, ang = run["t_imu_ns"], run["gyro_z"], run["t_enc_ns"], run["angle"]
-    i = j = 0
-    while i < ti.size or j < te.size:
-        if j >= te.size or (i < ti.size and ti[i] <= te[j]):
-            cal.add_imu(int(ti[i]), float(wz[i]))
-            i += 1
-        else:
-            cal.add_encoder(int(te[j]), float(ang[j]))
-            j += 1
-        e = cal.poll()
-        if e is not None:
-            out.append(e)
-    return out
+    return stream_arrays(cal, run["t_imu_ns"], run["gyro_z"], run["t_enc_ns"], run["angle"])
 
 
 def test_bicycle_base_motion_is_large() -> None:
