@@ -156,13 +156,17 @@ class LidarConfig:
     # (-> re-associate); the last round only solves, so 1 = a single solve without rejection
     plane_outer_iterations: int = 3
     # LM iterations of the rounds before the last (their state only feeds re-association and
-    # outlier rejection; the robust loss makes LM converge linearly, so full convergence there is wasted)
-    plane_round_max_iterations: int = 5
+    # outlier rejection; the robust loss makes LM converge linearly, so full convergence there is wasted:
+    # on the full car run the 4th and 5th iterations of a round changed the cost by 0.2 %, 0.1 %)
+    plane_round_max_iterations: int = 3
     plane_reassociate_shift: float = 0.02  # m; re-associate when feature centres moved more (95th pct.) in a round; 0 = never
     plane_max_extent: float = 8.0  # m; object planes are cut into cubes of this size (curved terrain is planar only locally); 0 = no cut
     output_voxel: float = 0.0  # m, 0 = keep every point
     feature_max_points: int = 200000  # per segment: denser segments are thinned evenly for plane features (the cloud keeps all)
     trajectory_sample_hz: float = 1000.0  # dense pose grid the points are georeferenced through
+    # processes for the per-segment plane features (step 5) and the final cloud (step 7); the
+    # parent reads the bag meanwhile (pipeline/workers.py); 1 = everything in one process
+    workers: int = 2
 
 
 @dataclass(frozen=True)
@@ -308,7 +312,7 @@ _CHOICES = {
     "lidar.time_convention": ("auto", "relative_s", "relative_ns", "absolute_s", "header"),
     "lidar.segment": ("half", "full"),
 }
-_POSITIVE = {"live.nhc_sigma_lateral_mps", "live.nhc_sigma_vertical_mps"}  # > 0
+_POSITIVE = {"live.nhc_sigma_lateral_mps", "live.nhc_sigma_vertical_mps", "lidar.workers"}  # > 0
 _NON_NEGATIVE = {"live.nhc_min_speed_mps"}  # >= 0, beside the suffixes below
 _NON_NEGATIVE_SUFFIXES = ("_sigma", "_density", "_random_walk", "_instability", "_ppm", "_hz", "_s", "_mb")
 

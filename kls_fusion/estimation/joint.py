@@ -36,7 +36,9 @@ carries its mount sensitivity (:mod:`kls_fusion.lidar.mount_sensitivity`), which
 constraints use; from that start the roll now ends 0.002 deg off.
 
 Outer loop (``lidar.plane_outer_iterations`` rounds; the last one only solves):
-solve (sparse LM, at most ``lidar.plane_round_max_iterations`` iterations) -> if the georeferenced feature centres moved by more than
+solve (sparse LM, at most ``lidar.plane_round_max_iterations`` iterations, each step's conjugate
+gradients only to ``_ROUND_CG_TOLERANCE``: an inexact Newton step is enough for a state that only
+feeds re-association) -> if the georeferenced feature centres moved by more than
 ``lidar.plane_reassociate_shift`` (95th percentile), re-associate with the updated trajectory
 and mount -> whitened residuals at the new state -> :func:`reject_outliers` (``lidar.plane_reject_sigma``,
 planes keep their parameters through the plane map) -> solve again.  A round that changes
@@ -84,6 +86,9 @@ from msg_adapters.containers import FrameAngles, ImuSamples, PoseSamples
 AXIS_HOLD_SIGMA = 1e-4  # m, the GNSS lever arm's vertical component is held at its step-3 value
 
 JOINT_GLOBALS = GLOBALS + (L_SCANNER, BORESIGHT)
+# relative accuracy (of the quadratic model's decrease) of the CG steps in the rounds before the
+# last; the final round keeps the solver's own (1e-12), and its steps need one CG iteration anyway
+_ROUND_CG_TOLERANCE = 1e-6
 _INIT_SAMPLE_RATE_HZ = 100.0  # initial-trajectory samples handed to build_gnss_imu_problem
 
 
@@ -463,6 +468,7 @@ def adjust_joint(
     loss = make_loss(lcfg.plane_robust_loss, lcfg.plane_robust_threshold)
     lm_opts = lm.LmOptions(max_iterations=min(cfg.solver.max_iterations, max(1, lcfg.plane_round_max_iterations)),
                            tolerance=cfg.solver.tolerance, min_decrease=cfg.solver.min_cost_decrease,
+                           cg_tolerance=_ROUND_CG_TOLERANCE,
                            final_normal_equations=False)  # intermediate rounds need no information matrix
     t0 = time.perf_counter()
     if len(feats):

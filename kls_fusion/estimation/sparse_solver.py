@@ -83,6 +83,7 @@ class SpdFactorizer:
         self._cols_src: np.ndarray | None = None
         self._diag_src: np.ndarray | None = None  # positions (in src order) of the diagonal
         self._dst: np.ndarray | None = None  # their positions in _keys
+        self._perm: np.ndarray | None = None  # the AMD order of the first pattern (reused as it grows)
         self.n_symbolic = 0
 
     def with_last(self, last: np.ndarray) -> "SpdFactorizer":
@@ -94,6 +95,7 @@ class SpdFactorizer:
         f._keys, f._M = self._keys, self._M
         f._indptr, f._indices_crc, f._src, f._dst = self._indptr, self._indices_crc, self._src, self._dst
         f._rows_src, f._cols_src, f._diag_src = self._rows_src, self._cols_src, self._diag_src
+        f._perm = self._perm
         return f
 
     @staticmethod
@@ -120,16 +122,18 @@ class SpdFactorizer:
         cm = cvxopt.cholmod
         n = self._M.size[0]
         self.n_symbolic += 1
+        # AMD once per factorizer: a pattern that grew by a few entries (GNSS epochs and plane
+        # features crossing a knot as the IMU delay changes) keeps the first pattern's order
+        if self._perm is None or self._perm.shape[0] != n:
+            self._perm = np.array(cvxopt.amd.order(self._M, "L"), dtype=np.int64).ravel()
+        perm = self._perm
         if self.last.size:
-            p_all = np.array(cvxopt.amd.order(self._M, "L"), dtype=np.int64).ravel()
             is_last = np.zeros(n, bool)
             is_last[self.last] = True
-            perm = np.concatenate([p_all[~is_last[p_all]], self.last]).astype(np.int64)
-            cm.options["nmethods"] = 1  # exactly this order (CHOLMOD would also try AMD)
+            perm = np.concatenate([perm[~is_last[perm]], self.last]).astype(np.int64)
             cm.options["postorder"] = False  # keep the trailing block last, in its order
-            self._F = cm.symbolic(self._M, p=cvxopt.matrix(perm), uplo="L")
-        else:
-            self._F = cm.symbolic(self._M, uplo="L")  # AMD
+        cm.options["nmethods"] = 1  # exactly this order (CHOLMOD would try orderings itself)
+        self._F = cm.symbolic(self._M, p=cvxopt.matrix(perm), uplo="L")
 
     def _pattern(self, A: sp.csc_matrix) -> None:
         """Make _M's pattern cover A's lower triangle; cache where A's entries go."""

@@ -74,7 +74,8 @@ def lm_printer(run: Run, step: str) -> Callable[[dict[str, Any]], None]:
         change = f" ({100.0 * (cost - last[0]) / max(last[0], 1e-300):+.4f} %)" if last else ""
         last[:] = [cost]
         lam = h.get("lambda") or 0.0
-        run.log(f"[{step}] LM iteration {h['iteration']}: cost {cost:.6g}{change}, lambda {lam:.1e}, "
+        cg = f", {h['cg_iterations']} CG" if h.get("cg_iterations") is not None else ""
+        run.log(f"[{step}] LM iteration {h['iteration']}: cost {cost:.6g}{change}, lambda {lam:.1e}{cg}, "
                 f"{h['time_s']:.1f} s")
 
     return show
@@ -202,9 +203,10 @@ def _bag_point_count(run: Run) -> int:
 def step_features(run: Run, traj_res: Any, name: str = "features") -> Any:
     """Steps 4-5: georeference each segment's points through ``traj_res`` (step 3, or the previous
     step 6 with its scanner mount), extract plane features."""
-    from kls_fusion.lidar.features import PlaneFeatures, extract_features
+    from kls_fusion.lidar.features import PlaneFeatures
     from kls_fusion.lidar.segments import make_segments, split_by_segment
     from kls_fusion.pipeline.progress import Progress
+    from kls_fusion.pipeline.workers import ordered_map
 
     def compute() -> Any:
         cfg = run.cfg
@@ -216,18 +218,21 @@ def step_features(run: Run, traj_res: Any, name: str = "features") -> Any:
         parts = []
         n_points = 0
         with Progress("features", total=max(_bag_point_count(run), 1), unit="msg") as bar:
-            last = 0
-            for sid, scan in split_by_segment(scans, segments):
-                bar.update(scans.n_messages - last)
-                last = scans.n_messages
-                inside = (scan.t_ns >= t0) & (scan.t_ns <= t1)
-                stride = -(-int(np.count_nonzero(inside)) // max(cfg.lidar.feature_max_points, 1))
-                if stride > 1:
-                    inside[np.arange(len(scan)) % stride != 0] = False
-                if np.count_nonzero(inside) < cfg.lidar.feature_min_points:
-                    continue
-                feats, _ = extract_features(scan.select(inside), traj, mount, cfg.lidar, segment=sid)
-                n_points += int(np.count_nonzero(inside))
+            def segment_scans() -> Any:
+                last = 0
+                for sid, scan in split_by_segment(scans, segments):
+                    bar.update(scans.n_messages - last)
+                    last = scans.n_messages
+                    inside = (scan.t_ns >= t0) & (scan.t_ns <= t1)
+                    stride = -(-int(np.count_nonzero(inside)) // max(cfg.lidar.feature_max_points, 1))
+                    if stride > 1:
+                        inside[np.arange(len(scan)) % stride != 0] = False
+                    if np.count_nonzero(inside) >= cfg.lidar.feature_min_points:
+                        yield sid, scan.select(inside)
+
+            for n_used, feats in ordered_map(_segment_features, segment_scans(), (traj, mount, cfg.lidar),
+                                             cfg.lidar.workers):
+                n_points += n_used
                 if len(feats):
                     parts.append(feats)
         for w in scans.warnings:
@@ -245,6 +250,15 @@ def step_features(run: Run, traj_res: Any, name: str = "features") -> Any:
     if len(res["features"]) == 0:
         run.warn("no plane features were found: the LiDAR cannot constrain the trajectory (open field?)")
     return res["features"]
+
+
+def _segment_features(context: Any, item: tuple[int, Any]) -> tuple[int, Any]:
+    """(points used, plane features) of one segment (a worker task of step 5)."""
+    from kls_fusion.lidar.features import extract_features
+
+    traj, mount, lcfg = context
+    sid, scan = item
+    return len(scan), extract_features(scan, traj, mount, lcfg, segment=sid)[0]
 
 
 def step_joint(run: Run, traj_res: Any, features: Any, name: str = "joint") -> Any:
@@ -275,9 +289,9 @@ def mount_of(run: Run, res: Any) -> Any:
 def step_cloud(run: Run, res: Any, name: str = "cloud.laz") -> Path:
     """Step 7: every point through the final trajectory into a LAS 1.4 / LAZ file with time, intensity, rotation id."""
     from kls_fusion.io.clouds import CloudCRS, CloudWriter
-    from kls_fusion.lidar.georeference import georeference
-    from kls_fusion.lidar.segments import assign_segments, make_segments
+    from kls_fusion.lidar.segments import make_segments
     from kls_fusion.pipeline.progress import Progress
+    from kls_fusion.pipeline.workers import ordered_map
 
     cfg = run.cfg
     traj = pose_grid(run, res)
@@ -292,30 +306,58 @@ def step_cloud(run: Run, res: Any, name: str = "cloud.laz") -> Path:
     scans = _scans_in(run, res)
     sample_xyz, sample_t = [], []
     every = 997  # a prime stride: about 0.1 % of the points for the report's top view
+    context = (traj, mount, cfg.lidar.min_range, cfg.lidar.max_range, t0, t1, segments,
+               run.frame if epsg else None, epsg)
     with CloudWriter(path, crs=crs, rotation_id=True) as writer, \
             Progress("cloud", total=max(_bag_point_count(run), 1), unit="msg") as bar:
-        for scan in scans:
-            bar.update(1)
-            rng = np.linalg.norm(scan.xyz, axis=1)
-            keep = (scan.t_ns >= t0) & (scan.t_ns <= t1) & (rng >= cfg.lidar.min_range) & (rng <= cfg.lidar.max_range)
-            if not np.any(keep):
+        def batches() -> Any:  # consecutive messages, about CLOUD_BATCH_POINTS points each
+            group: list[Any] = []
+            size = 0
+            for scan in scans:
+                bar.update(1)
+                group.append(scan)
+                size += len(scan)
+                if size >= CLOUD_BATCH_POINTS:
+                    yield group
+                    group, size = [], 0
+            if group:
+                yield group
+
+        for xyz, t_ns, intensity, rotation_id in ordered_map(_georeference_batch, batches(), context,
+                                                             cfg.lidar.workers):
+            if len(xyz) == 0:
                 continue
-            scan = scan.select(keep)
-            xyz = np.ascontiguousarray(georeference(scan.t_ns, scan.xyz, traj, mount))
-            if epsg:
-                xyz = run.frame.enu_to_crs(xyz, epsg)
-            writer.write(xyz, t_ns=scan.t_ns, intensity=scan.intensity,
-                         rotation_id=assign_segments(scan.t_ns, segments).astype(np.uint32))
+            writer.write(xyz, t_ns=t_ns, intensity=intensity, rotation_id=rotation_id)
             pick = slice((-n) % every, None, every)
             sample_xyz.append(xyz[pick])
-            sample_t.append(scan.t_ns[pick])
-            n += len(scan)
+            sample_t.append(t_ns[pick])
+            n += len(xyz)
     if sample_xyz:
         run.results["cloud_sample"] = (np.concatenate(sample_xyz), np.concatenate(sample_t))
     run.report.setdefault("cloud", {})[name] = {"points": n, "crs": crs.describe(),
                                                 "seconds": time.perf_counter() - t_start}
     run.log(f"[cloud] {n} points -> {path}")
     return path
+
+
+CLOUD_BATCH_POINTS = 500_000  # points per worker task of step 7 (and per LAZ write: chunks compress in parallel)
+
+
+def _georeference_batch(context: Any, scans: list[Any]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(xyz, t_ns, intensity, rotation id) of a batch of messages in the output frame (a worker task of
+    step 7): points outside the trajectory's time range or the range limits are dropped."""
+    from kls_fusion.lidar.georeference import georeference
+    from kls_fusion.lidar.segments import assign_segments
+
+    traj, mount, min_range, max_range, t0, t1, segments, frame, epsg = context
+    scan = scans[0] if len(scans) == 1 else type(scans[0]).concat(scans)
+    rng = np.linalg.norm(scan.xyz, axis=1)
+    keep = (scan.t_ns >= t0) & (scan.t_ns <= t1) & (rng >= min_range) & (rng <= max_range)
+    scan = scan.select(keep)
+    xyz = np.ascontiguousarray(georeference(scan.t_ns, scan.xyz, traj, mount))
+    if epsg:
+        xyz = frame.enu_to_crs(xyz, epsg)
+    return xyz, scan.t_ns, scan.intensity, assign_segments(scan.t_ns, segments).astype(np.uint32)
 
 
 def output_times(run: Run, res: Any) -> np.ndarray:

@@ -48,6 +48,9 @@ def bag_fingerprint(bag: Path) -> str:
     return h.hexdigest()[:16]
 
 
+NOT_IN_RESULTS = ("lidar.workers",)  # config keys left out of the step fingerprints
+
+
 class Workspace:
     """Step folders under ``out`` with fingerprints for resuming."""
 
@@ -67,6 +70,9 @@ class Workspace:
 
     def fingerprint(self, step: str, sections: tuple[str, ...]) -> str:
         parts = {s: dataclasses.asdict(getattr(self.cfg, s)) for s in sections}
+        for key in NOT_IN_RESULTS:  # settings that change how a step runs, not what it gives
+            section, name = key.split(".")
+            parts.get(section, {}).pop(name, None)
         text = json.dumps({"step": step, "upstream": self._chain, "config": parts}, sort_keys=True)
         return hashlib.sha256(text.encode()).hexdigest()[:16]
 
