@@ -40,6 +40,10 @@ kls_fusion:
       float_max_sigma_h: 0.5
       float_weight: 0.1
       robust_loss: huber
+      # RTK errors are mostly slowly varying (multipath, residual atmosphere): this part of each
+      # fix's sigma is a Gauss-Markov bias with this correlation time, the rest white
+      correlated_fraction: 0.7
+      correlation_time_s: 120.0
     solver:
       knot_spacing_s: 0.0      # 0 = IMU period
       bias_knot_spacing_s: 1.0

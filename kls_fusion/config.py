@@ -117,6 +117,13 @@ class GnssConfig:
     default_sigma_v: float = 0.04
     robust_loss: str = "huber"  # huber | cauchy | none
     robust_threshold: float = 3.0  # in sigma units
+    # time-correlated errors (estimation/gnss_bias.py): this fraction of each epoch's sigma is a
+    # first-order Gauss-Markov bias with this correlation time, the rest white; 0 = white errors only.
+    # RTK errors are mostly slowly varying (multipath, residual atmosphere): on the full car run
+    # 0.7 / 120 s took step 6 from 17.2 to 14.2 mm (the planes tie passes minutes apart)
+    correlated_fraction: float = 0.7
+    correlation_time_s: float = 120.0
+    bias_knot_spacing_s: float = 5.0
 
 
 @dataclass(frozen=True)
@@ -312,7 +319,9 @@ _CHOICES = {
     "lidar.time_convention": ("auto", "relative_s", "relative_ns", "absolute_s", "header"),
     "lidar.segment": ("half", "full"),
 }
-_POSITIVE = {"live.nhc_sigma_lateral_mps", "live.nhc_sigma_vertical_mps", "lidar.workers"}  # > 0
+_POSITIVE = {"live.nhc_sigma_lateral_mps", "live.nhc_sigma_vertical_mps", "lidar.workers",
+             "gnss.correlation_time_s", "gnss.bias_knot_spacing_s"}  # > 0
+_UNIT_INTERVAL = {"gnss.correlated_fraction"}  # in [0, 1)
 _NON_NEGATIVE = {"live.nhc_min_speed_mps"}  # >= 0, beside the suffixes below
 _NON_NEGATIVE_SUFFIXES = ("_sigma", "_density", "_random_walk", "_instability", "_ppm", "_hz", "_s", "_mb")
 
@@ -383,6 +392,8 @@ def _check_value(key: str, value: Any) -> None:
         raise ConfigError(f"config key '{key}': must not be negative, got {value!r}")
     if key in _POSITIVE and not value > 0:
         raise ConfigError(f"config key '{key}': must be positive, got {value!r}")
+    if key in _UNIT_INTERVAL and not 0.0 <= value < 1.0:
+        raise ConfigError(f"config key '{key}': must be in [0, 1), got {value!r}")
 
 
 def config_from_dict(data: Any) -> Config:

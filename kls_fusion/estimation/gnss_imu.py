@@ -31,9 +31,11 @@ from kls_fusion.estimation import covariance as cov_mod
 from kls_fusion.estimation import lm
 from kls_fusion.estimation.bias_model import bias_grid, random_walk_prior, turn_on_prior
 from kls_fusion.estimation.bspline import RdSpline, basis_weights, fit_grid
+from kls_fusion.estimation.gnss_bias import GaussMarkovPrior, gnss_bias_model
 from kls_fusion.estimation.gnss_residuals import GnssResidual, whitening
 from kls_fusion.estimation.imu_residuals import ImuResidual
 from kls_fusion.estimation.motion_prior import AngularAccelerationPrior, JerkPrior
+from kls_fusion.estimation.preprocess import QUALITY_FIXED
 from kls_fusion.estimation.problem import (
     JacobianBlock,
     Linearization,
@@ -244,7 +246,9 @@ def build_gnss_imu_problem(imu: ImuSamples, epochs: Any, cfg: Config, local_fram
     if np.count_nonzero(use) < 3:
         raise DataError(f"topic {cfg.topics.gnss}: {int(np.count_nonzero(use))} usable GNSS epochs within the IMU "
                         "time range; at least 3 are needed")
-    sqrt_info = whitening(epochs.cov[use], epochs.weight[use], epochs.t_ns[use])
+    frac = float(cfg.gnss.correlated_fraction)
+    # with a correlated part, the white part of each epoch's covariance is (1 - f^2) Sigma
+    sqrt_info = whitening(epochs.cov[use] * (1.0 - frac * frac), epochs.weight[use], epochs.t_ns[use])
 
     # initial trajectory -> control points by least squares
     t_init = model.seconds(poses.t_ns) + delay0  # physical -> IMU-clock spline time
@@ -296,8 +300,13 @@ def build_gnss_imu_problem(imu: ImuSamples, epochs: Any, cfg: Config, local_fram
     lat0 = np.radians(local_frame.origin_lla[0])
     prob.add_residual(ImuResidual(model, t_imu, imu.gyro, imu.accel, sigma_g, sigma_a, earth_rate_enu(lat0),
                                   local_frame.origin_lla))
+    bias = gnss_bias_model(cfg.gnss, t_g[use], epochs.cov[use], epochs.quality[use] == QUALITY_FIXED) \
+        if frac > 0 else None
+    if bias is not None:
+        prob.add_parameter(bias.parameter())
+        prob.add_residual(GaussMarkovPrior(bias))
     prob.add_residual(GnssResidual(model, t_g[use], epochs.enu[use], sqrt_info,
-                                   make_loss(cfg.gnss.robust_loss, cfg.gnss.robust_threshold)))
+                                   make_loss(cfg.gnss.robust_loss, cfg.gnss.robust_threshold), bias=bias))
     prob.add_residual(random_walk_prior("gyro_bias_random_walk", GYRO_BIAS, bgrid, cfg.imu.gyro_bias_random_walk))
     prob.add_residual(random_walk_prior("accel_bias_random_walk", ACCEL_BIAS, bgrid, cfg.imu.accel_bias_random_walk))
     prob.add_residual(turn_on_prior("gyro_bias_turn_on", GYRO_BIAS, cfg.imu.gyro_turn_on_bias_sigma))

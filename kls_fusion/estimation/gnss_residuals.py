@@ -1,6 +1,7 @@
 """GNSS antenna position residuals (paper eq. 2.3; MATH.md "GNSS").
 
-``p~ = p(t) + R(t) l_g + e``, ``e ~ N(0, Sigma / weight)``; t is the fix stamp (physical
+``p~ = p(t) + R(t) l_g [+ b(t)] + e``, ``e ~ N(0, Sigma / weight)`` (b: the optional
+time-correlated bias of :mod:`kls_fusion.estimation.gnss_bias`); t is the fix stamp (physical
 time, no delay of its own), evaluated on the splines at ``TrajectoryModel.spline_time(t)``
 (``t + delta`` in the IMU-clock time base, where
 ``dr/d delta = sqrt(weight) L^-1 (v + R (omega x l_g))``).
@@ -20,6 +21,7 @@ from typing import Mapping
 import numpy as np
 
 from kls_fusion.errors import DataError
+from kls_fusion.estimation.gnss_bias import GNSS_BIAS, GnssBiasModel
 from kls_fusion.estimation.problem import JacobianBlock, Linearization, ParameterBlock, RobustLoss
 from kls_fusion.estimation.trajectory import (
     IMU_DELAY,
@@ -68,8 +70,10 @@ class GnssResidual:
         sqrt_info: np.ndarray,
         loss: RobustLoss | None,
         name: str = "gnss",
+        bias: GnssBiasModel | None = None,
     ) -> None:
         self.model = model
+        self.bias = bias  # time-correlated error process (parameter GNSS_BIAS), or None
         self.t_s = np.asarray(t_s, dtype=float)
         self.enu = np.asarray(enu, dtype=float)
         self.sqrt_info = np.asarray(sqrt_info, dtype=float)
@@ -117,6 +121,9 @@ class GnssResidual:
         w = ws[0]
         lg = params[L_GNSS].value.reshape(3)
         e = p + rot.R @ lg - self.enu
+        with_bias = self.bias is not None and GNSS_BIAS in params
+        if with_bias:
+            e = e + self.bias.evaluate(params[GNSS_BIAS].value, self.t_s)
         r = np.einsum("nij,nj->ni", self.sqrt_info, e)
         if not jacobians:
             return Linearization(r, [], e)
@@ -132,6 +139,8 @@ class GnssResidual:
             JacobianBlock(ROTATION, cr, vr),
             JacobianBlock(L_GNSS, np.broadcast_to(np.arange(3), (n, 3)), vl),
         ]
+        if with_bias and not params[GNSS_BIAS].fixed:
+            blocks.append(self.bias.jacobian(self.sqrt_info, self.t_s))
         if with_delay:
             de = v + np.einsum("nij,nj->ni", rot.R, np.cross(rot.omega, lg))
             vd = np.einsum("nij,nj->ni", self.sqrt_info, de)[:, :, None]

@@ -36,8 +36,8 @@ from kls_fusion.estimation.trajectory import (
     POSITION_ORDER,
     ROTATION,
     ROTATION_ORDER,
+    StickyWindows,
     TrajectoryModel,
-    spline_columns,
 )
 from kls_fusion.geometry import so3
 
@@ -82,6 +82,8 @@ class PlaneBlock:
         self.loss = loss
         self.name = name
         self.groups = {name: slice(0, 3), f"{name}_offset": slice(0, 1), f"{name}_tilt": slice(1, 3)}
+        # the IMU delay moves the features along the splines: keep the pattern (StickyWindows)
+        self._windows = {POSITION: StickyWindows(POSITION_ORDER), ROTATION: StickyWindows(ROTATION_ORDER)}
 
     # ------------------------------------------------------------------ state helpers
 
@@ -136,9 +138,13 @@ class PlaneBlock:
         vp = np.concatenate([J_pos * w[:, l, None, None] for l in range(POSITION_ORDER)], axis=2)
         vr = np.concatenate([J_rot @ rot.J_R[:, l] for l in range(ROTATION_ORDER)], axis=2)
         eye3 = np.broadcast_to(np.arange(3), (K, 3))
+        grid = m.grid
+        frac = np.mod((m.spline_time(self.t_s, params) - grid.t0_s) / grid.dt_s, 1.0)
+        cp, vp = self._windows[POSITION].place(start_p, frac, vp, params[POSITION].value.shape[0])
+        cr, vr = self._windows[ROTATION].place(rot.start, frac, vr, params[ROTATION].value.shape[0])
         blocks = [
-            JacobianBlock(POSITION, spline_columns(start_p, POSITION_ORDER), vp),
-            JacobianBlock(ROTATION, spline_columns(rot.start, ROTATION_ORDER), vr),
+            JacobianBlock(POSITION, cp, vp),
+            JacobianBlock(ROTATION, cr, vr),
             JacobianBlock(L_SCANNER, eye3, W @ pr.J_lever),
             JacobianBlock(BORESIGHT, eye3, W @ pr.J_boresight),
             JacobianBlock(PLANES, rows.plane[:, None] * 3 + np.arange(3)[None, :], W @ pr.J_plane),

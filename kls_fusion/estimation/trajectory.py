@@ -96,3 +96,65 @@ def spline_columns(start: np.ndarray, order: int, dim: int = 3) -> np.ndarray:
     """(n, order*dim) local tangent columns of control points start..start+order-1."""
     cols = (start[:, None, None] + np.arange(order)[None, :, None]) * dim + np.arange(dim)[None, None, :]
     return cols.reshape(start.shape[0], order * dim)
+
+
+class StickyWindows:
+    """Spline Jacobian columns whose sparsity pattern survives small shifts of the times.
+
+    A measurement at spline time t touches the ``order`` control points from its segment's
+    start; when t moves across a knot (the IMU delay changes, moving every scanner feature
+    along the splines) it touches a new one, the normal matrix gets a new entry, and the
+    sparse Cholesky's symbolic analysis is redone (on the full car run ~15 s per LM iteration).
+    Here every row gets a window of ``order + 1`` control points, fixed at its first
+    linearization: rows within ``margin`` (fraction of a knot spacing) of a knot hold the
+    neighbour across it as a structural entry (value 1e-100, whose square stays above
+    underflow); the others hold an exact zero there, which the problem drops -- so only the
+    rows that may cross a knot widen the pattern.  A row that moves out of its window is
+    re-based (its pattern changes once), and with it every row that has come near a knot
+    since its reference.
+    """
+
+    def __init__(self, order: int, margin: float = 0.05) -> None:
+        self.order = order
+        self.margin = margin
+        self.base: np.ndarray | None = None  # (n,) first control point of each row's window
+        self.padded: np.ndarray | None = None  # (n,) rows holding the structural neighbour
+
+    def _reference(self, start: np.ndarray, frac: np.ndarray, m_ctrl: int) -> tuple[np.ndarray, np.ndarray]:
+        left = frac < self.margin
+        padded = left | (frac > 1.0 - self.margin)
+        base = np.clip(start - left.astype(np.int64), 0, max(m_ctrl - self.order - 1, 0))
+        return base, padded
+
+    def place(self, start: np.ndarray, frac: np.ndarray, vals: np.ndarray, m_ctrl: int,
+              dim: int = 3) -> tuple[np.ndarray, np.ndarray]:
+        """(cols (n, (order+1) dim), vals (n, rows, (order+1) dim)) for the current segment starts
+        ``start`` (n,), the times' fractions of a knot spacing ``frac`` (n,) and the Jacobian
+        values ``vals`` (n, rows, order dim) of control points start..start+order-1."""
+        n = start.shape[0]
+        if self.base is None or self.base.shape[0] != n:
+            self.base, self.padded = self._reference(start, frac, m_ctrl)
+        off = start - self.base
+        out_of_window = (off < 0) | (off > 1)
+        if np.any(out_of_window):
+            # the pattern changes anyway: take along the rows that have come near a knot since
+            # their reference (a large first step in the delay), so that they do not cross later
+            near_left, near_right = frac < self.margin, frac > 1.0 - self.margin
+            redo = out_of_window | (near_left & (off == 0)) | (near_right & (off == 1))
+            b, p = self._reference(start[redo], frac[redo], m_ctrl)
+            self.base = self.base.copy()
+            self.padded = self.padded | (near_left & (off == 1)) | (near_right & (off == 0))
+            self.base[redo], self.padded[redo] = b, p
+            off = start - self.base
+        width = (self.order + 1) * dim
+        out = np.zeros((n, vals.shape[1], width))
+        used = vals.copy()
+        used[used == 0.0] = 1e-100  # an exact zero (a time on a knot) would leave the pattern too
+        slots = (off[:, None] * dim + np.arange(self.order * dim)[None, :])  # (n, order dim)
+        np.put_along_axis(out, np.broadcast_to(slots[:, None, :], used.shape), used, axis=2)
+        spare = np.where(off == 0, self.order, 0)  # the slot not used by this row
+        spare_cols = spare[:, None] * dim + np.arange(dim)[None, :]
+        fill = np.where(self.padded, 1e-100, 0.0)[:, None, None]
+        np.put_along_axis(out, np.broadcast_to(spare_cols[:, None, :], (n, vals.shape[1], dim)),
+                          np.broadcast_to(fill, (n, vals.shape[1], dim)), axis=2)
+        return spline_columns(self.base, self.order + 1, dim), out

@@ -133,6 +133,7 @@ def run() -> dict:
                     "boresight_sigma_deg": 0.5},
         lidar={"match_max_distance": 0.3},  # the gate must cover the initial error (0.5 deg at 15 m)
         solver={"max_bias_sigma_knots": 4},
+        gnss={"correlated_fraction": 0.0},  # the synthetic fixes have white errors
     )
     step3 = adjust_gnss_imu(ds.imu, ds.epochs, cfg, ds.frame, perturbed_init(ds, pos_err=0.05, rot_err_deg=0.3))
     with warnings.catch_warnings():

@@ -25,6 +25,8 @@ def _value(key: str, ann: Any, default: Any) -> st.SearchStrategy[Any]:
     if key == "frame.origin_lla":
         return st.one_of(st.just([]), st.tuples(st.floats(-90, 90), st.floats(-180, 180),
                                                 st.floats(-500, 5000)).map(list))
+    if key in config_module._UNIT_INTERVAL:
+        return st.floats(0.0, 0.99)
     if ann is bool:
         return st.booleans()
     if ann is int:
@@ -92,6 +94,9 @@ def test_load_dump_roundtrip(tmp_path: Path, data: dict[str, Any]) -> None:
         ({"imu": {"gyro_noise_density": float("nan")}}, "imu.gyro_noise_density"),
         ({"frame": {"origin_lla": [95.0, 0.0, 0.0]}}, "frame.origin_lla"),
         ({"lidar": 3}, "lidar"),
+        ({"gnss": {"correlated_fraction": 1.0}}, "gnss.correlated_fraction"),  # all-bias: no white part
+        ({"gnss": {"correlation_time_s": 0.0}}, "gnss.correlation_time_s"),
+        ({"lidar": {"workers": 0}}, "lidar.workers"),
     ],
 )
 def test_errors_name_the_key(data: dict[str, Any], key: str) -> None:

@@ -1,0 +1,70 @@
+"""The Gauss-Markov GNSS bias: Jacobians, the process statistics of its prior, the white /
+correlated covariance split, and that it stays at zero without anything to separate it."""
+from __future__ import annotations
+
+import numpy as np
+
+from kls_fusion.estimation.gnss_bias import GNSS_BIAS, GaussMarkovPrior, GnssBiasModel, gnss_bias_model
+from kls_fusion.estimation.gnss_residuals import GnssResidual, whitening
+from kls_fusion.estimation.problem import ParameterBlock
+
+from test_imu_gnss_residual_jacobians import _check_block, _params, _times  # noqa: E402  (same folder)
+
+
+def _bias_params(model_b: GnssBiasModel, params: dict, seed: int) -> dict:
+    out = dict(params)
+    blk = model_b.parameter()
+    blk.value = 0.01 * np.random.default_rng(seed).normal(size=blk.value.shape)
+    out[GNSS_BIAS] = blk
+    return out
+
+
+def test_gnss_residual_with_bias_jacobians_and_value() -> None:
+    model, params = _params(2)
+    t = _times(model, 9, 5)
+    bm = GnssBiasModel.covering(float(t.min()), float(t.max()), 0.05, np.array([0.01, 0.01, 0.02]), 120.0)
+    params = _bias_params(bm, params, 1)
+    cov = np.array([np.diag([1e-4, 2e-4, 5e-4]) for _ in t])
+    enu = model.position(params).evaluate(t)
+    blk = GnssResidual(model, t, enu, whitening(cov), None, bias=bm)
+    _check_block(blk, params)
+    # the residual is the antenna model plus the linearly interpolated bias
+    plain = GnssResidual(model, t, enu, whitening(cov), None).linearize(params, False).raw
+    with_b = blk.linearize(params, False).raw
+    b = params[GNSS_BIAS].value
+    k = np.floor((t - bm.t0_s) / bm.dt_s).astype(int)
+    u = (t - bm.t0_s) / bm.dt_s - k
+    assert np.allclose(with_b - plain, (1 - u)[:, None] * b[k] + u[:, None] * b[k + 1])
+
+
+def test_gauss_markov_prior_jacobian_and_whitening_of_a_simulated_process() -> None:
+    sigma = np.array([0.01, 0.012, 0.02])
+    bm = GnssBiasModel(0.0, 5.0, 4000, sigma, 120.0)
+    prior = GaussMarkovPrior(bm)
+    params = {GNSS_BIAS: ParameterBlock(GNSS_BIAS, np.zeros((bm.m, 3)))}
+    small = GnssBiasModel(0.0, 5.0, 6, sigma, 120.0)
+    _check_block(GaussMarkovPrior(small), _bias_params(small, {}, 2))
+    # a process drawn with the model's own statistics whitens to unit variance
+    rng = np.random.default_rng(3)
+    b = np.zeros((bm.m, 3))
+    b[0] = sigma * rng.normal(size=3)
+    for k in range(1, bm.m):
+        b[k] = bm.phi * b[k - 1] + sigma * np.sqrt(1 - bm.phi**2) * rng.normal(size=3)
+    params[GNSS_BIAS].value = b
+    r = prior.linearize(params, False).r
+    assert np.allclose(np.std(r, axis=0), 1.0, atol=0.04)
+    assert np.allclose(np.std(b, axis=0) / sigma, 1.0, atol=0.25)  # stationary 1-sigma
+
+
+def test_bias_sigma_from_the_fixed_epochs() -> None:
+    class G:
+        correlated_fraction, correlation_time_s, bias_knot_spacing_s = 0.7, 120.0, 5.0
+
+    t = np.linspace(0.0, 60.0, 421)
+    cov = np.array([np.diag([0.015**2, 0.015**2, 0.03**2])] * 421)
+    cov[::10] *= 100.0  # float epochs
+    fixed = np.ones(421, bool)
+    fixed[::10] = False
+    bm = gnss_bias_model(G, t, cov, fixed)
+    assert np.allclose(bm.sigma, 0.7 * np.array([0.015, 0.015, 0.03]))
+    assert bm.knot_times()[0] == 0.0 and bm.knot_times()[-1] >= 60.0 and bm.m == 14
