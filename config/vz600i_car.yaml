@@ -41,7 +41,7 @@ kls_fusion:
       float_weight: 0.1
       robust_loss: huber
       # RTK errors are mostly slowly varying (multipath, residual atmosphere): this part of each
-      # fix's sigma is a Gauss-Markov bias with this correlation time, the rest white
+      # fix's variance is a Gauss-Markov bias with this correlation time, the rest white
       correlated_fraction: 0.7
       correlation_time_s: 120.0
     solver:

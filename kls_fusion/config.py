@@ -117,10 +117,10 @@ class GnssConfig:
     default_sigma_v: float = 0.04
     robust_loss: str = "huber"  # huber | cauchy | none
     robust_threshold: float = 3.0  # in sigma units
-    # time-correlated errors (estimation/gnss_bias.py): this fraction of each epoch's sigma is a
+    # time-correlated errors (estimation/gnss_bias.py): this fraction of each epoch's variance is a
     # first-order Gauss-Markov bias with this correlation time, the rest white; 0 = white errors only.
-    # RTK errors are mostly slowly varying (multipath, residual atmosphere): on the full car run
-    # 0.7 / 120 s took step 6 from 17.2 to 14.2 mm (the planes tie passes minutes apart)
+    # RTK errors are mostly slowly varying (multipath, residual atmosphere); the planes can then tie
+    # together passes of a place minutes apart
     correlated_fraction: float = 0.7
     correlation_time_s: float = 120.0
     bias_knot_spacing_s: float = 5.0

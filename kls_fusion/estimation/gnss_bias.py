@@ -1,9 +1,9 @@
 """Time-correlated GNSS errors: a first-order Gauss-Markov bias of the antenna position.
 
 RTK positions are not white: multipath and residual atmospheric errors hold for minutes.  With
-``gnss.correlated_fraction = f > 0`` the receiver's covariance Sigma of each epoch is split into a
-white part ``(1 - f^2) Sigma`` and a bias ``b(t)`` (per map axis, standard deviation
-``f * sigma_axis`` with sigma_axis the median 1-sigma of the fixed epochs) that follows
+``gnss.correlated_fraction = f > 0`` (a fraction of the variance) the receiver's covariance Sigma of
+each epoch is split into a white part ``(1 - f) Sigma`` and a bias ``b(t)`` (per map axis, standard
+deviation ``sqrt(f) sigma_axis`` with sigma_axis the median 1-sigma of the fixed epochs) that follows
 
     b_k = phi b_{k-1} + w_k,  phi = exp(-dt / tau),  w_k ~ N(0, sigma_b^2 (1 - phi^2)),
 
@@ -77,10 +77,10 @@ class GnssBiasModel:
 
 def gnss_bias_model(gcfg: Any, t_s: np.ndarray, cov: np.ndarray, fixed: np.ndarray) -> GnssBiasModel:
     """The bias process of the epochs at t_s (n,) with covariances (n, 3, 3) from the ``gnss``
-    config section: sigma per axis = correlated_fraction x the median 1-sigma of the fixed
+    config section: sigma per axis = sqrt(correlated_fraction) x the median 1-sigma of the fixed
     epochs (of all epochs when none is fixed)."""
     sel = fixed if np.any(fixed) else np.ones(len(t_s), bool)
-    sigma = gcfg.correlated_fraction * np.median(np.sqrt(np.diagonal(cov[sel], axis1=1, axis2=2)), axis=0)
+    sigma = np.sqrt(gcfg.correlated_fraction) * np.median(np.sqrt(np.diagonal(cov[sel], axis1=1, axis2=2)), axis=0)
     return GnssBiasModel.covering(float(np.min(t_s)), float(np.max(t_s)), gcfg.bias_knot_spacing_s, sigma,
                                   gcfg.correlation_time_s)
 

@@ -247,8 +247,8 @@ def build_gnss_imu_problem(imu: ImuSamples, epochs: Any, cfg: Config, local_fram
         raise DataError(f"topic {cfg.topics.gnss}: {int(np.count_nonzero(use))} usable GNSS epochs within the IMU "
                         "time range; at least 3 are needed")
     frac = float(cfg.gnss.correlated_fraction)
-    # with a correlated part, the white part of each epoch's covariance is (1 - f^2) Sigma
-    sqrt_info = whitening(epochs.cov[use] * (1.0 - frac * frac), epochs.weight[use], epochs.t_ns[use])
+    # with a correlated part (variance fraction f), the white part of each epoch's covariance is (1 - f) Sigma
+    sqrt_info = whitening(epochs.cov[use] * (1.0 - frac), epochs.weight[use], epochs.t_ns[use])
 
     # initial trajectory -> control points by least squares
     t_init = model.seconds(poses.t_ns) + delay0  # physical -> IMU-clock spline time

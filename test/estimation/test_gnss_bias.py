@@ -66,5 +66,5 @@ def test_bias_sigma_from_the_fixed_epochs() -> None:
     fixed = np.ones(421, bool)
     fixed[::10] = False
     bm = gnss_bias_model(G, t, cov, fixed)
-    assert np.allclose(bm.sigma, 0.7 * np.array([0.015, 0.015, 0.03]))
+    assert np.allclose(bm.sigma, np.sqrt(0.7) * np.array([0.015, 0.015, 0.03]))  # a variance fraction
     assert bm.knot_times()[0] == 0.0 and bm.knot_times()[-1] >= 60.0 and bm.m == 14
