@@ -36,7 +36,10 @@ class LmOptions:
     by factors of thousands even at lambda = 1e-9, so damping starts only after a rejected
     step (at lambda_restart) and returns to 0 below lambda_min; cg_tolerance / cg_max_iterations: the
     step is solved by conjugate gradients preconditioned with the Cholesky factor, to this
-    relative accuracy of the model decrease (see :func:`solve_pcg`); max_rejections: consecutive rejected steps before
+    relative accuracy of the model decrease (see :func:`solve_pcg`) -- ``cg_tolerance_far`` in the first
+    iteration and after one that decreased the cost by more than 1e-3 relative: far from the minimum an
+    inexact step costs nothing (the first step of the full car run's step 3 takes the cost from 386 058 to
+    3714; soft modes worth 1e-12 of that are found by the next steps); max_rejections: consecutive rejected steps before
     giving up; final_normal_equations: return H and g (for covariances)."""
 
     max_iterations: int = 20
@@ -46,6 +49,7 @@ class LmOptions:
     lambda_min: float = 1e-14
     lambda_restart: float = 1e-12
     cg_tolerance: float = 1e-12
+    cg_tolerance_far: float = 1e-6  # the CG accuracy while far from the minimum (inexact Newton)
     cg_max_iterations: int = 50
     lambda_max: float = 1e8
     max_rejections: int = 8
@@ -192,7 +196,9 @@ def solve(problem: Problem, options: LmOptions | None = None,
     factorizer = SpdFactorizer()
     ridge0 = 0.0  # a ridge once needed (numerically indefinite) is kept: the next matrices are alike
     damped_before = False  # an undamped (Gauss-Newton) step was rejected in this solve
+    rel = 1.0  # relative cost decrease of the previous iteration
     for it in range(1, opt.max_iterations + 1):
+        cg_tol = max(opt.cg_tolerance, opt.cg_tolerance_far) if rel > 1e-3 else opt.cg_tolerance
         t0 = time.perf_counter()
         H = g = None  # free the previous normal matrix before building the next
         J, r = problem.assemble(ev, release=True)
@@ -224,7 +230,7 @@ def solve(problem: Problem, options: LmOptions | None = None,
                 raise EstimationError("normal matrix is not positive definite even with a ridge of 1e-8; "
                                       "a parameter is not observable")
             ridge0 = ridge
-            y, n_cg = solve_pcg(matvec, chol, -gs, tol=opt.cg_tolerance, abs_tol=1e-3 * opt.min_decrease,
+            y, n_cg = solve_pcg(matvec, chol, -gs, tol=cg_tol, abs_tol=1e-3 * opt.min_decrease,
                                 max_iter=opt.cg_max_iterations)
             t_fact += time.perf_counter() - tf
             dx = S * y
