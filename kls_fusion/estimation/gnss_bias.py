@@ -2,8 +2,9 @@
 
 RTK positions are not white: multipath and residual atmospheric errors hold for minutes.  With
 ``gnss.correlated_fraction = f > 0`` (a fraction of the variance) the receiver's covariance Sigma of
-each epoch is split into a white part ``(1 - f) Sigma`` and a bias ``b(t)`` (per map axis, standard
-deviation ``sqrt(f) sigma_axis`` with sigma_axis the median 1-sigma of the fixed epochs) that follows
+each RTK-fixed epoch is split into a white part ``(1 - f) Sigma`` and a bias ``b(t)`` (per map axis,
+standard deviation ``sqrt(f) sigma_axis`` with sigma_axis the median 1-sigma of the fixed epochs; float
+epochs keep their whole covariance as white noise) that follows
 
     b_k = phi b_{k-1} + w_k,  phi = exp(-dt / tau),  w_k ~ N(0, sigma_b^2 (1 - phi^2)),
 

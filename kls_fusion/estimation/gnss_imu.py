@@ -247,8 +247,12 @@ def build_gnss_imu_problem(imu: ImuSamples, epochs: Any, cfg: Config, local_fram
         raise DataError(f"topic {cfg.topics.gnss}: {int(np.count_nonzero(use))} usable GNSS epochs within the IMU "
                         "time range; at least 3 are needed")
     frac = float(cfg.gnss.correlated_fraction)
-    # with a correlated part (variance fraction f), the white part of each epoch's covariance is (1 - f) Sigma
-    sqrt_info = whitening(epochs.cov[use] * (1.0 - frac), epochs.weight[use], epochs.t_ns[use])
+    fixed = np.asarray(epochs.quality)[use] == QUALITY_FIXED
+    # with a correlated part (variance fraction f), the white part of a fixed epoch's covariance is
+    # (1 - f) Sigma; float epochs keep theirs whole (their own, larger errors are not the fixed
+    # solution's bias: splitting them too would weight them 3x and let them pull the trajectory)
+    white = np.where(fixed, 1.0 - frac, 1.0)[:, None, None]
+    sqrt_info = whitening(epochs.cov[use] * white, epochs.weight[use], epochs.t_ns[use])
 
     # initial trajectory -> control points by least squares
     t_init = model.seconds(poses.t_ns) + delay0  # physical -> IMU-clock spline time
@@ -300,8 +304,7 @@ def build_gnss_imu_problem(imu: ImuSamples, epochs: Any, cfg: Config, local_fram
     lat0 = np.radians(local_frame.origin_lla[0])
     prob.add_residual(ImuResidual(model, t_imu, imu.gyro, imu.accel, sigma_g, sigma_a, earth_rate_enu(lat0),
                                   local_frame.origin_lla))
-    bias = gnss_bias_model(cfg.gnss, t_g[use], epochs.cov[use], epochs.quality[use] == QUALITY_FIXED) \
-        if frac > 0 else None
+    bias = gnss_bias_model(cfg.gnss, t_g[use], epochs.cov[use], fixed) if frac > 0 else None
     if bias is not None:
         prob.add_parameter(bias.parameter())
         prob.add_residual(GaussMarkovPrior(bias))

@@ -68,3 +68,30 @@ def test_bias_sigma_from_the_fixed_epochs() -> None:
     bm = gnss_bias_model(G, t, cov, fixed)
     assert np.allclose(bm.sigma, np.sqrt(0.7) * np.array([0.015, 0.015, 0.03]))  # a variance fraction
     assert bm.knot_times()[0] == 0.0 and bm.knot_times()[-1] >= 60.0 and bm.m == 14
+
+
+def test_problem_splits_only_the_fixed_epochs_and_adds_the_process() -> None:
+    import dataclasses
+
+    from gnss_imu_truth import make_dataset, perturbed_init
+
+    from kls_fusion.config import Config, replace
+    from kls_fusion.estimation.gnss_imu import build_gnss_imu_problem
+    from kls_fusion.estimation.preprocess import QUALITY_FIXED, QUALITY_FLOAT
+
+    ds = make_dataset(4.0, 200.0, 7.0, seed=1)
+    quality = np.full(len(ds.epochs), QUALITY_FIXED, dtype=np.asarray(ds.epochs.quality).dtype)
+    quality[::5] = QUALITY_FLOAT
+    epochs = dataclasses.replace(ds.epochs, quality=quality)
+    out = {}
+    for frac in (0.0, 0.7):
+        cfg = replace(Config(), imu={"rate_hz": 200.0}, gnss={"correlated_fraction": frac})
+        setup = build_gnss_imu_problem(ds.imu, epochs, cfg, ds.frame, perturbed_init(ds))
+        gnss = next(r for r in setup.problem.residuals if isinstance(r, GnssResidual))
+        out[frac] = (gnss.sqrt_info, gnss.bias, GNSS_BIAS in setup.problem.params,
+                     any(isinstance(r, GaussMarkovPrior) for r in setup.problem.residuals))
+    (w0, b0, p0, r0), (w7, b7, p7, r7) = out[0.0], out[0.7]
+    assert b0 is None and not p0 and not r0 and b7 is not None and p7 and r7
+    is_float = quality[np.asarray(ds.epochs.keep, bool)][: w0.shape[0]] == QUALITY_FLOAT
+    ratio = w7[:, 0, 0] / w0[:, 0, 0]  # information scale of the white part
+    assert np.allclose(ratio[is_float], 1.0) and np.allclose(ratio[~is_float], 1.0 / np.sqrt(0.3))
