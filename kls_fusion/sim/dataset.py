@@ -514,10 +514,10 @@ def nominal_config_dict(run: SimRun) -> dict[str, Any]:
             "boresight_rpy_deg": nom.boresight_rpy_deg.tolist(),
             "encoder_offset_deg": 0.0,
             "l_base_imu": nom.r_axis_imu.tolist(),
-            # a walker's heading is weak in GNSS/IMU, and the boresight about the head axis trades
-            # with it: the mount stays at its nominal values there (measured: 0.029 vs 0.078 deg)
-            "estimate_l_scanner": st.platform != "foot",
-            "estimate_boresight": st.platform != "foot",
+            # the mount is estimated on every platform: on the full foot run heading 0.0249 -> 0.0127 deg and
+            # roll/pitch 0.010 -> 0.0035 deg (on 60 s of walking the held mount had won: 0.029 vs 0.078 deg)
+            "estimate_l_scanner": True,
+            "estimate_boresight": True,
         },
         "imu": {
             "rate_hz": float(st.imu_rate_hz),
