@@ -514,10 +514,11 @@ def nominal_config_dict(run: SimRun) -> dict[str, Any]:
             "boresight_rpy_deg": nom.boresight_rpy_deg.tolist(),
             "encoder_offset_deg": 0.0,
             "l_base_imu": nom.r_axis_imu.tolist(),
-            # the mount is estimated on every platform: on the full foot run heading 0.0249 -> 0.0127 deg and
-            # roll/pitch 0.010 -> 0.0035 deg (on 60 s of walking the held mount had won: 0.029 vs 0.078 deg)
-            "estimate_l_scanner": True,
-            "estimate_boresight": True,
+            # a walker's heading is weak in GNSS/IMU, and the boresight about the head axis trades with
+            # it: the mount stays at its nominal values there (60 s walk: heading 0.029 vs 0.078 deg; full
+            # walk: estimating it gives heading 0.0127 vs 0.0249 deg but a cloud 14.9 vs 9.1 mm off the truth)
+            "estimate_l_scanner": st.platform != "foot",
+            "estimate_boresight": st.platform != "foot",
         },
         "imu": {
             "rate_hz": float(st.imu_rate_hz),
