@@ -23,7 +23,6 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from kls_fusion.errors import ConfigError
 from kls_fusion.estimation.problem import JacobianBlock, Linearization, ParameterBlock
 
 GNSS_BIAS = "gnss_bias"
@@ -42,8 +41,7 @@ class GnssBiasModel:
 
     @classmethod
     def covering(cls, t_start_s: float, t_end_s: float, dt_s: float, sigma: np.ndarray, tau_s: float) -> "GnssBiasModel":
-        if not (dt_s > 0 and tau_s > 0):
-            raise ConfigError(f"gnss.bias_knot_spacing_s ({dt_s}) and gnss.correlation_time_s ({tau_s}) must be > 0")
+        """Knots every dt_s > 0 over [t_start_s, t_end_s] (the config's positivity rules hold dt_s, tau_s)."""
         m = int(np.floor((t_end_s - t_start_s) / dt_s)) + 2
         return cls(float(t_start_s), float(dt_s), m, np.asarray(sigma, float).reshape(3), float(tau_s))
 

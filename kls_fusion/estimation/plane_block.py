@@ -138,8 +138,7 @@ class PlaneBlock:
         vp = np.concatenate([J_pos * w[:, l, None, None] for l in range(POSITION_ORDER)], axis=2)
         vr = np.concatenate([J_rot @ rot.J_R[:, l] for l in range(ROTATION_ORDER)], axis=2)
         eye3 = np.broadcast_to(np.arange(3), (K, 3))
-        grid = m.grid
-        frac = np.mod((m.spline_time(self.t_s, params) - grid.t0_s) / grid.dt_s, 1.0)
+        _, frac = m.grid.locate(m.spline_time(self.t_s, params))  # position within the knot spacing
         cp, vp = self._windows[POSITION].place(start_p, frac, vp, params[POSITION].value.shape[0])
         cr, vr = self._windows[ROTATION].place(rot.start, frac, vr, params[ROTATION].value.shape[0])
         blocks = [
