@@ -89,6 +89,8 @@ JOINT_GLOBALS = GLOBALS + (L_SCANNER, BORESIGHT)
 # relative accuracy (of the quadratic model's decrease) of the CG steps in the rounds before the
 # last; the final round keeps the solver's own (1e-12), and its steps need one CG iteration anyway
 _ROUND_CG_TOLERANCE = 1e-6
+_KNOT_MARGIN = 0.05  # StickyWindows margin of the plane rows (fraction of a knot spacing)
+_FIRST_ROUND_KNOT_MARGIN = 0.5  # ... in the first round, while the IMU delay moves
 _INIT_SAMPLE_RATE_HZ = 100.0  # initial-trajectory samples handed to build_gnss_imu_problem
 
 
@@ -306,8 +308,10 @@ def _features_in_range(features: PlaneFeatures, model: TrajectoryModel, params: 
 
 
 def _with_planes(base: Problem, model: TrajectoryModel, feats: PlaneFeatures, assoc: PlaneAssociation,
-                 plane_prm: np.ndarray, loss: RobustLoss | None) -> tuple[Problem, PlaneBlock | None]:
-    """A problem with base's blocks (shared objects) plus the planes and plane constraints of ``assoc``."""
+                 plane_prm: np.ndarray, loss: RobustLoss | None,
+                 knot_margin: float = 0.05) -> tuple[Problem, PlaneBlock | None]:
+    """A problem with base's blocks (shared objects) plus the planes and plane constraints of ``assoc``
+    (``knot_margin``: see :class:`~kls_fusion.estimation.trajectory.StickyWindows`)."""
     prob = Problem()
     for blk in base.params.values():
         prob.add_parameter(blk)
@@ -323,7 +327,7 @@ def _with_planes(base: Problem, model: TrajectoryModel, feats: PlaneFeatures, as
                             time_key=np.repeat(t_plane, 3) + np.tile([0.0, 1e-9, 2e-9], P))
     prob.add_parameter(planes)
     W = PlaneBlock.whitening_at(model, rows, prob.params)
-    block = PlaneBlock(model, rows, W, loss)
+    block = PlaneBlock(model, rows, W, loss, knot_margin=knot_margin)
     prob.add_residual(block)
     return prob, block
 
@@ -489,7 +493,12 @@ def adjust_joint(
     k = 0
     while True:
         last = k >= n_rounds - 1
-        prob, _ = _with_planes(base, model, feats, assoc, plane_prm, loss)
+        # the first round moves the IMU delay from step 3's estimate to the planes' one (0.5 ms,
+        # a fifth of a knot spacing, on the full car run): its plane rows hold the neighbour on
+        # their nearer side so that the pattern survives the move (each new pattern costs a
+        # symbolic analysis, ~15 s there); later rounds move it by microseconds
+        prob, _ = _with_planes(base, model, feats, assoc, plane_prm, loss,
+                               knot_margin=_FIRST_ROUND_KNOT_MARGIN if k == 0 else _KNOT_MARGIN)
         setup.problem = prob
         entry: dict[str, Any] = {"round": k, "n_correspondences": int(len(assoc)), "n_planes": int(len(assoc.planes))}
         if last:

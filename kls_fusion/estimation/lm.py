@@ -25,6 +25,11 @@ from kls_fusion.estimation.problem import Evaluation, Problem
 from kls_fusion.estimation.sparse_solver import SpdFactorizer
 
 
+# an iteration that decreased the cost by less than this fraction is "near the minimum": the next CG
+# step is solved accurately, and two such iterations in a row extrapolate the decrease still to come
+_NEAR_RELATIVE_DECREASE = 1e-3
+
+
 @dataclass(frozen=True)
 class LmOptions:
     """max_iterations; tolerance: stop when the relative cost decrease is below it;
@@ -40,7 +45,12 @@ class LmOptions:
     iteration and after one that decreased the cost by more than 1e-3 relative: far from the minimum an
     inexact step costs nothing (the first step of the full car run's step 3 takes the cost from 386 058 to
     3714; soft modes worth 1e-12 of that are found by the next steps); max_rejections: consecutive rejected steps before
-    giving up; final_normal_equations: return H and g (for covariances)."""
+    giving up; final_normal_equations: return H and g (for covariances).
+
+    Stopping on ``min_decrease`` also uses the decrease still to come, extrapolated from the last two
+    steps near the minimum (:func:`remaining_decrease`): a step-3 solve whose CG steps recover the soft
+    directions a little at a time (full car run: 2.0, then 0.076, then 0.008) stops after the 0.076 step,
+    whose successors are worth 0.003 by extrapolation."""
 
     max_iterations: int = 20
     tolerance: float = 1e-6
@@ -165,6 +175,16 @@ def solve_pcg(A: Any, M: Any, b: np.ndarray, *, tol: float = 1e-12, abs_tol: flo
     return x, it
 
 
+def remaining_decrease(previous: float, last: float) -> float:
+    """The cost decrease still to come after two consecutive decreases ``previous`` and ``last`` of a
+    linearly converging iteration: the geometric series ``last * q / (1 - q)`` with ``q = last /
+    previous``; infinite unless the sequence contracts clearly (q < 1/2)."""
+    if not (np.isfinite(previous) and previous > 0.0 and last >= 0.0):
+        return np.inf
+    q = last / previous
+    return last * q / (1.0 - q) if q < 0.5 else np.inf
+
+
 def jacobi_scale(H: sp.csc_matrix) -> np.ndarray:
     """S = 1/sqrt(diag H) with a floor for coordinates without information."""
     dg = H.diagonal()
@@ -197,8 +217,9 @@ def solve(problem: Problem, options: LmOptions | None = None,
     ridge0 = 0.0  # a ridge once needed (numerically indefinite) is kept: the next matrices are alike
     damped_before = False  # an undamped (Gauss-Newton) step was rejected in this solve
     rel = 1.0  # relative cost decrease of the previous iteration
+    near_decrease = np.inf  # the previous iteration's cost decrease when it was already near the minimum
     for it in range(1, opt.max_iterations + 1):
-        cg_tol = max(opt.cg_tolerance, opt.cg_tolerance_far) if rel > 1e-3 else opt.cg_tolerance
+        cg_tol = max(opt.cg_tolerance, opt.cg_tolerance_far) if rel > _NEAR_RELATIVE_DECREASE else opt.cg_tolerance
         t0 = time.perf_counter()
         H = g = None  # free the previous normal matrix before building the next
         J, r = problem.assemble(ev, release=True)
@@ -261,6 +282,7 @@ def solve(problem: Problem, options: LmOptions | None = None,
             nu *= 2.0
             rejections += 1
         rel = (cost - new_cost) / max(cost, 1e-300) if accepted else 0.0
+        decrease = cost - new_cost if accepted else 0.0
         history.append(
             {
                 "iteration": it,
@@ -297,6 +319,11 @@ def solve(problem: Problem, options: LmOptions | None = None,
             converged = True
             reason = "decrease_below_min_decrease"
             break
+        if remaining_decrease(near_decrease, decrease) < opt.min_decrease:
+            converged = True
+            reason = "remaining_decrease_below_min_decrease"
+            break
+        near_decrease = decrease if rel < _NEAR_RELATIVE_DECREASE else np.inf
     if opt.final_normal_equations and (H is None or not converged or opt.exact_final_information):
         J, r = problem.assemble(ev, release=True)
         H, g = normal_equations(J, r)

@@ -70,6 +70,7 @@ class PlaneBlock:
         whitening: np.ndarray,
         loss: RobustLoss | None,
         name: str = "plane",
+        knot_margin: float = 0.05,
     ) -> None:
         K = len(rows)
         W = np.asarray(whitening, dtype=float)
@@ -82,8 +83,10 @@ class PlaneBlock:
         self.loss = loss
         self.name = name
         self.groups = {name: slice(0, 3), f"{name}_offset": slice(0, 1), f"{name}_tilt": slice(1, 3)}
-        # the IMU delay moves the features along the splines: keep the pattern (StickyWindows)
-        self._windows = {POSITION: StickyWindows(POSITION_ORDER), ROTATION: StickyWindows(ROTATION_ORDER)}
+        # the IMU delay moves the features along the splines: keep the pattern (StickyWindows;
+        # knot_margin 0.5 holds every row's nearer neighbour: moves below half a knot keep it)
+        self._windows = {POSITION: StickyWindows(POSITION_ORDER, knot_margin),
+                         ROTATION: StickyWindows(ROTATION_ORDER, knot_margin)}
 
     # ------------------------------------------------------------------ state helpers
 

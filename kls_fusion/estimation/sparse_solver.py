@@ -34,22 +34,25 @@ except ImportError:  # pragma: no cover - depends on the environment
     HAVE_CHOLMOD = False
 
 
-def lower_keys(A: sp.csc_matrix) -> tuple[np.ndarray, np.ndarray]:
-    """Sorted keys ``col * n + row`` (int64) and values of the lower triangle of a CSC matrix."""
-    A = sp.csc_matrix(A)
-    A.sort_indices()
-    n = A.shape[0]
-    cols = np.repeat(np.arange(n, dtype=np.int64), np.diff(A.indptr))
-    rows = A.indices.astype(np.int64)
-    low = rows >= cols
-    return cols[low] * n + rows[low], A.data[low]
+def _lower_pattern(indptr: np.ndarray, indices: np.ndarray, n: int) -> tuple[np.ndarray, sp.csc_matrix]:
+    """Positions (in the CSC arrays) of the lower-triangle entries of a square CSC pattern with
+    sorted indices, and that lower pattern as a CSC matrix of ones (same entry order)."""
+    cols = np.repeat(np.arange(n, dtype=np.int32), np.diff(indptr))
+    src = np.flatnonzero(indices >= cols)
+    del cols
+    rows = indices[src]
+    # sorted indices: each column's lower entries are the tail of the column
+    counts = np.searchsorted(src, indptr[1:]) - np.searchsorted(src, indptr[:-1])
+    low_ptr = np.concatenate([[0], np.cumsum(counts)]).astype(indptr.dtype)
+    return src, sp.csc_matrix((np.ones(src.shape[0]), rows, low_ptr), shape=(n, n))
 
 
-def _cvxopt_from_keys(keys: np.ndarray, vals: np.ndarray, n: int) -> Any:
-    # build the triplets one at a time so that the numpy temporaries are freed early
-    I = cvxopt.matrix(keys % n)
-    J = cvxopt.matrix(keys // n)
-    V = cvxopt.matrix(np.ascontiguousarray(vals, dtype=float))
+def _cvxopt_pattern(L: sp.csc_matrix) -> Any:
+    """A cvxopt spmatrix of zeros with the pattern of L (CSC, sorted, no duplicates)."""
+    n = L.shape[0]
+    I = cvxopt.matrix(L.indices.astype(np.int64))
+    J = cvxopt.matrix(np.repeat(np.arange(n, dtype=np.int64), np.diff(L.indptr)))
+    V = cvxopt.matrix(np.zeros(L.nnz))
     return cvxopt.spmatrix(V, I, J, (n, n))
 
 
@@ -71,7 +74,7 @@ class SpdFactorizer:
             raise EstimationError("the CHOLMOD back end needs the 'cvxopt' package")
         self.backend = backend
         self.last = np.zeros(0, np.int64) if last is None else np.asarray(last, dtype=np.int64)
-        self._keys: np.ndarray | None = None  # lower-triangle keys of the cvxopt matrix
+        self._P: sp.csc_matrix | None = None  # the lower pattern of the cvxopt matrix (ones)
         self._M: Any = None
         self._F: Any = None
         # the last full CSC pattern seen (indptr + a checksum of indices) and where its
@@ -82,7 +85,7 @@ class SpdFactorizer:
         self._rows_src: np.ndarray | None = None  # their rows and columns (int32)
         self._cols_src: np.ndarray | None = None
         self._diag_src: np.ndarray | None = None  # positions (in src order) of the diagonal
-        self._dst: np.ndarray | None = None  # their positions in _keys
+        self._dst: np.ndarray | None = None  # their positions in _M.V (= in _P)
         self._perm: np.ndarray | None = None  # the AMD order of the first pattern (reused as it grows)
         self.n_symbolic = 0
 
@@ -92,7 +95,7 @@ class SpdFactorizer:
         factorizer's own numeric factor is released (memory), so it refactors on next use."""
         self._F = None
         f = SpdFactorizer(last=last, backend=self.backend)
-        f._keys, f._M = self._keys, self._M
+        f._P, f._M = self._P, self._M
         f._indptr, f._indices_crc, f._src, f._dst = self._indptr, self._indices_crc, self._src, self._dst
         f._rows_src, f._cols_src, f._diag_src = self._rows_src, self._cols_src, self._diag_src
         f._perm = self._perm
@@ -114,7 +117,7 @@ class SpdFactorizer:
         """cvxopt value vector of _M from the lower-entry values (in _src order)."""
         if self._dst is None:
             return cvxopt.matrix(np.ascontiguousarray(vals_lower, dtype=float))
-        full = np.zeros(self._keys.shape[0])
+        full = np.zeros(self._P.nnz)
         full[self._dst] = vals_lower
         return cvxopt.matrix(full)
 
@@ -136,39 +139,43 @@ class SpdFactorizer:
         self._F = cm.symbolic(self._M, p=cvxopt.matrix(perm), uplo="L")
 
     def _pattern(self, A: sp.csc_matrix) -> None:
-        """Make _M's pattern cover A's lower triangle; cache where A's entries go."""
+        """Make _M's pattern cover A's lower triangle; cache where A's entries go.
+
+        A pattern that is not a subset of the cached one grows it to the union: the cached
+        pattern plus twice the new one (scipy's merge of sorted columns) marks each entry as
+        cached-only (1), new-only (2) or both (3); the new-only entries are added to the cvxopt
+        matrix (a sparse sum keeps its structural zeros), so neither the keys of ~1e8 entries
+        are searched nor the matrix rebuilt from triplets."""
         if self._same_pattern(A):
             return
         n = A.shape[0]
         A.sort_indices()
-        cols = np.repeat(np.arange(n, dtype=np.int32), np.diff(A.indptr))
-        src = np.flatnonzero(A.indices >= cols)
-        rows_src = A.indices[src].astype(np.int32)
-        cols_src = cols[src]
-        del cols
-        keys = cols_src.astype(np.int64) * n + rows_src
-        dst = None
-        if self._keys is not None and keys.shape[0] <= self._keys.shape[0]:
-            dst = np.minimum(np.searchsorted(self._keys, keys), self._keys.shape[0] - 1)
-            if not np.array_equal(self._keys[dst], keys):
-                dst = None
-        if dst is None:  # new or grown pattern: rebuild the cvxopt matrix
-            if self._keys is not None:  # grow to the union of the patterns
-                allk = np.concatenate([self._keys, keys])
-                allk.sort(kind="stable")
-                allk = allk[np.concatenate([[True], allk[1:] != allk[:-1]])]
-                dst = np.searchsorted(allk, keys)
-            else:
-                allk = keys
-            self._M = None
-            self._F = None
-            self._keys = allk
-            self._M = _cvxopt_from_keys(allk, np.zeros(allk.shape[0]), n)
-        del keys
+        src, L = _lower_pattern(A.indptr, A.indices, n)
+        dst = None  # None: L is exactly _M's pattern
+        if self._P is None or self._P.shape[0] != n:
+            self._M, self._F, self._P = None, None, None
+            self._M = _cvxopt_pattern(L)
+            self._P = L
+        else:
+            mark = self._P + 2.0 * L
+            if mark.nnz > self._P.nnz:  # grown
+                new = np.flatnonzero(mark.data == 2.0)
+                new_cols = np.searchsorted(mark.indptr, new, side="right") - 1
+                delta = cvxopt.spmatrix(0.0, cvxopt.matrix(mark.indices[new].astype(np.int64)),
+                                        cvxopt.matrix(new_cols.astype(np.int64)), (n, n))
+                self._F = None
+                self._M = self._M + delta
+                self._P = sp.csc_matrix((np.ones(mark.nnz), mark.indices, mark.indptr), shape=(n, n))
+                if len(self._M.V) != mark.nnz:  # pragma: no cover - cvxopt dropped an entry
+                    raise EstimationError("sparse pattern merge failed (cvxopt sum changed the structure)")
+            if mark.nnz > L.nnz:
+                dst = np.flatnonzero(mark.data >= 2.0)
+            del mark
         self._indptr, self._indices_crc = A.indptr.copy(), self._crc(A.indices)
         self._src = src.astype(np.int32) if A.nnz < 2**31 else src
-        self._rows_src, self._cols_src = rows_src, cols_src
-        self._diag_src = np.flatnonzero(rows_src == cols_src)
+        self._rows_src = L.indices.astype(np.int32)
+        self._cols_src = np.repeat(np.arange(n, dtype=np.int32), np.diff(L.indptr))
+        self._diag_src = np.flatnonzero(self._rows_src == self._cols_src)
         self._dst = None if dst is None else dst.astype(np.int32)
 
     def _numeric(self, V: Any, n: int) -> "SpdSolver":

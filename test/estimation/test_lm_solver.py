@@ -66,6 +66,35 @@ def test_spd_solver_and_trailing_covariance_match_dense(backend: str) -> None:
     assert np.allclose(C, dense[np.ix_(cols, cols)], rtol=1e-8, atol=1e-12)
 
 
+@pytest.mark.skipif(not HAVE_CHOLMOD, reason="the pattern cache belongs to the CHOLMOD back end (cvxopt)")
+def test_cholmod_pattern_grows_to_the_union_and_reuses_its_analysis() -> None:
+    H = _random_spd(300, 3)
+    rng = np.random.default_rng(4)
+    b = rng.normal(size=300)
+    f = SpdFactorizer(backend="cholmod")
+    f.factor(H)
+    assert f.n_symbolic == 1
+    # new entries far off the existing pattern (a feature crossing into a new knot)
+    E = sp.coo_matrix((np.full(4, 0.05), ([3, 17, 250, 120], [200, 90, 5, 121])), shape=(300, 300))
+    H2 = (H + E + E.T).tocsc()
+    H2.sort_indices()
+    x2 = f.factor(H2).solve(b)
+    assert np.allclose(H2 @ x2, b, atol=1e-9)
+    assert f.n_symbolic == 2
+    assert f._P.nnz == sp.tril(H2).nnz  # the union of both lower patterns
+    # a subset of the union (the old pattern again, new values): no new analysis
+    H3 = H.copy()
+    H3.data = H3.data * 2.0
+    x3 = f.factor(H3).solve(b)
+    assert np.allclose(H3 @ x3, b, atol=1e-9)
+    # and the grown pattern itself, scaled and damped
+    S = lm.jacobi_scale(H2)
+    x4 = f.factor_scaled(H2, S, 0.5).solve(b)
+    A4 = lm.scaled(H2, S, 0.5)
+    assert np.allclose(A4 @ x4, b, atol=1e-9)
+    assert f.n_symbolic == 2
+
+
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_pcg_recovers_soft_directions_a_ridge_preconditioner_shrinks(backend: str) -> None:
     # a smoothing problem like position from accelerations: second differences (stiff) plus a few
@@ -193,3 +222,14 @@ def test_prior_only_problem_covariance_equals_prior() -> None:
     assert np.allclose(prob.params["x"].value, [1, 2, 3])
     C = cov_mod.marginal_covariance(res.H, prob.columns("x"))
     assert np.allclose(np.sqrt(np.diag(C)), [0.1, 0.2, 0.3])
+
+
+def test_remaining_decrease_extrapolates_only_a_clearly_contracting_sequence() -> None:
+    assert lm.remaining_decrease(2.0, 0.076) == pytest.approx(0.076 * 0.038 / 0.962)
+    assert lm.remaining_decrease(1.0, 0.6) == np.inf  # slow tail: no extrapolation
+    assert lm.remaining_decrease(np.inf, 2.0) == np.inf  # no previous step near the minimum
+    assert lm.remaining_decrease(0.0, 0.0) == np.inf
+    # a geometric sequence: the extrapolation is its exact remainder
+    q = 0.1
+    d = 3.0 * q ** np.arange(40)
+    assert lm.remaining_decrease(d[4], d[5]) == pytest.approx(d[6:].sum(), rel=1e-9)
