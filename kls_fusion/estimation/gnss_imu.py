@@ -467,17 +467,19 @@ class GnssImuResult:
 
 
 def solve_gnss_imu(setup: GnssImuSetup, cfg: Config, *, global_names: tuple[str, ...] = GLOBALS,
-                   on_iteration: Any = None) -> GnssImuResult:
+                   on_iteration: Any = None, reuse_factor: bool = False) -> GnssImuResult:
     """Solve a (possibly extended) GNSS/IMU problem and compute sigmas and statistics.
 
     global_names: the global parameter blocks whose marginal 1-sigma and joint covariance
     are reported (step 6 adds the scanner lever arm and boresight); on_iteration: passed to
-    :func:`kls_fusion.estimation.lm.solve` (progress).
+    :func:`kls_fusion.estimation.lm.solve` (progress); reuse_factor: see
+    :class:`~kls_fusion.estimation.lm.LmOptions`.
     """
     prob = setup.problem
     t0 = time.perf_counter()
     res = lm.solve(prob, lm.LmOptions(max_iterations=cfg.solver.max_iterations, tolerance=cfg.solver.tolerance,
-                                      min_decrease=cfg.solver.min_cost_decrease), on_iteration)
+                                      min_decrease=cfg.solver.min_cost_decrease, reuse_factor=reuse_factor),
+                   on_iteration)
     t_solve = time.perf_counter() - t0
     if not np.isfinite(res.cost):
         raise EstimationError("GNSS/IMU adjustment diverged (non-finite cost)")

@@ -472,7 +472,7 @@ def adjust_joint(
     loss = make_loss(lcfg.plane_robust_loss, lcfg.plane_robust_threshold)
     lm_opts = lm.LmOptions(max_iterations=min(cfg.solver.max_iterations, max(1, lcfg.plane_round_max_iterations)),
                            tolerance=cfg.solver.tolerance, min_decrease=cfg.solver.min_cost_decrease,
-                           cg_tolerance=_ROUND_CG_TOLERANCE,
+                           cg_tolerance=_ROUND_CG_TOLERANCE, reuse_factor=True,
                            final_normal_equations=False)  # intermediate rounds need no information matrix
     t0 = time.perf_counter()
     if len(feats):
@@ -502,7 +502,8 @@ def adjust_joint(
         setup.problem = prob
         entry: dict[str, Any] = {"round": k, "n_correspondences": int(len(assoc)), "n_planes": int(len(assoc.planes))}
         if last:
-            gres = solve_gnss_imu(setup, cfg, global_names=JOINT_GLOBALS, on_iteration=on_iteration)
+            gres = solve_gnss_imu(setup, cfg, global_names=JOINT_GLOBALS, on_iteration=on_iteration,
+                                  reuse_factor=True)
             summary = gres.lm
         else:
             summary = lm.solve(prob, lm_opts, on_iteration).summary()

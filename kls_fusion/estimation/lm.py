@@ -47,10 +47,12 @@ class LmOptions:
     3714; soft modes worth 1e-12 of that are found by the next steps); max_rejections: consecutive rejected steps before
     giving up; final_normal_equations: return H and g (for covariances).
 
-    Stopping on ``min_decrease`` also uses the decrease still to come, extrapolated from the last two
-    steps near the minimum (:func:`remaining_decrease`): a step-3 solve whose CG steps recover the soft
-    directions a little at a time (full car run: 2.0, then 0.076, then 0.008) stops after the 0.076 step,
-    whose successors are worth 0.003 by extrapolation."""
+    Both stopping rules (``tolerance`` relative, ``min_decrease`` absolute) also apply to the decrease
+    still to come, extrapolated from the last two steps near the minimum (:func:`remaining_decrease`):
+    a step-3 solve whose CG steps recover the soft directions a little at a time (full car run: 2.0,
+    then 0.076, then 0.008) stops after the 0.076 step, whose successors are worth 0.003 by
+    extrapolation; step 6's final round (decreases 3.1, 0.64, 0.24, 0.13 at a cost of 149 306) after the
+    0.24 step (0.14 to come, below 1e-6 of the cost)."""
 
     max_iterations: int = 20
     tolerance: float = 1e-6
@@ -65,14 +67,21 @@ class LmOptions:
     max_rejections: int = 8
     final_normal_equations: bool = True
     exact_final_information: bool = False  # re-linearize at the final point for H (else reuse the last)
+    # near the minimum (the previous step decreased the cost by less than reuse_factor_below, relative)
+    # keep the last Cholesky factor as the preconditioner and multiply by J^T J through J, without
+    # forming the normal matrix (see solve())
+    reuse_factor: bool = False
+    reuse_factor_below: float = 1e-2
+    reuse_factor_max_cg: int = 10  # a reused factor that needed more CG iterations is renewed next time
 
 
 @dataclass
 class LmResult:
     """converged; reason; final cost; history (list of dicts); final evaluation; the normal
     matrix H = J^T W J (CSC, n_free x n_free) and gradient g of the last linearization (one
-    converged step -- a relative cost change below the tolerance -- before the final point,
-    unless ``exact_final_information``)."""
+    converged step -- a relative cost change below the tolerance -- before the final point;
+    the final point itself with ``exact_final_information`` or when the last step reused the
+    factor)."""
 
     converged: bool
     reason: str
@@ -218,15 +227,28 @@ def solve(problem: Problem, options: LmOptions | None = None,
     damped_before = False  # an undamped (Gauss-Newton) step was rejected in this solve
     rel = 1.0  # relative cost decrease of the previous iteration
     near_decrease = np.inf  # the previous iteration's cost decrease when it was already near the minimum
+    chol = None  # the last factorization, of S H S + (chol_lam + ridge) I
+    chol_lam = -1.0
+    S = np.zeros(0)
+    n_cg = 0
     for it in range(1, opt.max_iterations + 1):
         cg_tol = max(opt.cg_tolerance, opt.cg_tolerance_far) if rel > _NEAR_RELATIVE_DECREASE else opt.cg_tolerance
         t0 = time.perf_counter()
         H = g = None  # free the previous normal matrix before building the next
         J, r = problem.assemble(ev, release=True)
-        H, g = normal_equations(J, r)
-        del J, r
+        # near the minimum the normal matrix hardly changes between iterations: the last factor
+        # stays a near-exact preconditioner, and J^T J is applied through J (two sparse products
+        # per CG iteration instead of forming and factorizing ~1e8 non-zeros)
+        reuse = (opt.reuse_factor and chol is not None and chol_lam == lam and rel < opt.reuse_factor_below
+                 and n_cg <= opt.reuse_factor_max_cg)
+        if reuse:
+            g = J.T @ r
+        else:
+            H, g = normal_equations(J, r)
+            J = None
+            S = jacobi_scale(H)
+        del r
         t_asm = time.perf_counter() - t0
-        S = jacobi_scale(H)
         gs = S * g
         accepted = False
         rejections = 0
@@ -234,28 +256,38 @@ def solve(problem: Problem, options: LmOptions | None = None,
         t_eval = 0.0
         while rejections <= opt.max_rejections:
             tf = time.perf_counter()
-            def matvec(v: np.ndarray, lam: float = lam) -> np.ndarray:  # (S H S + lam I) v
-                return S * (H @ (S * v)) + lam * v
+            if H is None and chol_lam != lam:  # a reused factor's step was rejected: form H after all
+                H = normal_equations(J, np.zeros(J.shape[0]))[0]
+                J = None
+                S = jacobi_scale(H)
+                gs = S * g
 
-            # a numerically indefinite factorization (rounding in the near-null, GNSS-held directions
-            # of ~1e6 unknowns at condition 1e10-1e12) is redone with a tiny ridge and used only as a
-            # preconditioner: conjugate gradients on the undamped-by-ridge operator recover the step
-            chol, ridge = None, 0.0
-            for ridge in (r for r in (0.0, 1e-12, 1e-10, 1e-8) if r >= ridge0):
-                try:
-                    chol = factorizer.factor_scaled(H, S, lam + ridge)
-                    break
-                except EstimationError:
-                    continue
-            if chol is None:
-                raise EstimationError("normal matrix is not positive definite even with a ridge of 1e-8; "
-                                      "a parameter is not observable")
-            ridge0 = ridge
+            def hess(v: np.ndarray, H: Any = H, J: Any = J) -> np.ndarray:  # H v
+                return H @ v if H is not None else J.T @ (J @ v)
+
+            def matvec(v: np.ndarray, lam: float = lam) -> np.ndarray:  # (S H S + lam I) v
+                return S * hess(S * v) + lam * v
+
+            if H is not None:
+                # a numerically indefinite factorization (rounding in the near-null, GNSS-held directions
+                # of ~1e6 unknowns at condition 1e10-1e12) is redone with a tiny ridge and used only as a
+                # preconditioner: conjugate gradients on the undamped-by-ridge operator recover the step
+                chol, ridge = None, 0.0
+                for ridge in (r for r in (0.0, 1e-12, 1e-10, 1e-8) if r >= ridge0):
+                    try:
+                        chol = factorizer.factor_scaled(H, S, lam + ridge)
+                        break
+                    except EstimationError:
+                        continue
+                if chol is None:
+                    raise EstimationError("normal matrix is not positive definite even with a ridge of 1e-8; "
+                                          "a parameter is not observable")
+                ridge0, chol_lam = ridge, lam
             y, n_cg = solve_pcg(matvec, chol, -gs, tol=cg_tol, abs_tol=1e-3 * opt.min_decrease,
                                 max_iter=opt.cg_max_iterations)
             t_fact += time.perf_counter() - tf
             dx = S * y
-            pred = float(-(g @ dx) - 0.5 * dx @ (H @ dx))
+            pred = float(-(g @ dx) - 0.5 * dx @ hess(dx))
             te = time.perf_counter()
             new_params = problem.retract(dx)
             try:
@@ -298,8 +330,9 @@ def solve(problem: Problem, options: LmOptions | None = None,
                 "assemble_s": t_asm,
                 "solve_s": t_fact,
                 "evaluate_s": t_eval,
-                "n_unknowns": int(H.shape[0]),
-                "nnz_H": int(H.nnz),
+                "n_unknowns": int(g.shape[0]),
+                "nnz_H": int(H.nnz) if H is not None else None,
+                "reused_factor": H is None,
             }
         )
         if on_iteration is not None:
@@ -319,18 +352,20 @@ def solve(problem: Problem, options: LmOptions | None = None,
             converged = True
             reason = "decrease_below_min_decrease"
             break
-        if remaining_decrease(near_decrease, decrease) < opt.min_decrease:
+        if remaining_decrease(near_decrease, decrease) < max(opt.min_decrease, opt.tolerance * new_cost):
             converged = True
-            reason = "remaining_decrease_below_min_decrease"
+            reason = "remaining_decrease_below_tolerance"
             break
         near_decrease = decrease if rel < _NEAR_RELATIVE_DECREASE else np.inf
+    # H is None when the last iteration reused the factor: the information is then formed at the final point
     if opt.final_normal_equations and (H is None or not converged or opt.exact_final_information):
+        H = g = None
         J, r = problem.assemble(ev, release=True)
         H, g = normal_equations(J, r)
         del J, r
     elif not opt.final_normal_equations:
         H = g = None
+    # else: the normal matrix of the last iteration, one converged (tiny) step before the final point
     for _, lin, _ in ev.parts:  # residuals are kept for statistics, Jacobians are not
         lin.blocks = []
-    # else: the normal matrix of the last iteration, one converged (tiny) step before the final point
     return LmResult(converged, reason, cost, cost0, it, history, ev, H, g, factorizer, ridge0)

@@ -75,6 +75,7 @@ def lm_printer(run: Run, step: str) -> Callable[[dict[str, Any]], None]:
         last[:] = [cost]
         lam = h.get("lambda") or 0.0
         cg = f", {h['cg_iterations']} CG" if h.get("cg_iterations") is not None else ""
+        cg += " (factor reused)" if h.get("reused_factor") else ""
         run.log(f"[{step}] LM iteration {h['iteration']}: cost {cost:.6g}{change}, lambda {lam:.1e}{cg}, "
                 f"{h['time_s']:.1f} s")
 

@@ -233,3 +233,28 @@ def test_remaining_decrease_extrapolates_only_a_clearly_contracting_sequence() -
     q = 0.1
     d = 3.0 * q ** np.arange(40)
     assert lm.remaining_decrease(d[4], d[5]) == pytest.approx(d[6:].sum(), rel=1e-9)
+
+
+def test_lm_reusing_the_factor_near_the_minimum_reaches_the_same_solution() -> None:
+    # a Cauchy loss converges linearly (IRLS): many iterations near the minimum
+    rng = np.random.default_rng(4)
+    x = np.linspace(0, 10, 200)
+    y = 1.0 + 0.5 * x + 0.01 * rng.normal(size=200)
+    y[::25] += 0.05
+    out = {}
+    for reuse in (False, True):
+        prob = Problem()
+        prob.add_parameter(ParameterBlock("ab", np.zeros(2)))
+        prob.add_residual(_LineFit(x, y, RobustLoss("cauchy", 1.0)))
+        res = lm.solve(prob, lm.LmOptions(max_iterations=50, tolerance=1e-14, min_decrease=0.0, reuse_factor=reuse,
+                                          reuse_factor_below=0.5))
+        out[reuse] = (prob.params["ab"].value.copy(), res)
+    (ab0, res0), (ab1, res1) = out[False], out[True]
+    assert not any(h.get("reused_factor") for h in res0.history[1:])
+    assert sum(bool(h.get("reused_factor")) for h in res1.history[1:]) >= 5  # the path under test was taken
+    assert all(h["cg_iterations"] <= 10 for h in res1.history[1:])
+    assert res1.cost == pytest.approx(res0.cost, rel=1e-12)
+    assert np.allclose(ab1, ab0, rtol=0, atol=1e-9)
+    # the information matrix returned is the one at the final point (the last step reused the factor)
+    assert res1.history[-1]["reused_factor"]
+    assert res1.H is not None and np.allclose(res1.H.toarray(), res0.H.toarray(), rtol=1e-6)
