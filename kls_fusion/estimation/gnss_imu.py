@@ -467,19 +467,20 @@ class GnssImuResult:
 
 
 def solve_gnss_imu(setup: GnssImuSetup, cfg: Config, *, global_names: tuple[str, ...] = GLOBALS,
-                   on_iteration: Any = None, reuse_factor: bool = False) -> GnssImuResult:
+                   on_iteration: Any = None, reuse_factor: bool = False,
+                   factorizer: Any = None) -> GnssImuResult:
     """Solve a (possibly extended) GNSS/IMU problem and compute sigmas and statistics.
 
     global_names: the global parameter blocks whose marginal 1-sigma and joint covariance
     are reported (step 6 adds the scanner lever arm and boresight); on_iteration: passed to
     :func:`kls_fusion.estimation.lm.solve` (progress); reuse_factor: see
-    :class:`~kls_fusion.estimation.lm.LmOptions`.
+    :class:`~kls_fusion.estimation.lm.LmOptions`; factorizer: see :func:`kls_fusion.estimation.lm.solve`.
     """
     prob = setup.problem
     t0 = time.perf_counter()
     res = lm.solve(prob, lm.LmOptions(max_iterations=cfg.solver.max_iterations, tolerance=cfg.solver.tolerance,
                                       min_decrease=cfg.solver.min_cost_decrease, reuse_factor=reuse_factor),
-                   on_iteration)
+                   on_iteration, factorizer)
     t_solve = time.perf_counter() - t0
     if not np.isfinite(res.cost):
         raise EstimationError("GNSS/IMU adjustment diverged (non-finite cost)")

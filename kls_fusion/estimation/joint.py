@@ -91,6 +91,7 @@ JOINT_GLOBALS = GLOBALS + (L_SCANNER, BORESIGHT)
 _ROUND_CG_TOLERANCE = 1e-6
 _KNOT_MARGIN = 0.05  # StickyWindows margin of the plane rows (fraction of a knot spacing)
 _FIRST_ROUND_KNOT_MARGIN = 0.5  # ... in the first round, while the IMU delay moves
+_PLANE_HOLD = "plane_hold"  # the prior holding planes that lost all their rows (see _without_rows)
 _INIT_SAMPLE_RATE_HZ = 100.0  # initial-trajectory samples handed to build_gnss_imu_problem
 
 
@@ -332,6 +333,25 @@ def _with_planes(base: Problem, model: TrajectoryModel, feats: PlaneFeatures, as
     return prob, block
 
 
+def _without_rows(prob: Problem, block: PlaneBlock, alive: np.ndarray) -> Problem:
+    """``prob`` with its plane block replaced by ``block`` (fewer rows) and the planes not ``alive``
+    held at their values by a weak prior (1 m / 1 rad: they have no rows left; the others are
+    untouched by it).  Same parameter blocks, so the same unknowns and ordering."""
+    out = Problem()
+    for blk in prob.params.values():
+        out.add_parameter(blk)
+    for res in prob.residuals:
+        if not isinstance(res, PlaneBlock) and getattr(res, "name", "") != _PLANE_HOLD:
+            out.add_residual(res)
+    out.add_residual(block)
+    dead = np.flatnonzero(~alive)
+    if dead.size:
+        idx = (3 * dead[:, None] + np.arange(3)[None, :]).ravel()
+        out.add_residual(PriorResidual(_PLANE_HOLD, PLANES, idx, prob.params[PLANES].value.reshape(-1)[idx].copy(),
+                                       np.ones(idx.size)))
+    return out
+
+
 def _whitened(model: TrajectoryModel, params: Mapping[str, ParameterBlock], rows: PlaneRows,
               plane_prm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Whitened (K, 3) and raw (K, 3) plane residuals of ``rows`` at the state (whitening of that state)."""
@@ -490,33 +510,46 @@ def adjust_joint(
     outer: list[dict[str, Any]] = []
     total_rejected = 0
     gres: GnssImuResult | None = None
+    # a round that only rejected correspondences is followed by one on the same problem: the rows
+    # dropped, the planes left without support held by a weak prior, the unknowns (and with them
+    # the normal matrix's pattern and its symbolic analysis) unchanged
+    cont: tuple[Problem, PlaneBlock, Any] | None = None
+    alive = np.ones(n_planes0, bool)  # the problem's planes still in the association
     k = 0
     while True:
         last = k >= n_rounds - 1
-        # the first round moves the IMU delay from step 3's estimate to the planes' one (0.5 ms,
-        # a fifth of a knot spacing, on the full car run): its plane rows hold the neighbour on
-        # their nearer side so that the pattern survives the move (each new pattern costs a
-        # symbolic analysis, ~15 s there); later rounds move it by microseconds
-        prob, _ = _with_planes(base, model, feats, assoc, plane_prm, loss,
-                               knot_margin=_FIRST_ROUND_KNOT_MARGIN if k == 0 else _KNOT_MARGIN)
+        if cont is None:
+            # the first round moves the IMU delay from step 3's estimate to the planes' one (0.5 ms,
+            # a fifth of a knot spacing, on the full car run): its plane rows hold the neighbour on
+            # their nearer side so that the pattern survives the move (each new pattern costs a
+            # symbolic analysis, ~15 s there); later rounds move it by microseconds
+            prob, block = _with_planes(base, model, feats, assoc, plane_prm, loss,
+                                       knot_margin=_FIRST_ROUND_KNOT_MARGIN if k == 0 else _KNOT_MARGIN)
+            alive = np.ones(len(assoc.planes), bool)
+            factorizer = None
+        else:
+            prob, block, factorizer = cont
         setup.problem = prob
-        entry: dict[str, Any] = {"round": k, "n_correspondences": int(len(assoc)), "n_planes": int(len(assoc.planes))}
+        entry: dict[str, Any] = {"round": k, "n_correspondences": int(len(assoc)), "n_planes": int(len(assoc.planes)),
+                                 "same_unknowns": cont is not None}
         if last:
             gres = solve_gnss_imu(setup, cfg, global_names=JOINT_GLOBALS, on_iteration=on_iteration,
-                                  reuse_factor=True)
+                                  reuse_factor=True, factorizer=factorizer)
             summary = gres.lm
         else:
-            summary = lm.solve(prob, lm_opts, on_iteration).summary()
+            res_k = lm.solve(prob, lm_opts, on_iteration, factorizer)
+            summary = res_k.summary()
         entry.update({"cost": summary["final_cost"], "initial_cost": summary["initial_cost"],
                       "lm_iterations": summary["iterations"], "converged": summary["converged"]})
         if last:
             outer.append(entry)
             break
-        plane_prm = prob.params[PLANES].value.copy() if len(assoc) else plane_prm
+        plane_prm = prob.params[PLANES].value[alive].copy() if len(assoc) else plane_prm
         c_now = _centres(model, params, feats)
         shift = float(np.percentile(np.linalg.norm(c_now - c_assoc, axis=1), 95))
         entry["feature_shift_m"] = shift
         reassociated = lcfg.plane_reassociate_shift > 0 and shift > lcfg.plane_reassociate_shift
+        cont = None
         if reassociated:
             t0 = time.perf_counter()
             assoc = _associate(model, params, feats, cfg)
@@ -527,9 +560,14 @@ def adjust_joint(
         n_before = len(assoc)
         if n_before:
             rw, _ = _whitened(model, params, PlaneRows.from_association(feats, assoc), plane_prm)
-            assoc, plane_map = reject_outliers(assoc, feats, rw, k_sigma=lcfg.plane_reject_sigma,
-                                               min_segments=lcfg.match_min_segments)
+            assoc, plane_map, kept = reject_outliers(assoc, feats, rw, k_sigma=lcfg.plane_reject_sigma,
+                                                     min_segments=lcfg.match_min_segments)
             plane_prm = _carry(plane_prm, plane_map, len(assoc.planes))
+            if not reassociated and block is not None and len(assoc):
+                alive = alive.copy()
+                alive[np.flatnonzero(alive)[plane_map < 0]] = False
+                block = block.select(kept)
+                cont = (_without_rows(prob, block, alive), block, res_k.factorizer)
         entry["n_rejected"] = int(n_before - len(assoc))
         total_rejected += entry["n_rejected"]
         outer.append(entry)
@@ -539,7 +577,7 @@ def adjust_joint(
     assert gres is not None
     final = gres.params
     if len(assoc):
-        plane_prm = final[PLANES].value.copy()
+        plane_prm = final[PLANES].value[alive].copy()
     summary_l, planes = _lidar_summary(model, final, feats, assoc, plane_prm, lcfg.plane_reject_sigma)
     lidar_report = {
         "n_features": int(len(features)),

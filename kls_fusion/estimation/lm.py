@@ -202,10 +202,13 @@ def jacobi_scale(H: sp.csc_matrix) -> np.ndarray:
 
 
 def solve(problem: Problem, options: LmOptions | None = None,
-          on_iteration: Callable[[dict[str, Any]], None] | None = None) -> LmResult:
+          on_iteration: Callable[[dict[str, Any]], None] | None = None,
+          factorizer: SpdFactorizer | None = None) -> LmResult:
     """Minimize the problem's cost from its current parameter values (updated in place).
 
-    on_iteration: called with each iteration's history entry (progress display).
+    on_iteration: called with each iteration's history entry (progress display); factorizer: the
+    ``LmResult.factorizer`` of a previous solve of a problem with the same unknowns whose normal
+    matrix's pattern covers this one's (its symbolic analysis is reused), or None.
     """
     opt = options or LmOptions()
     t_start = time.perf_counter()
@@ -222,7 +225,7 @@ def solve(problem: Problem, options: LmOptions | None = None,
     reason = "max_iterations"
     it = 0
     H = g = None
-    factorizer = SpdFactorizer()
+    factorizer = SpdFactorizer() if factorizer is None else factorizer
     ridge0 = 0.0  # a ridge once needed (numerically indefinite) is kept: the next matrices are alike
     damped_before = False  # an undamped (Gauss-Newton) step was rejected in this solve
     rel = 1.0  # relative cost decrease of the previous iteration

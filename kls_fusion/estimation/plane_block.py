@@ -88,6 +88,15 @@ class PlaneBlock:
         self._windows = {POSITION: StickyWindows(POSITION_ORDER, knot_margin),
                          ROTATION: StickyWindows(ROTATION_ORDER, knot_margin)}
 
+    def select(self, keep: np.ndarray) -> "PlaneBlock":
+        """A block with the rows ``keep`` (boolean mask) only.  Their spline windows are carried
+        over, so the kept rows' Jacobian pattern -- and the normal matrix's, a subset of the
+        present one -- stays as it is (no new symbolic analysis)."""
+        out = PlaneBlock(self.model, self.rows.select(keep), self.whitening[keep], self.loss, self.name,
+                         knot_margin=self._windows[POSITION].margin)
+        out._windows = {key: w.select(keep) for key, w in self._windows.items()}
+        return out
+
     # ------------------------------------------------------------------ state helpers
 
     def trajectory(self, params: Mapping[str, ParameterBlock], *, derivatives: int = 0,

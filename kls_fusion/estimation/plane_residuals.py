@@ -26,6 +26,7 @@ held constant within an iteration, as usual for Gauss-Newton weights.
 """
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -67,6 +68,11 @@ class PlaneRows:
 
     def __len__(self) -> int:
         return int(self.t_ns.shape[0])
+
+    def select(self, keep: np.ndarray) -> PlaneRows:
+        """The rows ``keep`` (boolean mask or indices); plane and feature indices unchanged."""
+        return PlaneRows(**{f.name: None if getattr(self, f.name) is None else getattr(self, f.name)[keep]
+                            for f in dataclasses.fields(self)})
 
     @property
     def mount_terms(self) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:

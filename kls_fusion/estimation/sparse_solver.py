@@ -36,7 +36,7 @@ except ImportError:  # pragma: no cover - depends on the environment
 
 def _lower_pattern(indptr: np.ndarray, indices: np.ndarray, n: int) -> tuple[np.ndarray, sp.csc_matrix]:
     """Positions (in the CSC arrays) of the lower-triangle entries of a square CSC pattern with
-    sorted indices, and that lower pattern as a CSC matrix of ones (same entry order)."""
+    sorted indices, and that lower pattern as a CSC matrix of int8 ones (same entry order)."""
     cols = np.repeat(np.arange(n, dtype=np.int32), np.diff(indptr))
     src = np.flatnonzero(indices >= cols)
     del cols
@@ -44,7 +44,7 @@ def _lower_pattern(indptr: np.ndarray, indices: np.ndarray, n: int) -> tuple[np.
     # sorted indices: each column's lower entries are the tail of the column
     counts = np.searchsorted(src, indptr[1:]) - np.searchsorted(src, indptr[:-1])
     low_ptr = np.concatenate([[0], np.cumsum(counts)]).astype(indptr.dtype)
-    return src, sp.csc_matrix((np.ones(src.shape[0]), rows, low_ptr), shape=(n, n))
+    return src, sp.csc_matrix((np.ones(src.shape[0], np.int8), rows, low_ptr), shape=(n, n))
 
 
 def _cvxopt_pattern(L: sp.csc_matrix) -> Any:
@@ -74,7 +74,7 @@ class SpdFactorizer:
             raise EstimationError("the CHOLMOD back end needs the 'cvxopt' package")
         self.backend = backend
         self.last = np.zeros(0, np.int64) if last is None else np.asarray(last, dtype=np.int64)
-        self._P: sp.csc_matrix | None = None  # the lower pattern of the cvxopt matrix (ones)
+        self._P: sp.csc_matrix | None = None  # the lower pattern of the cvxopt matrix (int8 ones)
         self._M: Any = None
         self._F: Any = None
         # the last full CSC pattern seen (indptr + a checksum of indices) and where its
@@ -141,9 +141,9 @@ class SpdFactorizer:
     def _pattern(self, A: sp.csc_matrix) -> None:
         """Make _M's pattern cover A's lower triangle; cache where A's entries go.
 
-        A pattern that is not a subset of the cached one grows it to the union: the cached
-        pattern plus twice the new one (scipy's merge of sorted columns) marks each entry as
-        cached-only (1), new-only (2) or both (3); the new-only entries are added to the cvxopt
+        A pattern that is not a subset of the cached one grows it to the union: twice the cached
+        pattern plus the new one (scipy's merge of sorted columns, int8) marks each entry as
+        cached-only (2), new-only (1) or both (3); the new-only entries are added to the cvxopt
         matrix (a sparse sum keeps its structural zeros), so neither the keys of ~1e8 entries
         are searched nor the matrix rebuilt from triplets."""
         if self._same_pattern(A):
@@ -157,19 +157,19 @@ class SpdFactorizer:
             self._M = _cvxopt_pattern(L)
             self._P = L
         else:
-            mark = self._P + 2.0 * L
+            mark = self._P * np.int8(2) + L
             if mark.nnz > self._P.nnz:  # grown
-                new = np.flatnonzero(mark.data == 2.0)
+                new = np.flatnonzero(mark.data == 1)
                 new_cols = np.searchsorted(mark.indptr, new, side="right") - 1
                 delta = cvxopt.spmatrix(0.0, cvxopt.matrix(mark.indices[new].astype(np.int64)),
                                         cvxopt.matrix(new_cols.astype(np.int64)), (n, n))
                 self._F = None
                 self._M = self._M + delta
-                self._P = sp.csc_matrix((np.ones(mark.nnz), mark.indices, mark.indptr), shape=(n, n))
+                self._P = sp.csc_matrix((np.ones(mark.nnz, np.int8), mark.indices, mark.indptr), shape=(n, n))
                 if len(self._M.V) != mark.nnz:  # pragma: no cover - cvxopt dropped an entry
                     raise EstimationError("sparse pattern merge failed (cvxopt sum changed the structure)")
             if mark.nnz > L.nnz:
-                dst = np.flatnonzero(mark.data >= 2.0)
+                dst = np.flatnonzero(mark.data & 1)
             del mark
         self._indptr, self._indices_crc = A.indptr.copy(), self._crc(A.indices)
         self._src = src.astype(np.int32) if A.nnz < 2**31 else src

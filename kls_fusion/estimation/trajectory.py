@@ -120,6 +120,13 @@ class StickyWindows:
         self.base: np.ndarray | None = None  # (n,) first control point of each row's window
         self.padded: np.ndarray | None = None  # (n,) rows holding the structural neighbour
 
+    def select(self, keep: np.ndarray) -> "StickyWindows":
+        """The windows of the rows ``keep`` (boolean mask or indices), for a block with only those rows."""
+        out = StickyWindows(self.order, self.margin)
+        if self.base is not None:
+            out.base, out.padded = self.base[keep], self.padded[keep]
+        return out
+
     def _reference(self, start: np.ndarray, frac: np.ndarray, m_ctrl: int) -> tuple[np.ndarray, np.ndarray]:
         left = frac < self.margin
         padded = left | (frac > 1.0 - self.margin)

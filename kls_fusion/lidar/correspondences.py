@@ -334,7 +334,7 @@ def reject_outliers(
     *,
     k_sigma: float,
     min_segments: int = 2,
-) -> tuple[PlaneAssociation, np.ndarray]:
+) -> tuple[PlaneAssociation, np.ndarray, np.ndarray]:
     """Drop correspondences whose whitened residual norm exceeds ``k_sigma``, then planes left
     with fewer than ``min_segments`` segments (or fewer than 2 features).
 
@@ -346,9 +346,10 @@ def reject_outliers(
             ``lidar.plane_reject_sigma``).
 
     Returns:
-        (association, plane_map): the reduced association, its planes keeping their initial
-        (c0, n0, k1, k2), and (P_old,) int64 new plane index of each old plane (-1 = dropped)
-        so that the estimator can carry its plane parameters over.
+        (association, plane_map, kept): the reduced association, its planes keeping their initial
+        (c0, n0, k1, k2); (P_old,) int64 new plane index of each old plane (-1 = dropped)
+        so that the estimator can carry its plane parameters over; (K,) bool, the rows kept (the
+        reduced association's rows are these, in order).
     """
     r = np.asarray(residuals_whitened, dtype=float)
     if r.shape != (len(assoc), 3):
@@ -366,7 +367,9 @@ def reject_outliers(
     plane_map = np.full(P, -1, np.int64)
     plane_map[keep_plane] = np.arange(int(keep_plane.sum()))
     rows = keep_plane[plane]
+    kept = keep.copy()
+    kept[np.flatnonzero(keep)[~rows]] = False
     planes = assoc.planes.select(keep_plane)
     planes = ObjectPlanes(planes.c0, planes.n0, planes.k1, planes.k2, n_feat[keep_plane].astype(np.int64),
                           n_seg[keep_plane].astype(np.int64))
-    return PlaneAssociation(planes, feat[rows], plane_map[plane[rows]]), plane_map
+    return PlaneAssociation(planes, feat[rows], plane_map[plane[rows]]), plane_map, kept

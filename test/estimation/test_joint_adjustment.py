@@ -205,6 +205,8 @@ def test_outliers_rejected_and_lidar_report(run: dict) -> None:
     assert rep["residuals"]["plane"]["n"] == len(j.association)
     rounds = rep["convergence"]["outer_rounds"]
     assert len(rounds) >= 2 and rounds[-1]["converged"]
+    # a round after one that only rejected rows keeps the unknowns (and the symbolic analysis)
+    assert all(r["same_unknowns"] == (not prev["reassociated"]) for prev, r in zip(rounds, rounds[1:]))
     assert rounds[0]["n_rejected"] + sum(r.get("n_rejected", 0) for r in rounds[1:]) == lr["n_rejected"]
     # pickles (the pipeline stores step results) and keeps the trajectory interface
     j2 = pickle.loads(pickle.dumps(j))

@@ -153,6 +153,25 @@ def test_plane_block_in_problem_assembles_whitened_rows() -> None:
     assert stats["plane"]["n"] == 12
 
 
+def test_plane_block_select_keeps_the_rows_values_and_jacobian_columns() -> None:
+    """A block cut to some rows (rejected correspondences dropped) linearizes those rows exactly as
+    before, in the same spline columns (so the normal matrix's pattern is a subset)."""
+    model, params = _model_params(3, "imu")
+    rows = _rows(model, 12, 4)
+    block = PlaneBlock(model, rows, PlaneBlock.whitening_at(model, rows, params), None)
+    full = block.linearize(params, jacobians=True)
+    keep = np.ones(12, bool)
+    keep[[1, 5, 6]] = False
+    sub = block.select(keep).linearize(params, jacobians=True)
+    np.testing.assert_allclose(sub.r, full.r[keep])
+    assert [b.param for b in sub.blocks] == [b.param for b in full.blocks]
+    for bs, bf in zip(sub.blocks, full.blocks):
+        np.testing.assert_array_equal(bs.cols, np.broadcast_to(bf.cols, (12,) + bf.cols.shape[1:])[keep]
+                                      if bf.cols.shape[0] == 12 else bf.cols)
+        np.testing.assert_allclose(bs.vals, bf.vals[keep] if bf.vals.shape[0] == 12 else bf.vals)
+    assert len(block.select(keep).rows) == 9 and block.select(keep).rows.plane.shape == (9,)
+
+
 def test_plane_block_zero_on_consistent_features() -> None:
     """Features made from the spline poses and the mount on the current planes give r = 0."""
     model, params = _model_params(5, "imu")

@@ -79,7 +79,8 @@ def test_reject_outliers_and_plane_map() -> None:
     in_curb = assoc.plane == curb
     r[in_curb & (F.segment[assoc.feature] >= 2), 0] = 9.0
     r[in_curb & (F.segment[assoc.feature] == 1), 0] = 9.0  # only segment 0 left: < 2 segments
-    new, pmap = reject_outliers(assoc, F, r, k_sigma=5.0, min_segments=2)
+    new, pmap, kept = reject_outliers(assoc, F, r, k_sigma=5.0, min_segments=2)
+    assert np.array_equal(assoc.feature[kept], new.feature)
     assert pmap[curb] == -1 and pmap[big] >= 0
     assert len(new) == len(assoc) - 5 - int(in_curb.sum())
     assert not np.isin(assoc.feature[rows_big], new.feature).any()
@@ -149,7 +150,7 @@ def test_chain_segments_features_association_residuals() -> None:
     # with the true trajectory the whitened residuals are of unit size (object planes fitted, not true)
     rms = np.sqrt(np.mean(res.r**2, axis=0))
     assert np.all(rms < 2.0) and np.all(rms[1:] > 0.7), rms
-    kept, pmap = reject_outliers(assoc, F, res.r, k_sigma=cfg.plane_reject_sigma, min_segments=cfg.match_min_segments)
+    kept, pmap, _ = reject_outliers(assoc, F, res.r, k_sigma=cfg.plane_reject_sigma, min_segments=cfg.match_min_segments)
     assert len(kept) > 0.97 * len(assoc)
 
 
