@@ -363,6 +363,8 @@ def solve(problem: Problem, options: LmOptions | None = None,
     # H is None when the last iteration reused the factor: the information is then formed at the final point
     if opt.final_normal_equations and (H is None or not converged or opt.exact_final_information):
         H = g = None
+        chol = None
+        factorizer.release_factor()  # memory: its users (covariances) analyse their own order anyway
         J, r = problem.assemble(ev, release=True)
         H, g = normal_equations(J, r)
         del J, r

@@ -101,6 +101,11 @@ class SpdFactorizer:
         f._perm = self._perm
         return f
 
+    def release_factor(self) -> None:
+        """Drop the factorization (CHOLMOD keeps analysis and numbers in one object: both go; the
+        pattern maps and the AMD order stay).  The next factor() analyses and factorizes again."""
+        self._F = None
+
     @staticmethod
     def _crc(indices: np.ndarray) -> tuple[int, int]:
         return (indices.shape[0], zlib.crc32(np.ascontiguousarray(indices).view(np.uint8)))
