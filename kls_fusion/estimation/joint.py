@@ -308,16 +308,22 @@ def _features_in_range(features: PlaneFeatures, model: TrajectoryModel, params: 
     return (t >= g.t0_s + guard) & (t <= g.t_end_s - guard)
 
 
+def _problem_of(params: Any, residuals: Any) -> Problem:
+    """A problem of these parameter and residual blocks (shared objects)."""
+    prob = Problem()
+    for blk in params:
+        prob.add_parameter(blk)
+    for res in residuals:
+        prob.add_residual(res)
+    return prob
+
+
 def _with_planes(base: Problem, model: TrajectoryModel, feats: PlaneFeatures, assoc: PlaneAssociation,
                  plane_prm: np.ndarray, loss: RobustLoss | None,
                  knot_margin: float = 0.05) -> tuple[Problem, PlaneBlock | None]:
     """A problem with base's blocks (shared objects) plus the planes and plane constraints of ``assoc``
     (``knot_margin``: see :class:`~kls_fusion.estimation.trajectory.StickyWindows`)."""
-    prob = Problem()
-    for blk in base.params.values():
-        prob.add_parameter(blk)
-    for res in base.residuals:
-        prob.add_residual(res)
+    prob = _problem_of(base.params.values(), base.residuals)
     if len(assoc) == 0:
         return prob, None
     rows = PlaneRows.from_association(feats, assoc)
@@ -337,13 +343,8 @@ def _without_rows(prob: Problem, block: PlaneBlock, alive: np.ndarray) -> Proble
     """``prob`` with its plane block replaced by ``block`` (fewer rows) and the planes not ``alive``
     held at their values by a weak prior (1 m / 1 rad: they have no rows left; the others are
     untouched by it).  Same parameter blocks, so the same unknowns and ordering."""
-    out = Problem()
-    for blk in prob.params.values():
-        out.add_parameter(blk)
-    for res in prob.residuals:
-        if not isinstance(res, PlaneBlock) and getattr(res, "name", "") != _PLANE_HOLD:
-            out.add_residual(res)
-    out.add_residual(block)
+    out = _problem_of(prob.params.values(), [res for res in prob.residuals if not isinstance(res, PlaneBlock)
+                                             and getattr(res, "name", "") != _PLANE_HOLD] + [block])
     dead = np.flatnonzero(~alive)
     if dead.size:
         idx = (3 * dead[:, None] + np.arange(3)[None, :]).ravel()
@@ -514,7 +515,6 @@ def adjust_joint(
     # dropped, the planes left without support held by a weak prior, the unknowns (and with them
     # the normal matrix's pattern and its symbolic analysis) unchanged
     cont: tuple[Problem, PlaneBlock, Any] | None = None
-    alive = np.ones(n_planes0, bool)  # the problem's planes still in the association
     k = 0
     while True:
         last = k >= n_rounds - 1
@@ -525,7 +525,7 @@ def adjust_joint(
             # symbolic analysis, ~15 s there); later rounds move it by microseconds
             prob, block = _with_planes(base, model, feats, assoc, plane_prm, loss,
                                        knot_margin=_FIRST_ROUND_KNOT_MARGIN if k == 0 else _KNOT_MARGIN)
-            alive = np.ones(len(assoc.planes), bool)
+            alive = np.ones(len(assoc.planes), bool)  # the problem's planes still in the association
             factorizer = None
         else:
             prob, block, factorizer = cont
@@ -564,7 +564,6 @@ def adjust_joint(
                                                      min_segments=lcfg.match_min_segments)
             plane_prm = _carry(plane_prm, plane_map, len(assoc.planes))
             if not reassociated and block is not None and len(assoc):
-                alive = alive.copy()
                 alive[np.flatnonzero(alive)[plane_map < 0]] = False
                 block = block.select(kept)
                 cont = (_without_rows(prob, block, alive), block, res_k.factorizer)

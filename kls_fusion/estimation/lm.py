@@ -72,7 +72,7 @@ class LmOptions:
     # forming the normal matrix (see solve())
     reuse_factor: bool = False
     reuse_factor_below: float = 1e-2
-    reuse_factor_max_cg: int = 10  # a reused factor that needed more CG iterations is renewed next time
+    reuse_factor_max_cg: int = 10  # after a step that needed more CG iterations the factor is renewed
 
 
 @dataclass
@@ -316,8 +316,8 @@ def solve(problem: Problem, options: LmOptions | None = None,
             lam = min(opt.lambda_max, max(lam * nu, opt.lambda_restart))
             nu *= 2.0
             rejections += 1
-        rel = (cost - new_cost) / max(cost, 1e-300) if accepted else 0.0
         decrease = cost - new_cost if accepted else 0.0
+        rel = decrease / max(cost, 1e-300)
         history.append(
             {
                 "iteration": it,
@@ -362,9 +362,8 @@ def solve(problem: Problem, options: LmOptions | None = None,
         near_decrease = decrease if rel < _NEAR_RELATIVE_DECREASE else np.inf
     # H is None when the last iteration reused the factor: the information is then formed at the final point
     if opt.final_normal_equations and (H is None or not converged or opt.exact_final_information):
-        H = g = None
-        chol = None
-        factorizer.release_factor()  # memory: its users (covariances) analyse their own order anyway
+        H = g = chol = None  # memory: chol holds the factor too; its users (covariances) analyse their own order
+        factorizer.release_factor()
         J, r = problem.assemble(ev, release=True)
         H, g = normal_equations(J, r)
         del J, r

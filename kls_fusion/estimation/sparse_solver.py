@@ -34,26 +34,24 @@ except ImportError:  # pragma: no cover - depends on the environment
     HAVE_CHOLMOD = False
 
 
-def _lower_pattern(indptr: np.ndarray, indices: np.ndarray, n: int) -> tuple[np.ndarray, sp.csc_matrix]:
+def _lower_pattern(indptr: np.ndarray, indices: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray, sp.csc_matrix]:
     """Positions (in the CSC arrays) of the lower-triangle entries of a square CSC pattern with
-    sorted indices, and that lower pattern as a CSC matrix of int8 ones (same entry order)."""
+    sorted indices, their columns (int32), and that lower pattern as a CSC matrix of int8 ones
+    (same entry order)."""
     cols = np.repeat(np.arange(n, dtype=np.int32), np.diff(indptr))
     src = np.flatnonzero(indices >= cols)
-    del cols
-    rows = indices[src]
-    # sorted indices: each column's lower entries are the tail of the column
-    counts = np.searchsorted(src, indptr[1:]) - np.searchsorted(src, indptr[:-1])
-    low_ptr = np.concatenate([[0], np.cumsum(counts)]).astype(indptr.dtype)
-    return src, sp.csc_matrix((np.ones(src.shape[0], np.int8), rows, low_ptr), shape=(n, n))
+    cols = cols[src]
+    low_ptr = np.concatenate([[0], np.cumsum(np.bincount(cols, minlength=n))]).astype(indptr.dtype)
+    return src, cols, sp.csc_matrix((np.ones(src.shape[0], np.int8), indices[src], low_ptr), shape=(n, n))
 
 
-def _cvxopt_pattern(L: sp.csc_matrix) -> Any:
-    """A cvxopt spmatrix of zeros with the pattern of L (CSC, sorted, no duplicates)."""
-    n = L.shape[0]
+def _cvxopt_pattern(L: sp.csc_matrix, cols: np.ndarray) -> Any:
+    """A cvxopt spmatrix of zeros with the pattern of L (CSC, sorted, no duplicates; ``cols`` the
+    column of each entry)."""
     I = cvxopt.matrix(L.indices.astype(np.int64))
-    J = cvxopt.matrix(np.repeat(np.arange(n, dtype=np.int64), np.diff(L.indptr)))
+    J = cvxopt.matrix(cols.astype(np.int64))
     V = cvxopt.matrix(np.zeros(L.nnz))
-    return cvxopt.spmatrix(V, I, J, (n, n))
+    return cvxopt.spmatrix(V, I, J, L.shape)
 
 
 class SpdFactorizer:
@@ -155,11 +153,11 @@ class SpdFactorizer:
             return
         n = A.shape[0]
         A.sort_indices()
-        src, L = _lower_pattern(A.indptr, A.indices, n)
+        src, cols, L = _lower_pattern(A.indptr, A.indices, n)
         dst = None  # None: L is exactly _M's pattern
         if self._P is None or self._P.shape[0] != n:
             self._M, self._F, self._P = None, None, None
-            self._M = _cvxopt_pattern(L)
+            self._M = _cvxopt_pattern(L, cols)
             self._P = L
         else:
             mark = self._P * np.int8(2) + L
@@ -179,7 +177,7 @@ class SpdFactorizer:
         self._indptr, self._indices_crc = A.indptr.copy(), self._crc(A.indices)
         self._src = src.astype(np.int32) if A.nnz < 2**31 else src
         self._rows_src = L.indices.astype(np.int32)
-        self._cols_src = np.repeat(np.arange(n, dtype=np.int32), np.diff(L.indptr))
+        self._cols_src = cols
         self._diag_src = np.flatnonzero(self._rows_src == self._cols_src)
         self._dst = None if dst is None else dst.astype(np.int32)
 

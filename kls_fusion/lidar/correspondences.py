@@ -367,8 +367,7 @@ def reject_outliers(
     plane_map = np.full(P, -1, np.int64)
     plane_map[keep_plane] = np.arange(int(keep_plane.sum()))
     rows = keep_plane[plane]
-    kept = keep.copy()
-    kept[np.flatnonzero(keep)[~rows]] = False
+    kept = keep & keep_plane[assoc.plane]
     planes = assoc.planes.select(keep_plane)
     planes = ObjectPlanes(planes.c0, planes.n0, planes.k1, planes.k2, n_feat[keep_plane].astype(np.int64),
                           n_seg[keep_plane].astype(np.int64))
