@@ -193,7 +193,15 @@ class SolverConfig:
     # knots at the IMU rate; far above the IMU noise at every frequency below Nyquist)
     jerk_prior_density: float = 100.0  # m/s^3/sqrt(Hz); 0 = off
     angular_acceleration_prior_density: float = 10.0  # rad/s^2/sqrt(Hz); 0 = off
-    max_bias_sigma_knots: int = 12  # bias knots (evenly spread) whose marginal 1-sigma (and pose 1-sigma) is computed
+    max_bias_sigma_knots: int = 12  # bias knots (evenly spread) whose marginal 1-sigma is computed
+    # trajectory 1-sigma (trajectory.csv, SBET smrmsg, report): the spread of poses under this many
+    # samples of the posterior (relative standard error 1/sqrt(2 k): 64 -> 9 %), on a grid at
+    # pose_sigma_rate_hz (interpolated to the output times); 0 samples = no trajectory sigma
+    pose_sigma_samples: int = 64
+    pose_sigma_rate_hz: float = 2.0
+    # covariances treat the slow directions (GNSS-held drifts, common shifts) exactly on a coarse
+    # cubic B-spline of the trajectory at this spacing (estimation/coarse_space.py)
+    covariance_coarse_spacing_s: float = 0.25
     # step 1, GNSS/INS Kalman filter + RTS smoother (estimation/kalman.py)
     kf_alignment_window_s: float = 30.0  # span over which the heading hypotheses are scored
     kf_heading_hypotheses: int = 24  # filters in the heading bank (evenly spaced); 1 = coarse heading only
@@ -320,9 +328,10 @@ _CHOICES = {
     "lidar.segment": ("half", "full"),
 }
 _POSITIVE = {"live.nhc_sigma_lateral_mps", "live.nhc_sigma_vertical_mps", "lidar.workers",
-             "gnss.correlation_time_s", "gnss.bias_knot_spacing_s"}  # > 0
+             "gnss.correlation_time_s", "gnss.bias_knot_spacing_s", "solver.pose_sigma_rate_hz",
+             "solver.covariance_coarse_spacing_s"}  # > 0
 _UNIT_INTERVAL = {"gnss.correlated_fraction"}  # in [0, 1)
-_NON_NEGATIVE = {"live.nhc_min_speed_mps"}  # >= 0, beside the suffixes below
+_NON_NEGATIVE = {"live.nhc_min_speed_mps", "solver.pose_sigma_samples"}  # >= 0, beside the suffixes below
 _NON_NEGATIVE_SUFFIXES = ("_sigma", "_density", "_random_walk", "_instability", "_ppm", "_hz", "_s", "_mb")
 
 
@@ -388,7 +397,8 @@ def _check_value(key: str, value: Any) -> None:
     if key in _CHOICES and value not in _CHOICES[key]:
         raise ConfigError(f"config key '{key}': expected one of {', '.join(_CHOICES[key])}, got {value!r}")
     non_negative = key.endswith(_NON_NEGATIVE_SUFFIXES) or key in _NON_NEGATIVE
-    if isinstance(value, float) and non_negative and value < 0 and key != "imu.delay_s":
+    number = isinstance(value, (int, float)) and not isinstance(value, bool)
+    if number and non_negative and value < 0 and key != "imu.delay_s":
         raise ConfigError(f"config key '{key}': must not be negative, got {value!r}")
     if key in _POSITIVE and not value > 0:
         raise ConfigError(f"config key '{key}': must be positive, got {value!r}")

@@ -31,10 +31,12 @@ from kls_fusion.estimation import covariance as cov_mod
 from kls_fusion.estimation import lm
 from kls_fusion.estimation.bias_model import bias_grid, random_walk_prior, turn_on_prior
 from kls_fusion.estimation.bspline import RdSpline, basis_weights, fit_grid
+from kls_fusion.estimation.coarse_space import coarse_space
 from kls_fusion.estimation.gnss_bias import GaussMarkovPrior, gnss_bias_model
 from kls_fusion.estimation.gnss_residuals import GnssResidual, whitening
 from kls_fusion.estimation.imu_residuals import ImuResidual
 from kls_fusion.estimation.motion_prior import AngularAccelerationPrior, JerkPrior
+from kls_fusion.estimation.pose_sigma import PoseMap, PoseSpread, pose_spread, sigma_times_ns
 from kls_fusion.estimation.preprocess import QUALITY_FIXED
 from kls_fusion.estimation.problem import (
     JacobianBlock,
@@ -331,6 +333,7 @@ def build_gnss_imu_problem(imu: ImuSamples, epochs: Any, cfg: Config, local_fram
         prob.add_residual(AngularAccelerationPrior(grid, cfg.solver.angular_acceleration_prior_density))
     info = {
         "imu_rate_hz": rate,
+        "imu_span_s": [float(t_imu[0]), float(t_imu[-1])],  # IMU clock (= spline time), s after t_ref
         "knot_spacing_s": dt,
         "n_imu": int(n_imu),
         "n_imu_outside_initial_trajectory": n_outside,
@@ -349,6 +352,58 @@ def build_gnss_imu_problem(imu: ImuSamples, epochs: Any, cfg: Config, local_fram
 
 
 # ----------------------------------------------------------------- result
+
+
+POSE_SIGMA_SEED = 20261218  # the posterior samples are reproducible
+
+
+def time_range_ns(model: TrajectoryModel, params: Mapping[str, ParameterBlock],
+                  span_s: tuple[float, float] | None = None) -> tuple[int, int]:
+    """Physical time range (ns) where the trajectory of ``params`` is defined (the spline's
+    grid), or of the spline-time span ``span_s`` (s after the reference epoch) when given."""
+    lo, hi = (model.grid.t0_s, model.grid.t_end_s) if span_s is None else span_s
+    off = model.spline_time(np.zeros(1), params)[0]
+    return model.t_ref_ns + int(np.ceil((lo - off) * 1e9)), model.t_ref_ns + int(np.floor((hi - off) * 1e9))
+
+
+def trajectory_poses(model: TrajectoryModel, params: Mapping[str, ParameterBlock], t_ns: np.ndarray) -> PoseSamples:
+    """Poses of imu in map at physical times t_ns (n,) int64 for the parameters ``params``."""
+    t = model.spline_time(model.seconds(t_ns), params)
+    p = model.position(params).evaluate(t)
+    R = model.rotation(params).evaluate(t, derivatives=0).R
+    return PoseSamples(t_ns, p, so3.matrix_to_quat(R))
+
+
+def trajectory_state(model: TrajectoryModel, params: Mapping[str, ParameterBlock], t_ns: np.ndarray
+                     ) -> tuple[PoseSamples, np.ndarray]:  # fmt: skip
+    """Poses and velocities (n, 3) m/s in map at physical times t_ns for ``params``."""
+    v = model.position(params).evaluate(model.spline_time(model.seconds(t_ns), params), 1)
+    return trajectory_poses(model, params, t_ns), v
+
+
+def trajectory_pose_map(model: TrajectoryModel, params: Mapping[str, ParameterBlock], order: Mapping[str, np.ndarray],
+                        t_ns: np.ndarray) -> PoseMap | None:
+    """The linearization of the poses at physical times t_ns w.r.t. the unknowns (None when the
+    trajectory is held fixed)."""
+    if params[POSITION].fixed or params[ROTATION].fixed:
+        return None
+    t = model.spline_time(model.seconds(t_ns), params)
+    pos = model.position(params)
+    start, w = pos.weights(t, 0)
+    _, wv = pos.weights(t, 1)
+    ev = model.rotation(params).evaluate(t, derivatives=1, jacobians=True)
+    delay_free = IMU_DELAY in params and not params[IMU_DELAY].fixed
+    return PoseMap(
+        t_ns=np.asarray(t_ns, dtype=np.int64),
+        p_cols=order[POSITION].reshape(-1, 3)[start[:, None] + np.arange(POSITION_ORDER)[None, :]],
+        p_w=w, v_w=wv,
+        r_cols=order[ROTATION][spline_columns(ev.start, ROTATION_ORDER)],
+        r_J=np.concatenate([ev.J_R[:, l] for l in range(ROTATION_ORDER)], axis=2),
+        R=ev.R,
+        delay_col=int(order[IMU_DELAY][0]) if delay_free else None,
+        v=pos.evaluate(t, 1), a=pos.evaluate(t, 2), omega=ev.omega,
+        delay_rate=1.0 if model.time_base == "imu" else 0.0,
+    )
 
 
 @dataclass
@@ -385,18 +440,19 @@ class GnssImuResult:
 
     def time_range_ns(self) -> tuple[int, int]:
         """Physical time range (ns) where the trajectory is defined."""
-        g = self.model.grid
-        off = self.model.spline_time(np.zeros(1), self.params)[0]
-        return (self.model.t_ref_ns + int(np.ceil((g.t0_s - off) * 1e9)),
-                self.model.t_ref_ns + int(np.floor((g.t_end_s - off) * 1e9)))
+        return time_range_ns(self.model, self.params)
+
+    def data_range_ns(self) -> tuple[int, int]:
+        """Physical time range (ns) of the IMU samples: the trajectory is measured there (the
+        spline's margins beyond it, for the delay, are held by its priors alone)."""
+        span = self.info.get("imu_span_s")
+        return self.time_range_ns() if span is None else time_range_ns(self.model, self.params, tuple(span))
 
     def poses(self, t_ns: np.ndarray) -> PoseSamples:
         """Poses of imu in map at physical times t_ns (n,) int64 (rotation from the exact spline)."""
         t_ns = np.atleast_1d(np.asarray(t_ns, dtype=np.int64))
-        t = self._t(t_ns)
-        p = self.model.position(self.params).evaluate(t)
-        R = self.model.rotation(self.params).evaluate(t, derivatives=0).R
-        return PoseSamples(t_ns, p, so3.matrix_to_quat(R))
+        self._t(t_ns)  # range check
+        return trajectory_poses(self.model, self.params, t_ns)
 
     def rotation_matrices(self, t_ns: np.ndarray) -> np.ndarray:
         """(n, 3, 3) R imu -> map at t_ns."""
@@ -435,6 +491,20 @@ class GnssImuResult:
     def l_gnss(self) -> np.ndarray:
         return self.params[L_GNSS].value.copy()
 
+    @property
+    def pose_spread(self) -> PoseSpread | None:
+        """Posterior samples of the poses on a time grid (None when not computed)."""
+        return self.sigmas.get("pose_spread")
+
+    def _pose_sigma_report(self) -> dict[str, Any]:
+        spread = self.pose_spread
+        if spread is None:
+            return {}
+        return {"pose_sigma_times_s": ((spread.t_ns - self.model.t_ref_ns) * 1e-9).tolist(),
+                "pose_sigma_samples": spread.n_samples,
+                "position_sigma_m": spread.position_sigma().tolist(),
+                "attitude_sigma_deg_about_map_enu": spread.attitude_sigma_deg().tolist()}
+
     def to_report(self) -> dict[str, Any]:
         """Plain-JSON dict: calibration with 1-sigma, statistics, convergence, info."""
         def arr(x: Any) -> Any:
@@ -456,9 +526,7 @@ class GnssImuResult:
                 "gyro_bias_sigma": arr(s.get(GYRO_BIAS)),
                 "accel_bias": arr(s.get("accel_bias_at_knots")),
                 "accel_bias_sigma": arr(s.get(ACCEL_BIAS)),
-                "pose_sigma_times_s": arr(s.get("pose_sigma_times_s")),
-                "position_sigma_m": arr(s.get("position_sigma_m")),
-                "attitude_sigma_deg_about_map_enu": arr(s.get("attitude_sigma_deg")),
+                **self._pose_sigma_report(),
             },
             "residuals": self.stats,
             "convergence": self.lm,
@@ -497,24 +565,42 @@ def solve_gnss_imu(setup: GnssImuSetup, cfg: Config, *, global_names: tuple[str,
     mb = setup.model.bias_grid.n_control(BIAS_ORDER)
     kmax = max(int(cfg.solver.max_bias_sigma_knots), 0)
     knots = np.unique(np.linspace(0, mb - 1, min(kmax, mb)).round().astype(int)) if kmax else np.zeros(0, int)
-    bias_cols = [order[GYRO_BIAS].reshape(-1, 3)[knots], order[ACCEL_BIAS].reshape(-1, 3)[knots]]
-    # pose 1-sigma at the same times: the control points the pose there depends on
-    model = setup.model
-    g = model.grid
-    t_sig = np.clip(model.bias_grid.control_times(BIAS_ORDER)[knots], g.t0_s + 1e-6, g.t_end_s - 1e-6)
-    sp_start, sp_w = model.position(prob.params).weights(t_sig, 0)
-    rot_ev = model.rotation(prob.params).evaluate(t_sig, derivatives=0, jacobians=True)
-    pose_cols: list[np.ndarray] = []
-    if not prob.params[POSITION].fixed and not prob.params[ROTATION].fixed and t_sig.size:
-        pose_cols = [order[POSITION][spline_columns(sp_start, POSITION_ORDER)].reshape(-1),
-                     order[ROTATION][spline_columns(rot_ev.start, ROTATION_ORDER)].reshape(-1)]
-        # a column may appear for two neighbouring times only if they share control points
-        if np.unique(np.concatenate(pose_cols)).size != sum(c.size for c in pose_cols):
-            pose_cols = []
-    parts = cols + [bc.reshape(-1) for bc in bias_cols] + pose_cols
-    allcols = np.concatenate(parts) if parts else np.zeros(0, int)
-    C = (cov_mod.marginal_covariance(res.H, allcols, factorizer=res.factorizer, min_ridge=res.ridge)
-         if allcols.size else np.zeros((0, 0)))
+    bias_cols = np.concatenate([order[GYRO_BIAS].reshape(-1, 3)[knots].ravel(), order[ACCEL_BIAS].reshape(-1, 3)[knots].ravel()])
+    glob_cols = np.concatenate(cols) if cols else np.zeros(0, int)
+    n_pose = int(cfg.solver.pose_sigma_samples)
+    # globals: exact marginals; trajectory and bias knots: from posterior samples (the bias knots
+    # exactly when no samples are drawn)
+    C = np.zeros((0, 0))
+    spread = None
+    bias_sig = np.zeros(bias_cols.shape[0])
+    post = None
+    timing: dict[str, float] = {}
+    try:
+        if glob_cols.size or bias_cols.size or n_pose:
+            tc = time.perf_counter()
+            coarse = coarse_space(prob, {POSITION: "euclidean", ROTATION: "so3"}, cfg.solver.covariance_coarse_spacing_s)
+            post = cov_mod.factor_posterior(res.H, coarse=coarse, factorizer=res.factorizer, min_ridge=res.ridge,
+                                            factor=res.factor)
+            timing["covariance_factor_s"] = time.perf_counter() - tc
+            timing["covariance_reused_lm_factor"] = float(res.factor is not None)
+            lo, hi = time_range_ns(setup.model, prob.params, tuple(setup.info["imu_span_s"]))
+            pmap = (trajectory_pose_map(setup.model, prob.params, order,
+                                        sigma_times_ns(lo, hi, cfg.solver.pose_sigma_rate_hz)) if n_pose else None)
+            tc = time.perf_counter()
+            if pmap is not None and post.can_sample:
+                spread, bias_sig = pose_spread(pmap, post, n_pose, np.random.default_rng(POSE_SIGMA_SEED), bias_cols)
+                timing["pose_sigma_s"] = time.perf_counter() - tc
+                tc = time.perf_counter()
+                C = post.covariance(glob_cols) if glob_cols.size else C
+            else:
+                C_all = post.covariance(np.concatenate([glob_cols, bias_cols]))
+                C, bias_sig = C_all[:n_glob, :n_glob], cov_mod.sigmas(C_all)[n_glob:]
+            timing["covariance_globals_s"] = time.perf_counter() - tc
+    finally:
+        if post is not None:
+            post.release()
+        if res.factorizer is not None:
+            res.factorizer.release_factor()
     sig = cov_mod.sigmas(C)
     sigmas: dict[str, Any] = {}
     pos = 0
@@ -522,44 +608,17 @@ def solve_gnss_imu(setup: GnssImuSetup, cfg: Config, *, global_names: tuple[str,
         sigmas[name] = sig[pos : pos + c.shape[0]]
         pos += c.shape[0]
     nk = knots.shape[0]
-    sigmas[GYRO_BIAS] = sig[pos : pos + 3 * nk].reshape(nk, 3)
-    sigmas[ACCEL_BIAS] = sig[pos + 3 * nk : pos + 6 * nk].reshape(nk, 3)
+    sigmas[GYRO_BIAS] = bias_sig[: 3 * nk].reshape(nk, 3)
+    sigmas[ACCEL_BIAS] = bias_sig[3 * nk :].reshape(nk, 3)
     sigmas["bias_knot_times_s"] = setup.model.bias_grid.control_times(BIAS_ORDER)[knots]
     sigmas["gyro_bias_at_knots"] = prob.params[GYRO_BIAS].value[knots]
     sigmas["accel_bias_at_knots"] = prob.params[ACCEL_BIAS].value[knots]
-    if pose_cols:
-        # pose at PHYSICAL time t is the spline at t + delta: the delay's uncertainty enters
-        # through v (position) and omega (rotation); columns [control points..., delay]
-        nt = t_sig.shape[0]
-        i0 = pos + 6 * nk
-        i1 = i0 + 12 * nt
-        d_idx = None
-        if IMU_DELAY in names:
-            d_idx = sum(c.shape[0] for nm, c in zip(names, cols) if names.index(nm) < names.index(IMU_DELAY))
-        spl_t = t_sig
-        v_t = model.position(prob.params).evaluate(spl_t, 1)
-        w_t = model.rotation(prob.params).evaluate(spl_t).omega
-        ip = i0 + 12 * np.arange(nt)[:, None] + np.arange(12)[None, :]
-        ir = i1 + 9 * np.arange(nt)[:, None] + np.arange(9)[None, :]
-        Wp = np.swapaxes(sp_w[:, :, None, None] * np.eye(3)[None, None], 1, 2).reshape(nt, 3, 12)
-        Jr = np.concatenate([rot_ev.J_R[:, l] for l in range(ROTATION_ORDER)], axis=2)  # (nt, 3, 9)
-        if d_idx is not None:
-            ip = np.concatenate([ip, np.full((nt, 1), d_idx)], axis=1)
-            ir = np.concatenate([ir, np.full((nt, 1), d_idx)], axis=1)
-            Wp = np.concatenate([Wp, v_t[:, :, None]], axis=2)
-            Jr = np.concatenate([Jr, w_t[:, :, None]], axis=2)
-        Cp = C[ip[:, :, None], ip[:, None, :]]
-        Cr = C[ir[:, :, None], ir[:, None, :]]
-        cov_p = Wp @ Cp @ np.swapaxes(Wp, 1, 2)
-        cov_body = Jr @ Cr @ np.swapaxes(Jr, 1, 2)
-        cov_map = rot_ev.R @ cov_body @ np.swapaxes(rot_ev.R, 1, 2)  # rotation about map E, N, U
-        sigmas["pose_sigma_times_s"] = t_sig - model.delay(prob.params)  # physical time
-        sigmas["position_sigma_m"] = np.sqrt(np.maximum(np.diagonal(cov_p, axis1=1, axis2=2), 0))
-        sigmas["attitude_sigma_deg"] = np.degrees(np.sqrt(np.maximum(np.diagonal(cov_map, axis1=1, axis2=2), 0)))
+    if spread is not None:
+        sigmas["pose_spread"] = spread
     t_cov = time.perf_counter() - t1
     stats = prob.statistics(res.evaluation)
     info = dict(setup.info)
-    info.update({"solve_s": t_solve, "covariance_s": t_cov, "n_unknowns": int(prob.n_free)})
+    info.update({"solve_s": t_solve, "covariance_s": t_cov, "n_unknowns": int(prob.n_free), **timing})
     params = {k: ParameterBlock(v.name, v.value.copy(), v.manifold, v.time_key, v.fixed) for k, v in prob.params.items()}
     return GnssImuResult(setup.model, params, setup.local_frame, sigmas, C[:n_glob, :n_glob], names, stats,
                          res.summary(), info)

@@ -94,6 +94,7 @@ class LmResult:
     g: np.ndarray | None = None
     factorizer: Any = None  # the SpdFactorizer of the iterations (pattern of the scaled H)
     ridge: float = 0.0  # the relative ridge the factorizations needed (0: none)
+    factor: Any = None  # SpdSolver of S H S + ridge I for this H (S = jacobi_scale(H)) when still valid
 
     def summary(self) -> dict[str, Any]:
         return {
@@ -369,7 +370,9 @@ def solve(problem: Problem, options: LmOptions | None = None,
         del J, r
     elif not opt.final_normal_equations:
         H = g = None
-    # else: the normal matrix of the last iteration, one converged (tiny) step before the final point
+    # else: the normal matrix of the last iteration, one converged (tiny) step before the final point,
+    # whose undamped factorization (if it was one) serves the covariances as it is
+    factor = chol if (H is not None and chol is not None and chol_lam == 0.0) else None
     for _, lin, _ in ev.parts:  # residuals are kept for statistics, Jacobians are not
         lin.blocks = []
-    return LmResult(converged, reason, cost, cost0, it, history, ev, H, g, factorizer, ridge0)
+    return LmResult(converged, reason, cost, cost0, it, history, ev, H, g, factorizer, ridge0, factor)

@@ -8,10 +8,8 @@ Two back ends behind one class:
 * scipy's SuperLU (``splu`` with a symmetric minimum-degree ordering and no pivoting)
   otherwise.
 
-``SpdFactorizer(last=idx).factor(A)`` puts the unknowns ``idx`` at the end of the elimination
-order; then the marginal covariance of exactly those unknowns,
-``(A^-1)[idx][:, idx] = (L_ZZ L_ZZ^T)^-1``, comes from the trailing block of the Cholesky
-factor at no extra cost (CHOLMOD back end; SuperLU solves one right-hand side per index).
+With CHOLMOD the factor also gives ``P^T L^-T y`` (:meth:`SpdSolver.solve_transpose_factor`):
+samples of N(0, A^-1) for the posterior (``kls_fusion.estimation.covariance``).
 """
 from __future__ import annotations
 
@@ -61,17 +59,15 @@ class SpdFactorizer:
     delay changes; the cached pattern grows to the union).
 
     Elimination order: CHOLMOD's AMD (the natural time-major order is 20x slower: the bias
-    knots widen its band); the ``last`` unknowns, when given, are moved to the end of the
-    AMD order.
+    knots widen its band).
     """
 
-    def __init__(self, *, last: np.ndarray | None = None, backend: str = "auto") -> None:
+    def __init__(self, *, backend: str = "auto") -> None:
         if backend == "auto":
             backend = "cholmod" if HAVE_CHOLMOD else "superlu"
         if backend == "cholmod" and not HAVE_CHOLMOD:
             raise EstimationError("the CHOLMOD back end needs the 'cvxopt' package")
         self.backend = backend
-        self.last = np.zeros(0, np.int64) if last is None else np.asarray(last, dtype=np.int64)
         self._P: sp.csc_matrix | None = None  # the lower pattern of the cvxopt matrix (int8 ones)
         self._M: Any = None
         self._F: Any = None
@@ -86,18 +82,6 @@ class SpdFactorizer:
         self._dst: np.ndarray | None = None  # their positions in _M.V (= in _P)
         self._perm: np.ndarray | None = None  # the AMD order of the first pattern (reused as it grows)
         self.n_symbolic = 0
-
-    def with_last(self, last: np.ndarray) -> "SpdFactorizer":
-        """A factorizer for the same pattern with ``last`` eliminated last (reuses the
-        cvxopt matrix and the pattern maps; only the symbolic analysis is redone).  This
-        factorizer's own numeric factor is released (memory), so it refactors on next use."""
-        self._F = None
-        f = SpdFactorizer(last=last, backend=self.backend)
-        f._P, f._M = self._P, self._M
-        f._indptr, f._indices_crc, f._src, f._dst = self._indptr, self._indices_crc, self._src, self._dst
-        f._rows_src, f._cols_src, f._diag_src = self._rows_src, self._cols_src, self._diag_src
-        f._perm = self._perm
-        return f
 
     def release_factor(self) -> None:
         """Drop the factorization (CHOLMOD keeps analysis and numbers in one object: both go; the
@@ -132,14 +116,8 @@ class SpdFactorizer:
         # features crossing a knot as the IMU delay changes) keeps the first pattern's order
         if self._perm is None or self._perm.shape[0] != n:
             self._perm = np.array(cvxopt.amd.order(self._M, "L"), dtype=np.int64).ravel()
-        perm = self._perm
-        if self.last.size:
-            is_last = np.zeros(n, bool)
-            is_last[self.last] = True
-            perm = np.concatenate([perm[~is_last[perm]], self.last]).astype(np.int64)
-            cm.options["postorder"] = False  # keep the trailing block last, in its order
         cm.options["nmethods"] = 1  # exactly this order (CHOLMOD would try orderings itself)
-        self._F = cm.symbolic(self._M, p=cvxopt.matrix(perm), uplo="L")
+        self._F = cm.symbolic(self._M, p=cvxopt.matrix(self._perm), uplo="L")
 
     def _pattern(self, A: sp.csc_matrix) -> None:
         """Make _M's pattern cover A's lower triangle; cache where A's entries go.
@@ -195,14 +173,14 @@ class SpdFactorizer:
         finally:
             cm.options.clear()
             cm.options.update(old)
-        return SpdSolver(n, self.last, "cholmod", F=self._F)
+        return SpdSolver(n, "cholmod", F=self._F)
 
     def factor(self, A: sp.spmatrix) -> "SpdSolver":
         """Factorize A (CSC with sorted indices preferred)."""
         A = sp.csc_matrix(A)
         n = A.shape[0]
         if self.backend == "superlu":
-            return SpdSolver(n, self.last, "superlu", lu=_superlu(A))
+            return SpdSolver(n, "superlu", lu=_superlu(A))
         self._pattern(A)
         return self._numeric(self._scatter(A.data[self._src]), n)
 
@@ -215,7 +193,7 @@ class SpdFactorizer:
             A = sp.csc_matrix((data, H.indices, H.indptr), shape=H.shape)
             if lam:
                 A.setdiag(A.diagonal() + lam)
-            return SpdSolver(n, self.last, "superlu", lu=_superlu(A))
+            return SpdSolver(n, "superlu", lu=_superlu(A))
         self._pattern(H)
         vals = H.data[self._src]
         vals *= S[self._rows_src]
@@ -235,9 +213,8 @@ def _superlu(A: sp.csc_matrix) -> Any:
 class SpdSolver:
     """A factorization of a symmetric positive definite matrix (n, n); see :class:`SpdFactorizer`."""
 
-    def __init__(self, n: int, last: np.ndarray, backend: str, *, lu: Any = None, F: Any = None) -> None:
+    def __init__(self, n: int, backend: str, *, lu: Any = None, F: Any = None) -> None:
         self.n = n
-        self.last = last
         self.backend = backend
         self._lu = lu
         self._F = F
@@ -252,23 +229,17 @@ class SpdSolver:
         out = np.array(x)
         return out.ravel() if b.ndim == 1 else out
 
-    def trailing_covariance(self) -> np.ndarray:
-        """(k, k) ``(A^-1)[last][:, last]`` for the ``last`` unknowns (in their given order)."""
-        k = self.last.size
-        if k == 0:
-            return np.zeros((0, 0))
-        if self.backend == "cholmod":
-            L = cvxopt.cholmod.getfactor(self._F)
-            n = self.n
-            Lz = np.array(cvxopt.matrix(L[n - k :, n - k :]))  # the trailing block only
-            del L
-            Linv = np.linalg.solve(Lz, np.eye(k))
-            C = Linv.T @ Linv
-        else:
-            C = np.empty((k, k))
-            for b0 in range(0, k, 64):
-                sel = self.last[b0 : b0 + 64]
-                E = np.zeros((self.n, sel.shape[0]))
-                E[sel, np.arange(sel.shape[0])] = 1.0
-                C[:, b0 : b0 + sel.shape[0]] = self._lu.solve(E)[self.last]
-        return 0.5 * (C + C.T)
+    @property
+    def can_whiten(self) -> bool:
+        """Whether :meth:`solve_transpose_factor` is available (CHOLMOD only)."""
+        return self.backend == "cholmod"
+
+    def solve_transpose_factor(self, y: np.ndarray) -> np.ndarray:
+        """(n, k) ``P^T L^-T y`` for A = P^T L L^T P and y (n, k): its columns have covariance
+        A^-1 when y's are N(0, I) (CHOLMOD's supernodal LL^T; SuperLU keeps no such factor)."""
+        if not self.can_whiten:
+            raise EstimationError("samples of the posterior need the CHOLMOD back end (the 'cvxopt' package)")
+        x = cvxopt.matrix(np.array(np.asarray(y, dtype=float).reshape(self.n, -1), order="F"))
+        cvxopt.cholmod.solve(self._F, x, sys=5)  # L^T x = y
+        cvxopt.cholmod.solve(self._F, x, sys=8)  # x <- P^T x (CHOLMOD's "P" system: its permutation undone)
+        return np.array(x)

@@ -1,4 +1,5 @@
-"""Trajectory exchange formats for other tools: geodetic CSV and Applanix-style SBET.
+"""Trajectory exchange formats for other tools: geodetic CSV, Applanix-style SBET and its
+accuracy companion (smrmsg).
 
 Both take poses of the imu frame in the map (ENU) frame and convert them to geodetic
 position and navigation angles: roll, pitch, heading of the body (x forward, y right,
@@ -9,6 +10,14 @@ SBET: little-endian records of 17 float64: GPS seconds of week, latitude (rad),
 longitude (rad), ellipsoidal height (m), velocity x/y/z (m/s, the SBET wander-frame
 convention with wander angle 0: x north, y east, z down), roll, pitch, platform heading
 (rad), wander angle (0), body acceleration x/y/z (m/s^2), body angular rate x/y/z (rad/s).
+
+smrmsg (POSPac's "smoothed RMS" file beside the SBET): little-endian records of 10 float64:
+GPS seconds of week, north / east / down position RMS (m), north / east / down velocity RMS
+(m/s), roll / pitch / heading RMS (arc-minutes).
+
+1-sigma of these quantities come from posterior samples of the poses
+(:func:`navigation_sigma`): each sample is converted like the solution and the RMS of the
+differences taken, so the angle sigmas are in exactly the conventions written.
 """
 from __future__ import annotations
 
@@ -63,6 +72,50 @@ def write_geodetic_csv(
     np.savetxt(path, np.hstack(cols), delimiter=",", header=header, comments="", fmt=fmt)
 
 
+def navigation_sigma(poses: PoseSamples, dp: np.ndarray, dv: np.ndarray, dtheta: np.ndarray,
+                     frame: LocalFrame) -> np.ndarray:
+    """(m, 9) 1-sigma of east, north, up (m), velocity east, north, up (m/s) and NED roll, pitch,
+    heading (deg) at the m poses, from k samples about them: dp, dv (k, m, 3) map m and m/s,
+    dtheta (k, m, 3) rad about the map axes (sample rotation Exp(dtheta) R)."""
+    k, m = dp.shape[:2]
+    R = np.broadcast_to(so3.quat_to_matrix(poses.q), (k, m, 3, 3)).reshape(-1, 3, 3)
+    moved = PoseSamples(np.tile(poses.t_ns, k), (poses.p[None] + dp).reshape(-1, 3),
+                        so3.matrix_to_quat(so3.exp(dtheta.reshape(-1, 3)) @ R))
+    _, ang0, _ = navigation_angles(poses, frame)
+    _, ang, _ = navigation_angles(moved, frame)
+    dang = np.angle(np.exp(1j * (ang.reshape(k, m, 3) - ang0[None])))
+
+    def rms(x: np.ndarray) -> np.ndarray:
+        return np.sqrt(np.mean(np.square(x), axis=0))
+
+    return np.hstack([rms(dp), rms(dv), np.degrees(rms(dang))])
+
+
+def write_smrmsg(path: str | Path, t_ns: np.ndarray, sigma: np.ndarray) -> None:
+    """Write the SBET accuracy file: sigma (n, 9) as returned by :func:`navigation_sigma`."""
+    sigma = np.asarray(sigma, dtype=float)
+    rec = np.zeros((sigma.shape[0], 10))
+    rec[:, 0] = np.mod(unix_ns_to_gps_seconds(t_ns), 604800.0)
+    rec[:, 1:4] = sigma[:, [1, 0, 2]]  # north, east, down (a sigma: the sign of down is immaterial)
+    rec[:, 4:7] = sigma[:, [4, 3, 5]]
+    rec[:, 7:10] = sigma[:, 6:9] * 60.0  # arc-minutes
+    rec.astype("<f8").tofile(path)
+
+
+def read_smrmsg(path: str | Path) -> np.ndarray:
+    """smrmsg records as an (n, 10) float64 array."""
+    return _read_records(path, 10, "smrmsg")
+
+
+def _read_records(path: str | Path, width: int, kind: str) -> np.ndarray:
+    data = np.fromfile(path, dtype="<f8")
+    if data.size % width:
+        from kls_fusion.errors import DataError
+
+        raise DataError(f"{path}: size is not a multiple of the {8 * width}-byte {kind} record")
+    return data.reshape(-1, width)
+
+
 def write_sbet(
     path: str | Path,
     poses: PoseSamples,
@@ -93,9 +146,4 @@ def write_sbet(
 
 def read_sbet(path: str | Path) -> np.ndarray:
     """SBET records as an (n, 17) float64 array."""
-    data = np.fromfile(path, dtype="<f8")
-    if data.size % 17:
-        from kls_fusion.errors import DataError
-
-        raise DataError(f"{path}: size is not a multiple of the 136-byte SBET record")
-    return data.reshape(-1, 17)
+    return _read_records(path, 17, "SBET")

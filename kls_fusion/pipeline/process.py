@@ -362,8 +362,8 @@ def _georeference_batch(context: Any, scans: list[Any]) -> tuple[np.ndarray, np.
 
 
 def output_times(run: Run, res: Any) -> np.ndarray:
-    """Sample times of trajectory outputs: solver.output_rate_hz over the adjusted range."""
-    t0, t1 = res.time_range_ns()
+    """Sample times of trajectory outputs: solver.output_rate_hz over the IMU data's range."""
+    t0, t1 = res.data_range_ns()
     step = int(round(1e9 / run.cfg.solver.output_rate_hz))
     return np.arange(t0, t1 + 1, step, dtype=np.int64)
 
@@ -372,7 +372,7 @@ def write_trajectory_outputs(run: Run, res: Any, folder: Path, *, full: bool) ->
     """trajectory.tum and calibration.yaml (and, with ``full``, CSV, SBET, trajectory_bag)."""
     import yaml
 
-    from kls_fusion.io.trajectory_formats import write_geodetic_csv, write_sbet
+    from kls_fusion.io.trajectory_formats import write_geodetic_csv, write_sbet, write_smrmsg
     from kls_fusion.io.tum import write_tum
 
     t = output_times(run, res)
@@ -383,10 +383,28 @@ def write_trajectory_outputs(run: Run, res: Any, folder: Path, *, full: bool) ->
     (folder / "calibration.yaml").write_text(yaml.safe_dump(calib, sort_keys=False))
     if not full:
         return
-    write_geodetic_csv(folder / "trajectory.csv", poses, run.frame)
+    sigma = trajectory_sigma(run, res, t)
+    write_geodetic_csv(folder / "trajectory.csv", poses, run.frame, None if sigma is None else sigma[:, [0, 1, 2, 6, 7, 8]])
     velocity, omega = res.velocity(t), res.angular_velocity(t)
     write_sbet(folder / "trajectory.sbet", poses, run.frame, velocity_map=velocity, rate_body=omega)
+    if sigma is not None:
+        write_smrmsg(folder / "trajectory_smrmsg.out", t, sigma)
     write_trajectory_bag(folder / "trajectory_bag", poses, velocity, omega, run)
+
+
+def trajectory_sigma(run: Run, res: Any, t_ns: np.ndarray) -> np.ndarray | None:
+    """(n, 9) 1-sigma at t_ns (see :func:`~kls_fusion.io.trajectory_formats.navigation_sigma`),
+    interpolated from the result's posterior samples; None (with a warning) without them."""
+    from kls_fusion.io.trajectory_formats import navigation_sigma
+
+    spread = getattr(res, "pose_spread", None)
+    if spread is None:
+        run.warn("no trajectory 1-sigma (solver.pose_sigma_samples is 0, or the result predates it): "
+                 "trajectory.csv is written without sigma columns and no trajectory_smrmsg.out")
+        return None
+    sig = navigation_sigma(res.poses(spread.t_ns), spread.dp, spread.dv, spread.dtheta, run.frame)
+    tq, ts = (t_ns - spread.t_ns[0]) * 1e-9, (spread.t_ns - spread.t_ns[0]) * 1e-9
+    return np.stack([np.interp(tq, ts, sig[:, j]) for j in range(sig.shape[1])], axis=1)
 
 
 def write_trajectory_bag(path: Path, poses: Any, velocity_map: np.ndarray, omega_body: np.ndarray, run: Run) -> None:

@@ -53,11 +53,12 @@ def test_adjustment_400hz_recovers_truth(run400) -> None:
     dp, drot, _ = _errors(ds, res)
     s = res.sigmas
     assert np.all(dp[:2] < 0.01) and dp[2] < 0.04  # vertical shares the l_g,z ambiguity
-    assert np.all(dp < 3 * s["position_sigma_m"].mean(axis=0))
+    spread = res.pose_spread
+    assert np.all(dp < 3 * spread.position_sigma().mean(axis=0))
     # attitude: in 8 s the delay (sigma ~3 ms) and heading trade off through the head's
     # rotation (heading error = head rate x delay error); the reported 1-sigma includes it
     assert np.all(drot[:2] < 0.2)
-    assert np.all(drot < 3 * s["attitude_sigma_deg"].mean(axis=0))
+    assert np.all(drot < 3 * spread.attitude_sigma_deg().mean(axis=0))
     assert _within(res.l_gnss, ds.l_gnss, s["l_gnss"])
     assert np.all(s["l_gnss"][:2] < 0.01)  # the head's rotation makes the horizontal lever arm observable
     assert _within(res.gyro_scale, ds.gyro_scale, s["gyro_scale"])

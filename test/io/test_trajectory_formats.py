@@ -7,10 +7,13 @@ from kls_fusion.geometry import so3
 from kls_fusion.io.geodesy import LocalFrame
 from kls_fusion.io.trajectory_formats import (
     navigation_angles,
+    navigation_sigma,
     read_sbet,
+    read_smrmsg,
     unix_ns_to_gps_seconds,
     write_geodetic_csv,
     write_sbet,
+    write_smrmsg,
 )
 from msg_adapters.containers import PoseSamples
 
@@ -65,3 +68,31 @@ def test_gps_time_and_files(tmp_path) -> None:
     table = np.loadtxt(tmp_path / "t.csv", delimiter=",", skiprows=1)
     assert table.shape == (n, 13)
     assert np.allclose(table[:, 2], lla[:, 1], atol=1e-9)
+
+
+def test_navigation_sigma_follows_the_angle_conventions(tmp_path) -> None:
+    # a level imu with its x axis 30 deg north of east; samples: rotations about map up (heading)
+    # and about the imu's own x axis (roll), of known RMS, and positions of known RMS
+    rng = np.random.default_rng(4)
+    k, yaw = 4000, np.radians(30.0)
+    poses = _poses(yaw)
+    x_axis = so3.quat_to_matrix(poses.q)[0] @ np.array([1.0, 0.0, 0.0])
+    a_up, a_roll = rng.normal(0, 2e-4, k), rng.normal(0, 5e-5, k)
+    dtheta = (a_up[:, None] * np.array([0.0, 0.0, 1.0]) + a_roll[:, None] * x_axis)[:, None, :]
+    dp = rng.normal(0, [0.01, 0.02, 0.03], (k, 1, 3))
+    dv = rng.normal(0, 0.001, (k, 1, 3))
+    sig = navigation_sigma(poses, dp, dv, dtheta, FRAME)
+    rms = lambda x: np.sqrt(np.mean(np.square(x), axis=0))  # noqa: E731
+    assert np.allclose(sig[0, :3], rms(dp[:, 0]), rtol=1e-12)
+    assert np.allclose(sig[0, 3:6], rms(dv[:, 0]), rtol=1e-12)
+    assert np.isclose(sig[0, 8], np.degrees(rms(a_up)), rtol=1e-3)  # heading (NED, clockwise: same size)
+    assert np.isclose(sig[0, 6], np.degrees(rms(a_roll)), rtol=1e-3)  # roll about the body x axis
+    assert sig[0, 7] < 1e-3 * sig[0, 8]  # no pitch
+    # the SBET companion: N, E, D order, angles in arc-minutes, GPS seconds of week
+    t = poses.t_ns
+    write_smrmsg(tmp_path / "s.out", t, sig)
+    rec = read_smrmsg(tmp_path / "s.out")
+    assert rec.shape == (1, 10)
+    assert np.isclose(rec[0, 0], np.mod(unix_ns_to_gps_seconds(t)[0], 604800.0))
+    assert np.allclose(rec[0, 1:4], sig[0, [1, 0, 2]]) and np.allclose(rec[0, 4:7], sig[0, [4, 3, 5]])
+    assert np.allclose(rec[0, 7:10], sig[0, 6:9] * 60.0)

@@ -35,8 +35,17 @@ def processed(dataset: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[
 def test_outputs_exist_and_are_consistent(processed: tuple[Path, dict]) -> None:
     out, report = processed
     for name in ("trajectory.tum", "calibration.yaml", "cloud.laz", "cloud_gnss_imu.laz", "trajectory.csv",
-                 "trajectory.sbet", "report.json", "report.html", "config.yaml", "trajectory_bag/metadata.yaml"):
+                 "trajectory.sbet", "trajectory_smrmsg.out", "report.json", "report.html", "config.yaml",
+                 "trajectory_bag/metadata.yaml"):
         assert (out / name).exists(), name
+    # the geodetic CSV carries the 1-sigma of position and attitude from the posterior samples
+    header = (out / "trajectory.csv").read_text().splitlines()[0].split(",")
+    table = np.loadtxt(out / "trajectory.csv", delimiter=",", skiprows=1)
+    assert header[7:] == ["sigma_e_m", "sigma_n_m", "sigma_u_m", "sigma_roll_deg", "sigma_pitch_deg", "sigma_heading_deg"]
+    assert np.all(np.isfinite(table[:, 7:])) and np.all(table[:, 7:] > 0)
+    # a 16 s car run: ~1.5 cm horizontal, ~3 cm vertical (the GNSS bias), attitude < 0.1 deg -- also at
+    # the ends (the output covers the IMU data, not the spline's prior-held margins)
+    assert np.all(table[:, 7:10] < 0.05) and np.all(table[:, 10:] < 0.2)
     on_disk = json.loads((out / "report.json").read_text())
     assert on_disk["inputs"]["gnss"]["classes"]["fixed"] > 0
     assert report["features"]["n_features"] > 100
