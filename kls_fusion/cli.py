@@ -39,6 +39,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--imu-delay", type=float, default=None, help="true IMU delay in s (default: platform's)")
     p.add_argument("--outage", type=float, nargs=2, action="append", metavar=("START", "LENGTH"),
                    help="GNSS outage START s after the beginning, LENGTH s long (repeatable)")
+    p.add_argument("--no-imu-noise", action="store_true",
+                   help="error-free IMU readings (no noise, biases or scale factors; the delay stays)")
+    p.add_argument("--no-gnss-noise", action="store_true",
+                   help="error-free GNSS fixes (the reported covariances stay as they would be)")
     p.add_argument("--out", required=True)
 
     p = sub.add_parser("info", help="topics, rates, gaps, fix status and clock checks of a bag")

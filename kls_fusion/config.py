@@ -195,9 +195,9 @@ class SolverConfig:
     angular_acceleration_prior_density: float = 10.0  # rad/s^2/sqrt(Hz); 0 = off
     max_bias_sigma_knots: int = 12  # bias knots (evenly spread) whose marginal 1-sigma is computed
     # trajectory 1-sigma (trajectory.csv, SBET smrmsg, report): the spread of poses under this many
-    # samples of the posterior (relative standard error 1/sqrt(2 k): 64 -> 9 %), on a grid at
+    # samples of the posterior (relative standard error 1/sqrt(2 k): 32 -> 12.5 %), on a grid at
     # pose_sigma_rate_hz (interpolated to the output times); 0 samples = no trajectory sigma
-    pose_sigma_samples: int = 64
+    pose_sigma_samples: int = 32
     pose_sigma_rate_hz: float = 2.0
     # covariances treat the slow directions (GNSS-held drifts, common shifts) exactly on a coarse
     # cubic B-spline of the trajectory at this spacing (estimation/coarse_space.py)

@@ -13,6 +13,8 @@ def run(args: argparse.Namespace) -> int:
         "duration": args.duration,
         "seed": args.seed,
         "time_convention": args.time_convention,
+        "imu_noise": not args.no_imu_noise,
+        "gnss_noise": not args.no_gnss_noise,
     }
     if args.points_per_second is not None:
         kwargs["points_per_second"] = float(args.points_per_second)

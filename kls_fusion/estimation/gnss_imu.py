@@ -503,7 +503,8 @@ class GnssImuResult:
         return {"pose_sigma_times_s": ((spread.t_ns - self.model.t_ref_ns) * 1e-9).tolist(),
                 "pose_sigma_samples": spread.n_samples,
                 "position_sigma_m": spread.position_sigma().tolist(),
-                "attitude_sigma_deg_about_map_enu": spread.attitude_sigma_deg().tolist()}
+                "attitude_sigma_deg_about_map_enu": spread.attitude_sigma_deg().tolist(),
+                "mean_attitude_sigma_deg_about_map_enu": spread.mean_attitude_sigma_deg().tolist()}
 
     def to_report(self) -> dict[str, Any]:
         """Plain-JSON dict: calibration with 1-sigma, statistics, convergence, info."""

@@ -10,7 +10,7 @@ rotation spline's Jacobians, and the velocity / angular rate times the delay) --
 propagation, like the marginal covariances.  The spread of those perturbations is the
 posterior spread of the trajectory: every correlation the adjustment knows (biases, scale
 factors, delay, lever arms, planes) is in it.  The sample RMS of a zero-mean quantity has a
-relative standard error of 1 / sqrt(2k) (k = 64: 9 %).
+relative standard error of 1 / sqrt(2k) (k = 32: 12.5 %).
 
 Perturbations: position ``dp`` (map E, N, U, m), velocity ``dv`` (m/s), rotation ``dtheta``
 about the map axes (rad): the perturbed rotation is ``Exp(dtheta) R``.
@@ -54,6 +54,11 @@ class PoseSpread:
     def attitude_sigma_deg(self) -> np.ndarray:
         """(m, 3) 1-sigma of the rotation about map east, north, up (deg)."""
         return np.degrees(_rms(self.dtheta))
+
+    def mean_attitude_sigma_deg(self) -> np.ndarray:
+        """(3,) 1-sigma of the run's mean rotation about map east, north, up (deg): what the
+        adjustment claims to know about a constant attitude offset (e.g. the mean heading)."""
+        return np.degrees(_rms(self.dtheta.mean(axis=1)))
 
 
 def _rms(x: np.ndarray) -> np.ndarray:

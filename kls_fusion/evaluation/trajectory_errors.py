@@ -135,3 +135,30 @@ def format_trajectory_table(errors: TrajectoryErrors) -> str:
         lines.append(f"{name + ' [deg]':<14}{a['rmse']:>10.4f}{a['max_abs']:>10.4f}")
     lines.append(f"{'angle [deg]':<14}{s['angle_deg']['rmse']:>10.4f}{s['angle_deg']['max']:>10.4f}")
     return "\n".join(lines)
+
+
+def sigma_consistency(estimate: PoseSamples, position_sigma: np.ndarray, attitude_sigma_deg: np.ndarray,
+                      mean_attitude_sigma_deg: np.ndarray, truth: PoseSamples) -> dict[str, Any]:
+    """How honest a trajectory's reported 1-sigma is against the truth.
+
+    estimate: poses at the sigma times; position_sigma (n, 3) m (E, N, U); attitude_sigma_deg
+    (n, 3) about map E, N, U; mean_attitude_sigma_deg (3,) the claimed 1-sigma of the run's mean
+    rotation.  Returns RMS(error / sigma) per axis (1 = honest, < 1 conservative), the median
+    sigmas, and the run's mean rotation error beside its claimed sigma (rotation errors about
+    the map axes, Log(R_est R_true^T)).
+    """
+    p_t, q_t, ok = interpolate_poses(truth, estimate.t_ns)
+    if not ok.any():
+        raise DataError("sigma check: trajectory and truth do not overlap in time")
+    dp = estimate.p[ok] - p_t
+    dth = np.degrees(so3.log(so3.quat_to_matrix(estimate.q[ok]) @ np.swapaxes(so3.quat_to_matrix(q_t), 1, 2)))
+    sp, sa = np.asarray(position_sigma)[ok], np.asarray(attitude_sigma_deg)[ok]
+    return {
+        "n": int(np.count_nonzero(ok)),
+        "rms_normalized_position_enu": np.sqrt(np.mean(np.square(dp / sp), axis=0)).tolist(),
+        "rms_normalized_attitude_enu": np.sqrt(np.mean(np.square(dth / sa), axis=0)).tolist(),
+        "median_sigma_position_m": np.median(sp, axis=0).tolist(),
+        "median_sigma_attitude_deg": np.median(sa, axis=0).tolist(),
+        "mean_rotation_error_deg": dth.mean(axis=0).tolist(),
+        "mean_attitude_sigma_deg": np.asarray(mean_attitude_sigma_deg, dtype=float).tolist(),
+    }

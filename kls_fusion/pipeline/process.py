@@ -503,6 +503,11 @@ def final_summary(run: Run, final: Any) -> dict[str, Any]:
         if key in cal:
             scale = 1e3 if key.endswith("_m") else 1.0
             out[key.replace("_m", "_mm") if scale == 1e3 else key] = _pm(cal[key], cal.get(key.replace("_m", "_sigma_m").replace("_deg", "_sigma_deg")), scale)
+    if cal.get("position_sigma_m") is not None:
+        med_p = np.median(np.asarray(cal["position_sigma_m"]), axis=0) * 1e3
+        med_a = np.median(np.asarray(cal["attitude_sigma_deg_about_map_enu"]), axis=0)
+        out["trajectory_sigma_median"] = (f"E/N/U {med_p[0]:.1f} / {med_p[1]:.1f} / {med_p[2]:.1f} mm, about "
+                                          f"E/N/U {med_a[0]:.4f} / {med_a[1]:.4f} / {med_a[2]:.4f} deg")
     for sensor, st in rep.get("residuals", {}).items():
         if sensor in ("gyro", "accel", "gnss", "plane") and isinstance(st, dict) and "rms" in st:
             rms = ", ".join(f"{x:.3f}" for x in np.atleast_1d(np.asarray(st["rms"], dtype=float)))

@@ -74,7 +74,8 @@ class SimSettings:
     ``points_per_second`` is the laser pulse (measurement) rate; returns are fewer (sky,
     beyond ``max_range``).  ``outages`` / ``float_periods``: (start s, length s) GNSS
     events, None = the platform defaults.  ``imu_noise=False``: error-free IMU (no noise,
-    biases or scale factors; the delay is kept).  ``head_rotation=False``: the head stays
+    biases or scale factors; the delay is kept).  ``gnss_noise=False``: error-free GNSS fixes
+    (the reported covariances, float status and outages as usual).  ``head_rotation=False``: the head stays
     at its initial angle.  ``save_point_truth``: truth/points.npz with the hit triangle
     and true range of every point (for tests; large for long runs).
     """
@@ -95,6 +96,7 @@ class SimSettings:
     reversal_ramp_s: float = 0.8
     imu_delay_s: float = 0.003
     imu_noise: bool = True
+    gnss_noise: bool = True
     outages: tuple[tuple[float, float], ...] | None = None
     float_periods: tuple[tuple[float, float], ...] | None = None
     float_status: int = 2
@@ -285,6 +287,8 @@ def prepare_run(settings: SimSettings, scene: Scene | None = None, *, build_mesh
     n_full = int(math.floor(base.t_end * settings.gnss_rate_hz)) + 1
     t_ns_full = np.round(np.arange(n_full) * (1e9 / settings.gnss_rate_hz)).astype(np.int64)
     gnss_errors = draw_gnss_errors(gnss_spec, t_ns_full * 1e-9, floats, outages, _rng(settings.seed, 3))
+    if not settings.gnss_noise:
+        gnss_errors = dataclasses.replace(gnss_errors, error=np.zeros_like(gnss_errors.error))
     scanner = ScannerSpec(pulse_rate_hz=settings.points_per_second, line_rate_hz=settings.line_rate_hz,
                           range_noise=settings.range_noise, max_range=settings.max_range,
                           message_rate_hz=settings.scan_rate_hz)

@@ -99,6 +99,9 @@ def test_pose_sigma_in_report_and_off_switch(solved) -> None:
     setup, res = solved
     rep = res.to_report()["calibration"]
     assert rep["pose_sigma_samples"] == 600
+    # the mean over the run is known at least as well as any single epoch
+    assert np.all(np.asarray(rep["mean_attitude_sigma_deg_about_map_enu"])
+                  <= np.asarray(rep["attitude_sigma_deg_about_map_enu"]).max(axis=0))
     assert np.asarray(rep["position_sigma_m"]).shape == (res.pose_spread.t_ns.shape[0], 3)
     cfg = replace(Config(), gnss={"correlated_fraction": 0.0}, solver={"pose_sigma_samples": 0})
     ds = make_dataset(3.0, 100.0, 7.0, seed=2)

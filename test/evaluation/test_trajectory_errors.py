@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 from kls_fusion.errors import DataError
-from kls_fusion.evaluation.trajectory_errors import format_trajectory_table, interpolate_poses, trajectory_errors
+from kls_fusion.evaluation.trajectory_errors import (format_trajectory_table, interpolate_poses, sigma_consistency,
+                                                   trajectory_errors)
 from kls_fusion.geometry import so3
 from kls_fusion.io.tum import read_tum, write_tum
 from msg_adapters.containers import PoseSamples
@@ -96,3 +97,22 @@ def test_tum_files_round_trip_into_errors(tmp_path: Path) -> None:
     err = trajectory_errors(read_tum(tmp_path / "est.tum"), read_tum(tmp_path / "truth.tum"))
     np.testing.assert_allclose(err.position[:, 2], 0.05, atol=2e-6)  # TUM files keep 1 um
     assert err.angle_deg.max() < 1e-5
+
+
+def test_sigma_consistency_of_known_errors() -> None:
+    rng = np.random.default_rng(7)
+    n = 4000
+    t = 1_700_000_000 * 10**9 + np.arange(n, dtype=np.int64) * 10_000_000
+    R = so3.euler_zyx_to_matrix(np.zeros(n), np.zeros(n), np.linspace(0, 3, n))
+    truth = PoseSamples(t, rng.normal(size=(n, 3)), so3.matrix_to_quat(R))
+    sig_p, sig_a = np.array([0.01, 0.02, 0.04]), np.array([0.002, 0.002, 0.01])  # m, deg
+    dth = np.radians(rng.normal(size=(n, 3)) * sig_a + [0.0, 0.0, 0.005])  # a constant heading offset too
+    est = PoseSamples(t, truth.p + rng.normal(size=(n, 3)) * sig_p * 2.0,  # twice the claimed error
+                      so3.matrix_to_quat(so3.exp(dth) @ R))
+    c = sigma_consistency(est, np.tile(sig_p, (n, 1)), np.tile(sig_a, (n, 1)), np.array([0.0, 0.0, 0.001]), truth)
+    assert c["n"] == n
+    assert np.allclose(c["rms_normalized_position_enu"], 2.0, rtol=0.05)
+    assert np.allclose(c["rms_normalized_attitude_enu"][:2], 1.0, rtol=0.05)
+    assert c["rms_normalized_attitude_enu"][2] == pytest.approx(np.sqrt(1.0 + 0.25), rel=0.05)
+    assert c["mean_rotation_error_deg"][2] == pytest.approx(0.005, abs=5e-4)
+    assert c["median_sigma_position_m"] == pytest.approx(sig_p.tolist())

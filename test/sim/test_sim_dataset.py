@@ -314,3 +314,13 @@ def test_sim_imports_no_ros():
     code = ("import sys; sys.modules['rclpy'] = None; "
             "import kls_fusion.sim.dataset, kls_fusion.sim.scene, kls_fusion.sim.platforms, kls_fusion.sim.sensors")
     subprocess.run([sys.executable, "-c", code], check=True, cwd=Path(__file__).resolve().parents[2])
+
+
+def test_noise_switches_leave_the_truth_and_the_reported_covariance() -> None:
+    quiet = prepare_run(SimSettings(platform="car", duration=20.0, seed=2, gnss_noise=False, imu_noise=False),
+                        build_mesh=False)
+    noisy = prepare_run(SimSettings(platform="car", duration=20.0, seed=2), build_mesh=False)
+    assert np.all(quiet.gnss_errors.error == 0.0) and np.any(noisy.gnss_errors.error != 0.0)
+    assert np.array_equal(quiet.gnss_errors.sigma, noisy.gnss_errors.sigma)  # what the receiver reports
+    assert np.array_equal(quiet.gnss_errors.floating, noisy.gnss_errors.floating)
+    assert np.all(quiet.imu_errors.scale_gyro == 0.0) and quiet.imu_errors.delay_s == noisy.imu_errors.delay_s
