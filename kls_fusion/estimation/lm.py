@@ -78,10 +78,11 @@ class LmOptions:
 @dataclass
 class LmResult:
     """converged; reason; final cost; history (list of dicts); final evaluation; the normal
-    matrix H = J^T W J (CSC, n_free x n_free) and gradient g of the last linearization (one
-    converged step -- a relative cost change below the tolerance -- before the final point;
-    the final point itself with ``exact_final_information`` or when the last step reused the
-    factor)."""
+    matrix H = J^T W J (CSC, n_free x n_free) and gradient g of the last factorized linearization
+    (one converged step -- a relative cost change below the tolerance -- before the final point,
+    or a few such steps when the last iterations reused its factor (g is None then); the final
+    point itself with ``exact_final_information`` or when no such H is left); ``factor``: the
+    undamped factorization of that H when it is still valid."""
 
     converged: bool
     reason: str
@@ -235,16 +236,21 @@ def solve(problem: Problem, options: LmOptions | None = None,
     chol_lam = -1.0
     S = np.zeros(0)
     n_cg = 0
+    H_fact = None  # the normal matrix `chol` factorizes, kept through iterations that reuse that factor
     for it in range(1, opt.max_iterations + 1):
         cg_tol = max(opt.cg_tolerance, opt.cg_tolerance_far) if rel > _NEAR_RELATIVE_DECREASE else opt.cg_tolerance
         t0 = time.perf_counter()
-        H = g = None  # free the previous normal matrix before building the next
-        J, r = problem.assemble(ev, release=True)
         # near the minimum the normal matrix hardly changes between iterations: the last factor
         # stays a near-exact preconditioner, and J^T J is applied through J (two sparse products
         # per CG iteration instead of forming and factorizing ~1e8 non-zeros)
         reuse = (opt.reuse_factor and chol is not None and chol_lam == lam and rel < opt.reuse_factor_below
                  and n_cg <= opt.reuse_factor_max_cg)
+        if reuse and opt.final_normal_equations and H is not None:
+            H_fact = H  # with its factor it serves the covariances if the iterations end reusing it
+        elif not reuse:
+            H_fact = None
+        H = g = None  # free the previous normal matrix before building the next
+        J, r = problem.assemble(ev, release=True)
         if reuse:
             g = J.T @ r
         else:
@@ -361,18 +367,24 @@ def solve(problem: Problem, options: LmOptions | None = None,
             reason = "remaining_decrease_below_tolerance"
             break
         near_decrease = decrease if rel < _NEAR_RELATIVE_DECREASE else np.inf
-    # H is None when the last iteration reused the factor: the information is then formed at the final point
-    if opt.final_normal_equations and (H is None or not converged or opt.exact_final_information):
-        H = g = chol = None  # memory: chol holds the factor too; its users (covariances) analyse their own order
+    # H is None when the last iteration reused the factor: the information matrix that factor belongs to
+    # serves (a few tiny steps before the final point, like the last iteration's H otherwise); without it
+    # (or asked to) the information is formed at the final point
+    factor = None
+    if opt.final_normal_equations and H is None and H_fact is not None and converged and chol_lam == 0.0 \
+            and not opt.exact_final_information:
+        H, g, factor = H_fact, None, chol
+    elif opt.final_normal_equations and (H is None or not converged or opt.exact_final_information):
+        H = g = chol = None  # memory: the factor goes before the new normal matrix is formed (refactored later)
         factorizer.release_factor()
         J, r = problem.assemble(ev, release=True)
         H, g = normal_equations(J, r)
         del J, r
     elif not opt.final_normal_equations:
         H = g = None
-    # else: the normal matrix of the last iteration, one converged (tiny) step before the final point,
-    # whose undamped factorization (if it was one) serves the covariances as it is
-    factor = chol if (H is not None and chol is not None and chol_lam == 0.0) else None
+    else:  # the normal matrix of the last iteration, one converged (tiny) step before the final point,
+        # whose undamped factorization (if it was one) serves the covariances as it is
+        factor = chol if (H is not None and chol is not None and chol_lam == 0.0) else None
     for _, lin, _ in ev.parts:  # residuals are kept for statistics, Jacobians are not
         lin.blocks = []
     return LmResult(converged, reason, cost, cost0, it, history, ev, H, g, factorizer, ridge0, factor)

@@ -255,6 +255,13 @@ def test_lm_reusing_the_factor_near_the_minimum_reaches_the_same_solution() -> N
     assert all(h["cg_iterations"] <= 10 for h in res1.history[1:])
     assert res1.cost == pytest.approx(res0.cost, rel=1e-12)
     assert np.allclose(ab1, ab0, rtol=0, atol=1e-9)
-    # the information matrix returned is the one at the final point (the last step reused the factor)
+    # the last steps reused the factor: the information matrix returned is the one that factor belongs
+    # to (a few IRLS steps before the final point: within 2 % here), with the factor itself
     assert res1.history[-1]["reused_factor"]
-    assert res1.H is not None and np.allclose(res1.H.toarray(), res0.H.toarray(), rtol=1e-6)
+    assert res1.H is not None and np.allclose(res1.H.toarray(), res0.H.toarray(), rtol=0.02)
+    S = lm.jacobi_scale(res1.H)
+    b = np.array([1.0, -2.0])
+    assert np.allclose(res1.factor.solve(S * (res1.H @ (S * b))), b, rtol=1e-9)
+    exact = lm.solve(prob, lm.LmOptions(max_iterations=50, tolerance=1e-14, min_decrease=0.0, reuse_factor=True,
+                                        reuse_factor_below=0.5, exact_final_information=True))
+    assert exact.H is not None and np.allclose(exact.H.toarray(), res0.H.toarray(), rtol=1e-6)
