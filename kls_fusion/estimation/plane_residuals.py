@@ -99,10 +99,30 @@ class PlaneRows:
             n0=P.n0[pl],
             k1_0=P.k1[pl],
             k2_0=P.k2[pl],
-            sensitivity=sub.mount_sensitivity,
+            sensitivity=None if sub.mount_sensitivity is None else head_axis_free(sub.mount_sensitivity, sub.M_extraction),
             M_extraction=sub.M_extraction,
             l_extraction=sub.l_extraction,
         )
+
+
+def head_axis_free(sensitivity: np.ndarray, M_extraction: np.ndarray) -> np.ndarray:
+    """The mount sensitivity (m, 6, 6) with its boresight columns acting only on rotations normal
+    to the head axis (the imu z axis, ``M^T e_z`` in scanner axes).
+
+    A constant rotation of the trajectory over a patch moves the swept fit exactly like a mount
+    change (body rotation theta == lever theta x l, boresight M^T theta), but the plane model
+    gives the trajectory's rotation the rigid response only.  About the head axis that asymmetry
+    is information nothing physical carries: it separated the IMU heading from the boresight yaw
+    (150 s car, IMU errors only: step-6 mean heading 0.0115 deg against step 3's 0.0007, its
+    claimed 1-sigma 0.0045; with the yaw sensitivity dropped 0.0060, 1-sigma 0.0073).  About the
+    horizontal axes gravity holds the IMU's attitude and the sensitivity is what the boresight
+    needs (without it boresight roll 0.022 deg off).
+    """
+    a = np.asarray(M_extraction, dtype=float)[:, 2, :]  # M^T e_z per feature
+    P = np.eye(3)[None] - a[:, :, None] * a[:, None, :]
+    K = np.array(sensitivity, dtype=float)
+    K[:, :, 3:] = K[:, :, 3:] @ P
+    return K
 
 
 @dataclass(frozen=True, eq=False)

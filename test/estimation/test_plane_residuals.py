@@ -9,6 +9,7 @@ from kls_fusion.errors import ConfigError, EstimationError
 from kls_fusion.estimation.numdiff import numerical_jacobian, so3_retract
 from kls_fusion.estimation.plane_residuals import (
     PlaneRows,
+    head_axis_free,
     evaluate_plane_rows,
     object_plane,
     plane_residuals,
@@ -228,3 +229,31 @@ def test_robust_weights_and_errors() -> None:
     s = _state(np.random.default_rng(0), 2)
     with pytest.raises(EstimationError):
         _res(s, whitening=np.ones((3, 3, 3)))
+
+
+def test_mount_sensitivity_keeps_no_response_to_a_yaw_about_the_head_axis() -> None:
+    rng = np.random.default_rng(11)
+    m = 5
+    K = rng.normal(size=(m, 6, 6))
+    M0 = so3.exp(rng.normal(size=(m, 3)) * 0.05)  # boresights a few degrees off the imu axes
+    Kf = head_axis_free(K, M0)
+    a = M0[:, 2, :]  # the imu z (head) axis in scanner axes
+    for i in range(m):
+        yaw = np.r_[np.zeros(3), a[i]]  # dm: a boresight rotation about the head axis
+        assert np.allclose(Kf[i] @ yaw, 0.0, atol=1e-12)
+        other = np.r_[rng.normal(size=3), np.cross(a[i], rng.normal(size=3))]  # lever + rotations normal to it
+        assert np.allclose(Kf[i] @ other, K[i] @ other)
+    # PlaneRows apply it on gathering
+    ns = _unit(rng.normal(size=(m, 3)))
+    e1 = _unit(np.cross(ns, [0.3, 0.5, 0.8]))
+    feats = PlaneFeatures(
+        t_ns=np.arange(m, dtype=np.int64), c_scanner=rng.normal(size=(m, 3)), n_scanner=ns, e1_scanner=e1,
+        e2_scanner=np.cross(ns, e1), eigenvalues=np.tile([0.08, 0.02, 1e-5], (m, 1)), n_points=np.full(m, 100),
+        sigma_fp=np.zeros(m), segment=np.arange(m), cell_size=np.ones(m), thickness=np.full(m, 0.003),
+        mount_sensitivity=K, M_extraction=M0, l_extraction=np.zeros((m, 3)),
+    )
+    n0 = _unit(rng.normal(size=(1, 3)))
+    k1, k2 = in_plane_axes(n0)
+    planes = ObjectPlanes(rng.normal(size=(1, 3)), n0, k1, k2, np.array([5]), np.array([5]))
+    rows = PlaneRows.from_association(feats, PlaneAssociation(planes, np.arange(m), np.zeros(m, np.int64)))
+    np.testing.assert_allclose(rows.sensitivity, Kf)
