@@ -23,7 +23,8 @@ from typing import Mapping
 import numpy as np
 import scipy.sparse as sp
 
-from kls_fusion.estimation.bspline import KnotGrid, basis_weights
+from kls_fusion.estimation.bias_model import bias_grid
+from kls_fusion.estimation.bspline import basis_weights
 from kls_fusion.estimation.problem import Problem
 
 COARSE_ORDER = 4  # cubic: C2, so a coarse mode has no acceleration jumps for the IMU to see
@@ -54,8 +55,7 @@ def coarse_space(prob: Problem, splines: Mapping[str, str], spacing_s: float) ->
             continue
         d = 3
         t = blk.time_key.reshape(-1, d)[:, 0]  # one time per control point
-        span = max(float(t.max() - t.min()), 1e-9)
-        grid = KnotGrid(float(t.min()), span / max(int(np.ceil(span / spacing_s)), 1), max(int(np.ceil(span / spacing_s)), 1))
+        grid = bias_grid(float(t.min()), float(t.max()), spacing_s)  # knots every ~spacing_s over the block
         seg, u = grid.locate(t)
         w = basis_weights(u, COARSE_ORDER)  # (m, 4)
         coarse = seg[:, None] + np.arange(COARSE_ORDER)[None, :]  # (m, 4) coarse control index

@@ -53,7 +53,6 @@ class Posterior:
 
     def __init__(self, H: sp.csc_matrix, solver: SpdSolver, S: np.ndarray, ridge: float,
                  V: sp.csc_matrix | None = None, backend: str = "auto") -> None:
-        self.H = H
         self._solver: SpdSolver | None = solver
         self.S = S
         self.ridge = ridge
@@ -61,10 +60,10 @@ class Posterior:
         self._E: SpdSolver | None = None
         if V is not None and V.shape[1]:
             self.HV = sp.csc_matrix(H @ V)
-            E = sp.csc_matrix(V.T @ self.HV)
-            E = 0.5 * (E + E.T)
+            E = V.T @ self.HV
+            E = sp.csc_matrix(0.5 * (E + E.T))
             self.SE = jacobi_scale(E)
-            self._E, e_ridge = _factor_scaled(SpdFactorizer(backend=backend), sp.csc_matrix(E), self.SE, 0.0)
+            self._E, e_ridge = _factor_scaled(SpdFactorizer(backend=backend), E, self.SE, 0.0)
             if e_ridge > 0.0:
                 warnings.warn(f"coarse information matrix numerically indefinite: ridge {e_ridge:g}", stacklevel=2)
 
@@ -104,21 +103,16 @@ class Posterior:
             return 0.5 * (C + C.T)
         VG = self.V[cols, :].T.toarray()  # (r, k) = V^T E_G
         Y = self._e_solve(VG)  # E^-1 V^T E_G
-        # W = (I - P)^T E_G = E_G - H V E^-1 V^T E_G; C = V_G^T Y + W^T M^-1 W, by column blocks
+        # W = (I - P)^T E_G = E_G - H V Y, X = M^-1 W (by column blocks: one n x k array alive);
+        # C = V_G^T Y + W^T X = V_G^T Y + X[cols] - Y^T (HV)^T X
         X = np.empty((n, k))
         for b0 in range(0, k, COLUMN_BLOCK):
-            X[:, b0 : b0 + COLUMN_BLOCK] = self._m_solve(self._w(cols, Y, b0))
-        for b0 in range(0, k, COLUMN_BLOCK):
-            C[b0 : b0 + COLUMN_BLOCK] = self._w(cols, Y, b0).T @ X
-        C += VG.T @ Y
+            sel = slice(b0, min(b0 + COLUMN_BLOCK, k))
+            W = -np.asarray(self.HV @ Y[:, sel])
+            W[cols[sel], np.arange(W.shape[1])] += 1.0
+            X[:, sel] = self._m_solve(W)
+        C = VG.T @ Y + X[cols] - Y.T @ np.asarray(self.HV.T @ X)
         return 0.5 * (C + C.T)
-
-    def _w(self, cols: np.ndarray, Y: np.ndarray, b0: int) -> np.ndarray:
-        """Columns b0.. (a block) of W = E_G - H V Y."""
-        sel = slice(b0, min(b0 + COLUMN_BLOCK, cols.shape[0]))
-        W = -np.asarray(self.HV @ Y[:, sel])
-        W[cols[sel], np.arange(W.shape[1])] += 1.0
-        return W
 
     def samples(self, k: int, rng: np.random.Generator) -> np.ndarray:
         """(n, k) independent samples of N(0, H^-1)."""

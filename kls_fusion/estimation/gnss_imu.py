@@ -374,13 +374,6 @@ def trajectory_poses(model: TrajectoryModel, params: Mapping[str, ParameterBlock
     return PoseSamples(t_ns, p, so3.matrix_to_quat(R))
 
 
-def trajectory_state(model: TrajectoryModel, params: Mapping[str, ParameterBlock], t_ns: np.ndarray
-                     ) -> tuple[PoseSamples, np.ndarray]:  # fmt: skip
-    """Poses and velocities (n, 3) m/s in map at physical times t_ns for ``params``."""
-    v = model.position(params).evaluate(model.spline_time(model.seconds(t_ns), params), 1)
-    return trajectory_poses(model, params, t_ns), v
-
-
 def trajectory_pose_map(model: TrajectoryModel, params: Mapping[str, ParameterBlock], order: Mapping[str, np.ndarray],
                         t_ns: np.ndarray) -> PoseMap | None:
     """The linearization of the poses at physical times t_ns w.r.t. the unknowns (None when the

@@ -384,7 +384,7 @@ def solve(problem: Problem, options: LmOptions | None = None,
         H = g = None
     else:  # the normal matrix of the last iteration, one converged (tiny) step before the final point,
         # whose undamped factorization (if it was one) serves the covariances as it is
-        factor = chol if (H is not None and chol is not None and chol_lam == 0.0) else None
+        factor = chol if (chol is not None and chol_lam == 0.0) else None
     for _, lin, _ in ev.parts:  # residuals are kept for statistics, Jacobians are not
         lin.blocks = []
     return LmResult(converged, reason, cost, cost0, it, history, ev, H, g, factorizer, ridge0, factor)

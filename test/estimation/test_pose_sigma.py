@@ -16,8 +16,14 @@ from gnss_imu_truth import make_dataset, perturbed_init  # noqa: E402
 from kls_fusion.config import Config, replace  # noqa: E402
 from kls_fusion.errors import EstimationError  # noqa: E402
 from kls_fusion.estimation import covariance as cov_mod  # noqa: E402
-from kls_fusion.estimation.gnss_imu import build_gnss_imu_problem, solve_gnss_imu, trajectory_state  # noqa: E402
+from kls_fusion.estimation.gnss_imu import build_gnss_imu_problem, solve_gnss_imu, trajectory_poses  # noqa: E402
 from kls_fusion.geometry import so3  # noqa: E402
+
+
+def trajectory_state(model, params, t_ns):  # type: ignore[no-untyped-def]
+    """Poses and velocities (n, 3) at physical times t_ns: the quantities the pose map linearizes."""
+    v = model.position(params).evaluate(model.spline_time(model.seconds(t_ns), params), 1)
+    return trajectory_poses(model, params, t_ns), v
 
 
 def _spd(n: int, seed: int) -> sp.csc_matrix:
