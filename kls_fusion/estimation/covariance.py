@@ -25,8 +25,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from kls_fusion.errors import EstimationError
-from kls_fusion.estimation.lm import jacobi_scale
-from kls_fusion.estimation.sparse_solver import SpdFactorizer, SpdSolver
+from kls_fusion.estimation.sparse_solver import SpdFactorizer, SpdSolver, jacobi_scale
 
 RIDGES = (0.0, 1e-12, 1e-9, 1e-6)  # relative ridges tried in turn (the Jacobi-scaled H has a unit diagonal)
 COLUMN_BLOCK = 16  # right-hand sides per solve in covariance()
@@ -113,6 +112,16 @@ class Posterior:
             X[:, sel] = self._m_solve(W)
         C = VG.T @ Y + X[cols] - Y.T @ np.asarray(self.HV.T @ X)
         return 0.5 * (C + C.T)
+
+    def solve(self, b: np.ndarray) -> np.ndarray:
+        """``V E^-1 V^T b + (I - P) M^-1 (I - P)^T b`` for b (n,) or (n, k): H^-1 b on span(V)
+        exactly, the ridged factor's on the rest (the LM's conjugate-gradient preconditioner)."""
+        b2 = np.asarray(b, dtype=float).reshape(self.n, -1)
+        if self._E is None:
+            return self._m_solve(b2).reshape(b.shape)
+        y = self._e_solve(np.asarray(self.V.T @ b2))  # E^-1 V^T b
+        u = self._m_solve(b2 - np.asarray(self.HV @ y))  # M^-1 (I - P)^T b
+        return (self.V @ y + self._complement(u)).reshape(b.shape)
 
     def samples(self, k: int, rng: np.random.Generator) -> np.ndarray:
         """(n, k) independent samples of N(0, H^-1)."""

@@ -530,19 +530,25 @@ class GnssImuResult:
 
 def solve_gnss_imu(setup: GnssImuSetup, cfg: Config, *, global_names: tuple[str, ...] = GLOBALS,
                    on_iteration: Any = None, reuse_factor: bool = False,
-                   factorizer: Any = None) -> GnssImuResult:
+                   factorizer: Any = None, two_level_steps: bool = True) -> GnssImuResult:
     """Solve a (possibly extended) GNSS/IMU problem and compute sigmas and statistics.
 
     global_names: the global parameter blocks whose marginal 1-sigma and joint covariance
     are reported (step 6 adds the scanner lever arm and boresight); on_iteration: passed to
     :func:`kls_fusion.estimation.lm.solve` (progress); reuse_factor: see
-    :class:`~kls_fusion.estimation.lm.LmOptions`; factorizer: see :func:`kls_fusion.estimation.lm.solve`.
+    :class:`~kls_fusion.estimation.lm.LmOptions`; factorizer: see :func:`kls_fusion.estimation.lm.solve`;
+    two_level_steps: precondition the steps with the coarse basis (``lm.solve``'s ``coarse``): what
+    the GNSS/IMU problem needs (its factor misses the GNSS-held directions: 50 CG steps per
+    iteration without it, 1-3 with it); the joint problem's planes hold those directions, its
+    steps converge in one CG step, and the coarse products would only cost time.
     """
     prob = setup.problem
     t0 = time.perf_counter()
+    # the coarse basis serves the steps' preconditioner and the covariances (any basis is exact there)
+    coarse = coarse_space(prob, {POSITION: "euclidean", ROTATION: "so3"}, cfg.solver.covariance_coarse_spacing_s)
     res = lm.solve(prob, lm.LmOptions(max_iterations=cfg.solver.max_iterations, tolerance=cfg.solver.tolerance,
                                       min_decrease=cfg.solver.min_cost_decrease, reuse_factor=reuse_factor),
-                   on_iteration, factorizer)
+                   on_iteration, factorizer, coarse=coarse if two_level_steps else None)
     t_solve = time.perf_counter() - t0
     if not np.isfinite(res.cost):
         raise EstimationError("GNSS/IMU adjustment diverged (non-finite cost)")
@@ -572,7 +578,6 @@ def solve_gnss_imu(setup: GnssImuSetup, cfg: Config, *, global_names: tuple[str,
     try:
         if glob_cols.size or bias_cols.size or n_pose:
             tc = time.perf_counter()
-            coarse = coarse_space(prob, {POSITION: "euclidean", ROTATION: "so3"}, cfg.solver.covariance_coarse_spacing_s)
             post = cov_mod.factor_posterior(res.H, coarse=coarse, factorizer=res.factorizer, min_ridge=res.ridge,
                                             factor=res.factor)
             timing["covariance_factor_s"] = time.perf_counter() - tc

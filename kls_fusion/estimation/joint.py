@@ -32,8 +32,12 @@ georeferenced with the extraction-time mount.  For such patches the map-frame pl
 the mount differently from a rigid scanner-frame feature; with the rigid model the tilt
 residuals held the boresight roll at the value the features were extracted with (measured on
 the simulator's 60 s car run: 0.48 deg off from a 0.5 deg wrong start).  Each feature therefore
-carries its mount sensitivity (:mod:`kls_fusion.lidar.mount_sensitivity`), which the plane
-constraints use; from that start the roll now ends 0.002 deg off.
+carries its sensitivity (:mod:`kls_fusion.lidar.mount_sensitivity`), which the plane
+constraints use; from that start the roll now ends 0.002 deg off.  The same sensitivity acts on
+the trajectory's departure from the extraction trajectory -- its rotation (a heading or delay
+change turns the sweep like a boresight change) and its velocity (which shears the sweep) --
+so the swept fit responds to every unknown alike and nothing separates them that the points
+do not (:mod:`kls_fusion.estimation.plane_residuals`).
 
 Outer loop (``lidar.plane_outer_iterations`` rounds; the last one only solves):
 solve (sparse LM, at most ``lidar.plane_round_max_iterations`` iterations, each step's conjugate
@@ -357,9 +361,10 @@ def _whitened(model: TrajectoryModel, params: Mapping[str, ParameterBlock], rows
               plane_prm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Whitened (K, 3) and raw (K, 3) plane residuals of ``rows`` at the state (whitening of that state)."""
     R, p = _spline_pose(model, params, rows.t_ns)
+    v = model.position(params).evaluate(model.spline_time(model.seconds(rows.t_ns), params), 1)
     M, lever = PlaneBlock.mount(params)
-    rw = evaluate_plane_rows(rows, R, p, M, lever, plane_prm, whiten=True, jacobians=False).r
-    raw = evaluate_plane_rows(rows, R, p, M, lever, plane_prm, whiten=False, jacobians=False).r
+    rw = evaluate_plane_rows(rows, R, p, M, lever, plane_prm, whiten=True, jacobians=False, v_map_imu=v).r
+    raw = evaluate_plane_rows(rows, R, p, M, lever, plane_prm, whiten=False, jacobians=False, v_map_imu=v).r
     return rw, raw
 
 
@@ -534,7 +539,7 @@ def adjust_joint(
                                  "same_unknowns": cont is not None}
         if last:
             gres = solve_gnss_imu(setup, cfg, global_names=JOINT_GLOBALS, on_iteration=on_iteration,
-                                  reuse_factor=True, factorizer=factorizer)
+                                  reuse_factor=True, factorizer=factorizer, two_level_steps=False)
             summary = gres.lm
         else:
             res_k = lm.solve(prob, lm_opts, on_iteration, factorizer)

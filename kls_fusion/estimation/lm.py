@@ -21,8 +21,9 @@ import numpy as np
 import scipy.sparse as sp
 
 from kls_fusion.errors import EstimationError
+from kls_fusion.estimation.covariance import Posterior
 from kls_fusion.estimation.problem import Evaluation, Problem
-from kls_fusion.estimation.sparse_solver import SpdFactorizer
+from kls_fusion.estimation.sparse_solver import SpdFactorizer, jacobi_scale
 
 
 # an iteration that decreased the cost by less than this fraction is "near the minimum": the next CG
@@ -47,7 +48,9 @@ class LmOptions:
     3714; soft modes worth 1e-12 of that are found by the next steps); max_rejections: consecutive rejected steps before
     giving up; final_normal_equations: return H and g (for covariances).
 
-    Both stopping rules (``tolerance`` relative, ``min_decrease`` absolute) also apply to the decrease
+    Both stopping rules (``tolerance`` relative, ``min_decrease`` absolute) also apply to a bound on
+    the decrease still to come after a step whose quadratic model was near exact
+    (:func:`model_error_decrease`), and to the decrease
     still to come, extrapolated from the last two steps near the minimum (:func:`remaining_decrease`):
     a step-3 solve whose CG steps recover the soft directions a little at a time (full car run: 2.0,
     then 0.076, then 0.008) stops after the 0.076 step, whose successors are worth 0.003 by
@@ -196,21 +199,40 @@ def remaining_decrease(previous: float, last: float) -> float:
     return last * q / (1.0 - q) if q < 0.5 else np.inf
 
 
-def jacobi_scale(H: sp.csc_matrix) -> np.ndarray:
-    """S = 1/sqrt(diag H) with a floor for coordinates without information."""
-    dg = H.diagonal()
-    floor = max(float(dg.max()) * 1e-18, 1e-300) if dg.size else 1.0
-    return 1.0 / np.sqrt(np.maximum(dg, floor))
+def model_error_decrease(gain_ratio: float, decrease: float, cg_tolerance: float) -> float:
+    """A bound on the decrease still to come after a step whose quadratic model predicted the actual
+    decrease with gain ratio rho and whose conjugate gradients converged (to ``cg_tolerance`` of the
+    model decrease): for Newton's method the next decrease is of order (1 - rho)^2 times this one
+    (the cubic terms the model missed), so ``|1 - rho|`` times it (plus what CG left) bounds it
+    generously.  A robust loss's reweighting (rho 1.3-1.9 in the joint's final round) never passes;
+    step 3's second iteration (rho 1.015) does, and its successor decreased the cost by 1e-3 of it."""
+    return (abs(1.0 - gain_ratio) + cg_tolerance) * decrease
+
+
+class _ScaledTwoLevel:
+    """The two-level inverse of H (:class:`~kls_fusion.estimation.covariance.Posterior`) as the CG
+    preconditioner in the Jacobi-scaled variables y = x / S: (S H S)^-1 = S^-1 H^-1 S^-1."""
+
+    def __init__(self, posterior: Any, S: np.ndarray) -> None:
+        self.posterior = posterior
+        self.S = S
+
+    def solve(self, b: np.ndarray) -> np.ndarray:
+        return self.posterior.solve(b / self.S) / self.S
 
 
 def solve(problem: Problem, options: LmOptions | None = None,
           on_iteration: Callable[[dict[str, Any]], None] | None = None,
-          factorizer: SpdFactorizer | None = None) -> LmResult:
+          factorizer: SpdFactorizer | None = None, coarse: sp.csc_matrix | None = None) -> LmResult:
     """Minimize the problem's cost from its current parameter values (updated in place).
 
     on_iteration: called with each iteration's history entry (progress display); factorizer: the
     ``LmResult.factorizer`` of a previous solve of a problem with the same unknowns whose normal
-    matrix's pattern covers this one's (its symbolic analysis is reused), or None.
+    matrix's pattern covers this one's (its symbolic analysis is reused), or None; coarse: a
+    coarse basis of the unknowns (:mod:`kls_fusion.estimation.coarse_space`) or None: the
+    undamped steps' conjugate gradients are then preconditioned with the two-level inverse
+    (span(coarse) exactly, the Cholesky factor on the rest), which recovers the soft, GNSS-held
+    directions a ridged or rounding-limited factor misses (see :func:`solve_pcg`).
     """
     opt = options or LmOptions()
     t_start = time.perf_counter()
@@ -233,6 +255,7 @@ def solve(problem: Problem, options: LmOptions | None = None,
     rel = 1.0  # relative cost decrease of the previous iteration
     near_decrease = np.inf  # the previous iteration's cost decrease when it was already near the minimum
     chol = None  # the last factorization, of S H S + (chol_lam + ridge) I
+    prec = None  # the preconditioner built on it
     chol_lam = -1.0
     S = np.zeros(0)
     n_cg = 0
@@ -293,7 +316,10 @@ def solve(problem: Problem, options: LmOptions | None = None,
                     raise EstimationError("normal matrix is not positive definite even with a ridge of 1e-8; "
                                           "a parameter is not observable")
                 ridge0, chol_lam = ridge, lam
-            y, n_cg = solve_pcg(matvec, chol, -gs, tol=cg_tol, abs_tol=1e-3 * opt.min_decrease,
+                prec = None  # (the previous one's coarse products go before the new ones are formed)
+                prec = (_ScaledTwoLevel(Posterior(H, chol, S, ridge, coarse), S)
+                        if coarse is not None and lam == 0.0 else chol)
+            y, n_cg = solve_pcg(matvec, prec, -gs, tol=cg_tol, abs_tol=1e-3 * opt.min_decrease,
                                 max_iter=opt.cg_max_iterations)
             t_fact += time.perf_counter() - tf
             dx = S * y
@@ -362,9 +388,14 @@ def solve(problem: Problem, options: LmOptions | None = None,
             converged = True
             reason = "decrease_below_min_decrease"
             break
-        if remaining_decrease(near_decrease, decrease) < max(opt.min_decrease, opt.tolerance * new_cost):
+        enough = max(opt.min_decrease, opt.tolerance * new_cost)
+        if remaining_decrease(near_decrease, decrease) < enough:
             converged = True
             reason = "remaining_decrease_below_tolerance"
+            break
+        if n_cg < opt.cg_max_iterations and model_error_decrease(rho, decrease, cg_tol) < enough:
+            converged = True
+            reason = "quadratic_model_exact"
             break
         near_decrease = decrease if rel < _NEAR_RELATIVE_DECREASE else np.inf
     # H is None when the last iteration reused the factor: the information matrix that factor belongs to
@@ -375,7 +406,7 @@ def solve(problem: Problem, options: LmOptions | None = None,
             and not opt.exact_final_information:
         H, g, factor = H_fact, None, chol
     elif opt.final_normal_equations and (H is None or not converged or opt.exact_final_information):
-        H = g = chol = None  # memory: the factor goes before the new normal matrix is formed (refactored later)
+        H = g = chol = prec = None  # memory: the factor goes before the new normal matrix is formed (refactored later)
         factorizer.release_factor()
         J, r = problem.assemble(ev, release=True)
         H, g = normal_equations(J, r)

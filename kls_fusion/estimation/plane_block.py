@@ -8,11 +8,13 @@ feature time (``J_rot``), the position (``J_pos``), the lever arm, the boresight
 perturbation ``M Exp(db)``) and the plane parameters ``(d, alpha, beta)``.  This block chains
 them with the spline Jacobians at the feature times, vectorized over all rows:
 
-* position control points ``start .. start+3``: ``J_pos w_l`` (cubic basis weights);
+* position control points ``start .. start+3``: ``J_pos w_l + J_vel w'_l`` (cubic basis weights
+  and their time derivatives: the sensitivity terms depend on the velocity);
 * rotation control points ``start .. start+2``: ``J_rot J_R[l]`` (``So3Spline`` Jacobians of
   the rotation at t w.r.t. right perturbations of the control rotations);
-* IMU delay (IMU-clock time base, spline time = t + delta): ``J_rot omega + J_pos v``, with
-  omega the spline's body angular velocity and v its velocity (R(t + dd) = R Exp(omega dd));
+* IMU delay (IMU-clock time base, spline time = t + delta): ``J_rot omega + J_pos v + J_vel a``,
+  with omega the spline's body angular velocity, v its velocity and a its acceleration
+  (R(t + dd) = R Exp(omega dd));
 * ``l_scanner`` (3,), ``boresight`` (1, 3, 3) on SO(3), ``planes`` (P, 3): the blocks as they are.
 
 Whitening ``W`` (:func:`~kls_fusion.estimation.plane_residuals.plane_whitening`) is computed
@@ -100,11 +102,13 @@ class PlaneBlock:
     # ------------------------------------------------------------------ state helpers
 
     def trajectory(self, params: Mapping[str, ParameterBlock], *, derivatives: int = 0,
-                   jacobians: bool = False):  # type: ignore[no-untyped-def]
-        """Spline evaluation at the rows' times: (rotation So3Eval, position start, weights, values)."""
+                   jacobians: bool = False, position_derivatives: int | None = None):  # type: ignore[no-untyped-def]
+        """Spline evaluation at the rows' times: (rotation So3Eval, position start, weights, values);
+        the position to ``position_derivatives`` (default: ``derivatives``)."""
         t = self.model.spline_time(self.t_s, params)
         rot = self.model.rotation(params).evaluate(t, derivatives=derivatives, jacobians=jacobians)
-        start_p, ws, vals = self.model.position(params).evaluate_all(t, derivatives)
+        start_p, ws, vals = self.model.position(params).evaluate_all(
+            t, derivatives if position_derivatives is None else position_derivatives)
         return rot, start_p, ws, vals
 
     @staticmethod
@@ -131,13 +135,16 @@ class PlaneBlock:
         m = self.model
         with_delay = (jacobians and m.time_base == "imu" and IMU_DELAY in params
                       and not params[IMU_DELAY].fixed)
-        rot, start_p, ws, vals = self.trajectory(params, derivatives=1 if with_delay else 0, jacobians=jacobians)
+        terms = rows.mount_terms
+        # the sensitivity terms need the velocity (and its rate for the delay)
+        rot, start_p, ws, vals = self.trajectory(params, derivatives=int(with_delay), jacobians=jacobians,
+                                                 position_derivatives=int(with_delay) + int(terms is not None))
         p = vals[0]
         M, lever = self.mount(params)
         prm = params[PLANES].value[rows.plane]
         pr = plane_residuals(rot.R, p, rows.c_scanner, rows.n_scanner, M, lever, prm,
                              rows.c0, rows.n0, rows.k1_0, rows.k2_0, whitening=None, jacobians=jacobians,
-                             mount_terms=rows.mount_terms)
+                             mount_terms=terms, v_map_imu=vals[1] if terms is not None else None)
         W = self.whitening
         raw = pr.r
         r = _mv(W, raw)
@@ -146,8 +153,10 @@ class PlaneBlock:
         K = len(rows)
         J_rot = W @ pr.J_rot
         J_pos = W @ pr.J_pos
+        J_vel = W @ pr.J_vel if terms is not None else None
         w = ws[0]
-        vp = np.concatenate([J_pos * w[:, l, None, None] for l in range(POSITION_ORDER)], axis=2)
+        vp = np.concatenate([J_pos * w[:, l, None, None] + (0.0 if J_vel is None else J_vel * ws[1][:, l, None, None])
+                             for l in range(POSITION_ORDER)], axis=2)
         vr = np.concatenate([J_rot @ rot.J_R[:, l] for l in range(ROTATION_ORDER)], axis=2)
         eye3 = np.broadcast_to(np.arange(3), (K, 3))
         _, frac = m.grid.locate(m.spline_time(self.t_s, params))  # position within the knot spacing
@@ -161,7 +170,7 @@ class PlaneBlock:
             JacobianBlock(PLANES, rows.plane[:, None] * 3 + np.arange(3)[None, :], W @ pr.J_plane),
         ]
         if with_delay:
-            vd = _mv(J_rot, rot.omega) + _mv(J_pos, vals[1])
+            vd = _mv(J_rot, rot.omega) + _mv(J_pos, vals[1]) + (0.0 if J_vel is None else _mv(J_vel, vals[2]))
             blocks.append(JacobianBlock(IMU_DELAY, np.zeros((K, 1), np.int64), vd[:, :, None]))
         return Linearization(r, blocks, raw)
 

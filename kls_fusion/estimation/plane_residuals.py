@@ -6,14 +6,26 @@ Per correspondence (feature i observed in the scanner frame at time t, object pl
     n  = Exp(alpha k1_0 + beta k2_0) n0,   c = c0 + d n0,   (k1, k2) rotated alike
     r_d = (c - c~) . n,   r_1 = n~ . k1,   r_2 = n~ . k2      (eq. 2.5)
 
-``K = [K_c; K_n]`` (6 x 6) is the feature's mount sensitivity beyond the rigid model and
-``dm = (l - l_0, Log(M_0^T M))`` the mount's departure from the one the feature was extracted
-with (:mod:`kls_fusion.lidar.mount_sensitivity`; K = 0 is the rigid model of eq. 2.6).
+``K = [K_c; K_n]`` (6 x 9) is the feature's sensitivity beyond the rigid model
+(:mod:`kls_fusion.lidar.mount_sensitivity`; K = 0 is the rigid model of eq. 2.6) and ``dm``
+the departure from the state the feature was extracted with: the *effective* mount and the
+velocity.  A rotation ``E = R_0^T R`` of the trajectory at t away from the extraction
+trajectory ``R_0``, held over the patch's sweep, moves every point exactly like the mount
+``(E M, E l)``; a velocity change shears the patch along its acquisition time.  So
+
+    dm = (E l - l_0, Log(M_0^T E M), v - v_0)      (v: the trajectory's map velocity at t)
+
+(the rigid part of E is in ``R`` already; the swept fit's response to it -- an IMU heading
+or delay change turns the sweep like a boresight yaw -- is K's).  With the swept response
+for the mount only, the trajectory's rotation and velocity got the rigid response: information
+about their difference that nothing physical carries (it separated heading from boresight
+yaw, and from the velocity).
 
 Jacobian blocks (m, 3, 3), rows (r_d, r_1, r_2), w.r.t.
 
 * ``J_rot``: a RIGHT (body) perturbation of the rotation at the feature time, R Exp(dtheta);
 * ``J_pos``: the position p;
+* ``J_vel``: the velocity v (zero without sensitivity terms);
 * ``J_lever``: the scanner lever arm l (imu axes);
 * ``J_boresight``: a right perturbation of the boresight, M Exp(db);
 * ``J_plane``: the plane parameters (d, alpha, beta) (additive).
@@ -47,8 +59,9 @@ class PlaneRows:
     t_ns: (K,) int64 feature times (evaluate the trajectory there); c_scanner, n_scanner:
     (K, 3); sigma_d: (K,) m; cov_n_scanner: (K, 3, 3) normal covariance, scanner frame;
     feature, plane: (K,) int64 indices; c0, n0, k1_0, k2_0: (K, 3) the rows' object planes;
-    sensitivity (K, 6, 6), M_extraction (K, 3, 3), l_extraction (K, 3): the features' mount
-    sensitivity and extraction mount (``PlaneFeatures``).
+    sensitivity (K, 6, 9), M_extraction (K, 3, 3), l_extraction (K, 3), R_extraction (K, 3, 3),
+    v_extraction (K, 3): the features' sensitivity, extraction mount and extraction trajectory
+    rotation and velocity (``PlaneFeatures``).
     """
 
     t_ns: np.ndarray
@@ -65,6 +78,8 @@ class PlaneRows:
     sensitivity: np.ndarray | None = None
     M_extraction: np.ndarray | None = None
     l_extraction: np.ndarray | None = None
+    R_extraction: np.ndarray | None = None
+    v_extraction: np.ndarray | None = None
 
     def __len__(self) -> int:
         return int(self.t_ns.shape[0])
@@ -75,11 +90,11 @@ class PlaneRows:
                             for f in dataclasses.fields(self)})
 
     @property
-    def mount_terms(self) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
-        """(sensitivity, M_extraction, l_extraction) for :func:`plane_residuals`, or None."""
+    def mount_terms(self) -> tuple[np.ndarray, ...] | None:
+        """(sensitivity, M_, l_, R_, v_extraction) for :func:`plane_residuals`, or None (rigid model)."""
         if self.sensitivity is None or not np.any(self.sensitivity):
             return None
-        return self.sensitivity, self.M_extraction, self.l_extraction
+        return self.sensitivity, self.M_extraction, self.l_extraction, self.R_extraction, self.v_extraction
 
     @classmethod
     def from_association(cls, features: PlaneFeatures, assoc: PlaneAssociation) -> PlaneRows:
@@ -99,30 +114,12 @@ class PlaneRows:
             n0=P.n0[pl],
             k1_0=P.k1[pl],
             k2_0=P.k2[pl],
-            sensitivity=None if sub.mount_sensitivity is None else head_axis_free(sub.mount_sensitivity, sub.M_extraction),
+            sensitivity=sub.mount_sensitivity,
             M_extraction=sub.M_extraction,
             l_extraction=sub.l_extraction,
+            R_extraction=sub.R_extraction,
+            v_extraction=sub.v_extraction,
         )
-
-
-def head_axis_free(sensitivity: np.ndarray, M_extraction: np.ndarray) -> np.ndarray:
-    """The mount sensitivity (m, 6, 6) with its boresight columns acting only on rotations normal
-    to the head axis (the imu z axis, ``M^T e_z`` in scanner axes).
-
-    A constant rotation of the trajectory over a patch moves the swept fit exactly like a mount
-    change (body rotation theta == lever theta x l, boresight M^T theta), but the plane model
-    gives the trajectory's rotation the rigid response only.  About the head axis that asymmetry
-    is information nothing physical carries: it separated the IMU heading from the boresight yaw
-    (150 s car, IMU errors only: step-6 mean heading 0.0115 deg against step 3's 0.0007, its
-    claimed 1-sigma 0.0045; with the yaw sensitivity dropped 0.0060, 1-sigma 0.0073).  About the
-    horizontal axes gravity holds the IMU's attitude and the sensitivity is what the boresight
-    needs (without it boresight roll 0.022 deg off).
-    """
-    a = np.asarray(M_extraction, dtype=float)[:, 2, :]  # M^T e_z per feature
-    P = np.eye(3)[None] - a[:, :, None] * a[:, None, :]
-    K = np.array(sensitivity, dtype=float)
-    K[:, :, 3:] = K[:, :, 3:] @ P
-    return K
 
 
 @dataclass(frozen=True, eq=False)
@@ -135,6 +132,7 @@ class PlaneResiduals:
     r: np.ndarray
     J_rot: np.ndarray | None = None
     J_pos: np.ndarray | None = None
+    J_vel: np.ndarray | None = None
     J_lever: np.ndarray | None = None
     J_boresight: np.ndarray | None = None
     J_plane: np.ndarray | None = None
@@ -184,7 +182,8 @@ def plane_residuals(
     *,
     whitening: np.ndarray | None = None,
     jacobians: bool = True,
-    mount_terms: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+    mount_terms: tuple[np.ndarray, ...] | None = None,
+    v_map_imu: np.ndarray | None = None,
 ) -> PlaneResiduals:
     """Residuals of eq. 2.5 and their Jacobian blocks, vectorized over m correspondences.
 
@@ -196,8 +195,10 @@ def plane_residuals(
         c0, n0, k1_0, k2_0: (m, 3) the object planes' initial centre, normal and in-plane axes.
         whitening: optional (m, 3, 3) matrices W (see :func:`plane_whitening`): returns W r, W J.
         jacobians: compute the Jacobian blocks.
-        mount_terms: optional (K (m, 6, 6), M_0 (m, 3, 3), l_0 (m, 3)): the features' mount
-            sensitivity and extraction mount (module docstring); None = rigid model.
+        mount_terms: optional (K (m, 6, 9), M_0 (m, 3, 3), l_0 (m, 3), R_0 (m, 3, 3), v_0 (m, 3)): the
+            features' sensitivity, extraction mount and extraction trajectory rotation and
+            velocity (module docstring); None = rigid model.
+        v_map_imu: (m, 3) the trajectory's velocity at the feature times, m/s (with mount_terms).
     """
     R = np.asarray(R_map_imu, dtype=float)
     m = R.shape[0]
@@ -215,9 +216,13 @@ def plane_residuals(
     y = np.einsum("nij,nj->ni", M, cs) + lever  # imu frame
     nu = np.einsum("nij,nj->ni", M, ns)
     if mount_terms is not None:
-        Ks, M0, l0 = (np.asarray(a, dtype=float) for a in mount_terms)
-        db = so3.log(np.swapaxes(M0, 1, 2) @ M)
-        dm = np.concatenate([lever - l0, db], axis=1)
+        Ks, M0, l0, R0, v0 = (np.asarray(a, dtype=float) for a in mount_terms)
+        if v_map_imu is None:
+            raise EstimationError("plane residuals: the sensitivity terms need the trajectory's velocity")
+        E = np.swapaxes(R0, 1, 2) @ R  # the trajectory's rotation away from the extraction one
+        El = np.einsum("nij,nj->ni", E, lever)
+        db = so3.log(np.swapaxes(M0, 1, 2) @ E @ M)
+        dm = np.concatenate([El - l0, db, np.asarray(v_map_imu, dtype=float) - v0], axis=1)
         y = y + np.einsum("nij,nj->ni", Ks[:, :3], dm)
         nu = nu + np.einsum("nij,nj->ni", Ks[:, 3:], dm)
     c_t = np.einsum("nij,nj->ni", R, y) + p
@@ -261,16 +266,21 @@ def plane_residuals(
         axis=1,
     )
     if mount_terms is not None:
-        # y += K_c dm, nu += K_n dm with d(dl)/dl = I and d(db)/d(eps) = Jr^-1(db) for M Exp(eps)
+        # y += K_c dm, nu += K_n dm; dm = (E l - l_0, Log(M_0^T E M)) moves with
+        #   the lever:      d(E l)/dl = E
+        #   the boresight:  M Exp(eps) -> d(db)/d(eps) = Jr^-1(db)
+        #   the trajectory: R Exp(delta) -> E Exp(delta): d(E l) = -E [l]x, d(db) = Jr^-1(db) M^T
+        #   the velocity:   d(dv)/dv = I
         Jri = so3.right_jacobian_inv(db)
-        Kc_b = Ks[:, :3, 3:] @ Jri
-        Kn_b = Ks[:, 3:, 3:] @ Jri
-        J_lever[:, 0, :] -= np.einsum("nj,njk->nk", nR, Ks[:, :3, :3])
-        J_lever[:, 1, :] += np.einsum("nj,njk->nk", k1R, Ks[:, 3:, :3])
-        J_lever[:, 2, :] += np.einsum("nj,njk->nk", k2R, Ks[:, 3:, :3])
-        J_b[:, 0, :] -= np.einsum("nj,njk->nk", nR, Kc_b)
-        J_b[:, 1, :] += np.einsum("nj,njk->nk", k1R, Kn_b)
-        J_b[:, 2, :] += np.einsum("nj,njk->nk", k2R, Kn_b)
+        rows_R = (nR, k1R, k2R)
+        _add_mount_response(J_lever, Ks[:, :, :3] @ E, rows_R)
+        _add_mount_response(J_b, Ks[:, :, 3:6] @ Jri, rows_R)
+        _add_mount_response(J_rot, Ks[:, :, 3:6] @ (Jri @ np.swapaxes(M, 1, 2)) - Ks[:, :, :3] @ (E @ so3.hat(lever)),
+                            rows_R)
+        J_vel = np.zeros((m, 3, 3))
+        _add_mount_response(J_vel, Ks[:, :, 6:], rows_R)
+    else:
+        J_vel = np.zeros((m, 3, 3))
     # d(Q v)/dw = -Q hat(v) Jr(w); w = alpha k1_0 + beta k2_0
     Jr = so3.right_jacobian(w)
     A = np.stack([k1_0, k2_0], axis=2)  # (m, 3, 2) dw/d(alpha, beta)
@@ -285,8 +295,19 @@ def plane_residuals(
     J_plane[:, 2, 1:] = np.einsum("ni,nij->nj", n_t, dk2)
     if Wm is not None:
         r = np.einsum("nij,nj->ni", Wm, r)
-        J_rot, J_pos, J_lever, J_b, J_plane = (Wm @ J for J in (J_rot, J_pos, J_lever, J_b, J_plane))
-    return PlaneResiduals(r, J_rot, J_pos, J_lever, J_b, J_plane)
+        J_rot, J_pos, J_vel, J_lever, J_b, J_plane = (Wm @ J for J in (J_rot, J_pos, J_vel, J_lever, J_b, J_plane))
+    return PlaneResiduals(r, J_rot, J_pos, J_vel, J_lever, J_b, J_plane)
+
+
+def _add_mount_response(J: np.ndarray, G: np.ndarray, rows_R: tuple[np.ndarray, ...]) -> None:
+    """J (m, 3, 3) += the rows' response to a change moving (y, nu) by G = [G_c; G_n] (m, 6, 3).
+
+    rows_R: (n^T R, k1^T R, k2^T R); r_d = (c - R y - p) . n and r_i = (R nu) . k_i.
+    """
+    nR, k1R, k2R = rows_R
+    J[:, 0, :] -= np.einsum("nj,njk->nk", nR, G[:, :3])
+    J[:, 1, :] += np.einsum("nj,njk->nk", k1R, G[:, 3:])
+    J[:, 2, :] += np.einsum("nj,njk->nk", k2R, G[:, 3:])
 
 
 def plane_whitening(
@@ -335,12 +356,14 @@ def evaluate_plane_rows(
     *,
     whiten: bool = True,
     jacobians: bool = True,
+    v_map_imu: np.ndarray | None = None,
 ) -> PlaneResiduals:
     """The plane constraints of ``rows`` at a state, whitened with the weights of that state.
 
     Args:
         rows: the correspondences (:meth:`PlaneRows.from_association`).
-        R_map_imu, p_map_imu: (K, 3, 3), (K, 3) trajectory at ``rows.t_ns``.
+        R_map_imu, p_map_imu, v_map_imu: (K, 3, 3), (K, 3), (K, 3) trajectory at ``rows.t_ns``
+            (the velocity is needed when the rows carry sensitivity terms).
         M_imu_scanner, l_imu_scanner: boresight (3, 3) and lever arm (3,).
         plane_params: (P, 3) (d, alpha, beta) of all object planes (rows index them by ``rows.plane``).
     """
@@ -352,6 +375,7 @@ def evaluate_plane_rows(
     return plane_residuals(
         R_map_imu, p_map_imu, rows.c_scanner, rows.n_scanner, M_imu_scanner, l_imu_scanner, prm,
         rows.c0, rows.n0, rows.k1_0, rows.k2_0, whitening=W, jacobians=jacobians, mount_terms=rows.mount_terms,
+        v_map_imu=v_map_imu,
     )
 
 

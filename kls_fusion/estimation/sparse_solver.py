@@ -32,6 +32,13 @@ except ImportError:  # pragma: no cover - depends on the environment
     HAVE_CHOLMOD = False
 
 
+def jacobi_scale(H: sp.csc_matrix) -> np.ndarray:
+    """S = 1/sqrt(diag H) with a floor for coordinates without information."""
+    dg = H.diagonal()
+    floor = max(float(dg.max()) * 1e-18, 1e-300) if dg.size else 1.0
+    return 1.0 / np.sqrt(np.maximum(dg, floor))
+
+
 def _lower_pattern(indptr: np.ndarray, indices: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray, sp.csc_matrix]:
     """Positions (in the CSC arrays) of the lower-triangle entries of a square CSC pattern with
     sorted indices, their columns (int32), and that lower pattern as a CSC matrix of int8 ones

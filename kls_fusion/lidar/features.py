@@ -75,11 +75,16 @@ class PlaneFeatures(Container):
     normal, m; segment: (m,) int64 segment index; cell_size: (m,) m; thickness: (m,) robust
     sigma of the normal distances, m.
 
-    mount_sensitivity: (m, 6, 6) first-order change of the centre (rows 0-2) and normal (rows
-    3-5), imu frame at t, with the mount (lever arm, boresight right perturbation) beyond the
-    rigid scanner-frame model (:mod:`kls_fusion.lidar.mount_sensitivity`); M_extraction (m, 3, 3)
-    and l_extraction (m, 3): the mount the feature was extracted with.  Defaults: zero
-    sensitivity (the rigid model) and the identity mount.
+    mount_sensitivity: (m, 6, 9) first-order change of the centre (rows 0-2) and normal (rows
+    3-5), imu frame at t, beyond the rigid scanner-frame model, with the lever arm, the
+    boresight (right perturbation) and the trajectory's velocity (map frame)
+    (:mod:`kls_fusion.lidar.mount_sensitivity`); M_extraction (m, 3, 3) and l_extraction (m, 3):
+    the mount the feature was extracted with; R_extraction (m, 3, 3) and v_extraction (m, 3):
+    R_map_imu and the velocity at t on the trajectory it was extracted with (a rotation of the
+    trajectory over the patch moves the swept fit like a mount change, a velocity change
+    shears it).  Defaults: zero sensitivity (the rigid model), the identity mount and
+    rotation, zero velocity; a sensitivity without its extraction trajectory is refused
+    (features saved before those fields existed: re-run the features step).
     """
 
     t_ns: np.ndarray
@@ -96,25 +101,34 @@ class PlaneFeatures(Container):
     mount_sensitivity: np.ndarray | None = None
     M_extraction: np.ndarray | None = None
     l_extraction: np.ndarray | None = None
+    R_extraction: np.ndarray | None = None
+    v_extraction: np.ndarray | None = None
 
     def __setstate__(self, state: dict) -> None:
         """Unpickling (``--resume``) a result saved before the mount fields existed: the defaults."""
         self.__dict__.update(state)
-        for name in ("mount_sensitivity", "M_extraction", "l_extraction"):
+        for name in ("mount_sensitivity", "M_extraction", "l_extraction", "R_extraction", "v_extraction"):
             self.__dict__.setdefault(name, None)
         self.__post_init__()
 
     def __post_init__(self) -> None:
         m = int(self.t_ns.shape[0])
-        for name, default in (("mount_sensitivity", lambda: np.zeros((m, 6, 6))),
+        if ((self.R_extraction is None or self.v_extraction is None) and self.mount_sensitivity is not None
+                and np.any(self.mount_sensitivity)):
+            raise DataError("plane features carry a mount sensitivity but not the trajectory rotation they were "
+                            "extracted with (saved by an older kls_fusion?): run the features step again")
+        for name, default in (("mount_sensitivity", lambda: np.zeros((m, 6, 9))),
                               ("M_extraction", lambda: np.broadcast_to(np.eye(3), (m, 3, 3)).copy()),
-                              ("l_extraction", lambda: np.zeros((m, 3)))):
+                              ("l_extraction", lambda: np.zeros((m, 3))),
+                              ("R_extraction", lambda: np.broadcast_to(np.eye(3), (m, 3, 3)).copy()),
+                              ("v_extraction", lambda: np.zeros((m, 3)))):
             if getattr(self, name) is None:
                 object.__setattr__(self, name, default())
         self._check(
             c_scanner=(3,), n_scanner=(3,), e1_scanner=(3,), e2_scanner=(3,), eigenvalues=(3,),
             n_points=(), sigma_fp=(), segment=(), cell_size=(), thickness=(),
-            mount_sensitivity=(6, 6), M_extraction=(3, 3), l_extraction=(3,),
+            mount_sensitivity=(6, 9), M_extraction=(3, 3), l_extraction=(3,), R_extraction=(3, 3),
+            v_extraction=(3,),
         )
 
     @classmethod
@@ -552,5 +566,7 @@ def extract_features(
         mount_sensitivity=K,
         M_extraction=np.broadcast_to(mount.M_imu_scanner, (m, 3, 3)).copy(),
         l_extraction=np.broadcast_to(mount.l_imu_scanner, (m, 3)).copy(),
+        R_extraction=trajectory.pose_at(planes.t_ns)[0],
+        v_extraction=trajectory.velocity_at(planes.t_ns),
     )
     return feats, planes

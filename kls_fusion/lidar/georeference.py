@@ -225,6 +225,17 @@ class PoseInterpolator:
             p[~valid] = np.nan
         return R, p
 
+    def velocity_at(self, t_ns: np.ndarray, half_window_ns: int = 5_000_000) -> np.ndarray:
+        """(n, 3) map-frame velocity, m/s, by the central difference of the interpolated positions over
+        +-``half_window_ns`` (shortened to the grid at its ends); ``out_of_range`` as in :meth:`pose_at`."""
+        t = np.atleast_1d(np.asarray(t_ns, dtype=np.int64))
+        lo = np.maximum(t - half_window_ns, self.t_ns[0])
+        hi = np.minimum(t + half_window_ns, self.t_ns[-1])
+        hi = np.where(hi > lo, hi, lo + 1)
+        _, p_lo = self.pose_at(lo)
+        _, p_hi = self.pose_at(hi)
+        return (p_hi - p_lo) / ((hi - lo) * 1e-9)[:, None]
+
     def sample(self, t_ns: np.ndarray) -> PoseSamples:
         """The interpolated trajectory at ``t_ns`` as PoseSamples (map <- imu)."""
         R, p = self.pose_at(t_ns)

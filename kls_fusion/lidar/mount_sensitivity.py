@@ -24,9 +24,20 @@ normal.  :func:`mount_sensitivity` returns the difference, rotated into the imu 
     K = R_t^T [[mean(A_i) - A_c,rigid], [-P G - A_n,rigid]]     (6 x 6: rows centre, normal)
 
 and the plane constraints use ``y = M c_s + l + K_c dm`` and ``nu = M n_s + K_n dm`` with
-``dm`` the mount's departure from the extraction mount
-(:func:`kls_fusion.estimation.plane_residuals.plane_residuals`).  At the extraction mount
-the model is unchanged; its derivative w.r.t. the mount is the swept fit's.
+``dm`` the departure from the extraction state
+(:func:`kls_fusion.estimation.plane_residuals.plane_residuals`).  At the extraction state
+the model is unchanged; its derivative is the swept fit's.
+
+The trajectory's own first-order motion over the sweep enters the same way.  A rotation of
+the trajectory held over the patch is a mount change (it maps onto ``dl, db``); a velocity
+change ``dv`` (map frame) moves point i by ``(t_i - t) dv`` -- a shear of the patch along its
+acquisition time that tilts it (a facade swept at range r by a head turning at omega, seen
+from a carrier at speed v, tilts by ``dv / (r omega)``), which the rigid model, evaluating
+the trajectory at t only, cannot produce.  K therefore has nine columns,
+``dm = (dl, db, dv)``, the last three with ``A_i = (t_i - t) I`` and no rigid part.  (With
+only the rotation's swept response a velocity change and a heading change, whose shears look
+alike through ``heading x v``, got different responses: information separating them that
+nothing physical carries.)
 
 K is a geometric property of the patch (its extent and the sweep of the head across it), so
 it is computed on at most ``max_points`` points per feature, evenly spaced in acquisition
@@ -81,7 +92,8 @@ def mount_sensitivity(
     *,
     max_points: int = 64,
 ) -> np.ndarray:
-    """(m, 6, 6) sensitivity K of m features (see the module docstring).
+    """(m, 6, 9) sensitivity K of m features (see the module docstring): rows centre, normal (imu
+    frame at t); columns lever arm, boresight, velocity (map frame, m/s).
 
     Args:
         labels: (n,) feature index of every point or -1; t_ns: (n,) int64 point times;
@@ -92,7 +104,7 @@ def mount_sensitivity(
         max_points: points per feature the sensitivity is computed from (evenly spaced).
     """
     m = int(t_feature_ns.shape[0])
-    K = np.zeros((m, 6, 6))
+    K = np.zeros((m, 6, 9))
     sel = _even_subset(np.asarray(labels), m, max_points)
     if m == 0 or sel.size == 0:
         return K
@@ -107,28 +119,31 @@ def mount_sensitivity(
     c_i = x_scanner[sel]
     hc_i = so3.hat(c_i)
     n_lab = n_map[lab]
-    # u_i = n^T A_i = [R_i^T n, c_i x (B_i^T n)]
+    dt = (t_ns[sel] - t_feature_ns[lab]) * 1e-9  # s, the point's time from the feature's
+    # u_i = n^T A_i = [R_i^T n, c_i x (B_i^T n), (t_i - t) n]
     u = np.concatenate([np.einsum("nji,nj->ni", R_i, n_lab),
-                        np.cross(c_i, np.einsum("nji,nj->ni", B_i, n_lab))], axis=1)
+                        np.cross(c_i, np.einsum("nji,nj->ni", B_i, n_lab)), dt[:, None] * n_lab], axis=1)
     centre = _group_mean(lab, x_map[sel], counts)
     d = x_map[sel] - centre[lab]
-    G = _group_mean(lab, d[:, :, None] * u[:, None, :], counts)  # (m, 3, 6)
+    G = _group_mean(lab, d[:, :, None] * u[:, None, :], counts)  # (m, 3, 9)
     C = _group_mean(lab, d[:, :, None] * d[:, None, :], counts)  # the subset's PCA
     mean_R = _group_mean(lab, R_i, counts)
     mean_Bc = _group_mean(lab, B_i @ hc_i, counts)
+    mean_dt = _group_mean(lab, dt, counts)
     del R_i, B_i, hc_i, u, d
     w, V = np.linalg.eigh(C)  # ascending
     g1 = 1.0 / np.maximum(w[:, 2] - w[:, 0], 1e-12)
     g2 = 1.0 / np.maximum(w[:, 1] - w[:, 0], 1e-12)
     e1, e2 = V[:, :, 2], V[:, :, 1]
     P = g1[:, None, None] * e1[:, :, None] * e1[:, None, :] + g2[:, None, None] * e2[:, :, None] * e2[:, None, :]
-    A_c = np.concatenate([mean_R, -mean_Bc], axis=2)
+    A_c = np.concatenate([mean_R, -mean_Bc, mean_dt[:, None, None] * np.eye(3)], axis=2)
     A_n = -P @ G
     # the rigid model at the subset's own centroid: the swept-minus-rigid difference is a smooth
     # function of the patch, the centroid's own position is not (4 cm off for 64 of 1000 points)
     c_sub = mount.imu_to_scanner(np.einsum("nji,nj->ni", R_t, centre - p_t))
-    A_c_rigid = np.concatenate([R_t, -B_t @ so3.hat(c_sub)], axis=2)
-    A_n_rigid = np.concatenate([np.zeros((m, 3, 3)), -B_t @ so3.hat(n_scanner)], axis=2)
+    zero = np.zeros((m, 3, 3))  # the rigid model evaluates the trajectory at t only: no velocity response
+    A_c_rigid = np.concatenate([R_t, -B_t @ so3.hat(c_sub), zero], axis=2)
+    A_n_rigid = np.concatenate([zero, -B_t @ so3.hat(n_scanner), zero], axis=2)
     Rt_T = np.swapaxes(R_t, 1, 2)
     K[:, :3] = Rt_T @ (A_c - A_c_rigid)
     K[:, 3:] = Rt_T @ (A_n - A_n_rigid)

@@ -34,6 +34,8 @@ STEP_SECTIONS: dict[str, tuple[str, ...]] = {
     "joint": ("lidar", "solver", "extrinsics"),  # "features.2", "joint.2": outer iterations
     "cloud": ("lidar", "frame", "solver"),
 }
+# result formats beyond the first (features 2: with the extraction trajectory rotation)
+STEP_FORMATS: dict[str, int] = {"features": 2}
 
 
 @dataclass
@@ -85,7 +87,8 @@ def lm_printer(run: Run, step: str) -> Callable[[dict[str, Any]], None]:
 def run_step(run: Run, step: str, compute: Callable[[], Any], save: Callable[[Any, Path], dict[str, Any]]) -> Any:
     """Run or reuse one step; its result object is pickled into OUT/<step>/result.pkl."""
     ws = run.ws
-    fp = ws.fingerprint(step, STEP_SECTIONS[step.split(".")[0]])
+    kind = step.split(".")[0]
+    fp = ws.fingerprint(step, STEP_SECTIONS[kind], STEP_FORMATS.get(kind, 1))
     folder = ws.step_dir(step)
     pkl = folder / "result.pkl"
     if ws.is_done(step, fp) and pkl.exists():

@@ -68,12 +68,17 @@ class Workspace:
         d.mkdir(exist_ok=True)
         return d
 
-    def fingerprint(self, step: str, sections: tuple[str, ...]) -> str:
+    def fingerprint(self, step: str, sections: tuple[str, ...], result_format: int = 1) -> str:
+        """Hash of the step, the steps before it, its config sections and ``result_format`` (raised
+        when a step's saved result gains content older results lack: they are recomputed)."""
         parts = {s: dataclasses.asdict(getattr(self.cfg, s)) for s in sections}
         for key in NOT_IN_RESULTS:  # settings that change how a step runs, not what it gives
             section, name = key.split(".")
             parts.get(section, {}).pop(name, None)
-        text = json.dumps({"step": step, "upstream": self._chain, "config": parts}, sort_keys=True)
+        key: dict[str, Any] = {"step": step, "upstream": self._chain, "config": parts}
+        if result_format != 1:
+            key["format"] = result_format
+        text = json.dumps(key, sort_keys=True)
         return hashlib.sha256(text.encode()).hexdigest()[:16]
 
     def is_done(self, step: str, fingerprint: str) -> bool:

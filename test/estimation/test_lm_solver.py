@@ -265,3 +265,24 @@ def test_lm_reusing_the_factor_near_the_minimum_reaches_the_same_solution() -> N
     exact = lm.solve(prob, lm.LmOptions(max_iterations=50, tolerance=1e-14, min_decrease=0.0, reuse_factor=True,
                                         reuse_factor_below=0.5, exact_final_information=True))
     assert exact.H is not None and np.allclose(exact.H.toarray(), res0.H.toarray(), rtol=1e-6)
+
+
+def test_a_linear_problem_stops_after_its_exact_step_and_irls_does_not() -> None:
+    assert lm.model_error_decrease(1.015, 0.095, 1e-6) == pytest.approx(0.015 * 0.095 + 1e-6 * 0.095)
+    rng = np.random.default_rng(5)
+    x = np.linspace(0, 10, 200)
+    y = 1.0 + 0.5 * x + 0.01 * rng.normal(size=200)
+    prob = Problem()
+    prob.add_parameter(ParameterBlock("ab", np.array([1.003, 0.499])))
+    prob.add_residual(_LineFit(x, y, None))
+    res = lm.solve(prob, lm.LmOptions(max_iterations=50))
+    # least squares on a line: the first step is exact (gain ratio 1), nothing is left to decrease
+    # (from far away rounding, 1e-16 of a large decrease, would keep it going: the bound is cautious)
+    assert res.reason == "quadratic_model_exact" and res.iterations == 1
+    assert res.history[1]["gain_ratio"] == pytest.approx(1.0, abs=1e-9)
+    y[::25] += 2.0  # outliers under a Huber loss: the reweighting makes the model inexact, LM goes on
+    prob = Problem()
+    prob.add_parameter(ParameterBlock("ab", np.zeros(2)))
+    prob.add_residual(_LineFit(x, y, RobustLoss("huber", 3.0)))
+    res = lm.solve(prob, lm.LmOptions(max_iterations=50, tolerance=1e-9))
+    assert res.iterations > 2 and np.abs(prob.params["ab"].value - [1.0, 0.5]).max() < 5e-3

@@ -5,11 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from kls_fusion.errors import ConfigError, EstimationError
+from kls_fusion.errors import ConfigError, DataError, EstimationError
 from kls_fusion.estimation.numdiff import numerical_jacobian, so3_retract
 from kls_fusion.estimation.plane_residuals import (
     PlaneRows,
-    head_axis_free,
     evaluate_plane_rows,
     object_plane,
     plane_residuals,
@@ -91,31 +90,51 @@ def test_jacobian_blocks_match_central_differences(seed: int) -> None:
     assert _res(s, jacobians=False).J_rot is None
 
 
+def _terms(rng: np.random.Generator, s: dict[str, np.ndarray], m: int) -> tuple[np.ndarray, ...]:
+    """Sensitivity terms of m rows extracted at a state near ``s``: (K, M_0, l_0, R_0, v_0)."""
+    return (rng.normal(size=(m, 6, 9)) * 0.3, so3.exp(rng.normal(size=(m, 3)) * 0.05) @ s["M"],
+            s["l"] + rng.normal(size=(m, 3)) * 0.02, s["R"] @ so3.exp(rng.normal(size=(m, 3)) * 0.05),
+            rng.normal(size=(m, 3)) * 5.0)
+
+
 @pytest.mark.parametrize("seed", [3, 4])
-def test_mount_jacobians_with_sensitivity_terms_match_central_differences(seed: int) -> None:
+def test_jacobians_with_sensitivity_terms_match_central_differences(seed: int) -> None:
     rng = np.random.default_rng(seed)
     m = 4
     s = _state(rng, m)
-    terms = (rng.normal(size=(m, 6, 6)) * 0.3, so3.exp(rng.normal(size=(m, 3)) * 0.05) @ s["M"],
-             s["l"] + rng.normal(size=(m, 3)) * 0.02)
+    s["v"] = rng.normal(size=(m, 3)) * 5.0
+    terms = _terms(rng, s, m)
     W = np.eye(3) + 0.1 * rng.normal(size=(m, 3, 3))
-    out = _res(s, whitening=W, mount_terms=terms)
-    J_l = numerical_jacobian(lambda v: _res({**s, "l": v}, whitening=W, mount_terms=terms).r.ravel(), s["l"])
+
+    def res(t: dict[str, np.ndarray], **kw: object):  # type: ignore[no-untyped-def]
+        return _res(t, whitening=W, mount_terms=terms, v_map_imu=t["v"], **kw)
+
+    out = res(s)
+    J_l = numerical_jacobian(lambda v: res({**s, "l": v}).r.ravel(), s["l"])
     np.testing.assert_allclose(out.J_lever.reshape(3 * m, 3), J_l, atol=1e-6)
-    J_b = numerical_jacobian(lambda M: _res({**s, "M": M}, whitening=W, mount_terms=terms).r.ravel(), s["M"],
-                             retract=so3_retract, dim=3)
+    J_b = numerical_jacobian(lambda M: res({**s, "M": M}).r.ravel(), s["M"], retract=so3_retract, dim=3)
     np.testing.assert_allclose(out.J_boresight.reshape(3 * m, 3), J_b, atol=1e-6)
     for k in range(m):
         def f_rot(Rk: np.ndarray, k: int = k) -> np.ndarray:
             R = s["R"].copy()
             R[k] = Rk
-            return _res({**s, "R": R}, whitening=W, mount_terms=terms).r[k]
+            return res({**s, "R": R}).r[k]
+
+        def f_vel(vk: np.ndarray, k: int = k) -> np.ndarray:
+            v = s["v"].copy()
+            v[k] = vk
+            return res({**s, "v": v}).r[k]
 
         np.testing.assert_allclose(out.J_rot[k], numerical_jacobian(f_rot, s["R"][k], retract=so3_retract, dim=3),
                                    atol=1e-6)
-    # at the extraction mount the terms vanish: the rigid model
-    at0 = (terms[0], np.broadcast_to(s["M"], (m, 3, 3)), np.broadcast_to(s["l"], (m, 3)))
-    np.testing.assert_allclose(_res(s, mount_terms=at0).r, _res(s).r, atol=1e-12)
+        np.testing.assert_allclose(out.J_vel[k], numerical_jacobian(f_vel, s["v"][k]), atol=1e-6)
+    assert np.abs(out.J_vel).max() > 0.01
+    # at the extraction mount and trajectory the terms vanish: the rigid model
+    at0 = (terms[0], np.broadcast_to(s["M"], (m, 3, 3)), np.broadcast_to(s["l"], (m, 3)), s["R"], s["v"])
+    np.testing.assert_allclose(_res(s, mount_terms=at0, v_map_imu=s["v"]).r, _res(s).r, atol=1e-12)
+    with pytest.raises(EstimationError, match="velocity"):
+        _res(s, mount_terms=terms)
+    assert not np.any(_res(s).J_vel)  # the rigid model has no velocity response
 
 
 def test_plane_jacobian_at_zero_parameters_and_large_tilts() -> None:
@@ -231,29 +250,51 @@ def test_robust_weights_and_errors() -> None:
         _res(s, whitening=np.ones((3, 3, 3)))
 
 
-def test_mount_sensitivity_keeps_no_response_to_a_yaw_about_the_head_axis() -> None:
+def test_a_trajectory_rotation_acts_on_the_sensitivity_like_the_mount_it_equals() -> None:
+    """R Exp(theta) with the mount (M, l) == R with the mount (Exp(theta) M, Exp(theta) l), the swept
+    response included, to first order (the two differ by theta x K dm)."""
     rng = np.random.default_rng(11)
     m = 5
-    K = rng.normal(size=(m, 6, 6))
-    M0 = so3.exp(rng.normal(size=(m, 3)) * 0.05)  # boresights a few degrees off the imu axes
-    Kf = head_axis_free(K, M0)
-    a = M0[:, 2, :]  # the imu z (head) axis in scanner axes
-    for i in range(m):
-        yaw = np.r_[np.zeros(3), a[i]]  # dm: a boresight rotation about the head axis
-        assert np.allclose(Kf[i] @ yaw, 0.0, atol=1e-12)
-        other = np.r_[rng.normal(size=3), np.cross(a[i], rng.normal(size=3))]  # lever + rotations normal to it
-        assert np.allclose(Kf[i] @ other, K[i] @ other)
-    # PlaneRows apply it on gathering
+    s = _state(rng, m)
+    K = rng.normal(size=(m, 6, 9)) * 0.3
+    v = rng.normal(size=(m, 3))
+    terms = (K, np.broadcast_to(s["M"], (m, 3, 3)), np.broadcast_to(s["l"], (m, 3)), s["R"], v)
+    for scale in (1e-3, 1e-4):
+        theta = rng.normal(size=3) * scale
+        Q = so3.exp(theta)
+        turned = _res({**s, "R": s["R"] @ Q}, mount_terms=terms, v_map_imu=v).r
+        remounted = _res({**s, "M": Q @ s["M"], "l": Q @ s["l"]}, mount_terms=terms, v_map_imu=v).r
+        assert np.abs(turned - remounted).max() < 20.0 * scale**2
+        # giving the trajectory the rigid response only (no extraction rotation) tells them apart
+        blind = (*terms[:3], s["R"] @ Q, v)
+        assert np.abs(_res({**s, "R": s["R"] @ Q}, mount_terms=blind, v_map_imu=v).r - remounted).max() > 0.05 * scale
+
+
+def test_plane_rows_carry_the_extraction_state_of_their_features() -> None:
+    rng = np.random.default_rng(12)
+    m = 5
     ns = _unit(rng.normal(size=(m, 3)))
     e1 = _unit(np.cross(ns, [0.3, 0.5, 0.8]))
-    feats = PlaneFeatures(
-        t_ns=np.arange(m, dtype=np.int64), c_scanner=rng.normal(size=(m, 3)), n_scanner=ns, e1_scanner=e1,
-        e2_scanner=np.cross(ns, e1), eigenvalues=np.tile([0.08, 0.02, 1e-5], (m, 1)), n_points=np.full(m, 100),
-        sigma_fp=np.zeros(m), segment=np.arange(m), cell_size=np.ones(m), thickness=np.full(m, 0.003),
-        mount_sensitivity=K, M_extraction=M0, l_extraction=np.zeros((m, 3)),
-    )
+    K = rng.normal(size=(m, 6, 9))
+    R0 = so3.exp(rng.normal(size=(m, 3)))
+    v0 = rng.normal(size=(m, 3))
+    M0 = so3.exp(rng.normal(size=(m, 3)) * 0.05)
+    base = dict(t_ns=np.arange(m, dtype=np.int64), c_scanner=rng.normal(size=(m, 3)), n_scanner=ns, e1_scanner=e1,
+                e2_scanner=np.cross(ns, e1), eigenvalues=np.tile([0.08, 0.02, 1e-5], (m, 1)),
+                n_points=np.full(m, 100), sigma_fp=np.zeros(m), segment=np.arange(m), cell_size=np.ones(m),
+                thickness=np.full(m, 0.003))
+    feats = PlaneFeatures(**base, mount_sensitivity=K, M_extraction=M0, l_extraction=np.zeros((m, 3)),
+                          R_extraction=R0, v_extraction=v0)
     n0 = _unit(rng.normal(size=(1, 3)))
     k1, k2 = in_plane_axes(n0)
     planes = ObjectPlanes(rng.normal(size=(1, 3)), n0, k1, k2, np.array([5]), np.array([5]))
-    rows = PlaneRows.from_association(feats, PlaneAssociation(planes, np.arange(m), np.zeros(m, np.int64)))
-    np.testing.assert_allclose(rows.sensitivity, Kf)
+    pick = np.array([3, 1, 4])
+    rows = PlaneRows.from_association(feats, PlaneAssociation(planes, pick, np.zeros(3, np.int64)))
+    Ks, Ms, ls, Rs, vs = rows.mount_terms
+    np.testing.assert_array_equal(Ks, K[pick])
+    np.testing.assert_array_equal(Ms, M0[pick])
+    np.testing.assert_array_equal(Rs, R0[pick])
+    np.testing.assert_array_equal(vs, v0[pick])
+    # a sensitivity without the rotation it was extracted with is refused, naming what to do
+    with pytest.raises(DataError, match="features step"):
+        PlaneFeatures(**base, mount_sensitivity=K, R_extraction=R0)

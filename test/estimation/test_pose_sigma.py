@@ -55,6 +55,23 @@ def test_two_level_decomposition_is_exact_for_any_coarse_basis() -> None:
     Z = post.samples(20000, np.random.default_rng(5))
     emp = Z[cols] @ Z[cols].T / Z.shape[1]
     assert np.allclose(emp, Hinv[np.ix_(cols, cols)], rtol=0.06, atol=0.06 * np.abs(Hinv[cols][:, cols]).max())
+    b = np.random.default_rng(6).normal(size=(80, 2))
+    assert np.allclose(post.solve(b), Hinv @ b, rtol=1e-7, atol=1e-9 * np.abs(Hinv @ b).max())
+    assert post.solve(b[:, 0]).shape == (80,)
+
+
+def test_two_level_solve_is_exact_on_the_coarse_span_with_a_ridged_factor() -> None:
+    import warnings
+
+    H = _spd(80, 4)
+    V = sp.random(80, 7, 0.3, random_state=5, format="csc") + sp.eye(80, 7, format="csc")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        post = cov_mod.factor_posterior(H, coarse=V, min_ridge=1e-6)
+    assert post.ridge >= 1e-6
+    c = np.random.default_rng(7).normal(size=7)
+    x = V @ c
+    assert np.allclose(post.solve(H @ x), x, rtol=1e-9, atol=1e-9 * np.abs(x).max())
 
 
 @pytest.fixture(scope="module")
@@ -147,3 +164,9 @@ def test_coarse_basis_keeps_the_soft_directions_a_ridge_would_pin() -> None:
     two_level = np.sqrt(np.diag(cov_mod.factor_posterior(res.H, coarse=V, min_ridge=1e-10).covariance(cols)))
     assert (plain / exact).min() < 0.05  # what the ridge alone does
     assert np.all(np.abs(two_level / exact - 1.0) < 0.05), two_level / exact
+    # the same basis as the steps' preconditioner: the same minimum
+    x_ref = {k: b.value.copy() for k, b in prob.params.items()}
+    prob2 = build_gnss_imu_problem(ds.imu, ds.epochs, cfg, ds.frame, perturbed_init(ds)).problem
+    res2 = lm.solve(prob2, lm.LmOptions(max_iterations=10), coarse=V)
+    assert res2.converged and abs(res2.cost - res.cost) < 1e-6 * res.cost
+    assert np.abs(prob2.params["position"].value - x_ref["position"]).max() < 1e-5

@@ -146,7 +146,8 @@ def test_chain_segments_features_association_residuals() -> None:
     assert len(assoc) > 0.8 * len(F)
     rows = PlaneRows.from_association(F, assoc)
     R, p = traj.pose_at(rows.t_ns)
-    res = evaluate_plane_rows(rows, R, p, ls.MOUNT.M_imu_scanner, ls.MOUNT.l_imu_scanner, np.zeros((len(assoc.planes), 3)))
+    res = evaluate_plane_rows(rows, R, p, ls.MOUNT.M_imu_scanner, ls.MOUNT.l_imu_scanner, np.zeros((len(assoc.planes), 3)),
+                              v_map_imu=traj.velocity_at(rows.t_ns))
     # with the true trajectory the whitened residuals are of unit size (object planes fitted, not true)
     rms = np.sqrt(np.mean(res.r**2, axis=0))
     assert np.all(rms < 2.0) and np.all(rms[1:] > 0.7), rms

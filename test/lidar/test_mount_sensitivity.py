@@ -68,43 +68,77 @@ def _features(traj, mount, x_scanner, t_pts, labels):  # type: ignore[no-untyped
     return x, out
 
 
-def test_sensitivity_predicts_the_refitted_plane_of_swept_points() -> None:
-    rng = np.random.default_rng(0)
+def _extracted(seed: int, max_points: int = 10**6):  # type: ignore[no-untyped-def]
+    """Swept patches, their features and sensitivity K at the extraction state, and the plane
+    constraints' sensitivity terms (K, M_0, l_0, R_0, v_0)."""
+    rng = np.random.default_rng(seed)
     traj, mount, _, x_scanner, t_pts, labels = _swept_patches(rng)
     x0, feats = _features(traj, mount, x_scanner, t_pts, labels)
     m = len(feats)
-    t_f = np.concatenate([f[0] for f in feats])
-    c_s = np.stack([f[1] for f in feats])
-    n_s = np.stack([f[2] for f in feats])
-    K = mount_sensitivity(labels, t_pts, x_scanner, x0, t_f, c_s, n_s, traj, mount, max_points=10**6)
-    assert K.shape == (m, 6, 6)
+    f = {"t": np.concatenate([g[0] for g in feats]), "c_s": np.stack([g[1] for g in feats]),
+         "n_s": np.stack([g[2] for g in feats])}
+    f["K"] = mount_sensitivity(labels, t_pts, x_scanner, x0, f["t"], f["c_s"], f["n_s"], traj, mount,
+                               max_points=max_points)
+    R0, _ = traj.pose_at(f["t"])
+    f["terms"] = (f["K"], np.broadcast_to(mount.M_imu_scanner, (m, 3, 3)), np.broadcast_to(mount.l_imu_scanner, (m, 3)),
+                  R0, traj.velocity_at(f["t"]))
+    return rng, traj, mount, x_scanner, t_pts, labels, x0, f
+
+
+def _refit_errors(traj, mount, x_scanner, t_pts, labels, f):  # type: ignore[no-untyped-def]
+    """Max |residual| (r_d, r_1, r_2) of the features against the planes refitted at the state
+    (traj, mount) -- zero for a perfect model -- rigid and with the sensitivity terms."""
+    _, refit = _features(traj, mount, x_scanner, t_pts, labels)
+    c_ref = np.stack([g[5] for g in refit])
+    n_ref = np.stack([g[6] for g in refit])
+    k1 = np.cross(n_ref, [0.3, 0.2, 0.9])
+    k1 /= np.linalg.norm(k1, axis=1, keepdims=True)
+    R_t, p_t = traj.pose_at(f["t"])
+    args = (R_t, p_t, f["c_s"], f["n_s"], mount.M_imu_scanner, mount.l_imu_scanner, np.zeros((len(n_ref), 3)), c_ref,
+            n_ref, k1, np.cross(n_ref, k1))
+    rigid = np.abs(plane_residuals(*args, jacobians=False).r).max(axis=0)
+    model = np.abs(plane_residuals(*args, jacobians=False, mount_terms=f["terms"],
+                                   v_map_imu=traj.velocity_at(f["t"])).r).max(axis=0)
+    return rigid, model
+
+
+def test_sensitivity_predicts_the_refitted_plane_of_swept_points() -> None:
+    rng, traj, mount, x_scanner, t_pts, labels, x0, f = _extracted(0)
+    assert f["K"].shape == (len(f["t"]), 6, 9)
     # from 64 of the 400 points per feature: the same sensitivity to a few percent
-    K64 = mount_sensitivity(labels, t_pts, x_scanner, x0, t_f, c_s, n_s, traj, mount)
-    assert np.abs(K64 - K).max() < 0.1 * np.abs(K).max()
-    R_t, p_t = traj.pose_at(t_f)
-    terms = (K, np.broadcast_to(mount.M_imu_scanner, (m, 3, 3)), np.broadcast_to(mount.l_imu_scanner, (m, 3)))
-    err_rigid, err_model = [], []
-    for trial in range(6):
-        d_l = rng.normal(size=3) * 0.002
-        d_b = rng.normal(size=3) * np.radians(0.03)
-        moved = mount.perturbed(d_l, d_b)
-        _, refit = _features(traj, moved, x_scanner, t_pts, labels)
-        c_ref = np.stack([f[5] for f in refit])
-        n_ref = np.stack([f[6] for f in refit])
-        # the plane constraints against the refitted planes as object planes: zero for a perfect model
-        zeros = np.zeros((m, 3))
-        k1 = np.cross(n_ref, [0.3, 0.2, 0.9])
-        k1 /= np.linalg.norm(k1, axis=1, keepdims=True)
-        k2 = np.cross(n_ref, k1)
-        args = (R_t, p_t, c_s, n_s, moved.M_imu_scanner, moved.l_imu_scanner, zeros, c_ref, n_ref, k1, k2)
-        err_rigid.append(np.abs(plane_residuals(*args, jacobians=False).r).max(axis=0))
-        err_model.append(np.abs(plane_residuals(*args, jacobians=False, mount_terms=terms).r).max(axis=0))
-    err_rigid, err_model = np.array(err_rigid), np.array(err_model)
+    K64 = mount_sensitivity(labels, t_pts, x_scanner, x0, f["t"], f["c_s"], f["n_s"], traj, mount)
+    assert np.abs(K64 - f["K"]).max() < 0.1 * np.abs(f["K"]).max()
+    errs = [_refit_errors(traj, mount.perturbed(rng.normal(size=3) * 0.002, rng.normal(size=3) * np.radians(0.03)),
+                          x_scanner, t_pts, labels, f) for _ in range(6)]
+    err_rigid, err_model = np.array([e[0] for e in errs]), np.array([e[1] for e in errs])
     # the rigid model errs by ~1e-4 rad in tilt (~0.2 of the boresight change) and ~0.01 mm in offset;
     # the swept model leaves the second-order rest and the noise terms it neglects
     assert err_rigid[:, 1:].max() > 5e-5 and err_rigid[:, 0].max() > 1e-5
     assert err_model[:, 1:].max() < 0.05 * err_rigid[:, 1:].max()
     assert err_model[:, 0].max() < 0.01 * err_rigid[:, 0].max()
+
+
+def _moved(traj: PoseInterpolator, theta: np.ndarray, delay_ns: int, dv: np.ndarray) -> PoseInterpolator:
+    """The trajectory rotated by a constant body rotation, read ``delay_ns`` later (an IMU delay
+    change) and moving ``dv`` (m/s) faster."""
+    t = traj.t_ns[traj.t_ns + delay_ns <= traj.t_ns[-1]]
+    R, p = traj.pose_at(t + delay_ns)
+    p = p + (t - t[0])[:, None] * 1e-9 * dv
+    return PoseInterpolator(PoseSamples(t, p, so3.matrix_to_quat(R @ so3.exp(theta))))
+
+
+def test_sensitivity_predicts_the_refit_after_a_trajectory_rotation_delay_or_velocity_change() -> None:
+    """A heading change or an IMU delay change turns the whole sweep over a patch like a boresight
+    change, a velocity change shears it: with the extraction trajectory the model predicts the
+    refitted plane, rigid it does not."""
+    _, traj, mount, x_scanner, t_pts, labels, _, f = _extracted(1)
+    zero = np.zeros(3)
+    for theta, delay_ns, dv in ((np.radians([0.0, 0.0, 0.05]), 0, zero), (np.radians([0.03, -0.02, 0.0]), 0, zero),
+                                (zero, 500_000, zero), (zero, 0, np.array([0.02, -0.01, 0.01]))):
+        rigid, model = _refit_errors(_moved(traj, theta, delay_ns, dv), mount, x_scanner, t_pts, labels, f)
+        assert rigid[1:].max() > 3e-5
+        assert model[1:].max() < 0.01 * rigid[1:].max()
+        assert model[0] < 1e-6  # m; the rigid offsets err by < 1e-5 here: a turn hardly moves a centroid
 
 
 def test_features_pickled_before_the_mount_fields_unpickle_with_the_rigid_defaults() -> None:
@@ -116,5 +150,5 @@ def test_features_pickled_before_the_mount_fields_unpickle_with_the_rigid_defaul
     old = {k: v for k, v in f.__dict__.items() if k not in ("mount_sensitivity", "M_extraction", "l_extraction")}
     g = PlaneFeatures.__new__(PlaneFeatures)
     g.__setstate__(old)
-    assert g.mount_sensitivity.shape == (0, 6, 6) and g.M_extraction.shape == (0, 3, 3)
+    assert g.mount_sensitivity.shape == (0, 6, 9) and g.M_extraction.shape == (0, 3, 3)
     assert pickle.loads(pickle.dumps(f)).l_extraction.shape == (0, 3)

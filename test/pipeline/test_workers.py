@@ -53,3 +53,13 @@ def test_worker_count_is_not_part_of_the_step_fingerprints(tmp_path) -> None:
     fp = {name: Workspace(tmp_path / name, bag, c, resume=True).fingerprint("features", ("lidar",))
           for name, c in (("default", cfg), ("one", one), ("other", other))}
     assert fp["default"] == fp["one"] != fp["other"]
+
+
+def test_a_new_result_format_changes_only_that_steps_fingerprint(tmp_path) -> None:
+    bag = tmp_path / "bag"
+    bag.mkdir()
+    (bag / "metadata.yaml").write_text("rosbag2_bagfile_information: {}\n")
+    ws = Workspace(tmp_path / "out", bag, Config(), resume=True)
+    first = ws.fingerprint("features", ("lidar",))
+    assert ws.fingerprint("features", ("lidar",), 1) == first  # results of format 1 stay valid
+    assert ws.fingerprint("features", ("lidar",), 2) != first  # older results are recomputed
