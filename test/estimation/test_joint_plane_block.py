@@ -131,6 +131,31 @@ def test_plane_block_jacobians_match_central_differences(seed: int, time_base: s
         np.testing.assert_array_equal(block.linearize(p2, False).r, r0)
 
 
+def test_plane_block_jacobians_with_sensitivity_terms_match_central_differences() -> None:
+    """With the features' swept sensitivity the rows depend on the trajectory's rotation and velocity
+    beyond the rigid model: the chain to the control points (velocity through the basis derivatives)
+    and to the IMU delay (acceleration) is checked numerically."""
+    import dataclasses
+
+    model, params = _model_params(3, "imu")
+    rows = _rows(model, 25, 13)
+    rng = np.random.default_rng(14)
+    K = len(rows)
+    t = model.spline_time(model.seconds(rows.t_ns), params)
+    R = model.rotation(params).evaluate(t, derivatives=0).R
+    v = model.position(params).evaluate(t, 1)
+    M, lever = PlaneBlock.mount(params)
+    rows = dataclasses.replace(
+        rows, sensitivity=rng.normal(size=(K, 6, 9)) * 0.3, M_extraction=so3.exp(rng.normal(size=(K, 3)) * 0.01) @ M,
+        l_extraction=lever + rng.normal(size=(K, 3)) * 0.01, R_extraction=R @ so3.exp(rng.normal(size=(K, 3)) * 0.01),
+        v_extraction=v + rng.normal(size=(K, 3)) * 0.05)
+    block = PlaneBlock(model, rows, PlaneBlock.whitening_at(model, rows, params), None)
+    _check(block, params, [POSITION, ROTATION, L_SCANNER, BORESIGHT, PLANES])
+    _check(block, params, [IMU_DELAY], tol=2e-6)
+    rigid = PlaneBlock(model, dataclasses.replace(rows, sensitivity=None), block.whitening, None)
+    assert np.abs(block.linearize(params, False).r - rigid.linearize(params, False).r).max() > 1e-3
+
+
 def test_plane_block_in_problem_assembles_whitened_rows() -> None:
     """Assembled through Problem: J^T J and residuals match the block; whitening is constant."""
     model, params = _model_params(3, "imu")
