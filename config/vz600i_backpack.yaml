@@ -17,10 +17,10 @@ kls_fusion:
       estimate_l_gnss: true
       l_scanner: [0.0, 0.0, 0.12]
       l_scanner_sigma: 0.005
-      estimate_l_scanner: false  # a walker: estimating the mount sharpens the attitude but moves the cloud (README)
+      estimate_l_scanner: true  # a mount held off its truth turns the scene against the GNSS (README, foot)
       boresight_rpy_deg: [0.0, 0.0, 0.0]
       boresight_sigma_deg: 0.5
-      estimate_boresight: false
+      estimate_boresight: true
     imu:
       # Allan-variance parameters of a low-cost MEMS IMU (IEEE 952):
       gyro_noise_density: 5.8e-5      # N, rad/s/sqrt(Hz)   (0.2 deg/sqrt(h))

@@ -518,11 +518,11 @@ def nominal_config_dict(run: SimRun) -> dict[str, Any]:
             "boresight_rpy_deg": nom.boresight_rpy_deg.tolist(),
             "encoder_offset_deg": 0.0,
             "l_base_imu": nom.r_axis_imu.tolist(),
-            # a walker's heading is weak in GNSS/IMU, and the boresight about the head axis trades with
-            # it: the mount stays at its nominal values there (60 s walk: heading 0.029 vs 0.078 deg; full
-            # walk: estimating it gives heading 0.0127 vs 0.0249 deg but a cloud 14.9 vs 9.1 mm off the truth)
-            "estimate_l_scanner": st.platform != "foot",
-            "estimate_boresight": st.platform != "foot",
+            # estimated on every platform: with the exact swept sensitivity a mount held a few hundredths of
+            # a degree off turns the whole scene against the GNSS (full walk, mount held: 32.7 mm, the scene
+            # rotated 0.019 deg; estimated: 19.8 mm, roll/pitch 0.0026 deg, precision 3.7 mm; README)
+            "estimate_l_scanner": True,
+            "estimate_boresight": True,
         },
         "imu": {
             "rate_hz": float(st.imu_rate_hz),
