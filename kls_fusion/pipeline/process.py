@@ -36,6 +36,8 @@ STEP_SECTIONS: dict[str, tuple[str, ...]] = {
 }
 # result formats beyond the first (features 2: with the extraction trajectory rotation)
 STEP_FORMATS: dict[str, int] = {"features": 2}
+# keys of a step's sections that only later steps read (association, plane rounds, cloud voxel)
+STEP_UNUSED: dict[str, tuple[str, ...]] = {"features": ("lidar.match_", "lidar.plane_", "lidar.output_")}
 
 
 @dataclass
@@ -88,7 +90,7 @@ def run_step(run: Run, step: str, compute: Callable[[], Any], save: Callable[[An
     """Run or reuse one step; its result object is pickled into OUT/<step>/result.pkl."""
     ws = run.ws
     kind = step.split(".")[0]
-    fp = ws.fingerprint(step, STEP_SECTIONS[kind], STEP_FORMATS.get(kind, 1))
+    fp = ws.fingerprint(step, STEP_SECTIONS[kind], STEP_FORMATS.get(kind, 1), STEP_UNUSED.get(kind, ()))
     folder = ws.step_dir(step)
     pkl = folder / "result.pkl"
     if ws.is_done(step, fp) and pkl.exists():

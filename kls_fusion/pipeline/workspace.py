@@ -68,13 +68,21 @@ class Workspace:
         d.mkdir(exist_ok=True)
         return d
 
-    def fingerprint(self, step: str, sections: tuple[str, ...], result_format: int = 1) -> str:
+    def fingerprint(self, step: str, sections: tuple[str, ...], result_format: int = 1,
+                    unused: tuple[str, ...] = ()) -> str:
         """Hash of the step, the steps before it, its config sections and ``result_format`` (raised
-        when a step's saved result gains content older results lack: they are recomputed)."""
+        when a step's saved result gains content older results lack: they are recomputed).
+
+        unused: "section.prefix" keys of those sections the step does not read (a later step's
+        settings kept in the same section: changing them must not redo this step)."""
         parts = {s: dataclasses.asdict(getattr(self.cfg, s)) for s in sections}
         for key in NOT_IN_RESULTS:  # settings that change how a step runs, not what it gives
             section, name = key.split(".")
             parts.get(section, {}).pop(name, None)
+        for key in unused:
+            section, prefix = key.split(".")
+            for name in [n for n in parts.get(section, {}) if n.startswith(prefix)]:
+                parts[section].pop(name)
         key: dict[str, Any] = {"step": step, "upstream": self._chain, "config": parts}
         if result_format != 1:
             key["format"] = result_format

@@ -63,3 +63,17 @@ def test_a_new_result_format_changes_only_that_steps_fingerprint(tmp_path) -> No
     first = ws.fingerprint("features", ("lidar",))
     assert ws.fingerprint("features", ("lidar",), 1) == first  # results of format 1 stay valid
     assert ws.fingerprint("features", ("lidar",), 2) != first  # older results are recomputed
+
+
+def test_a_later_steps_setting_in_the_same_section_leaves_the_fingerprint(tmp_path) -> None:
+    bag = tmp_path / "bag"
+    bag.mkdir()
+    (bag / "metadata.yaml").write_text("rosbag2_bagfile_information: {}\n")
+    cfg = Config()
+    later = dataclasses.replace(cfg, lidar=dataclasses.replace(cfg.lidar, plane_round_max_iterations=2,
+                                                               match_max_distance=0.3))
+    mine = dataclasses.replace(cfg, lidar=dataclasses.replace(cfg.lidar, feature_voxel=0.5))
+    unused = ("lidar.match_", "lidar.plane_", "lidar.output_")
+    fp = {name: Workspace(tmp_path / name, bag, c, resume=True).fingerprint("features", ("lidar",), 2, unused)
+          for name, c in (("default", cfg), ("later", later), ("mine", mine))}
+    assert fp["default"] == fp["later"] != fp["mine"]
