@@ -265,8 +265,9 @@ def plane_residuals(
         ],
         axis=1,
     )
+    J_vel = np.zeros((m, 3, 3))  # the rigid model has no velocity response
     if mount_terms is not None:
-        # y += K_c dm, nu += K_n dm; dm = (E l - l_0, Log(M_0^T E M)) moves with
+        # y += K_c dm, nu += K_n dm; dm = (E l - l_0, Log(M_0^T E M), v - v_0) moves with
         #   the lever:      d(E l)/dl = E
         #   the boresight:  M Exp(eps) -> d(db)/d(eps) = Jr^-1(db)
         #   the trajectory: R Exp(delta) -> E Exp(delta): d(E l) = -E [l]x, d(db) = Jr^-1(db) M^T
@@ -277,10 +278,7 @@ def plane_residuals(
         _add_mount_response(J_b, Ks[:, :, 3:6] @ Jri, rows_R)
         _add_mount_response(J_rot, Ks[:, :, 3:6] @ (Jri @ np.swapaxes(M, 1, 2)) - Ks[:, :, :3] @ (E @ so3.hat(lever)),
                             rows_R)
-        J_vel = np.zeros((m, 3, 3))
         _add_mount_response(J_vel, Ks[:, :, 6:], rows_R)
-    else:
-        J_vel = np.zeros((m, 3, 3))
     # d(Q v)/dw = -Q hat(v) Jr(w); w = alpha k1_0 + beta k2_0
     Jr = so3.right_jacobian(w)
     A = np.stack([k1_0, k2_0], axis=2)  # (m, 3, 2) dw/d(alpha, beta)
