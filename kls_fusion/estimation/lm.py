@@ -111,14 +111,14 @@ class LmResult:
         }
 
 
-def normal_equations(J: sp.csr_matrix, r: np.ndarray) -> tuple[sp.csc_matrix, np.ndarray]:
-    """H = J^T J (CSC) and g = J^T r."""
+def normal_equations(J: sp.csr_matrix, r: np.ndarray | None) -> tuple[sp.csc_matrix, np.ndarray | None]:
+    """H = J^T J (CSC) and g = J^T r (None without r)."""
     Jt = J.T.tocsr()
     H = Jt @ J
     # H is symmetric: its CSR arrays are its CSC arrays (no conversion)
     H = sp.csc_matrix((H.data, H.indices, H.indptr), shape=H.shape)
     H.sort_indices()
-    return H, Jt @ r
+    return H, None if r is None else Jt @ r
 
 
 def scaled(H: sp.csc_matrix, S: np.ndarray, lam: float = 0.0) -> sp.csc_matrix:
@@ -290,7 +290,7 @@ def solve(problem: Problem, options: LmOptions | None = None,
         while rejections <= opt.max_rejections:
             tf = time.perf_counter()
             if H is None and chol_lam != lam:  # a reused factor's step was rejected: form H after all
-                H = normal_equations(J, np.zeros(J.shape[0]))[0]
+                H = normal_equations(J, None)[0]
                 J = None
                 S = jacobi_scale(H)
                 gs = S * g
