@@ -8,18 +8,19 @@ Per correspondence (feature i observed in the scanner frame at time t, object pl
 
 ``K = [K_c; K_n]`` (6 x 9) is the feature's sensitivity beyond the rigid model
 (:mod:`kls_fusion.lidar.mount_sensitivity`; K = 0 is the rigid model of eq. 2.6) and ``dm``
-the departure from the state the feature was extracted with: the *effective* mount and the
-velocity.  A rotation ``E = R_0^T R`` of the trajectory at t away from the extraction
-trajectory ``R_0``, held over the patch's sweep, moves every point exactly like the mount
-``(E M, E l)``; a velocity change shears the patch along its acquisition time.  So
+the departure from the state the feature was extracted with.  The mount's departure moves the
+points as a body-fixed change (it turns with the head); the trajectory's departure is smooth in
+the map frame over a patch's 0.1-0.3 s sweep: a rotation ``phi`` (``R = Exp(phi) R_0``) turns
+point i about its own imu position ``p_i``, i.e. rigidly about ``p_t`` (the rigid model's
+response) plus a shear ``-phi x (p_i - p_t) = -(phi x v)(t_i - t)``, and a velocity change shears
+the patch along its acquisition time.  So
 
-    dm = (E l - l_0, Log(M_0^T E M), v - v_0)      (v: the trajectory's map velocity at t)
+    dm = (l - l_0, Log(M_0^T M), v - v_0 + v x phi)      (v: the trajectory's map velocity at t)
 
-(the rigid part of E is in ``R`` already; the swept fit's response to it -- an IMU heading
-or delay change turns the sweep like a boresight yaw -- is K's).  With the swept response
-for the mount only, the trajectory's rotation and velocity got the rigid response: information
-about their difference that nothing physical carries (it separated heading from boresight
-yaw, and from the velocity).
+A rotation of the whole scene (trajectory, its positions and the planes) leaves every residual
+unchanged, as it must: phi = Q, v - v_0 = Q v_0 - v_0 = phi x v_0.  (Mapping the trajectory's
+rotation onto a body-fixed mount change instead -- exact only about the head axis -- broke that
+invariance: the 60 s foot run turned its whole scene by 0.18 deg against the GNSS.)
 
 Jacobian blocks (m, 3, 3), rows (r_d, r_1, r_2), w.r.t.
 
@@ -219,10 +220,10 @@ def plane_residuals(
         Ks, M0, l0, R0, v0 = (np.asarray(a, dtype=float) for a in mount_terms)
         if v_map_imu is None:
             raise EstimationError("plane residuals: the sensitivity terms need the trajectory's velocity")
-        E = np.swapaxes(R0, 1, 2) @ R  # the trajectory's rotation away from the extraction one
-        El = np.einsum("nij,nj->ni", E, lever)
-        db = so3.log(np.swapaxes(M0, 1, 2) @ E @ M)
-        dm = np.concatenate([El - l0, db, np.asarray(v_map_imu, dtype=float) - v0], axis=1)
+        v = np.asarray(v_map_imu, dtype=float)
+        phi = so3.log(R @ np.swapaxes(R0, 1, 2))  # the trajectory's rotation away from the extraction one, map axes
+        db = so3.log(np.swapaxes(M0, 1, 2) @ M)
+        dm = np.concatenate([lever - l0, db, v - v0 + np.cross(v, phi)], axis=1)
         y = y + np.einsum("nij,nj->ni", Ks[:, :3], dm)
         nu = nu + np.einsum("nij,nj->ni", Ks[:, 3:], dm)
     c_t = np.einsum("nij,nj->ni", R, y) + p
@@ -267,18 +268,16 @@ def plane_residuals(
     )
     J_vel = np.zeros((m, 3, 3))  # the rigid model has no velocity response
     if mount_terms is not None:
-        # y += K_c dm, nu += K_n dm; dm = (E l - l_0, Log(M_0^T E M), v - v_0) moves with
-        #   the lever:      d(E l)/dl = E
+        # y += K_c dm, nu += K_n dm; dm = (l - l_0, Log(M_0^T M), v - v_0 + v x phi) moves with
+        #   the lever:      d(dl)/dl = I
         #   the boresight:  M Exp(eps) -> d(db)/d(eps) = Jr^-1(db)
-        #   the trajectory: R Exp(delta) -> E Exp(delta): d(E l) = -E [l]x, d(db) = Jr^-1(db) M^T
-        #   the velocity:   d(dv)/dv = I
-        Jri = so3.right_jacobian_inv(db)
+        #   the trajectory: R Exp(delta) = Exp(R delta) R -> d(phi) = Jl^-1(phi) R delta, d(v x phi) = [v]x d(phi)
+        #   the velocity:   d(v - v_0 + v x phi)/dv = I - [phi]x
         rows_R = (nR, k1R, k2R)
-        _add_mount_response(J_lever, Ks[:, :, :3] @ E, rows_R)
-        _add_mount_response(J_b, Ks[:, :, 3:6] @ Jri, rows_R)
-        _add_mount_response(J_rot, Ks[:, :, 3:6] @ (Jri @ np.swapaxes(M, 1, 2)) - Ks[:, :, :3] @ (E @ so3.hat(lever)),
-                            rows_R)
-        _add_mount_response(J_vel, Ks[:, :, 6:], rows_R)
+        _add_mount_response(J_lever, Ks[:, :, :3], rows_R)
+        _add_mount_response(J_b, Ks[:, :, 3:6] @ so3.right_jacobian_inv(db), rows_R)
+        _add_mount_response(J_rot, Ks[:, :, 6:] @ (so3.hat(v) @ so3.right_jacobian_inv(-phi) @ R), rows_R)
+        _add_mount_response(J_vel, Ks[:, :, 6:] @ (np.eye(3)[None] - so3.hat(phi)), rows_R)
     # d(Q v)/dw = -Q hat(v) Jr(w); w = alpha k1_0 + beta k2_0
     Jr = so3.right_jacobian(w)
     A = np.stack([k1_0, k2_0], axis=2)  # (m, 3, 2) dw/d(alpha, beta)

@@ -250,24 +250,24 @@ def test_robust_weights_and_errors() -> None:
         _res(s, whitening=np.ones((3, 3, 3)))
 
 
-def test_a_trajectory_rotation_acts_on_the_sensitivity_like_the_mount_it_equals() -> None:
-    """R Exp(theta) with the mount (M, l) == R with the mount (Exp(theta) M, Exp(theta) l), the swept
-    response included, to first order (the two differ by theta x K dm)."""
+def test_a_turn_of_the_whole_scene_leaves_the_residuals_with_sensitivity_terms() -> None:
+    """Trajectory (rotation, position, velocity) and object planes turned together by Q: the residuals
+    stay (to second order in Q); the trajectory turned alone is seen (the shear of its sweep)."""
     rng = np.random.default_rng(11)
     m = 5
     s = _state(rng, m)
-    K = rng.normal(size=(m, 6, 9)) * 0.3
-    v = rng.normal(size=(m, 3))
-    terms = (K, np.broadcast_to(s["M"], (m, 3, 3)), np.broadcast_to(s["l"], (m, 3)), s["R"], v)
+    v = rng.normal(size=(m, 3)) * 5.0
+    terms = (rng.normal(size=(m, 6, 9)) * 0.3, np.broadcast_to(s["M"], (m, 3, 3)), np.broadcast_to(s["l"], (m, 3)),
+             s["R"], v)
+    base = _res(s, mount_terms=terms, v_map_imu=v).r
     for scale in (1e-3, 1e-4):
-        theta = rng.normal(size=3) * scale
-        Q = so3.exp(theta)
-        turned = _res({**s, "R": s["R"] @ Q}, mount_terms=terms, v_map_imu=v).r
-        remounted = _res({**s, "M": Q @ s["M"], "l": Q @ s["l"]}, mount_terms=terms, v_map_imu=v).r
-        assert np.abs(turned - remounted).max() < 20.0 * scale**2
-        # giving the trajectory the rigid response only (no extraction rotation) tells them apart
-        blind = (*terms[:3], s["R"] @ Q, v)
-        assert np.abs(_res({**s, "R": s["R"] @ Q}, mount_terms=blind, v_map_imu=v).r - remounted).max() > 0.05 * scale
+        Q = so3.exp(rng.normal(size=3) * scale)
+        turned = {**s, "R": Q @ s["R"], "p": s["p"] @ Q.T, "c0": s["c0"] @ Q.T, "n0": s["n0"] @ Q.T,
+                  "k1": s["k1"] @ Q.T, "k2": s["k2"] @ Q.T}
+        r = _res(turned, mount_terms=terms, v_map_imu=v @ Q.T).r
+        assert np.abs(r - base).max() < 50.0 * scale**2
+        alone = _res({**s, "R": Q @ s["R"]}, mount_terms=terms, v_map_imu=v).r - _res({**s, "R": Q @ s["R"]}).r
+        assert np.abs(alone).max() > 0.1 * scale
 
 
 def test_plane_rows_carry_the_extraction_state_of_their_features() -> None:

@@ -118,19 +118,23 @@ def test_sensitivity_predicts_the_refitted_plane_of_swept_points() -> None:
     assert err_model[:, 0].max() < 0.01 * err_rigid[:, 0].max()
 
 
-def _moved(traj: PoseInterpolator, theta: np.ndarray, delay_ns: int, dv: np.ndarray) -> PoseInterpolator:
-    """The trajectory rotated by a constant body rotation, read ``delay_ns`` later (an IMU delay
-    change) and moving ``dv`` (m/s) faster."""
+def _moved(traj: PoseInterpolator, theta: np.ndarray, delay_ns: int, dv: np.ndarray,
+           scene: bool = False) -> PoseInterpolator:
+    """The trajectory turned by a constant map-frame rotation (about each imu position; with
+    ``scene`` about the map origin, positions included: the whole scene turned), read
+    ``delay_ns`` later (an IMU delay change) and moving ``dv`` (m/s) faster."""
     t = traj.t_ns[traj.t_ns + delay_ns <= traj.t_ns[-1]]
     R, p = traj.pose_at(t + delay_ns)
-    p = p + (t - t[0])[:, None] * 1e-9 * dv
-    return PoseInterpolator(PoseSamples(t, p, so3.matrix_to_quat(R @ so3.exp(theta))))
+    Q = so3.exp(theta)
+    p = (p @ Q.T if scene else p) + (t - t[0])[:, None] * 1e-9 * dv
+    return PoseInterpolator(PoseSamples(t, p, so3.matrix_to_quat(Q @ R)))
 
 
 def test_sensitivity_predicts_the_refit_after_a_trajectory_rotation_delay_or_velocity_change() -> None:
-    """A heading change or an IMU delay change turns the whole sweep over a patch like a boresight
-    change, a velocity change shears it: with the extraction trajectory the model predicts the
-    refitted plane, rigid it does not."""
+    """A heading, tilt or IMU delay change turns every point about its own imu position (a shear
+    of the sweep against the rigid turn about the feature's), a velocity change shears it: with the
+    extraction trajectory the model predicts the refitted plane, rigid it does not; the whole
+    scene turned changes nothing in either."""
     _, traj, mount, x_scanner, t_pts, labels, _, f = _extracted(1)
     zero = np.zeros(3)
     for theta, delay_ns, dv in ((np.radians([0.0, 0.0, 0.05]), 0, zero), (np.radians([0.03, -0.02, 0.0]), 0, zero),
@@ -139,6 +143,11 @@ def test_sensitivity_predicts_the_refit_after_a_trajectory_rotation_delay_or_vel
         assert rigid[1:].max() > 3e-5
         assert model[1:].max() < 0.01 * rigid[1:].max()
         assert model[0] < 1e-6  # m; the rigid offsets err by < 1e-5 here: a turn hardly moves a centroid
+    for theta in (np.radians([0.0, 0.0, 0.2]), np.radians([0.2, -0.1, 0.0])):  # the scene's gauge
+        rigid, model = _refit_errors(_moved(traj, theta, 0, zero, scene=True), mount, x_scanner, t_pts, labels, f)
+        # exact for the rigid model; second order (|theta|^2 |v| through K) for the model: 2e-6 rad at 0.2 deg
+        # (mapping the turn onto a body-fixed mount change erred by 9e-5 about the head axis, 4e-3 about a tilt)
+        assert rigid.max() < 1e-12 and model[1:].max() < 5e-6 and model[0] < 1e-7
 
 
 def test_features_pickled_before_the_mount_fields_unpickle_with_the_rigid_defaults() -> None:
