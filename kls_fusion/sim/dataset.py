@@ -518,9 +518,9 @@ def nominal_config_dict(run: SimRun) -> dict[str, Any]:
             "boresight_rpy_deg": nom.boresight_rpy_deg.tolist(),
             "encoder_offset_deg": 0.0,
             "l_base_imu": nom.r_axis_imu.tolist(),
-            # estimated on every platform: with the exact swept sensitivity a mount held a few hundredths of
-            # a degree off turns the whole scene against the GNSS (full walk, mount held: 32.7 mm, the scene
-            # rotated 0.019 deg; estimated: 19.8 mm, roll/pitch 0.0026 deg, precision 3.7 mm; README)
+            # estimated on every platform: with the swept sensitivity of the trajectory's departure the
+            # walker's trajectory is better with it (full walk: 19.8 mm, roll/pitch 0.0026 deg, precision
+            # 3.7 mm, against 21.1 mm and 0.0097 deg with the mount held at its nominal values; README)
             "estimate_l_scanner": True,
             "estimate_boresight": True,
         },
