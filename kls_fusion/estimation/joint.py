@@ -34,10 +34,10 @@ residuals held the boresight roll at the value the features were extracted with 
 the simulator's 60 s car run: 0.48 deg off from a 0.5 deg wrong start).  Each feature therefore
 carries its sensitivity (:mod:`kls_fusion.lidar.mount_sensitivity`), which the plane
 constraints use; from that start the roll now ends 0.002 deg off.  The same sensitivity acts on
-the trajectory's departure from the extraction trajectory -- its rotation (a heading or delay
-change turns the sweep like a boresight change) and its velocity (which shears the sweep) --
-so the swept fit responds to every unknown alike and nothing separates them that the points
-do not (:mod:`kls_fusion.estimation.plane_residuals`).
+the trajectory's departure from the extraction trajectory -- its velocity and its map-fixed
+rotation (each point turned about its own imu position) both shear the sweep -- so the swept
+fit responds to every unknown as the points do, and a turn of the whole scene changes nothing
+(:mod:`kls_fusion.estimation.plane_residuals`).
 
 Outer loop (``lidar.plane_outer_iterations`` rounds; the last one only solves):
 solve (sparse LM, at most ``lidar.plane_round_max_iterations`` iterations, each step's conjugate

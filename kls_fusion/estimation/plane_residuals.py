@@ -274,10 +274,10 @@ def plane_residuals(
         #   the trajectory: R Exp(delta) = Exp(R delta) R -> d(phi) = Jl^-1(phi) R delta, d(v x phi) = [v]x d(phi)
         #   the velocity:   d(v - v_0 + v x phi)/dv = I - [phi]x
         rows_R = (nR, k1R, k2R)
-        _add_mount_response(J_lever, Ks[:, :, :3], rows_R)
-        _add_mount_response(J_b, Ks[:, :, 3:6] @ so3.right_jacobian_inv(db), rows_R)
-        _add_mount_response(J_rot, Ks[:, :, 6:] @ (so3.hat(v) @ so3.right_jacobian_inv(-phi) @ R), rows_R)
-        _add_mount_response(J_vel, Ks[:, :, 6:] @ (np.eye(3)[None] - so3.hat(phi)), rows_R)
+        _add_sensitivity_response(J_lever, Ks[:, :, :3], rows_R)
+        _add_sensitivity_response(J_b, Ks[:, :, 3:6] @ so3.right_jacobian_inv(db), rows_R)
+        _add_sensitivity_response(J_rot, Ks[:, :, 6:] @ (so3.hat(v) @ so3.right_jacobian_inv(-phi) @ R), rows_R)
+        _add_sensitivity_response(J_vel, Ks[:, :, 6:] @ (np.eye(3)[None] - so3.hat(phi)), rows_R)
     # d(Q v)/dw = -Q hat(v) Jr(w); w = alpha k1_0 + beta k2_0
     Jr = so3.right_jacobian(w)
     A = np.stack([k1_0, k2_0], axis=2)  # (m, 3, 2) dw/d(alpha, beta)
@@ -296,7 +296,7 @@ def plane_residuals(
     return PlaneResiduals(r, J_rot, J_pos, J_vel, J_lever, J_b, J_plane)
 
 
-def _add_mount_response(J: np.ndarray, G: np.ndarray, rows_R: tuple[np.ndarray, ...]) -> None:
+def _add_sensitivity_response(J: np.ndarray, G: np.ndarray, rows_R: tuple[np.ndarray, ...]) -> None:
     """J (m, 3, 3) += the rows' response to a change moving (y, nu) by G = [G_c; G_n] (m, 6, 3).
 
     rows_R: (n^T R, k1^T R, k2^T R); r_d = (c - R y - p) . n and r_i = (R nu) . k_i.

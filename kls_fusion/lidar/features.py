@@ -80,9 +80,9 @@ class PlaneFeatures(Container):
     boresight (right perturbation) and the trajectory's velocity (map frame)
     (:mod:`kls_fusion.lidar.mount_sensitivity`); M_extraction (m, 3, 3) and l_extraction (m, 3):
     the mount the feature was extracted with; R_extraction (m, 3, 3) and v_extraction (m, 3):
-    R_map_imu and the velocity at t on the trajectory it was extracted with (a rotation of the
-    trajectory over the patch moves the swept fit like a mount change, a velocity change
-    shears it).  Defaults: zero sensitivity (the rigid model), the identity mount and
+    R_map_imu and the velocity at t on the trajectory it was extracted with (the plane
+    constraints' sensitivity terms act on the trajectory's departure from them: a velocity
+    change or a rotation shears the swept patch).  Defaults: zero sensitivity (the rigid model), the identity mount and
     rotation, zero velocity; a sensitivity without its extraction trajectory is refused
     (features saved before those fields existed: re-run the features step).
     """

@@ -21,23 +21,22 @@ the PCA centroid moves by ``mean(A_i) dm`` and the normal by
 model predicts ``[R_t, -R_t M [c_s]x]`` for the centroid and ``[0, -R_t M [n_s]x]`` for the
 normal.  :func:`mount_sensitivity` returns the difference, rotated into the imu frame at t:
 
-    K = R_t^T [[mean(A_i) - A_c,rigid], [-P G - A_n,rigid]]     (6 x 6: rows centre, normal)
+    K = R_t^T [[mean(A_i) - A_c,rigid], [-P G - A_n,rigid]]     (6 x 9: rows centre, normal)
 
 and the plane constraints use ``y = M c_s + l + K_c dm`` and ``nu = M n_s + K_n dm`` with
 ``dm`` the departure from the extraction state
 (:func:`kls_fusion.estimation.plane_residuals.plane_residuals`).  At the extraction state
 the model is unchanged; its derivative is the swept fit's.
 
-The trajectory's own first-order motion over the sweep enters the same way.  A rotation of
-the trajectory held over the patch is a mount change (it maps onto ``dl, db``); a velocity
-change ``dv`` (map frame) moves point i by ``(t_i - t) dv`` -- a shear of the patch along its
+The trajectory's own first-order motion over the sweep enters through a velocity change
+``dv`` (map frame): it moves point i by ``(t_i - t) dv`` -- a shear of the patch along its
 acquisition time that tilts it (a facade swept at range r by a head turning at omega, seen
 from a carrier at speed v, tilts by ``dv / (r omega)``), which the rigid model, evaluating
-the trajectory at t only, cannot produce.  K therefore has nine columns,
-``dm = (dl, db, dv)``, the last three with ``A_i = (t_i - t) I`` and no rigid part.  (With
-only the rotation's swept response a velocity change and a heading change, whose shears look
-alike through ``heading x v``, got different responses: information separating them that
-nothing physical carries.)
+the trajectory at t only, cannot produce.  K therefore has nine columns, ``dm = (dl, db, dv)``,
+the last three with ``A_i = (t_i - t) I`` and no rigid part.  A rotation of the trajectory,
+map-fixed over the sweep, turns each point about its own imu position: the rigid turn about
+the feature's plus the shear of ``dv = v x phi``; the plane constraints add it there
+(:mod:`kls_fusion.estimation.plane_residuals`).
 
 K is a geometric property of the patch (its extent and the sweep of the head across it), so
 it is computed on at most ``max_points`` points per feature, evenly spaced in acquisition
