@@ -39,19 +39,26 @@ def _row(name: str, ev: dict[str, Any], traj: dict[str, Any] | None) -> dict[str
         "true_surface_planar_rmse_5_95_cm": 100 * _planar(ev.get("mesh")),
         "precision_sd_5_95_mm": 1000 * _trimmed(ev.get("precision"), "sd"),
         "position_rmse_cm": float("nan") if traj is None else 100 * traj["position_3d"]["rmse"],
+        "position_about_gnss_datum_cm": (100 * traj["about_gnss_datum"]["position_3d_rmse_m"]
+                                         if traj and "about_gnss_datum" in traj else float("nan")),
         "heading_rmse_deg": float("nan") if traj is None else traj["heading_deg"]["rmse"],
     }
 
 
 def format_rows(platform: str, rows: list[dict[str, Any]]) -> str:
-    head = (f"{'':<26}{'Table 1 RMSE':>14}{'true surface':>14}{'Table 2 SD':>12}{'position':>10}{'heading':>10}\n"
-            f"{'':<26}{'5/95 [cm]':>14}{'5/95 [cm]':>14}{'5/95 [mm]':>12}{'RMSE[cm]':>10}{'RMSE[deg]':>10}")
+    head = (f"{'':<26}{'Table 1 RMSE':>14}{'true surface':>14}{'Table 2 SD':>12}{'position':>10}{'about':>10}"
+            f"{'heading':>10}\n"
+            f"{'':<26}{'5/95 [cm]':>14}{'5/95 [cm]':>14}{'5/95 [mm]':>12}{'RMSE[cm]':>10}{'datum[cm]':>10}"
+            f"{'RMSE[deg]':>10}")
     lines = [head]
     for r in rows:
         lines.append(f"{r['name']:<26}{r['accuracy_rmse_5_95_cm']:>14.2f}{r['true_surface_planar_rmse_5_95_cm']:>14.2f}"
-                     f"{r['precision_sd_5_95_mm']:>12.1f}{r['position_rmse_cm']:>10.2f}{r['heading_rmse_deg']:>10.3f}")
+                     f"{r['precision_sd_5_95_mm']:>12.1f}{r['position_rmse_cm']:>10.2f}"
+                     f"{r['position_about_gnss_datum_cm']:>10.2f}{r['heading_rmse_deg']:>10.3f}")
     lines.append(f"{'paper (' + platform + ', TLS ref.)':<26}{PAPER_ACCURACY_CM[platform]:>14.2f}{'':>14}"
                  f"{'< ' + format(PAPER_PRECISION_MM, '.0f'):>12}")
+    lines.append("about datum: the position RMSE after removing the run's mean GNSS error (its fixed epochs),\n"
+                 "an absolute offset that only GNSS observes and no estimator removes")
     return "\n".join(lines)
 
 

@@ -68,7 +68,9 @@ def evaluate_files(
 ) -> dict[str, Any]:
     """Evaluate a cloud file against a reference cloud or mesh file; returns the report dict
     (also written to ``out/evaluation.json``) with the text tables under ``'text'``.
-    ``mesh``: a truth mesh for true-surface distances besides a reference cloud.
+    ``mesh``: a truth mesh for true-surface distances besides a reference cloud.  ``trajectory``
+    / ``truth``: TUM files; a simulator's ``gnss.npz`` beside the truth adds the position errors
+    about the run's GNSS datum (:mod:`kls_fusion.evaluation.gnss_datum`).
 
     The reference is read once (its voxel planes; or the mesh, plus the mesh sampled at
     4 * min_points / voxel^2 points/m^2 inside the cloud's extent as a noise-free reference
@@ -112,6 +114,7 @@ def evaluate_files(
 
     viewpoints = None
     traj_err = None
+    datum_summary = None
     if trajectory is not None and truth is not None:
         from kls_fusion.evaluation.trajectory_errors import trajectory_errors
         from kls_fusion.io.tum import read_tum
@@ -121,6 +124,12 @@ def evaluate_files(
             truth_path = truth_path / "trajectory.tum"
         est = read_tum(trajectory)
         traj_err = trajectory_errors(est, read_tum(truth_path))
+        gnss_truth = truth_path.parent / "gnss.npz"
+        if gnss_truth.exists():
+            from kls_fusion.evaluation.gnss_datum import about_datum_summary, read_gnss_datum
+
+            datum = read_gnss_datum(gnss_truth, int(traj_err.t_ns[0]), int(traj_err.t_ns[-1]))
+            datum_summary = about_datum_summary(traj_err.position, datum)
         viewpoints = est.p[:: max(1, len(est) // 20_000)]
 
     report: dict[str, Any] = {
@@ -227,6 +236,11 @@ def evaluate_files(
 
         text.append(format_trajectory_table(traj_err))
         report["trajectory"] = traj_err.summary()
+        if datum_summary is not None:
+            from kls_fusion.evaluation.gnss_datum import format_datum_lines
+
+            text.append(format_datum_lines(datum_summary))
+            report["trajectory"]["about_gnss_datum"] = datum_summary
     report["text"] = "\n\n".join(text)
 
     if out_dir is not None:

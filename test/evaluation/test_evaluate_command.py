@@ -102,6 +102,25 @@ def test_evaluate_against_reference_cloud(data: Path, tmp_path: Path, capsys: py
     assert np.nanmean(d) == pytest.approx(rep["accuracy"]["stats"]["all"]["mean"], abs=1e-6)
 
 
+def test_a_simulator_gnss_truth_beside_the_truth_adds_the_errors_about_its_datum(data: Path, tmp_path: Path) -> None:
+    from kls_fusion.commands.evaluate import evaluate_files
+
+    truth_dir = tmp_path / "truth"
+    truth_dir.mkdir()
+    (truth_dir / "trajectory.tum").write_bytes((data / "truth.tum").read_bytes())
+    t = 1_718_000_000_000_000_000 + np.arange(0, 70, dtype=np.int64) * 142_857_143
+    n = len(t)
+    np.savez(truth_dir / "gnss.npz", t_ns=t, antenna_enu=np.zeros((n, 3)), error_enu=np.tile([0.0, 0.004, -0.003], (n, 1)),
+             sigma=np.full((n, 3), 0.02), floating=np.zeros(n, bool), published=np.ones(n, bool))  # fmt: skip
+    rep = evaluate_files(data / "cloud.laz", data / "ref.laz", trajectory=data / "est.tum",
+                         truth=truth_dir / "trajectory.tum")  # fmt: skip
+    datum = rep["trajectory"]["about_gnss_datum"]
+    # the estimate is off by exactly the GNSS's common error: nothing beyond the data's floor
+    np.testing.assert_allclose(datum["offset_enu_m"], [0.0, 0.004, -0.003], atol=1e-12)
+    assert datum["position_3d_rmse_m"] < 1e-9 and rep["trajectory"]["position_3d"]["rmse"] == pytest.approx(0.005)
+    assert "GNSS datum" in rep["text"]
+
+
 def test_evaluate_against_mesh_reports_true_surface_distances(data: Path, tmp_path: Path,
                                                               capsys: pytest.CaptureFixture[str]) -> None:  # fmt: skip
     out = tmp_path / "out"
