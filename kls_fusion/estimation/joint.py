@@ -158,6 +158,8 @@ class JointResult(GnssImuResult):
         cal["l_scanner_sigma_m"] = None if s_l is None else np.asarray(s_l, float).tolist()
         cal["boresight_rpy_deg"] = self.boresight_rpy_deg.tolist()
         cal["boresight_sigma_deg"] = None if s_b is None else np.degrees(np.asarray(s_b, float)).tolist()
+        if self.info.get("l_gnss_vertical_held_at_step3"):
+            cal["l_gnss_note"] = "vertical component held at its step-3 value; its sigma is step 3's"
         rep["lidar"] = self.lidar_report
         rep["convergence"] = dict(rep["convergence"], outer_rounds=self.outer)
         return rep
@@ -468,7 +470,8 @@ def adjust_joint(
     # against ~1e5 control points), so rounding in each step moves along it (measured on the
     # simulator's full car run: 0.3-3 m).  Its horizontal components rotate with the head and
     # stay estimated.
-    if L_GNSS in base.params and not base.params[L_GNSS].fixed:
+    hold_l_gnss_z = L_GNSS in base.params and not base.params[L_GNSS].fixed
+    if hold_l_gnss_z:
         base.add_residual(PriorResidual("l_gnss_vertical_hold", L_GNSS, np.array([2]),
                                         base.params[L_GNSS].value[2:3].copy(), np.array([AXIS_HOLD_SIGMA])))
     ext = cfg.extrinsics
@@ -600,8 +603,24 @@ def adjust_joint(
                  "outer_rounds": len(outer)})
     base_fields = {f.name: getattr(gres, f.name) for f in dataclasses.fields(GnssImuResult)}
     base_fields["info"] = info
+    if hold_l_gnss_z:
+        base_fields["sigmas"] = _held_l_gnss_sigma(gres.sigmas, getattr(init, "sigmas", {}))
+        info["l_gnss_vertical_held_at_step3"] = True
     return JointResult(**base_fields, mount=_mount(final), planes=planes, plane_params=plane_prm,
                        association=out_assoc, lidar_report=lidar_report, outer=outer)
+
+
+def _held_l_gnss_sigma(sigmas: dict[str, Any], step3_sigmas: dict[str, Any]) -> dict[str, Any]:
+    """The sigmas of step 6 with the GNSS lever's vertical 1-sigma replaced by step 3's: step 6 holds
+    that component at its step-3 value (to AXIS_HOLD_SIGMA), so its uncertainty is the one step 3
+    left, not the hold's 0.1 mm (NaN if step 3 reported none)."""
+    out = dict(sigmas)
+    if out.get(L_GNSS) is not None:
+        s = np.array(out[L_GNSS], dtype=float)
+        s3 = step3_sigmas.get(L_GNSS)
+        s[2] = float(np.asarray(s3, dtype=float)[2]) if s3 is not None else np.nan
+        out[L_GNSS] = s
+    return out
 
 
 def _empty_association() -> PlaneAssociation:

@@ -171,6 +171,11 @@ def test_scanner_lever_arm_and_boresight_recovered(run: dict) -> None:
     # moved from the 5 cm / 0.5 deg start towards the truth in every observed direction
     assert np.all(np.abs(e_l[:2]) < 0.1 * np.abs(L_ERR[:2]))
     np.testing.assert_allclose(cal["l_scanner_m"], j.l_scanner)
+    # the GNSS lever's height is held at step 3's value: step 6 reports step 3's sigma for it, not the hold's
+    cal3 = run["step3"].to_report()["calibration"]
+    assert cal["l_gnss_m"][2] == pytest.approx(cal3["l_gnss_m"][2], abs=1e-3)
+    assert cal["l_gnss_sigma_m"][2] == cal3["l_gnss_sigma_m"][2] > 1e-3 and "held" in cal["l_gnss_note"]
+    assert max(cal["l_gnss_sigma_m"][:2]) < cal3["l_gnss_sigma_m"][2]
     np.testing.assert_allclose(np.radians(cal["boresight_rpy_deg"]), so3.matrix_to_euler_zyx(j.boresight), atol=1e-12)
 
 
