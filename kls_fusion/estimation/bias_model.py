@@ -5,6 +5,11 @@ block (m_b, 3)).  Sampled at its knots a random walk with rate-random-walk densi
 (rad/s^2/sqrt(Hz) or m/s^3/sqrt(Hz)) gives exactly ``b_{j+1} - b_j ~ N(0, K^2 spacing)``,
 and linear interpolation is its conditional mean in between (a Brownian bridge).  The
 first knot carries the turn-on prior ``b_0 ~ N(0, sigma_turn_on^2)``.
+
+The bias instability B of the Allan-variance model (imu.*_bias_instability; a slowly varying,
+correlated bias, not a random walk) is admitted as the random walk that reaches B in
+``BIAS_INSTABILITY_TIME_S``: the process density is sqrt(K^2 + B^2 / 100 s)
+(:func:`bias_process_density`), in the Kalman filter and in the batch alike.
 """
 from __future__ import annotations
 
@@ -12,6 +17,14 @@ import numpy as np
 
 from kls_fusion.estimation.bspline import KnotGrid
 from kls_fusion.estimation.problem import DifferencePrior, PriorResidual
+
+
+BIAS_INSTABILITY_TIME_S = 100.0
+
+
+def bias_process_density(random_walk: float, instability: float) -> float:
+    """Random-walk density of the bias process: sqrt(K^2 + B^2 / BIAS_INSTABILITY_TIME_S)."""
+    return float(np.sqrt(random_walk**2 + instability**2 / BIAS_INSTABILITY_TIME_S))
 
 
 def bias_grid(t_start_s: float, t_end_s: float, spacing_s: float) -> KnotGrid:

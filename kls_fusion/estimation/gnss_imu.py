@@ -29,7 +29,7 @@ from kls_fusion.config import Config
 from kls_fusion.errors import DataError, EstimationError
 from kls_fusion.estimation import covariance as cov_mod
 from kls_fusion.estimation import lm
-from kls_fusion.estimation.bias_model import bias_grid, random_walk_prior, turn_on_prior
+from kls_fusion.estimation.bias_model import bias_grid, bias_process_density, random_walk_prior, turn_on_prior
 from kls_fusion.estimation.bspline import RdSpline, basis_weights, fit_grid
 from kls_fusion.estimation.coarse_space import coarse_space
 from kls_fusion.estimation.gnss_bias import GaussMarkovPrior, gnss_bias_model
@@ -312,8 +312,10 @@ def build_gnss_imu_problem(imu: ImuSamples, epochs: Any, cfg: Config, local_fram
         prob.add_residual(GaussMarkovPrior(bias))
     prob.add_residual(GnssResidual(model, t_g[use], epochs.enu[use], sqrt_info,
                                    make_loss(cfg.gnss.robust_loss, cfg.gnss.robust_threshold), bias=bias))
-    prob.add_residual(random_walk_prior("gyro_bias_random_walk", GYRO_BIAS, bgrid, cfg.imu.gyro_bias_random_walk))
-    prob.add_residual(random_walk_prior("accel_bias_random_walk", ACCEL_BIAS, bgrid, cfg.imu.accel_bias_random_walk))
+    prob.add_residual(random_walk_prior("gyro_bias_random_walk", GYRO_BIAS, bgrid, bias_process_density(
+        cfg.imu.gyro_bias_random_walk, cfg.imu.gyro_bias_instability)))
+    prob.add_residual(random_walk_prior("accel_bias_random_walk", ACCEL_BIAS, bgrid, bias_process_density(
+        cfg.imu.accel_bias_random_walk, cfg.imu.accel_bias_instability)))
     prob.add_residual(turn_on_prior("gyro_bias_turn_on", GYRO_BIAS, cfg.imu.gyro_turn_on_bias_sigma))
     prob.add_residual(turn_on_prior("accel_bias_turn_on", ACCEL_BIAS, cfg.imu.accel_turn_on_bias_sigma))
     if est_scale:

@@ -30,7 +30,8 @@ trapezoidal averages of R^, R^ f^ over the step; the covariance is propagated at
 
 Process noise: white noise densities imu.{gyro,accel}_noise_density; bias random walk
 PSD ``K^2 + B^2 / 100 s`` (K = imu.*_bias_random_walk, B = imu.*_bias_instability: the bias
-instability is admitted as a random walk that reaches B in 100 s).
+instability is admitted as a random walk that reaches B in 100 s; ``bias_model.bias_process_density``,
+the batch's too).
 
 GNSS update at the IMU sample nearest to the epoch (``tau`` = epoch time - sample time,
 |tau| <= half an IMU period)::
@@ -87,6 +88,7 @@ import numpy as np
 from kls_fusion.config import Config
 from kls_fusion.errors import DataError
 from kls_fusion.estimation import alignment as al
+from kls_fusion.estimation.bias_model import bias_process_density
 from kls_fusion.estimation.strapdown import correct_imu, gravity_gradient, propagate
 from kls_fusion.geometry import so3
 from kls_fusion.geometry.earth import earth_rate_enu, gravity_enu
@@ -98,7 +100,6 @@ if TYPE_CHECKING:
 
 __all__ = ["KalmanResult", "KalmanWarning", "StateLayout", "kalman_initialise"]
 
-BIAS_INSTABILITY_TIME_S = 100.0
 COARSE_WINDOW_S = 10.0  # span of the closed-form in-motion alignment
 INIT_FIT_S = 2.0  # span of epochs for the initial position/velocity of each hypothesis
 GAP_FACTOR = 3.0  # an IMU step longer than this many nominal periods is a gap
@@ -208,8 +209,8 @@ def _model(cfg: Config, origin_lla: np.ndarray) -> _Model:
     w_ie = earth_rate_enu(np.radians(origin_lla[0]))
     imu = cfg.imu
     q_a, q_g = imu.accel_noise_density**2, imu.gyro_noise_density**2
-    q_bg = imu.gyro_bias_random_walk**2 + imu.gyro_bias_instability**2 / BIAS_INSTABILITY_TIME_S
-    q_ba = imu.accel_bias_random_walk**2 + imu.accel_bias_instability**2 / BIAS_INSTABILITY_TIME_S
+    q_bg = bias_process_density(imu.gyro_bias_random_walk, imu.gyro_bias_instability) ** 2
+    q_ba = bias_process_density(imu.accel_bias_random_walk, imu.accel_bias_instability) ** 2
     N = layout.n
     I3 = np.eye(3)
     Q1, Q2, Q3 = np.zeros((N, N)), np.zeros((N, N)), np.zeros((N, N))
