@@ -65,6 +65,7 @@ def format_rows(platform: str, rows: list[dict[str, Any]]) -> str:
 def run(args: argparse.Namespace) -> int:
     from kls_fusion.commands.evaluate import evaluate_files
     from kls_fusion.config import load_config
+    from kls_fusion.evaluation.step_comparison import compare_steps, format_comparison
     from kls_fusion.pipeline.process import process
     from kls_fusion.sim.dataset import SimSettings, simulate
 
@@ -91,10 +92,12 @@ def run(args: argparse.Namespace) -> int:
         rows.append(_row(name, ev, ev.get("trajectory")))
     t_eval = time.perf_counter() - t0 - t_sim - t_proc
     table = format_rows(args.platform, rows)
-    summary = {"platform": args.platform, "duration_s": args.duration, "rows": rows,
+    comparison = compare_steps(evals["eval_final"], evals["eval_gnss_imu"])
+    summary = {"platform": args.platform, "duration_s": args.duration, "rows": rows, "step_comparison": comparison,
                "seconds": {"simulate": t_sim, "process": t_proc, "evaluate": t_eval}}
     (out / "demo.json").write_text(json.dumps(summary, indent=2))
     print(table)
+    print("\n" + format_comparison(comparison))
     print(f"\nsimulate {t_sim:.0f} s, process {t_proc:.0f} s, evaluate {t_eval:.0f} s")
     print(f"report: {run_dir / 'report.html'}")
     return 0

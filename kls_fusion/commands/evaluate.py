@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -52,6 +53,38 @@ def _clean(o: Any) -> Any:
     if isinstance(o, float) and not math.isfinite(o):
         return None
     return o
+
+
+@dataclass(frozen=True, eq=False)
+class TrajectoryEvaluation:
+    """A trajectory against its truth: the estimate read, its errors, the summary dict (with
+    ``about_gnss_datum`` when a simulator's ``gnss.npz`` lies beside the truth) and the text table."""
+
+    estimate: Any
+    errors: Any
+    summary: dict[str, Any]
+    text: str
+
+
+def evaluate_trajectory(trajectory: str | Path, truth: str | Path) -> TrajectoryEvaluation:
+    """Errors of a TUM trajectory against a truth TUM (or a simulated truth folder holding
+    ``trajectory.tum``); a ``gnss.npz`` beside the truth adds the errors about the run's GNSS datum."""
+    from kls_fusion.evaluation.gnss_datum import about_datum_summary, format_datum_lines, read_gnss_datum
+    from kls_fusion.evaluation.trajectory_errors import format_trajectory_table, trajectory_errors
+    from kls_fusion.io.tum import read_tum
+
+    truth_path = Path(truth)
+    if truth_path.is_dir():
+        truth_path = truth_path / "trajectory.tum"
+    est = read_tum(trajectory)
+    errors = trajectory_errors(est, read_tum(truth_path))
+    summary, text = errors.summary(), [format_trajectory_table(errors)]
+    gnss_truth = truth_path.parent / "gnss.npz"
+    if gnss_truth.exists():
+        datum = read_gnss_datum(gnss_truth, int(errors.t_ns[0]), int(errors.t_ns[-1]))
+        summary["about_gnss_datum"] = about_datum_summary(errors.position, datum)
+        text.append(format_datum_lines(summary["about_gnss_datum"]))
+    return TrajectoryEvaluation(est, errors, summary, "\n".join(text))
 
 
 def evaluate_files(
@@ -113,23 +146,10 @@ def evaluate_files(
         _check_pair(info, cloud, ref_info.crs, ref_info.bounds, reference, margin)
 
     viewpoints = None
-    traj_err = None
-    datum_summary = None
+    traj_eval = None
     if trajectory is not None and truth is not None:
-        from kls_fusion.evaluation.trajectory_errors import trajectory_errors
-        from kls_fusion.io.tum import read_tum
-
-        truth_path = Path(truth)
-        if truth_path.is_dir():
-            truth_path = truth_path / "trajectory.tum"
-        est = read_tum(trajectory)
-        traj_err = trajectory_errors(est, read_tum(truth_path))
-        gnss_truth = truth_path.parent / "gnss.npz"
-        if gnss_truth.exists():
-            from kls_fusion.evaluation.gnss_datum import about_datum_summary, read_gnss_datum
-
-            datum = read_gnss_datum(gnss_truth, int(traj_err.t_ns[0]), int(traj_err.t_ns[-1]))
-            datum_summary = about_datum_summary(traj_err.position, datum)
+        traj_eval = evaluate_trajectory(trajectory, truth)
+        est = traj_eval.estimate
         viewpoints = est.p[:: max(1, len(est) // 20_000)]
 
     report: dict[str, Any] = {
@@ -231,16 +251,9 @@ def evaluate_files(
         report["mesh"] = mesh_eval.to_dict()
     text.append(format_precision_table(precision))
     report["precision"] = precision.to_dict()
-    if traj_err is not None:
-        from kls_fusion.evaluation.trajectory_errors import format_trajectory_table
-
-        text.append(format_trajectory_table(traj_err))
-        report["trajectory"] = traj_err.summary()
-        if datum_summary is not None:
-            from kls_fusion.evaluation.gnss_datum import format_datum_lines
-
-            text.append(format_datum_lines(datum_summary))
-            report["trajectory"]["about_gnss_datum"] = datum_summary
+    if traj_eval is not None:
+        text.append(traj_eval.text)
+        report["trajectory"] = traj_eval.summary
     report["text"] = "\n\n".join(text)
 
     if out_dir is not None:
@@ -253,8 +266,8 @@ def evaluate_files(
         if mesh_eval is not None:
             hist["true surface (mesh)"] = mesh_eval.distances
         plots.plot_distance_histogram(out_dir / "distances_histogram.png", hist)
-        if traj_err is not None:
-            plots.plot_trajectory_errors(out_dir / "trajectory_errors.png", traj_err)
+        if traj_eval is not None:
+            plots.plot_trajectory_errors(out_dir / "trajectory_errors.png", traj_eval.errors)
         report["outputs"] = sorted([p.name for p in out_dir.iterdir()] + ["evaluation.json"])
         (out_dir / "evaluation.json").write_text(json.dumps(_clean(report), indent=2, default=_json_default))
     return report

@@ -26,17 +26,47 @@ def run(args: argparse.Namespace) -> int:
     evaluate = None
     if reference is not None:
         from kls_fusion.commands.evaluate import evaluate_files
+        from kls_fusion.io.clouds import is_mesh_file
+
+        if not reference.exists():
+            raise ConfigError(f"--reference {reference}: no such file")
+        # the truth's mesh adds true-surface distances to a reference cloud (a mesh reference has them)
+        mesh = (truth / "scene.ply" if truth is not None and (truth / "scene.ply").exists()
+                and not is_mesh_file(reference) else None)  # fmt: skip
 
         def evaluate(cloud: Path, trajectory: Path) -> dict[str, Any]:
-            mesh = truth / "scene.ply" if truth is not None and (truth / "scene.ply").exists() else None
+            out = Path(args.out)
             traj_truth = truth / "trajectory.tum" if truth is not None else None
             rep = evaluate_files(cloud, reference, mesh=mesh, trajectory=trajectory if traj_truth else None,
-                                 truth=traj_truth, out=Path(args.out) / "evaluation")
+                                 truth=traj_truth, out=out / "evaluation")
             print(rep["text"])
-            return {k: v for k, v in rep.items() if k != "text"}
+            result = {k: v for k, v in rep.items() if k != "text"}
+            step3_trajectory = out / "gnss_imu" / "trajectory.tum"
+            if traj_truth is not None and step3_trajectory.exists():
+                step3_cloud = out / "cloud_gnss_imu.laz" if args.gnss_imu_cloud else None
+                result["step3"], result["step_comparison"] = _compare_with_step3(
+                    result, step3_trajectory, traj_truth, step3_cloud, reference, mesh, out / "evaluation_gnss_imu")
+            return result
 
     report = process(args.bag, cfg, args.out, until=args.until, resume=args.resume,
                      gnss_imu_cloud=args.gnss_imu_cloud, evaluate=evaluate)
     t = report.get("timings_s", {})
     print(f"kls-fusion process: done in {t.get('total', 0.0):.1f} s; results in {args.out}")
     return 0
+
+
+def _compare_with_step3(final: dict[str, Any], trajectory: Path, truth: Path, cloud: Path | None, reference: Path,
+                        mesh: Path | None, out: Path) -> tuple[dict[str, Any], list[dict[str, Any]]]:  # fmt: skip
+    """The step-3 trajectory (and, when this run wrote it, the step-3 cloud) evaluated like the
+    final ones, and the figure-by-figure ratios step 6 / step 3 (printed)."""
+    from kls_fusion.commands.evaluate import evaluate_files, evaluate_trajectory
+    from kls_fusion.evaluation.step_comparison import compare_steps, format_comparison
+
+    if cloud is not None and cloud.exists():
+        step3 = {k: v for k, v in evaluate_files(cloud, reference, mesh=mesh, trajectory=trajectory, truth=truth,
+                                                  out=out).items() if k != "text"}  # fmt: skip
+    else:
+        step3 = {"trajectory": evaluate_trajectory(trajectory, truth).summary}
+    rows = compare_steps(final, step3)
+    print(format_comparison(rows))
+    return step3, rows

@@ -98,3 +98,30 @@ def test_outer_iteration_repeats_steps_4_to_6(processed: tuple[Path, dict], data
     assert "features.2" in rep and "joint.2" in rep
     assert (work / "joint.2" / "done.json").exists()
     assert rep["features.2"]["n_features"] > 100
+
+
+def test_truth_evaluation_compares_step_6_with_step_3(processed: tuple[Path, dict], dataset: Path, tmp_path: Path,
+                                                      capsys: pytest.CaptureFixture[str]) -> None:
+    import shutil
+
+    out = tmp_path / "o"
+    shutil.copytree(processed[0], out)
+    truth = dataset / "truth"
+    rc = main(["process", str(dataset / "bag"), "--config", str(dataset / "config.yaml"), "--out", str(out),
+               "--resume", "--gnss-imu-cloud", "--reference", str(truth / "scene.ply"), "--truth", str(truth)])
+    assert rc == 0
+    text = capsys.readouterr().out
+    assert "Step 6 (GNSS/IMU/LiDAR) against step 3 (GNSS/IMU) of the same run" in text and "GNSS datum" in text
+    ev = json.loads((out / "report.json").read_text())["evaluation"]
+    rows = {r["figure"]: r for r in ev["step_comparison"]}
+    assert {"position 3D RMSE", "heading RMSE", "position 3D about the GNSS datum", "true surface, planar, RMSE 5/95",
+            "precision SD 5/95 (Table 2)"} <= set(rows)
+    # the figures are the evaluations' own, the ratio final / step 3
+    tt = read_tum(truth / "trajectory.tum")
+    for name, tum in (("final", out / "trajectory.tum"), ("step3", out / "gnss_imu" / "trajectory.tum")):
+        rmse = trajectory_errors(read_tum(tum), tt).summary()["position_3d"]["rmse"]
+        assert rows["position 3D RMSE"][name] == pytest.approx(1e3 * rmse)
+    for r in rows.values():
+        assert r["ratio"] == pytest.approx(r["final"] / r["step3"]) and r["better"] == (r["final"] < r["step3"])
+    assert rows["heading RMSE"]["better"]  # the planes fix the heading even on 16 s
+    assert ev["step3"]["mesh"]["planar_stats"] and (out / "evaluation_gnss_imu" / "evaluation.json").exists()
