@@ -54,9 +54,9 @@ def compare_steps(final: dict[str, Any], step3: dict[str, Any]) -> list[dict[str
 def format_comparison(rows: list[dict[str, Any]]) -> str:
     """Text table: figure, step 3, step 6, ratio."""
     lines = ["Step 6 (GNSS/IMU/LiDAR) against step 3 (GNSS/IMU) of the same run",
-             f"{'':<36}{'step 3':>10}{'step 6':>10}{'ratio':>8}"]  # fmt: skip
+             f"{'':<40}{'step 3':>10}{'step 6':>10}{'ratio':>8}"]  # fmt: skip
     for r in rows:
         digits = 4 if r["unit"] == "deg" else 1
-        lines.append(f"{r['figure'] + ' [' + r['unit'] + ']':<36}{r['step3']:>10.{digits}f}{r['final']:>10.{digits}f}"
+        lines.append(f"{r['figure'] + ' [' + r['unit'] + ']':<40}{r['step3']:>10.{digits}f}{r['final']:>10.{digits}f}"
                      f"{r['ratio']:>8.2f}{'' if r['better'] else '  (not better)'}")
     return "\n".join(lines)
