@@ -110,8 +110,9 @@ def test_a_simulator_gnss_truth_beside_the_truth_adds_the_errors_about_its_datum
     (truth_dir / "trajectory.tum").write_bytes((data / "truth.tum").read_bytes())
     t = 1_718_000_000_000_000_000 + np.arange(0, 70, dtype=np.int64) * 142_857_143
     n = len(t)
-    np.savez(truth_dir / "gnss.npz", t_ns=t, antenna_enu=np.zeros((n, 3)), error_enu=np.tile([0.0, 0.004, -0.003], (n, 1)),
-             sigma=np.full((n, 3), 0.02), floating=np.zeros(n, bool), published=np.ones(n, bool))  # fmt: skip
+    np.savez(truth_dir / "gnss.npz", t_ns=t, antenna_enu=np.zeros((n, 3)),
+             error_enu=np.tile([0.0, 0.004, -0.003], (n, 1)), sigma=np.full((n, 3), 0.02),
+             floating=np.zeros(n, bool), published=np.ones(n, bool))
     rep = evaluate_files(data / "cloud.laz", data / "ref.laz", trajectory=data / "est.tum",
                          truth=truth_dir / "trajectory.tum")  # fmt: skip
     datum = rep["trajectory"]["about_gnss_datum"]
