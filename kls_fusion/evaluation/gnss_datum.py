@@ -10,6 +10,7 @@ the absolute errors what a user gets.
 """
 from __future__ import annotations
 
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -47,11 +48,15 @@ def gnss_datum(t_ns: np.ndarray, error_enu: np.ndarray, sigma: np.ndarray, float
 def read_gnss_datum(path: str | Path, t_first_ns: int, t_last_ns: int) -> GnssDatum:
     """:func:`gnss_datum` of a simulator's ``gnss.npz``; DataError naming the file if keys are missing."""
     path = Path(path)
-    with np.load(path) as data:
-        missing = [k for k in GNSS_TRUTH_KEYS if k not in data]
-        if missing:
-            raise DataError(f"{path}: not a simulator GNSS truth file (missing {', '.join(missing)})")
-        return gnss_datum(*(data[k] for k in GNSS_TRUTH_KEYS), t_first_ns, t_last_ns)
+    try:
+        with np.load(path) as data:
+            missing = [k for k in GNSS_TRUTH_KEYS if k not in data]
+            if missing:
+                raise DataError(f"{path}: not a simulator GNSS truth file (missing {', '.join(missing)})")
+            arrays = [data[k] for k in GNSS_TRUTH_KEYS]
+    except (OSError, ValueError, zipfile.BadZipFile) as exc:
+        raise DataError(f"{path}: cannot read the GNSS truth ({exc})") from exc
+    return gnss_datum(*arrays, t_first_ns, t_last_ns)
 
 
 def about_datum_summary(position_error: np.ndarray, datum: GnssDatum) -> dict[str, Any]:

@@ -71,3 +71,6 @@ def test_no_fixed_epoch_or_missing_keys_are_data_errors(tmp_path: Path) -> None:
     np.savez(tmp_path / "gnss.npz", t_ns=ep["t_ns"], error_enu=ep["error_enu"])
     with pytest.raises(DataError, match=r"gnss\.npz: not a simulator GNSS truth file \(missing sigma"):
         read_gnss_datum(tmp_path / "gnss.npz", 0, 2**62)
+    (tmp_path / "bad.npz").write_bytes(b"not a zip")
+    with pytest.raises(DataError, match=r"bad\.npz: cannot read the GNSS truth"):
+        read_gnss_datum(tmp_path / "bad.npz", 0, 2**62)
