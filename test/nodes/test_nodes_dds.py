@@ -126,7 +126,7 @@ def test_end_to_end_player_fusion_node_and_recorders(tmp_path: Path, dds_env: di
     run = synthesize(SyntheticSettings(duration_s=10.0, seed=9, initial_yaw_deg=130.0))
     bag = tmp_path / "bag"
     write_bag(run, str(bag), points_hz=5.0, points_per_message=2000)
-    cfg = replace(run.config, recorder={"reliable": True, "flush_interval_s": 0.25})
+    cfg = replace(run.config, recorder={"reliable": True, "flush_interval_s": 0.25, "min_free_space_mb": 1.0})
     cfg_path = tmp_path / "config.yaml"
     dump_config(cfg, cfg_path)
     procs = []

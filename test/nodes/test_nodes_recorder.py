@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from kls_fusion.commands.repair import repair_bag, salvage_mcap
-from kls_fusion.config import replace
+from kls_fusion.config import Config, replace
 from kls_fusion.errors import ConfigError
 from kls_fusion.io.bags import BagReader
 from kls_fusion.live.synthetic import SyntheticSettings, synthesize, write_bag
@@ -52,13 +52,20 @@ def _by_topic(msgs: list[tuple[str, int, bytes]]) -> dict[str, list[tuple[int, b
     return out
 
 
+def _config(**recorder: object) -> Config:
+    """The simulator's config with recorder settings; the disk guard at 1 MB unless given, so that the
+    tests do not depend on the free space of the machine they run on (the guard has its own test)."""
+    return replace(synthesize(SyntheticSettings(duration_s=1.0)).config,
+                   recorder={"min_free_space_mb": 1.0, **recorder})
+
+
 def _read(bag: Path) -> list[tuple[str, int, bytes]]:
     with BagReader(bag) as r:
         return [(t, n, bytes(raw)) for t, n, raw, _ in r.raw_messages()]
 
 
 def test_recorder_writes_identical_messages_in_size_splits(tmp_path: Path, source_bag: Path) -> None:
-    cfg = replace(synthesize(SyntheticSettings(duration_s=1.0)).config, recorder={"split_size_mb": 0.3})
+    cfg = _config(split_size_mb=0.3)
     tr = MemoryTransport()
     node = RecorderNode(tr, cfg, out_dir=tmp_path)
     sent = _play(tr, source_bag)
@@ -73,7 +80,7 @@ def test_recorder_writes_identical_messages_in_size_splits(tmp_path: Path, sourc
 
 
 def test_disk_space_guard_stops_recording(tmp_path: Path, source_bag: Path) -> None:
-    cfg = replace(synthesize(SyntheticSettings(duration_s=1.0)).config, recorder={"min_free_space_mb": 1e12})
+    cfg = _config(min_free_space_mb=1e12)
     tr = MemoryTransport()
     node = RecorderNode(tr, cfg, out_dir=tmp_path)
     _play(tr, source_bag, upto_s=0.5)
@@ -84,7 +91,7 @@ def test_disk_space_guard_stops_recording(tmp_path: Path, source_bag: Path) -> N
 
 
 def test_unfinished_split_is_repaired_up_to_the_last_flush(tmp_path: Path, source_bag: Path) -> None:
-    cfg = synthesize(SyntheticSettings(duration_s=1.0)).config
+    cfg = _config()
     tr = MemoryTransport()
     tr.set_time_ns(_read(source_bag)[0][1])  # the node starts when the data does (one split)
     node = RecorderNode(tr, cfg, out_dir=tmp_path / "rec")
@@ -115,7 +122,7 @@ def test_unfinished_split_is_repaired_up_to_the_last_flush(tmp_path: Path, sourc
 
 
 def test_recorded_topics_from_config() -> None:
-    cfg = synthesize(SyntheticSettings(duration_s=1.0)).config
+    cfg = _config()
     assert set(recorded_topics(cfg)) == {"/imu/data", "/gnss/fix", "/scanner/frame_angle", "/scanner/points"}
     cfg2 = replace(cfg, recorder={"topics": ["/imu/data", "/kls/odometry", "/x:std_msgs/msg/String"]})
     assert recorded_topics(cfg2)["/x"] == "std_msgs/msg/String"
@@ -135,13 +142,13 @@ def test_process_on_stop_starts_kls_fusion_process_per_split(tmp_path: Path, sou
             started.append((args, kw))
 
     monkeypatch.setattr(subprocess, "Popen", FakePopen)
-    cfg = replace(synthesize(SyntheticSettings(duration_s=1.0)).config,
-                  recorder={"process_on_stop": True, "split_size_mb": 1.0})
+    cfg = _config(process_on_stop=True, split_size_mb=1.0)
     tr = MemoryTransport()
     tr.set_time_ns(_read(source_bag)[0][1])
     node = RecorderNode(tr, cfg, out_dir=tmp_path)
     _play(tr, source_bag)
     splits = node.stop()
+    assert len(splits) >= 2  # ~3 MB over 1 MB splits
     assert len(started) == 1 and started[0][1].get("start_new_session") is True  # detached
     script = started[0][0][2]
     for i, split in enumerate(splits):
