@@ -21,6 +21,7 @@ import numpy as np
 
 from kls_fusion.config import Config, dump_config
 from kls_fusion.errors import DataError
+from kls_fusion.pipeline.memory import peak_rss_mb, release_freed_memory, rss_mb
 from kls_fusion.pipeline.workspace import Workspace, write_json
 
 STEPS = ("kalman", "gnss_imu", "georeference", "features", "joint", "cloud")
@@ -56,6 +57,7 @@ class Run:
     imu: Any = None
     epochs: Any = None
     results: dict[str, Any] = field(default_factory=dict)
+    peak_mb: dict[str, float] = field(default_factory=dict)  # the process's peak RSS after each step
 
     def wants(self, step: str) -> bool:
         return STEPS.index(step) <= STEPS.index(self.until)
@@ -117,7 +119,14 @@ def run_step(run: Run, step: str, compute: Callable[[], Any], save: Callable[[An
         run.log(f"[{step}] done in {seconds:.1f} s")
     ws.advance(fp)
     run.results[step] = result
+    mark_memory(run, step)
     return result
+
+
+def mark_memory(run: Run, step: str) -> None:
+    """Record the peak RSS after ``step`` and hand the heap's freed pages back to the system."""
+    run.peak_mb[step] = round(peak_rss_mb(), 1)
+    release_freed_memory()
 
 
 # ------------------------------------------------------------------------ steps
@@ -544,6 +553,10 @@ def print_summary(report: dict[str, Any], out: Path) -> None:
     for k, v in report.get("summary", {}).items():
         lines.append(f"  {k:<28} {v}")
     lines.append(f"  {'timings (s)':<28} " + ", ".join(f"{k} {v:.1f}" for k, v in report.get("timings_s", {}).items()))
+    mem = report.get("memory_mb", {})
+    if mem:
+        evaluation = f", with the evaluation {mem['peak_with_evaluation']:.0f}" if "peak_with_evaluation" in mem else ""
+        lines.append(f"  {'peak memory (MB)':<28} {mem['peak']:.0f} (largest worker {mem['peak_workers']:.0f}){evaluation}")
     for w in report.get("warnings", [])[:10]:
         lines.append(f"  warning: {w}")
     lines.append(f"  results in {out} (report.html, report.json)")
@@ -572,6 +585,7 @@ def process(bag: str | Path, cfg: Config, out: str | Path, *, until: str = "clou
     run = Run(bag=bag, cfg=cfg, ws=ws, until=until, log=log)
     t_start = time.perf_counter()
     load_inputs(run)
+    mark_memory(run, "load")
     kf = step_kalman(run)
     final = kf
     if run.wants("gnss_imu"):
@@ -580,6 +594,7 @@ def process(bag: str | Path, cfg: Config, out: str | Path, *, until: str = "clou
         t0 = time.perf_counter()
         step_cloud(run, final, "cloud_gnss_imu.laz")
         ws.timings["georeference"] = time.perf_counter() - t0
+        mark_memory(run, "georeference")
     if run.wants("features"):
         features = step_features(run, final)
         if run.wants("joint") and len(features):
@@ -596,13 +611,18 @@ def process(bag: str | Path, cfg: Config, out: str | Path, *, until: str = "clou
         t0 = time.perf_counter()
         step_cloud(run, final)
         ws.timings["cloud"] = time.perf_counter() - t0
+        mark_memory(run, "cloud")
     run.report["timings_s"] = dict(ws.timings) | {"total": time.perf_counter() - t_start}
+    run.report["memory_mb"] = {"peak": round(peak_rss_mb(), 1), "peak_workers": round(peak_rss_mb(children=True), 1),
+                               "peak_after_step": dict(run.peak_mb)}
     run.report["reused_steps"] = ws.reused
     run.report["warnings"] = run.warnings
     if evaluate is not None and run.wants("cloud"):
         t0 = time.perf_counter()
+        run.report["memory_mb"]["before_evaluation"] = round(rss_mb(), 1)
         run.report["evaluation"] = _jsonable(evaluate(out / "cloud.laz", out / "trajectory.tum"))
         run.report["timings_s"]["evaluation"] = time.perf_counter() - t0
+        run.report["memory_mb"]["peak_with_evaluation"] = round(peak_rss_mb(), 1)
     write_report(run, final if run.wants("gnss_imu") else None)
     run.report["timings_s"]["total"] = time.perf_counter() - t_start
     write_json(out / "report.json", run.report)

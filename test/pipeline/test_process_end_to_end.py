@@ -54,6 +54,10 @@ def test_outputs_exist_and_are_consistent(processed: tuple[Path, dict]) -> None:
     assert len(cloud) == report["cloud"]["cloud.laz"]["points"] > 10_000
     assert cloud.crs is not None and cloud.crs.origin_lla is not None
     assert cloud.source_id is not None and len(np.unique(cloud.source_id)) > 3  # rotation ids
+    # the peak memory after each step: the process's own, non-decreasing, the largest at the end
+    mem = report["memory_mb"]
+    peaks = [mem["peak_after_step"][s] for s in ("load", "kalman", "gnss_imu", "features", "joint", "cloud")]
+    assert 0 < peaks[0] and np.all(np.diff(peaks) >= 0) and mem["peak"] >= peaks[-1]
 
 
 def test_trajectory_accuracy_against_truth(processed: tuple[Path, dict], dataset: Path) -> None:
@@ -125,3 +129,5 @@ def test_truth_evaluation_compares_step_6_with_step_3(processed: tuple[Path, dic
         assert r["ratio"] == pytest.approx(r["final"] / r["step3"]) and r["better"] == (r["final"] < r["step3"])
     assert rows["heading RMSE"]["better"]  # the planes fix the heading even on 16 s
     assert ev["step3"]["mesh"]["planar_stats"] and (out / "evaluation_gnss_imu" / "evaluation.json").exists()
+    mem = json.loads((out / "report.json").read_text())["memory_mb"]
+    assert 0 < mem["before_evaluation"] <= mem["peak_with_evaluation"]
