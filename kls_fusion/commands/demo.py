@@ -63,9 +63,10 @@ def format_rows(platform: str, rows: list[dict[str, Any]]) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    from kls_fusion.commands.evaluate import evaluate_files
+    from kls_fusion.commands.evaluate import evaluate_files, prepare_reference, viewpoints_of
     from kls_fusion.config import load_config
     from kls_fusion.evaluation.step_comparison import compare_steps, format_comparison
+    from kls_fusion.io.tum import read_tum
     from kls_fusion.pipeline.process import process
     from kls_fusion.sim.dataset import SimSettings, simulate
 
@@ -82,12 +83,14 @@ def run(args: argparse.Namespace) -> int:
     t_proc = time.perf_counter() - t0 - t_sim
     truth = sim_dir / "truth"
     rows, evals = [], {}
+    ref = prepare_reference(truth / "reference.laz", run_dir / "cloud.laz", mesh=truth / "scene.ply",
+                            viewpoints=viewpoints_of(read_tum(run_dir / "trajectory.tum")))  # read once for both
     for name, cloud, traj in (("GNSS/IMU (step 3)", "cloud_gnss_imu.laz", "gnss_imu/trajectory.tum"),
                               ("GNSS/IMU/LiDAR (final)", "cloud.laz", "trajectory.tum")):
         key = "eval_gnss_imu" if "step 3" in name else "eval_final"
         print(f"[demo] evaluating {cloud}", file=sys.stderr)
-        ev = evaluate_files(run_dir / cloud, truth / "reference.laz", mesh=truth / "scene.ply",
-                            trajectory=run_dir / traj, truth=truth / "trajectory.tum", out=out / key)
+        ev = evaluate_files(run_dir / cloud, ref, trajectory=run_dir / traj, truth=truth / "trajectory.tum",
+                            out=out / key)
         evals[key] = {k: v for k, v in ev.items() if k != "text"}
         rows.append(_row(name, ev, ev.get("trajectory")))
     t_eval = time.perf_counter() - t0 - t_sim - t_proc

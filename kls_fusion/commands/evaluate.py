@@ -87,9 +87,123 @@ def evaluate_trajectory(trajectory: str | Path, truth: str | Path) -> Trajectory
     return TrajectoryEvaluation(est, errors, summary, "\n".join(text))
 
 
+@dataclass(eq=False)
+class PreparedReference:
+    """A reference read and prepared once, for any number of clouds of the same scene
+    (``process --truth`` evaluates the step-3 and the final cloud against one): the truth mesh
+    and its distance structure, the reference voxel planes of Table 1 (from the reference cloud,
+    or from the mesh sampled inside the first cloud's extent) and what was noted on the way."""
+
+    path: Path
+    is_mesh: bool
+    mesh_path: Path | None
+    crs: Any
+    bounds: np.ndarray | None  # the reference cloud's extent; None for a mesh reference
+    truth_mesh: Any
+    mesh_dist: Any
+    planes: Any
+    voxel: float
+    min_points: int
+    max_distance: float
+    notes: dict[str, Any]
+
+
+def prepare_reference(
+    reference: str | Path,
+    cloud: str | Path,
+    *,
+    voxel: float = 0.25,
+    min_points: int = 16,
+    max_distance: float = 0.25,
+    mesh: str | Path | None = None,
+    viewpoints: np.ndarray | None = None,
+) -> PreparedReference:
+    """Read ``reference`` (a cloud, or a mesh) and ``mesh`` (a truth mesh beside a reference
+    cloud) once, checked against ``cloud`` (CRS, overlap); ``viewpoints`` orient the planes.
+
+    A mesh reference is sampled at 4 * min_points / voxel^2 points/m^2 inside the cloud's
+    extent (halving the density until it fits 30 M points) as a noise-free reference cloud
+    for the paper's Table 1."""
+    from kls_fusion.evaluation.cloud_accuracy import build_voxel_planes
+    from kls_fusion.evaluation.mesh_distance import MeshDistance, sample_mesh_surface
+    from kls_fusion.io.clouds import is_mesh_file, read_cloud_info, read_mesh
+
+    cloud, reference = Path(cloud), Path(reference)
+    info = _cloud_info(cloud)
+    is_mesh = is_mesh_file(reference)
+    if is_mesh and mesh is not None:
+        raise ConfigError("--mesh is for a reference cloud; the reference is already a mesh")
+    mesh_path = reference if is_mesh else (None if mesh is None else Path(mesh))
+    truth_mesh = mesh_dist = bounds = planes = None
+    crs = None
+    if mesh_path is not None:
+        truth_mesh = read_mesh(mesh_path)
+        crs = truth_mesh.crs
+    if not is_mesh:
+        ref_info = read_cloud_info(reference)
+        if ref_info.count == 0:
+            raise DataError(f"{reference}: the reference cloud has no points")
+        crs, bounds = ref_info.crs, ref_info.bounds
+    ref = PreparedReference(reference, is_mesh, mesh_path, crs, bounds, truth_mesh, None, None, voxel, min_points,
+                            max_distance, {})  # fmt: skip
+    _check_reference(info, cloud, ref)
+    if truth_mesh is not None:
+        mesh_dist = MeshDistance(truth_mesh.vertices, truth_mesh.triangles, planar=truth_mesh.planar,
+                                 max_distance=max_distance)  # fmt: skip
+    if is_mesh:
+        assert truth_mesh is not None
+        # the paper's method against the mesh sampled like a dense, noise-free TLS reference
+        extent = info.bounds + np.array([[-1.0], [1.0]]) * (max_distance + voxel)
+        density = 4.0 * min_points / voxel**2
+        samples = None
+        while samples is None and density >= 1.5 * min_points / voxel**2:
+            try:
+                samples = sample_mesh_surface(truth_mesh.vertices, truth_mesh.triangles, density, bounds=extent,
+                                              max_points=30_000_000)  # fmt: skip
+            except DataError:
+                density /= 2.0
+        if samples is not None and len(samples):
+            try:
+                planes = build_voxel_planes(samples, voxel=voxel, min_points=min_points, viewpoints=viewpoints)
+                ref.notes["reference_sampling_density"] = density
+            except DataError as exc:
+                ref.notes["accuracy_note"] = f"sampled mesh gave no reference planes ({exc})"
+            del samples
+        else:
+            ref.notes["accuracy_note"] = "mesh too large to sample as a reference cloud; Table 1 from the mesh only"
+    else:
+        planes = build_voxel_planes(reference, voxel=voxel, min_points=min_points, viewpoints=viewpoints)
+    ref.mesh_dist, ref.planes = mesh_dist, planes
+    return ref
+
+
+def viewpoints_of(trajectory: Any) -> np.ndarray:
+    """Up to 20,000 positions of a trajectory (PoseSamples), towards which the planes are oriented."""
+    return trajectory.p[:: max(1, len(trajectory) // 20_000)]
+
+
+def _cloud_info(cloud: Path) -> Any:
+    from kls_fusion.io.clouds import read_cloud_info
+
+    info = read_cloud_info(cloud)
+    if info.count == 0:
+        raise DataError(f"{cloud}: the cloud has no points")
+    return info
+
+
+def _check_reference(info: Any, cloud: Path, ref: PreparedReference) -> None:
+    """DataError if the cloud and the reference (or its truth mesh) differ in CRS or do not overlap."""
+    margin = ref.max_distance + ref.voxel
+    if ref.truth_mesh is not None:
+        v = ref.truth_mesh.vertices
+        _check_pair(info, cloud, ref.truth_mesh.crs, np.array([v.min(axis=0), v.max(axis=0)]), ref.mesh_path, margin)
+    if not ref.is_mesh:
+        _check_pair(info, cloud, ref.crs, ref.bounds, ref.path, margin)
+
+
 def evaluate_files(
     cloud: str | Path,
-    reference: str | Path,
+    reference: str | Path | PreparedReference,
     *,
     voxel: float = 0.25,
     min_points: int = 16,
@@ -105,15 +219,14 @@ def evaluate_files(
     / ``truth``: TUM files; a simulator's ``gnss.npz`` beside the truth adds the position errors
     about the run's GNSS datum (:mod:`kls_fusion.evaluation.gnss_datum`).
 
-    The reference is read once (its voxel planes; or the mesh, plus the mesh sampled at
-    4 * min_points / voxel^2 points/m^2 inside the cloud's extent as a noise-free reference
-    cloud for the paper's Table 1).  The cloud is read twice: pass 1 gives the Table 1 and
-    mesh distances and accumulates the cloud's own voxel moments; pass 2 the Table 2
-    distances and the coloured copy.
+    ``reference`` is read by :func:`prepare_reference` (its planes oriented towards the
+    trajectory), or is a :class:`PreparedReference` of the same voxel, min_points and
+    max_distance for a second cloud of the same scene.  The cloud is read twice: pass 1 gives
+    the Table 1 and mesh distances and accumulates the cloud's own voxel moments; pass 2 the
+    Table 2 distances and the coloured copy.
     """
     from kls_fusion.evaluation.cloud_accuracy import (
         PlaneAccumulator,
-        build_voxel_planes,
         finish_evaluation,
         format_accuracy_table,
         format_precision_table,
@@ -121,76 +234,38 @@ def evaluate_files(
         plane_distances,
     )
     from kls_fusion.evaluation.mesh_distance import finish_mesh_evaluation, mesh_distances
-    from kls_fusion.io.clouds import is_mesh_file, read_cloud_info, read_mesh
 
-    cloud, reference = Path(cloud), Path(reference)
-    info = read_cloud_info(cloud)
-    if info.count == 0:
-        raise DataError(f"{cloud}: the cloud has no points")
-    margin = max_distance + voxel
-    ref_is_mesh = is_mesh_file(reference)
-    if ref_is_mesh and mesh is not None:
-        raise ConfigError("--mesh is for a reference cloud; the reference is already a mesh")
-    mesh_path = reference if ref_is_mesh else (None if mesh is None else Path(mesh))
-    truth_mesh = None
-    if mesh_path is not None:
-        truth_mesh = read_mesh(mesh_path)
-        _check_pair(info, cloud, truth_mesh.crs,
-                    np.array([truth_mesh.vertices.min(axis=0), truth_mesh.vertices.max(axis=0)]), mesh_path, margin)
-    ref_crs = truth_mesh.crs if ref_is_mesh and truth_mesh is not None else None
-    if not ref_is_mesh:
-        ref_info = read_cloud_info(reference)
-        if ref_info.count == 0:
-            raise DataError(f"{reference}: the reference cloud has no points")
-        ref_crs = ref_info.crs
-        _check_pair(info, cloud, ref_info.crs, ref_info.bounds, reference, margin)
-
+    cloud = Path(cloud)
+    info = _cloud_info(cloud)
     viewpoints = None
     traj_eval = None
     if trajectory is not None and truth is not None:
         traj_eval = evaluate_trajectory(trajectory, truth)
-        est = traj_eval.estimate
-        viewpoints = est.p[:: max(1, len(est) // 20_000)]
+        viewpoints = viewpoints_of(traj_eval.estimate)
+    if isinstance(reference, PreparedReference):
+        ref = reference
+        if (ref.voxel, ref.min_points, ref.max_distance) != (voxel, min_points, max_distance):
+            raise ConfigError(f"the prepared reference {ref.path} is for voxel {ref.voxel}, min_points "
+                              f"{ref.min_points}, max_distance {ref.max_distance}; got {voxel}, {min_points}, "
+                              f"{max_distance}")  # fmt: skip
+        if mesh is not None:
+            raise ConfigError("a prepared reference holds its mesh already; pass mesh to prepare_reference")
+        _check_reference(info, cloud, ref)
+    else:
+        ref = prepare_reference(reference, cloud, voxel=voxel, min_points=min_points, max_distance=max_distance,
+                                mesh=mesh, viewpoints=viewpoints)  # fmt: skip
+    ref_is_mesh, mesh_dist, ref_planes = ref.is_mesh, ref.mesh_dist, ref.planes
 
     report: dict[str, Any] = {
-        "inputs": {"cloud": str(cloud), "reference": str(reference),
+        "inputs": {"cloud": str(cloud), "reference": str(ref.path),
                    "reference_kind": "mesh" if ref_is_mesh else "cloud",
-                   "mesh": None if mesh_path is None else str(mesh_path),
+                   "mesh": None if ref.mesh_path is None else str(ref.mesh_path),
                    "voxel": voxel, "min_points": min_points, "max_distance": max_distance,
                    "cloud_crs": info.crs.describe() if info.crs else None,
-                   "reference_crs": ref_crs.describe() if ref_crs else None},  # fmt: skip
+                   "reference_crs": ref.crs.describe() if ref.crs else None},  # fmt: skip
+        **ref.notes,
     }
     text: list[str] = []
-    mesh_dist = None
-    ref_planes = None
-    if truth_mesh is not None:
-        from kls_fusion.evaluation.mesh_distance import MeshDistance, sample_mesh_surface
-
-        mesh_dist = MeshDistance(truth_mesh.vertices, truth_mesh.triangles, planar=truth_mesh.planar,
-                                 max_distance=max_distance)  # fmt: skip
-    if ref_is_mesh:
-        assert truth_mesh is not None
-        # the paper's method against the mesh sampled like a dense, noise-free TLS reference
-        bounds = info.bounds + np.array([[-1.0], [1.0]]) * margin
-        density = 4.0 * min_points / voxel**2
-        samples = None
-        while samples is None and density >= 1.5 * min_points / voxel**2:
-            try:
-                samples = sample_mesh_surface(truth_mesh.vertices, truth_mesh.triangles, density, bounds=bounds,
-                                              max_points=30_000_000)  # fmt: skip
-            except DataError:
-                density /= 2.0
-        if samples is not None and len(samples):
-            try:
-                ref_planes = build_voxel_planes(samples, voxel=voxel, min_points=min_points, viewpoints=viewpoints)
-                report["reference_sampling_density"] = density
-            except DataError as exc:
-                report["accuracy_note"] = f"sampled mesh gave no reference planes ({exc})"
-            del samples
-        else:
-            report["accuracy_note"] = "mesh too large to sample as a reference cloud; Table 1 from the mesh only"
-    else:
-        ref_planes = build_voxel_planes(reference, voxel=voxel, min_points=min_points, viewpoints=viewpoints)
 
     # pass 1 over the cloud: Table 1 and mesh distances, accumulate the cloud's own voxel moments
     own = PlaneAccumulator(voxel)

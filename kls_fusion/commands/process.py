@@ -8,7 +8,10 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from kls_fusion.commands.evaluate import PreparedReference
 
 
 def run(args: argparse.Namespace) -> int:
@@ -25,8 +28,9 @@ def run(args: argparse.Namespace) -> int:
         reference = truth / "reference.laz"
     evaluate = None
     if reference is not None:
-        from kls_fusion.commands.evaluate import evaluate_files
+        from kls_fusion.commands.evaluate import evaluate_files, prepare_reference, viewpoints_of
         from kls_fusion.io.clouds import is_mesh_file
+        from kls_fusion.io.tum import read_tum
 
         if not reference.exists():
             raise ConfigError(f"--reference {reference}: no such file")
@@ -37,15 +41,17 @@ def run(args: argparse.Namespace) -> int:
         def evaluate(cloud: Path, trajectory: Path) -> dict[str, Any]:
             out = Path(args.out)
             traj_truth = truth / "trajectory.tum" if truth is not None else None
-            rep = evaluate_files(cloud, reference, mesh=mesh, trajectory=trajectory if traj_truth else None,
-                                 truth=traj_truth, out=out / "evaluation")
+            # read once for the final cloud and (with --gnss-imu-cloud) the step-3 one
+            ref = prepare_reference(reference, cloud, mesh=mesh, viewpoints=viewpoints_of(read_tum(trajectory)))
+            rep = evaluate_files(cloud, ref, trajectory=trajectory if traj_truth else None, truth=traj_truth,
+                                 out=out / "evaluation")
             print(rep["text"])
             result = {k: v for k, v in rep.items() if k != "text"}
             step3_trajectory = out / "gnss_imu" / "trajectory.tum"
             if traj_truth is not None and step3_trajectory.exists():
                 step3_cloud = out / "cloud_gnss_imu.laz" if args.gnss_imu_cloud else None
                 result["step3"], result["step_comparison"] = _compare_with_step3(
-                    result, step3_trajectory, traj_truth, step3_cloud, reference, mesh, out / "evaluation_gnss_imu")
+                    result, step3_trajectory, traj_truth, step3_cloud, ref, out / "evaluation_gnss_imu")
             return result
 
     report = process(args.bag, cfg, args.out, until=args.until, resume=args.resume,
@@ -55,15 +61,15 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _compare_with_step3(final: dict[str, Any], trajectory: Path, truth: Path, cloud: Path | None, reference: Path,
-                        mesh: Path | None, out: Path) -> tuple[dict[str, Any], list[dict[str, Any]]]:  # fmt: skip
+def _compare_with_step3(final: dict[str, Any], trajectory: Path, truth: Path, cloud: Path | None,
+                        reference: PreparedReference, out: Path) -> tuple[dict[str, Any], list[dict[str, Any]]]:  # fmt: skip
     """The step-3 trajectory (and, when this run wrote it, the step-3 cloud) evaluated like the
     final ones, and the figure-by-figure ratios step 6 / step 3 (printed)."""
     from kls_fusion.commands.evaluate import evaluate_files, evaluate_trajectory
     from kls_fusion.evaluation.step_comparison import compare_steps, format_comparison
 
     if cloud is not None and cloud.exists():
-        step3 = {k: v for k, v in evaluate_files(cloud, reference, mesh=mesh, trajectory=trajectory, truth=truth,
+        step3 = {k: v for k, v in evaluate_files(cloud, reference, trajectory=trajectory, truth=truth,
                                                   out=out).items() if k != "text"}  # fmt: skip
     else:
         step3 = {"trajectory": evaluate_trajectory(trajectory, truth).summary}

@@ -151,6 +151,37 @@ def test_reference_cloud_plus_truth_mesh(data: Path, capsys: pytest.CaptureFixtu
     assert "already a mesh" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("reference", ["ref.laz", "scene.ply"])
+def test_a_prepared_reference_evaluates_a_second_cloud_like_a_fresh_read(data: Path, tmp_path: Path,
+                                                                         reference: str) -> None:  # fmt: skip
+    from kls_fusion.commands.evaluate import evaluate_files, prepare_reference
+    from kls_fusion.errors import ConfigError, DataError
+
+    mesh = data / "scene.ply" if reference == "ref.laz" else None
+    ev = read_cloud(data / "cloud.laz").xyz
+    write_cloud(tmp_path / "second.laz", ev + [0.0, 0.0, 0.02], crs=CloudCRS(origin_lla=ORIGIN))
+    ref = prepare_reference(data / reference, data / "cloud.laz", mesh=mesh)
+    for cloud in (data / "cloud.laz", tmp_path / "second.laz"):
+        fresh = evaluate_files(cloud, data / reference, mesh=mesh)
+        again = evaluate_files(cloud, ref)
+        for table in ("accuracy", "mesh", "precision"):
+            if table in fresh:
+                assert again[table]["stats"] == fresh[table]["stats"], (cloud.name, table)
+        assert again["inputs"] == fresh["inputs"]
+    # the second cloud is 2 cm higher on the horizontal surfaces (108 of 160 m^2)
+    second = evaluate_files(tmp_path / "second.laz", ref)
+    first = evaluate_files(data / "cloud.laz", ref)
+    key = "mesh" if "mesh" in first else "accuracy"
+    shift = second[key]["stats"]["5-95"]["mean"] - first[key]["stats"]["5-95"]["mean"]
+    assert shift == pytest.approx(0.02 * 108 / 160, abs=3e-3)
+    with pytest.raises(ConfigError, match="voxel 0.25"):
+        evaluate_files(data / "cloud.laz", ref, voxel=0.5)
+    with pytest.raises(ConfigError, match="holds its mesh"):
+        evaluate_files(data / "cloud.laz", ref, mesh=data / "scene.ply")
+    with pytest.raises(DataError, match="does not overlap"):
+        evaluate_files(data / "far.laz", ref)
+
+
 def test_nan_points_are_reported(data: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["evaluate", "--cloud", str(data / "nan.ply"), "--reference", str(data / "ref.laz")]) == 0
     assert "NaN points dropped" in capsys.readouterr().out
