@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import typing
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -134,7 +135,6 @@ class LidarConfig:
     time_field: str = ""  # empty = detect
     min_range: float = 1.0
     max_range: float = 80.0
-    range_noise: float = 0.005  # m, 1-sigma
     beam_divergence: float = 0.35e-3  # rad, full angle
     segment: str = "half"  # half | full head rotation per segment
     segment_static_window_s: float = 1.2  # segment length while the head does not rotate (or no encoder)
@@ -368,9 +368,20 @@ def _convert(key: str, value: Any, annotation: Any) -> Any:
     raise ConfigError(f"config key '{key}': unsupported type {annotation!r}")  # pragma: no cover
 
 
+# keys of earlier versions that no longer do anything: accepted with a warning so that older files load
+RETIRED_KEYS = {
+    "lidar.range_noise": "the plane features' covariances come from their own points' scatter (PCA) and the "
+                         "laser footprint, not from a stated range noise",
+}
+
+
 def _build(cls: type, data: Any, prefix: str) -> Any:
     if not isinstance(data, dict):
         raise ConfigError(f"config key '{prefix.rstrip('.') or ROOT_KEY}': expected a mapping, got {data!r}")
+    for name in [n for n in data if prefix + str(n) in RETIRED_KEYS]:
+        warnings.warn(f"config key '{prefix}{name}' is not used and was ignored: {RETIRED_KEYS[prefix + name]}",
+                      stacklevel=2)
+        data = {k: v for k, v in data.items() if k != name}
     hints = typing.get_type_hints(cls)
     names = {f.name for f in dataclasses.fields(cls)}
     unknown = sorted(set(data) - names)

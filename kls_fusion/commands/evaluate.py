@@ -16,8 +16,11 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import sys
+import time
 from dataclasses import dataclass
 from pathlib import Path
+from collections.abc import Iterable, Iterator
 from typing import Any
 
 import numpy as np
@@ -129,6 +132,7 @@ def prepare_reference(
     from kls_fusion.io.clouds import is_mesh_file, read_cloud_info, read_mesh
 
     cloud, reference = Path(cloud), Path(reference)
+    t0 = time.perf_counter()
     info = _cloud_info(cloud)
     is_mesh = is_mesh_file(reference)
     if is_mesh and mesh is not None:
@@ -174,12 +178,26 @@ def prepare_reference(
     else:
         planes = build_voxel_planes(reference, voxel=voxel, min_points=min_points, viewpoints=viewpoints)
     ref.mesh_dist, ref.planes = mesh_dist, planes
+    what = [f"{len(planes)} voxel planes" if planes is not None else "no voxel planes"]
+    what += [f"mesh {mesh_path.name} ({len(truth_mesh.triangles)} triangles)"] if truth_mesh is not None else []
+    print(f"[evaluate] reference {reference.name} prepared: {', '.join(what)}, {time.perf_counter() - t0:.1f} s",
+          file=sys.stderr, flush=True)
     return ref
 
 
 def viewpoints_of(trajectory: Any) -> np.ndarray:
     """Up to 20,000 positions of a trajectory (PoseSamples), towards which the planes are oriented."""
     return trajectory.p[:: max(1, len(trajectory) // 20_000)]
+
+
+def _counted(chunks: Iterable[Any], label: str, total: int) -> Iterator[Any]:
+    """The chunks of a pass over a cloud, with a progress bar (rate, ETA) on stderr."""
+    from kls_fusion.pipeline.progress import Progress
+
+    with Progress(label, total=max(total, 1), unit="pts") as bar:
+        for chunk in chunks:
+            yield chunk
+            bar.update(len(chunk))
 
 
 def _cloud_info(cloud: Path) -> Any:
@@ -273,7 +291,7 @@ def evaluate_files(
     mesh_parts: list[np.ndarray] = []
     planar_parts: list[np.ndarray] = []
     n_points = n_nan = 0
-    for xyz in iter_points(cloud):
+    for xyz in _counted(iter_points(cloud), "evaluate 1/2", info.count):
         n_points += len(xyz)
         n_nan += int(np.count_nonzero(~np.all(np.isfinite(xyz), axis=1)))
         own.add(xyz)
@@ -309,7 +327,7 @@ def evaluate_files(
                                                           max_distance, primary, accuracy, mesh_eval, info.crs)
     else:
         prec_dist = np.concatenate([plane_distances(own_planes, xyz, max_distance=max_distance)[0].astype(np.float32)
-                                    for xyz in iter_points(cloud)])  # fmt: skip
+                                    for xyz in _counted(iter_points(cloud), "evaluate 2/2", info.count)])  # fmt: skip
     precision = finish_evaluation(
         "precision", prec_dist, n_points, n_nan, max_distance=max_distance, n_planes=len(own_planes), voxel=voxel,
         min_points=min_points, bounds=own_planes.bounds, what="own planes",
@@ -390,7 +408,7 @@ def _precision_and_copy(cloud: Path, path: Path, own_planes: Any, max_distance: 
     start = 0
     writer = None
     try:
-        for part in iter_cloud_chunks(cloud):
+        for part in _counted(iter_cloud_chunks(cloud), "evaluate 2/2", len(primary.distances)):
             n = len(part)
             sl = slice(start, start + n)
             d_prec = plane_distances(own_planes, part.xyz, max_distance=max_distance)[0].astype(np.float32)

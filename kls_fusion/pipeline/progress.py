@@ -24,6 +24,7 @@ class Progress:
         self._t0 = time.perf_counter()
         self._last = 0.0
         self._last_decile = -1
+        self._printed = -1.0  # progress of the last line printed (non-terminal streams)
         self._tty = bool(getattr(self.stream, "isatty", lambda: False)())
 
     def __enter__(self) -> "Progress":
@@ -61,8 +62,8 @@ class Progress:
             self.stream.flush()
             return
         decile = int(10 * self.done / self.total)
-        if decile > self._last_decile or final:
-            self._last_decile = decile
+        if decile > self._last_decile or (final and self._printed != self.done):
+            self._last_decile, self._printed = decile, self.done
             self.stream.write(self._line() + "\n")
             self.stream.flush()
 

@@ -539,10 +539,7 @@ def nominal_config_dict(run: SimRun) -> dict[str, Any]:
             "delay_s": 0.0,
             "delay_sigma_s": 0.01,
         },
-        "lidar": {
-            "time_convention": st.time_convention,
-            "range_noise": float(st.range_noise),
-        },
+        "lidar": {"time_convention": st.time_convention},
         # wheeled platforms: the live smoother's motion constraint at the no-slip point p_ref
         # (p_base = p_ref + R_map_base l_ref_axis, so p_ref sits at -l_ref_axis in base axes)
         "live": {

@@ -134,3 +134,11 @@ def test_shipped_config_files_load(name: str) -> None:
     cfg = load_config(path)
     assert len(cfg.extrinsics.l_gnss) == 3
     assert cfg.topics.imu.startswith("/")
+
+
+def test_a_retired_key_loads_with_a_warning_naming_it() -> None:
+    with pytest.warns(UserWarning, match=r"'lidar.range_noise' is not used"):
+        cfg = config_from_dict({"lidar": {"range_noise": 0.005, "feature_voxel": 0.5}})
+    assert cfg.lidar.feature_voxel == 0.5 and not hasattr(cfg.lidar, "range_noise")
+    with pytest.raises(ConfigError, match="'lidar.range_nois'"):  # a typo is still an error
+        config_from_dict({"lidar": {"range_nois": 0.005}})
