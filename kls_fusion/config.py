@@ -168,7 +168,6 @@ class LidarConfig:
     plane_round_max_iterations: int = 3
     plane_reassociate_shift: float = 0.02  # m; re-associate when feature centres moved more (95th pct.) in a round; 0 = never
     plane_max_extent: float = 8.0  # m; object planes are cut into cubes of this size (curved terrain is planar only locally); 0 = no cut
-    output_voxel: float = 0.0  # m, 0 = keep every point
     feature_max_points: int = 200000  # per segment: denser segments are thinned evenly for plane features (the cloud keeps all)
     trajectory_sample_hz: float = 1000.0  # dense pose grid the points are georeferenced through
     # processes for the per-segment plane features (step 5) and the final cloud (step 7); the
@@ -372,6 +371,7 @@ def _convert(key: str, value: Any, annotation: Any) -> Any:
 RETIRED_KEYS = {
     "lidar.range_noise": "the plane features' covariances come from their own points' scatter (PCA) and the "
                          "laser footprint, not from a stated range noise",
+    "lidar.output_voxel": "the final cloud keeps every point (thin it downstream, e.g. in CloudCompare or PDAL)",
 }
 
 

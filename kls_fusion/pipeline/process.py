@@ -37,8 +37,8 @@ STEP_SECTIONS: dict[str, tuple[str, ...]] = {
 }
 # result formats beyond the first (features 2: with the extraction trajectory rotation)
 STEP_FORMATS: dict[str, int] = {"features": 2}
-# keys of a step's sections that only later steps read (association, plane rounds, cloud voxel)
-STEP_UNUSED: dict[str, tuple[str, ...]] = {"features": ("lidar.match_", "lidar.plane_", "lidar.output_")}
+# keys of a step's sections that only later steps read (association, plane rounds)
+STEP_UNUSED: dict[str, tuple[str, ...]] = {"features": ("lidar.match_", "lidar.plane_")}
 
 
 @dataclass

@@ -140,5 +140,7 @@ def test_a_retired_key_loads_with_a_warning_naming_it() -> None:
     with pytest.warns(UserWarning, match=r"'lidar.range_noise' is not used"):
         cfg = config_from_dict({"lidar": {"range_noise": 0.005, "feature_voxel": 0.5}})
     assert cfg.lidar.feature_voxel == 0.5 and not hasattr(cfg.lidar, "range_noise")
+    with pytest.warns(UserWarning, match=r"'lidar.output_voxel' is not used.*keeps every point"):
+        config_from_dict({"lidar": {"output_voxel": 0.05}})
     with pytest.raises(ConfigError, match="'lidar.range_nois'"):  # a typo is still an error
         config_from_dict({"lidar": {"range_nois": 0.005}})

@@ -73,7 +73,7 @@ def test_a_later_steps_setting_in_the_same_section_leaves_the_fingerprint(tmp_pa
     later = dataclasses.replace(cfg, lidar=dataclasses.replace(cfg.lidar, plane_round_max_iterations=2,
                                                                match_max_distance=0.3))
     mine = dataclasses.replace(cfg, lidar=dataclasses.replace(cfg.lidar, feature_voxel=0.5))
-    unused = ("lidar.match_", "lidar.plane_", "lidar.output_")
+    unused = ("lidar.match_", "lidar.plane_")
     fp = {name: Workspace(tmp_path / name, bag, c, resume=True).fingerprint("features", ("lidar",), 2, unused)
           for name, c in (("default", cfg), ("later", later), ("mine", mine))}
     assert fp["default"] == fp["later"] != fp["mine"]
