@@ -578,6 +578,12 @@ def adjust_joint(
         entry["n_rejected"] = int(n_before - len(assoc))
         total_rejected += entry["n_rejected"]
         outer.append(entry)
+        # what the next round does not need goes before it builds and solves its problem: this
+        # round's evaluation (Jacobian), information matrix and factor and, unless continued, the
+        # problem (with them alive the second round's peak was 1.5x the first's)
+        res_k = None
+        if cont is None:
+            prob = block = setup.problem = None
         k += 1
         if not reassociated and entry["n_rejected"] == 0:
             n_rounds = k + 1  # nothing changed: the next solve is the last
