@@ -9,7 +9,9 @@ import argparse
 import importlib
 import sys
 import textwrap
+import warnings
 from collections.abc import Sequence
+from typing import TextIO
 
 PLATFORMS = ("car", "bike", "foot")
 STEPS = ("kalman", "gnss_imu", "georeference", "features", "joint", "cloud")
@@ -110,14 +112,22 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _show_warning(message: Warning | str, category: type[Warning], filename: str, lineno: int,
+                  file: TextIO | None = None, line: str | None = None) -> None:
+    print(textwrap.fill(f"kls-fusion: warning: {message}", width=100), file=sys.stderr)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     from kls_fusion.errors import KlsError
 
     try:
-        module = importlib.import_module(f"kls_fusion.commands.{args.command}")
-        return int(module.run(args) or 0)
+        with warnings.catch_warnings():
+            if not args.debug:  # one line naming what is wrong, not the source line that warned
+                warnings.showwarning = _show_warning
+            module = importlib.import_module(f"kls_fusion.commands.{args.command}")
+            return int(module.run(args) or 0)
     except KlsError as exc:
         if args.debug:
             raise

@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from kls_fusion.config import Config
+from kls_fusion.errors import BagError
 
 
 def _json_default(obj: Any) -> Any:
@@ -40,6 +41,8 @@ def write_json(path: Path, data: Any) -> None:
 def bag_fingerprint(bag: Path) -> str:
     """Size and modification time of every file of a bag (a folder or a single file)."""
     bag = Path(bag)
+    if not bag.exists():
+        raise BagError(f"bag {bag} does not exist")
     files = sorted(p for p in bag.rglob("*") if p.is_file()) if bag.is_dir() else [bag]
     h = hashlib.sha256()
     for p in files:
@@ -55,11 +58,11 @@ class Workspace:
     """Step folders under ``out`` with fingerprints for resuming."""
 
     def __init__(self, out: str | Path, bag: str | Path, cfg: Config, resume: bool) -> None:
+        self._chain = bag_fingerprint(Path(bag))  # first: a missing bag leaves no output folder behind
         self.out = Path(out)
         self.out.mkdir(parents=True, exist_ok=True)
         self.cfg = cfg
         self.resume = resume
-        self._chain = bag_fingerprint(Path(bag))
         self.timings: dict[str, float] = {}
         self.reused: list[str] = []
 

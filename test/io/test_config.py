@@ -144,3 +144,15 @@ def test_a_retired_key_loads_with_a_warning_naming_it() -> None:
         config_from_dict({"lidar": {"output_voxel": 0.05}})
     with pytest.raises(ConfigError, match="'lidar.range_nois'"):  # a typo is still an error
         config_from_dict({"lidar": {"range_nois": 0.005}})
+
+
+def test_the_cli_prints_a_retired_key_as_one_warning_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from kls_fusion.cli import main
+
+    cfg = tmp_path / "old.yaml"
+    cfg.write_text("kls_fusion:\n  ros__parameters:\n    lidar:\n      range_noise: 0.005\n")
+    assert main(["process", str(tmp_path / "no_bag"), "--config", str(cfg), "--out", str(tmp_path / "o")]) == 1
+    err = " ".join(capsys.readouterr().err.split())  # the messages are wrapped at 100 columns
+    assert err.count("kls-fusion: warning: config key 'lidar.range_noise' is not used") == 1
+    assert "_build(" not in err and "UserWarning" not in err  # no source line, no category
+    assert f"error: bag {tmp_path / 'no_bag'} does not exist" in err and not (tmp_path / "o").exists()
