@@ -64,11 +64,7 @@ def replay_bag(bag: str | Path, cfg: Config, out_dir: str | Path, *, chunk: int 
     from msg_adapters.raw import frame_angles_from_raw, imu_from_raw
 
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    dump_config(cfg, out / "config.yaml")
     tp = cfg.topics
-    engine = LiveEngine(cfg, auto_update=False)
-    tum = _TumWriter(out / "trajectory.tum")
     per_imu = array("d")
     keyframes: list[Any] = []
     last_t = [-(2**62)]
@@ -82,6 +78,11 @@ def replay_bag(bag: str | Path, cfg: Config, out_dir: str | Path, *, chunk: int 
         reader.require(tp.imu, "sensor_msgs/msg/Imu")
         reader.require(tp.gnss, "sensor_msgs/msg/NavSatFix")
         names = [tp.imu, tp.gnss] + ([tp.frame_angle] if tp.frame_angle in reader.topics else [])
+        # the bag opened and holds the topics: only now is anything written
+        out.mkdir(parents=True, exist_ok=True)
+        dump_config(cfg, out / "config.yaml")
+        engine = LiveEngine(cfg, auto_update=False)
+        tum = _TumWriter(out / "trajectory.tum")
 
         def feed(buf: list[tuple[str, int, Any]]) -> None:
             if not buf:
