@@ -166,6 +166,10 @@ class LidarConfig:
     # outlier rejection; the robust loss makes LM converge linearly, so full convergence there is wasted:
     # on the full car run the 4th and 5th iterations of a round changed the cost by 0.2 %, 0.1 %)
     plane_round_max_iterations: int = 3
+    # variance components of the plane constraints (opt-in): after each round but the last, the
+    # mean square of the inliers' whitened offset and tilt residuals scale the next round's sigmas
+    # of each component (reported as lidar.variance_factors)
+    plane_variance_components: bool = False
     plane_reassociate_shift: float = 0.02  # m; re-associate when feature centres moved more (95th pct.) in a round; 0 = never
     plane_max_extent: float = 8.0  # m; object planes are cut into cubes of this size (curved terrain is planar only locally); 0 = no cut
     feature_max_points: int = 200000  # per segment: denser segments are thinned evenly for plane features (the cloud keeps all)

@@ -326,13 +326,14 @@ def _problem_of(params: Any, residuals: Any) -> Problem:
 
 def _with_planes(base: Problem, model: TrajectoryModel, feats: PlaneFeatures, assoc: PlaneAssociation,
                  plane_prm: np.ndarray, loss: RobustLoss | None,
-                 knot_margin: float = 0.05) -> tuple[Problem, PlaneBlock | None]:
+                 knot_margin: float = 0.05, factors: tuple[float, float] = (1.0, 1.0)) -> tuple[Problem, PlaneBlock | None]:
     """A problem with base's blocks (shared objects) plus the planes and plane constraints of ``assoc``
-    (``knot_margin``: see :class:`~kls_fusion.estimation.trajectory.StickyWindows`)."""
+    (``knot_margin``: see :class:`~kls_fusion.estimation.trajectory.StickyWindows`; ``factors``: the
+    offset and tilt sigmas' variance factors)."""
     prob = _problem_of(base.params.values(), base.residuals)
     if len(assoc) == 0:
         return prob, None
-    rows = PlaneRows.from_association(feats, assoc)
+    rows = PlaneRows.from_association(feats, assoc).scaled(*factors)
     P = len(assoc.planes)
     t = model.spline_time(model.seconds(rows.t_ns), base.params)
     t_plane = np.bincount(rows.plane, weights=t, minlength=P) / np.maximum(np.bincount(rows.plane, minlength=P), 1)
@@ -368,6 +369,15 @@ def _whitened(model: TrajectoryModel, params: Mapping[str, ParameterBlock], rows
     rw = evaluate_plane_rows(rows, R, p, M, lever, plane_prm, whiten=True, jacobians=False, v_map_imu=v).r
     raw = evaluate_plane_rows(rows, R, p, M, lever, plane_prm, whiten=False, jacobians=False, v_map_imu=v).r
     return rw, raw
+
+
+def _variance_factors(rw: np.ndarray, k_sigma: float) -> tuple[float, float]:
+    """(offset, tilt) sigma factors from whitened plane residuals (K, 3): the root mean square of
+    each component over the rows whose components are all within ``k_sigma`` (the inliers)."""
+    inl = np.all(np.abs(rw) < k_sigma, axis=1)
+    if np.count_nonzero(inl) < 10:
+        return 1.0, 1.0
+    return float(np.sqrt(np.mean(rw[inl, 0] ** 2))), float(np.sqrt(np.mean(rw[inl, 1:] ** 2)))
 
 
 def _carry(plane_prm: np.ndarray, plane_map: np.ndarray, n_new: int) -> np.ndarray:
@@ -523,6 +533,7 @@ def adjust_joint(
     # dropped, the planes left without support held by a weak prior, the unknowns (and with them
     # the normal matrix's pattern and its symbolic analysis) unchanged
     cont: tuple[Problem, PlaneBlock, Any] | None = None
+    factors = (1.0, 1.0)  # variance factors of the offset and the tilt sigmas (lidar.plane_variance_components)
     k = 0
     while True:
         last = k >= n_rounds - 1
@@ -532,7 +543,8 @@ def adjust_joint(
             # their nearer side so that the pattern survives the move (each new pattern costs a
             # symbolic analysis, ~15 s there); later rounds move it by microseconds
             prob, block = _with_planes(base, model, feats, assoc, plane_prm, loss,
-                                       knot_margin=_FIRST_ROUND_KNOT_MARGIN if k == 0 else _KNOT_MARGIN)
+                                       knot_margin=_FIRST_ROUND_KNOT_MARGIN if k == 0 else _KNOT_MARGIN,
+                                       factors=factors)
             alive = np.ones(len(assoc.planes), bool)  # the problem's planes still in the association
             factorizer = None
         else:
@@ -567,13 +579,18 @@ def adjust_joint(
         entry["reassociated"] = bool(reassociated)
         n_before = len(assoc)
         if n_before:
-            rw, _ = _whitened(model, params, PlaneRows.from_association(feats, assoc), plane_prm)
+            rw, _ = _whitened(model, params, PlaneRows.from_association(feats, assoc).scaled(*factors), plane_prm)
             assoc, plane_map, kept = reject_outliers(assoc, feats, rw, k_sigma=lcfg.plane_reject_sigma,
                                                      min_segments=lcfg.match_min_segments)
             plane_prm = _carry(plane_prm, plane_map, len(assoc.planes))
+            change = (1.0, 1.0)
+            if lcfg.plane_variance_components:
+                change = _variance_factors(rw, lcfg.plane_reject_sigma)
+                factors = (factors[0] * change[0], factors[1] * change[1])
+                entry["variance_factors"] = list(factors)
             if not reassociated and block is not None and len(assoc):
                 alive[np.flatnonzero(alive)[plane_map < 0]] = False
-                block = block.select(kept)
+                block = block.select(kept).scaled(*change)
                 cont = (_without_rows(prob, block, alive), block, res_k.factorizer)
         entry["n_rejected"] = int(n_before - len(assoc))
         total_rejected += entry["n_rejected"]
@@ -593,6 +610,7 @@ def adjust_joint(
         plane_prm = final[PLANES].value[alive].copy()
     summary_l, planes = _lidar_summary(model, final, feats, assoc, plane_prm, lcfg.plane_reject_sigma)
     lidar_report = {
+        "variance_factors": {"offset": factors[0], "tilt": factors[1]},
         "n_features": int(len(features)),
         "n_features_outside_range": n_outside,
         "n_features_associated": int(np.unique(assoc.feature).shape[0]),

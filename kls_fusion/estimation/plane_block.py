@@ -99,6 +99,17 @@ class PlaneBlock:
         out._windows = {key: w.select(keep) for key, w in self._windows.items()}
         return out
 
+    def scaled(self, f_offset: float, f_tilt: float) -> "PlaneBlock":
+        """The block with its offset rows' sigma times ``f_offset`` and its tilt rows' times ``f_tilt``
+        (the whitening is block diagonal: offset, then the two tilts); pattern and windows kept."""
+        W = self.whitening.copy()
+        W[:, 0, :] /= f_offset
+        W[:, 1:, :] /= f_tilt
+        out = PlaneBlock(self.model, self.rows.scaled(f_offset, f_tilt), W, self.loss, self.name,
+                         knot_margin=self._windows[POSITION].margin)
+        out._windows = self._windows
+        return out
+
     # ------------------------------------------------------------------ state helpers
 
     def trajectory(self, params: Mapping[str, ParameterBlock], *, derivatives: int = 0,

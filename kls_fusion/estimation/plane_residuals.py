@@ -90,6 +90,13 @@ class PlaneRows:
         return PlaneRows(**{f.name: None if getattr(self, f.name) is None else getattr(self, f.name)[keep]
                             for f in dataclasses.fields(self)})
 
+    def scaled(self, f_offset: float, f_tilt: float) -> PlaneRows:
+        """The rows with their offset sigma times ``f_offset`` and their normal covariance times
+        ``f_tilt``^2 (variance factors of the two components, see ``lidar.plane_variance_components``)."""
+        if f_offset == 1.0 and f_tilt == 1.0:
+            return self
+        return dataclasses.replace(self, sigma_d=self.sigma_d * f_offset, cov_n_scanner=self.cov_n_scanner * f_tilt**2)
+
     @property
     def mount_terms(self) -> tuple[np.ndarray, ...] | None:
         """(sensitivity, M_, l_, R_, v_extraction) for :func:`plane_residuals`, or None (rigid model)."""

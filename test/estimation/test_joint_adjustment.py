@@ -58,9 +58,11 @@ def _scene() -> list[tuple[np.ndarray, np.ndarray]]:
 
 def make_features(ds: Dataset, M: np.ndarray, lever: np.ndarray, *, seg_len: float = 1.2, per_seg: int = 80,
                   r_min: float = 2.5, r_max: float = 15.0, max_incidence_deg: float = 70.0, seed: int = 0,
-                  outlier_fraction: float = 0.0) -> tuple[PlaneFeatures, np.ndarray]:
+                  outlier_fraction: float = 0.0, noise_scale: tuple[float, float] = (1.0, 1.0),
+                  ) -> tuple[PlaneFeatures, np.ndarray]:
     """Features (scanner frame, physical times) of patches within range of each segment's
-    mid pose; returns them and a bool mask of the injected outliers."""
+    mid pose; returns them and a bool mask of the injected outliers.  ``noise_scale``: the
+    offset and tilt noise actually added, in units of the sigmas the features claim."""
     rng = np.random.default_rng(seed)
     T = (ds.imu.t_ns[-1] - ds.imu.t_ns[0]) * 1e-9 - ds.delay_s
     scene = _scene()
@@ -95,8 +97,10 @@ def make_features(ds: Dataset, M: np.ndarray, lever: np.ndarray, *, seg_len: flo
     fp = footprint_sigma(c_s, n_s, 0.35e-3)
     sigma_d = np.sqrt(l3 / n_pts + fp**2)
     sigma_t = np.sqrt(l3[:, None] / n_pts[:, None] / ev[:, :2])
-    c_s = c_s + n_s * (rng.normal(size=m) * sigma_d)[:, None]
-    n_s = _unit(n_s + e1 * (rng.normal(size=m) * sigma_t[:, 0])[:, None] + e2 * (rng.normal(size=m) * sigma_t[:, 1])[:, None])
+    k_d, k_t = noise_scale
+    c_s = c_s + n_s * (rng.normal(size=m) * k_d * sigma_d)[:, None]
+    n_s = _unit(n_s + e1 * (rng.normal(size=m) * k_t * sigma_t[:, 0])[:, None]
+                + e2 * (rng.normal(size=m) * k_t * sigma_t[:, 1])[:, None])
     outlier = np.zeros(m, bool)
     k = rng.choice(m, int(round(outlier_fraction * m)), replace=False)
     outlier[k] = True
@@ -241,3 +245,18 @@ def test_without_correspondences_the_calibration_stays_at_its_prior() -> None:
     # the trajectory is the GNSS/IMU one
     t = np.array([j.time_range_ns()[0] + 1_000_000_000])
     np.testing.assert_allclose(j.poses(t).p, step3.poses(t).p, atol=2e-3)
+
+
+def test_variance_components_find_misstated_feature_sigmas(run: dict) -> None:
+    """Features whose offsets are twice as good and whose tilts 1.6x worse than they claim: with
+    lidar.plane_variance_components the rounds estimate both factors, the fit's whitened residuals
+    come out near 1 and the default run reports the factors as 1."""
+    ds, cfg = run["ds"], run["cfg"]
+    F, _ = make_features(ds, run["M_true"], L_TRUE, seed=3, noise_scale=(0.5, 1.6))
+    vcfg = replace(cfg, lidar={"plane_variance_components": True, "plane_reassociate_shift": 0.0})
+    res = adjust_joint(ds.imu, ds.epochs, F, vcfg, ds.frame, run["step3"])
+    f = res.lidar_report["variance_factors"]
+    assert 0.35 < f["offset"] < 0.6 and 1.3 < f["tilt"] < 1.75, f  # below 0.5 and 1.6: the fit absorbs a part
+    assert run["joint"].lidar_report["variance_factors"] == {"offset": 1.0, "tilt": 1.0}
+    rounds = [r for r in res.outer if "variance_factors" in r]
+    assert rounds and rounds[-1]["variance_factors"] == [f["offset"], f["tilt"]]
