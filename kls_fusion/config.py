@@ -166,9 +166,10 @@ class LidarConfig:
     # outlier rejection; the robust loss makes LM converge linearly, so full convergence there is wasted:
     # on the full car run the 4th and 5th iterations of a round changed the cost by 0.2 %, 0.1 %)
     plane_round_max_iterations: int = 3
-    # variance components of the plane constraints (opt-in): after each round but the last, the
-    # mean square of the inliers' whitened offset and tilt residuals scale the next round's sigmas
-    # of each component (reported as lidar.variance_factors)
+    # variance components of the plane constraints (opt-in): after the first round, the root mean
+    # square of the inliers' whitened offset and tilt residuals scale the later rounds' sigmas of each
+    # component (reported as lidar.variance_factors); estimated once, as a change in a later round
+    # left the final round a long linear tail (full car: step 6 455 s instead of 258 s)
     plane_variance_components: bool = False
     plane_reassociate_shift: float = 0.02  # m; re-associate when feature centres moved more (95th pct.) in a round; 0 = never
     plane_max_extent: float = 8.0  # m; object planes are cut into cubes of this size (curved terrain is planar only locally); 0 = no cut

@@ -584,7 +584,7 @@ def adjust_joint(
                                                      min_segments=lcfg.match_min_segments)
             plane_prm = _carry(plane_prm, plane_map, len(assoc.planes))
             change = (1.0, 1.0)
-            if lcfg.plane_variance_components:
+            if lcfg.plane_variance_components and k == 0:  # once: later changes leave the final round a linear tail
                 change = _variance_factors(rw, lcfg.plane_reject_sigma)
                 factors = (factors[0] * change[0], factors[1] * change[1])
                 entry["variance_factors"] = list(factors)
