@@ -583,14 +583,13 @@ def adjust_joint(
             assoc, plane_map, kept = reject_outliers(assoc, feats, rw, k_sigma=lcfg.plane_reject_sigma,
                                                      min_segments=lcfg.match_min_segments)
             plane_prm = _carry(plane_prm, plane_map, len(assoc.planes))
-            change = (1.0, 1.0)
+            rescale = (1.0, 1.0)  # of the continued block's rows (a new problem takes ``factors``)
             if lcfg.plane_variance_components and k == 0:  # once: later changes leave the final round a linear tail
-                change = _variance_factors(rw, lcfg.plane_reject_sigma)
-                factors = (factors[0] * change[0], factors[1] * change[1])
+                factors = rescale = _variance_factors(rw, lcfg.plane_reject_sigma)  # rw whitened with factors 1
                 entry["variance_factors"] = list(factors)
             if not reassociated and block is not None and len(assoc):
                 alive[np.flatnonzero(alive)[plane_map < 0]] = False
-                block = block.select(kept).scaled(*change)
+                block = block.select(kept).scaled(*rescale)
                 cont = (_without_rows(prob, block, alive), block, res_k.factorizer)
         entry["n_rejected"] = int(n_before - len(assoc))
         total_rejected += entry["n_rejected"]

@@ -102,12 +102,15 @@ class PlaneBlock:
     def scaled(self, f_offset: float, f_tilt: float) -> "PlaneBlock":
         """The block with its offset rows' sigma times ``f_offset`` and its tilt rows' times ``f_tilt``
         (the whitening is block diagonal: offset, then the two tilts); pattern and windows kept."""
+        if f_offset == 1.0 and f_tilt == 1.0:
+            return self
         W = self.whitening.copy()
         W[:, 0, :] /= f_offset
         W[:, 1:, :] /= f_tilt
         out = PlaneBlock(self.model, self.rows.scaled(f_offset, f_tilt), W, self.loss, self.name,
                          knot_margin=self._windows[POSITION].margin)
-        out._windows = self._windows
+        every = np.ones(len(self.rows), bool)
+        out._windows = {key: w.select(every) for key, w in self._windows.items()}  # copies, not shared state
         return out
 
     # ------------------------------------------------------------------ state helpers

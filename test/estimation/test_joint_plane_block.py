@@ -264,3 +264,24 @@ def test_tile_planes_cuts_a_curved_surface_into_planar_pieces() -> None:
     np.testing.assert_allclose(np.cross(P.k1, P.k2), P.n0, atol=1e-12)
     assert np.all(np.diff(tiled.plane) >= 0)  # rows sorted by plane, as PlaneAssociation promises
     assert tile_planes(one, feats, c_map, n_map, 0.0, 2) is one  # 0 = no cut
+
+
+def test_plane_block_scaled_divides_offset_and_tilt_rows_by_their_factors() -> None:
+    """Variance factors (lidar.plane_variance_components): the offset row over f_offset, the tilt rows
+    over f_tilt, in residuals and Jacobian values alike, in the same columns; factors 1 give the block."""
+    model, params = _model_params(3, "imu")
+    rows = _rows(model, 12, 4)
+    block = PlaneBlock(model, rows, PlaneBlock.whitening_at(model, rows, params), None)
+    assert block.scaled(1.0, 1.0) is block
+    full = block.linearize(params, jacobians=True)
+    out = block.scaled(0.5, 2.0)
+    lin = out.linearize(params, jacobians=True)
+    scale = np.array([1 / 0.5, 1 / 2.0, 1 / 2.0])
+    np.testing.assert_allclose(lin.r.reshape(-1, 3), full.r.reshape(-1, 3) * scale)
+    np.testing.assert_allclose(out.rows.sigma_d, rows.sigma_d * 0.5)
+    np.testing.assert_allclose(out.rows.cov_n_scanner, rows.cov_n_scanner * 4.0)
+    for bs, bf in zip(lin.blocks, full.blocks):
+        np.testing.assert_array_equal(bs.cols, bf.cols)
+        # (entries of 1e-100 hold the sparsity pattern; they are not scaled)
+        np.testing.assert_allclose(bs.vals.reshape(12, 3, -1), bf.vals.reshape(12, 3, -1) * scale[None, :, None],
+                                   atol=1e-90)
