@@ -1,7 +1,8 @@
 """``kls-fusion`` command line: the parsers only; each subcommand runs ``kls_fusion.commands.<name>.run``.
 
 Heavy imports happen inside the commands.  Every :class:`~kls_fusion.errors.KlsError`
-is caught here and printed as one paragraph (exit code 1); ``--debug`` shows the traceback.
+is caught here and printed as one paragraph; the exit code is the error's (``kls_fusion.errors``:
+1 bad input, 3 quality control failed, 4 output folder in use); ``--debug`` shows the traceback.
 """
 from __future__ import annotations
 
@@ -120,7 +121,7 @@ def _show_warning(message: Warning | str, category: type[Warning], filename: str
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    from kls_fusion.errors import KlsError
+    from kls_fusion.errors import EXIT_INTERRUPTED, KlsError
 
     try:
         with warnings.catch_warnings():
@@ -132,10 +133,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.debug:
             raise
         print(textwrap.fill(f"kls-fusion {args.command}: error: {exc}", width=100), file=sys.stderr)
-        return 1
+        return exc.exit_code
     except KeyboardInterrupt:
         print(f"kls-fusion {args.command}: interrupted", file=sys.stderr)
-        return 130
+        return EXIT_INTERRUPTED
 
 
 if __name__ == "__main__":  # pragma: no cover

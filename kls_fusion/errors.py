@@ -1,9 +1,30 @@
-"""The package's exceptions: one base class, caught once at the CLI boundary."""
+"""The package's exceptions: one base class, caught once at the CLI boundary.
+
+Each class carries the exit code the command line ends with (documented in the README):
+
+====  ==========================================================================
+0     success (a run that succeeds says how good it is: its ``quality`` section)
+1     bad input, bad config, unusable data (:class:`KlsError` and most subclasses)
+2     command-line usage error (argparse)
+3     quality control failed (:class:`QualityError`): results were written but are not trustworthy
+4     the output folder belongs to another run or holds other results (:class:`OutputError`)
+130   interrupted (Ctrl-C / SIGINT); the output folder says ``interrupted``
+====  ==========================================================================
+"""
 from __future__ import annotations
+
+EXIT_OK = 0
+EXIT_ERROR = 1
+EXIT_USAGE = 2
+EXIT_QUALITY = 3
+EXIT_OUTPUT = 4
+EXIT_INTERRUPTED = 130
 
 
 class KlsError(Exception):
     """Base class of every error kls_fusion raises on purpose (bad input, bad config, ...)."""
+
+    exit_code = EXIT_ERROR
 
 
 class ConfigError(KlsError):
@@ -24,3 +45,15 @@ class DataError(KlsError):
 
 class EstimationError(KlsError):
     """An estimation step cannot produce a trustworthy result."""
+
+
+class QualityError(KlsError):
+    """Quality control failed: the results exist but cannot be trusted (the reasons name the checks)."""
+
+    exit_code = EXIT_QUALITY
+
+
+class OutputError(KlsError):
+    """The output folder cannot be used: not writable, locked by another run, or holding other results."""
+
+    exit_code = EXIT_OUTPUT
