@@ -19,9 +19,10 @@ def normal_gravity(lat_rad: np.ndarray, h: np.ndarray) -> np.ndarray:
     s2 = np.sin(lat_rad) ** 2
     g0 = 9.7803253359 * (1.0 + 0.00193185265241 * s2) / np.sqrt(1.0 - 0.00669437999013 * s2)
     h = np.asarray(h, dtype=float)
-    return g0 * (
+    out: np.ndarray = g0 * (
         1.0 - 2.0 * h / A_WGS84 * (1.0 + F_WGS84 + _M - 2.0 * F_WGS84 * s2) + 3.0 * h * h / A_WGS84**2
     )
+    return out
 
 
 def radii(lat_rad: float) -> tuple[float, float]:
@@ -33,7 +34,8 @@ def radii(lat_rad: float) -> tuple[float, float]:
 
 def earth_rate_enu(lat0_rad: float) -> np.ndarray:
     """Earth rotation rate (3,) rad/s expressed in the ENU frame at latitude lat0."""
-    return OMEGA_EARTH * np.array([0.0, np.cos(lat0_rad), np.sin(lat0_rad)])
+    out: np.ndarray = OMEGA_EARTH * np.array([0.0, np.cos(lat0_rad), np.sin(lat0_rad)])
+    return out
 
 
 def gravity_enu(p_map: np.ndarray, origin_lla: np.ndarray) -> np.ndarray:
@@ -62,7 +64,8 @@ def gravity_enu(p_map: np.ndarray, origin_lla: np.ndarray) -> np.ndarray:
     up[:, 0] = up_ecef[:, 1]
     up[:, 1] = -sl0 * up_ecef[:, 0] + cl0 * up_ecef[:, 2]
     up[:, 2] = cl0 * up_ecef[:, 0] + sl0 * up_ecef[:, 2]
-    return -g[:, None] * up
+    out: np.ndarray = -g[:, None] * up
+    return out
 
 
 def specific_force(
@@ -70,9 +73,11 @@ def specific_force(
 ) -> np.ndarray:
     """f = R^T (a + 2 w_ie x v - g) in imu axes; R (n,3,3), v, a, g (n,3), w_ie (3,)."""
     rhs = a + 2.0 * np.cross(w_ie, v) - g
-    return np.einsum("nji,nj->ni", R_map_imu, rhs)
+    out: np.ndarray = np.einsum("nji,nj->ni", R_map_imu, rhs)
+    return out
 
 
 def angular_rate(R_map_imu: np.ndarray, omega_body: np.ndarray, w_ie: np.ndarray) -> np.ndarray:
     """omega = omega_body + R^T w_ie in imu axes (rad/s); R (n,3,3), omega_body (n,3)."""
-    return omega_body + np.einsum("nji,j->ni", R_map_imu, w_ie)
+    out: np.ndarray = omega_body + np.einsum("nji,j->ni", R_map_imu, w_ie)
+    return out

@@ -27,10 +27,11 @@ def hat(v: np.ndarray) -> np.ndarray:
 def vee(m: np.ndarray) -> np.ndarray:
     """Inverse of :func:`hat` (uses the antisymmetric part)."""
     m = np.asarray(m, dtype=float)
-    return 0.5 * np.stack(
+    out: np.ndarray = 0.5 * np.stack(
         [m[..., 2, 1] - m[..., 1, 2], m[..., 0, 2] - m[..., 2, 0], m[..., 1, 0] - m[..., 0, 1]],
         axis=-1,
     )
+    return out
 
 
 def _coeffs(theta: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -51,7 +52,8 @@ def exp(phi: np.ndarray) -> np.ndarray:
     a, b, _ = _coeffs(theta)
     K = hat(phi)
     eye = np.broadcast_to(np.eye(3), K.shape)
-    return eye + a[..., None, None] * K + b[..., None, None] * (K @ K)
+    out: np.ndarray = eye + a[..., None, None] * K + b[..., None, None] * (K @ K)
+    return out
 
 
 def log(R: np.ndarray) -> np.ndarray:
@@ -66,7 +68,8 @@ def right_jacobian(phi: np.ndarray) -> np.ndarray:
     _, b, c = _coeffs(theta)
     K = hat(phi)
     eye = np.broadcast_to(np.eye(3), K.shape)
-    return eye - b[..., None, None] * K + c[..., None, None] * (K @ K)
+    out: np.ndarray = eye - b[..., None, None] * K + c[..., None, None] * (K @ K)
+    return out
 
 
 def right_jacobian_inv(phi: np.ndarray) -> np.ndarray:
@@ -83,7 +86,8 @@ def right_jacobian_inv(phi: np.ndarray) -> np.ndarray:
     )
     K = hat(phi)
     eye = np.broadcast_to(np.eye(3), K.shape)
-    return eye + 0.5 * K + d[..., None, None] * (K @ K)
+    out: np.ndarray = eye + 0.5 * K + d[..., None, None] * (K @ K)
+    return out
 
 
 def left_jacobian(phi: np.ndarray) -> np.ndarray:
@@ -119,7 +123,8 @@ def quat_normalize(q: np.ndarray) -> np.ndarray:
     """Unit quaternions with w >= 0 (a canonical sign)."""
     q = np.asarray(q, dtype=float)
     q = q / np.linalg.norm(q, axis=-1, keepdims=True)
-    return np.where(q[..., 3:4] < 0.0, -q, q)
+    out: np.ndarray = np.where(q[..., 3:4] < 0.0, -q, q)
+    return out
 
 
 def rotvec_to_quat(phi: np.ndarray) -> np.ndarray:
@@ -143,7 +148,8 @@ def quat_to_rotvec(q: np.ndarray) -> np.ndarray:
     small = s < 1e-8
     ss = np.where(small, 1.0, s)
     scale = np.where(small, 2.0 / np.maximum(w, 1e-300) * (1.0 - s * s / (3.0 * w * w + 1e-300)), angle / ss)
-    return v * scale[..., None]
+    out: np.ndarray = v * scale[..., None]
+    return out
 
 
 def quat_to_matrix(q: np.ndarray) -> np.ndarray:
