@@ -47,68 +47,13 @@ from typing import Any, BinaryIO
 import numpy as np
 
 from kls_fusion.errors import ConfigError, DataError
+from kls_fusion.io.gps_time import adjusted_gps_to_unix_ns, unix_ns_to_adjusted_gps
 
 LAS_SCALE = 1e-4  # m, 0.1 mm resolution
 DEFAULT_CHUNK = 2_000_000
 _KLS_VLR_USER = "kls_fusion"
 _KLS_VLR_RECORD = 1
 _INT32_LIMIT = 2**31 - 1
-
-# GPS - UTC in seconds, effective from the given UTC date (Unix seconds); GPS epoch 1980-01-06.
-_GPS_EPOCH_UNIX_S = 315_964_800
-_LEAP_SECONDS_UNIX_S = np.array(
-    [
-        362_793_600,  # 1981-07-01
-        394_329_600,  # 1982-07-01
-        425_865_600,  # 1983-07-01
-        489_024_000,  # 1985-07-01
-        567_993_600,  # 1988-01-01
-        631_152_000,  # 1990-01-01
-        662_688_000,  # 1991-01-01
-        709_948_800,  # 1992-07-01
-        741_484_800,  # 1993-07-01
-        773_020_800,  # 1994-07-01
-        820_454_400,  # 1996-01-01
-        867_715_200,  # 1997-07-01
-        915_148_800,  # 1999-01-01
-        1_136_073_600,  # 2006-01-01
-        1_230_768_000,  # 2009-01-01
-        1_341_100_800,  # 2012-07-01
-        1_435_708_800,  # 2015-07-01
-        1_483_228_800,  # 2017-01-01
-    ],
-    dtype=np.int64,
-)
-
-
-# ------------------------------------------------------------------------------ time
-
-
-def unix_ns_to_adjusted_gps(t_ns: np.ndarray) -> np.ndarray:
-    """int64 Unix (UTC-based, ROS) nanoseconds (n,) -> Adjusted Standard GPS Time s (n,) float64.
-
-    Adjusted Standard GPS Time = GPS seconds since 1980-01-06 - 1e9; GPS runs ahead of UTC
-    by the leap seconds (18 s since 2017).  The integer part is formed exactly in int64, so
-    the result is exact to float64 rounding (about 6e-8 s for current dates).
-    """
-    t_ns = np.asarray(t_ns, dtype=np.int64)
-    leap = np.searchsorted(_LEAP_SECONDS_UNIX_S, t_ns // 1_000_000_000, side="right").astype(np.int64)
-    rel_ns = t_ns - (_GPS_EPOCH_UNIX_S + 1_000_000_000) * 1_000_000_000 + leap * 1_000_000_000
-    whole = rel_ns // 1_000_000_000
-    return whole.astype(np.float64) + (rel_ns - whole * 1_000_000_000).astype(np.float64) * 1e-9
-
-
-def adjusted_gps_to_unix_ns(gps_time: np.ndarray) -> np.ndarray:
-    """Inverse of :func:`unix_ns_to_adjusted_gps`: seconds (n,) -> int64 Unix ns (n,)."""
-    g = np.asarray(gps_time, dtype=np.float64)
-    whole = np.floor(g)
-    rel_ns = whole.astype(np.int64) * 1_000_000_000 + np.round((g - whole) * 1e9).astype(np.int64)
-    t_ns = rel_ns + (_GPS_EPOCH_UNIX_S + 1_000_000_000) * 1_000_000_000
-    # leap seconds counted at the GPS-time instant (GPS = UTC + leap)
-    leap_gps = _LEAP_SECONDS_UNIX_S + np.arange(1, len(_LEAP_SECONDS_UNIX_S) + 1)
-    leap = np.searchsorted(leap_gps, t_ns // 1_000_000_000, side="right").astype(np.int64)
-    return t_ns - leap * 1_000_000_000
-
 
 # ------------------------------------------------------------------------------ CRS
 

@@ -27,17 +27,11 @@ import numpy as np
 
 from kls_fusion.geometry import so3
 from kls_fusion.io.geodesy import LocalFrame
+from kls_fusion.io.gps_time import unix_ns_to_gps_seconds, unix_ns_to_gps_week
 from msg_adapters.containers import PoseSamples
 
-GPS_EPOCH_UNIX = 315964800
-GPS_LEAP_SECONDS = 18  # GPS - UTC since 2017-01-01
 _T_NED_ENU = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
 _T_FLU_FRD = np.diag([1.0, -1.0, -1.0])
-
-
-def unix_ns_to_gps_seconds(t_ns: np.ndarray) -> np.ndarray:
-    """ROS/Unix time (UTC, ns) -> GPS time in seconds since the GPS epoch (float64)."""
-    return (np.asarray(t_ns, dtype=np.int64) - GPS_EPOCH_UNIX * 10**9) * 1e-9 + GPS_LEAP_SECONDS
 
 
 def navigation_angles(poses: PoseSamples, frame: LocalFrame) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -95,7 +89,7 @@ def write_smrmsg(path: str | Path, t_ns: np.ndarray, sigma: np.ndarray) -> None:
     """Write the SBET accuracy file: sigma (n, 9) as returned by :func:`navigation_sigma`."""
     sigma = np.asarray(sigma, dtype=float)
     rec = np.zeros((sigma.shape[0], 10))
-    rec[:, 0] = np.mod(unix_ns_to_gps_seconds(t_ns), 604800.0)
+    rec[:, 0] = unix_ns_to_gps_week(t_ns)[1]
     rec[:, 1:4] = sigma[:, [1, 0, 2]]  # north, east, down (a sigma: the sign of down is immaterial)
     rec[:, 4:7] = sigma[:, [4, 3, 5]]
     rec[:, 7:10] = sigma[:, 6:9] * 60.0  # arc-minutes
@@ -128,7 +122,7 @@ def write_sbet(
     n = len(poses)
     lla, ang, gamma = navigation_angles(poses, frame)
     rec = np.zeros((n, 17))
-    rec[:, 0] = np.mod(unix_ns_to_gps_seconds(poses.t_ns), 604800.0)
+    rec[:, 0] = unix_ns_to_gps_week(poses.t_ns)[1]
     rec[:, 1] = np.radians(lla[:, 0])
     rec[:, 2] = np.radians(lla[:, 1])
     rec[:, 3] = lla[:, 2]

@@ -5,12 +5,12 @@ import numpy as np
 
 from kls_fusion.geometry import so3
 from kls_fusion.io.geodesy import LocalFrame
+from kls_fusion.io.gps_time import unix_ns_to_gps_seconds
 from kls_fusion.io.trajectory_formats import (
     navigation_angles,
     navigation_sigma,
     read_sbet,
     read_smrmsg,
-    unix_ns_to_gps_seconds,
     write_geodetic_csv,
     write_sbet,
     write_smrmsg,
