@@ -22,12 +22,24 @@ def _add_config(p: argparse.ArgumentParser, required: bool = False) -> None:
     p.add_argument("--config", required=required, help="ROS 2 parameter YAML (kls_fusion: ros__parameters: ...)")
 
 
+class _VersionAction(argparse.Action):
+    """``--version``: the package version and commit, looked up only when asked for."""
+
+    def __call__(self, parser: argparse.ArgumentParser, namespace: argparse.Namespace, values: object,
+                 option_string: str | None = None) -> None:
+        from kls_fusion.version import describe
+
+        print(f"kls-fusion {describe()}")
+        parser.exit()
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="kls-fusion",
         description="Holistic GNSS/IMU/LiDAR trajectory and calibration for kinematic laser scanning.",
     )
     parser.add_argument("--debug", action="store_true", help="show tracebacks")
+    parser.add_argument("--version", action=_VersionAction, nargs=0, help="show the version and commit, then exit")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
 
