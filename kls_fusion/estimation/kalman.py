@@ -90,6 +90,7 @@ from kls_fusion.errors import DataError
 from kls_fusion.estimation import alignment as al
 from kls_fusion.estimation.bias_model import bias_process_density
 from kls_fusion.estimation.strapdown import correct_imu, gravity_gradient, propagate
+from kls_fusion.evaluation.quality import FAIL, PASS, WARN, Check, graded
 from kls_fusion.geometry import so3
 from kls_fusion.geometry.earth import earth_rate_enu, gravity_enu
 from msg_adapters.containers import FrameAngles, ImuSamples, PoseSamples
@@ -109,6 +110,22 @@ PRUNE_SCORE = 500.0  # score excess (negative log-likelihood units) of a dropped
 AMBIGUOUS_MARGIN = 10.0  # below this likelihood margin the chosen heading is reported ambiguous
 DECISIVE_MARGIN = 50.0  # the bank stops at the end of its window once the margin reaches this
 MAX_WINDOW_FACTOR = 4.0  # ... else it goes on up to this many windows
+# robust update and adaptive noise (module docstring)
+ADAPT_BLOCK = 10  # epochs per block of the noise adaptation
+Q_MAX = 1.0e4  # largest factor of the IMU white-noise PSD (100 x the noise densities)
+Q_STEP_MAX = 10.0  # largest change of that factor in one block
+R_MIN, R_MAX = 0.25, 25.0  # bounds of the factor of the GNSS covariance (sigma x 0.5 .. x 5)
+LAG1_R_BLAME = -0.15  # lag-1 correlation of the whitened innovations below which excess NIS is put on R
+ALPHA_MAX = 1.0e6  # largest process-noise inflation of one epoch interval
+VT_MAX_DT_S = 5.0  # the velocity test needs the previous epoch within this many seconds
+ROLLBACK_RATIO = 0.25  # the inflation is taken when it predicts the next fix with this fraction of the NIS
+RESET_EPOCHS = 3  # consecutive epochs failing the position gate and the velocity test: re-initialise
+OFFSET_ACCEPT_S = 15.0  # a position offset of the fixes (velocity consistent) is taken up after this long
+RESET_TILT_MIN_DEG, RESET_TILT_MAX_DEG, RESET_YAW_MIN_DEG = 0.5, 5.0, 1.0  # attitude sigma added at a reset
+USED_WEIGHT = 0.5  # a fix of at least this weight counts as used
+AGREE_WARN, AGREE_FAIL = 3.0, 6.0  # kalman.gnss_agreement: normalized RMS of smoothed antenna - used fixes
+DOWN_WARN, DOWN_FAIL = 0.2, 0.5  # kalman.downweighted_fraction
+RESET_BIAS_FRACTION = 0.3  # bias sigma added at a reset, as a fraction of the turn-on sigma
 
 
 class KalmanWarning(UserWarning):
@@ -189,19 +206,28 @@ class _Model:
     G: np.ndarray  # (3, 3) gravity gradient
     C: np.ndarray  # -2 [w_ie]x
     W: np.ndarray  # -[w_ie]x
-    Q1: np.ndarray  # discrete noise Qd(dt) = Q1 dt + Q2 dt^2 + Q3 dt^3
+    Q1: np.ndarray  # discrete white noise Qw(dt) = Q1 dt + Q2 dt^2 + Q3 dt^3 (IMU noise densities)
     Q2: np.ndarray
     Q3: np.ndarray
+    Qb: np.ndarray  # bias random walk: Qb dt
     gate: float
     max_rejections: int
+    g: float  # m/s^2, gravity magnitude at the origin
+    gyro_on: float  # turn-on bias sigmas (rad/s, m/s^2): floors of a re-initialisation
+    accel_on: float
 
-    def qd(self, dt: np.ndarray) -> np.ndarray:
-        """Discrete process noise (m, N, N) of steps dt (m,); (N, N) when the steps are equal."""
+    def qd_parts(self, dt: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """White-noise and bias parts (m, N, N) of the discrete noise of steps dt (m,); (N, N) when equal."""
         if dt.shape[0] and np.ptp(dt) <= 1e-9 * dt[0]:
             d = float(dt.mean())
-            return self.Q1 * d + self.Q2 * d * d + self.Q3 * d * d * d
+            return self.Q1 * d + self.Q2 * d * d + self.Q3 * d * d * d, self.Qb * d
         d = dt[:, None, None]
-        return self.Q1 * d + self.Q2 * d * d + self.Q3 * d * d * d
+        return self.Q1 * d + self.Q2 * d * d + self.Q3 * d * d * d, self.Qb * d
+
+    def qd(self, dt: np.ndarray, q: float = 1.0) -> np.ndarray:
+        """Discrete process noise ((m,) N, N) of steps dt (m,), the white part scaled by ``q``."""
+        Qw, Qb = self.qd_parts(dt)
+        return q * Qw + Qb
 
 
 def _model(cfg: Config, origin_lla: np.ndarray) -> _Model:
@@ -213,11 +239,11 @@ def _model(cfg: Config, origin_lla: np.ndarray) -> _Model:
     q_ba = bias_process_density(imu.accel_bias_random_walk, imu.accel_bias_instability) ** 2
     N = layout.n
     I3 = np.eye(3)
-    Q1, Q2, Q3 = np.zeros((N, N)), np.zeros((N, N)), np.zeros((N, N))
+    Q1, Q2, Q3, Qb = np.zeros((N, N)), np.zeros((N, N)), np.zeros((N, N)), np.zeros((N, N))
     Q1[layout.v, layout.v] = q_a * I3
     Q1[layout.th, layout.th] = q_g * I3
-    Q1[layout.bg, layout.bg] = q_bg * I3
-    Q1[layout.ba, layout.ba] = q_ba * I3
+    Qb[layout.bg, layout.bg] = q_bg * I3
+    Qb[layout.ba, layout.ba] = q_ba * I3
     Q2[layout.p, layout.v] = Q2[layout.v, layout.p] = 0.5 * q_a * I3
     Q3[layout.p, layout.p] = q_a / 3.0 * I3
     Wx = so3.hat(w_ie)
@@ -231,8 +257,12 @@ def _model(cfg: Config, origin_lla: np.ndarray) -> _Model:
         Q1=Q1,
         Q2=Q2,
         Q3=Q3,
+        Qb=Qb,
         gate=float(cfg.solver.kf_gate_chi2),
         max_rejections=int(cfg.solver.kf_max_rejections),
+        g=float(np.linalg.norm(gravity_enu(np.zeros((1, 3)), np.asarray(origin_lla, dtype=float))[0])),
+        gyro_on=float(imu.gyro_turn_on_bias_sigma),
+        accel_on=float(imu.accel_turn_on_bias_sigma),
     )
 
 
@@ -287,19 +317,25 @@ def _transitions(
     return Phi
 
 
-def _propagate_covariance(P: np.ndarray, Phi: np.ndarray, Qd: np.ndarray) -> np.ndarray:
-    """P (H, N, N) through the steps Phi (H, m, N, N) with noise Qd ((m,) N, N): the IMU-rate loop."""
+def _propagate_covariance(
+    P: np.ndarray, Phi: np.ndarray, Qw: np.ndarray, Qb: np.ndarray, q: np.ndarray
+) -> np.ndarray:
+    """P (..., H, N, N) through the steps Phi (H, m, N, N) with noise ``q_h Qw + Qb`` (Qw, Qb: ((m,) N, N),
+    q (H,)): the IMU-rate loop.  A leading axis of P (e.g. P and its process-noise part) shares Phi."""
     m = Phi.shape[1]
-    Qs = [Qd] * m if Qd.ndim == 2 else Qd
-    if P.shape[0] == 1:  # the main filter: 2-D products are faster
-        P2, F2 = P[0], Phi[0]
+    Qws = [Qw] * m if Qw.ndim == 2 else Qw
+    Qbs = [Qb] * m if Qb.ndim == 2 else Qb
+    qh = np.asarray(q, dtype=float)[:, None, None]
+    if Phi.shape[0] == 1:  # the main filter: 2-D products are faster
+        F2, q0 = Phi[0], float(qh[0, 0, 0])
+        Pm = P[..., 0, :, :]
         for j in range(m):
             Fj = F2[j]
-            P2 = Fj @ P2 @ Fj.T + Qs[j]
-        return P2[None]
+            Pm = Fj @ Pm @ Fj.T + (q0 * Qws[j] + Qbs[j])
+        return Pm[..., None, :, :]
     for j in range(m):
         Fj = Phi[:, j]
-        P = Fj @ P @ np.swapaxes(Fj, -1, -2) + Qs[j]
+        P = Fj @ P @ np.swapaxes(Fj, -1, -2) + (qh * Qws[j] + Qbs[j])
     return P
 
 
@@ -415,14 +451,27 @@ def _prepare_inputs(imu: ImuSamples, epochs: GnssEpochs, cfg: Config) -> tuple[_
 
 
 class _Bank:
-    """H filters in parallel: nominal states (H, ...) and covariances (H, N, N)."""
+    """H filters in parallel: nominal states (H, ...), covariances (H, N, N) and the robust /
+    adaptive state of each filter (see the module docstring)."""
 
     def __init__(self, R: np.ndarray, v: np.ndarray, p: np.ndarray, bg: np.ndarray, ba: np.ndarray,
                  sg: np.ndarray, sa: np.ndarray, lg: np.ndarray, P: np.ndarray) -> None:
         self.R, self.v, self.p = R.copy(), v.copy(), p.copy()
         self.bg, self.ba, self.sg, self.sa, self.lg = bg.copy(), ba.copy(), sg.copy(), sa.copy(), lg.copy()
         self.P = P.copy()
-        self.n_rej = np.zeros(R.shape[0], dtype=int)
+        H, N = P.shape[0], P.shape[-1]
+        self.PQ = np.zeros((H, N, N))  # process-noise part of P since the last GNSS update
+        self.n_rej = np.zeros(H, dtype=int)  # consecutive down-weighted epochs
+        self.run_t0 = np.zeros(H)  # time of the first epoch of that run
+        self.w_run = np.ones(H)  # smallest weight of that run: the weight of a run does not grow
+        self.b_run = np.zeros((H, 3))  # innovation of its first epoch: the offset of the run's fixes
+        self.prev_dv = np.zeros((H, 3))  # velocity error implied at the previous epoch and its covariance
+        self.prev_Cv = np.broadcast_to(np.eye(3) * 1e12, (H, 3, 3)).copy()
+        self.prev_t = np.full(H, np.nan)  # previous epoch: time, post-fit residual, R, velocity covariance
+        self.prev_eps = np.zeros((H, 3))
+        self.prev_R = np.zeros((H, 3, 3))
+        self.prev_Pvv = np.zeros((H, 3, 3))
+        self.ad = _Adaptive(H)
 
     @property
     def size(self) -> int:
@@ -432,7 +481,10 @@ class _Bank:
         """The filters ``index`` (int, mask or index array) as a new bank (copies)."""
         s = slice(index, index + 1) if isinstance(index, (int, np.integer)) else index
         b = _Bank(self.R[s], self.v[s], self.p[s], self.bg[s], self.ba[s], self.sg[s], self.sa[s], self.lg[s], self.P[s])
-        b.n_rej = self.n_rej[s].copy()
+        for name in ("PQ", "n_rej", "run_t0", "w_run", "b_run", "prev_dv", "prev_Cv", "prev_t", "prev_eps",
+                     "prev_R", "prev_Pvv"):
+            setattr(b, name, getattr(self, name)[s].copy())
+        b.ad = self.ad.select(s)
         return b
 
     def apply(self, dx: np.ndarray, L: StateLayout) -> None:
@@ -448,16 +500,69 @@ class _Bank:
             self.lg += dx[:, L.lg]
 
 
-@dataclass(eq=False)
-class _UpdateOut:
-    nis: np.ndarray
-    logdet: np.ndarray
-    accepted: np.ndarray
-    forced: np.ndarray
-    nu: np.ndarray
-    S: np.ndarray
-    dx: np.ndarray
-    inflation: np.ndarray  # (H, 3, 3) added to the position covariance of forced epochs
+class _Adaptive:
+    """Adaptive noise factors of H filters and the sums of the current block of epochs.
+
+    q (H,): factor of the IMU white-noise PSD (process noise); lam (H,): factor of the GNSS
+    covariance.  A block collects, per filter, the capped NIS, tr(S^-1 B) (B: the process-noise
+    part of H P H^T) and the lag-1 products of the whitened innovations.
+    """
+
+    def __init__(self, H: int) -> None:
+        self.q = np.ones(H)
+        self.lam = np.ones(H)
+        self.n = np.zeros(H, dtype=int)
+        self.sum_y = np.zeros(H)
+        self.sum_b = np.zeros(H)
+        self.sum_c = np.zeros(H)  # sum of white_e . white_{e-1}
+        self.sum_w2 = np.zeros(H)  # sum of |white_e|^2
+        self.prev_white = np.zeros((H, 3))
+        self.prev_ok = np.zeros(H, dtype=bool)
+        self.n_vbad = np.zeros(H, dtype=int)  # consecutive epochs failing the velocity test
+        self.blocks = 0
+
+    def select(self, s: Any) -> _Adaptive:
+        a = _Adaptive(0)
+        for name, val in vars(self).items():
+            setattr(a, name, val[s].copy() if isinstance(val, np.ndarray) else val)
+        return a
+
+    def feed(self, use: np.ndarray, nis: np.ndarray, b: np.ndarray, white: np.ndarray, gate: float) -> None:
+        """Add one epoch (filters ``use``) to the block; close the block after ADAPT_BLOCK epochs."""
+        u = use.astype(float)
+        self.n += use
+        self.sum_y += u * np.minimum(nis, gate)
+        self.sum_b += u * b
+        pair = use & self.prev_ok
+        self.sum_c += np.where(pair, np.einsum("hi,hi->h", white, self.prev_white), 0.0)
+        self.sum_w2 += np.where(pair, np.einsum("hi,hi->h", white, white), 0.0)
+        self.prev_white = np.where(use[:, None], white, self.prev_white)
+        self.prev_ok = np.where(use, True, self.prev_ok)
+        done = self.n >= ADAPT_BLOCK
+        if np.any(done):
+            self._close(done)
+
+    def _close(self, done: np.ndarray) -> None:
+        n = np.maximum(self.n, 1)
+        r = self.sum_y / (3.0 * n)  # NIS mean / its expectation
+        b = np.maximum(self.sum_b / n, 1e-9)
+        c1 = np.where(self.sum_w2 > 0, self.sum_c / np.maximum(self.sum_w2, 1e-300), 0.0)
+        band = 2.0 * np.sqrt(2.0 / (3.0 * n))
+        high, low = done & (r > 1.0 + band), done & (r < 1.0 - band)
+        to_r = c1 < LAG1_R_BLAME  # negatively correlated innovations: the filter follows noisy fixes
+        # half steps in log (damped: the block's NIS was collected with the old factors)
+        q_up = np.sqrt(np.clip(1.0 + 3.0 * (r - 1.0) / b, 1.0, Q_STEP_MAX**2))
+        self.q = np.where(high & ~to_r, self.q * q_up, self.q)
+        self.lam = np.where(high & to_r, self.lam * np.sqrt(r), self.lam)
+        q_dn = np.sqrt(np.clip(1.0 - 3.0 * (1.0 - r) / b, Q_STEP_MAX**-2, 1.0))
+        cut_q = low & (self.q > 1.0)
+        self.q = np.where(cut_q, self.q * q_dn, self.q)
+        self.lam = np.where(low & ~cut_q, self.lam * np.sqrt(np.maximum(r, 0.25)), self.lam)
+        self.q = np.clip(self.q, 1.0, Q_MAX)
+        self.lam = np.clip(self.lam, R_MIN, R_MAX)
+        for name in ("n", "sum_y", "sum_b", "sum_c", "sum_w2"):
+            getattr(self, name)[done] = 0
+        self.blocks += 1
 
 
 def _measurement(bank: _Bank, model: _Model, omega_j: np.ndarray, tau: float) -> tuple[np.ndarray, np.ndarray]:
@@ -480,41 +585,126 @@ def _measurement(bank: _Bank, model: _Model, omega_j: np.ndarray, tau: float) ->
     return h, Hm
 
 
-def _update(bank: _Bank, model: _Model, omega_j: np.ndarray, tau: float, z: np.ndarray, Rm: np.ndarray) -> _UpdateOut:
-    """One GNSS epoch (antenna position z (3,), covariance Rm (3, 3)) for every filter of the bank."""
-    L = model.layout
-    N = L.n
+@dataclass(eq=False)
+class _Prior:
+    """Innovation of one epoch against the prior of every filter (before any decision)."""
+
+    h: np.ndarray  # (H, 3)
+    Hm: np.ndarray  # (H, 3, N)
+    nu: np.ndarray  # (H, 3)
+    Rl: np.ndarray  # (H, 3, 3) lam * R
+    S: np.ndarray  # (H, 3, 3) H P H^T + lam R
+    nis: np.ndarray  # (H,)
+    logdet: np.ndarray
+    B: np.ndarray  # (H, 3, 3) process-noise part of H P H^T
+    vt: np.ndarray  # (H,) velocity test statistic (NaN without a previous epoch)
+    dv: np.ndarray  # (H, 3) velocity error of the filter implied by the fix difference, m/s
+    Cv: np.ndarray  # (H, 3, 3) its covariance (m/s)^2
+    white: np.ndarray  # (H, 3) whitened innovation L^-1 nu (S = L L^T)
+
+
+def _prior(bank: _Bank, model: _Model, omega_j: np.ndarray, tau: float, t_e: float, z: np.ndarray,
+           Rm: np.ndarray) -> _Prior:
     h, Hm = _measurement(bank, model, omega_j, tau)
     nu = z[None, :] - h
-    PHt = bank.P @ np.swapaxes(Hm, 1, 2)
-    S = Hm @ PHt + Rm
+    Rl = bank.ad.lam[:, None, None] * Rm[None]
+    Ht = np.swapaxes(Hm, 1, 2)
+    S = Hm @ bank.P @ Ht + Rl
     S = 0.5 * (S + np.swapaxes(S, 1, 2))
-    Sinv = np.linalg.inv(S)
-    nis = np.einsum("hi,hij,hj->h", nu, Sinv, nu)
-    logdet = np.linalg.slogdet(S)[1]
-    accepted = nis <= model.gate
-    forced = ~accepted & (bank.n_rej >= model.max_rejections)
-    inflation = np.zeros((bank.size, 3, 3))
-    if np.any(forced):
-        # the filter admits its position is off: position covariance += nu nu^T, then a normal update
-        inflation[forced] = np.einsum("hi,hj->hij", nu[forced], nu[forced])
-        P = bank.P.copy()
-        P[:, L.p, L.p] += inflation
-        bank.P = P
-        PHt = bank.P @ np.swapaxes(Hm, 1, 2)
-        S = Hm @ PHt + Rm
-        S = 0.5 * (S + np.swapaxes(S, 1, 2))
-        Sinv = np.linalg.inv(S)
-    use = accepted | forced
-    K = PHt @ Sinv
-    K[~use] = 0.0
-    dx = np.einsum("hni,hi->hn", K, nu)
-    IKH = np.eye(N) - K @ Hm
-    P = IKH @ bank.P @ np.swapaxes(IKH, 1, 2) + K @ Rm @ np.swapaxes(K, 1, 2)
+    Lc = np.linalg.cholesky(S)
+    white = np.linalg.solve(Lc, nu[:, :, None])[:, :, 0]
+    nis = np.einsum("hi,hi->h", white, white)
+    logdet = 2.0 * np.log(np.diagonal(Lc, axis1=1, axis2=2)).sum(axis=1)
+    B = Hm @ bank.PQ @ Ht
+    # velocity test: fix displacement since the previous epoch against the filter's displacement
+    dt = t_e - bank.prev_t
+    ok = np.isfinite(dt) & (dt > 1e-3) & (dt <= VT_MAX_DT_S)
+    dts = np.where(ok, dt, 1.0)
+    dv = (nu - bank.prev_eps) / dts[:, None]
+    Cd = Rl + bank.prev_R + B + dts[:, None, None] ** 2 * bank.prev_Pvv
+    Cv = Cd / (dts**2)[:, None, None]
+    vt = np.where(ok, np.einsum("hi,hij,hj->h", dv, np.linalg.inv(Cv), dv), np.nan)
+    return _Prior(h, Hm, nu, Rl, S, nis, logdet, B, vt, dv, Cv, white)
+
+
+def robust_weight(nis: np.ndarray, gate: float) -> np.ndarray:
+    """Weight of a GNSS epoch from its NIS: 1 up to the gate, ``(gate / NIS)^2`` beyond (the
+    covariance of the fix is divided by it; never 0, so no epoch is discarded)."""
+    nis = np.asarray(nis, dtype=float)
+    return np.where(nis <= gate, 1.0, (gate / np.maximum(nis, gate)) ** 2)
+
+
+def _apply_update(bank: _Bank, model: _Model, pr: _Prior, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Joseph-form update of every filter with weight w (H,); returns (dx (H, N), post-fit residual (H, 3))."""
+    N = model.layout.n
+    Reff = pr.Rl / w[:, None, None]
+    PHt = bank.P @ np.swapaxes(pr.Hm, 1, 2)
+    S = pr.Hm @ PHt + Reff
+    S = 0.5 * (S + np.swapaxes(S, 1, 2))
+    K = np.swapaxes(np.linalg.solve(S, np.swapaxes(PHt, 1, 2)), 1, 2)
+    dx = np.einsum("hni,hi->hn", K, pr.nu)
+    IKH = np.eye(N) - K @ pr.Hm
+    P = IKH @ bank.P @ np.swapaxes(IKH, 1, 2) + K @ Reff @ np.swapaxes(K, 1, 2)
     bank.P = 0.5 * (P + np.swapaxes(P, 1, 2))
-    bank.n_rej = np.where(use, 0, bank.n_rej + 1)
+    eps = pr.nu - np.einsum("hij,hj->hi", pr.Hm, dx)
+    bank.apply(dx, model.layout)
+    return dx, eps
+
+
+def _velocity_update(bank: _Bank, model: _Model, dv: np.ndarray, Cv: np.ndarray) -> np.ndarray:
+    """Pseudo-measurement of the velocity error dv (H, 3) with covariance Cv (a re-initialisation)."""
+    L = model.layout
+    N = L.n
+    Hv = np.zeros((bank.size, 3, N))
+    Hv[:, :, L.v] = np.eye(3)
+    PHt = bank.P @ np.swapaxes(Hv, 1, 2)
+    S = Hv @ PHt + Cv
+    K = np.swapaxes(np.linalg.solve(S, np.swapaxes(PHt, 1, 2)), 1, 2)
+    dx = np.einsum("hni,hi->hn", K, dv)
+    IKH = np.eye(N) - K @ Hv
+    P = IKH @ bank.P @ np.swapaxes(IKH, 1, 2) + K @ Cv @ np.swapaxes(K, 1, 2)
+    bank.P = 0.5 * (P + np.swapaxes(P, 1, 2))
     bank.apply(dx, L)
-    return _UpdateOut(nis, logdet, accepted, forced, nu, S, dx, inflation)
+    return dx
+
+
+def _reset_inflation(bank: _Bank, model: _Model, pr: _Prior, t_e: float) -> np.ndarray:
+    """Covariance (H, N, N) added at a re-initialisation at time t_e (module docstring)."""
+    L = model.layout
+    H = bank.size
+    D = np.zeros((H, L.n, L.n))
+    D[:, L.p, L.p] = np.einsum("hi,hj->hij", pr.nu, pr.nu) + pr.Rl
+    D[:, L.v, L.v] = np.einsum("hi,hj->hij", pr.dv, pr.dv) + pr.Cv
+    span = np.maximum(t_e - np.where(bank.n_rej > 0, bank.run_t0, t_e), 1.0)  # s the filter has been off
+    tilt = np.maximum(np.linalg.norm(pr.dv, axis=1) / (model.g * span), np.radians(RESET_TILT_MIN_DEG))
+    tilt = np.minimum(tilt, np.radians(RESET_TILT_MAX_DEG))
+    yaw = np.maximum(tilt, np.radians(RESET_YAW_MIN_DEG))
+    th = np.zeros((H, 3, 3))
+    th[:, 0, 0], th[:, 1, 1], th[:, 2, 2] = tilt**2, tilt**2, yaw**2
+    D[:, L.th, L.th] = th
+    D[:, L.bg, L.bg] = (RESET_BIAS_FRACTION * model.gyro_on) ** 2 * np.eye(3)
+    D[:, L.ba, L.ba] = (RESET_BIAS_FRACTION * model.accel_on) ** 2 * np.eye(3)
+    return D
+
+
+def _inflate_factor(pr: _Prior, h: int) -> float:
+    """Factor alpha of the process noise since the previous update that makes the NIS of the
+    epoch 3 (its expectation): NIS(alpha) = nu^T (S + (alpha - 1) B)^-1 nu, by bisection in log alpha."""
+    nu, S, B = pr.nu[h], pr.S[h], pr.B[h]
+    def nis(a: float) -> float:
+        return float(nu @ np.linalg.solve(S + (a - 1.0) * B, nu))
+    if nis(1.0) <= 3.0:
+        return 1.0
+    if nis(ALPHA_MAX) > 3.0:
+        return ALPHA_MAX
+    lo, hi = 0.0, np.log(ALPHA_MAX)
+    for _ in range(40):
+        mid = 0.5 * (lo + hi)
+        if nis(np.exp(mid)) > 3.0:
+            lo = mid
+        else:
+            hi = mid
+    return float(np.exp(hi))
 
 
 class _Store:
@@ -529,6 +719,33 @@ class _Store:
         self.P_post = np.zeros((K, N, N))
         self.P_prior = np.zeros((K, N, N))
         self.delta = np.zeros((K, N))
+        self.qmult = np.ones(K)  # white-noise factor of the interval k -> k+1 (adaptive factor x alpha)
+        self.alpha = np.ones(K)  # process-noise inflation of the interval k -> k+1 decided by a rollback
+
+
+# event codes of the per-epoch record
+EV_NONE, EV_INFLATED, EV_RESET, EV_OFFSET = 0, 1, 2, 3
+
+
+def _new_record(E: int, H: int) -> dict[str, Any]:
+    return {
+        "score": np.zeros(H),
+        "n_scored": 0,
+        "nis": np.full(E, np.nan),  # NIS of the final pass (after a process-noise inflation: about 3)
+        "nis0": np.full(E, np.nan),  # NIS at the first evaluation of the epoch
+        "vt": np.full(E, np.nan),
+        "weight": np.zeros(E),
+        "event": np.zeros(E, dtype=np.int8),
+        "alpha": np.ones(E),
+        "q": np.ones(E),
+        "lam": np.ones(E),
+        "node": np.full(E, -1),
+        "tau": np.zeros(E),
+        "nu": np.full((E, 3), np.nan),
+        "S_diag": np.full((E, 3), np.nan),
+        "seen": np.zeros(E, dtype=bool),
+        "forced": np.zeros(E, dtype=bool),  # epochs re-run at full weight after an inflation
+    }
 
 
 def _forward(
@@ -544,46 +761,169 @@ def _forward(
 ) -> dict[str, Any]:
     """Run the bank from node k_start to node k_end (updates at k_start unless update_first is False).
 
-    Returns the score increments (H,) of the epochs up to ``score_until`` and, for H = 1,
-    per-epoch records (NIS, acceptance, innovations).
+    Robust weighting, adaptive noise and the offset acceptance for every filter; for the
+    main filter (H = 1 with a store) also the delayed process-noise inflation (a rollback of
+    one epoch interval) and the re-initialisation.  Returns the score increments (H,) of the
+    epochs up to ``score_until`` and, for H = 1, per-epoch records.
     """
     H = bank.size
+    L = model.layout
     E = inp.t_g.shape[0]
-    rec = {
-        "score": np.zeros(H),
-        "n_scored": 0,
-        "nis": np.full(E, np.nan),
-        "accepted": np.zeros(E, dtype=bool),
-        "forced": np.zeros(E, dtype=bool),
-        "nu": np.full((E, 3), np.nan),
-        "S_diag": np.full((E, 3), np.nan),
-    }
+    rec = _new_record(E, H)
+    rec["events"] = []
+    main = store is not None and H == 1
     t, nodes = inp.t, inp.nodes
-    for k in range(k_start, k_end + 1):
+    snap_last: tuple[int, _Bank] | None = None  # posterior at the last epoch node
+    pending: dict[str, Any] | None = None  # a down-weighted epoch that failed the velocity test
+    k = k_start
+    skip_updates = not update_first
+    while k <= k_end:
         j = int(nodes[k])
-        delta = np.zeros((H, model.layout.n))
-        first_epoch = int(inp.node_first[k]) if (k > k_start or update_first) else int(inp.node_first[k + 1])
-        for e in range(first_epoch, int(inp.node_first[k + 1])):
+        delta = np.zeros((H, L.n))
+        e0, e1 = int(inp.node_first[k]), int(inp.node_first[k + 1])
+        if skip_updates:
+            e0 = e1
+        skip_updates = False
+        rolled = False
+        for e in range(e0, e1):
             omega_j, _ = correct_imu(inp.gyro[j][None, None], inp.accel[j][None, None], bank.bg, bank.ba, bank.sg, bank.sa)
-            out = _update(bank, model, omega_j[:, 0], float(inp.t_g[e] - t[j]), inp.z[e], inp.Rm[e])
-            delta += out.dx
-            if store is not None and out.forced[0]:
-                # process noise injected before this node: the smoother must see it in the prior
-                store.P_prior[k][model.layout.p, model.layout.p] += out.inflation[0]
+            tau = float(inp.t_g[e] - t[j])
+            t_e = float(inp.t_g[e])
+            pr = _prior(bank, model, omega_j[:, 0], tau, t_e, inp.z[e], inp.Rm[e])
+            first_seen = not rec["seen"][e]
+            forced = rec["forced"][e] & np.ones(H, dtype=bool)
+            bad = (pr.nis > model.gate) & ~forced
+            vbad = np.nan_to_num(pr.vt, nan=0.0) > model.gate
+            # the velocity error implied now agrees with the one implied at the previous epoch
+            ddv = pr.dv - bank.prev_dv
+            vcons = np.einsum("hi,hij,hj->h", ddv, np.linalg.inv(pr.Cv + bank.prev_Cv), ddv) <= model.gate
+            grow = vbad & ~forced & (vcons | (bank.ad.n_vbad == 0))
+            n_vbad = np.where(grow, bank.ad.n_vbad + first_seen,
+                              np.where(forced | (vbad & ~first_seen), bank.ad.n_vbad, 0))
+            n_vbad = np.where(vbad & ~forced & ~grow, 1, n_vbad)
+            roll = False
+            if main and pending is not None and bad[0] and pending["epoch"] == e - 1:
+                # would the inflated process noise at the previous epoch have predicted this fix?
+                nu_b = pr.nu[0] - pending["dp"] - pending["dv"] * (t_e - pending["t"])
+                nis_b = float(nu_b @ np.linalg.solve(pr.S[0], nu_b))
+                roll = nis_b < ROLLBACK_RATIO * float(pr.nis[0])
+            if roll:
+                # two epochs in a row disagree with the filter in a way a larger process noise before the
+                # first one explains: re-run from the epoch before it with that noise
+                a = pending["alpha"]
+                k_snap, snap = pending["snap"]
+                store.alpha[k_snap : pending["node"]] *= a
+                rec["forced"][e - 1] = True
+                rec["alpha"][e - 1] = a
+                rec["event"][e - 1] = EV_INFLATED
+                rec["events"].append({"kind": "process_noise_inflated", "epoch": e - 1, "t": float(inp.t_g[e - 1]),
+                                      "alpha": float(a), "nis": float(pending["nis"])})
+                ad = bank.ad
+                restored = snap.select(0)
+                restored.ad = ad  # the adaptive factors are not rolled back
+                bank.__dict__.update(restored.__dict__)
+                pending = None
+                k = k_snap
+                skip_updates = True
+                rolled = True
+                break
+            D = None
+            event = np.zeros(H, dtype=np.int8)
+            reset = (bad & vbad & (n_vbad >= RESET_EPOCHS)) if main else np.zeros(H, dtype=bool)
+            offset = bad & ~reset & (bank.n_rej + 1 >= model.max_rejections) & (
+                t_e - np.where(bank.n_rej > 0, bank.run_t0, t_e) >= OFFSET_ACCEPT_S)
+            if np.any(reset | offset):
+                D = np.zeros((H, L.n, L.n))
+                if np.any(reset):
+                    D[reset] = _reset_inflation(bank, model, pr, t_e)[reset]
+                    event[reset] = EV_RESET
+                if np.any(offset):
+                    Dp = np.einsum("hi,hj->hij", pr.nu, pr.nu)
+                    for h in np.flatnonzero(offset):
+                        D[h][L.p, L.p] = Dp[h]
+                    event[offset] = EV_OFFSET
+                bank.P = bank.P + D
+                if store is not None:
+                    store.P_prior[k] += D[0]
+                pr_used = _prior(bank, model, omega_j[:, 0], tau, t_e, inp.z[e], inp.Rm[e])
+                for kind, m in (("reset", reset), ("offset_accepted", offset)):
+                    if main and m[0]:
+                        rec["events"].append({"kind": kind, "epoch": e, "t": t_e, "nis": float(pr.nis[0]),
+                                              "vt": float(np.nan_to_num(pr.vt[0]))})
+            else:
+                pr_used = pr
+            w = robust_weight(pr_used.nis, model.gate)
+            # within a run of down-weighted epochs the weight does not grow: a filter coasting through
+            # a stretch of offset fixes (its covariance growing) is not drawn onto them
+            in_run = bank.n_rej > 0
+            d_mode = pr_used.nu - bank.b_run
+            closer = np.einsum("hi,hij,hj->h", d_mode, np.linalg.inv(pr_used.S), d_mode) < pr_used.nis
+            w = np.where(in_run & ((w < 1.0) | closer), np.minimum(w, bank.w_run), w)
+            w = np.where(forced | reset | offset, 1.0, w)
+            pend = None
+            if (main and w[0] < 1.0 and vbad[0] and snap_last is not None and not rec["forced"][e]
+                    and not (in_run[0] and closer[0])):  # not a further fix of an offset stretch
+                a = _inflate_factor(pr, 0)
+                P_b = bank.P[0] + (a - 1.0) * bank.PQ[0]
+                PHt = P_b @ pr.Hm[0].T
+                dx_b = PHt @ np.linalg.solve(pr.Hm[0] @ PHt + pr.Rl[0], pr.nu[0])
+                pend = {"epoch": e, "snap": snap_last, "node": k, "alpha": a, "nis": float(pr.nis[0]), "t": t_e,
+                        "dx_b": dx_b}
+            dx, eps = _apply_update(bank, model, pr_used, w)
+            if np.any(reset):
+                m = reset
+                dv_dx = _velocity_update(bank, model, np.where(m[:, None], pr.dv, 0.0),
+                                         np.where(m[:, None, None], pr.Cv, np.eye(3)[None] * 1e12))
+                dx = dx + dv_dx
+            delta += dx
+            # bookkeeping of the robust state
+            low = w < 1.0
+            bank.run_t0 = np.where(low & (bank.n_rej == 0), t_e, bank.run_t0)
+            bank.b_run = np.where((low & (bank.n_rej == 0))[:, None], pr_used.nu, bank.b_run)
+            bank.n_rej = np.where(low, bank.n_rej + 1, 0)
+            bank.w_run = np.where(low, w, 1.0)
+            bank.prev_dv, bank.prev_Cv = pr.dv, pr.Cv
+            bank.ad.n_vbad = np.where(reset, 0, n_vbad)
+            bank.prev_t = np.full(H, t_e)
+            bank.prev_eps = eps
+            bank.prev_R = pr.Rl
+            bank.prev_Pvv = bank.P[:, L.v, L.v].copy()
+            bank.PQ = np.zeros_like(bank.PQ)
+            if main:
+                pending = pend
+                if pend is not None:
+                    pend["dp"] = pend["dx_b"][L.p] - dx[0, L.p]
+                    pend["dv"] = pend["dx_b"][L.v] - dx[0, L.v]
+            # adaptation: the first evaluation of an epoch; epochs judged outliers (position off,
+            # velocity consistent) do not count
+            if first_seen:
+                outlier = bad & ~vbad
+                bank.ad.feed(~outlier, pr.nis, np.einsum("hij,hji->h", np.linalg.inv(pr.S), pr.B), pr.white, model.gate)
             if inp.t_g[e] <= score_until:
-                rec["score"] += al.hypothesis_score(out.nis, out.logdet)
+                rec["score"] += al.hypothesis_score(pr.nis, pr.logdet)
                 rec["n_scored"] += 1
             if H == 1:
-                rec["nis"][e] = out.nis[0]
-                rec["accepted"][e] = out.accepted[0]
-                rec["forced"][e] = out.forced[0]
-                rec["nu"][e] = out.nu[0]
-                rec["S_diag"][e] = np.diagonal(out.S[0])
+                if first_seen:
+                    rec["nis0"][e] = pr.nis[0]
+                    rec["vt"][e] = pr.vt[0]
+                rec["seen"][e] = True
+                rec["nis"][e] = pr_used.nis[0]
+                rec["weight"][e] = w[0]
+                if event[0]:
+                    rec["event"][e] = event[0]
+                rec["q"][e], rec["lam"][e] = bank.ad.q[0], bank.ad.lam[0]
+                rec["node"][e], rec["tau"][e] = k, tau
+                rec["nu"][e] = pr_used.nu[0]
+                rec["S_diag"][e] = np.diagonal(pr_used.S[0])
+        if rolled:
+            continue
         if store is not None:
             store.R[j], store.v[j], store.p[j] = bank.R[0], bank.v[0], bank.p[0]
             store.node_bias[k] = np.concatenate([bank.bg[0], bank.ba[0], bank.sg[0], bank.sa[0], bank.lg[0]])
             store.P_post[k] = bank.P[0]
             store.delta[k] = delta[0]
+        if main and e1 > e0:
+            snap_last = (k, bank.select(0))
         if k == k_end:
             break
         j1 = int(nodes[k + 1])
@@ -592,7 +932,13 @@ def _forward(
         tr = propagate(bank.R, bank.v, bank.p, t[sl], omega, f, model.origin_lla, model.w_ie)
         dt = np.diff(t[sl])
         Phi = _transitions(tr.R_map_imu, tr.f_map, omega, f, dt, bank.sg, bank.sa, model)
-        bank.P = _propagate_covariance(bank.P, Phi, model.qd(dt))
+        qk = bank.ad.q * (store.alpha[k] if store is not None else 1.0)
+        if store is not None:
+            # the interval's factor: the adaptive one times any inflation decided for it
+            store.qmult[k] = qk[0]
+        Qw, Qb = model.qd_parts(dt)
+        PP = _propagate_covariance(np.stack([bank.P, bank.PQ]), Phi, Qw, Qb, qk)
+        bank.P, bank.PQ = PP[0], PP[1]
         bank.R, bank.v, bank.p = tr.R_map_imu[:, -1], tr.v_map[:, -1], tr.p_map[:, -1]
         if store is not None:
             store.R[j + 1 : j1 + 1] = tr.R_map_imu[0, 1:]
@@ -600,6 +946,7 @@ def _forward(
             store.p[j + 1 : j1 + 1] = tr.p_map[0, 1:]
             store.R_prior[k + 1] = tr.R_map_imu[0, -1]
             store.P_prior[k + 1] = bank.P[0]
+        k += 1
     return rec
 
 
@@ -645,7 +992,7 @@ def _smooth(store: _Store, inp: _Inputs, model: _Model) -> _Smoothed:
         f_map = np.einsum("mij,mj->mi", R, f)
         dt = np.diff(inp.t[sl])
         Phi = _transitions(R[None], f_map[None], omega[None], f[None], dt, sg[None], sa[None], model)[0]
-        Qd = model.qd(dt)
+        Qd = model.qd(dt, float(store.qmult[k]))
         Qs = [Qd] * m if Qd.ndim == 2 else Qd
         Pj = np.empty((m, N, N))
         Pj[0] = store.P_post[k]
@@ -819,7 +1166,7 @@ def kalman_initialise(
     if bank.size > 1:
         exclusion = max(2.5 * 2.0 * np.pi / bank.size, np.radians(30.0))
         window = t_align_end - float(inp.t[inp.nodes[0]])
-        scores, n_scored, pruned_at, used = _run_bank(
+        scores, n_scored, pruned_at, used, learned = _run_bank(
             bank, inp, model, yaws, t_align_end, t_align_end + (MAX_WINDOW_FACTOR - 1.0) * window, exclusion
         )
         best, margin = al.select_hypothesis(yaws, scores, exclusion)
@@ -842,6 +1189,10 @@ def kalman_initialise(
     t_bank = time.perf_counter() - clock
 
     main = bank.select(best)
+    if bank.size > 1 and np.all(np.isfinite(learned[best])):
+        # the noise factors learned by the chosen hypothesis over the alignment window
+        main.ad.q[:], main.ad.lam[:] = learned[best]
+    info["noise_factors_from_alignment"] = [float(main.ad.q[0]), float(main.ad.lam[0])]
     store = _Store(inp.t.shape[0], K, model.layout.n)
     rec = _forward(main, inp, model, k_end=K - 1, store=store)
     t_forward = time.perf_counter() - clock - t_bank
@@ -862,12 +1213,14 @@ def _run_bank(
     what they would reach), so the reported margin can only be an underestimate.  The bank
     runs at least to ``t_end``; if the margin is still below DECISIVE_MARGIN there (e.g. a
     standstill with a fixed head: no heading information yet) it goes on, up to ``t_end_max``.
-    Returns (scores (H,), epochs scored, pruning time s since the start or NaN, window used s).
+    Returns (scores (H,), epochs scored, pruning time s since the start or NaN, window used s,
+    the adaptive noise factors (H, 2) (q, lam) of each hypothesis where it stopped).
     """
     H = bank.size
     K = inp.nodes.shape[0]
     scores = np.zeros(H)
     pruned_at = np.full(H, np.nan)
+    learned = np.full((H, 2), np.nan)  # adaptive noise factors (q, lam) of each hypothesis
     alive = np.arange(H)
     work = bank.select(alive)
     t_nodes = inp.t[inp.nodes]
@@ -879,6 +1232,7 @@ def _run_bank(
             k_next = k_end  # stop exactly at the end of the nominal window
         rec = _forward(work, inp, model, k_start=k, k_end=k_next, update_first=first, score_until=np.inf)
         scores[alive] += rec["score"]
+        learned[alive, 0], learned[alive, 1] = work.ad.q, work.ad.lam
         n_scored += rec["n_scored"]
         first, k = False, k_next
         t_now = float(t_nodes[k])
@@ -893,7 +1247,7 @@ def _run_bank(
             pruned_at[alive[~keep]] = t_now - t_nodes[0]
             alive = alive[keep]
             work = work.select(keep)
-    return scores, n_scored, pruned_at, t_now - float(t_nodes[0])
+    return scores, n_scored, pruned_at, t_now - float(t_nodes[0]), learned
 
 
 def _result(
@@ -938,35 +1292,10 @@ def _result(
     else:
         gs = as_ = sig_gs = sig_as = None
 
-    # innovation statistics of the forward filter
-    nis = rec["nis"]
-    acc, forced = rec["accepted"], rec["forced"]
-    used = acc | forced
-    rejected = np.flatnonzero(~used & np.isfinite(nis))
-    rej_list = [
-        {"t_ns": int(inp.t_g[e] * 1e9) + inp.t_ref_ns, "epoch": int(inp.epoch_id[e]), "nis": float(nis[e])}
-        for e in rejected[:200]
-    ]
-    finite = np.isfinite(nis)
+    # innovation statistics of the forward filter, robust and adaptive figures, agreement with GNSS
     stats = dict(stats)
-    stats.update(
-        {
-            "epochs_updated": int(np.count_nonzero(used)),
-            "epochs_rejected": int(rejected.size),
-            "epochs_forced": int(np.count_nonzero(forced)),
-            "rejected": rej_list,
-            "gate_chi2": model.gate,
-            "nis_mean": float(np.mean(nis[acc])) if np.any(acc) else float("nan"),
-            "nis_median": float(np.median(nis[finite])) if np.any(finite) else float("nan"),
-            "nis_p95": float(np.percentile(nis[finite], 95)) if np.any(finite) else float("nan"),
-            "innovation_rms_enu": [float(x) for x in np.sqrt(np.nanmean(rec["nu"][acc] ** 2, axis=0))]
-            if np.any(acc) else [float("nan")] * 3,
-            "first_imu_index": j0,
-            "samples": int(idx.shape[0]),
-            "states": int(L.n),
-            "timing_s": timing,
-        }
-    )
+    stats.update(_filter_stats(inp, model, rec, store, sm, final, R_s, p_s, v_s, gb, j0))
+    stats.update({"first_imu_index": j0, "samples": int(idx.shape[0]), "states": int(L.n), "timing_s": timing})
     _, _, yaw_s = so3.matrix_to_euler_zyx(R_s[0])
     info = dict(info)
     info["yaw_smoothed_deg"] = float(np.degrees(yaw_s))
@@ -996,3 +1325,124 @@ def _result(
         alignment=info,
         stats=stats,
     )
+
+
+def _filter_stats(inp: _Inputs, model: _Model, rec: dict[str, Any], store: _Store, sm: _Smoothed, final: _Bank,
+                  R_s: np.ndarray, p_s: np.ndarray, v_s: np.ndarray, gb: np.ndarray, j0: int) -> dict[str, Any]:
+    """Epoch counts, NIS statistics, adaptive factors, events, the smoothed trajectory's agreement
+    with the fixes and the quality checks (module docstring, "Quality checks")."""
+    E = inp.t_g.shape[0]
+    w = rec["weight"]
+    seen = rec["seen"]
+    full = seen & (w >= 1.0)
+    down = seen & (w < 1.0)
+    used = seen & (w >= USED_WEIGHT)
+    nis, nis0 = rec["nis"], rec["nis0"]
+    ev = rec["event"]
+    n_reset = int(np.count_nonzero(ev == EV_RESET))
+    n_offset = int(np.count_nonzero(ev == EV_OFFSET))
+    n_infl = int(np.count_nonzero(ev == EV_INFLATED))
+    fin0 = seen & np.isfinite(nis0)
+
+    # smoothed antenna at the epochs against the fixes, normalized by the reported sigma
+    node = np.where(seen, rec["node"], 0)
+    j = inp.nodes[node] - j0
+    tau = rec["tau"]
+    lg = final.lg[0]
+    omega = inp.gyro[j + j0] - gb[j]
+    Rg = R_s[j] @ so3.exp(omega * tau[:, None])
+    h_s = p_s[j] + v_s[j] * tau[:, None] + np.einsum("eij,j->ei", Rg, lg)
+    r = inp.z - h_s
+    sig = np.sqrt(np.maximum(np.diagonal(inp.Rm, axis1=1, axis2=2), 1e-300))
+    zr = r / sig
+    z2 = np.einsum("ei,eij,ej->e", r, np.linalg.inv(inp.Rm), r) / 3.0
+
+    def rms(mask: np.ndarray) -> float:
+        return float(np.sqrt(np.mean(z2[mask]))) if np.any(mask) else float("nan")
+
+    agree_used = rms(used)
+    n_seen = max(int(np.count_nonzero(seen)), 1)
+    frac_down = float(np.count_nonzero(w[seen] < USED_WEIGHT)) / n_seen
+    q_fin, lam_fin = float(final.ad.q[0]), float(final.ad.lam[0])
+    q_run = rec["q"][seen] if np.any(seen) else np.ones(1)
+    lam_run = rec["lam"][seen] if np.any(seen) else np.ones(1)
+
+    def t_ns(e: int) -> int:
+        return int(round(inp.t_g[e] * 1e9)) + inp.t_ref_ns
+
+    down_idx = np.flatnonzero(down)
+    events = [dict(ev_, t_ns=t_ns(int(ev_["epoch"])), epoch=int(inp.epoch_id[int(ev_["epoch"])]))
+              for ev_ in rec.get("events", [])[:200]]
+    for ev_ in events:
+        ev_.pop("t", None)
+    checks = _checks(agree_used, frac_down, n_reset, n_offset, q_fin, float(np.max(q_run)), lam_fin,
+                     int(np.count_nonzero(used)))
+    return {
+        "epochs_updated": int(np.count_nonzero(full)),
+        "epochs_used": int(np.count_nonzero(used)),
+        "epochs_downweighted": int(down_idx.size),
+        "epochs_rejected": int(down_idx.size),
+        "epochs_forced": n_offset,
+        "epochs_inflated": n_infl,
+        "resets": n_reset,
+        "offsets_accepted": n_offset,
+        "rejected": [{"t_ns": t_ns(int(e)), "epoch": int(inp.epoch_id[e]), "nis": float(nis0[e]),
+                      "weight": float(w[e])} for e in down_idx[:200]],
+        "events": events,
+        "gate_chi2": model.gate,
+        "nis_mean": float(np.mean(nis[full])) if np.any(full) else float("nan"),
+        "nis_median": float(np.median(nis0[fin0])) if np.any(fin0) else float("nan"),
+        "nis_p95": float(np.percentile(nis0[fin0], 95)) if np.any(fin0) else float("nan"),
+        "nis_final_median": float(np.median(nis[seen])) if np.any(seen) else float("nan"),
+        "innovation_rms_enu": [float(x) for x in np.sqrt(np.nanmean(rec["nu"][full] ** 2, axis=0))]
+        if np.any(full) else [float("nan")] * 3,
+        "adaptive": {
+            "process_noise_factor": q_fin,  # on the IMU white-noise PSD; sqrt: on the densities
+            "process_noise_factor_max": float(np.max(q_run)),
+            "noise_density_factor": float(np.sqrt(q_fin)),
+            "gnss_covariance_factor": lam_fin,
+            "gnss_covariance_factor_range": [float(np.min(lam_run)), float(np.max(lam_run))],
+            "process_noise_inflation_max": float(np.max(rec["alpha"])) if E else 1.0,
+            "bounds": {"process_noise_factor": [1.0, Q_MAX], "gnss_covariance_factor": [R_MIN, R_MAX]},
+        },
+        "gnss_agreement": {
+            "normalized_rms_used": agree_used,
+            "normalized_rms_all": rms(seen),
+            "normalized_rms_enu_used": [float(x) for x in np.sqrt(np.mean(zr[used] ** 2, axis=0))]
+            if np.any(used) else [float("nan")] * 3,
+            "rms_enu_m_used": [float(x) for x in np.sqrt(np.mean(r[used] ** 2, axis=0))]
+            if np.any(used) else [float("nan")] * 3,
+            "epochs": int(np.count_nonzero(used)),
+        },
+        "checks": [c.to_dict() for c in checks],
+    }
+
+
+def _checks(agree: float, frac_down: float, n_reset: int, n_offset: int, q_fin: float, q_max: float,
+            lam: float, n_used: int) -> list[Check]:
+    """The step's quality checks (thresholds: module docstring)."""
+    out = []
+    if n_used == 0:
+        out.append(Check("kalman.gnss_agreement", FAIL, "no GNSS fix was used at a weight of 0.5 or more"))
+    else:
+        out.append(graded("kalman.gnss_agreement", agree, AGREE_WARN, AGREE_FAIL,
+                          "RMS of (smoothed antenna - used GNSS fix) over the fixes' reported sigma"))
+    out.append(graded("kalman.downweighted_fraction", frac_down, DOWN_WARN, DOWN_FAIL,
+                      "fraction of GNSS fixes down-weighted below 0.5"))
+    n_ev = n_reset + n_offset
+    if n_ev:
+        out.append(Check("kalman.resets", WARN,
+                         f"{n_reset} re-initialisation(s) from GNSS (the filter disagreed with the fixes in position "
+                         f"and velocity) and {n_offset} accepted position offset(s) of the fixes", n_ev, 0))
+    else:
+        out.append(Check("kalman.resets", PASS, "no re-initialisation, no accepted offset of the fixes", 0, 0))
+    at_bound = q_max >= Q_MAX * 0.999 or lam >= R_MAX * 0.999
+    if at_bound:
+        out.append(Check("kalman.noise_adaptation", WARN,
+                         f"adaptive noise at its bound: IMU noise PSD x {q_max:.3g} (bound {Q_MAX:.3g}), GNSS "
+                         f"covariance x {lam:.3g} (bound {R_MAX:.3g}); the configured noise is far from the data's",
+                         q_max, Q_MAX))
+    else:
+        out.append(Check("kalman.noise_adaptation", PASS,
+                         f"IMU noise PSD x {q_fin:.3g} (max {q_max:.3g}), GNSS covariance x {lam:.3g}", q_max, Q_MAX))
+    return out
