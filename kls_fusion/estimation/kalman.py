@@ -111,11 +111,11 @@ AMBIGUOUS_MARGIN = 10.0  # below this likelihood margin the chosen heading is re
 DECISIVE_MARGIN = 50.0  # the bank stops at the end of its window once the margin reaches this
 MAX_WINDOW_FACTOR = 4.0  # ... else it goes on up to this many windows
 # robust update and adaptive noise (module docstring)
-ADAPT_BLOCK = 10  # epochs per block of the noise adaptation
+ADAPT_BLOCK = 5  # epochs per block of the noise adaptation
 Q_MAX = 1.0e4  # largest factor of the IMU white-noise PSD (100 x the noise densities)
 Q_STEP_MAX = 10.0  # largest change of that factor in one block
 R_MIN, R_MAX = 0.25, 25.0  # bounds of the factor of the GNSS covariance (sigma x 0.5 .. x 5)
-LAG1_R_BLAME = -0.15  # lag-1 correlation of the whitened innovations below which excess NIS is put on R
+LAG1_Q_BLAME = 0.4  # lag-1 correlation of the whitened innovations above which excess NIS is put on Q, else on R
 ALPHA_MAX = 1.0e6  # largest process-noise inflation of one epoch interval
 VT_MAX_DT_S = 5.0  # the velocity test needs the previous epoch within this many seconds
 ROLLBACK_RATIO = 0.25  # the inflation is taken when it predicts the next fix with this fraction of the NIS
@@ -549,15 +549,17 @@ class _Adaptive:
         c1 = np.where(self.sum_w2 > 0, self.sum_c / np.maximum(self.sum_w2, 1e-300), 0.0)
         band = 2.0 * np.sqrt(2.0 / (3.0 * n))
         high, low = done & (r > 1.0 + band), done & (r < 1.0 - band)
-        to_r = c1 < LAG1_R_BLAME  # negatively correlated innovations: the filter follows noisy fixes
+        to_r = c1 < LAG1_Q_BLAME  # only positively correlated innovations (a lagging filter) blame Q
         # half steps in log (damped: the block's NIS was collected with the old factors)
         q_up = np.sqrt(np.clip(1.0 + 3.0 * (r - 1.0) / b, 1.0, Q_STEP_MAX**2))
         self.q = np.where(high & ~to_r, self.q * q_up, self.q)
         self.lam = np.where(high & to_r, self.lam * np.sqrt(r), self.lam)
         q_dn = np.sqrt(np.clip(1.0 - 3.0 * (1.0 - r) / b, Q_STEP_MAX**-2, 1.0))
-        cut_q = low & (self.q > 1.0)
-        self.q = np.where(cut_q, self.q * q_dn, self.q)
-        self.lam = np.where(low & ~cut_q, self.lam * np.sqrt(np.maximum(r, 0.25)), self.lam)
+        # too small a NIS: back towards the receiver's sigma first, then towards the datasheet noise
+        cut_r = low & ((self.lam > 1.0) | (self.q <= 1.0))
+        self.lam = np.where(cut_r, np.maximum(self.lam * np.sqrt(np.maximum(r, 0.25)),
+                                              np.where(self.lam > 1.0, 1.0, R_MIN)), self.lam)
+        self.q = np.where(low & ~cut_r, self.q * q_dn, self.q)
         self.q = np.clip(self.q, 1.0, Q_MAX)
         self.lam = np.clip(self.lam, R_MIN, R_MAX)
         for name in ("n", "sum_y", "sum_b", "sum_c", "sum_w2"):
