@@ -114,16 +114,16 @@ MAX_WINDOW_FACTOR = 4.0  # ... else it goes on up to this many windows
 ADAPT_BLOCK = 5  # epochs per block of the noise adaptation
 Q_MAX = 1.0e4  # largest factor of the IMU white-noise PSD (100 x the noise densities)
 Q_STEP_MAX = 10.0  # largest change of that factor in one block
-R_MIN, R_MAX = 0.25, 25.0  # bounds of the factor of the GNSS covariance (sigma x 0.5 .. x 5)
+R_MIN, R_MAX = 1.0, 25.0  # bounds of the factor of the GNSS covariance (sigma x 1 .. x 5: never tighter)
 LAG1_Q_BLAME = 0.4  # lag-1 correlation of the whitened innovations above which excess NIS is put on Q, else on R
-ALPHA_MAX = 1.0e6  # largest process-noise inflation of one epoch interval
+ALPHA_MAX = 1.0e4  # largest process-noise inflation of one epoch interval (100 x the noise densities)
 VT_MAX_DT_S = 5.0  # the velocity test needs the previous epoch within this many seconds
-ROLLBACK_RATIO = 0.25  # the inflation is taken when it predicts the next fix with this fraction of the NIS
+GROWTH_MIN = 1.5  # the next innovation, along the previous one, is at least this many times it: an inflation
 RESET_EPOCHS = 3  # consecutive epochs failing the position gate and the velocity test: re-initialise
 OFFSET_ACCEPT_S = 15.0  # a position offset of the fixes (velocity consistent) is taken up after this long
 RESET_TILT_MIN_DEG, RESET_TILT_MAX_DEG, RESET_YAW_MIN_DEG = 0.5, 5.0, 1.0  # attitude sigma added at a reset
 USED_WEIGHT = 0.5  # a fix of at least this weight counts as used
-AGREE_WARN, AGREE_FAIL = 3.0, 6.0  # kalman.gnss_agreement: normalized RMS of smoothed antenna - used fixes
+AGREE_WARN, AGREE_FAIL = 1.3, 2.0  # kalman.gnss_agreement: normalized RMS of smoothed antenna - used fixes
 DOWN_WARN, DOWN_FAIL = 0.2, 0.5  # kalman.downweighted_fraction
 RESET_BIAS_FRACTION = 0.3  # bias sigma added at a reset, as a fraction of the turn-on sigma
 
@@ -805,10 +805,12 @@ def _forward(
             n_vbad = np.where(vbad & ~forced & ~grow, 1, n_vbad)
             roll = False
             if main and pending is not None and bad[0] and pending["epoch"] == e - 1:
-                # would the inflated process noise at the previous epoch have predicted this fix?
-                nu_b = pr.nu[0] - pending["dp"] - pending["dv"] * (t_e - pending["t"])
-                nis_b = float(nu_b @ np.linalg.solve(pr.S[0], nu_b))
-                roll = nis_b < ROLLBACK_RATIO * float(pr.nis[0])
+                # a velocity error that arose before the previous fix: the innovation grows along
+                # the previous one (offset fixes keep it, outliers scatter it)
+                Si_prev = np.linalg.solve(pr.S[0], pending["nu"])
+                g = float(pr.nu[0] @ Si_prev) / float(pending["nu"] @ Si_prev)
+                perp = pr.nu[0] - g * pending["nu"]
+                roll = g >= GROWTH_MIN and float(perp @ np.linalg.solve(pr.S[0], perp)) <= model.gate
             if roll:
                 # two epochs in a row disagree with the filter in a way a larger process noise before the
                 # first one explains: re-run from the epoch before it with that noise
@@ -865,12 +867,8 @@ def _forward(
             pend = None
             if (main and w[0] < 1.0 and vbad[0] and snap_last is not None and not rec["forced"][e]
                     and not (in_run[0] and closer[0])):  # not a further fix of an offset stretch
-                a = _inflate_factor(pr, 0)
-                P_b = bank.P[0] + (a - 1.0) * bank.PQ[0]
-                PHt = P_b @ pr.Hm[0].T
-                dx_b = PHt @ np.linalg.solve(pr.Hm[0] @ PHt + pr.Rl[0], pr.nu[0])
-                pend = {"epoch": e, "snap": snap_last, "node": k, "alpha": a, "nis": float(pr.nis[0]), "t": t_e,
-                        "dx_b": dx_b}
+                pend = {"epoch": e, "snap": snap_last, "node": k, "alpha": _inflate_factor(pr, 0),
+                        "nis": float(pr.nis[0]), "nu": pr.nu[0].copy()}
             dx, eps = _apply_update(bank, model, pr_used, w)
             if np.any(reset):
                 m = reset
@@ -893,9 +891,6 @@ def _forward(
             bank.PQ = np.zeros_like(bank.PQ)
             if main:
                 pending = pend
-                if pend is not None:
-                    pend["dp"] = pend["dx_b"][L.p] - dx[0, L.p]
-                    pend["dv"] = pend["dx_b"][L.v] - dx[0, L.v]
             # adaptation: the first evaluation of an epoch; epochs judged outliers (position off,
             # velocity consistent) do not count
             if first_seen:

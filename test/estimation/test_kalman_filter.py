@@ -152,22 +152,27 @@ def test_outlier_epoch_is_rejected():
 
 
 def test_position_jump_does_not_lock_the_filter_out():
-    """A 0.4 m jump of every later fix (e.g. a wrong ambiguity fix): gated, then forced in."""
+    """A 0.4 m jump of every later fix (e.g. a wrong ambiguity fix): down-weighted while the
+    filter coasts on the IMU, taken up once its grown covariance admits it (or as an accepted
+    offset after kalman.OFFSET_ACCEPT_S)."""
     d = _short(seed=22)
     t_g = (d.epochs.t_ns - d.imu.t_ns[0]) * 1e-9
     enu = d.epochs.enu.copy()
     enu[t_g > 15.0] += [0.4, 0.0, 0.0]
     ep = GnssEpochs(d.epochs.t_ns, enu, d.epochs.cov, d.epochs.quality, d.epochs.weight, d.epochs.keep)
     res = kalman_initialise(d.imu, ep, None, d.cfg, d.frame)
-    assert res.stats["epochs_forced"] >= 1 and res.stats["epochs_rejected"] >= d.cfg.solver.kf_max_rejections
+    assert res.stats["epochs_rejected"] >= d.cfg.solver.kf_max_rejections
     t = d.t[res.imu_index]
     late = t > 25.0
     shifted = d.p[res.imu_index][late] + [0.4, 0.0, 0.0]
     assert np.abs(res.forward.p[late] - shifted)[:, 0].max() < 0.05
-    # the inflation is in the stored prior: the smoother does not smear the jump backwards
-    before = t < 14.9
+    # right after the jump the filter stays with the IMU, not with the jumped fixes
+    coast = (t > 15.2) & (t < 16.5)
+    assert np.abs(res.forward.p[coast] - d.p[res.imu_index][coast])[:, 0].max() < 0.05
+    # the smoother spreads the take-up back over the coasting stretch only (measured: 1.9 cm up to 12 s)
+    before = t < 12.0
     assert np.abs(res.poses.p[before] - d.p[res.imu_index][before])[:, 0].max() < 0.03
-    assert res.stats["epochs_forced"] == 1
+    assert res.stats["resets"] == 0
 
 
 def test_imu_gap_is_bridged_with_a_warning():

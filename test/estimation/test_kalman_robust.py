@@ -1,0 +1,130 @@
+"""Robust and adaptive GNSS/INS filter on a car-like drive with known truth.
+
+100 Hz IMU with 30 x the configured (datasheet) noise densities (in-vehicle vibration), 1 Hz
+GNSS at 7 cm, no encoder, no head rotation; optionally a shock the IMU reports but the vehicle
+does not follow (10 m/s^2 vertical half-sine over 0.15 s: about 1 m/s of velocity error), a
+multipath stretch (fixes 5 m off for 10 s), or an IMU noise configured 100 x too small.
+Figures measured with these seeds are quoted next to the asserts (the asserts leave margin).
+"""
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import pytest
+from test_kalman_synth import SynthSettings, make_dataset
+
+from kls_fusion.config import replace
+from kls_fusion.estimation.kalman import KalmanWarning, kalman_initialise, robust_weight
+from kls_fusion.estimation.preprocess import GnssEpochs
+from msg_adapters.containers import ImuSamples
+
+GNSS_SIGMA = 0.07
+DURATION = 120.0
+T_SHOCK = 0.4 * DURATION + 0.37
+
+
+def _car(seed: int, *, noise: float = 30.0, cfg_noise: float = 1.0, shock: bool = True,
+         jump: tuple[float, float, float] | None = None):
+    s = SynthSettings(duration=DURATION, rate=100.0, gnss_rate=1.0, seed=seed, rotate=False, yaw0=0.3 + seed,
+                      gnss_sigma_h=GNSS_SIGMA, gnss_sigma_v=GNSS_SIGMA,
+                      gyro_density=1e-4 * noise, accel_density=1e-3 * noise)
+    d = make_dataset(s)
+    cfg = replace(d.cfg, imu={"gyro_noise_density": 1e-4 * cfg_noise, "accel_noise_density": 1e-3 * cfg_noise})
+    accel = d.imu.accel.copy()
+    if shock:
+        x = (d.t - T_SHOCK) / 0.15
+        on = (x >= 0) & (x <= 1)
+        a_map = np.zeros((d.t.size, 3))
+        a_map[on, 2] = 10.0 * np.sin(np.pi * x[on])
+        accel += np.einsum("nji,nj->ni", d.R, a_map)  # in the IMU data only
+    ep = d.epochs
+    if jump is not None:
+        t_g = (ep.t_ns - d.imu.t_ns[0]) * 1e-9
+        enu = ep.enu.copy()
+        enu[(t_g >= jump[0]) & (t_g < jump[0] + jump[1])] += [jump[2], 0.0, 0.0]
+        ep = GnssEpochs(ep.t_ns, enu, ep.cov, ep.quality, ep.weight, ep.keep)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", KalmanWarning)
+        res = kalman_initialise(ImuSamples(d.imu.t_ns, d.imu.gyro, accel), ep, None, cfg, d.frame)
+    return d, ep, res
+
+
+def _rmse(d, res):
+    e = res.poses.p - d.p[res.imu_index]
+    return np.sqrt(np.mean(e**2, axis=0))
+
+
+def _status(res):
+    return {c["check"]: c["status"] for c in res.stats["checks"]}
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_vibration_and_shock_with_datasheet_noise_do_not_lock_out(seed):
+    """Before: 286 of 352 fixes rejected on such data, errors of 12-450 m; now at the GNSS level."""
+    d, ep, res = _car(seed)
+    st = res.stats
+    # measured (seeds 0, 1, 2): RMSE 5.7/4.4/5.1, 5.7/4.9/5.3, 6.5/5.3/4.2 cm; all fixes used
+    assert np.all(_rmse(d, res) < GNSS_SIGMA)
+    assert st["epochs_used"] >= 0.9 * st["epochs_used_for_filter"]
+    # the process noise was raised towards the data's (30 x the densities: a PSD factor of 900)
+    assert st["adaptive"]["process_noise_factor_max"] >= 100.0
+    assert st["gnss_agreement"]["normalized_rms_used"] < 1.3
+    statuses = _status(res)
+    assert statuses["kalman.gnss_agreement"] == "pass" and statuses["kalman.downweighted_fraction"] == "pass"
+    # the shock is taken up by the interval before the next fix, not by a jump of the trajectory
+    t = d.t[res.imu_index]
+    near = (t > T_SHOCK - 2.0) & (t < T_SHOCK + 3.0)
+    assert np.abs(res.poses.p[near] - d.p[res.imu_index][near]).max() < 0.35
+
+
+def test_shock_with_right_noise_is_bridged():
+    """With the right noise configured, the shock alone: old filter 1.4/0.8/1.1 m RMSE."""
+    d, ep, res = _car(0, cfg_noise=30.0)
+    st = res.stats
+    # measured: 5.4 / 4.2 / 4.7 cm, one process-noise inflation (alpha 420) at the fix after the shock
+    assert np.all(_rmse(d, res) < GNSS_SIGMA)
+    (ev,) = [e for e in st["events"] if e["kind"] == "process_noise_inflated"]
+    assert abs((ev["t_ns"] - d.imu.t_ns[0]) * 1e-9 - T_SHOCK) < 1.5
+    assert st["resets"] == 0 and st["epochs_used"] == st["epochs_used_for_filter"]
+
+
+def test_multipath_stretch_is_downweighted_and_the_filter_recovers():
+    """Fixes 5 m off for 10 s (datasheet-level IMU): old filter 1.4 m RMSE along the jump."""
+    d, ep, res = _car(0, noise=1.0, shock=False, jump=(40.0, 10.0, 5.0))
+    st = res.stats
+    # measured: 3.2 / 3.8 / 4.1 cm; the 10 fixes of the stretch at weight < 0.5
+    assert np.all(_rmse(d, res) < GNSS_SIGMA)
+    bad_ids = {r["epoch"] for r in st["rejected"] if r["weight"] < 0.5}
+    t_g = (ep.t_ns - d.imu.t_ns[0]) * 1e-9
+    stretch = set(np.flatnonzero((t_g >= 40.0) & (t_g < 50.0)).tolist())
+    assert len(stretch & bad_ids) >= 9 and len(bad_ids - stretch) <= 2
+    assert st["resets"] == 0 and st["offsets_accepted"] == 0
+    t = d.t[res.imu_index]
+    gap = (t > 40.0) & (t < 50.0)
+    assert np.abs(res.poses.p[gap] - d.p[res.imu_index][gap])[:, 0].max() < 0.15
+    after = t > 52.0
+    assert np.abs(res.forward.p[after] - d.p[res.imu_index][after]).max() < 0.3
+    assert _status(res)["kalman.gnss_agreement"] == "pass"
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_checks_fire_when_the_imu_noise_is_configured_far_too_small(seed):
+    """IMU noise configured 100 x too small (3000 x below the data): beyond the adaptive bound."""
+    d, ep, res = _car(seed, cfg_noise=0.01)
+    st = res.stats
+    statuses = _status(res)
+    # measured: normalized RMS of smoothed - used fixes 1.40 / 2.13; PSD factor at its bound
+    assert statuses["kalman.gnss_agreement"] in ("warn", "fail")
+    assert statuses["kalman.noise_adaptation"] == "warn"
+    assert st["adaptive"]["process_noise_factor_max"] == pytest.approx(1.0e4)
+    # the trajectory is worse than the fixes, and the step says so
+    assert np.max(_rmse(d, res)) > GNSS_SIGMA
+
+
+def test_robust_weight_is_one_inside_the_gate_and_never_zero():
+    nis = np.array([0.0, 3.0, 16.27, 20.0, 1e3, 1e8])
+    w = robust_weight(nis, 16.27)
+    np.testing.assert_allclose(w[:3], 1.0)
+    assert np.all(np.diff(w) <= 0) and np.all(w > 0)
+    np.testing.assert_allclose(w[3], (16.27 / 20.0) ** 2)
