@@ -39,20 +39,69 @@ GNSS update at the IMU sample nearest to the epoch (``tau`` = epoch time - sampl
     z = p + v tau + R Exp(w tau) l_g + e,   e ~ N(0, cov / weight)   (GnssEpochs)
     H = [I, tau I, -[R Exp(w tau) l_g]x, 0 ..., R Exp(w tau)]
 
-Robustness: the normalized innovation squared NIS = nu^T S^-1 nu is gated at
-``solver.kf_gate_chi2`` (default 16.27 = chi-square 3 dof, 99.9 %); a rejected epoch is
-reported.  After ``solver.kf_max_rejections`` consecutive rejections the next epoch is
-"forced": the position covariance is inflated by nu nu^T (the filter admits that its
-position, not the fix, is off) and the epoch is used; so a filter that drifted during an
-outage, or a persistent jump of the fixes, cannot lock the filter out, and the jump is taken
-up by the position rather than leaking into attitude and biases.  Joseph-form updates.
+Robust update (no lock-out).  NIS = nu^T S^-1 nu with S = H P H^T + lam R.  A fix with NIS
+up to ``solver.kf_gate_chi2`` (default 16.27 = chi-square 3 dof, 99.9 %) gets weight 1, beyond
+it ``w = (gate / NIS)^2`` (:func:`robust_weight`; the update uses R / w): large innovations are
+down-weighted, never discarded, and their pull on the filter falls with their size.  Within a
+run of down-weighted fixes the weight does not grow while the fixes stay nearer the run's
+first offset than the filter, so a filter coasting through a stretch of offset fixes (its
+covariance growing) is not drawn onto them.  Which of "the fix is off" and "the filter is
+off" holds is decided from two statistics:
+
+* the velocity test VT = dv^T Cv^-1 dv, dv = (nu_e - eps_{e-1}) / dt: the fix displacement since
+  the previous epoch against the filter's (eps: post-fit residual), Cv from both fixes'
+  covariances, the process noise in between and the previous velocity covariance;
+* the growth of the innovation: a velocity error that arose before fix e-1 (a shock, a
+  vibration burst) makes nu_e grow along nu_{e-1} (ratio >= GROWTH_MIN = 1.5, the rest within
+  the gate); offset fixes keep it, outliers scatter it.
+
+Process-noise inflation (delayed by one epoch): when fix e-1 was down-weighted with VT above
+the gate and fix e shows that growth, the filter goes back to the posterior at the epoch
+before e-1, multiplies the process noise of that interval by alpha (the factor that makes the
+NIS of fix e-1 equal to 3, at most ALPHA_MAX = 1e4), and runs again with fix e-1 at full
+weight.  The position, velocity and attitude errors are thus taken up by the interval where
+they arose, and the smoother (which re-propagates with the same factors) spreads them there.
+
+Re-initialisation: after RESET_EPOCHS = 3 consecutive epochs failing the gate and the velocity
+test with a consistent implied velocity error (and no inflation explaining them), the filter
+is re-initialised from the fixes: covariance added (also stored in the smoother's prior, so the
+smoother does not carry the inconsistent past across): position nu nu^T + lam R, velocity
+dv dv^T + Cv, tilt sigma |dv| / (g T) (T: time since the run began) clipped to 0.5..5 deg, heading
+at least 1 deg, biases 0.3 x their turn-on sigmas; then the fix at full weight and a velocity
+pseudo-measurement dv with covariance Cv.  Position offset of the fixes (velocity consistent)
+for ``solver.kf_max_rejections`` epochs and at least OFFSET_ACCEPT_S = 15 s: the position
+covariance is inflated by nu nu^T and the fix used (an accepted offset, e.g. a wrong ambiguity
+fix that persists); shorter stretches (multipath) are bridged by the IMU.  Joseph-form updates.
+
+Adaptive noise (covariance matching over blocks of ADAPT_BLOCK = 5 epochs; per filter, so the
+heading bank learns too and the main filter starts from the chosen hypothesis' factors):
+``q`` scales the IMU white-noise PSD (imu.*_noise_density^2; bias random walks unscaled),
+``lam`` the GNSS covariance.  Per block: r = mean(min(NIS, gate)) / 3, b = mean tr(S^-1 B)
+(B: the process-noise part of H P H^T since the previous fix), c1 = lag-1 correlation of the
+whitened innovations; band = 2 sqrt(2 / (3 n)).  r > 1 + band: with c1 >= 0.4 (a lagging filter:
+Q too small) q *= sqrt(1 + 3 (r - 1) / b), at most x 10 per block, else lam *= sqrt(r);
+r < 1 - band: lam back towards 1 first, then q down.  Bounds: q in [1, 1e4] (the datasheet is
+the lower limit, up to 100 x the densities), lam in [1, 25] (a fix is never trusted more than
+its receiver says; sigma up to x 5).  Fixes judged outliers (NIS above the gate, VT below) are
+not counted.
+
+Quality checks (``stats["checks"]``, :class:`~kls_fusion.evaluation.quality.Check` dicts):
+
+* ``kalman.gnss_agreement``: RMS over the used fixes (weight >= 0.5) of the smoothed antenna
+  minus the fix, normalized by the fix's reported covariance (sqrt(r^T R^-1 r / 3)); about
+  0.7..1.05 on consistent data; warn above 1.3, fail above 2.0 (fail too when no fix is used);
+* ``kalman.downweighted_fraction``: fraction of fixes at weight < 0.5; warn above 20 %, fail
+  above 50 %;
+* ``kalman.resets``: warn on any re-initialisation or accepted offset;
+* ``kalman.noise_adaptation``: warn when q or lam reached its upper bound (the configured noise
+  is far from the data's).
 
 Prediction runs between "nodes": the IMU samples nearest to GNSS epochs, plus extra nodes so
 that no interval exceeds ``solver.kf_max_interval_s`` (GNSS outages are bridged by prediction).
 The nominal trajectory of an interval is integrated vectorized (biases are constant between
 updates); only the covariance recursion loops over IMU samples.
 
-Smoother (RTS, memory-conscious): the forward pass stores the nominal trajectory at every IMU
+Smoother (RTS, memory-conscious; process noise of interval k scaled by its factor q alpha): the forward pass stores the nominal trajectory at every IMU
 sample (prior between nodes, posterior at nodes) and, per node, the prior and posterior
 covariance and the update correction.  The backward pass re-propagates each interval's
 covariance from the stored nominal and applies, for every sample j of interval k,
@@ -172,8 +221,12 @@ class KalmanResult:
     (None unless estimated); lever_arm (3,) imu axes m and sigma (the prior if not estimated,
     sigma None).  forward: the filter-only poses (no smoothing).  imu_index (n,): indices of
     the covered samples in the input ImuSamples (the run starts at the first usable epoch).
-    alignment: heading hypotheses and scores, chosen heading, method; stats: innovation
-    statistics, rejected epochs, gaps, timings.
+    alignment: heading hypotheses and scores, chosen heading, method; stats: epoch counts
+    (``epochs_used``: weight >= 0.5; ``epochs_downweighted`` / ``rejected``: weight < 1, with NIS
+    and weight; ``epochs_inflated``, ``resets``, ``offsets_accepted``, ``events``), NIS statistics
+    (``nis_median``, ``nis_p95`` at first evaluation, ``nis_mean`` of full-weight fixes),
+    ``adaptive`` factors, ``gnss_agreement`` (smoothed antenna - fix over the reported sigma),
+    ``checks``, gaps, timings.
     """
 
     poses: PoseSamples
@@ -318,25 +371,35 @@ def _transitions(
 
 
 def _propagate_covariance(
-    P: np.ndarray, Phi: np.ndarray, Qw: np.ndarray, Qb: np.ndarray, q: np.ndarray
-) -> np.ndarray:
-    """P (..., H, N, N) through the steps Phi (H, m, N, N) with noise ``q_h Qw + Qb`` (Qw, Qb: ((m,) N, N),
-    q (H,)): the IMU-rate loop.  A leading axis of P (e.g. P and its process-noise part) shares Phi."""
+    P: np.ndarray, Phi: np.ndarray, Qw: np.ndarray, Qb: np.ndarray, q: np.ndarray, PQ: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray | None]:
+    """P (H, N, N) through the steps Phi (H, m, N, N) with noise ``q_h Qw + Qb`` (Qw, Qb: ((m,) N, N),
+    q (H,)): the IMU-rate loop.  PQ (H, 9, 9), optional: the process-noise part of the leading
+    (p, v, th) block, propagated with the leading block of Phi and the white noise only (the
+    bias noise of one interval is negligible there).  Returns (P, PQ)."""
     m = Phi.shape[1]
-    Qws = [Qw] * m if Qw.ndim == 2 else Qw
-    Qbs = [Qb] * m if Qb.ndim == 2 else Qb
     qh = np.asarray(q, dtype=float)[:, None, None]
+    const = Qw.ndim == 2
+    if const:
+        Qh, Q9 = qh * Qw + Qb, qh * Qw[:9, :9]
     if Phi.shape[0] == 1:  # the main filter: 2-D products are faster
         F2, q0 = Phi[0], float(qh[0, 0, 0])
-        Pm = P[..., 0, :, :]
+        P2 = P[0]
+        PQ2 = None if PQ is None else PQ[0]
         for j in range(m):
             Fj = F2[j]
-            Pm = Fj @ Pm @ Fj.T + (q0 * Qws[j] + Qbs[j])
-        return Pm[..., None, :, :]
+            P2 = Fj @ P2 @ Fj.T + (Qh[0] if const else q0 * Qw[j] + Qb[j])
+            if PQ2 is not None:
+                F9 = Fj[:9, :9]
+                PQ2 = F9 @ PQ2 @ F9.T + (Q9[0] if const else q0 * Qw[j, :9, :9])
+        return P2[None], None if PQ2 is None else PQ2[None]
     for j in range(m):
         Fj = Phi[:, j]
-        P = Fj @ P @ np.swapaxes(Fj, -1, -2) + (qh * Qws[j] + Qbs[j])
-    return P
+        P = Fj @ P @ np.swapaxes(Fj, -1, -2) + (Qh if const else qh * Qw[j] + Qb[j])
+        if PQ is not None:
+            F9 = Fj[:, :9, :9]
+            PQ = F9 @ PQ @ np.swapaxes(F9, -1, -2) + (Q9 if const else qh * Qw[j, :9, :9])
+    return P, PQ
 
 
 # ----------------------------------------------------------------------------- inputs
@@ -460,7 +523,7 @@ class _Bank:
         self.bg, self.ba, self.sg, self.sa, self.lg = bg.copy(), ba.copy(), sg.copy(), sa.copy(), lg.copy()
         self.P = P.copy()
         H, N = P.shape[0], P.shape[-1]
-        self.PQ = np.zeros((H, N, N))  # process-noise part of P since the last GNSS update
+        self.PQ = np.zeros((H, 9, 9))  # process-noise part of the (p, v, th) covariance since the last GNSS update
         self.n_rej = np.zeros(H, dtype=int)  # consecutive down-weighted epochs
         self.run_t0 = np.zeros(H)  # time of the first epoch of that run
         self.w_run = np.ones(H)  # smallest weight of that run: the weight of a run does not grow
@@ -617,7 +680,7 @@ def _prior(bank: _Bank, model: _Model, omega_j: np.ndarray, tau: float, t_e: flo
     white = np.linalg.solve(Lc, nu[:, :, None])[:, :, 0]
     nis = np.einsum("hi,hi->h", white, white)
     logdet = 2.0 * np.log(np.diagonal(Lc, axis1=1, axis2=2)).sum(axis=1)
-    B = Hm @ bank.PQ @ Ht
+    B = Hm[:, :, :9] @ bank.PQ @ Ht[:, :9, :]
     # velocity test: fix displacement since the previous epoch against the filter's displacement
     dt = t_e - bank.prev_t
     ok = np.isfinite(dt) & (dt > 1e-3) & (dt <= VT_MAX_DT_S)
@@ -811,7 +874,7 @@ def _forward(
                 g = float(pr.nu[0] @ Si_prev) / float(pending["nu"] @ Si_prev)
                 perp = pr.nu[0] - g * pending["nu"]
                 roll = g >= GROWTH_MIN and float(perp @ np.linalg.solve(pr.S[0], perp)) <= model.gate
-            if roll:
+            if roll and pending is not None and store is not None:
                 # two epochs in a row disagree with the filter in a way a larger process noise before the
                 # first one explains: re-run from the epoch before it with that noise
                 a = pending["alpha"]
@@ -934,8 +997,7 @@ def _forward(
             # the interval's factor: the adaptive one times any inflation decided for it
             store.qmult[k] = qk[0]
         Qw, Qb = model.qd_parts(dt)
-        PP = _propagate_covariance(np.stack([bank.P, bank.PQ]), Phi, Qw, Qb, qk)
-        bank.P, bank.PQ = PP[0], PP[1]
+        bank.P, bank.PQ = _propagate_covariance(bank.P, Phi, Qw, Qb, qk, bank.PQ)
         bank.R, bank.v, bank.p = tr.R_map_imu[:, -1], tr.v_map[:, -1], tr.p_map[:, -1]
         if store is not None:
             store.R[j + 1 : j1 + 1] = tr.R_map_imu[0, 1:]
@@ -1202,7 +1264,7 @@ def kalman_initialise(
 
 def _run_bank(
     bank: _Bank, inp: _Inputs, model: _Model, yaws: np.ndarray, t_end: float, t_end_max: float, exclusion: float
-) -> tuple[np.ndarray, int, np.ndarray, float]:
+) -> tuple[np.ndarray, int, np.ndarray, float, np.ndarray]:
     """Score every hypothesis over the alignment window, pruning hopeless ones on the way.
 
     Every PRUNE_CHECK_S the hypotheses whose score exceeds the best by more than PRUNE_SCORE
@@ -1365,7 +1427,7 @@ def _filter_stats(inp: _Inputs, model: _Model, rec: dict[str, Any], store: _Stor
     lam_run = rec["lam"][seen] if np.any(seen) else np.ones(1)
 
     def t_ns(e: int) -> int:
-        return int(round(inp.t_g[e] * 1e9)) + inp.t_ref_ns
+        return int(np.round(inp.t_g[e] * 1e9)) + inp.t_ref_ns
 
     down_idx = np.flatnonzero(down)
     events = [dict(ev_, t_ns=t_ns(int(ev_["epoch"])), epoch=int(inp.epoch_id[int(ev_["epoch"])]))

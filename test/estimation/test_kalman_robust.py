@@ -12,6 +12,8 @@ import warnings
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as hst
 from test_kalman_synth import SynthSettings, make_dataset
 
 from kls_fusion.config import replace
@@ -62,7 +64,7 @@ def _status(res):
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_vibration_and_shock_with_datasheet_noise_do_not_lock_out(seed):
     """Before: 286 of 352 fixes rejected on such data, errors of 12-450 m; now at the GNSS level."""
-    d, ep, res = _car(seed)
+    d, _, res = _car(seed)
     st = res.stats
     # measured (seeds 0, 1, 2): RMSE 5.7/4.4/5.1, 5.7/4.9/5.3, 6.5/5.3/4.2 cm; all fixes used
     assert np.all(_rmse(d, res) < GNSS_SIGMA)
@@ -80,7 +82,7 @@ def test_vibration_and_shock_with_datasheet_noise_do_not_lock_out(seed):
 
 def test_shock_with_right_noise_is_bridged():
     """With the right noise configured, the shock alone: old filter 1.4/0.8/1.1 m RMSE."""
-    d, ep, res = _car(0, cfg_noise=30.0)
+    d, _, res = _car(0, cfg_noise=30.0)
     st = res.stats
     # measured: 5.4 / 4.2 / 4.7 cm, one process-noise inflation (alpha 420) at the fix after the shock
     assert np.all(_rmse(d, res) < GNSS_SIGMA)
@@ -111,7 +113,7 @@ def test_multipath_stretch_is_downweighted_and_the_filter_recovers():
 @pytest.mark.parametrize("seed", [0, 1])
 def test_checks_fire_when_the_imu_noise_is_configured_far_too_small(seed):
     """IMU noise configured 100 x too small (3000 x below the data): beyond the adaptive bound."""
-    d, ep, res = _car(seed, cfg_noise=0.01)
+    d, _, res = _car(seed, cfg_noise=0.01)
     st = res.stats
     statuses = _status(res)
     # measured: normalized RMS of smoothed - used fixes 1.40 / 2.13; PSD factor at its bound
@@ -128,3 +130,49 @@ def test_robust_weight_is_one_inside_the_gate_and_never_zero():
     np.testing.assert_allclose(w[:3], 1.0)
     assert np.all(np.diff(w) <= 0) and np.all(w > 0)
     np.testing.assert_allclose(w[3], (16.27 / 20.0) ** 2)
+
+
+@settings(max_examples=60, deadline=None)
+@given(hst.lists(hst.floats(min_value=0.0, max_value=1e12, allow_nan=False), min_size=1, max_size=40),
+       hst.floats(min_value=1.0, max_value=100.0))
+def test_robust_weight_properties(nis, gate):
+    w = robust_weight(np.array(nis), gate)
+    assert np.all((w > 0) & (w <= 1))
+    order = np.argsort(nis, kind="stable")
+    assert np.all(np.diff(w[order]) <= 1e-15)  # never grows with the NIS
+
+
+@settings(max_examples=40, deadline=None)
+@given(hst.lists(hst.tuples(hst.floats(0.0, 1e9), hst.floats(0.0, 3.0), hst.floats(-5.0, 5.0)), min_size=1,
+                 max_size=80))
+def test_adaptive_factors_stay_within_their_bounds(epochs):
+    from kls_fusion.estimation.kalman import Q_MAX, R_MAX, R_MIN, _Adaptive
+
+    ad = _Adaptive(1)
+    for nis, b, white in epochs:
+        ad.feed(np.array([True]), np.array([nis]), np.array([b]), np.full((1, 3), white), 16.27)
+        assert 1.0 <= ad.q[0] <= Q_MAX and R_MIN <= ad.lam[0] <= R_MAX
+        assert np.isfinite(ad.q[0]) and np.isfinite(ad.lam[0])
+
+
+def test_adaptive_process_noise_follows_correlated_excess_and_returns():
+    """Blocks of NIS 10 with strongly correlated innovations raise q; consistent ones bring it down."""
+    from kls_fusion.estimation.kalman import _Adaptive
+
+    ad = _Adaptive(1)
+    white = np.ones((1, 3)) * np.sqrt(10.0 / 3.0)  # NIS 10, lag-1 correlation 1
+    for _ in range(10):
+        ad.feed(np.array([True]), np.array([10.0]), np.array([0.3]), white, 16.27)
+    assert ad.q[0] > 10.0 and ad.lam[0] == 1.0
+    rng = np.random.default_rng(0)
+    q_high = ad.q[0]
+    for _ in range(60):
+        w = rng.normal(size=(1, 3)) * 0.3  # NIS about 0.3, uncorrelated
+        ad.feed(np.array([True]), np.array([float(np.sum(w * w))]), np.array([2.0]), w, 16.27)
+    assert ad.q[0] < q_high
+    # excess with uncorrelated innovations is put on the GNSS covariance, not on the IMU noise
+    ad2 = _Adaptive(1)
+    for i in range(10):
+        w = np.array([[1.0, -1.0, 1.0]]) * (-1) ** i * np.sqrt(10.0 / 3.0)
+        ad2.feed(np.array([True]), np.array([10.0]), np.array([0.3]), w, 16.27)
+    assert ad2.q[0] == 1.0 and ad2.lam[0] > 1.5
