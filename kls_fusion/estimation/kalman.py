@@ -167,6 +167,7 @@ R_MIN, R_MAX = 1.0, 25.0  # bounds of the factor of the GNSS covariance (sigma x
 LAG1_Q_BLAME = 0.4  # lag-1 correlation of the whitened innovations above which excess NIS is put on Q, else on R
 ALPHA_MAX = 1.0e4  # largest process-noise inflation of one epoch interval (100 x the noise densities)
 VT_MAX_DT_S = 5.0  # the velocity test needs the previous epoch within this many seconds
+OFFSET_COV_FACTOR = 100.0  # a fix of an offset stretch gets (this x offset offset^T) added to its covariance
 GROWTH_MIN = 1.5  # the next innovation, along the previous one, is at least this many times it: an inflation
 RESET_EPOCHS = 3  # consecutive epochs failing the position gate and the velocity test: re-initialise
 OFFSET_ACCEPT_S = 15.0  # a position offset of the fixes (velocity consistent) is taken up after this long
@@ -528,6 +529,7 @@ class _Bank:
         self.run_t0 = np.zeros(H)  # time of the first epoch of that run
         self.w_run = np.ones(H)  # smallest weight of that run: the weight of a run does not grow
         self.b_run = np.zeros((H, 3))  # innovation of its first epoch: the offset of the run's fixes
+        self.run_jump = np.zeros(H, dtype=bool)  # the run began with a jump of the fixes (velocity test failed)
         self.prev_dv = np.zeros((H, 3))  # velocity error implied at the previous epoch and its covariance
         self.prev_Cv = np.broadcast_to(np.eye(3) * 1e12, (H, 3, 3)).copy()
         self.prev_t = np.full(H, np.nan)  # previous epoch: time, post-fit residual, R, velocity covariance
@@ -544,7 +546,7 @@ class _Bank:
         """The filters ``index`` (int, mask or index array) as a new bank (copies)."""
         s = slice(index, index + 1) if isinstance(index, (int, np.integer)) else index
         b = _Bank(self.R[s], self.v[s], self.p[s], self.bg[s], self.ba[s], self.sg[s], self.sa[s], self.lg[s], self.P[s])
-        for name in ("PQ", "n_rej", "run_t0", "w_run", "b_run", "prev_dv", "prev_Cv", "prev_t", "prev_eps",
+        for name in ("PQ", "n_rej", "run_t0", "w_run", "b_run", "run_jump", "prev_dv", "prev_Cv", "prev_t", "prev_eps",
                      "prev_R", "prev_Pvv"):
             setattr(b, name, getattr(self, name)[s].copy())
         b.ad = self.ad.select(s)
@@ -699,10 +701,14 @@ def robust_weight(nis: np.ndarray, gate: float) -> np.ndarray:
     return np.where(nis <= gate, 1.0, (gate / np.maximum(nis, gate)) ** 2)
 
 
-def _apply_update(bank: _Bank, model: _Model, pr: _Prior, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Joseph-form update of every filter with weight w (H,); returns (dx (H, N), post-fit residual (H, 3))."""
+def _apply_update(bank: _Bank, model: _Model, pr: _Prior, w: np.ndarray,
+                  extra: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Joseph-form update of every filter with weight w (H,) (covariance lam R / w, + extra (H, 3, 3)
+    if given); returns (dx (H, N), post-fit residual (H, 3))."""
     N = model.layout.n
     Reff = pr.Rl / w[:, None, None]
+    if extra is not None:
+        Reff = Reff + extra
     PHt = bank.P @ np.swapaxes(pr.Hm, 1, 2)
     S = pr.Hm @ PHt + Reff
     S = 0.5 * (S + np.swapaxes(S, 1, 2))
@@ -922,17 +928,25 @@ def _forward(
             w = robust_weight(pr_used.nis, model.gate)
             # within a run of down-weighted epochs the weight does not grow: a filter coasting through
             # a stretch of offset fixes (its covariance growing) is not drawn onto them
-            in_run = bank.n_rej > 0
+            # a jump of the fixes back into agreement with the filter ends a run of offset fixes
+            bank.n_rej = np.where(vbad & ~forced & (pr.nis <= model.gate), 0, bank.n_rej)
+            in_run = (bank.n_rej > 0) & bank.run_jump
             d_mode = pr_used.nu - bank.b_run
             closer = np.einsum("hi,hij,hj->h", d_mode, np.linalg.inv(pr_used.S), d_mode) < pr_used.nis
-            w = np.where(in_run & ((w < 1.0) | closer), np.minimum(w, bank.w_run), w)
+            offset_mode = in_run & ((w < 1.0) | closer)
+            w = np.where(offset_mode, np.minimum(w, bank.w_run), w)
             w = np.where(forced | reset | offset, 1.0, w)
             pend = None
             if (main and w[0] < 1.0 and vbad[0] and snap_last is not None and not rec["forced"][e]
                     and not (in_run[0] and closer[0])):  # not a further fix of an offset stretch
                 pend = {"epoch": e, "snap": snap_last, "node": k, "alpha": _inflate_factor(pr, 0),
                         "nis": float(pr.nis[0]), "nu": pr.nu[0].copy()}
-            dx, eps = _apply_update(bank, model, pr_used, w)
+            # a fix of an offset stretch: its covariance also holds the run's offset, so it tells
+            # little along the offset (the filter is not drawn onto it), the rest as usual
+            mode = offset_mode & ~(forced | reset | offset)
+            extra = np.where(mode[:, None, None], OFFSET_COV_FACTOR * np.einsum("hi,hj->hij", bank.b_run, bank.b_run),
+                             0.0)
+            dx, eps = _apply_update(bank, model, pr_used, w, extra)
             if np.any(reset):
                 m = reset
                 dv_dx = _velocity_update(bank, model, np.where(m[:, None], pr.dv, 0.0),
@@ -942,7 +956,9 @@ def _forward(
             # bookkeeping of the robust state
             low = w < 1.0
             bank.run_t0 = np.where(low & (bank.n_rej == 0), t_e, bank.run_t0)
-            bank.b_run = np.where((low & (bank.n_rej == 0))[:, None], pr_used.nu, bank.b_run)
+            start = low & (bank.n_rej == 0)
+            bank.b_run = np.where(start[:, None], pr_used.nu, bank.b_run)
+            bank.run_jump = np.where(start, vbad, bank.run_jump)
             bank.n_rej = np.where(low, bank.n_rej + 1, 0)
             bank.w_run = np.where(low, w, 1.0)
             bank.prev_dv, bank.prev_Cv = pr.dv, pr.Cv
