@@ -90,6 +90,9 @@ Quality checks (``stats["checks"]``, :class:`~kls_fusion.evaluation.quality.Chec
 * ``kalman.gnss_agreement``: RMS over the used fixes (weight >= 0.5) of the smoothed antenna
   minus the fix, normalized by the fix's reported covariance (sqrt(r^T R^-1 r / 3)); about
   0.7..1.05 on consistent data; warn above 1.3, fail above 2.0 (fail too when no fix is used);
+* ``kalman.gnss_disagreement``: fraction of all fixes (used or not) more than 5 normalized sigma
+  from the smoothed antenna; warn above 10 %, fail above 20 % (a trajectory that followed a
+  wrong stretch, or left the fixes, cannot hide behind the fixes it down-weighted);
 * ``kalman.downweighted_fraction``: fraction of fixes at weight < 0.5; warn above 20 %, fail
   above 50 %;
 * ``kalman.resets``: warn on any re-initialisation or accepted offset;
@@ -175,6 +178,8 @@ RESET_TILT_MIN_DEG, RESET_TILT_MAX_DEG, RESET_YAW_MIN_DEG = 0.5, 5.0, 1.0  # att
 USED_WEIGHT = 0.5  # a fix of at least this weight counts as used
 AGREE_WARN, AGREE_FAIL = 1.3, 2.0  # kalman.gnss_agreement: normalized RMS of smoothed antenna - used fixes
 DOWN_WARN, DOWN_FAIL = 0.2, 0.5  # kalman.downweighted_fraction
+FAR_SIGMA = 5.0  # kalman.gnss_disagreement: a fix this many (normalized) sigma from the smoothed antenna is far
+FAR_WARN, FAR_FAIL = 0.1, 0.2  # ... warn / fail above these fractions of all fixes
 RESET_BIAS_FRACTION = 0.3  # bias sigma added at a reset, as a fraction of the turn-on sigma
 
 
@@ -523,7 +528,7 @@ class _Bank:
         self.R, self.v, self.p = R.copy(), v.copy(), p.copy()
         self.bg, self.ba, self.sg, self.sa, self.lg = bg.copy(), ba.copy(), sg.copy(), sa.copy(), lg.copy()
         self.P = P.copy()
-        H, N = P.shape[0], P.shape[-1]
+        H = P.shape[0]
         self.PQ = np.zeros((H, 9, 9))  # process-noise part of the (p, v, th) covariance since the last GNSS update
         self.n_rej = np.zeros(H, dtype=int)  # consecutive down-weighted epochs
         self.run_t0 = np.zeros(H)  # time of the first epoch of that run
@@ -1436,6 +1441,7 @@ def _filter_stats(inp: _Inputs, model: _Model, rec: dict[str, Any], store: _Stor
         return float(np.sqrt(np.mean(z2[mask]))) if np.any(mask) else float("nan")
 
     agree_used = rms(used)
+    far = float(np.count_nonzero(seen & (z2 > FAR_SIGMA**2))) / max(int(np.count_nonzero(seen)), 1)
     n_seen = max(int(np.count_nonzero(seen)), 1)
     frac_down = float(np.count_nonzero(w[seen] < USED_WEIGHT)) / n_seen
     q_fin, lam_fin = float(final.ad.q[0]), float(final.ad.lam[0])
@@ -1450,7 +1456,7 @@ def _filter_stats(inp: _Inputs, model: _Model, rec: dict[str, Any], store: _Stor
               for ev_ in rec.get("events", [])[:200]]
     for ev_ in events:
         ev_.pop("t", None)
-    checks = _checks(agree_used, frac_down, n_reset, n_offset, q_fin, float(np.max(q_run)), lam_fin,
+    checks = _checks(agree_used, far, frac_down, n_reset, n_offset, q_fin, float(np.max(q_run)), lam_fin,
                      int(np.count_nonzero(used)))
     return {
         "epochs_updated": int(np.count_nonzero(full)),
@@ -1483,6 +1489,7 @@ def _filter_stats(inp: _Inputs, model: _Model, rec: dict[str, Any], store: _Stor
         "gnss_agreement": {
             "normalized_rms_used": agree_used,
             "normalized_rms_all": rms(seen),
+            "fraction_beyond_5_sigma": far,  # of all fixes, sqrt(r^T R^-1 r / 3) > FAR_SIGMA
             "normalized_rms_enu_used": [float(x) for x in np.sqrt(np.mean(zr[used] ** 2, axis=0))]
             if np.any(used) else [float("nan")] * 3,
             "rms_enu_m_used": [float(x) for x in np.sqrt(np.mean(r[used] ** 2, axis=0))]
@@ -1493,7 +1500,7 @@ def _filter_stats(inp: _Inputs, model: _Model, rec: dict[str, Any], store: _Stor
     }
 
 
-def _checks(agree: float, frac_down: float, n_reset: int, n_offset: int, q_fin: float, q_max: float,
+def _checks(agree: float, far: float, frac_down: float, n_reset: int, n_offset: int, q_fin: float, q_max: float,
             lam: float, n_used: int) -> list[Check]:
     """The step's quality checks (thresholds: module docstring)."""
     out = []
@@ -1502,6 +1509,8 @@ def _checks(agree: float, frac_down: float, n_reset: int, n_offset: int, q_fin: 
     else:
         out.append(graded("kalman.gnss_agreement", agree, AGREE_WARN, AGREE_FAIL,
                           "RMS of (smoothed antenna - used GNSS fix) over the fixes' reported sigma"))
+    out.append(graded("kalman.gnss_disagreement", far, FAR_WARN, FAR_FAIL,
+                      f"fraction of all GNSS fixes more than {FAR_SIGMA:g} sigma from the smoothed antenna"))
     out.append(graded("kalman.downweighted_fraction", frac_down, DOWN_WARN, DOWN_FAIL,
                       "fraction of GNSS fixes down-weighted below 0.5"))
     n_ev = n_reset + n_offset

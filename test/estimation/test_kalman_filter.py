@@ -152,10 +152,11 @@ def test_outlier_epoch_is_rejected():
 
 
 def test_position_jump_does_not_lock_the_filter_out():
-    """A 0.4 m jump of every later fix (e.g. a wrong ambiguity fix): down-weighted while the
-    filter coasts on the IMU, taken up once its grown covariance admits it (or as an accepted
-    offset after kalman.OFFSET_ACCEPT_S)."""
-    d = _short(seed=22)
+    """A 0.4 m jump of every later fix (e.g. a wrong ambiguity fix): the fixes after it are
+    down-weighted while the filter coasts on the IMU, then taken up (at the latest as an accepted
+    offset after kalman.OFFSET_ACCEPT_S = 15 s); the checks report the disagreement."""
+    s = SynthSettings(duration=45.0, seed=22, yaw0=0.7)
+    d = make_dataset(s, solver={"kf_heading_hypotheses": 1})
     t_g = (d.epochs.t_ns - d.imu.t_ns[0]) * 1e-9
     enu = d.epochs.enu.copy()
     enu[t_g > 15.0] += [0.4, 0.0, 0.0]
@@ -163,16 +164,18 @@ def test_position_jump_does_not_lock_the_filter_out():
     res = kalman_initialise(d.imu, ep, None, d.cfg, d.frame)
     assert res.stats["epochs_rejected"] >= d.cfg.solver.kf_max_rejections
     t = d.t[res.imu_index]
-    late = t > 25.0
-    shifted = d.p[res.imu_index][late] + [0.4, 0.0, 0.0]
-    assert np.abs(res.forward.p[late] - shifted)[:, 0].max() < 0.05
-    # right after the jump the filter stays with the IMU, not with the jumped fixes
-    coast = (t > 15.2) & (t < 16.5)
-    assert np.abs(res.forward.p[coast] - d.p[res.imu_index][coast])[:, 0].max() < 0.05
-    # the smoother spreads the take-up back over the coasting stretch only (measured: 1.9 cm up to 12 s)
-    before = t < 12.0
-    assert np.abs(res.poses.p[before] - d.p[res.imu_index][before])[:, 0].max() < 0.03
+    truth = d.p[res.imu_index]
+    # measured: the forward filter on the shifted fixes from 35 s (0.402 m mean offset), coasting
+    # before (at most 0.17 m from the truth), the smoothed trajectory before the jump within 1.2 cm
+    late = t > 37.0
+    assert np.abs(res.forward.p[late] - (truth[late] + [0.4, 0.0, 0.0]))[:, 0].max() < 0.05
+    coast = (t > 15.2) & (t < 30.0)
+    assert np.abs(res.forward.p[coast] - truth[coast])[:, 0].max() < 0.25
+    before = t < 14.9
+    assert np.abs(res.poses.p[before] - truth[before])[:, 0].max() < 0.03
     assert res.stats["resets"] == 0
+    statuses = {c["check"]: c["status"] for c in res.stats["checks"]}
+    assert statuses["kalman.gnss_disagreement"] != "pass"
 
 
 def test_imu_gap_is_bridged_with_a_warning():

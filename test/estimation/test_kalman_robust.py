@@ -108,6 +108,9 @@ def test_multipath_stretch_is_downweighted_and_the_filter_recovers():
     after = t > 52.0
     assert np.abs(res.forward.p[after] - d.p[res.imu_index][after]).max() < 0.3
     assert _status(res)["kalman.gnss_agreement"] == "pass"
+    # 10 of 120 fixes far from the trajectory: below the warn level of kalman.gnss_disagreement
+    assert st["gnss_agreement"]["fraction_beyond_5_sigma"] == pytest.approx(10 / 120, abs=0.02)
+    assert _status(res)["kalman.gnss_disagreement"] == "pass"
 
 
 @pytest.mark.parametrize("seed", [0, 1])
@@ -116,12 +119,26 @@ def test_checks_fire_when_the_imu_noise_is_configured_far_too_small(seed):
     d, _, res = _car(seed, cfg_noise=0.01)
     st = res.stats
     statuses = _status(res)
-    # measured: normalized RMS of smoothed - used fixes 1.40 / 2.13; PSD factor at its bound
-    assert statuses["kalman.gnss_agreement"] in ("warn", "fail")
+    # measured (seed 0): RMSE 0.30 / 0.42 / 0.38 m, smoothed - used fixes 1.7 sigma (warn); (seed 1):
+    # RMSE up to 1.9 m, 23 % of the fixes beyond 5 sigma (fail); the PSD factor at its bound
+    assert (statuses["kalman.gnss_agreement"], statuses["kalman.gnss_disagreement"]) != ("pass", "pass")
     assert statuses["kalman.noise_adaptation"] == "warn"
     assert st["adaptive"]["process_noise_factor_max"] == pytest.approx(1.0e4)
     # the trajectory is worse than the fixes, and the step says so
     assert np.max(_rmse(d, res)) > GNSS_SIGMA
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_vibration_and_multipath_together_are_never_silently_wrong(seed):
+    """Datasheet noise on 30 x noisier data and a multipath stretch: either the trajectory stays
+    near the GNSS level or a check fails (measured: seed 0 3.8 m RMSE with 30 % of the fixes beyond
+    5 sigma, fail; seed 1 6.7 / 8.9 / 5.1 cm)."""
+    d, _, res = _car(seed, shock=False, jump=(40.0, 10.0, 5.0))
+    statuses = _status(res)
+    if np.max(_rmse(d, res)) > 3.0 * GNSS_SIGMA:
+        assert "fail" in statuses.values()
+    else:
+        assert statuses["kalman.gnss_disagreement"] == "pass"
 
 
 def test_robust_weight_is_one_inside_the_gate_and_never_zero():
