@@ -42,11 +42,14 @@ GNSS update at the IMU sample nearest to the epoch (``tau`` = epoch time - sampl
 Robust update (no lock-out).  NIS = nu^T S^-1 nu with S = H P H^T + lam R.  A fix with NIS
 up to ``solver.kf_gate_chi2`` (default 16.27 = chi-square 3 dof, 99.9 %) gets weight 1, beyond
 it ``w = (gate / NIS)^2`` (:func:`robust_weight`; the update uses R / w): large innovations are
-down-weighted, never discarded, and their pull on the filter falls with their size.  Within a
-run of down-weighted fixes the weight does not grow while the fixes stay nearer the run's
-first offset than the filter, so a filter coasting through a stretch of offset fixes (its
-covariance growing) is not drawn onto them.  Which of "the fix is off" and "the filter is
-off" holds is decided from two statistics:
+down-weighted, never discarded, and their pull on the filter falls with their size.  A run of
+down-weighted fixes that began with a jump of the fixes (velocity test below failed) is an
+offset stretch (multipath, a wrong fix): while its fixes stay nearer the run's first innovation
+b than the filter, their weight does not grow and their covariance gets OFFSET_COV_FACTOR
+b b^T (100) added, so a filter coasting through it (its covariance growing) is not drawn onto
+the offset, while the other directions still inform it; a jump back into agreement (velocity
+test failed, NIS within the gate) ends it.  Which of "the fix is off" and "the filter is off"
+holds is decided from two statistics:
 
 * the velocity test VT = dv^T Cv^-1 dv, dv = (nu_e - eps_{e-1}) / dt: the fix displacement since
   the previous epoch against the filter's (eps: post-fit residual), Cv from both fixes'
@@ -71,7 +74,9 @@ at least 1 deg, biases 0.3 x their turn-on sigmas; then the fix at full weight a
 pseudo-measurement dv with covariance Cv.  Position offset of the fixes (velocity consistent)
 for ``solver.kf_max_rejections`` epochs and at least OFFSET_ACCEPT_S = 15 s: the position
 covariance is inflated by nu nu^T and the fix used (an accepted offset, e.g. a wrong ambiguity
-fix that persists); shorter stretches (multipath) are bridged by the IMU.  Joseph-form updates.
+fix that persists); shorter stretches (multipath) are bridged by the IMU.  The inflation and the
+re-initialisation belong to the main filter; the heading bank down-weights, accepts offsets and
+adapts its noise.  Joseph-form updates.
 
 Adaptive noise (covariance matching over blocks of ADAPT_BLOCK = 5 epochs; per filter, so the
 heading bank learns too and the main filter starts from the chosen hypothesis' factors):
