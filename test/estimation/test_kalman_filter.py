@@ -152,22 +152,30 @@ def test_outlier_epoch_is_rejected():
 
 
 def test_position_jump_does_not_lock_the_filter_out():
-    """A 0.4 m jump of every later fix (e.g. a wrong ambiguity fix): gated, then forced in."""
-    d = _short(seed=22)
+    """A 0.4 m jump of every later fix (e.g. a wrong ambiguity fix): the fixes after it are
+    down-weighted while the filter coasts on the IMU, then taken up (at the latest as an accepted
+    offset after kalman.OFFSET_ACCEPT_S = 15 s); the checks report the disagreement."""
+    s = SynthSettings(duration=45.0, seed=22, yaw0=0.7)
+    d = make_dataset(s, solver={"kf_heading_hypotheses": 1})
     t_g = (d.epochs.t_ns - d.imu.t_ns[0]) * 1e-9
     enu = d.epochs.enu.copy()
     enu[t_g > 15.0] += [0.4, 0.0, 0.0]
     ep = GnssEpochs(d.epochs.t_ns, enu, d.epochs.cov, d.epochs.quality, d.epochs.weight, d.epochs.keep)
     res = kalman_initialise(d.imu, ep, None, d.cfg, d.frame)
-    assert res.stats["epochs_forced"] >= 1 and res.stats["epochs_rejected"] >= d.cfg.solver.kf_max_rejections
+    assert res.stats["epochs_rejected"] >= d.cfg.solver.kf_max_rejections
     t = d.t[res.imu_index]
-    late = t > 25.0
-    shifted = d.p[res.imu_index][late] + [0.4, 0.0, 0.0]
-    assert np.abs(res.forward.p[late] - shifted)[:, 0].max() < 0.05
-    # the inflation is in the stored prior: the smoother does not smear the jump backwards
+    truth = d.p[res.imu_index]
+    # measured: the forward filter on the shifted fixes from 35 s (0.402 m mean offset), coasting
+    # before (at most 0.17 m from the truth), the smoothed trajectory before the jump within 1.2 cm
+    late = t > 37.0
+    assert np.abs(res.forward.p[late] - (truth[late] + [0.4, 0.0, 0.0]))[:, 0].max() < 0.05
+    coast = (t > 15.2) & (t < 30.0)
+    assert np.abs(res.forward.p[coast] - truth[coast])[:, 0].max() < 0.25
     before = t < 14.9
-    assert np.abs(res.poses.p[before] - d.p[res.imu_index][before])[:, 0].max() < 0.03
-    assert res.stats["epochs_forced"] == 1
+    assert np.abs(res.poses.p[before] - truth[before])[:, 0].max() < 0.03
+    assert res.stats["resets"] == 0
+    statuses = {c["check"]: c["status"] for c in res.stats["checks"]}
+    assert statuses["kalman.gnss_disagreement"] != "pass"
 
 
 def test_imu_gap_is_bridged_with_a_warning():
