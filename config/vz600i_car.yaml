@@ -36,7 +36,7 @@ kls_fusion:
       delay_s: 0.0
       delay_sigma_s: 0.01
     gnss:
-      fixed_max_sigma_h: 0.05
+      fixed_max_sigma_h: 0.15
       float_max_sigma_h: 0.5
       float_weight: 0.1
       robust_loss: huber

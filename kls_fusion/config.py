@@ -110,7 +110,7 @@ class GnssConfig:
     """
 
     fixed_min_status: int = 2
-    fixed_max_sigma_h: float = 0.05
+    fixed_max_sigma_h: float = 0.15  # generous: the status decides for fixed receivers reporting 5-10 cm
     float_max_sigma_h: float = 0.5
     float_weight: float = 0.1
     cov_floor_sigma: float = 0.005

@@ -7,19 +7,23 @@ sample); gaps longer than 3 nominal periods are reported with their start and le
 estimators bridge them through the trajectory model, the report says where).
 
 GNSS (``prepare_gnss``): epochs are sorted, repeated stamps keep the first; each epoch is
-classified from NavSatStatus and covariance (NavSatStatus has no RTK fixed/float flag):
+classified from NavSatStatus and covariance by :func:`classify_gnss` (NavSatStatus has no
+RTK fixed/float flag), the one rule of the batch estimators and the live engine:
 
-- ``none``   status -1 or a non-finite position;
-- ``fixed``  status >= gnss.fixed_min_status and horizontal sigma <= gnss.fixed_max_sigma_h;
-- ``float``  horizontal sigma <= gnss.float_max_sigma_h;
+- ``none``   status < 0 or a non-finite position;
+- ``fixed``  status >= gnss.fixed_min_status and horizontal sigma <= gnss.fixed_max_sigma_h
+  (a generous limit, 0.15 m by default: the status decides for a fixed receiver reporting
+  5-10 cm; a float solution under the same status reports 0.17 m and more);
+- ``float``  a reported covariance with horizontal sigma <= gnss.float_max_sigma_h;
 - ``single`` otherwise.
 
 Horizontal sigma = sqrt of the largest eigenvalue of the EN block.  A covariance that is
 unknown (type 0), non-finite, or not positive semi-definite is replaced by
 diag(default_sigma_h^2, default_sigma_h^2, default_sigma_v^2) and the epoch is counted as
-``cov_replaced``; an epoch with a replaced covariance is at best ``float`` unless its status
-says RTK.  Eigenvalues below gnss.cov_floor_sigma^2 are raised to it.  Weights: fixed 1,
-float gnss.float_weight, single and none 0; ``keep`` = weight > 0.
+``cov_replaced``; such an epoch is ``fixed`` when its status says so and ``single``
+otherwise (without a covariance nothing says how good a non-RTK fix is).  Eigenvalues below
+gnss.cov_floor_sigma^2 are raised to it.  Weights: fixed 1, float gnss.float_weight, single
+and none 0; ``keep`` = weight > 0.
 """
 from __future__ import annotations
 
@@ -28,7 +32,7 @@ from typing import Any
 
 import numpy as np
 
-from kls_fusion.config import Config
+from kls_fusion.config import Config, GnssConfig
 from kls_fusion.errors import DataError
 from kls_fusion.io.geodesy import LocalFrame
 from msg_adapters.containers import GnssFixes, ImuSamples
@@ -106,9 +110,9 @@ def prepare_imu(imu: ImuSamples, cfg: Config) -> tuple[ImuSamples, dict[str, Any
     return imu, report
 
 
-def _clean_covariances(gnss: GnssFixes, cfg: Config) -> tuple[np.ndarray, np.ndarray]:
+def _clean_covariances(gnss: GnssFixes, g: GnssConfig) -> tuple[np.ndarray, np.ndarray]:
     """Cleaned covariances (n, 3, 3) and a mask of replaced ones."""
-    cov = np.array(gnss.cov, dtype=float)
+    cov = np.array(gnss.cov, dtype=float).reshape(len(gnss), 3, 3)
     finite = np.all(np.isfinite(cov.reshape(-1, 9)), axis=1)
     cov = np.where(finite[:, None, None], cov, 0.0)
     cov = 0.5 * (cov + np.swapaxes(cov, 1, 2))
@@ -116,28 +120,49 @@ def _clean_covariances(gnss: GnssFixes, cfg: Config) -> tuple[np.ndarray, np.nda
     scale = np.maximum(np.abs(cov).max(axis=(1, 2)), 1e-30)
     psd = w[:, 0] >= -1e-9 * scale
     positive = w[:, 2] > 0.0
-    replaced = (gnss.cov_type == 0) | ~finite | ~psd | ~positive
-    floor = cfg.gnss.cov_floor_sigma**2
+    replaced = (np.asarray(gnss.cov_type).astype(int) == 0) | ~finite | ~psd | ~positive
+    floor = g.cov_floor_sigma**2
     w = np.maximum(w, floor)
     cov = np.einsum("nij,nj,nkj->nik", v, w, v)
-    default = np.diag([cfg.gnss.default_sigma_h**2, cfg.gnss.default_sigma_h**2, cfg.gnss.default_sigma_v**2])
-    cov[replaced] = default
+    default = np.diag([g.default_sigma_h**2, g.default_sigma_h**2, g.default_sigma_v**2])
+    cov[replaced] = np.maximum(default, floor * np.eye(3))
     return cov, replaced
 
 
-def classify_fixes(gnss: GnssFixes, cfg: Config) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(quality (n,) int8, cleaned cov (n,3,3), replaced (n,) bool) by the rules of the module docstring."""
-    cov, replaced = _clean_covariances(gnss, cfg)
-    sigma_h = np.sqrt(np.linalg.eigvalsh(cov[:, :2, :2])[:, 1])
-    finite = np.all(np.isfinite(gnss.lla), axis=1)
-    status = gnss.status.astype(int)
-    g = cfg.gnss
-    quality = np.full(len(gnss), QUALITY_SINGLE, dtype=np.int8)
-    quality[sigma_h <= g.float_max_sigma_h] = QUALITY_FLOAT
-    fixed = (status >= g.fixed_min_status) & (sigma_h <= g.fixed_max_sigma_h)
-    quality[fixed] = QUALITY_FIXED
+@dataclass(frozen=True, eq=False)
+class GnssClasses:
+    """Classification of n fixes: quality (n,) int8 QUALITY_*; cov (n, 3, 3) cleaned ENU m^2
+    (not yet scaled by the weight); replaced (n,) bool (covariance unknown or unusable);
+    sigma_h (n,) m; weight (n,) information scale (fixed 1, float gnss.float_weight, else 0)."""
+
+    quality: np.ndarray
+    cov: np.ndarray
+    replaced: np.ndarray
+    sigma_h: np.ndarray
+    weight: np.ndarray
+
+
+def classify_gnss(gnss: GnssFixes, g: GnssConfig) -> GnssClasses:
+    """Classify and weight GNSS fixes by the rules of the module docstring (batch and live)."""
+    n = len(gnss)
+    cov, replaced = _clean_covariances(gnss, g)
+    sigma_h = np.sqrt(np.linalg.eigvalsh(cov[:, :2, :2])[:, 1]) if n else np.zeros(0)
+    finite = np.all(np.isfinite(np.asarray(gnss.lla, dtype=float)), axis=1)
+    status = np.asarray(gnss.status).astype(int)
+    quality = np.full(n, QUALITY_SINGLE, dtype=np.int8)
+    quality[~replaced & (sigma_h <= g.float_max_sigma_h)] = QUALITY_FLOAT
+    quality[(status >= g.fixed_min_status) & (sigma_h <= g.fixed_max_sigma_h)] = QUALITY_FIXED
     quality[(status < 0) | ~finite] = QUALITY_NONE
-    return quality, cov, replaced
+    weight = np.zeros(n)
+    weight[quality == QUALITY_FIXED] = 1.0
+    weight[quality == QUALITY_FLOAT] = max(float(g.float_weight), 0.0)
+    return GnssClasses(quality, cov, replaced, sigma_h, weight)
+
+
+def classify_fixes(gnss: GnssFixes, cfg: Config) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(quality (n,) int8, cleaned cov (n,3,3), replaced (n,) bool): :func:`classify_gnss`."""
+    c = classify_gnss(gnss, cfg.gnss)
+    return c.quality, c.cov, c.replaced
 
 
 def choose_origin(gnss: GnssFixes, cfg: Config) -> LocalFrame:
@@ -163,14 +188,13 @@ def prepare_gnss(gnss: GnssFixes, cfg: Config, frame: LocalFrame) -> GnssEpochs:
         raise DataError(f"topic {cfg.topics.gnss}: no GNSS fixes")
     index, non_monotonic, duplicates = _sort_unique(gnss.t_ns)
     gnss = gnss.select(index)
-    quality, cov, replaced = classify_fixes(gnss, cfg)
+    classes = classify_gnss(gnss, cfg.gnss)
+    quality, cov, replaced = classes.quality, classes.cov, classes.replaced
     enu = np.full((len(gnss), 3), np.nan)
     ok = quality != QUALITY_NONE
     if np.any(ok):
         enu[ok] = frame.lla_to_enu(gnss.lla[ok])
-    weight = np.zeros(len(gnss))
-    weight[quality == QUALITY_FIXED] = 1.0
-    weight[quality == QUALITY_FLOAT] = cfg.gnss.float_weight
+    weight = classes.weight
     keep = weight > 0.0
     counts = {name: int(np.count_nonzero(quality == q)) for q, name in QUALITY_NAMES.items()}
     report = {
@@ -182,7 +206,8 @@ def prepare_gnss(gnss: GnssFixes, cfg: Config, frame: LocalFrame) -> GnssEpochs:
         "cov_replaced": int(np.count_nonzero(replaced)),
         "rules": {
             "fixed": f"status >= {cfg.gnss.fixed_min_status} and sigma_h <= {cfg.gnss.fixed_max_sigma_h} m",
-            "float": f"sigma_h <= {cfg.gnss.float_max_sigma_h} m (weight {cfg.gnss.float_weight})",
+            "float": f"reported covariance, sigma_h <= {cfg.gnss.float_max_sigma_h} m (weight {cfg.gnss.float_weight})",
+            "unknown covariance": f"default sigma {cfg.gnss.default_sigma_h} m; fixed by status, else single",
         },
     }
     if not np.any(keep):

@@ -57,10 +57,11 @@ def test_gnss_classification_and_covariance_rules() -> None:
     ep = pp.prepare_gnss(fixes, cfg, frame)
     names = [pp.QUALITY_NAMES[q] for q in ep.quality]
     # 0 fixed; 1 float by sigma; 2 negative variance -> default sigma, status RTK -> fixed;
-    # 3 sigma 1 m -> single; 4 zero covariance -> default sigma but status 0 < 2 -> float; 5 no fix
-    assert names == ["fixed", "float", "fixed", "single", "float", "none"]
+    # 3 sigma 1 m -> single; 4 zero covariance and status 0 < 2: nothing says how good -> single;
+    # 5 no fix
+    assert names == ["fixed", "float", "fixed", "single", "single", "none"]
     assert ep.report["cov_replaced"] == 2
-    assert np.allclose(ep.weight, [1, cfg.gnss.float_weight, 1, 0, cfg.gnss.float_weight, 0])
+    assert np.allclose(ep.weight, [1, cfg.gnss.float_weight, 1, 0, 0, 0])
     assert np.allclose(ep.enu[0], 0.0, atol=1e-6)
     assert np.all(np.linalg.eigvalsh(ep.cov)[:, 0] >= cfg.gnss.cov_floor_sigma**2 * (1 - 1e-9))
 
@@ -71,3 +72,61 @@ def test_gnss_nothing_usable_names_topic() -> None:
     cfg = replace(Config(), frame={"origin_lla": [48.1, 11.6, 520.0]})
     with pytest.raises(DataError, match="/gnss/fix"):
         pp.prepare_gnss(fixes, cfg, pp.choose_origin(fixes, cfg))
+
+
+def _sigma_cov(sigma_h: float) -> np.ndarray:
+    return np.diag([sigma_h**2, sigma_h**2, (2.0 * sigma_h) ** 2])
+
+
+def test_batch_and_live_classify_alike() -> None:
+    """One rule: the live engine's classes and covariances are the batch ones (float
+    covariances divided by gnss.float_weight), for every status / covariance kind."""
+    from kls_fusion.live.gnss import classify_fixes as live_classify
+
+    sig = [0.01, 0.07, 0.12, 0.2, 0.4, 0.8, 0.02, 0.02, 0.01, 0.3]
+    status = [2, 2, 2, 2, 1, 0, 2, 0, -1, 2]
+    fixes = _gnss(status, [_sigma_cov(s) for s in sig])
+    cov_type = fixes.cov_type.copy()
+    cov_type[6:8] = 0  # unknown covariance
+    fixes = GnssFixes(fixes.t_ns, fixes.lla, fixes.cov, fixes.status, cov_type)
+    cfg = Config()
+    batch = pp.classify_gnss(fixes, cfg.gnss)
+    q_live, cov_live = live_classify(fixes, cfg.gnss)
+    assert np.array_equal(q_live, batch.quality)
+    names = [pp.QUALITY_NAMES[q] for q in batch.quality]
+    # status 2 at 1, 7 and 12 cm: fixed (a fixed receiver is not demoted by a default);
+    # status 2 at 20 cm (a float solution under the same status, as the simulator writes it): float;
+    # status 1 at 40 cm: float; 80 cm: single; unknown covariance: fixed by status 2, single by 0
+    assert names == ["fixed", "fixed", "fixed", "float", "float", "single", "fixed", "single", "none", "float"]
+    flt = batch.quality == pp.QUALITY_FLOAT
+    assert np.allclose(cov_live[flt], batch.cov[flt] / cfg.gnss.float_weight)
+    assert np.allclose(cov_live[~flt], batch.cov[~flt])
+    d = cfg.gnss.default_sigma_h**2
+    assert np.allclose(batch.cov[6], np.diag([d, d, cfg.gnss.default_sigma_v**2]))
+
+
+def test_an_explicit_sigma_limit_demotes_fixes() -> None:
+    fixes = _gnss([2, 2], [_sigma_cov(0.01), _sigma_cov(0.07)])
+    cfg = replace(Config(), gnss={"fixed_max_sigma_h": 0.05})
+    names = [pp.QUALITY_NAMES[q] for q in pp.classify_gnss(fixes, cfg.gnss).quality]
+    assert names == ["fixed", "float"]
+
+
+def test_simulated_fixes_keep_their_classes(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    """The simulator's fixed epochs (status 2, ~1.5 cm) and float epochs (status 2 or 1,
+    ~20 cm) come out as the truth says with the default configuration."""
+    from kls_fusion.sim.sensors import GnssSpec, draw_gnss_errors
+
+    spec = GnssSpec()
+    t = np.arange(0.0, 600.0, 1.0 / spec.rate_hz)
+    ge = draw_gnss_errors(spec, t, [(100.0, 120.0), (400.0, 60.0)], [], np.random.default_rng(3))
+    for float_status in (2, 1):
+        status = np.where(ge.floating, float_status, 2)
+        covs = np.zeros((t.size, 3, 3))
+        covs[:, [0, 1, 2], [0, 1, 2]] = ge.sigma**2
+        n = t.size
+        fixes = GnssFixes(np.arange(n, dtype=np.int64), np.tile([48.1, 11.6, 520.0], (n, 1)), covs,
+                          status.astype(np.int8), np.full(n, spec.cov_type, np.int8))
+        q = pp.classify_gnss(fixes, Config().gnss).quality
+        assert np.array_equal(q == pp.QUALITY_FLOAT, ge.floating)
+        assert np.array_equal(q == pp.QUALITY_FIXED, ~ge.floating)
