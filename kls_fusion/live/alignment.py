@@ -17,6 +17,18 @@ antenna (and the off-axis imu) describe about the rotating head's axis.
 The attitude covariance is the inverse of the Wahba information
 ``sum_j w_j (|x_j|^2 I - x_j x_j^T)``, ``x_j = R0 u~_j`` (left perturbation, map axes),
 scaled by the a-posteriori variance factor when the fit is worse than the stated sigmas.
+
+IMU errors in the window (:func:`align_with_imu_errors`): an automotive-grade gyro's
+turn-on bias (0.5 deg/s) tilts the preintegrated gravity by g b t^3 / 6, metres within
+10 s, and no fit of attitude alone explains that track.  There the preintegration is
+linear in k error parameters theta (accelerometer bias, gyro bias, gyro-z scale error),
+``dP_j(theta) = dP_j + P_j theta`` and ``dR_j(theta) = dR_j Exp(A_j theta)`` (Jacobians
+composed over the window), so ``u_j(theta) = u_j + (P_j - dR_j [l]x A_j) theta``;
+theta has the prior N(0, diag(prior_sigma^2)).  The joint least squares over (R0, c, v0,
+theta) is solved by Gauss-Newton from the closed form, each iteration re-solving Wahba's
+problem for the current theta; the covariance of the attitude then includes what the
+IMU errors leave unknown (no separate drift allowance), and theta with its covariance is
+the smoother's starting bias.
 """
 from __future__ import annotations
 
@@ -44,6 +56,8 @@ class AlignmentResult:
     residual_rms: float
     variance_factor: float
     n_epochs: int
+    theta: np.ndarray | None = None  # (k,) IMU error parameters (align_with_imu_errors)
+    cov_full: np.ndarray | None = None  # (9 + k, 9 + k): rot (map), c, v0, theta
 
     @property
     def heading_sigma_rad(self) -> float:
@@ -129,4 +143,124 @@ def align_in_motion(
         residual_rms=float(np.sqrt(np.mean(np.sum(resid * resid, axis=1)))),
         variance_factor=s2,
         n_epochs=m,
+    )
+
+
+def _wahba(Yt: np.ndarray, Ut: np.ndarray, w: np.ndarray) -> np.ndarray:
+    B = (Yt * w[:, None]).T @ Ut
+    Us, _, Vt = np.linalg.svd(B)
+    d = np.sign(np.linalg.det(Us) * np.linalg.det(Vt))
+    return Us @ np.diag([1.0, 1.0, d]) @ Vt
+
+
+def _exp_so3(phi: np.ndarray) -> np.ndarray:
+    a = float(np.linalg.norm(phi))
+    K = _skew(phi)
+    if a < 1e-12:
+        return np.eye(3) + K
+    return np.eye(3) + np.sin(a) / a * K + (1.0 - np.cos(a)) / (a * a) * (K @ K)
+
+
+def align_with_imu_errors(
+    t_s: np.ndarray,
+    antenna_map: np.ndarray,
+    sigma: np.ndarray,
+    dP: np.ndarray,
+    dR: np.ndarray,
+    P_theta: np.ndarray,
+    A_theta: np.ndarray,
+    prior_sigma: np.ndarray,
+    l_imu_gnss: np.ndarray,
+    g_map: np.ndarray,
+    *,
+    theta_hat: np.ndarray | None = None,
+    iterations: int = 12,
+) -> AlignmentResult:
+    """Alignment with k IMU error parameters (see the module docstring).
+
+    As :func:`align_in_motion`, plus P_theta (m, 3, k) m per unit of theta and A_theta
+    (m, 3, k) rad per unit of theta (right perturbation of dR_j, imu axes at t_j), and
+    prior_sigma (k,) > 0.  ``theta_hat`` (k,): the IMU errors already removed from dP, dR
+    (a relinearization; the prior stays on the total).  Returns the attitude, position and
+    velocity at t0 with the estimated total theta and the joint covariance ``cov_full``
+    (rot map, c, v0, theta).
+    """
+    t = np.asarray(t_s, dtype=float)
+    a = np.asarray(antenna_map, dtype=float)
+    m = t.shape[0]
+    if m < 4:
+        raise ValueError(f"alignment needs at least 4 GNSS epochs, got {m}")
+    sw = 1.0 / np.maximum(np.asarray(sigma, dtype=float), 1e-6)
+    w = sw * sw
+    l_g = np.asarray(l_imu_gnss, dtype=float)
+    dR = np.asarray(dR, dtype=float)
+    Y = a - 0.5 * np.outer(t * t, g_map)
+    U0 = np.asarray(dP, dtype=float) + np.einsum("nij,j->ni", dR, l_g) - l_g
+    # u_j(theta) = U0_j + C_j theta
+    C = np.asarray(P_theta, dtype=float) - np.einsum("nij,jk,nkl->nil", dR, _skew(l_g), np.asarray(A_theta, dtype=float))
+    k = C.shape[2]
+    ps = np.asarray(prior_sigma, dtype=float)
+    X = np.stack([np.ones(m), t], axis=1)
+    XtW = X.T * w
+    proj = X @ (np.linalg.inv(XtW @ X) @ XtW)
+    th0 = np.zeros(k) if theta_hat is None else np.asarray(theta_hat, dtype=float)
+    theta = np.zeros(k)  # the increment over th0
+    n_par = 9 + k
+    for _ in range(iterations):
+        U = U0 + C @ theta
+        R0 = _wahba(Y - proj @ Y, U - proj @ U, w)
+        beta = np.linalg.solve(XtW @ X, XtW @ (Y - U @ R0.T))
+        c, v0 = beta[0], beta[1]
+        x = U @ R0.T
+        r = (Y - c - np.outer(t, v0) - x) * sw[:, None]  # (m, 3)
+        J = np.zeros((m, 3, n_par))
+        J[:, :, 0:3] = _skew(x) * sw[:, None, None]
+        J[:, :, 3:6] = -np.eye(3) * sw[:, None, None]
+        J[:, :, 6:9] = -np.eye(3) * (sw * t)[:, None, None]
+        J[:, :, 9:] = -np.einsum("ij,njk->nik", R0, C) * sw[:, None, None]
+        Jm = J.reshape(3 * m, n_par)
+        Jp = np.zeros((k, n_par))
+        Jp[:, 9:] = np.diag(1.0 / ps)
+        H = Jm.T @ Jm + Jp.T @ Jp
+        gvec = Jm.T @ r.reshape(-1) + Jp.T @ ((th0 + theta) / ps)
+        dx = -np.linalg.solve(H + 1e-12 * np.trace(H) / n_par * np.eye(n_par), gvec)
+        theta = theta + dx[9:]
+        if np.all(np.abs(dx[9:]) < 1e-6 * ps) and np.linalg.norm(dx[0:3]) < 1e-9:
+            break
+    U = U0 + C @ theta
+    R0 = _wahba(Y - proj @ Y, U - proj @ U, w)
+    beta = np.linalg.solve(XtW @ X, XtW @ (Y - U @ R0.T))
+    c, v0 = beta[0], beta[1]
+    x = U @ R0.T
+    resid = Y - c - np.outer(t, v0) - x
+    rss = float(np.sum(w[:, None] * resid * resid) + np.sum(((th0 + theta) / ps) ** 2))
+    dof = max(3 * m - 9, 1)
+    s2 = max(rss / dof, 1.0)
+    J = np.zeros((m, 3, n_par))
+    J[:, :, 0:3] = _skew(x) * sw[:, None, None]
+    J[:, :, 3:6] = -np.eye(3) * sw[:, None, None]
+    J[:, :, 6:9] = -np.eye(3) * (sw * t)[:, None, None]
+    J[:, :, 9:] = -np.einsum("ij,njk->nik", R0, C) * sw[:, None, None]
+    Jm = J.reshape(3 * m, n_par)
+    H = Jm.T @ Jm
+    H[9:, 9:] += np.diag(1.0 / ps**2)
+    cov = s2 * np.linalg.inv(H + 1e-12 * np.trace(H) / n_par * np.eye(n_par))
+    cov = 0.5 * (cov + cov.T)
+    # p0 = c - R0 l: d p0 = d c + [R0 l]x d phi
+    L = _skew(R0 @ l_g)
+    T = np.zeros((3, n_par))
+    T[:, 3:6] = np.eye(3)
+    T[:, 0:3] = L
+    return AlignmentResult(
+        R_map_imu=R0,
+        p_map_imu=c - R0 @ l_g,
+        v_map=v0,
+        cov_rot_map=cov[0:3, 0:3].copy(),
+        cov_p=T @ cov @ T.T,
+        cov_v=cov[6:9, 6:9].copy(),
+        residual_rms=float(np.sqrt(np.mean(np.sum(resid * resid, axis=1)))),
+        variance_factor=s2,
+        n_epochs=m,
+        theta=th0 + theta,
+        cov_full=cov,
     )

@@ -102,7 +102,7 @@ from kls_fusion.config import Config
 from kls_fusion.errors import ConfigError
 from kls_fusion.geometry.earth import earth_rate_enu, gravity_enu
 from kls_fusion.io.geodesy import LocalFrame
-from kls_fusion.live.alignment import AlignmentResult, align_in_motion
+from kls_fusion.live.alignment import AlignmentResult, align_with_imu_errors
 from kls_fusion.live.covariance import propagate_pose_cov
 from kls_fusion.live.factors import _bias, joint_prior_factor, scaled_imu_factor, velocity_constraint_factor
 from kls_fusion.live.gnss import FIXED, FLOAT, classify_fixes
@@ -114,7 +114,7 @@ NS = 1_000_000_000
 WAITING = "waiting"  # no usable GNSS yet
 ALIGNING = "aligning"
 TRACKING = "tracking"
-DEAD_RECKONING = "dead_reckoning"  # tracking without accepted GNSS for > live.outage_s
+DEAD_RECKONING = "dead_reckoning"  # tracking without accepted GNSS for > live.outage_s (>= 2.5 GNSS periods)
 STATE_CODES = {WAITING: 0, ALIGNING: 1, TRACKING: 2, DEAD_RECKONING: 3}
 
 
@@ -150,6 +150,11 @@ def _cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     a0, a1, a2 = a.tolist()
     b0, b1, b2 = b.tolist()
     return np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
+
+
+def _skew3(v: np.ndarray) -> np.ndarray:
+    """[v]x (3, 3) of a 3-vector."""
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
 
 
 def _bounded(cov: np.ndarray, lo: float, hi: float) -> np.ndarray:
@@ -216,6 +221,7 @@ class EngineCounters:
     restarts: int = 0
     update_failures: int = 0
     alignments: int = 0
+    alignment_attempts: int = 0
     timing_updates: int = 0
     nhc_factors: int = 0
 
@@ -380,6 +386,8 @@ class LiveEngine:
         self._newest_raw: int | None = None
         self._gnss_heap: list[tuple[int, int, np.ndarray, np.ndarray, int]] = []
         self._gnss_seq = 0
+        self._gnss_newest: int | None = None  # stamp of the newest usable epoch
+        self._gnss_intervals: deque[int] = deque(maxlen=15)
         self._enc_t: deque[int] = deque(maxlen=4096)
         self._enc_a: deque[float] = deque(maxlen=4096)
         self._enc_unwrapped = 0.0
@@ -403,7 +411,9 @@ class LiveEngine:
         self._align_pim: Any = None
         self._align_t = 0
         self._align_last_try = 0
+        self._align_no_imu = 0
         self.alignment: AlignmentResult | None = None
+        self.align_status = "no GNSS fix yet"
         self._gtsam = gtsam
 
     # ------------------------------------------------------------------ public API
@@ -498,6 +508,11 @@ class LiveEngine:
             self.frame = LocalFrame(fixes.lla[first])
             self._w_ie = earth_rate_enu(self.frame.lat0_rad)
         enu = self.frame.lla_to_enu(fixes.lla[usable])
+        for t in fixes.t_ns[usable].tolist():
+            if self._gnss_newest is not None and t > self._gnss_newest:
+                self._gnss_intervals.append(int(t) - self._gnss_newest)
+            if self._gnss_newest is None or t > self._gnss_newest:
+                self._gnss_newest = int(t)
         for t, e, cv, q in zip(fixes.t_ns[usable].tolist(), enu, cov[usable], quality[usable].tolist()):
             if self._kf is not None and t <= self._kf.t_ns:
                 self.counters.gnss_late += 1
@@ -531,8 +546,7 @@ class LiveEngine:
                 if self._kf is None:
                     if self._timing_differs(est):
                         self._apply_timing(est)
-                        self._align_pim = None  # restart the alignment window with the new timing
-                        self._align_epochs, self._align_snaps = [], []
+                        self._reset_alignment(None)  # restart the alignment window with the new timing
                     self.timing = est
                 else:
                     self._timing_pending = est
@@ -594,6 +608,19 @@ class LiveEngine:
         R_map_base = pose.R_map_imu @ Rz.T
         return pose.p - pose.R_map_imu @ self._l_base_imu, R_map_base
 
+    def gnss_period_s(self) -> float:
+        """Median interval of the recent usable GNSS epochs (s; nan before two)."""
+        if not self._gnss_intervals:
+            return float("nan")
+        return float(np.median(np.fromiter(self._gnss_intervals, dtype=float))) / NS
+
+    def outage_ns(self) -> int:
+        """Time without accepted GNSS after which the state is dead reckoning: live.outage_s,
+        and at least 2.5 GNSS periods (a 1 Hz receiver is not in an outage between epochs)."""
+        period = self.gnss_period_s()
+        base = self.cfg.live.outage_s
+        return int(max(base, 2.5 * period if math.isfinite(period) else 0.0) * NS)
+
     def smoother_size(self) -> tuple[int, int]:
         """(factor slots, values) held by the smoother now (0, 0) before it starts."""
         if self._smoother is None:
@@ -635,8 +662,7 @@ class LiveEngine:
         keep_ns = int((self.cfg.live.init_max_s + 1.0) * NS)
         cut = newest_raw - keep_ns
         if self._align_pim is not None and self._align_epochs and self._align_epochs[0][0] + self._delay_ns < cut:
-            self._align_pim = None  # the window would lose its start: begin a new one
-            self._align_epochs, self._align_snaps = [], []
+            self._reset_alignment(None)  # the window would lose its start: begin a new one
         self._store.prune_before(cut)
 
     def _late_imu(self, t_ns: int, g: np.ndarray, a: np.ndarray) -> None:
@@ -795,33 +821,57 @@ class LiveEngine:
         if self.state == TRACKING or self.state == DEAD_RECKONING:
             newest_phys = self._newest_raw - self._delay_ns
             last = self._last_gnss_ns if self._last_gnss_ns is not None else self._kf.t_ns
-            self.state = DEAD_RECKONING if newest_phys - last > self.cfg.live.outage_s * NS else TRACKING
+            self.state = DEAD_RECKONING if newest_phys - last > self.outage_ns() else TRACKING
 
     # ------------------------------------------------------------------ alignment
+
+    def _align_params(self) -> Any:
+        """Gravity-free preintegration parameters of the alignment window (no Coriolis): its
+        predictions from the identity are the bias-corrected deltas themselves."""
+        prm = getattr(self, "_align_prm", None)
+        if prm is None:
+            gtsam = self._gtsam
+            prm = gtsam.PreintegrationCombinedParams(np.zeros(3))
+            prm.setAccelerometerCovariance(self._acc_cov)
+            prm.setGyroscopeCovariance(self._gyr_cov)
+            prm.setIntegrationCovariance(1e-8 * np.eye(3))
+            prm.setBiasAccCovariance(self._bacc_cov)
+            prm.setBiasOmegaCovariance(self._bgyr_cov)
+            self._align_prm = prm
+        return prm
+
+    def _reset_alignment(self, first: tuple[int, np.ndarray, float, np.ndarray] | None) -> None:
+        """Start the alignment window at the epoch ``first`` (None: no window)."""
+        if first is None:
+            self._align_pim = None
+            self._align_epochs, self._align_snaps = [], []
+            return
+        gtsam = self._gtsam
+        self._align_pim = gtsam.PreintegratedCombinedMeasurements(self._align_params(), gtsam.imuBias.ConstantBias())
+        self._align_t = first[0]
+        self._align_epochs = [first]  # type: ignore[list-item]
+        z = np.zeros((3, 7))
+        self._align_snaps = [(np.zeros(3), np.eye(3), z, z)]
+        self._align_acc = (np.eye(3), np.zeros(3), np.zeros(3), z, z, z)  # R, v, p, A, V, P
+        self._store.prune_before(first[0] + self._delay_ns)
 
     def _advance_alignment(self, wm: int) -> None:
         heap = self._gnss_heap
         live = self.cfg.live
-        gtsam = self._gtsam
         while heap and heap[0][0] <= wm:
             t_g, _, enu, cov, _q = heapq.heappop(heap)
             traw = self._store.view()[0]
             if traw.shape[0] == 0 or traw[0] - self._delay_ns > t_g:
+                self._align_no_imu += 1
                 continue  # no IMU before this epoch
             sigma = float(math.sqrt(max(np.trace(cov) / 3.0, 1e-8)))
             if self._align_pim is None:
-                zero = gtsam.imuBias.ConstantBias()
-                self._align_pim = gtsam.PreintegratedCombinedMeasurements(self._params(enu), zero)
-                self._align_t = t_g
-                self._align_epochs = [(t_g, enu, sigma, cov)]  # type: ignore[list-item]
-                self._align_snaps = [(np.zeros(3), np.eye(3))]
-                self._align_acc = (np.eye(3), np.zeros(3), np.zeros(3))
-                self._store.prune_before(t_g + self._delay_ns)
+                self._reset_alignment((t_g, enu, sigma, cov))
                 continue
             self._align_step(t_g)
             self._align_epochs.append((t_g, enu, sigma, cov))  # type: ignore[arg-type]
             span = t_g - self._align_epochs[0][0]
-            if span >= live.init_min_s * NS and t_g - self._align_last_try >= NS // 2:
+            if span >= live.init_min_s * NS and len(self._align_epochs) >= 4 and t_g - self._align_last_try >= NS // 2:
                 self._align_last_try = t_g
                 if self._try_align():
                     return
@@ -831,36 +881,82 @@ class LiveEngine:
     def _slide_alignment(self) -> None:
         """Drop the older half of the window and re-integrate from the new first epoch."""
         keep = self._align_epochs[len(self._align_epochs) // 2:]
-        gtsam = self._gtsam
-        self._align_pim = gtsam.PreintegratedCombinedMeasurements(self._params(keep[0][1]), gtsam.imuBias.ConstantBias())
-        self._align_epochs = [keep[0]]
-        self._align_snaps = [(np.zeros(3), np.eye(3))]
-        self._align_t = keep[0][0]
-        self._align_acc = (np.eye(3), np.zeros(3), np.zeros(3))
-        self._store.prune_before(keep[0][0] + self._delay_ns)
+        self._reset_alignment(keep[0])  # type: ignore[arg-type]
         for ep in keep[1:]:
             self._align_step(ep[0])
             self._align_epochs.append(ep)
 
     def _align_step(self, t_g: int) -> None:
-        """Extend the alignment preintegration to t_g and snapshot (dP, dR) since the window start.
+        """Extend the alignment preintegration to t_g and snapshot (dP, dR) since the window
+        start, with their Jacobians w.r.t. theta = (accelerometer bias, gyro bias, gyro-z scale).
 
         GTSAM's tangent-space preintegration degrades once the integrated rotation nears pi
         (measured: 15 deg error after 3 s of head rotation), so each epoch interval is
-        preintegrated on its own and composed here: dR_0j = dR_0c dR_cj,
-        dv_0j = dv_0c + dR_0c dv_cj, dp_0j = dp_0c + dv_0c t_cj + dR_0c dp_cj.
-        """
-        pim = self._align_pim
-        pim.resetIntegration()
-        self._integrate(pim, self._align_t, t_g)
-        dt = (t_g - self._align_t) / NS
-        R, v, p = self._align_acc
-        p = p + v * dt + R @ pim.deltaPij()
-        v = v + R @ pim.deltaVij()
-        R = R @ pim.deltaRij().matrix()
-        self._align_acc = (R, v, p)
+        preintegrated on its own and composed (:meth:`_compose`)."""
+        self._align_acc = self._compose(self._align_acc, self._interval(self._align_pim, self._align_t, t_g))
         self._align_t = t_g
-        self._align_snaps.append((p, R))
+        R, v, p, A, V, P = self._align_acc
+        self._align_snaps.append((p, R, P, A))
+
+    def _interval(self, pim: Any, t_a: int, t_b: int, bias_hat: np.ndarray | None = None,
+                  inv_scale: np.ndarray | None = None) -> tuple[np.ndarray, ...]:
+        """Preintegrate [t_a, t_b] from scratch with the bias estimate ``bias_hat`` (6,) and
+        gyro correction ``inv_scale``: (dR, dv, dp, dt, J_R, J_v, J_p), the J (3, 7) w.r.t.
+        theta.  The bias Jacobians come from GTSAM's first-order bias correction (predictions
+        with perturbed biases); a scale error s acts as a gyro-z bias s * (mean rate)."""
+        gtsam = self._gtsam
+        b0 = np.zeros(6) if bias_hat is None else np.asarray(bias_hat, dtype=float)
+        pim.resetIntegrationAndSetBias(gtsam.imuBias.ConstantBias(b0[0:3], b0[3:6]))
+        w_z = self._integrate(pim, t_a, t_b, inv_scale)
+        dRi = pim.deltaRij().matrix()
+        dvi, dpi = pim.deltaVij(), pim.deltaPij()
+        nav0 = gtsam.NavState()
+        JR, Jv, Jp = np.zeros((3, 7)), np.zeros((3, 7)), np.zeros((3, 7))
+        for j, eps in enumerate((1e-3, 1e-3, 1e-3, 1e-4, 1e-4, 1e-4)):
+            b = b0.copy()
+            b[j] += eps
+            nav = pim.predict(nav0, gtsam.imuBias.ConstantBias(b[0:3], b[3:6]))
+            JR[:, j] = gtsam.Rot3.Logmap(gtsam.Rot3(dRi.T @ nav.attitude().matrix())) / eps
+            Jv[:, j] = (nav.velocity() - dvi) / eps
+            Jp[:, j] = (nav.position() - dpi) / eps
+        for J in (JR, Jv, Jp):
+            J[:, 6] = J[:, 5] * w_z
+        return dRi, dvi, dpi, (t_b - t_a) / NS, JR, Jv, Jp
+
+    @staticmethod
+    def _compose(acc: tuple[np.ndarray, ...], iv: tuple[np.ndarray, ...]) -> tuple[np.ndarray, ...]:
+        """Window deltas (R, v, p) and their theta Jacobians (A rotation right, V, P) extended
+        by an interval: dR_0j = dR_0c dR_cj, dv_0j = dv_0c + dR_0c dv_cj,
+        dp_0j = dp_0c + dv_0c t_cj + dR_0c dp_cj; A' = dR_cj^T A + J_R,
+        V' = V - dR_0c [dv_cj]x A + dR_0c J_v, P' = P + V t_cj - dR_0c [dp_cj]x A + dR_0c J_p."""
+        R, v, p, A, V, P = acc
+        dRi, dvi, dpi, dt, JR, Jv, Jp = iv
+        p_new = p + v * dt + R @ dpi
+        P = P + V * dt - R @ _skew3(dpi) @ A + R @ Jp
+        v_new = v + R @ dvi
+        V = V - R @ _skew3(dvi) @ A + R @ Jv
+        A = dRi.T @ A + JR
+        return R @ dRi, v_new, p_new, A, V, P
+
+    def _window_snaps(self, theta: np.ndarray) -> tuple[np.ndarray, ...]:
+        """(dP, dR, P_theta, A_theta) of the alignment window re-integrated with the IMU
+        errors theta (7,) removed (relinearization: the Jacobians are first order)."""
+        eps = self._align_epochs
+        inv = self._gyro_inv_scale * np.array([1.0, 1.0, 1.0 / (1.0 + float(theta[6]))])
+        z = np.zeros((3, 7))
+        acc: tuple[np.ndarray, ...] = (np.eye(3), np.zeros(3), np.zeros(3), z, z, z)
+        snaps = [(np.zeros(3), np.eye(3), z, z)]
+        pim = self._gtsam.PreintegratedCombinedMeasurements(self._align_params(), self._gtsam.imuBias.ConstantBias())
+        for a, b in zip(eps[:-1], eps[1:]):
+            acc = self._compose(acc, self._interval(pim, a[0], b[0], theta[0:6], inv))
+            snaps.append((acc[2], acc[0], acc[5], acc[3]))
+        return (np.array([s[0] for s in snaps]), np.array([s[1] for s in snaps]),
+                np.array([s[2] for s in snaps]), np.array([s[3] for s in snaps]))
+
+    def _imu_error_sigmas(self) -> np.ndarray:
+        """Prior 1-sigma of theta = (accelerometer bias (3) m/s^2, gyro bias (3) rad/s, gyro-z
+        scale error): the configured turn-on bias and scale sigmas."""
+        return np.concatenate([self._bias_prior_sigma, [self._scale_sigma]])
 
     def _try_align(self) -> bool:
         live = self.cfg.live
@@ -871,36 +967,72 @@ class LiveEngine:
         sig = np.array([e[2] for e in eps])
         dP = np.array([s[0] for s in self._align_snaps])
         dR = np.array([s[1] for s in self._align_snaps])
+        Pt = np.array([s[2] for s in self._align_snaps])
+        At = np.array([s[3] for s in self._align_snaps])
         g = gravity_enu(ant[:1], self.frame.origin_lla)[0]  # type: ignore[union-attr]
-        res = align_in_motion(t, ant, sig, dP, dR, self.l_imu_gnss, g)
-        # gyro bias and scale errors over the window turn the attitude: add their effect
-        w_max = math.radians(200.0)
-        drift = (self.cfg.imu.gyro_turn_on_bias_sigma + self._scale_sigma * w_max) * t[-1] / 2.0
-        cov_rot = res.cov_rot_map + drift**2 * np.eye(3)
-        if (math.sqrt(cov_rot[2, 2]) > math.radians(live.init_max_heading_sigma_deg)
-                or res.variance_factor > 25.0):
+        prior = self._imu_error_sigmas()
+        res = align_with_imu_errors(t, ant, sig, dP, dR, Pt, At, prior, self.l_imu_gnss, g)
+        self.counters.alignment_attempts += 1
+        limit = live.init_max_heading_sigma_deg
+        # relinearize about the estimated IMU errors while they turn the window noticeably
+        # (a gyro bias of 0.5 deg/s over 18 s: 9 deg, and the composed Jacobians are first order)
+        for _ in range(3):
+            assert res.theta is not None
+            turn = float(np.linalg.norm(res.theta[3:6]) * t[-1] + abs(res.theta[6]) * math.pi)
+            if turn < 2e-3 or math.degrees(res.heading_sigma_rad) > 3.0 * limit:
+                break
+            theta = res.theta
+            dP, dR, Pt, At = self._window_snaps(theta)
+            res = align_with_imu_errors(t, ant, sig, dP, dR, Pt, At, prior, self.l_imu_gnss, g, theta_hat=theta)
+            if res.theta is not None and np.all(np.abs(res.theta - theta) < 0.05 * prior):
+                break
+        # the heading at the window's end, where the output starts, carries the gyro errors too
+        J_end = np.zeros((3, 16))
+        J_end[:, 0:3] = np.eye(3)
+        J_end[:, 9:16] = res.R_map_imu @ dR[-1] @ At[-1]
+        cov_end = J_end @ res.cov_full @ J_end.T
+        heading = math.degrees(max(res.heading_sigma_rad, math.sqrt(max(cov_end[2, 2], 0.0))))
+        rate = (len(eps) - 1) / t[-1] if t[-1] > 0 else 0.0
+        window = f"{t[-1]:.1f} s window of {len(eps)} GNSS epochs ({rate:.1f} Hz)"
+        if res.variance_factor > 25.0:
+            self.align_status = (
+                f"the antenna track does not fit the IMU: variance factor {res.variance_factor:.0f} above 25 "
+                f"(residual {res.residual_rms:.3f} m) over a {window}; check extrinsics.l_gnss, the IMU noise "
+                "and bias settings, and the GNSS covariances")
+            return False
+        if heading > limit:
+            self.align_status = (f"heading sigma {heading:.1f} deg above the {limit:g} deg limit "
+                                 f"(live.init_max_heading_sigma_deg) over a {window}")
             return False
         self.alignment = res
+        self.align_status = f"aligned: heading sigma {heading:.2f} deg over a {window}"
         self.counters.alignments += 1
         R0 = res.R_map_imu
+        theta = res.theta if res.theta is not None else np.zeros(7)
         gtsam = self._gtsam
         pose = gtsam.Pose3(gtsam.Rot3(R0), res.p_map_imu)
+        # the fit's joint covariance (rot map, c, v0, theta) -> (rot body, trans body, vel, bias, s)
+        cf = res.cov_full
+        T = np.zeros((16, 16))
+        T[0:3, 0:3] = R0.T
+        T[3:6, 3:6] = R0.T
+        T[3:6, 0:3] = R0.T @ _skew3(R0 @ self.l_imu_gnss)
+        T[6:9, 6:9] = np.eye(3)
+        T[9:16, 9:16] = np.eye(7)
+        cov16 = T @ cf @ T.T
+        bias = gtsam.imuBias.ConstantBias(theta[0:3], theta[3:6])
+        cov16[3:9, 3:9] += 1e-4 * np.eye(6)
         cov = np.zeros((self._dim, self._dim))
-        cov[0:3, 0:3] = R0.T @ cov_rot @ R0
-        cov[3:6, 3:6] = R0.T @ (res.cov_p + 1e-4 * np.eye(3)) @ R0
-        cov[6:9, 6:9] = res.cov_v + 1e-4 * np.eye(3)
-        cov[9:15, 9:15] = np.diag(self._bias_prior_sigma**2)
-        cov[15, 15] = self._scale_sigma**2
+        cov[0:16, 0:16] = 0.5 * (cov16 + cov16.T)
         if self._est_lever:
             cov[16:19, 16:19] = self._l_var
-        self._start_smoother(t0, pose, res.v_map, gtsam.imuBias.ConstantBias(), 0.0, cov)
+        self._start_smoother(t0, pose, res.v_map, bias, float(theta[6]), cov)
         # the window's later epochs go back to the buffer: the normal loop catches up on them
         for e in eps[1:]:
             heapq.heappush(self._gnss_heap, (e[0], self._gnss_seq, e[1], e[3], FIXED))  # type: ignore[misc]
             self._gnss_seq += 1
         self._last_gnss_ns = t0
-        self._align_pim = None
-        self._align_epochs, self._align_snaps = [], []
+        self._reset_alignment(None)
         self.state = TRACKING
         self._advance()
         return True
