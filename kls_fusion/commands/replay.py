@@ -12,11 +12,20 @@ and reordering are replayed), and writes
   does not depend on what else runs on the machine), the engine's final health, the map
   origin;
 * ``DIR/config.yaml``: the effective configuration.
+
+The run ends with its quality checks (``replay.json["quality"]``, ``["checks"]``): whether
+the engine aligned and published poses, its state at the end of the bag, time jumps that
+reset it, GNSS fixes dropped for clock disagreement or rejected by the innovation gate.  A
+failed check raises :class:`~kls_fusion.errors.QualityError` (exit 3) after everything is
+written; a bag without GNSS or IMU messages is a :class:`~kls_fusion.errors.DataError`
+(exit 1) before anything is written.  The engine's warnings (time jumps, clock
+disagreement) go to stderr as they happen.
 """
 from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 from array import array
 from pathlib import Path
@@ -54,8 +63,56 @@ class _TumWriter:
         self.fh.close()
 
 
-def replay_bag(bag: str | Path, cfg: Config, out_dir: str | Path, *, chunk: int = 5000) -> dict[str, Any]:
-    """Run the engine over ``bag``; write the outputs into ``out_dir``; return the report."""
+def replay_checks(engine: Any, n_poses: int) -> list[Any]:
+    """The replay's quality findings (:class:`kls_fusion.evaluation.quality.Check`)."""
+    from kls_fusion.evaluation.quality import FAIL, PASS, WARN, Check, graded
+    from kls_fusion.live.engine import DEAD_RECKONING, TRACKING
+
+    c = engine.counters
+    checks = []
+    reason = engine.not_aligned_reason()
+    if c.alignments == 0 or n_poses == 0:
+        checks.append(Check("replay.aligned", FAIL, f"{n_poses} poses published; {reason or engine.align_status}",
+                            float(n_poses), 1.0))
+    else:
+        checks.append(Check("replay.aligned", PASS, f"{n_poses} poses published; {engine.align_status}",
+                            float(n_poses), 1.0))
+    state = engine.state
+    if state == TRACKING:
+        checks.append(Check("replay.final_state", PASS, "tracking at the end of the bag"))
+    elif state == DEAD_RECKONING:
+        age = engine.health().get("gnss_age_s", float("nan"))
+        checks.append(Check("replay.final_state", WARN,
+                            f"dead reckoning at the end of the bag, {age:.1f} s after the last accepted GNSS fix",
+                            float(age), engine.outage_ns() / NS))
+    elif c.alignments > 0:
+        checks.append(Check("replay.final_state", FAIL, f"{state} at the end of the bag after tracking: {reason}"))
+    jumps = engine.time_jumps
+    if jumps:
+        listed = "; ".join(f"{j['topic']} {j['jump_s']:+.3f} s at stamp {j['from_s']:.3f} s" for j in jumps[:5])
+        checks.append(Check("replay.time_jumps", WARN, f"{len(jumps)} time jumps reset the engine: {listed}",
+                            float(len(jumps)), 0.0))
+    else:
+        checks.append(Check("replay.time_jumps", PASS, "no time jump", 0.0, 0.0))
+    if c.gnss_clock_mismatch:
+        checks.append(Check("replay.gnss_clock", WARN,
+                            f"{c.gnss_clock_mismatch} of {c.gnss} GNSS fixes dropped: stamps more than "
+                            f"live.max_time_jump_s off the IMU's", float(c.gnss_clock_mismatch), 0.0))
+    offered = c.gnss_used + c.gnss_rejected
+    if offered:
+        checks.append(graded("replay.gnss_rejected", c.gnss_rejected / offered, 0.1, 0.5,
+                             "fraction of GNSS epochs rejected by the innovation gate"))
+    return checks
+
+
+def replay_bag(bag: str | Path, cfg: Config, out_dir: str | Path, *, chunk: int = 5000,
+               check: bool = True) -> dict[str, Any]:
+    """Run the engine over ``bag``; write the outputs into ``out_dir``; return the report.
+
+    ``check``: raise :class:`~kls_fusion.errors.QualityError` (after writing) when a quality
+    check fails."""
+    from kls_fusion.errors import DataError, QualityError
+    from kls_fusion.evaluation.quality import FAIL, verdict
     from kls_fusion.config import dump_config
     from kls_fusion.io.bags import BagReader
     from kls_fusion.live.engine import LiveEngine
@@ -72,11 +129,16 @@ def replay_bag(bag: str | Path, cfg: Config, out_dir: str | Path, *, chunk: int 
     cpu0 = time.process_time()
     engine_s = [0.0]
     first_log: list[int] = []
+    events: list[str] = []
     last_log = [0]
 
     with BagReader(bag) as reader:
-        reader.require(tp.imu, "sensor_msgs/msg/Imu")
-        reader.require(tp.gnss, "sensor_msgs/msg/NavSatFix")
+        imu_info = reader.require(tp.imu, "sensor_msgs/msg/Imu")
+        gnss_info = reader.require(tp.gnss, "sensor_msgs/msg/NavSatFix")
+        for topic, info in ((tp.imu, imu_info), (tp.gnss, gnss_info)):
+            if info.count == 0:
+                raise DataError(f"bag {bag}: topic {topic} has 0 messages; the live engine needs IMU and GNSS "
+                                "(check topics.imu / topics.gnss in the config)")
         names = [tp.imu, tp.gnss] + ([tp.frame_angle] if tp.frame_angle in reader.topics else [])
         # the bag opened and holds the topics: only now is anything written
         out.mkdir(parents=True, exist_ok=True)
@@ -122,6 +184,10 @@ def replay_bag(bag: str | Path, cfg: Config, out_dir: str | Path, *, chunk: int 
                             engine.add_frame_angles(fa)
             engine_s[0] += time.perf_counter() - a0
             keyframes.extend(engine.drain_keyframe_log())
+            while engine.events:
+                text = engine.events.popleft()
+                events.append(text)
+                print(f"kls-fusion replay: warning: {text}", file=sys.stderr)
 
         buf: list[tuple[str, int, Any]] = []
         for topic, t_log, raw, _ in reader.raw_messages(names):
@@ -154,8 +220,18 @@ def replay_bag(bag: str | Path, cfg: Config, out_dir: str | Path, *, chunk: int 
         "smoother_update_gnss_epoch": _stats(upd_gnss),
         "origin_lla": None if engine.origin_lla is None else [float(x) for x in engine.origin_lla],
         "health": {k: (float(v) if isinstance(v, (np.floating, float)) else v) for k, v in engine.health().items()},
+        "resets": len(engine.time_jumps),
+        "time_jumps": engine.time_jumps,
+        "events": events,
     }
+    checks = replay_checks(engine, tum.n)
+    report["checks"] = [c.to_dict() for c in checks]
+    report["quality"] = verdict(checks)
     (out / "replay.json").write_text(json.dumps(report, indent=2, default=str))
+    failed = [c for c in checks if c.status == FAIL]
+    if check and failed:
+        raise QualityError("; ".join(f"{c.name}: {c.reason}" for c in failed)
+                           + f" ({tum.n} poses in {out / 'trajectory.tum'}, report in {out / 'replay.json'})")
     return report
 
 
@@ -172,4 +248,7 @@ def run(args: argparse.Namespace) -> int:
     if up.get("count"):
         print(f"smoother update per GNSS epoch: median {up['median_ms']:.2f} ms, p99 {up['p99_ms']:.2f} ms")
     print(f"final state: {rep['health']['state']}")
+    from kls_fusion.evaluation.quality import format_verdict
+
+    print(format_verdict(rep["quality"]))
     return 0

@@ -222,6 +222,8 @@ class EngineCounters:
     update_failures: int = 0
     alignments: int = 0
     alignment_attempts: int = 0
+    time_jump_resets: int = 0
+    gnss_clock_mismatch: int = 0
     timing_updates: int = 0
     nhc_factors: int = 0
 
@@ -378,6 +380,15 @@ class LiveEngine:
             ReversalCalibrator(max_scale_error=3.0 * self._scale_sigma) if live.estimate_imu_timing else None
         )
 
+        if live.max_time_jump_s <= 0:
+            raise ConfigError(f"config key 'live.max_time_jump_s' must be positive, got {live.max_time_jump_s}")
+        self._max_jump_ns = int(live.max_time_jump_s * NS)
+        self.events: deque[str] = deque(maxlen=200)  # warnings in words (time jumps, clock mismatch)
+        self.time_jumps: list[dict[str, Any]] = []
+        self._back_run: list[tuple[int, np.ndarray, np.ndarray]] = []
+        self._back_run_counts = (0, 0, 0)
+        self._mismatch_run = 0
+        self._mismatch_s = 0.0
         self.state = WAITING
         self.counters = EngineCounters()
         self.keyframe_log: deque[KeyframeRecord] = deque(maxlen=200_000)
@@ -414,6 +425,8 @@ class LiveEngine:
         self._align_no_imu = 0
         self.alignment: AlignmentResult | None = None
         self.align_status = "no GNSS fix yet"
+        self._align_tried = False
+        self._imu_first: int | None = None  # first IMU stamp since the (re)start
         self._gtsam = gtsam
 
     # ------------------------------------------------------------------ public API
@@ -439,11 +452,19 @@ class LiveEngine:
         a = np.asarray(accel, dtype=float)
         if self._calibrator is not None:
             self._calibrator.add_imu(t_ns, float(g[2]))
-        if self._epoch_ns is None:
-            self._epoch_ns = t_ns
         newest = self._newest_raw
         if newest is not None and t_ns <= newest:
+            if t_ns < newest - self._reorder_ns and self._backward_jump(t_ns, g, a):
+                return None
             return self._late_imu(t_ns, g, a)
+        self._back_run.clear()
+        if newest is not None and t_ns - newest > self._max_jump_ns:
+            self._time_jump("IMU", newest, t_ns)
+            newest = None
+        if self._epoch_ns is None:
+            self._epoch_ns = t_ns
+        if self._imu_first is None:
+            self._imu_first = t_ns
         if newest is not None and t_ns - newest > NS // 2:
             c.imu_gaps += 1
         self._store.append(t_ns, g, a)
@@ -507,6 +528,10 @@ class LiveEngine:
                 return
             self.frame = LocalFrame(fixes.lla[first])
             self._w_ie = earth_rate_enu(self.frame.lat0_rad)
+        if self._newest_raw is not None:
+            usable = usable & self._clock_check(fixes.t_ns)
+            if not usable.any():
+                return
         enu = self.frame.lla_to_enu(fixes.lla[usable])
         for t in fixes.t_ns[usable].tolist():
             if self._gnss_newest is not None and t > self._gnss_newest:
@@ -608,6 +633,141 @@ class LiveEngine:
         R_map_base = pose.R_map_imu @ Rz.T
         return pose.p - pose.R_map_imu @ self._l_base_imu, R_map_base
 
+    # ------------------------------------------------------------------ time jumps, reset
+
+    def _backward_jump(self, t_ns: int, g: np.ndarray, a: np.ndarray) -> bool:
+        """A sample older than the reorder window: a late one, or the first of a clock that
+        jumped back.  Stamps that keep increasing from there for 0.1 s are a jump: the engine
+        resets and takes them as its new start (True); until then they count as late (False)."""
+        run = self._back_run
+        if run and t_ns <= run[-1][0]:
+            run.clear()
+        c = self.counters
+        if not run:  # what the run's samples will have been counted as, undone at a jump
+            self._back_run_counts = (c.imu_late, c.imu_out_of_order, c.imu_duplicate)
+        run.append((t_ns, g.copy(), a.copy()))
+        if run[-1][0] - run[0][0] < NS // 10:
+            return False
+        samples = list(run)
+        newest = self._newest_raw
+        assert newest is not None
+        self._time_jump("IMU", newest, samples[0][0])
+        c.imu_late, c.imu_out_of_order, c.imu_duplicate = self._back_run_counts  # kept after all
+        c.imu -= len(samples)
+        for t, gg, aa in samples:
+            self.add_imu(t, gg, aa)
+        return True
+
+    def _clock_check(self, t_ns: np.ndarray) -> np.ndarray:
+        """Mask (n,) of GNSS stamps within live.max_time_jump_s of the newest IMU stamp
+        (physical time); the others are dropped (counted; three in a row make a warning)."""
+        assert self._newest_raw is not None
+        d = (np.asarray(t_ns, dtype=np.int64) - (self._newest_raw - self._delay_ns))
+        ok = np.abs(d) <= self._max_jump_ns
+        for dd, good in zip(d.tolist(), ok.tolist()):
+            if good:
+                self._mismatch_run = 0
+                continue
+            self.counters.gnss_clock_mismatch += 1
+            self._mismatch_run += 1
+            self._mismatch_s = dd / NS
+            if self._mismatch_run == 3:
+                self._warn(f"GNSS stamps {abs(dd) / NS:.3f} s {'ahead of' if dd > 0 else 'behind'} the newest "
+                           f"IMU stamp (limit live.max_time_jump_s {self.cfg.live.max_time_jump_s:g} s): the clocks "
+                           "disagree or a sensor stalled; such fixes are dropped")
+        return ok
+
+    def _warn(self, text: str) -> None:
+        t = self._newest_raw
+        self.events.append(text if t is None else f"at IMU stamp {t / NS:.3f} s: {text}")
+
+    def _time_jump(self, topic: str, old_ns: int, new_ns: int) -> None:
+        """Stamps of ``topic`` jumped from old_ns to new_ns: warn, count, reset."""
+        dt = (new_ns - old_ns) / NS
+        limit = (f"the reorder buffer live.reorder_buffer_s {self.cfg.live.reorder_buffer_s:g} s" if dt < 0
+                 else f"live.max_time_jump_s {self.cfg.live.max_time_jump_s:g} s")
+        tracked = self.state in (TRACKING, DEAD_RECKONING)
+        self.events.append(f"{topic} stamps jumped {'back' if dt < 0 else 'forward'} {abs(dt):.3f} s at stamp "
+                           f"{old_ns / NS:.3f} s (beyond {limit}): engine reset"
+                           + (", aligning again" if tracked else ""))
+        self.time_jumps.append({"topic": topic, "from_s": old_ns / NS, "to_s": new_ns / NS, "jump_s": dt,
+                                "state": self.state})
+        self.counters.time_jump_resets += 1
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the inputs and the smoother (a time jump): waiting for GNSS and aligning
+        again.  Kept: the map frame, the IMU delay, the lever arm estimate, counters and events."""
+        self.state = WAITING
+        self._epoch_ns = None
+        self._imu_first = None
+        self._store = _ImuStore()
+        self._newest_raw = None
+        self._gnss_heap = []
+        self._gnss_newest = None
+        self._gnss_intervals.clear()
+        self._enc_t.clear()
+        self._enc_a.clear()
+        self._enc_last = None
+        self._smoother = None
+        self._kf = None
+        self._kf_since_restart = 0
+        self._last_gnss_ns = None
+        self._reject_since_ns = None
+        self._fast_pim = None
+        self._fast_t = 0
+        self._last_pose = None
+        self._s_hat = 0.0
+        self._s_var = self._scale_sigma**2
+        self._timing_pending = None
+        if self._calibrator is not None:
+            self._calibrator = ReversalCalibrator(max_scale_error=3.0 * self._scale_sigma)
+        self._reset_alignment(None)
+        self._align_last_try = 0
+        self._align_tried = False
+        self._mismatch_run = 0
+        self.align_status = "reset after a time jump; no GNSS fix since"
+
+    @property
+    def gnss_clock_disagrees(self) -> bool:
+        """The last three or more GNSS fixes were dropped for stamps off the IMU's."""
+        return self._mismatch_run >= 3
+
+    def not_aligned_reason(self) -> str | None:
+        """Why the engine is not tracking, in words with numbers (None while tracking)."""
+        if self.state in (TRACKING, DEAD_RECKONING):
+            return None
+        c = self.counters
+        since = ""
+        if self.time_jumps:
+            since = f" since the reset at stamp {self.time_jumps[-1]['to_s']:.3f} s"
+        elapsed = ((self._newest_raw - self._imu_first) / NS
+                   if self._newest_raw is not None and self._imu_first is not None else 0.0)
+        head = f"not aligned after {elapsed:.1f} s of IMU{since}: "
+        period = self.gnss_period_s()
+        rate = f" at {1.0 / period:.1f} Hz GNSS" if math.isfinite(period) and period > 0 else ""
+        if self._newest_raw is None:
+            return head + "no IMU sample" + (f" ({c.gnss} GNSS fixes received)" if c.gnss else "")
+        if c.gnss == 0:
+            return head + "no GNSS fix received"
+        if self._mismatch_run > 0:
+            return head + (f"the GNSS stamps are {abs(self._mismatch_s):.3f} s "
+                           f"{'ahead of' if self._mismatch_s > 0 else 'behind'} the IMU's (limit "
+                           f"live.max_time_jump_s {self.cfg.live.max_time_jump_s:g} s); "
+                           f"{c.gnss_clock_mismatch} fixes dropped")
+        if self.frame is None:
+            return head + (f"none of {c.gnss} GNSS fixes is fixed (status >= gnss.fixed_min_status and sigma "
+                           "<= gnss.fixed_max_sigma_h) to place the map origin; set frame.origin_lla")
+        if c.gnss_low_quality >= c.gnss and self.state == WAITING:
+            return head + f"none of {c.gnss} GNSS fixes is usable (single or no fix)"
+        n = len(self._align_epochs)
+        if not self._align_tried:
+            span = (self._align_epochs[-1][0] - self._align_epochs[0][0]) / NS if n else 0.0
+            extra = f"; {self._align_no_imu} fixes older than the first IMU sample" if self._align_no_imu else ""
+            return head + (f"the alignment window holds {n} usable GNSS epochs over {span:.1f} s{rate} "
+                           f"(needs 4 and live.init_min_s {self.cfg.live.init_min_s:g} s{extra})")
+        return head + self.align_status
+
     def gnss_period_s(self) -> float:
         """Median interval of the recent usable GNSS epochs (s; nan before two)."""
         if not self._gnss_intervals:
@@ -644,6 +804,10 @@ class LiveEngine:
         h["l_gnss"] = [round(float(x), 4) for x in self.l_imu_gnss]
         h["l_gnss_sigma_m"] = float(math.sqrt(max(np.trace(self._l_var) / 3.0, 0.0)))
         h["timing_reversals"] = self.timing.n_reversals if self.timing else 0
+        h["alignment"] = self.not_aligned_reason() or self.align_status
+        h["aligning_s"] = (0.0 if self.state in (TRACKING, DEAD_RECKONING) or self._newest_raw is None
+                           or self._imu_first is None else (self._newest_raw - self._imu_first) / NS)
+        h["gnss_period_s"] = self.gnss_period_s()
         recent = list(self.keyframe_log)[-200:]
         if recent:
             h["update_ms_p99"] = float(np.percentile([r.duration_s for r in recent], 99) * 1e3)
@@ -973,6 +1137,7 @@ class LiveEngine:
         prior = self._imu_error_sigmas()
         res = align_with_imu_errors(t, ant, sig, dP, dR, Pt, At, prior, self.l_imu_gnss, g)
         self.counters.alignment_attempts += 1
+        self._align_tried = True
         limit = live.init_max_heading_sigma_deg
         # relinearize about the estimated IMU errors while they turn the window noticeably
         # (a gyro bias of 0.5 deg/s over 18 s: 9 deg, and the composed Jacobians are first order)

@@ -90,6 +90,8 @@ class FusionNode:
         self._count_t0 = transport.now_ns()
         self._last_fix: tuple[int, int] | None = None  # (status, stamp)
         self._last_error = ""
+        self._events: deque[str] = deque(maxlen=50)  # the engine's warnings (time jumps, clock mismatch)
+        self._imu_total = 0
         self.published = 0
         self._imu_seconds: deque[float] = deque(maxlen=4000)
         period = 1.0 / live.diagnostics_rate_hz if live.diagnostics_rate_hz > 0 else 1.0
@@ -100,6 +102,7 @@ class FusionNode:
 
     def on_imu_raw(self, data: bytes | memoryview) -> None:
         self._counts[self.cfg.topics.imu] += 1
+        self._imu_total += 1
         try:
             t_ns, gyro, accel = imu_from_cdr(data)
         except (struct.error, ValueError) as exc:
@@ -115,6 +118,8 @@ class FusionNode:
         pose = self.engine.add_imu(t_ns, gyro, accel)
         self._imu_seconds.append(time.perf_counter() - a)
         self.engine.update()
+        if self.engine.events:
+            self._take_events()
         if pose is not None:
             self.publish_pose(pose)
 
@@ -180,8 +185,15 @@ class FusionNode:
         self.pub_path.publish(path_msg(poses, types=self._types))
 
     def diagnostics(self) -> list[Any]:
-        """The DiagnosticStatus entries (as builders.Diagnostic)."""
-        from kls_fusion.live.engine import ALIGNING, DEAD_RECKONING, TRACKING
+        """The DiagnosticStatus entries (as builders.Diagnostic), levels by meaning (REP-107):
+
+        smoother: OK tracking, and while waiting for the first fix or aligning for up to
+        2 x live.init_max_s; WARN dead reckoning, aligning longer (the reason in words), no
+        usable fix, a time jump that reset the engine since it last tracked, a bad message;
+        ERROR GNSS stamps that disagree with the IMU's (the output cannot recover by itself).
+        inputs: OK, STALE before the first IMU message, ERROR when the IMU stops.
+        """
+        from kls_fusion.live.engine import ALIGNING, DEAD_RECKONING, TRACKING, WAITING
         from msg_adapters.builders import Diagnostic
 
         now = self.t.now_ns()
@@ -189,9 +201,30 @@ class FusionNode:
         rates = {f"rate {k} Hz": round(v / dt, 2) for k, v in self._counts.items()}
         self._counts = {k: 0 for k in self._counts}
         self._count_t0 = now
-        h = self.engine.health()
+        eng = self.engine
+        h = eng.health()
         state = h["state"]
-        level = 0 if state == TRACKING else (1 if state in (ALIGNING, DEAD_RECKONING) else 2)
+        self._take_events()
+        gnss_topic = self.cfg.topics.gnss
+        fix = "no fix received" if self._last_fix is None else f"NavSatFix status {self._last_fix[0]}"
+        reason = eng.not_aligned_reason()
+        if state == TRACKING:
+            level, text = 0, "tracking"
+        elif state == DEAD_RECKONING:
+            level, text = 1, f"dead reckoning: {h.get('gnss_age_s', float('nan')):.1f} s since the last accepted GNSS fix"
+        elif state == WAITING and eng.counters.gnss == 0:
+            level, text = 0, f"waiting for the first GNSS fix on {gnss_topic}"
+        else:
+            elapsed = h.get("aligning_s", 0.0)
+            long = elapsed > 2.0 * self.cfg.live.init_max_s
+            level = 1 if (long or state == WAITING) else 0
+            text = f"{'aligning' if state == ALIGNING else state}: {reason}"
+        if eng.gnss_clock_disagrees:
+            level = 2
+        if eng.time_jumps and state not in (TRACKING, DEAD_RECKONING):
+            level = max(level, 1)
+        if self._events and state not in (TRACKING, DEAD_RECKONING):
+            text += f"; last warning: {self._events[-1]}"
         if self._last_error:
             level = max(level, 1)
         imu_ms = np.array(self._imu_seconds) * 1e3
@@ -201,17 +234,30 @@ class FusionNode:
             values["imu_ms_median"] = round(float(np.median(imu_ms)), 4)
             values["imu_ms_p99"] = round(float(np.percentile(imu_ms, 99)), 4)
         values["odometry_published"] = self.published
-        fix = "no fix received" if self._last_fix is None else f"NavSatFix status {self._last_fix[0]}"
         out = [
-            Diagnostic(name="kls_fusion: smoother", level=level, message=f"{state}; {fix}"
+            Diagnostic(name="kls_fusion: smoother", level=level, message=f"{text}; {fix}"
                        + (f"; last error: {self._last_error}" if self._last_error else ""),
                        hardware_id="kls_fusion", values=values),
         ]
-        rate_imu = rates[f"rate {self.cfg.topics.imu} Hz"]
-        out.append(Diagnostic(name="kls_fusion: inputs", level=0 if rate_imu > 0 else 2,
-                              message="IMU silent" if rate_imu <= 0 else "ok", hardware_id="kls_fusion",
+        imu_topic = self.cfg.topics.imu
+        rate_imu = rates[f"rate {imu_topic} Hz"]
+        if rate_imu > 0:
+            inputs = (0, "ok")
+        elif self._imu_total == 0:
+            inputs = (3, f"no IMU message received yet on {imu_topic}")
+        else:
+            inputs = (2, f"IMU silent on {imu_topic} for {dt:.1f} s: no odometry")
+        out.append(Diagnostic(name="kls_fusion: inputs", level=inputs[0], message=inputs[1], hardware_id="kls_fusion",
                               values=rates))
         return out
+
+    def _take_events(self) -> None:
+        """Move the engine's warnings into the node's log and diagnostics."""
+        eng = self.engine
+        while eng.events:
+            text = eng.events.popleft()
+            self._events.append(text)
+            self.t.log("warn", f"kls_fusion: {text}")
 
     def publish_diagnostics(self) -> None:
         from msg_adapters.builders import diagnostic_array
