@@ -387,6 +387,7 @@ class LiveEngine:
         self.time_jumps: list[dict[str, Any]] = []
         self._back_run: list[tuple[int, np.ndarray, np.ndarray]] = []
         self._back_run_counts = (0, 0, 0)
+        self._hold_since: int | None = None  # physical time of an IMU gap's end: no output until GNSS agrees
         self._mismatch_run = 0
         self._mismatch_s = 0.0
         self.state = WAITING
@@ -454,7 +455,8 @@ class LiveEngine:
             self._calibrator.add_imu(t_ns, float(g[2]))
         newest = self._newest_raw
         if newest is not None and t_ns <= newest:
-            if t_ns < newest - self._reorder_ns and self._backward_jump(t_ns, g, a):
+            behind = t_ns < newest - self._reorder_ns or (self._back_run and t_ns > self._back_run[-1][0])
+            if behind and self._backward_jump(t_ns, g, a):
                 return None
             return self._late_imu(t_ns, g, a)
         self._back_run.clear()
@@ -467,6 +469,10 @@ class LiveEngine:
             self._imu_first = t_ns
         if newest is not None and t_ns - newest > NS // 2:
             c.imu_gaps += 1
+        if newest is not None and t_ns - newest > self._reorder_ns and self.state in (TRACKING, DEAD_RECKONING):
+            # a gap the engine bridges, or a forward clock jump smaller than live.max_time_jump_s:
+            # no output until a GNSS fix after it agrees with the IMU's stamps
+            self._hold_since = t_ns - self._delay_ns
         self._store.append(t_ns, g, a)
         self._newest_raw = t_ns
         if self._kf is None and len(self._store) % 1024 == 0:
@@ -485,7 +491,8 @@ class LiveEngine:
         self._fast_t = tp
         self._fast_acc = a
         self._fast_gyr = gc
-        return self._make_pose()
+        pose = self._make_pose()
+        return None if self._hold_since is not None else pose
 
     def update(self) -> int:
         """Release buffered GNSS epochs, align or add keyframes up to the watermark and run
@@ -659,22 +666,41 @@ class LiveEngine:
         return True
 
     def _clock_check(self, t_ns: np.ndarray) -> np.ndarray:
-        """Mask (n,) of GNSS stamps within live.max_time_jump_s of the newest IMU stamp
-        (physical time); the others are dropped (counted; three in a row make a warning)."""
+        """Mask (n,) of GNSS stamps within live.reorder_buffer_s of the newest IMU stamp
+        (physical time); the others are dropped: ahead, counted as gnss_clock_mismatch;
+        behind, as gnss_late (the reorder buffer is the latency the engine waits for).  Three
+        in a row make a warning, and a reset when tracking: the clocks disagree (an IMU time
+        jump within live.max_time_jump_s) and the output would drift off."""
         assert self._newest_raw is not None
         d = (np.asarray(t_ns, dtype=np.int64) - (self._newest_raw - self._delay_ns))
-        ok = np.abs(d) <= self._max_jump_ns
-        for dd, good in zip(d.tolist(), ok.tolist()):
+        ok = np.abs(d) <= self._reorder_ns
+        for tt, dd, good in zip(np.asarray(t_ns).tolist(), d.tolist(), ok.tolist()):
             if good:
                 self._mismatch_run = 0
+                if self._hold_since is not None and tt >= self._hold_since:
+                    self._hold_since = None
                 continue
-            self.counters.gnss_clock_mismatch += 1
+            if dd > 0:
+                self.counters.gnss_clock_mismatch += 1
+            else:
+                self.counters.gnss_late += 1
             self._mismatch_run += 1
             self._mismatch_s = dd / NS
             if self._mismatch_run == 3:
+                tracked = self.state in (TRACKING, DEAD_RECKONING)
                 self._warn(f"GNSS stamps {abs(dd) / NS:.3f} s {'ahead of' if dd > 0 else 'behind'} the newest "
-                           f"IMU stamp (limit live.max_time_jump_s {self.cfg.live.max_time_jump_s:g} s): the clocks "
-                           "disagree or a sensor stalled; such fixes are dropped")
+                           f"IMU stamp for 3 fixes (limit live.reorder_buffer_s {self.cfg.live.reorder_buffer_s:g} "
+                           "s): the clocks disagree or a sensor stalled; such fixes are dropped"
+                           + ("; engine reset" if tracked else ""))
+                if tracked:
+                    newest = self._newest_raw
+                    self.time_jumps.append({"topic": "GNSS", "from_s": newest / NS, "to_s": newest / NS,
+                                            "jump_s": dd / NS, "state": self.state})
+                    self.counters.time_jump_resets += 1
+                    self.reset()
+                    self._mismatch_run = 3
+                    self._mismatch_s = dd / NS
+                    return np.zeros(d.shape[0], dtype=bool)
         return ok
 
     def _warn(self, text: str) -> None:
@@ -723,9 +749,11 @@ class LiveEngine:
         if self._calibrator is not None:
             self._calibrator = ReversalCalibrator(max_scale_error=3.0 * self._scale_sigma)
         self._reset_alignment(None)
+        self._align_theta = np.zeros(7)
         self._align_last_try = 0
         self._align_tried = False
         self._mismatch_run = 0
+        self._hold_since = None
         self.align_status = "reset after a time jump; no GNSS fix since"
 
     @property
@@ -753,8 +781,8 @@ class LiveEngine:
         if self._mismatch_run > 0:
             return head + (f"the GNSS stamps are {abs(self._mismatch_s):.3f} s "
                            f"{'ahead of' if self._mismatch_s > 0 else 'behind'} the IMU's (limit "
-                           f"live.max_time_jump_s {self.cfg.live.max_time_jump_s:g} s); "
-                           f"{c.gnss_clock_mismatch} fixes dropped")
+                           f"live.reorder_buffer_s {self.cfg.live.reorder_buffer_s:g} s); "
+                           f"{c.gnss_clock_mismatch + c.gnss_late} fixes dropped")
         if self.frame is None:
             return head + (f"none of {c.gnss} GNSS fixes is fixed (status >= gnss.fixed_min_status and sigma "
                            "<= gnss.fixed_max_sigma_h) to place the map origin; set frame.origin_lla")
@@ -1012,6 +1040,8 @@ class LiveEngine:
             return
         gtsam = self._gtsam
         self._align_pim = gtsam.PreintegratedCombinedMeasurements(self._align_params(), gtsam.imuBias.ConstantBias())
+        if not hasattr(self, "_align_theta"):
+            self._align_theta = np.zeros(7)  # linearization point of the window's IMU errors
         self._align_t = first[0]
         self._align_epochs = [first]  # type: ignore[list-item]
         z = np.zeros((3, 7))
@@ -1057,7 +1087,9 @@ class LiveEngine:
         GTSAM's tangent-space preintegration degrades once the integrated rotation nears pi
         (measured: 15 deg error after 3 s of head rotation), so each epoch interval is
         preintegrated on its own and composed (:meth:`_compose`)."""
-        self._align_acc = self._compose(self._align_acc, self._interval(self._align_pim, self._align_t, t_g))
+        th = self._align_theta
+        self._align_acc = self._compose(self._align_acc, self._interval(self._align_pim, self._align_t, t_g, th[0:6],
+                                                                        self._theta_inv_scale(th)))
         self._align_t = t_g
         R, v, p, A, V, P = self._align_acc
         self._align_snaps.append((p, R, P, A))
@@ -1102,20 +1134,24 @@ class LiveEngine:
         A = dRi.T @ A + JR
         return R @ dRi, v_new, p_new, A, V, P
 
-    def _window_snaps(self, theta: np.ndarray) -> tuple[np.ndarray, ...]:
-        """(dP, dR, P_theta, A_theta) of the alignment window re-integrated with the IMU
-        errors theta (7,) removed (relinearization: the Jacobians are first order)."""
+    def _theta_inv_scale(self, theta: np.ndarray) -> np.ndarray:
+        return self._gyro_inv_scale * np.array([1.0, 1.0, 1.0 / (1.0 + float(theta[6]))])
+
+    def _reintegrate_window(self, theta: np.ndarray) -> None:
+        """Re-integrate the alignment window with the IMU errors theta (7,) removed: the new
+        linearization point of its first-order Jacobians (kept for the epochs to come)."""
         eps = self._align_epochs
-        inv = self._gyro_inv_scale * np.array([1.0, 1.0, 1.0 / (1.0 + float(theta[6]))])
+        self._align_theta = np.asarray(theta, dtype=float).copy()
+        inv = self._theta_inv_scale(theta)
         z = np.zeros((3, 7))
         acc: tuple[np.ndarray, ...] = (np.eye(3), np.zeros(3), np.zeros(3), z, z, z)
         snaps = [(np.zeros(3), np.eye(3), z, z)]
-        pim = self._gtsam.PreintegratedCombinedMeasurements(self._align_params(), self._gtsam.imuBias.ConstantBias())
+        pim = self._align_pim
         for a, b in zip(eps[:-1], eps[1:]):
             acc = self._compose(acc, self._interval(pim, a[0], b[0], theta[0:6], inv))
             snaps.append((acc[2], acc[0], acc[5], acc[3]))
-        return (np.array([s[0] for s in snaps]), np.array([s[1] for s in snaps]),
-                np.array([s[2] for s in snaps]), np.array([s[3] for s in snaps]))
+        self._align_acc = acc
+        self._align_snaps = snaps  # type: ignore[assignment]
 
     def _imu_error_sigmas(self) -> np.ndarray:
         """Prior 1-sigma of theta = (accelerometer bias (3) m/s^2, gyro bias (3) rad/s, gyro-z
@@ -1129,28 +1165,30 @@ class LiveEngine:
         t = np.array([(e[0] - t0) / NS for e in eps])
         ant = np.array([e[1] for e in eps])
         sig = np.array([e[2] for e in eps])
-        dP = np.array([s[0] for s in self._align_snaps])
-        dR = np.array([s[1] for s in self._align_snaps])
-        Pt = np.array([s[2] for s in self._align_snaps])
-        At = np.array([s[3] for s in self._align_snaps])
         g = gravity_enu(ant[:1], self.frame.origin_lla)[0]  # type: ignore[union-attr]
         prior = self._imu_error_sigmas()
-        res = align_with_imu_errors(t, ant, sig, dP, dR, Pt, At, prior, self.l_imu_gnss, g)
+
+        def fit() -> tuple[AlignmentResult, np.ndarray, np.ndarray]:
+            sn = self._align_snaps
+            dP, dR = np.array([x[0] for x in sn]), np.array([x[1] for x in sn])
+            Pt, At = np.array([x[2] for x in sn]), np.array([x[3] for x in sn])
+            return (align_with_imu_errors(t, ant, sig, dP, dR, Pt, At, prior, self.l_imu_gnss, g,
+                                          theta_hat=self._align_theta), dR, At)
+
+        res, dR, At = fit()
         self.counters.alignment_attempts += 1
         self._align_tried = True
         limit = live.init_max_heading_sigma_deg
-        # relinearize about the estimated IMU errors while they turn the window noticeably
-        # (a gyro bias of 0.5 deg/s over 18 s: 9 deg, and the composed Jacobians are first order)
+        # relinearize about the estimated IMU errors when they turn the window noticeably away
+        # from the linearization point (a gyro bias of 0.5 deg/s over 18 s: 9 deg, and the
+        # composed Jacobians are first order); the new point is kept for the epochs to come
         for _ in range(3):
             assert res.theta is not None
-            turn = float(np.linalg.norm(res.theta[3:6]) * t[-1] + abs(res.theta[6]) * math.pi)
-            if turn < 2e-3 or math.degrees(res.heading_sigma_rad) > 3.0 * limit:
+            d = res.theta - self._align_theta
+            if float(np.linalg.norm(d[3:6]) * t[-1] + abs(d[6]) * math.pi) < 2e-3:
                 break
-            theta = res.theta
-            dP, dR, Pt, At = self._window_snaps(theta)
-            res = align_with_imu_errors(t, ant, sig, dP, dR, Pt, At, prior, self.l_imu_gnss, g, theta_hat=theta)
-            if res.theta is not None and np.all(np.abs(res.theta - theta) < 0.05 * prior):
-                break
+            self._reintegrate_window(res.theta)
+            res, dR, At = fit()
         # the heading at the window's end, where the output starts, carries the gyro errors too
         J_end = np.zeros((3, 16))
         J_end[:, 0:3] = np.eye(3)

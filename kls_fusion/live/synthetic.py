@@ -72,6 +72,7 @@ class SyntheticSettings:
     gyro_scale_ppm: tuple[float, float, float] = (400.0, -300.0, 600.0)
     accel_scale_ppm: tuple[float, float, float] = (300.0, 500.0, -400.0)
     imu_delay_s: float = 0.003
+    gyro_scale_sigma_ppm: float = 1000.0  # the config's prior (imu.gyro_scale_sigma_ppm)
     noise: bool = True
     # GNSS
     gnss_sigma_h: float = 0.012
@@ -80,6 +81,22 @@ class SyntheticSettings:
     gnss_gm_tau_s: float = 120.0
     outages: tuple[tuple[float, float], ...] = ()  # (start s, length s)
     origin_lla: tuple[float, float, float] = (48.1, 11.6, 520.0)
+
+
+# An automotive-grade MEMS IMU (the class's datasheet figures: gyro 0.014 deg/s/sqrt(Hz), turn-on
+# bias up to +-1 deg/s, scale +-1 %; accelerometer 175 ug/sqrt(Hz), offset +-20 mg), as
+# SyntheticSettings fields: the truth drawn with these sigmas and a config stating them.
+AUTOMOTIVE_IMU: dict[str, Any] = {
+    "gyro_noise_density": 2.4e-4,
+    "accel_noise_density": 1.7e-3,
+    "gyro_bias_random_walk": 1.0e-5,
+    "accel_bias_random_walk": 1.0e-4,
+    "gyro_turn_on_bias": 8.7e-3,  # 0.5 deg/s
+    "accel_turn_on_bias": 0.1,
+    "gyro_scale_ppm": (3000.0, -2000.0, 4000.0),
+    "accel_scale_ppm": (2000.0, 3000.0, -2000.0),
+    "gyro_scale_sigma_ppm": 5000.0,
+}
 
 
 @dataclass(frozen=True, eq=False)
@@ -324,6 +341,7 @@ def synthesize(settings: SyntheticSettings | None = None) -> SyntheticRun:
                 "gyro_turn_on_bias_sigma": float(max(s.gyro_turn_on_bias, 1e-4)),
                 "accel_turn_on_bias_sigma": float(max(s.accel_turn_on_bias, 1e-3)),
                 "delay_s": 0.0,
+                "gyro_scale_sigma_ppm": float(s.gyro_scale_sigma_ppm),
             },
         }
     )
