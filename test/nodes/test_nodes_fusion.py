@@ -118,3 +118,62 @@ def test_fusion_node_survives_bad_messages() -> None:
     tr.spin_once()
     diag = node.diagnostics()
     assert diag[0].level >= 1 and "NavSatFix" in diag[0].message
+
+
+def test_diagnostics_levels_follow_their_meaning() -> None:
+    """REP-107 by meaning: STALE before any IMU message; waiting for the first fix is OK,
+    not ERROR; an IMU that stops is ERROR; GNSS stamps that disagree with the IMU's (an IMU
+    clock jump) are ERROR, with the reason and the reset in the message."""
+    run = _run()
+    tr = MemoryTransport()
+    node = FusionNode(tr, run.config)
+    diag = {d.name: d for d in node.diagnostics()}
+    assert diag["kls_fusion: inputs"].level == 3 and "no IMU message received yet" in diag["kls_fusion: inputs"].message
+    ts = jazzy_typestore()
+    pub = tr.create_publisher("/imu/data", "sensor_msgs/msg/Imu")
+    for t, m in zip(run.imu.t_ns[:400].tolist(), imu_to_msgs(run.imu.select(slice(0, 400)))):
+        tr.set_time_ns(t)
+        pub.publish_raw(ts.serialize_cdr(m, "sensor_msgs/msg/Imu"))
+        tr.spin_once()
+    diag = {d.name: d for d in node.diagnostics()}
+    smoother = diag["kls_fusion: smoother"]
+    assert smoother.level == 0 and "waiting for the first GNSS fix on /gnss/fix" in smoother.message
+    assert diag["kls_fusion: inputs"].level == 0
+    tr.set_time_ns(int(run.imu.t_ns[400]) + 2 * 10**9)
+    assert {d.name: d for d in node.diagnostics()}["kls_fusion: inputs"].level == 2  # the IMU stopped
+
+    # IMU header stamps 2 s back at 6 s: reset, then the GNSS stamps run ahead of the IMU's
+    run = _run()
+    tr = MemoryTransport()
+    node = FusionNode(tr, run.config)
+    stamps = run.imu.t_ns.copy()
+    stamps[stamps >= run.settings.start_ns + 6 * 10**9] -= 2 * 10**9
+    from msg_adapters.containers import ImuSamples
+
+    jumped = ImuSamples(stamps, run.imu.gyro, run.imu.accel)
+    events = [(t, 0, "/imu/data", ts.serialize_cdr(m, "sensor_msgs/msg/Imu"))
+              for t, m in zip(run.imu.t_ns.tolist(), imu_to_msgs(jumped))]
+    events += [(t + 60_000_000, 2, "/gnss/fix", ts.serialize_cdr(m, "sensor_msgs/msg/NavSatFix"))
+               for t, m in zip(run.gnss.t_ns.tolist(), gnss_to_msgs(run.gnss))]
+    events += [(t, 1, "/scanner/frame_angle", ts.serialize_cdr(m, "sensor_msgs/msg/JointState"))
+               for t, m in zip(run.frame_angles.t_ns.tolist(), frame_angles_to_msgs(run.frame_angles))]
+    events.sort(key=lambda e: (e[0], e[1]))
+    pubs = {topic: tr.create_publisher(topic, msgtype) for topic, msgtype in (
+        ("/imu/data", "sensor_msgs/msg/Imu"), ("/gnss/fix", "sensor_msgs/msg/NavSatFix"),
+        ("/scanner/frame_angle", "sensor_msgs/msg/JointState"))}
+    for t, _, topic, raw in events:
+        tr.set_time_ns(t)
+        pubs[topic].publish_raw(raw)
+        tr.spin_once()
+    smoother = {d.name: d for d in node.diagnostics()}["kls_fusion: smoother"]
+    assert smoother.level == 2 and "ahead of the IMU's" in smoother.message and "since the reset" in smoother.message
+    values = {k: v for k, v in smoother.values.items()}
+    assert values["time_jump_resets"] == 1
+    # every odometry message published is right (none after the reset)
+    odom = [ts.deserialize_cdr(d, "nav_msgs/msg/Odometry") for _, d in tr.published["/kls/odometry"]]
+    t = np.array([m.header.stamp.sec * 10**9 + m.header.stamp.nanosec for m in odom], dtype=np.int64)
+    p = np.array([[m.pose.pose.position.x, m.pose.pose.position.y, m.pose.pose.position.z] for m in odom])
+    q = np.array([[m.pose.pose.orientation.x, m.pose.pose.orientation.y, m.pose.pose.orientation.z,
+                   m.pose.pose.orientation.w] for m in odom])
+    err, _ = pose_errors(PoseSamples(t_ns=t, p=p, q=q), run.truth)
+    assert len(err) > 500 and err.max() < 0.1
