@@ -111,9 +111,9 @@ def replay_bag(bag: str | Path, cfg: Config, out_dir: str | Path, *, chunk: int 
 
     ``check``: raise :class:`~kls_fusion.errors.QualityError` (after writing) when a quality
     check fails."""
+    from kls_fusion.config import dump_config
     from kls_fusion.errors import DataError, QualityError
     from kls_fusion.evaluation.quality import FAIL, verdict
-    from kls_fusion.config import dump_config
     from kls_fusion.io.bags import BagReader
     from kls_fusion.live.engine import LiveEngine
     from msg_adapters.joint_state import frame_angles_from_msgs

@@ -20,8 +20,31 @@ interval's end sample rotated into its start frame before averaging, see
 
 Initialisation from any heading: :mod:`kls_fusion.live.alignment` (closed-form Wahba fit
 of the antenna track to the preintegrated IMU; the rotating head makes the antenna circle,
-which reveals heading even without vehicle acceleration).  The smoother then starts at the
-first epoch of that window and catches up over the buffered data.
+which reveals heading even without vehicle acceleration).  The fit also estimates the
+accelerometer bias, the gyro bias and the gyro-z scale error with the configured turn-on
+and scale sigmas as priors (:func:`~kls_fusion.live.alignment.align_with_imu_errors`,
+relinearized about them when they turn the window by more than 2 mrad): an
+automotive-grade gyro's 0.5 deg/s turn-on bias tilts gravity by metres within the window,
+and neither an attitude-only fit nor a fixed drift allowance (bias + scale x 200 deg/s)
+copes with that at 1 Hz GNSS.  The window is accepted when it holds >= 4 epochs over
+>= live.init_min_s, its variance factor is <= 25 and the heading sigma, at its start and
+propagated to its end with the IMU-error covariance, is <= live.init_max_heading_sigma_deg;
+:meth:`LiveEngine.not_aligned_reason` says which of these fails, with the numbers.  The
+smoother then starts at the first epoch of that window from the fit's joint covariance
+(attitude, position, velocity, biases, scale) and catches up over the buffered data.
+Dead reckoning begins after live.outage_s without an accepted fix, and never before 2.5
+GNSS periods (the median interval of the recent epochs).
+
+Time jumps (like robot_localization's reset_on_time_jump): IMU stamps that go back beyond
+the reorder buffer and keep increasing from there for 0.1 s, or jump forward by more than
+live.max_time_jump_s, reset the engine (:meth:`LiveEngine.reset`: inputs and smoother
+forgotten, map frame, delay and lever arm kept; waiting and aligning again); GNSS stamps
+more than live.reorder_buffer_s away from the newest IMU stamp are dropped, and three in
+a row reset a tracking engine (an IMU clock jump smaller than live.max_time_jump_s).
+After any IMU gap longer than the reorder buffer the output holds until a GNSS fix after
+it agrees with the IMU's stamps.  Each event is a sentence in :attr:`LiveEngine.events`,
+each reset an entry of :attr:`LiveEngine.time_jumps` and of ``counters.time_jump_resets``.
+Jumps within the reorder buffer are not detected (they read as out-of-order samples).
 
 Gyro z scale: the head turns at +-150 deg/s, so a scale error of a few hundred ppm is a
 gyro-z "bias" that flips at every reversal; it is a smoother state ``S`` (one Vector1 for

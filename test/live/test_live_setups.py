@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from kls_fusion.config import replace
-from kls_fusion.live.engine import ALIGNING, DEAD_RECKONING, STATE_CODES, TRACKING, WAITING, LiveEngine
+from kls_fusion.live.engine import ALIGNING, STATE_CODES, TRACKING, WAITING, LiveEngine
 from kls_fusion.live.feed import merge_events, pose_errors, run_engine
 from kls_fusion.live.synthetic import AUTOMOTIVE_IMU, SyntheticRun, SyntheticSettings, synthesize
 from msg_adapters.containers import GnssFixes, ImuSamples
