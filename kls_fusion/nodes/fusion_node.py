@@ -10,7 +10,9 @@ edge (msg_adapters), calls :class:`~kls_fusion.live.engine.LiveEngine`, publishe
   covariance in ROS order, twist in the imu frame); ``/tf`` map->imu and map->base_link
   (from the encoder angle) at ``live.publish_rate_hz`` (0 = per sample); ``/kls/path``
   every ``path_decimation``-th tf pose (at most ``live.path_max_poses``) once a second;
-  ``/diagnostics`` at ``live.diagnostics_rate_hz`` (input rates, fix status, smoother health).
+  ``/diagnostics`` at ``live.diagnostics_rate_hz`` (input rates, fix status, smoother health,
+  why it is not aligned; levels by meaning, see :meth:`FusionNode.diagnostics`); the
+  engine's warnings (time jumps, clock disagreement) are logged as they happen.
 
 ``main()`` is the ROS 2 entry point (``ros2 run kls_fusion fusion_node``), ``run_dds`` the
 same node over plain DDS (``kls-fusion node fusion --transport dds --config FILE``).
