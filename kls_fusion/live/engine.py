@@ -492,10 +492,11 @@ class LiveEngine:
             self._imu_first = t_ns
         if newest is not None and t_ns - newest > NS // 2:
             c.imu_gaps += 1
-        if newest is not None and t_ns - newest > self._reorder_ns and self.state in (TRACKING, DEAD_RECKONING):
-            # a gap the engine bridges, or a forward clock jump smaller than live.max_time_jump_s:
-            # no output until a GNSS fix after it agrees with the IMU's stamps
-            self._hold_since = t_ns - self._delay_ns
+        if newest is not None and t_ns - newest > self._reorder_ns:
+            self._imu_gap(newest, t_ns, g)
+            if self._newest_raw is None:  # the gap reset the engine
+                newest = None
+                self._epoch_ns = self._imu_first = t_ns
         self._store.append(t_ns, g, a)
         self._newest_raw = t_ns
         if self._kf is None and len(self._store) % 1024 == 0:
@@ -687,6 +688,32 @@ class LiveEngine:
         for t, gg, aa in samples:
             self.add_imu(t, gg, aa)
         return True
+
+    def _imu_gap(self, newest: int, t_ns: int, g: np.ndarray) -> None:
+        """An IMU gap longer than the reorder buffer (shorter than live.max_time_jump_s).
+
+        Tracking, the gap is bridged by interpolating the two samples around it, and the
+        output holds until a GNSS fix after it agrees with the IMU's stamps (it may be a
+        forward clock jump); but when the body turns by more than 45 deg across it (the
+        rotating head: 0.3 s), the interpolated specific force is wrong (measured: a 0.5 s gap
+        at 150 deg/s, 75 deg, leaves the smoother 0.5 m off and rejecting GNSS for seconds):
+        reset.  Aligning, the window restarts after the gap."""
+        gap_s = (t_ns - newest) / NS
+        g_prev = self._store.g[self._store.hi - 1] if len(self._store) else g
+        turn = math.degrees(float(np.linalg.norm(0.5 * (g + g_prev))) * gap_s)
+        if self.state in (TRACKING, DEAD_RECKONING):
+            if turn > 45.0:
+                self.events.append(f"IMU gap of {gap_s:.3f} s at stamp {newest / NS:.3f} s with {turn:.0f} deg of "
+                                   "rotation across it (more than 45 deg cannot be bridged): engine reset, aligning "
+                                   "again")
+                self.time_jumps.append({"topic": "IMU", "from_s": newest / NS, "to_s": t_ns / NS, "jump_s": gap_s,
+                                        "state": self.state, "gap": True})
+                self.counters.time_jump_resets += 1
+                self.reset()
+                return
+            self._hold_since = t_ns - self._delay_ns
+        elif self.state == ALIGNING and self._align_pim is not None:
+            self._reset_alignment(None)
 
     def _clock_check(self, t_ns: np.ndarray) -> np.ndarray:
         """Mask (n,) of GNSS stamps within live.reorder_buffer_s of the newest IMU stamp

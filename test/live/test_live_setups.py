@@ -92,26 +92,30 @@ def _jumped(run: SyntheticRun, at_s: float, jump_s: float) -> tuple[ImuSamples, 
     return imu, order
 
 
-@lru_cache(maxsize=1)
-def _head_run() -> SyntheticRun:
-    return synthesize(SyntheticSettings(duration_s=12.0, seed=9, initial_yaw_deg=130.0))
+@lru_cache(maxsize=2)
+def _head_run(head_rate_deg_s: float = 150.0) -> SyntheticRun:
+    return synthesize(SyntheticSettings(duration_s=12.0, seed=9, initial_yaw_deg=130.0, head_rate_deg_s=head_rate_deg_s))
 
 
-@pytest.mark.parametrize("jump_s", [-2.0, 2.0, -0.3, 0.5])
-def test_imu_clock_jump_resets_and_publishes_no_wrong_pose(jump_s: float) -> None:
+@pytest.mark.parametrize(("jump_s", "head_rate"), [(-2.0, 150.0), (2.0, 150.0), (-0.3, 150.0), (0.5, 150.0),
+                                                   (0.3, 100.0)])
+def test_imu_clock_jump_resets_and_publishes_no_wrong_pose(jump_s: float, head_rate: float) -> None:
     """IMU stamps jump at 6 s of 12 (the GNSS clock does not): the engine resets -- at once
-    for a jump back beyond the reorder buffer or forward beyond live.max_time_jump_s, after
-    three GNSS fixes whose stamps disagree for a smaller forward jump -- drops the fixes that
-    disagree with the IMU's, and publishes no pose after that."""
-    run = _head_run()
-    imu, order = _jumped(run, 6.0, jump_s)
+    for a jump back beyond the reorder buffer, forward beyond live.max_time_jump_s, or a
+    forward one the head turns by more than 45 deg across (0.5 s at 150 deg/s); after three
+    GNSS fixes whose stamps disagree for a smaller forward jump (0.3 s at 100 deg/s, at 9 s:
+    aligned at 6.8 s) -- drops the fixes that disagree with the IMU's, and publishes no pose
+    after that."""
+    run = _head_run(head_rate)
+    at_s = 6.0 if head_rate > 100.0 else 9.0
+    imu, order = _jumped(run, at_s, jump_s)
     eng = LiveEngine(run.config, auto_update=False)
     res = run_engine(eng, imu, run.gnss, run.frame_angles, order=order)
     h = res.health
     assert h["time_jump_resets"] == 1 and len(eng.time_jumps) == 1
     err, _ = pose_errors(res.poses, run.truth)  # truth at the stamp = physical time before the jump
     rel = _rel(run, res.poses.t_ns)
-    before = rel < 6.0
+    before = rel < at_s
     assert before.sum() > 500 and np.all(err[before] < 0.1)
     assert h["state"] in (WAITING, ALIGNING) and eng.gnss_clock_disagrees
     reason = eng.not_aligned_reason() or ""
@@ -120,16 +124,21 @@ def test_imu_clock_jump_resets_and_publishes_no_wrong_pose(jump_s: float) -> Non
         assert np.all(before)
         assert eng.time_jumps[0]["topic"] == "IMU" and eng.time_jumps[0]["jump_s"] == pytest.approx(jump_s, abs=0.01)
         assert any(f"jumped {'back' if jump_s < 0 else 'forward'}" in e for e in eng.events)
+    elif head_rate * jump_s > 45.0:  # a gap the head turns too far across
+        assert np.all(before) and eng.time_jumps[0]["topic"] == "IMU"
+        assert any("deg of rotation across it" in e for e in eng.events)
     else:  # a forward jump within the gap the engine bridges: the GNSS stamps say it, 3 fixes later
         assert eng.time_jumps[0]["topic"] == "GNSS" and np.count_nonzero(~before) < 0.6 * 400
         assert any("behind the newest IMU stamp for 3 fixes" in e and "engine reset" in e for e in eng.events)
 
 
-@pytest.mark.parametrize("gap_s", [2.0, 0.3])
+@pytest.mark.parametrize("gap_s", [2.0, 0.5, 0.15])
 def test_imu_dropout(gap_s: float) -> None:
-    """An IMU dropout (clocks right).  2 s: reset (the GNSS stamps run ahead of the silent
-    IMU's), aligned again within 4 s, accurate after.  0.3 s: bridged, no output until the
-    next GNSS fix agrees, no reset; accurate throughout."""
+    """An IMU dropout (clocks right) on the head turning at 150 deg/s.  2 s: reset (the GNSS
+    stamps run ahead of the silent IMU's); 0.5 s: reset (75 deg of rotation across the gap
+    cannot be bridged; bridged, it left the smoother 0.5 m off); either way aligned again
+    within 4 s and accurate after.  0.15 s: bridged, no output until the next GNSS fix
+    agrees, no reset; accurate throughout."""
     run = synthesize(SyntheticSettings(duration_s=16.0, seed=9, initial_yaw_deg=130.0))
     rel = _rel(run, run.imu.t_ns)
     imu = run.imu.select(~((rel > 6.0) & (rel < 6.0 + gap_s)))
@@ -139,12 +148,27 @@ def test_imu_dropout(gap_s: float) -> None:
     r = _rel(run, res.poses.t_ns)
     after = r > 6.0 + gap_s
     assert eng.state == TRACKING and np.sqrt(np.mean(err[after] ** 2)) < 0.05 and err.max() < 0.1
-    if gap_s > run.config.live.max_time_jump_s:
+    if gap_s > 0.3:
         assert res.health["time_jump_resets"] == 1 and res.health["alignments"] == 2
         assert r[after][0] < 6.0 + gap_s + 4.0
+        if gap_s < run.config.live.max_time_jump_s:
+            assert any("deg of rotation across it" in e for e in eng.events)
     else:
         assert res.health["time_jump_resets"] == 0 and res.health["alignments"] == 1
         assert 6.0 + gap_s < r[after][0] < 6.0 + gap_s + 0.5
+
+
+def test_dropout_in_the_alignment_window_restarts_it() -> None:
+    """No head (7 Hz GNSS, 400 Hz IMU): a 0.5 s dropout inside the alignment window.  The
+    window restarts after it (bridged inside the window, the result was 0.25 m RMS off)."""
+    run = synthesize(SyntheticSettings(duration_s=16.0, seed=9, initial_yaw_deg=130.0, rotate_head=False))
+    rel = _rel(run, run.imu.t_ns)
+    imu = run.imu.select(~((rel > 6.0) & (rel < 6.5)))
+    eng = LiveEngine(replace(run.config, live={"estimate_imu_timing": False}), auto_update=False)
+    res = run_engine(eng, imu, run.gnss, None, gnss_latency_ns=50_000_000)
+    err, _ = pose_errors(res.poses, run.truth)
+    assert len(err) > 0 and _rel(run, res.poses.t_ns)[0] > 6.5
+    assert np.sqrt(np.mean(err**2)) < 0.05 and res.health["time_jump_resets"] == 0
 
 
 def test_late_burst_is_not_a_jump() -> None:
