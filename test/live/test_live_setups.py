@@ -34,7 +34,7 @@ def _rel(run: SyntheticRun, t_ns: np.ndarray) -> np.ndarray:
 
 @pytest.mark.parametrize("seed", [1, 2])
 def test_aligns_at_1hz_gnss_100hz_automotive_imu_without_encoder(seed: int) -> None:
-    """Measured (seeds 1, 2): aligned after 21 s, then 6.3 / 5.4 cm RMS, heading 0.36 / 0.55 deg
+    """Measured (seeds 1, 2): aligned after 21.2 s, then 4.3 / 4.0 cm RMS, heading 0.80 / 0.71 deg
     RMS.  The gyro's turn-on bias (0.5 deg/s) is estimated by the alignment itself."""
     run = _car(seed=seed)
     eng = _engine(run)
