@@ -271,7 +271,7 @@ class LiveConfig:
     nhc_sigma_vertical_mps: float = 0.1
     nhc_min_speed_mps: float = 0.5
     nhc_point_base: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
-    max_time_jump_s: float = 1.0  # IMU stamps back (persistently) or forward, or GNSS stamps off the IMU's, by more: reset
+    max_time_jump_s: float = 1.0  # s; IMU stamps jumping forward by more (gap or clock jump) reset the live engine
 
 
 @dataclass(frozen=True)
