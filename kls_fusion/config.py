@@ -110,7 +110,7 @@ class GnssConfig:
     """
 
     fixed_min_status: int = 2
-    fixed_max_sigma_h: float = 0.05
+    fixed_max_sigma_h: float = 0.15  # generous: the status decides for fixed receivers reporting 5-10 cm
     float_max_sigma_h: float = 0.5
     float_weight: float = 0.1
     cov_floor_sigma: float = 0.005
@@ -271,6 +271,7 @@ class LiveConfig:
     nhc_sigma_vertical_mps: float = 0.1
     nhc_min_speed_mps: float = 0.5
     nhc_point_base: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
+    max_time_jump_s: float = 1.0  # s; IMU stamps jumping forward by more (gap or clock jump) reset the live engine
 
 
 @dataclass(frozen=True)

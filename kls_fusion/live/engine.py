@@ -20,8 +20,31 @@ interval's end sample rotated into its start frame before averaging, see
 
 Initialisation from any heading: :mod:`kls_fusion.live.alignment` (closed-form Wahba fit
 of the antenna track to the preintegrated IMU; the rotating head makes the antenna circle,
-which reveals heading even without vehicle acceleration).  The smoother then starts at the
-first epoch of that window and catches up over the buffered data.
+which reveals heading even without vehicle acceleration).  The fit also estimates the
+accelerometer bias, the gyro bias and the gyro-z scale error with the configured turn-on
+and scale sigmas as priors (:func:`~kls_fusion.live.alignment.align_with_imu_errors`,
+relinearized about them when they turn the window by more than 2 mrad): an
+automotive-grade gyro's 0.5 deg/s turn-on bias tilts gravity by metres within the window,
+and neither an attitude-only fit nor a fixed drift allowance (bias + scale x 200 deg/s)
+copes with that at 1 Hz GNSS.  The window is accepted when it holds >= 4 epochs over
+>= live.init_min_s, its variance factor is <= 25 and the heading sigma, at its start and
+propagated to its end with the IMU-error covariance, is <= live.init_max_heading_sigma_deg;
+:meth:`LiveEngine.not_aligned_reason` says which of these fails, with the numbers.  The
+smoother then starts at the first epoch of that window from the fit's joint covariance
+(attitude, position, velocity, biases, scale) and catches up over the buffered data.
+Dead reckoning begins after live.outage_s without an accepted fix, and never before 2.5
+GNSS periods (the median interval of the recent epochs).
+
+Time jumps (like robot_localization's reset_on_time_jump): IMU stamps that go back beyond
+the reorder buffer and keep increasing from there for 0.1 s, or jump forward by more than
+live.max_time_jump_s, reset the engine (:meth:`LiveEngine.reset`: inputs and smoother
+forgotten, map frame, delay and lever arm kept; waiting and aligning again); GNSS stamps
+more than live.reorder_buffer_s away from the newest IMU stamp are dropped, and three in
+a row reset a tracking engine (an IMU clock jump smaller than live.max_time_jump_s).
+After any IMU gap longer than the reorder buffer the output holds until a GNSS fix after
+it agrees with the IMU's stamps.  Each event is a sentence in :attr:`LiveEngine.events`,
+each reset an entry of :attr:`LiveEngine.time_jumps` and of ``counters.time_jump_resets``.
+Jumps within the reorder buffer are not detected (they read as out-of-order samples).
 
 Gyro z scale: the head turns at +-150 deg/s, so a scale error of a few hundred ppm is a
 gyro-z "bias" that flips at every reversal; it is a smoother state ``S`` (one Vector1 for
@@ -102,7 +125,7 @@ from kls_fusion.config import Config
 from kls_fusion.errors import ConfigError
 from kls_fusion.geometry.earth import earth_rate_enu, gravity_enu
 from kls_fusion.io.geodesy import LocalFrame
-from kls_fusion.live.alignment import AlignmentResult, align_in_motion
+from kls_fusion.live.alignment import AlignmentResult, align_with_imu_errors
 from kls_fusion.live.covariance import propagate_pose_cov
 from kls_fusion.live.factors import _bias, joint_prior_factor, scaled_imu_factor, velocity_constraint_factor
 from kls_fusion.live.gnss import FIXED, FLOAT, classify_fixes
@@ -114,7 +137,7 @@ NS = 1_000_000_000
 WAITING = "waiting"  # no usable GNSS yet
 ALIGNING = "aligning"
 TRACKING = "tracking"
-DEAD_RECKONING = "dead_reckoning"  # tracking without accepted GNSS for > live.outage_s
+DEAD_RECKONING = "dead_reckoning"  # tracking without accepted GNSS for > live.outage_s (>= 2.5 GNSS periods)
 STATE_CODES = {WAITING: 0, ALIGNING: 1, TRACKING: 2, DEAD_RECKONING: 3}
 
 
@@ -150,6 +173,11 @@ def _cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     a0, a1, a2 = a.tolist()
     b0, b1, b2 = b.tolist()
     return np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
+
+
+def _skew3(v: np.ndarray) -> np.ndarray:
+    """[v]x (3, 3) of a 3-vector."""
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
 
 
 def _bounded(cov: np.ndarray, lo: float, hi: float) -> np.ndarray:
@@ -216,6 +244,9 @@ class EngineCounters:
     restarts: int = 0
     update_failures: int = 0
     alignments: int = 0
+    alignment_attempts: int = 0
+    time_jump_resets: int = 0
+    gnss_clock_mismatch: int = 0
     timing_updates: int = 0
     nhc_factors: int = 0
 
@@ -372,6 +403,16 @@ class LiveEngine:
             ReversalCalibrator(max_scale_error=3.0 * self._scale_sigma) if live.estimate_imu_timing else None
         )
 
+        if live.max_time_jump_s <= 0:
+            raise ConfigError(f"config key 'live.max_time_jump_s' must be positive, got {live.max_time_jump_s}")
+        self._max_jump_ns = int(live.max_time_jump_s * NS)
+        self.events: deque[str] = deque(maxlen=200)  # warnings in words (time jumps, clock mismatch)
+        self.time_jumps: list[dict[str, Any]] = []
+        self._back_run: list[tuple[int, np.ndarray, np.ndarray]] = []
+        self._back_run_counts = (0, 0, 0)
+        self._hold_since: int | None = None  # physical time of an IMU gap's end: no output until GNSS agrees
+        self._mismatch_run = 0
+        self._mismatch_s = 0.0
         self.state = WAITING
         self.counters = EngineCounters()
         self.keyframe_log: deque[KeyframeRecord] = deque(maxlen=200_000)
@@ -380,6 +421,8 @@ class LiveEngine:
         self._newest_raw: int | None = None
         self._gnss_heap: list[tuple[int, int, np.ndarray, np.ndarray, int]] = []
         self._gnss_seq = 0
+        self._gnss_newest: int | None = None  # stamp of the newest usable epoch
+        self._gnss_intervals: deque[int] = deque(maxlen=15)
         self._enc_t: deque[int] = deque(maxlen=4096)
         self._enc_a: deque[float] = deque(maxlen=4096)
         self._enc_unwrapped = 0.0
@@ -403,7 +446,11 @@ class LiveEngine:
         self._align_pim: Any = None
         self._align_t = 0
         self._align_last_try = 0
+        self._align_no_imu = 0
         self.alignment: AlignmentResult | None = None
+        self.align_status = "no GNSS fix yet"
+        self._align_tried = False
+        self._imu_first: int | None = None  # first IMU stamp since the (re)start
         self._gtsam = gtsam
 
     # ------------------------------------------------------------------ public API
@@ -429,13 +476,27 @@ class LiveEngine:
         a = np.asarray(accel, dtype=float)
         if self._calibrator is not None:
             self._calibrator.add_imu(t_ns, float(g[2]))
-        if self._epoch_ns is None:
-            self._epoch_ns = t_ns
         newest = self._newest_raw
         if newest is not None and t_ns <= newest:
+            behind = t_ns < newest - self._reorder_ns or (self._back_run and t_ns > self._back_run[-1][0])
+            if behind and self._backward_jump(t_ns, g, a):
+                return None
             return self._late_imu(t_ns, g, a)
+        self._back_run.clear()
+        if newest is not None and t_ns - newest > self._max_jump_ns:
+            self._time_jump("IMU", newest, t_ns)
+            newest = None
+        if self._epoch_ns is None:
+            self._epoch_ns = t_ns
+        if self._imu_first is None:
+            self._imu_first = t_ns
         if newest is not None and t_ns - newest > NS // 2:
             c.imu_gaps += 1
+        if newest is not None and t_ns - newest > self._reorder_ns:
+            self._imu_gap(newest, t_ns, g)
+            if self._newest_raw is None:  # the gap reset the engine
+                newest = None
+                self._epoch_ns = self._imu_first = t_ns
         self._store.append(t_ns, g, a)
         self._newest_raw = t_ns
         if self._kf is None and len(self._store) % 1024 == 0:
@@ -454,7 +515,8 @@ class LiveEngine:
         self._fast_t = tp
         self._fast_acc = a
         self._fast_gyr = gc
-        return self._make_pose()
+        pose = self._make_pose()
+        return None if self._hold_since is not None else pose
 
     def update(self) -> int:
         """Release buffered GNSS epochs, align or add keyframes up to the watermark and run
@@ -497,7 +559,16 @@ class LiveEngine:
                 return
             self.frame = LocalFrame(fixes.lla[first])
             self._w_ie = earth_rate_enu(self.frame.lat0_rad)
+        if self._newest_raw is not None:
+            usable = usable & self._clock_check(fixes.t_ns)
+            if not usable.any():
+                return
         enu = self.frame.lla_to_enu(fixes.lla[usable])
+        for t in fixes.t_ns[usable].tolist():
+            if self._gnss_newest is not None and t > self._gnss_newest:
+                self._gnss_intervals.append(int(t) - self._gnss_newest)
+            if self._gnss_newest is None or t > self._gnss_newest:
+                self._gnss_newest = int(t)
         for t, e, cv, q in zip(fixes.t_ns[usable].tolist(), enu, cov[usable], quality[usable].tolist()):
             if self._kf is not None and t <= self._kf.t_ns:
                 self.counters.gnss_late += 1
@@ -531,8 +602,7 @@ class LiveEngine:
                 if self._kf is None:
                     if self._timing_differs(est):
                         self._apply_timing(est)
-                        self._align_pim = None  # restart the alignment window with the new timing
-                        self._align_epochs, self._align_snaps = [], []
+                        self._reset_alignment(None)  # restart the alignment window with the new timing
                     self.timing = est
                 else:
                     self._timing_pending = est
@@ -594,6 +664,201 @@ class LiveEngine:
         R_map_base = pose.R_map_imu @ Rz.T
         return pose.p - pose.R_map_imu @ self._l_base_imu, R_map_base
 
+    # ------------------------------------------------------------------ time jumps, reset
+
+    def _backward_jump(self, t_ns: int, g: np.ndarray, a: np.ndarray) -> bool:
+        """A sample older than the reorder window: a late one, or the first of a clock that
+        jumped back.  Stamps that keep increasing from there for 0.1 s are a jump: the engine
+        resets and takes them as its new start (True); until then they count as late (False)."""
+        run = self._back_run
+        if run and t_ns <= run[-1][0]:
+            run.clear()
+        c = self.counters
+        if not run:  # what the run's samples will have been counted as, undone at a jump
+            self._back_run_counts = (c.imu_late, c.imu_out_of_order, c.imu_duplicate)
+        run.append((t_ns, g.copy(), a.copy()))
+        if run[-1][0] - run[0][0] < NS // 10:
+            return False
+        samples = list(run)
+        newest = self._newest_raw
+        assert newest is not None
+        self._time_jump("IMU", newest, samples[0][0])
+        c.imu_late, c.imu_out_of_order, c.imu_duplicate = self._back_run_counts  # kept after all
+        c.imu -= len(samples)
+        for t, gg, aa in samples:
+            self.add_imu(t, gg, aa)
+        return True
+
+    def _imu_gap(self, newest: int, t_ns: int, g: np.ndarray) -> None:
+        """An IMU gap longer than the reorder buffer (shorter than live.max_time_jump_s).
+
+        Tracking, the gap is bridged by interpolating the two samples around it, and the
+        output holds until a GNSS fix after it agrees with the IMU's stamps (it may be a
+        forward clock jump); but when the body turns by more than 45 deg across it (the
+        rotating head: 0.3 s), the interpolated specific force is wrong (measured: a 0.5 s gap
+        at 150 deg/s, 75 deg, leaves the smoother 0.5 m off and rejecting GNSS for seconds):
+        reset.  Aligning, the window restarts after the gap."""
+        gap_s = (t_ns - newest) / NS
+        g_prev = self._store.g[self._store.hi - 1] if len(self._store) else g
+        turn = math.degrees(float(np.linalg.norm(0.5 * (g + g_prev))) * gap_s)
+        if self.state in (TRACKING, DEAD_RECKONING):
+            if turn > 45.0:
+                self.events.append(f"IMU gap of {gap_s:.3f} s at stamp {newest / NS:.3f} s with {turn:.0f} deg of "
+                                   "rotation across it (more than 45 deg cannot be bridged): engine reset, aligning "
+                                   "again")
+                self.time_jumps.append({"topic": "IMU", "from_s": newest / NS, "to_s": t_ns / NS, "jump_s": gap_s,
+                                        "state": self.state, "gap": True})
+                self.counters.time_jump_resets += 1
+                self.reset()
+                return
+            self._hold_since = t_ns - self._delay_ns
+        elif self.state == ALIGNING and self._align_pim is not None:
+            self._reset_alignment(None)
+
+    def _clock_check(self, t_ns: np.ndarray) -> np.ndarray:
+        """Mask (n,) of GNSS stamps within live.reorder_buffer_s of the newest IMU stamp
+        (physical time); the others are dropped: ahead, counted as gnss_clock_mismatch;
+        behind, as gnss_late (the reorder buffer is the latency the engine waits for).  Three
+        in a row make a warning, and a reset when tracking: the clocks disagree (an IMU time
+        jump within live.max_time_jump_s) and the output would drift off."""
+        assert self._newest_raw is not None
+        d = (np.asarray(t_ns, dtype=np.int64) - (self._newest_raw - self._delay_ns))
+        ok = np.abs(d) <= self._reorder_ns
+        for tt, dd, good in zip(np.asarray(t_ns).tolist(), d.tolist(), ok.tolist()):
+            if good:
+                self._mismatch_run = 0
+                if self._hold_since is not None and tt >= self._hold_since:
+                    self._hold_since = None
+                continue
+            if dd > 0:
+                self.counters.gnss_clock_mismatch += 1
+            else:
+                self.counters.gnss_late += 1
+            self._mismatch_run += 1
+            self._mismatch_s = dd / NS
+            if self._mismatch_run == 3:
+                tracked = self.state in (TRACKING, DEAD_RECKONING)
+                self._warn(f"GNSS stamps {abs(dd) / NS:.3f} s {'ahead of' if dd > 0 else 'behind'} the newest "
+                           f"IMU stamp for 3 fixes (limit live.reorder_buffer_s {self.cfg.live.reorder_buffer_s:g} "
+                           "s): the clocks disagree or a sensor stalled; such fixes are dropped"
+                           + ("; engine reset" if tracked else ""))
+                if tracked:
+                    newest = self._newest_raw
+                    self.time_jumps.append({"topic": "GNSS", "from_s": newest / NS, "to_s": newest / NS,
+                                            "jump_s": dd / NS, "state": self.state})
+                    self.counters.time_jump_resets += 1
+                    self.reset()
+                    self._mismatch_run = 3
+                    self._mismatch_s = dd / NS
+                    return np.zeros(d.shape[0], dtype=bool)
+        return ok
+
+    def _warn(self, text: str) -> None:
+        t = self._newest_raw
+        self.events.append(text if t is None else f"at IMU stamp {t / NS:.3f} s: {text}")
+
+    def _time_jump(self, topic: str, old_ns: int, new_ns: int) -> None:
+        """Stamps of ``topic`` jumped from old_ns to new_ns: warn, count, reset."""
+        dt = (new_ns - old_ns) / NS
+        limit = (f"the reorder buffer live.reorder_buffer_s {self.cfg.live.reorder_buffer_s:g} s" if dt < 0
+                 else f"live.max_time_jump_s {self.cfg.live.max_time_jump_s:g} s")
+        tracked = self.state in (TRACKING, DEAD_RECKONING)
+        self.events.append(f"{topic} stamps jumped {'back' if dt < 0 else 'forward'} {abs(dt):.3f} s at stamp "
+                           f"{old_ns / NS:.3f} s (beyond {limit}): engine reset"
+                           + (", aligning again" if tracked else ""))
+        self.time_jumps.append({"topic": topic, "from_s": old_ns / NS, "to_s": new_ns / NS, "jump_s": dt,
+                                "state": self.state})
+        self.counters.time_jump_resets += 1
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the inputs and the smoother (a time jump): waiting for GNSS and aligning
+        again.  Kept: the map frame, the IMU delay, the lever arm estimate, counters and events."""
+        self.state = WAITING
+        self._epoch_ns = None
+        self._imu_first = None
+        self._store = _ImuStore()
+        self._newest_raw = None
+        self._gnss_heap = []
+        self._gnss_newest = None
+        self._gnss_intervals.clear()
+        self._enc_t.clear()
+        self._enc_a.clear()
+        self._enc_last = None
+        self._smoother = None
+        self._kf = None
+        self._kf_since_restart = 0
+        self._last_gnss_ns = None
+        self._reject_since_ns = None
+        self._fast_pim = None
+        self._fast_t = 0
+        self._last_pose = None
+        self._s_hat = 0.0
+        self._s_var = self._scale_sigma**2
+        self._timing_pending = None
+        if self._calibrator is not None:
+            self._calibrator = ReversalCalibrator(max_scale_error=3.0 * self._scale_sigma)
+        self._reset_alignment(None)
+        self._align_theta = np.zeros(7)
+        self._align_last_try = 0
+        self._align_tried = False
+        self._mismatch_run = 0
+        self._hold_since = None
+        self.align_status = "reset after a time jump; no GNSS fix since"
+
+    @property
+    def gnss_clock_disagrees(self) -> bool:
+        """The last three or more GNSS fixes were dropped for stamps off the IMU's."""
+        return self._mismatch_run >= 3
+
+    def not_aligned_reason(self) -> str | None:
+        """Why the engine is not tracking, in words with numbers (None while tracking)."""
+        if self.state in (TRACKING, DEAD_RECKONING):
+            return None
+        c = self.counters
+        since = ""
+        if self.time_jumps:
+            since = f" since the reset at stamp {self.time_jumps[-1]['to_s']:.3f} s"
+        elapsed = ((self._newest_raw - self._imu_first) / NS
+                   if self._newest_raw is not None and self._imu_first is not None else 0.0)
+        head = f"not aligned after {elapsed:.1f} s of IMU{since}: "
+        period = self.gnss_period_s()
+        rate = f" at {1.0 / period:.1f} Hz GNSS" if math.isfinite(period) and period > 0 else ""
+        if self._newest_raw is None:
+            return head + "no IMU sample" + (f" ({c.gnss} GNSS fixes received)" if c.gnss else "")
+        if c.gnss == 0:
+            return head + "no GNSS fix received"
+        if self._mismatch_run > 0:
+            return head + (f"the GNSS stamps are {abs(self._mismatch_s):.3f} s "
+                           f"{'ahead of' if self._mismatch_s > 0 else 'behind'} the IMU's (limit "
+                           f"live.reorder_buffer_s {self.cfg.live.reorder_buffer_s:g} s); "
+                           f"{c.gnss_clock_mismatch + c.gnss_late} fixes dropped")
+        if self.frame is None:
+            return head + (f"none of {c.gnss} GNSS fixes is fixed (status >= gnss.fixed_min_status and sigma "
+                           "<= gnss.fixed_max_sigma_h) to place the map origin; set frame.origin_lla")
+        if c.gnss_low_quality >= c.gnss and self.state == WAITING:
+            return head + f"none of {c.gnss} GNSS fixes is usable (single or no fix)"
+        n = len(self._align_epochs)
+        if not self._align_tried:
+            span = (self._align_epochs[-1][0] - self._align_epochs[0][0]) / NS if n else 0.0
+            extra = f"; {self._align_no_imu} fixes older than the first IMU sample" if self._align_no_imu else ""
+            return head + (f"the alignment window holds {n} usable GNSS epochs over {span:.1f} s{rate} "
+                           f"(needs 4 and live.init_min_s {self.cfg.live.init_min_s:g} s{extra})")
+        return head + self.align_status
+
+    def gnss_period_s(self) -> float:
+        """Median interval of the recent usable GNSS epochs (s; nan before two)."""
+        if not self._gnss_intervals:
+            return float("nan")
+        return float(np.median(np.fromiter(self._gnss_intervals, dtype=float))) / NS
+
+    def outage_ns(self) -> int:
+        """Time without accepted GNSS after which the state is dead reckoning: live.outage_s,
+        and at least 2.5 GNSS periods (a 1 Hz receiver is not in an outage between epochs)."""
+        period = self.gnss_period_s()
+        base = self.cfg.live.outage_s
+        return int(max(base, 2.5 * period if math.isfinite(period) else 0.0) * NS)
+
     def smoother_size(self) -> tuple[int, int]:
         """(factor slots, values) held by the smoother now (0, 0) before it starts."""
         if self._smoother is None:
@@ -617,6 +882,10 @@ class LiveEngine:
         h["l_gnss"] = [round(float(x), 4) for x in self.l_imu_gnss]
         h["l_gnss_sigma_m"] = float(math.sqrt(max(np.trace(self._l_var) / 3.0, 0.0)))
         h["timing_reversals"] = self.timing.n_reversals if self.timing else 0
+        h["alignment"] = self.not_aligned_reason() or self.align_status
+        h["aligning_s"] = (0.0 if self.state in (TRACKING, DEAD_RECKONING) or self._newest_raw is None
+                           or self._imu_first is None else (self._newest_raw - self._imu_first) / NS)
+        h["gnss_period_s"] = self.gnss_period_s()
         recent = list(self.keyframe_log)[-200:]
         if recent:
             h["update_ms_p99"] = float(np.percentile([r.duration_s for r in recent], 99) * 1e3)
@@ -635,8 +904,7 @@ class LiveEngine:
         keep_ns = int((self.cfg.live.init_max_s + 1.0) * NS)
         cut = newest_raw - keep_ns
         if self._align_pim is not None and self._align_epochs and self._align_epochs[0][0] + self._delay_ns < cut:
-            self._align_pim = None  # the window would lose its start: begin a new one
-            self._align_epochs, self._align_snaps = [], []
+            self._reset_alignment(None)  # the window would lose its start: begin a new one
         self._store.prune_before(cut)
 
     def _late_imu(self, t_ns: int, g: np.ndarray, a: np.ndarray) -> None:
@@ -795,33 +1063,59 @@ class LiveEngine:
         if self.state == TRACKING or self.state == DEAD_RECKONING:
             newest_phys = self._newest_raw - self._delay_ns
             last = self._last_gnss_ns if self._last_gnss_ns is not None else self._kf.t_ns
-            self.state = DEAD_RECKONING if newest_phys - last > self.cfg.live.outage_s * NS else TRACKING
+            self.state = DEAD_RECKONING if newest_phys - last > self.outage_ns() else TRACKING
 
     # ------------------------------------------------------------------ alignment
+
+    def _align_params(self) -> Any:
+        """Gravity-free preintegration parameters of the alignment window (no Coriolis): its
+        predictions from the identity are the bias-corrected deltas themselves."""
+        prm = getattr(self, "_align_prm", None)
+        if prm is None:
+            gtsam = self._gtsam
+            prm = gtsam.PreintegrationCombinedParams(np.zeros(3))
+            prm.setAccelerometerCovariance(self._acc_cov)
+            prm.setGyroscopeCovariance(self._gyr_cov)
+            prm.setIntegrationCovariance(1e-8 * np.eye(3))
+            prm.setBiasAccCovariance(self._bacc_cov)
+            prm.setBiasOmegaCovariance(self._bgyr_cov)
+            self._align_prm = prm
+        return prm
+
+    def _reset_alignment(self, first: tuple[int, np.ndarray, float, np.ndarray] | None) -> None:
+        """Start the alignment window at the epoch ``first`` (None: no window)."""
+        if first is None:
+            self._align_pim = None
+            self._align_epochs, self._align_snaps = [], []
+            return
+        gtsam = self._gtsam
+        self._align_pim = gtsam.PreintegratedCombinedMeasurements(self._align_params(), gtsam.imuBias.ConstantBias())
+        if not hasattr(self, "_align_theta"):
+            self._align_theta = np.zeros(7)  # linearization point of the window's IMU errors
+        self._align_t = first[0]
+        self._align_epochs = [first]  # type: ignore[list-item]
+        z = np.zeros((3, 7))
+        self._align_snaps = [(np.zeros(3), np.eye(3), z, z)]
+        self._align_acc = (np.eye(3), np.zeros(3), np.zeros(3), z, z, z)  # R, v, p, A, V, P
+        self._store.prune_before(first[0] + self._delay_ns)
 
     def _advance_alignment(self, wm: int) -> None:
         heap = self._gnss_heap
         live = self.cfg.live
-        gtsam = self._gtsam
         while heap and heap[0][0] <= wm:
             t_g, _, enu, cov, _q = heapq.heappop(heap)
             traw = self._store.view()[0]
             if traw.shape[0] == 0 or traw[0] - self._delay_ns > t_g:
+                self._align_no_imu += 1
                 continue  # no IMU before this epoch
             sigma = float(math.sqrt(max(np.trace(cov) / 3.0, 1e-8)))
             if self._align_pim is None:
-                zero = gtsam.imuBias.ConstantBias()
-                self._align_pim = gtsam.PreintegratedCombinedMeasurements(self._params(enu), zero)
-                self._align_t = t_g
-                self._align_epochs = [(t_g, enu, sigma, cov)]  # type: ignore[list-item]
-                self._align_snaps = [(np.zeros(3), np.eye(3))]
-                self._align_acc = (np.eye(3), np.zeros(3), np.zeros(3))
-                self._store.prune_before(t_g + self._delay_ns)
+                self._reset_alignment((t_g, enu, sigma, cov))
                 continue
             self._align_step(t_g)
             self._align_epochs.append((t_g, enu, sigma, cov))  # type: ignore[arg-type]
             span = t_g - self._align_epochs[0][0]
-            if span >= live.init_min_s * NS and t_g - self._align_last_try >= NS // 2:
+            if span >= live.init_min_s * NS and len(self._align_epochs) >= 4 and t_g - self._align_last_try >= NS // 2:
                 self._align_last_try = t_g
                 if self._try_align():
                     return
@@ -831,36 +1125,88 @@ class LiveEngine:
     def _slide_alignment(self) -> None:
         """Drop the older half of the window and re-integrate from the new first epoch."""
         keep = self._align_epochs[len(self._align_epochs) // 2:]
-        gtsam = self._gtsam
-        self._align_pim = gtsam.PreintegratedCombinedMeasurements(self._params(keep[0][1]), gtsam.imuBias.ConstantBias())
-        self._align_epochs = [keep[0]]
-        self._align_snaps = [(np.zeros(3), np.eye(3))]
-        self._align_t = keep[0][0]
-        self._align_acc = (np.eye(3), np.zeros(3), np.zeros(3))
-        self._store.prune_before(keep[0][0] + self._delay_ns)
+        self._reset_alignment(keep[0])  # type: ignore[arg-type]
         for ep in keep[1:]:
             self._align_step(ep[0])
             self._align_epochs.append(ep)
 
     def _align_step(self, t_g: int) -> None:
-        """Extend the alignment preintegration to t_g and snapshot (dP, dR) since the window start.
+        """Extend the alignment preintegration to t_g and snapshot (dP, dR) since the window
+        start, with their Jacobians w.r.t. theta = (accelerometer bias, gyro bias, gyro-z scale).
 
         GTSAM's tangent-space preintegration degrades once the integrated rotation nears pi
         (measured: 15 deg error after 3 s of head rotation), so each epoch interval is
-        preintegrated on its own and composed here: dR_0j = dR_0c dR_cj,
-        dv_0j = dv_0c + dR_0c dv_cj, dp_0j = dp_0c + dv_0c t_cj + dR_0c dp_cj.
-        """
-        pim = self._align_pim
-        pim.resetIntegration()
-        self._integrate(pim, self._align_t, t_g)
-        dt = (t_g - self._align_t) / NS
-        R, v, p = self._align_acc
-        p = p + v * dt + R @ pim.deltaPij()
-        v = v + R @ pim.deltaVij()
-        R = R @ pim.deltaRij().matrix()
-        self._align_acc = (R, v, p)
+        preintegrated on its own and composed (:meth:`_compose`)."""
+        th = self._align_theta
+        self._align_acc = self._compose(self._align_acc, self._interval(self._align_pim, self._align_t, t_g, th[0:6],
+                                                                        self._theta_inv_scale(th)))
         self._align_t = t_g
-        self._align_snaps.append((p, R))
+        R, v, p, A, V, P = self._align_acc
+        self._align_snaps.append((p, R, P, A))
+
+    def _interval(self, pim: Any, t_a: int, t_b: int, bias_hat: np.ndarray | None = None,
+                  inv_scale: np.ndarray | None = None) -> tuple[np.ndarray, ...]:
+        """Preintegrate [t_a, t_b] from scratch with the bias estimate ``bias_hat`` (6,) and
+        gyro correction ``inv_scale``: (dR, dv, dp, dt, J_R, J_v, J_p), the J (3, 7) w.r.t.
+        theta.  The bias Jacobians come from GTSAM's first-order bias correction (predictions
+        with perturbed biases); a scale error s acts as a gyro-z bias s * (mean rate)."""
+        gtsam = self._gtsam
+        b0 = np.zeros(6) if bias_hat is None else np.asarray(bias_hat, dtype=float)
+        pim.resetIntegrationAndSetBias(gtsam.imuBias.ConstantBias(b0[0:3], b0[3:6]))
+        w_z = self._integrate(pim, t_a, t_b, inv_scale)
+        dRi = pim.deltaRij().matrix()
+        dvi, dpi = pim.deltaVij(), pim.deltaPij()
+        nav0 = gtsam.NavState()
+        JR, Jv, Jp = np.zeros((3, 7)), np.zeros((3, 7)), np.zeros((3, 7))
+        for j, eps in enumerate((1e-3, 1e-3, 1e-3, 1e-4, 1e-4, 1e-4)):
+            b = b0.copy()
+            b[j] += eps
+            nav = pim.predict(nav0, gtsam.imuBias.ConstantBias(b[0:3], b[3:6]))
+            JR[:, j] = gtsam.Rot3.Logmap(gtsam.Rot3(dRi.T @ nav.attitude().matrix())) / eps
+            Jv[:, j] = (nav.velocity() - dvi) / eps
+            Jp[:, j] = (nav.position() - dpi) / eps
+        for J in (JR, Jv, Jp):
+            J[:, 6] = J[:, 5] * w_z
+        return dRi, dvi, dpi, (t_b - t_a) / NS, JR, Jv, Jp
+
+    @staticmethod
+    def _compose(acc: tuple[np.ndarray, ...], iv: tuple[np.ndarray, ...]) -> tuple[np.ndarray, ...]:
+        """Window deltas (R, v, p) and their theta Jacobians (A rotation right, V, P) extended
+        by an interval: dR_0j = dR_0c dR_cj, dv_0j = dv_0c + dR_0c dv_cj,
+        dp_0j = dp_0c + dv_0c t_cj + dR_0c dp_cj; A' = dR_cj^T A + J_R,
+        V' = V - dR_0c [dv_cj]x A + dR_0c J_v, P' = P + V t_cj - dR_0c [dp_cj]x A + dR_0c J_p."""
+        R, v, p, A, V, P = acc
+        dRi, dvi, dpi, dt, JR, Jv, Jp = iv
+        p_new = p + v * dt + R @ dpi
+        P = P + V * dt - R @ _skew3(dpi) @ A + R @ Jp
+        v_new = v + R @ dvi
+        V = V - R @ _skew3(dvi) @ A + R @ Jv
+        A = dRi.T @ A + JR
+        return R @ dRi, v_new, p_new, A, V, P
+
+    def _theta_inv_scale(self, theta: np.ndarray) -> np.ndarray:
+        return self._gyro_inv_scale * np.array([1.0, 1.0, 1.0 / (1.0 + float(theta[6]))])
+
+    def _reintegrate_window(self, theta: np.ndarray) -> None:
+        """Re-integrate the alignment window with the IMU errors theta (7,) removed: the new
+        linearization point of its first-order Jacobians (kept for the epochs to come)."""
+        eps = self._align_epochs
+        self._align_theta = np.asarray(theta, dtype=float).copy()
+        inv = self._theta_inv_scale(theta)
+        z = np.zeros((3, 7))
+        acc: tuple[np.ndarray, ...] = (np.eye(3), np.zeros(3), np.zeros(3), z, z, z)
+        snaps = [(np.zeros(3), np.eye(3), z, z)]
+        pim = self._align_pim
+        for a, b in zip(eps[:-1], eps[1:]):
+            acc = self._compose(acc, self._interval(pim, a[0], b[0], theta[0:6], inv))
+            snaps.append((acc[2], acc[0], acc[5], acc[3]))
+        self._align_acc = acc
+        self._align_snaps = snaps  # type: ignore[assignment]
+
+    def _imu_error_sigmas(self) -> np.ndarray:
+        """Prior 1-sigma of theta = (accelerometer bias (3) m/s^2, gyro bias (3) rad/s, gyro-z
+        scale error): the configured turn-on bias and scale sigmas."""
+        return np.concatenate([self._bias_prior_sigma, [self._scale_sigma]])
 
     def _try_align(self) -> bool:
         live = self.cfg.live
@@ -869,38 +1215,77 @@ class LiveEngine:
         t = np.array([(e[0] - t0) / NS for e in eps])
         ant = np.array([e[1] for e in eps])
         sig = np.array([e[2] for e in eps])
-        dP = np.array([s[0] for s in self._align_snaps])
-        dR = np.array([s[1] for s in self._align_snaps])
         g = gravity_enu(ant[:1], self.frame.origin_lla)[0]  # type: ignore[union-attr]
-        res = align_in_motion(t, ant, sig, dP, dR, self.l_imu_gnss, g)
-        # gyro bias and scale errors over the window turn the attitude: add their effect
-        w_max = math.radians(200.0)
-        drift = (self.cfg.imu.gyro_turn_on_bias_sigma + self._scale_sigma * w_max) * t[-1] / 2.0
-        cov_rot = res.cov_rot_map + drift**2 * np.eye(3)
-        if (math.sqrt(cov_rot[2, 2]) > math.radians(live.init_max_heading_sigma_deg)
-                or res.variance_factor > 25.0):
+        prior = self._imu_error_sigmas()
+
+        def fit() -> tuple[AlignmentResult, np.ndarray, np.ndarray]:
+            sn = self._align_snaps
+            dP, dR = np.array([x[0] for x in sn]), np.array([x[1] for x in sn])
+            Pt, At = np.array([x[2] for x in sn]), np.array([x[3] for x in sn])
+            return (align_with_imu_errors(t, ant, sig, dP, dR, Pt, At, prior, self.l_imu_gnss, g,
+                                          theta_hat=self._align_theta), dR, At)
+
+        res, dR, At = fit()
+        self.counters.alignment_attempts += 1
+        self._align_tried = True
+        limit = live.init_max_heading_sigma_deg
+        # relinearize about the estimated IMU errors when they turn the window noticeably away
+        # from the linearization point (a gyro bias of 0.5 deg/s over 18 s: 9 deg, and the
+        # composed Jacobians are first order); the new point is kept for the epochs to come
+        for _ in range(3):
+            assert res.theta is not None
+            d = res.theta - self._align_theta
+            if float(np.linalg.norm(d[3:6]) * t[-1] + abs(d[6]) * math.pi) < 2e-3:
+                break
+            self._reintegrate_window(res.theta)
+            res, dR, At = fit()
+        # the heading at the window's end, where the output starts, carries the gyro errors too
+        J_end = np.zeros((3, 16))
+        J_end[:, 0:3] = np.eye(3)
+        J_end[:, 9:16] = res.R_map_imu @ dR[-1] @ At[-1]
+        cov_end = J_end @ res.cov_full @ J_end.T
+        heading = math.degrees(max(res.heading_sigma_rad, math.sqrt(max(cov_end[2, 2], 0.0))))
+        rate = (len(eps) - 1) / t[-1] if t[-1] > 0 else 0.0
+        window = f"{t[-1]:.1f} s window of {len(eps)} GNSS epochs ({rate:.1f} Hz)"
+        if res.variance_factor > 25.0:
+            self.align_status = (
+                f"the antenna track does not fit the IMU: variance factor {res.variance_factor:.0f} above 25 "
+                f"(residual {res.residual_rms:.3f} m) over a {window}; check extrinsics.l_gnss, the IMU noise "
+                "and bias settings, and the GNSS covariances")
+            return False
+        if heading > limit:
+            self.align_status = (f"heading sigma {heading:.1f} deg above the {limit:g} deg limit "
+                                 f"(live.init_max_heading_sigma_deg) over a {window}")
             return False
         self.alignment = res
+        self.align_status = f"aligned: heading sigma {heading:.2f} deg over a {window}"
         self.counters.alignments += 1
         R0 = res.R_map_imu
+        theta = res.theta if res.theta is not None else np.zeros(7)
         gtsam = self._gtsam
         pose = gtsam.Pose3(gtsam.Rot3(R0), res.p_map_imu)
+        # the fit's joint covariance (rot map, c, v0, theta) -> (rot body, trans body, vel, bias, s)
+        cf = res.cov_full
+        T = np.zeros((16, 16))
+        T[0:3, 0:3] = R0.T
+        T[3:6, 3:6] = R0.T
+        T[3:6, 0:3] = R0.T @ _skew3(R0 @ self.l_imu_gnss)
+        T[6:9, 6:9] = np.eye(3)
+        T[9:16, 9:16] = np.eye(7)
+        cov16 = T @ cf @ T.T
+        bias = gtsam.imuBias.ConstantBias(theta[0:3], theta[3:6])
+        cov16[3:9, 3:9] += 1e-4 * np.eye(6)
         cov = np.zeros((self._dim, self._dim))
-        cov[0:3, 0:3] = R0.T @ cov_rot @ R0
-        cov[3:6, 3:6] = R0.T @ (res.cov_p + 1e-4 * np.eye(3)) @ R0
-        cov[6:9, 6:9] = res.cov_v + 1e-4 * np.eye(3)
-        cov[9:15, 9:15] = np.diag(self._bias_prior_sigma**2)
-        cov[15, 15] = self._scale_sigma**2
+        cov[0:16, 0:16] = 0.5 * (cov16 + cov16.T)
         if self._est_lever:
             cov[16:19, 16:19] = self._l_var
-        self._start_smoother(t0, pose, res.v_map, gtsam.imuBias.ConstantBias(), 0.0, cov)
+        self._start_smoother(t0, pose, res.v_map, bias, float(theta[6]), cov)
         # the window's later epochs go back to the buffer: the normal loop catches up on them
         for e in eps[1:]:
             heapq.heappush(self._gnss_heap, (e[0], self._gnss_seq, e[1], e[3], FIXED))  # type: ignore[misc]
             self._gnss_seq += 1
         self._last_gnss_ns = t0
-        self._align_pim = None
-        self._align_epochs, self._align_snaps = [], []
+        self._reset_alignment(None)
         self.state = TRACKING
         self._advance()
         return True
