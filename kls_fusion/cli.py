@@ -62,6 +62,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="also write cloud_gnss_imu.laz through the step-3 trajectory (for comparison)")
     p.add_argument("--reference", help="reference cloud or mesh to evaluate against")
     p.add_argument("--truth", help="truth folder of a simulated dataset (DIR/truth)")
+    p.add_argument("--holdout-gnss", type=int, default=None, metavar="K",
+                   help="cross-validation: keep every K-th used GNSS fix (K >= 2) out of the adjustment and report "
+                        "the trajectory's error at those fixes beside a cubic interpolation of the kept ones")
+    p.add_argument("--accept-quality", action="store_true",
+                   help="end with exit code 0 even when quality control fails (the report still says fail)")
 
     p = sub.add_parser("evaluate", help="cloud accuracy/precision vs a reference (paper Tables 1, 2)")
     p.add_argument("--cloud", required=True)

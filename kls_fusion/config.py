@@ -125,6 +125,7 @@ class GnssConfig:
     correlated_fraction: float = 0.7
     correlation_time_s: float = 120.0
     bias_knot_spacing_s: float = 5.0
+    holdout_every: int = 0  # cross-validation: every K-th used fix is kept out of the adjustment and compared with it (0 = off; --holdout-gnss)
 
 
 @dataclass(frozen=True)

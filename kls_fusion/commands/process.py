@@ -1,4 +1,11 @@
-"""``kls-fusion process BAG --config FILE --out DIR [--until STEP] [--resume] [--reference F] [--truth DIR]``.
+"""``kls-fusion process BAG --config FILE --out DIR [--until STEP] [--resume] [--reference F] [--truth DIR]
+[--holdout-gnss K] [--accept-quality]``.
+
+Every run ends with its quality verdict (report.json / report.html ``quality``; the terminal
+summary): pass / warn / fail checks with reasons.  A failed verdict ends the command with
+:class:`~kls_fusion.errors.QualityError` (exit code 3) after every output is written, unless
+``--accept-quality`` is given.  ``--holdout-gnss K`` keeps every K-th used fix out of the
+adjustment and reports the trajectory's error there (:mod:`kls_fusion.evaluation.holdout`).
 
 With ``--reference`` (a reference cloud or mesh) and/or ``--truth`` (a simulated dataset's truth
 folder: trajectory.tum, scene.ply, reference.laz), the final cloud and trajectory are evaluated
@@ -15,11 +22,17 @@ if TYPE_CHECKING:
 
 
 def run(args: argparse.Namespace) -> int:
-    from kls_fusion.config import load_config
+    from kls_fusion.config import load_config, replace
     from kls_fusion.errors import ConfigError
+    from kls_fusion.evaluation.quality import require_acceptable
     from kls_fusion.pipeline.process import process
 
     cfg = load_config(args.config)
+    holdout = getattr(args, "holdout_gnss", None)
+    if holdout is not None:
+        if holdout != 0 and holdout < 2:
+            raise ConfigError(f"--holdout-gnss must be 0 (off) or at least 2, got {holdout}")
+        cfg = replace(cfg, gnss={"holdout_every": int(holdout)})
     truth = Path(args.truth) if args.truth else None
     reference = Path(args.reference) if args.reference else None
     if truth is not None and not truth.is_dir():
@@ -57,7 +70,11 @@ def run(args: argparse.Namespace) -> int:
     report = process(args.bag, cfg, args.out, until=args.until, resume=args.resume,
                      gnss_imu_cloud=args.gnss_imu_cloud, evaluate=evaluate)
     t = report.get("timings_s", {})
-    print(f"kls-fusion process: done in {t.get('total', 0.0):.1f} s; results in {args.out}")
+    quality = report.get("quality", {})
+    status = str(quality.get("status", "pass"))
+    accepted = " (accepted with --accept-quality)" if status == "fail" and args.accept_quality else ""
+    print(f"kls-fusion process: done in {t.get('total', 0.0):.1f} s; quality {status}{accepted}; results in {args.out}")
+    require_acceptable(quality, accept=bool(getattr(args, "accept_quality", False)), out=args.out)
     return 0
 
 

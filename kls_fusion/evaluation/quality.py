@@ -12,6 +12,8 @@ from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
+
 PASS, WARN, FAIL = "pass", "warn", "fail"
 _RANK = {PASS: 0, WARN: 1, FAIL: 2}
 
@@ -63,23 +65,381 @@ def worst(statuses: Iterable[str]) -> str:
     return max(statuses, key=_RANK.__getitem__, default=PASS)
 
 
-def verdict(checks: Iterable[Check]) -> dict[str, Any]:
-    """The ``quality`` section: overall status, counts per status, the failed and warned reasons
-    first, then every check."""
+def verdict(checks: Iterable[Check], figures: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    """The ``quality`` section: overall status, a one-line summary, counts per status, the failed
+    and warned reasons first, then every check; ``figures``: key figures of the run (name -> text
+    or number) shown with the verdict."""
     items = list(checks)
     order = sorted(items, key=lambda c: -_RANK[c.status])
-    return {
-        "status": worst(c.status for c in items),
+    status = worst(c.status for c in items)
+    bad = [c.name for c in order if c.status == status and status != PASS]
+    summary = (f"{status}: " + ", ".join(bad[:6]) + (" ..." if len(bad) > 6 else "")) if bad else \
+        f"pass: all {len(items)} checks passed"
+    out: dict[str, Any] = {
+        "status": status,
+        "summary": summary,
         "counts": {s: sum(c.status == s for c in items) for s in (PASS, WARN, FAIL)},
         "checks": [c.to_dict() for c in order],
     }
+    if figures:
+        out["figures"] = dict(figures)
+    return out
 
 
 def format_verdict(quality: Mapping[str, Any], *, limit: int = 12) -> str:
-    """Lines for the terminal summary: the verdict and the failed / warned checks with reasons."""
+    """Lines for the terminal summary: the verdict, the failed / warned checks with reasons, and
+    the key figures."""
     counts = quality.get("counts", {})
     lines = [f"quality: {str(quality.get('status', PASS)).upper()} ({counts.get(FAIL, 0)} fail, "
              f"{counts.get(WARN, 0)} warn, {counts.get(PASS, 0)} pass)"]
     shown = [c for c in quality.get("checks", []) if c.get("status") != PASS][:limit]
     lines += [f"  {c['status']}: {c['check']}: {c['reason']}" for c in shown]
+    for k, v in quality.get("figures", {}).items():
+        lines.append(f"  {k}: {v}")
     return "\n".join(lines)
+
+
+# ------------------------------------------------------------------------ limits
+
+PRIOR_WARN_SIGMA = 3.0  # a calibration estimate this many prior sigma from its prior mean warns ...
+PRIOR_FAIL_SIGMA = 5.0  # ... and this many fails
+RESIDUAL_WARN_RMS = 2.0  # normalized residual RMS of a sensor group (1 = as the configured noise says)
+RESIDUAL_FAIL_RMS = 3.0
+DOWNWEIGHTED_WARN = 0.10  # fraction of a group's residuals the robust loss downweighted
+DOWNWEIGHTED_FAIL = 0.25
+STILL_FALLING = 1e-4  # relative cost decrease per iteration: above it at max_iterations the solver had not converged
+GNSS_CHI2_3DOF_999 = 16.27  # chi-square with 3 degrees of freedom, 99.9 %
+GNSS_OUTSIDE_WARN = 0.05  # fraction of fixes whose residual lies outside their reported covariance's 99.9 % ellipsoid
+GNSS_OUTSIDE_FAIL = 0.20
+AGREEMENT_WARN_SIGMA = 3.0  # RMS of the difference of two steps' trajectories in units of their combined 1-sigma
+AGREEMENT_FAIL_SIGMA = 5.0
+KF_REJECTED_WARN = 0.05  # fraction of the epochs the Kalman filter rejected by its innovation gate
+KF_REJECTED_FAIL = 0.20
+
+# residual groups of the step reports checked against RESIDUAL_*: what a large value means
+_GROUP_ADVICE = {
+    "gnss": "the fixes disagree with the trajectory more than their reported covariances allow (antenna lever "
+            "arm, GNSS/IMU time offset, too optimistic receiver covariances, or IMU noise set too small)",
+    "plane": "the scanned planes disagree more than their point scatter allows (scanner mount, point time, "
+             "or trajectory errors)",
+    "gyro": "the gyroscope readings disagree with the trajectory more than imu.gyro_noise_density allows",
+    "accel": "the accelerometer readings disagree with the trajectory more than imu.accel_noise_density allows",
+    "gyro_bias_random_walk": "the gyroscope bias drifts more than imu.gyro_bias_random_walk / "
+                             "gyro_bias_instability allow",
+    "accel_bias_random_walk": "the accelerometer bias drifts more than imu.accel_bias_random_walk / "
+                              "accel_bias_instability allow",
+}
+_GROUP_WORDS = {"gnss": "GNSS", "plane": "plane", "gyro": "gyroscope", "accel": "accelerometer",
+                "gyro_bias_random_walk": "gyroscope bias drift", "accel_bias_random_walk": "accelerometer bias drift"}
+_STEP_WORDS = {"kalman": "step 2 (Kalman/RTS)", "gnss_imu": "step 3 (GNSS/IMU adjustment)",
+               "joint": "step 6 (GNSS/IMU/LiDAR adjustment)"}
+
+
+def step_words(step: str) -> str:
+    """'step 3 (GNSS/IMU adjustment)' for 'gnss_imu' (outer rounds 'joint.2': '... round 2')."""
+    kind, _, k = step.partition(".")
+    words = _STEP_WORDS.get(kind, kind)
+    return f"{words} round {k}" if k else words
+
+
+def _grade(name: str, value: float, warn_above: float, fail_above: float, text: str, advice: str, *,
+           percent: bool = False) -> Check:
+    """Like :func:`graded`, with the advice appended to a warn / fail reason; ``percent``: the value
+    and limits are fractions shown in %."""
+    def show(x: float) -> str:
+        return f"{100 * x:.3g} %" if percent else f"{x:.3g}"
+
+    if not value <= fail_above:  # NaN fails
+        return Check(name, FAIL, f"{text} {show(value)}, above the limit {show(fail_above)}: {advice}", value,
+                     fail_above)
+    if value > warn_above:
+        return Check(name, WARN, f"{text} {show(value)}, above {show(warn_above)}: {advice}", value, warn_above)
+    return Check(name, PASS, f"{text} {show(value)} (limit {show(warn_above)})", value, warn_above)
+
+
+def _axes(values: Any, fmt: str = "{:.2f}") -> str:
+    v = np.atleast_1d(np.asarray(values, dtype=float))
+    return " / ".join(fmt.format(x) for x in v)
+
+
+# ------------------------------------------------------------------------ convergence
+
+
+def convergence_checks(step: str, convergence: Mapping[str, Any] | None) -> list[Check]:
+    """The LM solver's stop: at ``max_iterations`` with the cost still falling by more than
+    :data:`STILL_FALLING` per iteration -> fail; at ``max_iterations`` nearly settled, or stopped
+    without a decreasing step while not converged -> warn; otherwise pass.
+
+    convergence: ``to_report()["convergence"]`` of a step (``reason``, ``iterations``,
+    ``converged``, ``history`` with the ``cost`` of every iteration)."""
+    if not convergence:
+        return []
+    name = f"{step}.convergence"
+    reason = str(convergence.get("reason", ""))
+    its = int(convergence.get("iterations", 0) or 0)
+    costs = [float(h["cost"]) for h in convergence.get("history", []) if h.get("cost") is not None]
+    rel = (costs[-2] - costs[-1]) / max(abs(costs[-2]), 1e-300) if len(costs) >= 2 else 0.0
+    where = step_words(step)
+    if reason == "max_iterations":
+        if rel > STILL_FALLING:
+            return [Check(name, FAIL, f"{where} stopped at max_iterations ({its}) with the cost still falling "
+                          f"{100 * rel:.3g} % per iteration (limit {100 * STILL_FALLING:.3g} %): the solution has "
+                          "not converged; raise solver.max_iterations or look for a gross input error "
+                          "(time offset, lever arm)", rel, STILL_FALLING)]
+        return [Check(name, WARN, f"{where} stopped at max_iterations ({its}); the cost changed only "
+                      f"{100 * rel:.3g} % in the last iteration", rel, STILL_FALLING)]
+    if not convergence.get("converged", True):
+        return [Check(name, WARN, f"{where} stopped without converging ({reason}, {its} iterations)")]
+    return [Check(name, PASS, f"{where} converged in {its} iterations ({reason.replace('_', ' ')})", rel,
+                  STILL_FALLING)]
+
+
+# ------------------------------------------------------------------------ residuals
+
+
+def residual_checks(step: str, residuals: Mapping[str, Any] | None) -> list[Check]:
+    """Normalized residual RMS per sensor group (``to_report()["residuals"]`` of steps 3 and 6):
+    the largest axis against :data:`RESIDUAL_WARN_RMS` / :data:`RESIDUAL_FAIL_RMS` (1 is what the
+    configured noise predicts); the share the robust loss downweighted (GNSS, planes) against
+    :data:`DOWNWEIGHTED_WARN` / :data:`DOWNWEIGHTED_FAIL`."""
+    out: list[Check] = []
+    for group, advice in _GROUP_ADVICE.items():
+        st = (residuals or {}).get(group)
+        if not isinstance(st, Mapping) or "rms" not in st or not st.get("n"):
+            continue
+        rms = np.atleast_1d(np.asarray(st["rms"], dtype=float))
+        value = float(np.max(rms)) if np.all(np.isfinite(rms)) else float("nan")
+        words = f"{step_words(step)}: normalized {_GROUP_WORDS[group]} residual RMS {_axes(rms)}; largest"
+        out.append(_grade(f"{step}.residuals.{group}", value, RESIDUAL_WARN_RMS, RESIDUAL_FAIL_RMS, words, advice))
+        n_down = int(st.get("downweighted", 0) or 0)
+        if group in ("gnss", "plane") and n_down:
+            share = n_down / int(st["n"])
+            out.append(_grade(f"{step}.residuals.{group}_downweighted", share, DOWNWEIGHTED_WARN, DOWNWEIGHTED_FAIL,
+                              f"{step_words(step)}: the robust loss downweighted {n_down} of {st['n']} "
+                              f"{_GROUP_WORDS[group]} residuals,", advice, percent=True))
+    return out
+
+
+# ------------------------------------------------------------------------ calibration priors
+
+
+@dataclass(frozen=True)
+class _Prior:
+    key: str  # calibration key of the estimate
+    sigma_key: str  # its posterior 1-sigma (None in the report = not estimated)
+    words: str
+    config: str  # the config keys a surveyor would look at
+    scale: float  # report unit -> display unit
+    unit: str
+
+
+_PRIORS = (
+    _Prior("l_gnss_m", "l_gnss_sigma_m", "GNSS antenna lever arm", "extrinsics.l_gnss / l_gnss_sigma", 1e3, "mm"),
+    _Prior("l_scanner_m", "l_scanner_sigma_m", "scanner lever arm", "extrinsics.l_scanner / l_scanner_sigma", 1e3,
+           "mm"),
+    _Prior("boresight_rpy_deg", "boresight_sigma_deg", "scanner boresight",
+           "extrinsics.boresight_rpy_deg / boresight_sigma_deg", 1.0, "deg"),
+    _Prior("imu_delay_s", "imu_delay_sigma_s", "IMU time delay", "imu.delay_s / delay_sigma_s", 1e3, "ms"),
+    _Prior("gyro_scale_ppm", "gyro_scale_sigma_ppm", "gyroscope scale factor",
+           "imu.gyro_scale_prior_ppm / gyro_scale_prior_sigma_ppm (gyro_scale_sigma_ppm)", 1.0, "ppm"),
+    _Prior("accel_scale_ppm", "accel_scale_sigma_ppm", "accelerometer scale factor", "imu.accel_scale_sigma_ppm",
+           1.0, "ppm"),
+    _Prior("gyro_bias", "gyro_bias_sigma", "gyroscope turn-on bias",
+           "imu.gyro_bias_prior / gyro_bias_prior_sigma (gyro_turn_on_bias_sigma)", 180.0 / np.pi * 3600.0, "deg/h"),
+    _Prior("accel_bias", "accel_bias_sigma", "accelerometer turn-on bias", "imu.accel_turn_on_bias_sigma", 1e3,
+           "mm/s^2"),
+)
+
+
+def calibration_priors(cfg: Any) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """Prior (mean, 1-sigma) per calibration key, in the report's units, of the parameters the
+    config estimates (``extrinsics.*``, ``imu.*``)."""
+    ex, imu = cfg.extrinsics, cfg.imu
+    out: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+
+    def put(key: str, mean: Any, sigma: Any, on: bool) -> None:
+        if on:
+            m = np.atleast_1d(np.asarray(mean, dtype=float))
+            s = np.broadcast_to(np.atleast_1d(np.asarray(sigma, dtype=float)), m.shape)
+            out[key] = (m, s)
+
+    put("l_gnss_m", ex.l_gnss, ex.l_gnss_sigma, ex.estimate_l_gnss)
+    put("l_scanner_m", ex.l_scanner, ex.l_scanner_sigma, ex.estimate_l_scanner)
+    put("boresight_rpy_deg", ex.boresight_rpy_deg, ex.boresight_sigma_deg, ex.estimate_boresight)
+    put("imu_delay_s", imu.delay_s, imu.delay_sigma_s, imu.estimate_delay)
+    put("gyro_scale_ppm", imu.gyro_scale_prior_ppm, imu.gyro_scale_prior_sigma_ppm or imu.gyro_scale_sigma_ppm,
+        imu.estimate_scale)
+    put("accel_scale_ppm", [0.0, 0.0, 0.0], imu.accel_scale_sigma_ppm, imu.estimate_scale)
+    put("gyro_bias", imu.gyro_bias_prior, imu.gyro_bias_prior_sigma or imu.gyro_turn_on_bias_sigma, True)
+    put("accel_bias", [0.0, 0.0, 0.0], imu.accel_turn_on_bias_sigma, True)
+    return out
+
+
+def prior_checks(step: str, calibration: Mapping[str, Any] | None,
+                 priors: Mapping[str, tuple[np.ndarray, np.ndarray]]) -> list[Check]:
+    """Each estimated calibration parameter against its prior: the largest component's distance
+    from the prior mean in prior sigma, > :data:`PRIOR_WARN_SIGMA` warns, > :data:`PRIOR_FAIL_SIGMA`
+    fails (the data pull the estimate far from what the config says: the config is likely wrong).
+
+    calibration: ``to_report()["calibration"]`` of a step (biases: the first knot is the turn-on
+    bias); priors: :func:`calibration_priors`."""
+    out: list[Check] = []
+    cal = calibration or {}
+    for p in _PRIORS:
+        if p.key not in priors or cal.get(p.key) is None or cal.get(p.sigma_key) is None:
+            continue
+        est = np.asarray(cal[p.key], dtype=float)
+        if p.key in ("gyro_bias", "accel_bias"):
+            if est.ndim != 2 or not len(est):
+                continue
+            est = est[0]
+        est = np.atleast_1d(est)
+        mean, sigma = priors[p.key]
+        if est.shape != mean.shape or not np.all(sigma > 0):
+            continue
+        z = np.abs(est - mean) / sigma
+        k = int(np.argmax(np.where(np.isfinite(z), z, np.inf)))
+        value = float(z[k]) if np.all(np.isfinite(z)) else float("nan")
+        axis = "" if est.size == 1 else f" in {'xyz'[k] if p.key != 'boresight_rpy_deg' else ('roll', 'pitch', 'yaw')[k]}"
+        fmt = "{:.1f}" if p.unit in ("mm", "ppm", "deg/h") else "{:.3g}"
+        what = (f"{step_words(step)}: {p.words} {_axes(est * p.scale, fmt)} {p.unit} is {value:.3g} prior sigma "
+                f"({_axes(sigma * p.scale, fmt)} {p.unit}) from the prior {_axes(mean * p.scale, fmt)} {p.unit}{axis}")
+        name = f"{step}.prior.{p.key.removesuffix('_m').removesuffix('_s').removesuffix('_deg').removesuffix('_ppm')}"
+        if not value <= PRIOR_FAIL_SIGMA:
+            out.append(Check(name, FAIL, f"{what} (limit {PRIOR_FAIL_SIGMA:g}): the configured value is likely "
+                             f"wrong; check {p.config}", value, PRIOR_FAIL_SIGMA))
+        elif value > PRIOR_WARN_SIGMA:
+            out.append(Check(name, WARN, f"{what} (above {PRIOR_WARN_SIGMA:g}): check {p.config}", value,
+                             PRIOR_WARN_SIGMA))
+        else:
+            out.append(Check(name, PASS, f"{what} (limit {PRIOR_WARN_SIGMA:g})", value, PRIOR_WARN_SIGMA))
+    return out
+
+
+# ------------------------------------------------------------------------ GNSS fit
+
+
+def gnss_covariance_check(step: str, residual_enu: np.ndarray, cov: np.ndarray) -> Check | None:
+    """GNSS residuals (measured - modelled antenna, (n, 3) m) against the reported covariances
+    ((n, 3, 3) m^2, divided by the epochs' weights): the share of fixes outside their 99.9 %
+    ellipsoid (chi-square 3 dof > 16.27), > :data:`GNSS_OUTSIDE_WARN` warns, > :data:`GNSS_OUTSIDE_FAIL`
+    fails.  None without fixes."""
+    r = np.asarray(residual_enu, dtype=float).reshape(-1, 3)
+    C = np.asarray(cov, dtype=float).reshape(-1, 3, 3)
+    ok = np.all(np.isfinite(r), axis=1) & np.all(np.isfinite(C.reshape(-1, 9)), axis=1)
+    if not np.any(ok):
+        return None
+    r, C = r[ok], C[ok]
+    d2 = np.einsum("ni,ni->n", r, np.linalg.solve(C, r[:, :, None])[:, :, 0])
+    share = float(np.mean(d2 > GNSS_CHI2_3DOF_999))
+    rms_cm = 100 * np.sqrt(np.mean(r * r, axis=0))
+    what = (f"{step_words(step)}: GNSS residual RMS E/N/U {_axes(rms_cm, '{:.1f}')} cm, mean chi-square per axis "
+            f"{float(np.mean(d2)) / 3:.2f} against the reported covariances; "
+            f"{int(np.count_nonzero(d2 > GNSS_CHI2_3DOF_999))} of {len(r)} fixes outside their 99.9 % ellipsoid,")
+    return _grade(f"{step}.gnss_covariance", share, GNSS_OUTSIDE_WARN, GNSS_OUTSIDE_FAIL, what, _GROUP_ADVICE["gnss"],
+                  percent=True)
+
+
+# ------------------------------------------------------------------------ agreement of steps
+
+
+def agreement_check(name: str, first: str, second: str, what: str, difference: np.ndarray, sigma: np.ndarray,
+                    *, scale: float, unit: str) -> Check | None:
+    """Two steps' trajectories compared at common times: ``difference`` (n, 3) and the combined
+    1-sigma ``sigma`` (n, 3) (same units, e.g. m about E/N/U or rad about the map axes); the RMS
+    of difference / sigma of the worst axis, > :data:`AGREEMENT_WARN_SIGMA` warns, >
+    :data:`AGREEMENT_FAIL_SIGMA` fails.  ``scale`` / ``unit``: display of the differences."""
+    d = np.asarray(difference, dtype=float).reshape(-1, 3)
+    s = np.asarray(sigma, dtype=float).reshape(-1, 3)
+    ok = np.all(np.isfinite(d), axis=1) & np.all(np.isfinite(s) & (s > 0), axis=1)
+    if not np.any(ok):
+        return None
+    d, s = d[ok], s[ok]
+    z = np.sqrt(np.mean((d / s) ** 2, axis=0))
+    rms = np.sqrt(np.mean(d * d, axis=0)) * scale
+    text = (f"{first} and {second} {what} differ by RMS E/N/U {_axes(rms, '{:.3g}')} {unit}, "
+            f"{_axes(z, '{:.2f}')} times their combined 1-sigma; largest")
+    return _grade(name, float(np.max(z)), AGREEMENT_WARN_SIGMA, AGREEMENT_FAIL_SIGMA, text,
+                  "one of the two solutions is off (a GNSS outlier run, lever arm, time offset or IMU noise model "
+                  "the two steps weigh differently)")
+
+
+# ------------------------------------------------------------------------ Kalman filter
+
+
+def kalman_checks(stats: Mapping[str, Any] | None) -> list[Check]:
+    """Step 2's filter statistics: the share of epochs its innovation gate rejected
+    (> :data:`KF_REJECTED_WARN` warns, > :data:`KF_REJECTED_FAIL` fails) and the epochs it had to
+    force in after a run of rejections (warn)."""
+    st = stats or {}
+    used = int(st.get("epochs_used_for_filter", 0) or 0)
+    if not used:
+        return []
+    out = []
+    rejected = int(st.get("epochs_rejected", 0) or 0)
+    out.append(_grade("kalman.gnss_rejected", rejected / used, KF_REJECTED_WARN, KF_REJECTED_FAIL,
+                      f"step 2 (Kalman/RTS): the innovation gate rejected {rejected} of {used} GNSS epochs "
+                      f"(NIS mean {float(st.get('nis_mean', float('nan'))):.2f}),",
+                      "the fixes do not fit the IMU's motion (lever arm, time offset, GNSS multipath, IMU noise model)",
+                      percent=True))
+    forced = int(st.get("epochs_forced", 0) or 0)
+    if forced:
+        out.append(Check("kalman.gnss_forced", WARN, f"step 2 (Kalman/RTS): {forced} GNSS epochs forced in after "
+                         "a run of rejections (the filter admitted it had lost the track)", forced, 0.0))
+    return out
+
+
+# ------------------------------------------------------------------------ folding
+
+
+def collect_checks(report: Mapping[str, Any], *, skip: tuple[str, ...] = ("quality",)) -> list[Check]:
+    """Every ``"checks"`` list anywhere in a report dict (a step's ``to_report()["checks"]``,
+    ``report["kalman"]["stats"]["checks"]``, ...), as Checks; entries without ``check`` / ``status`` /
+    ``reason`` or with an unknown status are left out.  Top-level keys in ``skip`` are not searched."""
+    found: list[Check] = []
+
+    def walk(node: Any, top: bool) -> None:
+        if isinstance(node, Mapping):
+            for k, v in node.items():
+                if top and k in skip:
+                    continue
+                if k == "checks" and isinstance(v, list):
+                    for item in v:
+                        if isinstance(item, Mapping) and {"check", "status", "reason"} <= set(item):
+                            try:
+                                found.append(Check.from_dict(item))
+                            except (TypeError, ValueError):
+                                pass
+                else:
+                    walk(v, False)
+        elif isinstance(node, list):
+            for v in node:
+                walk(v, False)
+
+    walk(report, True)
+    return found
+
+
+def merge_checks(*groups: Iterable[Check]) -> list[Check]:
+    """Checks in order with one per name: the worse status of two of the same name wins (a tie:
+    the later group's, so checks a step made itself override the generic ones)."""
+    by_name: dict[str, Check] = {}
+    for group in groups:
+        for c in group:
+            old = by_name.get(c.name)
+            if old is None or _RANK[c.status] >= _RANK[old.status]:
+                by_name[c.name] = c
+    return list(by_name.values())
+
+
+def require_acceptable(quality: Mapping[str, Any], *, accept: bool, out: Any = None) -> None:
+    """QualityError naming the failed checks when the verdict is fail (unless ``accept``)."""
+    from kls_fusion.errors import QualityError
+
+    if quality.get("status") != FAIL or accept:
+        return
+    failed = [str(c.get("check")) for c in quality.get("checks", []) if c.get("status") == FAIL]
+    where = f" to {out}" if out is not None else ""
+    raise QualityError(f"quality control failed: {len(failed)} checks failed ({', '.join(failed)}); their reasons "
+                       f"are in the summary above and in report.html. Every output was written{where}; pass "
+                       "--accept-quality to accept these results anyway (exit code 0)")

@@ -159,6 +159,53 @@ def load_inputs(run: Run) -> None:
             f"({run.epochs.report['classes']}), origin {run.frame.origin_lla.round(7).tolist()}")
 
 
+def plan_lidar(run: Run) -> str:
+    """The last step this run can reach with its LiDAR data; returns ``run.until`` (set).
+
+    ``topics.points: ""`` says the system has no LiDAR: steps 2-3 run and every trajectory output is
+    written (a note says so).  A points topic the config names but the bag lacks (or that has no
+    PointCloud2 messages) is an error listing the bag's topics, before anything runs."""
+    from kls_fusion.errors import BagError
+    from kls_fusion.io.bags import BagReader
+    from kls_fusion.io.sensor_data import POINTCLOUD2_TYPE
+
+    if not run.wants("georeference"):
+        return run.until
+    topic = run.cfg.topics.points
+    if not topic:
+        run.report.setdefault("notes", []).append(
+            "no LiDAR (topics.points is empty): a GNSS/IMU-only run, steps 2-3; the trajectory outputs "
+            "(trajectory.tum, .csv, .sbet, trajectory_bag) come from the GNSS/IMU adjustment and no cloud is written")
+        run.log(f"[plan] {run.report['notes'][-1]}")
+        run.until = "gnss_imu"
+        return run.until
+    hint = (f"; set topics.points: \"\" in the config for a GNSS/IMU-only run (or --until gnss_imu), "
+            "or name the bag's PointCloud2 topic")
+    with BagReader(run.bag) as reader:
+        try:
+            info = reader.require(topic, POINTCLOUD2_TYPE)
+        except BagError as exc:
+            raise BagError(f"{exc} (topics.points){hint}") from None
+        if info.count == 0:
+            raise BagError(f"bag {run.bag}: the points topic {topic} (topics.points) has no messages; it has: "
+                           f"{reader.topic_list()}{hint}")
+    return run.until
+
+
+def apply_gnss_holdout(run: Run) -> None:
+    """``gnss.holdout_every`` K > 0: every K-th used fix is kept out of steps 2, 3 and 6 (its
+    ``keep`` set to False in ``run.epochs``) for the cross-validation in the quality section."""
+    from kls_fusion.evaluation.holdout import apply_holdout
+
+    every = int(run.cfg.gnss.holdout_every)
+    if not every:
+        return
+    run.epochs, held = apply_holdout(run.epochs, every)
+    run.results["gnss_holdout"] = held
+    run.report.setdefault("inputs", {})["gnss"] = run.epochs.report
+    run.log(f"[load] GNSS hold-out: every {every}th used fix ({len(held)} epochs) is kept out of the adjustment")
+
+
 def step_kalman(run: Run) -> Any:
     from kls_fusion.estimation.kalman import kalman_initialise
     from kls_fusion.io.tum import write_tum
@@ -406,13 +453,15 @@ def write_trajectory_outputs(run: Run, res: Any, folder: Path, *, full: bool) ->
     write_trajectory_bag(folder / "trajectory_bag", poses, velocity, omega, run)
 
 
-def trajectory_sigma(run: Run, res: Any, t_ns: np.ndarray) -> np.ndarray | None:
+def trajectory_sigma(run: Run, res: Any, t_ns: np.ndarray, *, quiet: bool = False) -> np.ndarray | None:
     """(n, 9) 1-sigma at t_ns (see :func:`~kls_fusion.io.trajectory_formats.navigation_sigma`),
-    interpolated from the result's posterior samples; None (with a warning) without them."""
+    interpolated from the result's posterior samples; None (with a warning unless ``quiet``) without them."""
     from kls_fusion.io.trajectory_formats import navigation_sigma
 
     spread = getattr(res, "pose_spread", None)
     if spread is None:
+        if quiet:
+            return None
         run.warn("no trajectory 1-sigma (solver.pose_sigma_samples is 0, or the result predates it): "
                  "trajectory.csv is written without sigma columns and no trajectory_smrmsg.out")
         return None
@@ -464,12 +513,174 @@ def gnss_residuals(run: Run, res: Any) -> tuple[np.ndarray, np.ndarray]:
     """(t_s, residual (n,3) ENU m) of the used GNSS epochs within the trajectory: measured - modelled antenna."""
     ep = run.epochs
     t0, t1 = res.time_range_ns()
-    m = ep.keep & (ep.t_ns >= t0) & (ep.t_ns <= t1)
+    m = ep.keep & (ep.weight > 0) & (ep.t_ns >= t0) & (ep.t_ns <= t1)
     t = ep.t_ns[m]
     R = res.rotation_matrices(t)
     p = res.poses(t).p
     lever = np.asarray(res.to_report()["calibration"]["l_gnss_m"], dtype=float)
     return (t - run.imu.t_ns[0]) * 1e-9, ep.enu[m] - (p + R @ lever)
+
+
+def antenna_at(res: Any, t_ns: np.ndarray) -> np.ndarray:
+    """(m, 3) modelled antenna p + R l_gnss (map ENU m) of a step result at t_ns; NaN outside its range.
+
+    Steps 3 and 6: the spline and the estimated lever arm; step 2 (a KalmanResult): its poses at
+    the IMU samples (position interpolated linearly, rotation of the nearest sample)."""
+    t_ns = np.asarray(t_ns, dtype=np.int64)
+    out = np.full((t_ns.shape[0], 3), np.nan)
+    if hasattr(res, "time_range_ns"):
+        t0, t1 = res.time_range_ns()
+        m = (t_ns >= t0) & (t_ns <= t1)
+        if np.any(m):
+            lever = np.asarray(res.to_report()["calibration"]["l_gnss_m"], dtype=float)
+            out[m] = res.poses(t_ns[m]).p + res.rotation_matrices(t_ns[m]) @ lever
+        return out
+    from kls_fusion.geometry.so3 import quat_to_matrix
+
+    poses = res.poses
+    tp = np.asarray(poses.t_ns, dtype=np.int64)
+    m = (t_ns >= tp[0]) & (t_ns <= tp[-1])
+    if np.any(m):
+        tq = (t_ns[m] - tp[0]) * 1e-9
+        ts = (tp - tp[0]) * 1e-9
+        p = np.stack([np.interp(tq, ts, poses.p[:, k]) for k in range(3)], axis=1)
+        near = np.clip(np.searchsorted(tp, t_ns[m]), 1, len(tp) - 1)
+        near -= (t_ns[m] - tp[near - 1]) < (tp[near] - t_ns[m])
+        out[m] = p + quat_to_matrix(poses.q[near]) @ np.asarray(res.lever_arm, dtype=float)
+    return out
+
+
+def _adjustment_steps(run: Run) -> list[str]:
+    """Step 3 and the last step-6 round this run has (in run order)."""
+    steps = [s for s in run.results if s == "gnss_imu"]
+    joints = [s for s in run.results if s == "joint" or s.startswith("joint.")]
+    return steps + joints[-1:]
+
+
+def map_sigma(res: Any, t_ns: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """(position 1-sigma (n, 3) m about map E/N/U, attitude 1-sigma (n, 3) rad about the map axes)
+    of a step result at t_ns: step 2's own, steps 3 / 6 from their posterior samples
+    (interpolated); None without them."""
+    t_ns = np.asarray(t_ns, dtype=np.int64)
+    if not hasattr(res, "time_range_ns"):  # a KalmanResult
+        tp = np.asarray(res.poses.t_ns, dtype=np.int64)
+        k = np.clip(np.searchsorted(tp, t_ns), 0, len(tp) - 1)
+        return np.asarray(res.sigma_position)[k], np.asarray(res.sigma_attitude)[k]
+    spread = getattr(res, "pose_spread", None)
+    if spread is None:
+        return None
+    tq, ts = (t_ns - spread.t_ns[0]) * 1e-9, (spread.t_ns - spread.t_ns[0]) * 1e-9
+
+    def sig(x: np.ndarray) -> np.ndarray:
+        s = np.sqrt(np.mean(np.square(x), axis=0))  # (m, 3)
+        return np.stack([np.interp(tq, ts, s[:, j]) for j in range(3)], axis=1)
+
+    return sig(spread.dp), sig(spread.dtheta)
+
+
+def _pose_at(res: Any, t_ns: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(p (n, 3), R (n, 3, 3)) of a step result at t_ns (step 2: its nearest IMU-sample pose)."""
+    from kls_fusion.geometry.so3 import quat_to_matrix
+
+    if hasattr(res, "time_range_ns"):
+        return res.poses(t_ns).p, res.rotation_matrices(t_ns)
+    tp = np.asarray(res.poses.t_ns, dtype=np.int64)
+    k = np.clip(np.searchsorted(tp, t_ns), 0, len(tp) - 1)
+    return res.poses.p[k], quat_to_matrix(res.poses.q[k])
+
+
+def _time_range(res: Any) -> tuple[int, int]:
+    if hasattr(res, "time_range_ns"):
+        return res.time_range_ns()
+    return int(res.poses.t_ns[0]), int(res.poses.t_ns[-1])
+
+
+def _step_agreement(run: Run, first: str, second: str) -> list[Any]:
+    """Position and attitude of two steps' trajectories compared against their combined 1-sigma
+    (at every 20th output time both cover)."""
+    from kls_fusion.evaluation.quality import agreement_check, step_words
+    from kls_fusion.geometry import so3
+
+    a, b = run.results[first], run.results[second]
+    (a0, a1), (b0, b1) = _time_range(a), _time_range(b)
+    t = output_times(run, b)
+    t = t[(t >= max(a0, b0)) & (t <= min(a1, b1))][::20]
+    sig_a, sig_b = map_sigma(a, t), map_sigma(b, t)
+    if len(t) < 2 or sig_a is None or sig_b is None:
+        return []
+    (p_a, R_a), (p_b, R_b) = _pose_at(a, t), _pose_at(b, t)
+    dth = so3.log(np.einsum("nij,nkj->nik", R_a, R_b))  # about the map axes
+    sp = np.sqrt(sig_a[0] ** 2 + sig_b[0] ** 2)
+    sa = np.sqrt(sig_a[1] ** 2 + sig_b[1] ** 2)
+    name = f"agreement.{first}_{second}"
+    words = step_words(first), step_words(second)
+    checks = [agreement_check(f"{name}.position", *words, "positions", p_a - p_b, sp, scale=100.0, unit="cm"),
+              agreement_check(f"{name}.attitude", *words, "attitudes (about E/N/U)", dth, sa, scale=180.0 / np.pi,
+                              unit="deg")]
+    return [c for c in checks if c is not None]
+
+
+def assemble_quality(run: Run, final: Any) -> dict[str, Any]:
+    """The ``quality`` section (:func:`kls_fusion.evaluation.quality.verdict`): convergence,
+    normalized residuals, calibration against the priors and GNSS residuals against the reported
+    covariances of steps 3 and 6, the filter statistics of step 2, the agreement of steps 2, 3 and
+    6, the GNSS hold-out (also into ``run.report["holdout"]``), and every ``"checks"`` list the steps
+    put into the report; with the run's key figures."""
+    from kls_fusion.evaluation import quality as q
+
+    checks: list[Any] = q.kalman_checks(run.report.get("kalman", {}).get("stats"))
+    priors = q.calibration_priors(run.cfg)
+    steps = _adjustment_steps(run)
+    for step in steps:
+        rep = run.report.get(step, {})
+        checks += q.convergence_checks(step, rep.get("convergence"))
+        checks += q.residual_checks(step, rep.get("residuals"))
+        checks += q.prior_checks(step, rep.get("calibration"), priors)
+        r, C = _gnss_fit(run, run.results[step])
+        c = q.gnss_covariance_check(step, r, C)
+        if c is not None:
+            checks.append(c)
+    chain = [s for s in ("kalman", *steps) if s in run.results]
+    for first, second in zip(chain, chain[1:]):
+        checks += _step_agreement(run, first, second)
+    figures: dict[str, Any] = {}
+    held = run.results.get("gnss_holdout")
+    if held is not None and len(held):
+        from kls_fusion.evaluation.holdout import holdout_checks, holdout_report
+
+        rep = holdout_report(held, {s: antenna_at(run.results[s], held.t_ns) for s in chain})
+        run.report["holdout"] = rep
+        if chain:
+            checks += holdout_checks(rep, chain[-1])
+            r = rep["steps"][chain[-1]]
+            if r.get("3d_m") is not None:
+                figures["GNSS hold-out RMSE 3D"] = (
+                    f"{100 * r['3d_m']:.1f} cm at {r['n']} held-out fixes (cubic interpolation of the kept fixes "
+                    f"{100 * rep['interpolation']['3d_m']:.1f} cm, ratio {r['ratio_3d']:.2f})")
+    if final is not None and hasattr(final, "time_range_ns"):
+        r, _ = _gnss_fit(run, final)
+        if len(r):
+            rms = 100 * np.sqrt(np.mean(r * r, axis=0))
+            figures["GNSS residual RMS E/N/U"] = f"{rms[0]:.1f} / {rms[1]:.1f} / {rms[2]:.1f} cm ({len(r)} fixes)"
+        sig = trajectory_sigma(run, final, output_times(run, final)[::10], quiet=True)
+        if sig is not None and len(sig):
+            med = np.median(sig, axis=0)
+            figures["trajectory 1-sigma median"] = (
+                f"E/N/U {1e3 * med[0]:.1f} / {1e3 * med[1]:.1f} / {1e3 * med[2]:.1f} mm, roll / pitch / heading "
+                f"{med[6]:.4f} / {med[7]:.4f} / {med[8]:.4f} deg")
+    lidar = run.report.get("lidar", {})
+    if "n_planes" in lidar:
+        figures["planes"] = f"{lidar['n_planes']} planes from {run.report.get('features', {}).get('n_features')} features"
+    return q.verdict(q.merge_checks(checks, q.collect_checks(run.report)), figures)
+
+
+def _gnss_fit(run: Run, res: Any) -> tuple[np.ndarray, np.ndarray]:
+    """(residual (n, 3) m, covariance / weight (n, 3, 3) m^2) of the used GNSS epochs within ``res``."""
+    ep = run.epochs
+    t0, t1 = res.time_range_ns()
+    m = ep.keep & (ep.weight > 0) & (ep.t_ns >= t0) & (ep.t_ns <= t1)
+    _, r = gnss_residuals(run, res)
+    return r, ep.cov[m] / ep.weight[m][:, None, None]
 
 
 def write_report(run: Run, final: Any) -> None:
@@ -559,6 +770,13 @@ def print_summary(report: dict[str, Any], out: Path) -> None:
         lines.append(f"  {'peak memory (MB)':<28} {mem['peak']:.0f} (largest worker {mem['peak_workers']:.0f}){evaluation}")
     for w in report.get("warnings", [])[:10]:
         lines.append(f"  warning: {w}")
+    for n in report.get("notes", []):
+        lines.append(f"  note: {n}")
+    if "quality" in report:
+        from kls_fusion.evaluation.quality import format_verdict
+
+        lines.append("-" * 60)
+        lines += ["  " + line for line in format_verdict(report["quality"]).splitlines()]
     lines.append(f"  results in {out} (report.html, report.json)")
     print("\n".join(lines), file=sys.stderr)
 
@@ -584,7 +802,9 @@ def process(bag: str | Path, cfg: Config, out: str | Path, *, until: str = "clou
     dump_config(cfg, out / "config.yaml")
     run = Run(bag=bag, cfg=cfg, ws=ws, until=until, log=log)
     t_start = time.perf_counter()
+    until = plan_lidar(run)
     load_inputs(run)
+    apply_gnss_holdout(run)
     mark_memory(run, "load")
     kf = step_kalman(run)
     final = kf
@@ -606,7 +826,7 @@ def process(bag: str | Path, cfg: Config, out: str | Path, *, until: str = "clou
                     break
                 final = step_joint(run, final, features, f"joint.{k}")
     if run.wants("gnss_imu"):
-        write_trajectory_outputs(run, final, out, full=run.wants("cloud"))
+        write_trajectory_outputs(run, final, out, full=True)
     if run.wants("cloud"):
         t0 = time.perf_counter()
         step_cloud(run, final)
@@ -623,6 +843,7 @@ def process(bag: str | Path, cfg: Config, out: str | Path, *, until: str = "clou
         run.report["evaluation"] = _jsonable(evaluate(out / "cloud.laz", out / "trajectory.tum"))
         run.report["timings_s"]["evaluation"] = time.perf_counter() - t0
         run.report["memory_mb"]["peak_with_evaluation"] = round(peak_rss_mb(), 1)
+    run.report["quality"] = assemble_quality(run, final)
     write_report(run, final if run.wants("gnss_imu") else None)
     run.report["timings_s"]["total"] = time.perf_counter() - t_start
     write_json(out / "report.json", run.report)

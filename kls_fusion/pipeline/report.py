@@ -116,6 +116,31 @@ def _dict_rows(d: dict[str, Any], prefix: str = "") -> list[list[Any]]:
     return rows
 
 
+QUALITY_WORDS = {"pass": "PASS: every quality check passed", "warn": "WARN: usable, with the warnings below",
+                 "fail": "FAIL: quality control failed; the results are not trustworthy"}
+
+
+def _quality_html(quality: dict[str, Any]) -> str:
+    """The verdict as a coloured banner, the key figures, and every check (failed first) with its reason."""
+    status = str(quality.get("status", "pass"))
+    counts = quality.get("counts", {})
+    parts = ["<h2>Quality</h2>",
+             f"<p class='verdict q-{html.escape(status)}'>{html.escape(QUALITY_WORDS.get(status, status))} "
+             f"({counts.get('fail', 0)} fail, {counts.get('warn', 0)} warn, {counts.get('pass', 0)} pass)</p>"]
+    figures = quality.get("figures", {})
+    if figures:
+        parts.append(_table([[k, v] for k, v in figures.items()], ["figure", "value"]))
+    rows = []
+    for c in quality.get("checks", []):
+        st = html.escape(str(c.get("status", "")))
+        rows.append(f"<tr><td class='{st}'>{st}</td><td>{html.escape(str(c.get('check', '')))}</td>"
+                    f"<td>{html.escape(str(c.get('reason', '')))}</td></tr>")
+    if rows:
+        parts.append("<table><thead><tr><th>status</th><th>check</th><th>reason</th></tr></thead><tbody>"
+                     + "".join(rows) + "</tbody></table>")
+    return "\n".join(parts)
+
+
 def render_html(report: dict[str, Any], figures: Figures) -> str:
     """One self-contained HTML page: summary, tables of every report section, embedded figures."""
     parts = [
@@ -123,9 +148,17 @@ def render_html(report: dict[str, Any], figures: Figures) -> str:
         "body{font-family:sans-serif;margin:2em;max-width:1100px;color:#222}"
         "table{border-collapse:collapse;margin:0.5em 0 1.5em}td,th{border:1px solid #ccc;padding:3px 8px;"
         "font-size:13px;text-align:left}th{background:#eee}h2{border-bottom:2px solid #2a6;margin-top:1.5em}"
-        "img{max-width:100%;border:1px solid #ddd}.warn{color:#a40}",
+        "img{max-width:100%;border:1px solid #ddd}.warn{color:#a40}.note{color:#246}"
+        ".verdict{padding:0.6em 1em;font-size:18px;font-weight:bold;color:#fff;border-radius:4px}"
+        ".q-pass{background:#2a7}.q-warn{background:#d80}.q-fail{background:#c22}"
+        "td.pass{color:#186}td.warn{color:#a60;font-weight:bold}td.fail{color:#c22;font-weight:bold}",
         "</style></head><body><h1>kls_fusion processing report</h1>",
     ]
+    quality = report.get("quality")
+    if quality:
+        parts.append(_quality_html(quality))
+    for note in report.get("notes", []):
+        parts.append(f"<p class='note'>{html.escape(str(note))}</p>")
     summary = report.get("summary", {})
     if summary:
         parts.append("<h2>Summary</h2>" + _table(_dict_rows(summary), ["item", "value"]))
@@ -141,7 +174,7 @@ def render_html(report: dict[str, Any], figures: Figures) -> str:
         rows = [[k, "reused (--resume)" if k in reused else v] for k, v in report["timings_s"].items()]
         parts.append("<h2>Step timings</h2>" + _table(rows, ["step", "seconds"]))
     for key, value in report.items():
-        if key in ("summary", "warnings", "timings_s"):
+        if key in ("summary", "warnings", "timings_s", "quality", "notes"):
             continue
         parts.append(f"<h2>{html.escape(key)}</h2>")
         if isinstance(value, dict):
