@@ -21,9 +21,10 @@ from typing import Any
 import numpy as np
 
 from kls_fusion.errors import ConfigError
-from kls_fusion.evaluation.quality import PASS, WARN, Check, step_words
+from kls_fusion.evaluation.quality import FAIL, PASS, WARN, Check, step_words
 
-HOLDOUT_WARN_RATIO = 1.0  # the final trajectory's 3D RMSE at held-out fixes / the interpolation's: above it warns
+HOLDOUT_WARN_RATIO = 1.0  # the final trajectory's 3D RMSE at held-out fixes / the interpolation's: above it warns ...
+HOLDOUT_FAIL_RATIO = 3.0  # ... and above this fails
 
 
 @dataclass(frozen=True)
@@ -141,7 +142,8 @@ def holdout_report(held: HeldOut, antennas: Mapping[str, np.ndarray]) -> dict[st
 
 def holdout_checks(report: Mapping[str, Any], step: str) -> list[Check]:
     """Warn when ``step``'s trajectory is farther from the held-out fixes than the cubic
-    interpolation of the kept fixes (3D RMSE ratio > :data:`HOLDOUT_WARN_RATIO`)."""
+    interpolation of the kept fixes (3D RMSE ratio > :data:`HOLDOUT_WARN_RATIO`); fail above
+    :data:`HOLDOUT_FAIL_RATIO`."""
     r = report.get("steps", {}).get(step)
     base = report.get("interpolation", {})
     if not r or r.get("ratio_3d") is None:
@@ -151,8 +153,12 @@ def holdout_checks(report: Mapping[str, Any], step: str) -> list[Check]:
             f"{100 * r['horizontal_m']:.1f} / {100 * r['vertical_m']:.1f} / {100 * r['3d_m']:.1f} cm, cubic "
             f"interpolation of the kept fixes {100 * base['horizontal_m']:.1f} / {100 * base['vertical_m']:.1f} / "
             f"{100 * base['3d_m']:.1f} cm (ratio {ratio:.2f})")
-    if not ratio <= HOLDOUT_WARN_RATIO:
-        return [Check(f"{step}.holdout", WARN, text + ": the adjustment predicts the held-out fixes worse than "
-                      "interpolating the GNSS alone (IMU noise model, lever arm or time offset)", ratio,
+    advice = ("the adjustment predicts the held-out fixes worse than interpolating the GNSS alone (IMU noise "
+              "model, lever arm or time offset)")
+    if not ratio <= HOLDOUT_FAIL_RATIO:
+        return [Check(f"{step}.holdout", FAIL, f"{text}, above the limit {HOLDOUT_FAIL_RATIO:g}: {advice}", ratio,
+                      HOLDOUT_FAIL_RATIO)]
+    if ratio > HOLDOUT_WARN_RATIO:
+        return [Check(f"{step}.holdout", WARN, f"{text}, above {HOLDOUT_WARN_RATIO:g}: {advice}", ratio,
                       HOLDOUT_WARN_RATIO)]
-    return [Check(f"{step}.holdout", PASS, text, ratio, HOLDOUT_WARN_RATIO)]
+    return [Check(f"{step}.holdout", PASS, f"{text} (limit {HOLDOUT_WARN_RATIO:g})", ratio, HOLDOUT_WARN_RATIO)]

@@ -197,11 +197,15 @@ def convergence_checks(step: str, convergence: Mapping[str, Any] | None) -> list
 # ------------------------------------------------------------------------ residuals
 
 
-def residual_checks(step: str, residuals: Mapping[str, Any] | None) -> list[Check]:
+def residual_checks(step: str, residuals: Mapping[str, Any] | None, *,
+                    huber: Iterable[str] = ("gnss",)) -> list[Check]:
     """Normalized residual RMS per sensor group (``to_report()["residuals"]`` of steps 3 and 6):
     the largest axis against :data:`RESIDUAL_WARN_RMS` / :data:`RESIDUAL_FAIL_RMS` (1 is what the
-    configured noise predicts); the share the robust loss downweighted (GNSS, planes) against
+    configured noise predicts); for the groups in ``huber`` (those with a Huber loss: it leaves
+    residuals inside its threshold whole, so its count of downweighted ones counts outliers; a
+    Cauchy loss downweights every residual) the share it downweighted against
     :data:`DOWNWEIGHTED_WARN` / :data:`DOWNWEIGHTED_FAIL`."""
+    huber = tuple(huber)
     out: list[Check] = []
     for group, advice in _GROUP_ADVICE.items():
         st = (residuals or {}).get(group)
@@ -212,7 +216,7 @@ def residual_checks(step: str, residuals: Mapping[str, Any] | None) -> list[Chec
         words = f"{step_words(step)}: normalized {_GROUP_WORDS[group]} residual RMS {_axes(rms)}; largest"
         out.append(_grade(f"{step}.residuals.{group}", value, RESIDUAL_WARN_RMS, RESIDUAL_FAIL_RMS, words, advice))
         n_down = int(st.get("downweighted", 0) or 0)
-        if group in ("gnss", "plane") and n_down:
+        if group in huber and n_down:
             share = n_down / int(st["n"])
             out.append(_grade(f"{step}.residuals.{group}_downweighted", share, DOWNWEIGHTED_WARN, DOWNWEIGHTED_FAIL,
                               f"{step_words(step)}: the robust loss downweighted {n_down} of {st['n']} "

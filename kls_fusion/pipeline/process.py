@@ -631,10 +631,12 @@ def assemble_quality(run: Run, final: Any) -> dict[str, Any]:
     checks: list[Any] = q.kalman_checks(run.report.get("kalman", {}).get("stats"))
     priors = q.calibration_priors(run.cfg)
     steps = _adjustment_steps(run)
+    huber = [g for g, loss in (("gnss", run.cfg.gnss.robust_loss), ("plane", run.cfg.lidar.plane_robust_loss))
+             if loss == "huber"]
     for step in steps:
         rep = run.report.get(step, {})
         checks += q.convergence_checks(step, rep.get("convergence"))
-        checks += q.residual_checks(step, rep.get("residuals"))
+        checks += q.residual_checks(step, rep.get("residuals"), huber=huber)
         checks += q.prior_checks(step, rep.get("calibration"), priors)
         r, C = _gnss_fit(run, run.results[step])
         c = q.gnss_covariance_check(step, r, C)
