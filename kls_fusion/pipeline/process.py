@@ -169,15 +169,16 @@ def plan_lidar(run: Run) -> str:
     from kls_fusion.io.bags import BagReader
     from kls_fusion.io.sensor_data import POINTCLOUD2_TYPE
 
-    if not run.wants("georeference"):
-        return run.until
     topic = run.cfg.topics.points
     if not topic:
         run.report.setdefault("notes", []).append(
             "no LiDAR (topics.points is empty): a GNSS/IMU-only run, steps 2-3; the trajectory outputs "
             "(trajectory.tum, .csv, .sbet, trajectory_bag) come from the GNSS/IMU adjustment and no cloud is written")
         run.log(f"[plan] {run.report['notes'][-1]}")
-        run.until = "gnss_imu"
+        if run.wants("georeference"):
+            run.until = "gnss_imu"
+        return run.until
+    if not run.wants("georeference"):
         return run.until
     hint = (f"; set topics.points: \"\" in the config for a GNSS/IMU-only run (or --until gnss_imu), "
             "or name the bag's PointCloud2 topic")
