@@ -107,7 +107,7 @@ def rmse(error_enu: np.ndarray) -> dict[str, Any]:
     if not len(e):
         return {"n": 0, "horizontal_m": None, "vertical_m": None, "3d_m": None}
     h = np.sum(e[:, :2] ** 2, axis=1)
-    return {"n": int(len(e)), "horizontal_m": float(np.sqrt(np.mean(h))),
+    return {"n": len(e), "horizontal_m": float(np.sqrt(np.mean(h))),
             "vertical_m": float(np.sqrt(np.mean(e[:, 2] ** 2))), "3d_m": float(np.sqrt(np.mean(h + e[:, 2] ** 2)))}
 
 

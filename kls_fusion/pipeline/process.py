@@ -8,6 +8,7 @@ trajectory.csv, trajectory.sbet, trajectory_bag/, report.json, report.html, conf
 """
 from __future__ import annotations
 
+import itertools
 import pickle
 import sys
 import time
@@ -180,7 +181,7 @@ def plan_lidar(run: Run) -> str:
         return run.until
     if not run.wants("georeference"):
         return run.until
-    hint = (f"; set topics.points: \"\" in the config for a GNSS/IMU-only run (or --until gnss_imu), "
+    hint = ("; set topics.points: \"\" in the config for a GNSS/IMU-only run (or --until gnss_imu), "
             "or name the bag's PointCloud2 topic")
     with BagReader(run.bag) as reader:
         try:
@@ -644,7 +645,7 @@ def assemble_quality(run: Run, final: Any) -> dict[str, Any]:
         if c is not None:
             checks.append(c)
     chain = [s for s in ("kalman", *steps) if s in run.results]
-    for first, second in zip(chain, chain[1:]):
+    for first, second in itertools.pairwise(chain):
         checks += _step_agreement(run, first, second)
     figures: dict[str, Any] = {}
     held = run.results.get("gnss_holdout")
