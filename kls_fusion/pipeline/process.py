@@ -658,9 +658,11 @@ def assemble_quality(run: Run, final: Any) -> dict[str, Any]:
             checks += holdout_checks(rep, chain[-1])
             r = rep["steps"][chain[-1]]
             if r.get("3d_m") is not None:
+                floor = rep["fix_sigma_m"]
                 figures["GNSS hold-out RMSE 3D"] = (
                     f"{100 * r['3d_m']:.1f} cm at {r['n']} held-out fixes (cubic interpolation of the kept fixes "
-                    f"{100 * rep['interpolation']['3d_m']:.1f} cm, ratio {r['ratio_3d']:.2f})")
+                    f"{100 * rep['interpolation']['3d_m']:.1f} cm, ratio {r['ratio_3d']:.2f}; the fixes' reported "
+                    f"1-sigma h / v {100 * floor['horizontal_m']:.1f} / {100 * floor['vertical_m']:.1f} cm)")
     if final is not None and hasattr(final, "time_range_ns"):
         r, _ = _gnss_fit(run, final)
         if len(r):
