@@ -1,19 +1,35 @@
-"""``kls-fusion info BAG [--config FILE]``: topics, types, counts, rates, gaps, fix status, clock checks."""
+"""``kls-fusion info BAG [--config FILE]``: topics, types, counts, rates, gaps, fix status, clock checks.
+
+Every configured topic (``topics.*`` of the config, the defaults without ``--config``) is
+checked: present, of its type, not empty, stamps in order, no long gaps (with times).
+Exit code 0, also when problems are found; with ``--config``, exit 1 (BagError) after the
+report when a required topic (imu, gnss, points) is missing, empty or of another type:
+the bag cannot be processed with that config.  A bag that cannot be read is an error that
+says whether a recorder is still writing it or it looks unfinished (then: ``kls-fusion repair``).
+"""
 from __future__ import annotations
 
 import argparse
 import math
-from datetime import datetime, timezone
-
-from kls_fusion.io.baginfo import STATUS_NAMES, BagInfo
+from kls_fusion.errors import BagError
+from kls_fusion.evaluation.quality import FAIL, PASS
+from kls_fusion.io.baginfo import STATUS_NAMES, BagInfo, utc
 
 
 def _num(value: float, fmt: str) -> str:
     return "-" if value is None or not math.isfinite(value) else format(value, fmt)
 
 
-def _utc(t_ns: int) -> str:
-    return datetime.fromtimestamp(t_ns * 1e-9, tz=timezone.utc).strftime("%Y-%m-%d %H:%M:%S.%f")[:-3] + " UTC"
+_utc = utc
+_LABEL = {PASS: "ok", "warn": "warn", FAIL: "FAIL"}
+
+
+def _said_by_checks(issue: str, info: BagInfo) -> bool:
+    """True if ``issue`` repeats what a configured-topic check says."""
+    if issue.startswith("configured ") and issue.endswith("is not in the bag"):
+        return True
+    return any(issue.startswith(f"{topic}: ") and ("backwards" in issue or "duplicate" in issue)
+               for topic in info.roles.values())
 
 
 def format_info(info: BagInfo) -> str:
@@ -70,21 +86,41 @@ def format_info(info: BagInfo) -> str:
     if extra:
         lines += ["", *extra]
     lines.append("")
-    if info.issues:
-        lines.append(f"checks: {len(info.issues)} problem(s)")
-        lines += [f"  ! {text}" for text in info.issues]
+    if info.checks:
+        lines.append(f"configured topics ({'config ' + info.config_path if info.config_path else 'default config'}):")
+        width = max(len(c.name) for c in info.checks) - len("bag.")
+        lines += [f"  {_LABEL[c.status]:<4}  {c.name[len('bag.'):]:<{width}}  {c.reason}" for c in info.checks]
+        lines.append("")
+    others = [i for i in info.issues if not _said_by_checks(i, info)]
+    bad = [c for c in info.checks if c.status != PASS]
+    if others or bad:
+        n_fail = sum(c.status == FAIL for c in bad)
+        parts = ([f"{n_fail} configured topic(s) failed"] if n_fail else []) + (
+            [f"{len(bad) - n_fail} with warnings"] if len(bad) > n_fail else []) + (
+            [f"{len(others)} other problem(s)"] if others else [])
+        lines.append("checks: " + ", ".join(parts))
+        lines += [f"  ! {text}" for text in others]
     else:
         lines.append(
-            "checks: ok (stamps monotonic, no duplicates, topic clocks agree within 1 s, IMU and GNSS topics present)"
+            "checks: ok (stamps monotonic, no duplicates, topic clocks agree within 1 s, configured topics present "
+            "and not empty)"
         )
     return "\n".join(lines)
 
 
 def run(args: argparse.Namespace) -> int:
-    """Print the statistics of ``args.bag``; exit code 0 (problems are reported, not fatal)."""
+    """Print the statistics of ``args.bag``; exit code 0, or 1 (BagError) with ``--config`` when a
+    required configured topic fails its check (see the module docstring)."""
     from kls_fusion.config import load_config
     from kls_fusion.io.baginfo import bag_info
 
-    cfg = load_config(args.config) if getattr(args, "config", None) else None
-    print(format_info(bag_info(args.bag, cfg)))
+    config = getattr(args, "config", None)
+    cfg = load_config(config) if config else None
+    info = bag_info(args.bag, cfg)
+    info.config_path = str(config or "")
+    print(format_info(info))
+    failed = [c for c in info.checks if c.status == FAIL]
+    if config and failed:
+        raise BagError(f"bag {args.bag} cannot be processed with config {config}: "
+                       + "; ".join(c.reason for c in failed))
     return 0

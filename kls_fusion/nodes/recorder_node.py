@@ -7,7 +7,9 @@ written) and the next one opened when it exceeds ``recorder.split_size_mb`` or
 ``recorder.split_duration_s``.  Every ``recorder.flush_interval_s`` the open split's
 pending MCAP chunk is written out and fsync'ed, so a hard kill loses at most that much
 and leaves every earlier split readable; ``kls-fusion repair SPLIT`` makes the unfinished
-one readable.  A disk-space guard stops recording below ``recorder.min_free_space_mb``.
+one readable.  While a split is open the node holds an ``fcntl.flock`` on
+``SPLIT/recording.lock`` (:class:`kls_fusion.io.splits.SplitLock`), released and removed
+when the split is closed; ``repair`` refuses a split whose lock is held.  A disk-space guard stops recording below ``recorder.min_free_space_mb``.
 Health (per-topic counts and rates, bytes, split, free space) goes to /diagnostics.
 ``recorder.process_on_stop`` starts ``kls-fusion process`` on the splits when it stops.
 """
@@ -23,6 +25,7 @@ from typing import Any
 
 from kls_fusion.config import Config, dump_config
 from kls_fusion.errors import ConfigError
+from kls_fusion.io.splits import SplitLock
 from kls_fusion.transport.base import DEFAULT_QOS, SENSOR_QOS, QosProfile, Transport
 
 KNOWN_TYPES = {
@@ -102,6 +105,7 @@ class RecorderNode:
         self.config_path = Path(config_path) if config_path else self.session / "config.yaml"
         self.splits: list[Path] = []
         self._writer: Any = None
+        self._lock: SplitLock | None = None
         self._split_t0 = 0
         self._split_bytes = 0
         self.bytes_total = 0
@@ -131,6 +135,7 @@ class RecorderNode:
         path = self.session / f"split_{len(self.splits):04d}"
         writer = self._BagWriter(path)
         writer.open()
+        self._lock = SplitLock(path).acquire()
         for topic, msgtype in self.topics.items():
             writer.add_topic(topic, msgtype)
         self._writer = writer
@@ -141,7 +146,12 @@ class RecorderNode:
     def _close_split(self) -> None:
         if self._writer is not None:
             writer, self._writer = self._writer, None
-            writer.close()
+            try:
+                writer.close()
+            finally:
+                if self._lock is not None:
+                    self._lock.release()
+                    self._lock = None
 
     def _callback(self, topic: str) -> Any:
         def on_message(data: bytes | memoryview) -> None:

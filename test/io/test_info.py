@@ -108,9 +108,12 @@ def test_info_command_output(bag: Path, tmp_path: Path, capsys: pytest.CaptureFi
         assert text in out, text
     cfg = tmp_path / "cfg.yaml"
     dump_config(replace(Config(), topics={"imu": "/other/imu"}), cfg)
-    assert main(["info", str(bag), "--config", str(cfg)]) == 0
-    out = capsys.readouterr().out
-    assert "/imu/data [imu]" not in out and "configured imu topic /other/imu is not in the bag" in out
+    assert main(["info", str(bag), "--config", str(cfg)]) == 1  # a required topic is missing: exit 1
+    captured = capsys.readouterr()
+    out = captured.out
+    assert "/imu/data [imu]" not in out and "FAIL  imu          configured topic topics.imu = /other/imu is not in" in out
+    assert "checks: 1 configured topic(s) failed" in out and "checks: ok" not in out
+    assert "cannot be processed with config" in captured.err and "/other/imu" in captured.err
 
 
 def test_info_command_bad_bag(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
