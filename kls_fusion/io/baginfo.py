@@ -239,7 +239,7 @@ def utc(t_ns: int) -> str:
 
 
 def _at(t_ns: int, t0_ns: int) -> str:
-    return f"{(t_ns - t0_ns) * 1e-9:.3f} s ({utc(t_ns)})"
+    return f"{(t_ns - t0_ns) * 1e-9:.4f} s ({utc(t_ns)})"
 
 
 def _backwards_text(s: TopicStats, t0_ns: int) -> str:
@@ -255,8 +255,6 @@ def _issues(topics: list[TopicStats], t0_ns: int) -> list[str]:
             out.append(f"{s.name}: {_backwards_text(s, t0_ns)}")
         if s.n_duplicates:
             out.append(f"{s.name}: {s.n_duplicates} duplicate header stamps")
-        if s.indexed_count is not None and s.indexed_count != s.count:
-            out.append(f"{s.name}: the bag's index says {s.indexed_count} messages but {s.count} were read")
         if s.stamp_source == "header" and s.count and s.clock_offset_max_s - s.clock_offset_min_s > CLOCK_TOLERANCE_S:
             out.append(
                 f"{s.name}: header stamp minus log time varies by "
@@ -409,6 +407,12 @@ def _bag_info(path: Path, cfg: Config | None) -> BagInfo:
             roles=roles,
         )
     info.issues = _issues(topics, info.start_ns)
+    wrong = [t for t in topics if t.indexed_count is not None and t.indexed_count != t.count]
+    if wrong:
+        info.issues.append(
+            f"the bag's index (metadata.yaml / MCAP summary) says {sum(t.indexed_count or 0 for t in wrong)} messages "
+            f"on {', '.join(t.name for t in wrong)} but {sum(t.count for t in wrong)} were read: it describes other "
+            f"data; 'kls-fusion repair {path}' rewrites the bag from what its file holds")
     names = {t.name for t in topics}
     for role in ("imu", "gnss"):
         if roles[role] not in names:

@@ -121,3 +121,67 @@ def test_info_command_bad_bag(tmp_path: Path, capsys: pytest.CaptureFixture[str]
     junk.write_bytes(b"\x89MCAP0\r\n" + b"\x00" * 64)
     assert main(["info", str(junk)]) == 1
     assert "cannot open bag" in capsys.readouterr().err
+
+
+def test_info_config_checks_every_configured_topic(tmp_path: Path, truth,  # type: ignore[no-untyped-def]
+                                                   capsys: pytest.CaptureFixture[str]) -> None:
+    # the points topic is registered but empty, the encoder topic is absent
+    bag = write_truth(tmp_path / "b", truth, topics={t: TYPES[t] for t in ("/imu/data", "/gnss/fix")})
+    with __import__("kls_fusion.io.bags", fromlist=["BagWriter"]).BagWriter(tmp_path / "e") as w:
+        for t in ("/imu/data", "/gnss/fix", "/scanner/points"):
+            w.add_topic(t, TYPES[t])
+        for topic, t_ns, msg in truth.messages:
+            if topic in ("/imu/data", "/gnss/fix"):
+                w.write(topic, t_ns, msg)
+    cfg = tmp_path / "cfg.yaml"
+    dump_config(Config(), cfg)
+    for path, missing in ((bag, "is not in the bag"), (tmp_path / "e", "has no messages")):
+        assert main(["info", str(path), "--config", str(cfg)]) == 1
+        captured = capsys.readouterr()
+        lines = {ln.split()[1]: ln for ln in captured.out.splitlines()
+                 if ln.startswith(("  ok", "  warn", "  FAIL"))}
+        assert lines["imu"].startswith("  ok") and "800 messages, 400.00 Hz, stamps in order" in lines["imu"]
+        assert lines["gnss"].startswith("  ok")
+        assert lines["points"].startswith("  FAIL") and missing in lines["points"]
+        assert lines["frame_angle"].startswith("  warn") and "not in the bag" in lines["frame_angle"]
+        assert "not rotating" in lines["frame_angle"]
+        assert "checks: ok" not in captured.out
+        assert "checks: 1 configured topic(s) failed, 1 with warnings" in captured.out
+        err = " ".join(captured.err.split())
+        assert "/scanner/points" in err and "cannot be processed" in err
+    # without --config the same bag is described (exit 0) and the findings are printed
+    assert main(["info", str(tmp_path / "e")]) == 0
+    assert "FAIL  points" in capsys.readouterr().out
+
+
+def test_stamp_order_and_gaps_are_named_with_times(tmp_path: Path) -> None:
+    t = T0 + np.arange(400, dtype=np.int64) * 2_500_000
+    t[100] = t[99] - 1_000_000  # back by 3.5 ms at 0.25 s
+    t[300:] += 200_000_000  # a 0.2 s gap from 0.7475 s
+    info = bag_info(_imu_bag(tmp_path / "b", t, log_offset_ns=0))
+    (imu,) = [c for c in info.checks if c.name == "bag.imu"]
+    assert imu.status == "warn"
+    assert "1 header stamps go backwards (non-monotonic), the first at 0.2465 s (2023-11-14 22:13:20.246 UTC) " \
+           "after 0.2475 s" in imu.reason
+    assert "gaps longer than 5 x the mean interval 3.0 ms: 0.203 s from 0.7475 s (2023-11-14 22:13:20.747 UTC)" \
+        in imu.reason
+    (s,) = [x for x in info.topics if x.name == "/imu/data"]
+    assert s.backwards == [(int(t[99]), int(t[100]))] and s.gaps[0] == (int(t[299]), int(t[300]))
+
+
+def test_an_index_that_describes_other_data_is_flagged(tmp_path: Path, truth) -> None:  # type: ignore[no-untyped-def]
+    """A metadata.yaml written for more messages than the MCAP file holds: info says so and repair
+    rewrites the bag so that its index matches its messages."""
+    import shutil
+
+    from kls_fusion.commands.repair import repair_bag
+
+    full = write_truth(tmp_path / "full", truth)
+    short = write_truth(tmp_path / "short" / "full", sensor_truth(seconds=0.5, points=30))
+    shutil.copy(full / "metadata.yaml", short / "metadata.yaml")
+    info = bag_info(short)
+    text = " ".join(info.issues)
+    assert f"but {info.message_count} were read" in text and f"kls-fusion repair {short}" in text
+    assert repair_bag(short)["repaired"] is True
+    info = bag_info(short)
+    assert all(t.indexed_count == t.count for t in info.topics) and not info.issues
