@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import math
+
 from kls_fusion.errors import BagError
 from kls_fusion.evaluation.quality import FAIL, PASS
 from kls_fusion.io.baginfo import STATUS_NAMES, BagInfo, utc

@@ -104,7 +104,7 @@ def _decompress(data: bytes, compression: str) -> bytes:
                 from backports import zstd  # type: ignore[no-redef]  # what rosbags uses before 3.14
             return zstd.decompress(data)  # type: ignore[no-any-return]
         if compression == "lz4":
-            import lz4.frame
+            import lz4.frame  # type: ignore[import-untyped]
 
             return lz4.frame.decompress(data)  # type: ignore[no-any-return]
     except Exception as exc:  # each library has its own error class

@@ -370,8 +370,8 @@ def _bag_info(path: Path, cfg: Config | None) -> BagInfo:
     with BagReader(path) as reader:
         fmt = reader.format
         accs: dict[str, _Accumulator] = {}
-        for name, info in reader.topics.items():
-            accs[name] = _Accumulator(TopicStats(name=name, msgtype=info.msgtype), reader.has_header(info.msgtype))
+        for name, tinfo in reader.topics.items():
+            accs[name] = _Accumulator(TopicStats(name=name, msgtype=tinfo.msgtype), reader.has_header(tinfo.msgtype))
             accs[name].fmt = fmt
         for topic, log_ns, raw, msgtype in reader.raw_messages(None):
             acc = accs[topic]

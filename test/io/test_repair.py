@@ -28,7 +28,13 @@ from kls_fusion.config import Config, replace
 from kls_fusion.errors import BagError, KlsError
 from kls_fusion.io.baginfo import bag_info
 from kls_fusion.io.bags import BagReader, BagWriter
-from kls_fusion.io.splits import LOCK_NAME, SplitInUseError, SplitLock, lock_holder, unfinished_reason
+from kls_fusion.io.splits import (
+    LOCK_NAME,
+    SplitInUseError,
+    SplitLock,
+    lock_holder,
+    unfinished_reason,
+)
 from kls_fusion.nodes.recorder_node import RecorderNode, flush_bag
 from kls_fusion.transport.memory_transport import MemoryTransport
 

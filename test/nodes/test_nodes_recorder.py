@@ -153,3 +153,29 @@ def test_process_on_stop_starts_kls_fusion_process_per_split(tmp_path: Path, sou
     script = started[0][0][2]
     for i, split in enumerate(splits):
         assert f"'process' '{split}' '--config'" in script and f"processed_{i:04d}" in script
+
+
+def test_only_the_open_split_is_locked_and_repair_refuses_it(tmp_path: Path, source_bag: Path) -> None:
+    import os
+
+    from kls_fusion.io.splits import LOCK_NAME, SplitInUseError, lock_holder
+
+    cfg = _config(split_size_mb=0.3)
+    tr = MemoryTransport()
+    node = RecorderNode(tr, cfg, out_dir=tmp_path)
+    _play(tr, source_bag, upto_s=3.0)
+    node.flush()
+    *closed, open_split = node.splits
+    assert closed  # the size limit rotated the splits
+    for split in closed:  # closed: complete, unlocked, nothing to repair
+        assert not (split / LOCK_NAME).exists() and lock_holder(split) is None
+        assert repair_bag(split)["repaired"] is False
+    holder = lock_holder(open_split)
+    assert holder is not None and holder["pid"] == os.getpid()
+    with pytest.raises(SplitInUseError, match=f"{open_split} is being recorded by process {os.getpid()}"):
+        repair_bag(open_split)
+    assert not (open_split / "metadata.yaml").exists() and not list(tmp_path.rglob("*.unfinished*"))
+    node.stop()
+    assert not list(tmp_path.rglob(LOCK_NAME)) and (open_split / "metadata.yaml").exists()
+    with BagReader(open_split) as r:  # the index the recorder wrote matches the messages in the file
+        assert sum(1 for _ in r.raw_messages()) == r.message_count > 0
