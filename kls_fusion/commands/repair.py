@@ -317,6 +317,10 @@ def repair_bag(bag: str | Path, *, keep_original: bool = True) -> dict[str, obje
         if not files:
             if (path / "metadata.yaml").exists() and _readable(path):
                 return {"bag": str(path), "repaired": False, "reason": "bag is readable already"}
+            splits = sorted(p for p in path.glob("split_*") if p.is_dir() and not (p / "metadata.yaml").exists())
+            if splits:
+                raise BagError(f"cannot repair {path}: it is a recording session, not a split; its unfinished "
+                               f"split(s): {', '.join(str(p) for p in splits)}")
             raise BagError(f"cannot repair {path}: no .mcap file in it (only MCAP splits can be repaired)")
         if (path / "metadata.yaml").exists() and _readable(path):
             return {"bag": str(path), "repaired": False, "reason": "bag is readable already"}

@@ -332,11 +332,12 @@ def _hint(path: Path, exc: BagError) -> BagError:
     except SplitInUseError as busy:
         return busy
     why = unfinished_reason(path)
+    text = str(exc).rstrip(". ")
     if why is not None:
-        return BagError(f"{exc}. The bag looks unfinished: {why}; 'kls-fusion repair {path}' recovers its "
+        return BagError(f"{text}. The bag looks unfinished: {why}; 'kls-fusion repair {path}' recovers its "
                         "complete chunks into a readable bag")
-    if "truncated or corrupt" in str(exc):
-        return BagError(f"{exc}. 'kls-fusion repair {path}' recovers the intact chunks into a readable bag")
+    if "truncated or corrupt" in text:
+        return BagError(f"{text}. 'kls-fusion repair {path}' recovers the intact chunks into a readable bag")
     return exc
 
 

@@ -373,3 +373,12 @@ def test_truncated_and_flipped_unfinished_splits(source, cut: float, flips) -> N
             assert len(got) == rep["messages"]
             extra = Counter(x for _, _, x in got) - Counter(x for _, _, x in msgs)
             assert sum(extra.values()) <= len(flips)
+
+
+def test_repair_of_a_session_folder_names_its_unfinished_splits(tmp_path: Path, source) -> None:  # type: ignore[no-untyped-def]
+    _, data = source
+    session = tmp_path / "kls_20240101_000000"
+    (session / "split_0001").mkdir(parents=True)
+    (session / "split_0001" / "split_0001.mcap").write_bytes(data[:5000])
+    with pytest.raises(BagError, match=r"a recording session, not a split; its unfinished split\(s\): .*split_0001"):
+        repair_bag(session)
