@@ -336,7 +336,8 @@ def _hint(path: Path, exc: BagError) -> BagError:
     if why is not None:
         return BagError(f"{text}. The bag looks unfinished: {why}; 'kls-fusion repair {path}' recovers its "
                         "complete chunks into a readable bag")
-    if "truncated or corrupt" in text:
+    mcap = path.suffix == ".mcap" if path.is_file() else any(path.glob("*.mcap"))
+    if mcap or "truncated or corrupt" in text:
         return BagError(f"{text}. 'kls-fusion repair {path}' recovers the intact chunks into a readable bag")
     return exc
 
