@@ -13,8 +13,9 @@ in a fresh DDS domain restricted to 127.0.0.1 (CycloneDDS, no multicast).
 
 Figures per rate: the rate achieved (bag seconds / playback seconds); messages lost per topic
 by the recorder (published by the player minus found in the recorder's splits); the inputs
-received by the fusion node (from the rates of its /diagnostics, integrated over time) and
-the /kls/odometry poses it published; RSS of each node sampled every ``--sample-s`` (start
+received by the fusion node (from the rates of its /diagnostics, integrated over time), the
+/kls/odometry poses it published, its processing time per IMU message (median / p99 of its
+last diagnostics) and the smoother state at the end; RSS of each node sampled every ``--sample-s`` (start
 of playback, maximum, end, and the linear trend in MB/min over the second half of the
 playback: flat means no leak); CPU seconds per wall-clock second of playback of each node
 (1.0 = one core).  The playback window is the span of the recorder's receive times.
@@ -99,6 +100,8 @@ class Sampler:
         for k, p in self.ps.items():
             try:
                 with p.oneshot():
+                    if p.status() == "zombie":  # ended, not reaped yet: no figures
+                        continue
                     rss = p.memory_info().rss / 1e6
                     c = p.cpu_times()
             except Exception:  # noqa: S112 - the process ended
@@ -123,6 +126,7 @@ class DiagMonitor:
         self.inputs: dict[str, float] = {}
         self._last_inputs_ns: int | None = None
         self.odometry = 0
+        self.smoother: dict[str, str] = {}  # the last values of the fusion node's smoother status
         self.tr.create_subscription("/diagnostics", "diagnostic_msgs/msg/DiagnosticArray", self._on,
                                     QosProfile("reliable", 100))
 
@@ -140,6 +144,7 @@ class DiagMonitor:
                 self._last_inputs_ns = stamp
             elif name == "kls_fusion: smoother" and "odometry_published" in values:
                 self.odometry = max(self.odometry, int(float(values["odometry_published"])))
+                self.smoother = values
 
     def spin(self, seconds: float) -> None:
         end = time.monotonic() + seconds
@@ -233,6 +238,7 @@ def soak(bag: Path, cfg_path: Path, duration_s: float, rate: float, work: Path, 
         res["achieved_rate"] = duration_s / max(t_end - t_start, 1e-9)
         res["fusion_inputs"] = {k: int(round(v)) for k, v in monitor.inputs.items()}
         res["odometry"] = monitor.odometry
+        res["smoother"] = dict(monitor.smoother)
         for k in ("fusion", "recorder", "player"):
             rss = [s for s in sampler.rss[k] if t_start - sample_s <= s[0] <= t_end + sample_s]
             cpu = [s for s in sampler.cpu[k] if t_start - sample_s <= s[0] <= t_end + sample_s]
@@ -267,12 +273,15 @@ def print_table(results: list[dict[str, Any]], topics: list[str]) -> None:
         print(f"{_fmt_rate(r['rate']):>5} {r['achieved_rate']:>8.2f}x {r['wall_s']:>7.1f}  {lost}")
     print()
     print("fusion node: inputs received (from its /diagnostics rates) / published, odometry poses published")
-    print(f"{'rate':>5}  " + "  ".join(f"{t:>24}" for t in topics) + f"  {'odometry':>9}")
+    print(f"{'rate':>5}  " + "  ".join(f"{t:>24}" for t in topics) + f"  {'odometry':>9}  {'IMU ms p50/p99':>14}"
+          "  state")
     for r in results:
         if not r.get("published"):
             continue
         cells = "  ".join(f"{r['fusion_inputs'].get(t, 0):>11d} / {r['published'].get(t, 0):<10d}" for t in topics)
-        print(f"{_fmt_rate(r['rate']):>5}  {cells}  {r['odometry']:>9d}")
+        sm = r.get("smoother", {})
+        ms = f"{sm.get('imu_ms_median', '-')}/{sm.get('imu_ms_p99', '-')}"
+        print(f"{_fmt_rate(r['rate']):>5}  {cells}  {r['odometry']:>9d}  {ms:>14}  {sm.get('state', '-')}")
     print()
     print("resources over the playback: RSS MB (start / max / end, trend MB/min over the second half), "
           "CPU s per wall-clock s")

@@ -202,6 +202,8 @@ def iter_mcap(path: str | Path, out: Salvage) -> Iterator[list[tuple[int, int, b
                 out.stopped_at = start + 9 + length
                 return
             else:
+                if op not in KNOWN_OPS:  # not an MCAP record: a damaged opcode (a chunk may be lost with it)
+                    out.bad_chunks.append((start, f"unknown record 0x{op:02x} of {length} bytes skipped"))
                 fh.seek(length, 1)
             out.stopped_at = fh.tell()
 
