@@ -57,7 +57,8 @@ def build_parser() -> argparse.ArgumentParser:
     _add_config(p, required=True)
     p.add_argument("--out", required=True)
     p.add_argument("--until", choices=STEPS, default="cloud", help="last step to run")
-    p.add_argument("--resume", action="store_true", help="reuse saved outputs of earlier steps")
+    p.add_argument("--resume", action="store_true", help="reuse saved outputs of earlier steps (the same bag)")
+    p.add_argument("--overwrite", action="store_true", help="replace another run's results in --out")
     p.add_argument("--gnss-imu-cloud", action="store_true",
                    help="also write cloud_gnss_imu.laz through the step-3 trajectory (for comparison)")
     p.add_argument("--reference", help="reference cloud or mesh to evaluate against")
@@ -73,11 +74,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--trajectory")
     p.add_argument("--truth")
     p.add_argument("--out", help="folder for tables, coloured cloud and plots")
+    p.add_argument("--overwrite", action="store_true", help="replace an earlier evaluation in --out")
 
     p = sub.add_parser("calibrate", help="IMU delay, gyro scale/bias from the frame rotation")
     p.add_argument("bag")
     _add_config(p, required=True)
     p.add_argument("--out", help="config fragment to write")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing --out file")
     p.add_argument("--base-motion", choices=("auto", "static", "moving"), default="auto",
                    help="base during the recording (auto: decided from the gyro residuals)")
 
@@ -85,16 +88,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("bag")
     p.add_argument("--topic", default="/imu/data")
     p.add_argument("--out", help="folder for the plot and the config fragment")
+    p.add_argument("--overwrite", action="store_true", help="replace an earlier analysis in --out")
 
     p = sub.add_parser("replay", help="the live engine fed from a bag, no ROS needed")
     p.add_argument("bag")
     _add_config(p, required=True)
     p.add_argument("--out", required=True)
+    p.add_argument("--overwrite", action="store_true", help="replace an earlier replay in --out")
 
     p = sub.add_parser("demo", help="simulate + process + evaluate on an embedded default")
     p.add_argument("--platform", choices=PLATFORMS, default="car")
     p.add_argument("--duration", type=float, default=60.0)
     p.add_argument("--out", default="kls_demo")
+    p.add_argument("--overwrite", action="store_true", help="replace an earlier demo in --out")
 
     p = sub.add_parser("node", help="run a node without ROS, over a direct DDS transport")
     p.add_argument("which", choices=("fusion", "recorder"))

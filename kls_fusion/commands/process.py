@@ -1,4 +1,7 @@
-"""``kls-fusion process BAG --config FILE --out DIR [--until STEP] [--resume] [--reference F] [--truth DIR]``.
+"""``kls-fusion process BAG --config FILE --out DIR [--until STEP] [--resume | --overwrite] [--reference F] [--truth DIR]``.
+
+The output folder belongs to one run (:mod:`kls_fusion.pipeline.workspace`): a folder holding
+another run's results is refused unless ``--resume`` (the same bag) or ``--overwrite``.
 
 With ``--reference`` (a reference cloud or mesh) and/or ``--truth`` (a simulated dataset's truth
 folder: trajectory.tum, scene.ply, reference.laz), the final cloud and trajectory are evaluated
@@ -17,6 +20,7 @@ if TYPE_CHECKING:
 def run(args: argparse.Namespace) -> int:
     from kls_fusion.config import load_config
     from kls_fusion.errors import ConfigError
+    from kls_fusion.io.output_folder import atomic_output
     from kls_fusion.pipeline.process import process
 
     cfg = load_config(args.config)
@@ -43,8 +47,9 @@ def run(args: argparse.Namespace) -> int:
             traj_truth = truth / "trajectory.tum" if truth is not None else None
             # read once for the final cloud and (with --gnss-imu-cloud) the step-3 one
             ref = prepare_reference(reference, cloud, mesh=mesh, viewpoints=viewpoints_of(read_tum(trajectory)))
-            rep = evaluate_files(cloud, ref, trajectory=trajectory if traj_truth else None, truth=traj_truth,
-                                 out=out / "evaluation")
+            with atomic_output(out / "evaluation") as folder:  # the folder appears when complete
+                rep = evaluate_files(cloud, ref, trajectory=trajectory if traj_truth else None, truth=traj_truth,
+                                     out=folder)
             print(rep["text"])
             result = {k: v for k, v in rep.items() if k != "text"}
             step3_trajectory = out / "gnss_imu" / "trajectory.tum"
@@ -54,8 +59,11 @@ def run(args: argparse.Namespace) -> int:
                     result, step3_trajectory, traj_truth, step3_cloud, ref, out / "evaluation_gnss_imu")
             return result
 
+    if args.resume and getattr(args, "overwrite", False):
+        raise ConfigError("--resume continues the run in --out, --overwrite replaces it: give one of them")
     report = process(args.bag, cfg, args.out, until=args.until, resume=args.resume,
-                     gnss_imu_cloud=args.gnss_imu_cloud, evaluate=evaluate)
+                     overwrite=getattr(args, "overwrite", False), gnss_imu_cloud=args.gnss_imu_cloud,
+                     evaluate=evaluate)
     t = report.get("timings_s", {})
     print(f"kls-fusion process: done in {t.get('total', 0.0):.1f} s; results in {args.out}")
     return 0
@@ -67,10 +75,12 @@ def _compare_with_step3(final: dict[str, Any], trajectory: Path, truth: Path, cl
     final ones, and the figure-by-figure ratios step 6 / step 3 (printed)."""
     from kls_fusion.commands.evaluate import evaluate_files, evaluate_trajectory
     from kls_fusion.evaluation.step_comparison import compare_steps, format_comparison
+    from kls_fusion.io.output_folder import atomic_output
 
     if cloud is not None and cloud.exists():
-        step3 = {k: v for k, v in evaluate_files(cloud, reference, trajectory=trajectory, truth=truth,
-                                                  out=out).items() if k != "text"}  # fmt: skip
+        with atomic_output(out) as folder:
+            step3 = {k: v for k, v in evaluate_files(cloud, reference, trajectory=trajectory, truth=truth,
+                                                      out=folder).items() if k != "text"}  # fmt: skip
     else:
         step3 = {"trajectory": evaluate_trajectory(trajectory, truth).summary}
     rows = compare_steps(final, step3)

@@ -47,6 +47,7 @@ from typing import Any, BinaryIO
 import numpy as np
 
 from kls_fusion.errors import ConfigError, DataError
+from kls_fusion.io.output_folder import commit, output_error, partial_path, remove_path, remove_path_quietly
 
 LAS_SCALE = 1e-4  # m, 0.1 mm resolution
 DEFAULT_CHUNK = 2_000_000
@@ -785,6 +786,12 @@ class CloudWriter:
     and ``intensity`` are optional per call (zeros where absent).  ``offset`` (3,) m is the
     LAS offset; default: the first chunk's bounding-box centre rounded to 1 m.
 
+    The points go to ``NAME.partial`` beside ``path``; :meth:`close` finishes the header and
+    renames it to ``path``, so a file under the final name is always complete.  Leaving the
+    ``with`` block by an exception (or :meth:`abort`) removes the partial file and leaves an
+    older file at ``path`` untouched.  An ``OSError`` while writing (a full disk) is an
+    :class:`~kls_fusion.errors.OutputError` naming ``path``.
+
     >>> with CloudWriter("cloud.laz", crs=CloudCRS(origin_lla=(48.1, 11.5, 520.0)), rotation_id=True) as w:
     ...     for part in parts:
     ...         w.write(part.xyz, t_ns=part.t_ns, rotation_id=part.rotation)  # doctest: +SKIP
@@ -820,16 +827,24 @@ class CloudWriter:
         self._ply_dtype: np.dtype | None = None
         self._ply_count_pos = 0
         self._closed = False
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        if self._suffix == ".ply":
-            self._open_ply()
+        self._tmp = partial_path(self.path)
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            remove_path(self._tmp)
+            if self._suffix == ".ply":
+                self._open_ply()
+        except OSError as exc:
+            raise output_error(exc, self.path) from exc
 
     # -- context manager
     def __enter__(self) -> CloudWriter:
         return self
 
-    def __exit__(self, *exc: object) -> None:
-        self.close()
+    def __exit__(self, et: type[BaseException] | None, *exc: object) -> None:
+        if et is None:
+            self.close()
+        else:
+            self.abort()
 
     # -- LAS
     def _open_las(self, xyz: np.ndarray) -> None:
@@ -865,8 +880,10 @@ class CloudWriter:
             )
         self._header = header
         try:
-            self._las = laspy.open(self.path, mode="w", header=header, do_compress=self._suffix == ".laz")
-        except (OSError, laspy.errors.LaspyException) as exc:
+            self._las = laspy.open(self._tmp, mode="w", header=header, do_compress=self._suffix == ".laz")
+        except OSError as exc:
+            raise output_error(exc, self.path) from exc
+        except laspy.errors.LaspyException as exc:
             raise DataError(f"{self.path}: cannot create LAS/LAZ ({exc})") from exc
 
     # -- PLY
@@ -889,7 +906,7 @@ class CloudWriter:
         tail = "".join(
             f"property {_NP_TO_PLY[np.dtype(dt).str[1:]]} {name}\n" for name, dt in fields
         ) + "end_header\n"
-        self._ply = open(self.path, "wb")
+        self._ply = open(self._tmp, "wb")
         self._ply.write(head.encode("ascii"))
         self._ply_count_pos = self._ply.tell()
         self._ply.write(b"%015d\n" % 0 + tail.encode("ascii"))
@@ -941,10 +958,13 @@ class CloudWriter:
                 f"{self.path}: extra dimensions {sorted(extra)} differ from the declared {sorted(self._extra)}")
         for k, v in extra.items():
             check(k, v, True)
-        if self._suffix == ".ply":
-            self._write_ply(xyz, gps_time, intensity, rotation_id, rgb, extra)
-        else:
-            self._write_las(xyz, gps_time, intensity, rotation_id, rgb, extra)
+        try:
+            if self._suffix == ".ply":
+                self._write_ply(xyz, gps_time, intensity, rotation_id, rgb, extra)
+            else:
+                self._write_las(xyz, gps_time, intensity, rotation_id, rgb, extra)
+        except OSError as exc:
+            raise output_error(exc, self.path) from exc
         self.count += n
 
     def _write_las(self, xyz: np.ndarray, gps_time: Any, intensity: Any, rotation_id: Any, rgb: Any,
@@ -978,7 +998,7 @@ class CloudWriter:
             rec[k] = np.asarray(v).astype(self._extra[k])
         try:
             self._las.write_points(rec)
-        except (OSError, laspy.errors.LaspyException) as exc:
+        except laspy.errors.LaspyException as exc:
             raise DataError(f"{self.path}: write failed ({exc})") from exc
 
     def _write_ply(self, xyz: np.ndarray, gps_time: Any, intensity: Any, rotation_id: Any, rgb: Any,
@@ -1000,19 +1020,44 @@ class CloudWriter:
         self._ply.write(rec.tobytes())
 
     def close(self) -> None:
-        """Finish the file (header counts and bounds).  An empty LAS still gets a valid header."""
+        """Finish the file (header counts and bounds) and give it its name.  An empty LAS still
+        gets a valid header."""
         if self._closed:
             return
         self._closed = True
-        if self._suffix == ".ply":
-            assert self._ply is not None
-            self._ply.seek(self._ply_count_pos)
-            self._ply.write(b"%015d" % self.count)
-            self._ply.close()
+        try:
+            if self._suffix == ".ply":
+                assert self._ply is not None
+                self._ply.seek(self._ply_count_pos)
+                self._ply.write(b"%015d" % self.count)
+                self._ply.close()
+            else:
+                if self._las is None:
+                    self._open_las(np.zeros((0, 3)))
+                self._las.close()
+            commit(self._tmp, self.path)
+        except BaseException as exc:
+            self._discard()
+            if isinstance(exc, OSError):
+                raise output_error(exc, self.path) from exc
+            raise
+
+    def abort(self) -> None:
+        """Stop writing: the partial file is removed, ``path`` is left as it was."""
+        if self._closed:
             return
-        if self._las is None:
-            self._open_las(np.zeros((0, 3)))
-        self._las.close()
+        self._closed = True
+        self._discard()
+
+    def _discard(self) -> None:
+        for handle in (self._ply, self._las):
+            if handle is not None:
+                try:
+                    handle.close()
+                except Exception:  # a full disk or a broken stream: the file is removed anyway
+                    pass
+        self._ply = self._las = None
+        remove_path_quietly(self._tmp)
 
 
 def write_cloud(

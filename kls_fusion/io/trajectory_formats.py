@@ -27,6 +27,7 @@ import numpy as np
 
 from kls_fusion.geometry import so3
 from kls_fusion.io.geodesy import LocalFrame
+from kls_fusion.io.output_folder import atomic_output
 from msg_adapters.containers import PoseSamples
 
 GPS_EPOCH_UNIX = 315964800
@@ -69,7 +70,9 @@ def write_geodetic_csv(
         cols.append(np.asarray(sigma, dtype=float))
         header += ",sigma_e_m,sigma_n_m,sigma_u_m,sigma_roll_deg,sigma_pitch_deg,sigma_heading_deg"
         fmt += ["%.4f"] * 3 + ["%.5f"] * 3
-    np.savetxt(path, np.hstack(cols), delimiter=",", header=header, comments="", fmt=fmt)
+    table = np.hstack(cols)
+    with atomic_output(path) as tmp, open(tmp, "wb") as fh:
+        np.savetxt(fh, table, delimiter=",", header=header, comments="", fmt=fmt)
 
 
 def navigation_sigma(poses: PoseSamples, dp: np.ndarray, dv: np.ndarray, dtheta: np.ndarray,
@@ -99,7 +102,8 @@ def write_smrmsg(path: str | Path, t_ns: np.ndarray, sigma: np.ndarray) -> None:
     rec[:, 1:4] = sigma[:, [1, 0, 2]]  # north, east, down (a sigma: the sign of down is immaterial)
     rec[:, 4:7] = sigma[:, [4, 3, 5]]
     rec[:, 7:10] = sigma[:, 6:9] * 60.0  # arc-minutes
-    rec.astype("<f8").tofile(path)
+    with atomic_output(path) as tmp:
+        rec.astype("<f8").tofile(tmp)
 
 
 def read_smrmsg(path: str | Path) -> np.ndarray:
@@ -141,7 +145,8 @@ def write_sbet(
         rec[:, 11:14] = np.asarray(accel_body) @ _T_FLU_FRD
     if rate_body is not None:
         rec[:, 14:17] = np.asarray(rate_body) @ _T_FLU_FRD
-    rec.astype("<f8").tofile(path)
+    with atomic_output(path) as tmp:
+        rec.astype("<f8").tofile(tmp)
 
 
 def read_sbet(path: str | Path) -> np.ndarray:

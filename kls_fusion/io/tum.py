@@ -6,14 +6,16 @@ from pathlib import Path
 import numpy as np
 
 from kls_fusion.errors import DataError
+from kls_fusion.io.output_folder import atomic_output
 from msg_adapters.containers import PoseSamples
 
 
 def write_tum(path: str | Path, poses: PoseSamples) -> None:
-    """Write poses; the stamp is written with nanosecond resolution."""
+    """Write poses; the stamp is written with nanosecond resolution.  The file is written as
+    ``NAME.partial`` and renamed when complete (:func:`~kls_fusion.io.output_folder.atomic_output`)."""
     sec = poses.t_ns // 1_000_000_000
     nsec = poses.t_ns % 1_000_000_000
-    with open(path, "w") as fh:
+    with atomic_output(path) as tmp, open(tmp, "w") as fh:
         fh.write("# timestamp tx ty tz qx qy qz qw\n")
         for s, ns, p, q in zip(sec, nsec, poses.p, poses.q):
             fh.write(

@@ -20,9 +20,18 @@ from typing import Any
 import numpy as np
 
 from kls_fusion.config import Config, dump_config
-from kls_fusion.errors import DataError
+from kls_fusion.errors import ConfigError, DataError, KlsError, OutputError
+from kls_fusion.io.output_folder import (
+    atomic_output,
+    commit,
+    output_error,
+    partial_path,
+    remove_path,
+    remove_path_quietly,
+    write_text_atomic,
+)
 from kls_fusion.pipeline.memory import peak_rss_mb, release_freed_memory, rss_mb
-from kls_fusion.pipeline.workspace import Workspace, write_json
+from kls_fusion.pipeline.workspace import Workspace
 
 STEPS = ("kalman", "gnss_imu", "georeference", "features", "joint", "cloud")
 
@@ -89,19 +98,31 @@ def lm_printer(run: Run, step: str) -> Callable[[dict[str, Any]], None]:
 
 
 def run_step(run: Run, step: str, compute: Callable[[], Any], save: Callable[[Any, Path], dict[str, Any]]) -> Any:
-    """Run or reuse one step; its result object is pickled into OUT/<step>/result.pkl."""
+    """Run or reuse one step; its result object is pickled into OUT/<step>/result.pkl.
+
+    A saved result that cannot be read (truncated, corrupt) is recomputed with a warning.  The
+    step's stamp is removed before it is recomputed and written after its result: a step
+    stopped half-way is never reused."""
     ws = run.ws
+    ws.step = step
     kind = step.split(".")[0]
     fp = ws.fingerprint(step, STEP_SECTIONS[kind], STEP_FORMATS.get(kind, 1), STEP_UNUSED.get(kind, ()))
     folder = ws.step_dir(step)
     pkl = folder / "result.pkl"
+    result: Any = _NO_RESULT
     if ws.is_done(step, fp) and pkl.exists():
-        with open(pkl, "rb") as fh:
-            result = pickle.load(fh)
-        ws.reused.append(step)
-        run.log(f"[{step}] reused from {folder}")
-        ws.timings[step] = 0.0
-    else:
+        try:
+            with open(pkl, "rb") as fh:
+                result = pickle.load(fh)
+        except Exception as exc:  # a truncated or corrupt file: any unpickling error
+            run.warn(f"{step}: the saved result {pkl} cannot be read ({type(exc).__name__}: {exc}); "
+                     "the step is recomputed")
+        else:
+            ws.reused.append(step)
+            run.log(f"[{step}] reused from {folder}")
+            ws.timings[step] = 0.0
+    if result is _NO_RESULT:
+        ws.forget(step)
         run.log(f"[{step}] running")
         t0 = time.perf_counter()
         with warnings.catch_warnings(record=True) as caught:
@@ -109,18 +130,21 @@ def run_step(run: Run, step: str, compute: Callable[[], Any], save: Callable[[An
             result = compute()
         for w in caught:
             run.warn(f"{step}: {w.message}")
-        with open(pkl.with_suffix(".tmp"), "wb") as fh:
+        with atomic_output(pkl) as tmp, open(tmp, "wb") as fh:
             pickle.dump(result, fh, protocol=pickle.HIGHEST_PROTOCOL)
-        pkl.with_suffix(".tmp").replace(pkl)
         summary = save(result, folder)
         seconds = time.perf_counter() - t0
         ws.timings[step] = seconds
         ws.mark_done(step, fp, seconds, summary)
         run.log(f"[{step}] done in {seconds:.1f} s")
     ws.advance(fp)
+    ws.finished_steps.append(step)
     run.results[step] = result
     mark_memory(run, step)
     return result
+
+
+_NO_RESULT = object()
 
 
 def mark_memory(run: Run, step: str) -> None:
@@ -195,7 +219,7 @@ def pose_grid(run: Run, res: Any) -> Any:
     from kls_fusion.lidar.georeference import PoseInterpolator
 
     t0, t1 = res.time_range_ns()
-    step = int(round(1e9 / run.cfg.lidar.trajectory_sample_hz))
+    step = int(round(1e9 / _rate(run.cfg.lidar.trajectory_sample_hz, "lidar.trajectory_sample_hz")))
     t = np.arange(t0, t1 + 1, step, dtype=np.int64)
     return PoseInterpolator(res.poses(t), out_of_range="nan")
 
@@ -316,6 +340,8 @@ def step_cloud(run: Run, res: Any, name: str = "cloud.laz") -> Path:
     epsg = cfg.frame.output_crs
     crs = CloudCRS(epsg=epsg) if epsg else CloudCRS(origin_lla=tuple(run.frame.origin_lla))
     path = run.ws.out / name
+    run.ws.step = "cloud" if name == "cloud.laz" else "georeference"
+    run.log(f"[cloud] writing {path}")
     n = 0
     t_start = time.perf_counter()
     scans = _scans_in(run, res)
@@ -375,10 +401,27 @@ def _georeference_batch(context: Any, scans: list[Any]) -> tuple[np.ndarray, np.
     return xyz, scan.t_ns, scan.intensity, assign_segments(scan.t_ns, segments).astype(np.uint32)
 
 
+def _rate(hz: Any, key: str) -> float:
+    """A sample rate from the config: ConfigError naming ``key`` unless finite and positive."""
+    try:
+        value = float(hz)
+    except (TypeError, ValueError):
+        value = float("nan")
+    if not (np.isfinite(value) and value > 0):
+        raise ConfigError(f"{key} must be a positive rate in Hz, got {hz!r}")
+    return value
+
+
+def check_rates(cfg: Config) -> None:
+    """The sample rates of the outputs (before anything runs: no step can fail on them later)."""
+    _rate(cfg.solver.output_rate_hz, "solver.output_rate_hz")
+    _rate(cfg.lidar.trajectory_sample_hz, "lidar.trajectory_sample_hz")
+
+
 def output_times(run: Run, res: Any) -> np.ndarray:
     """Sample times of trajectory outputs: solver.output_rate_hz over the IMU data's range."""
     t0, t1 = res.data_range_ns()
-    step = int(round(1e9 / run.cfg.solver.output_rate_hz))
+    step = int(round(1e9 / _rate(run.cfg.solver.output_rate_hz, "solver.output_rate_hz")))
     return np.arange(t0, t1 + 1, step, dtype=np.int64)
 
 
@@ -394,7 +437,7 @@ def write_trajectory_outputs(run: Run, res: Any, folder: Path, *, full: bool) ->
     write_tum(folder / "trajectory.tum", poses)
     calib = _jsonable(res.to_report()["calibration"])
     calib = {k: v for k, v in calib.items() if not (isinstance(v, list) and len(v) > 3 and k.startswith(("bias", "gyro_bias", "accel_bias")))}
-    (folder / "calibration.yaml").write_text(yaml.safe_dump(calib, sort_keys=False))
+    write_text_atomic(folder / "calibration.yaml", yaml.safe_dump(calib, sort_keys=False))
     if not full:
         return
     sigma = trajectory_sigma(run, res, t)
@@ -422,26 +465,32 @@ def trajectory_sigma(run: Run, res: Any, t_ns: np.ndarray) -> np.ndarray | None:
 
 
 def write_trajectory_bag(path: Path, poses: Any, velocity_map: np.ndarray, omega_body: np.ndarray, run: Run) -> None:
-    """rosbag2 (MCAP) with nav_msgs/Odometry on /kls/odometry and /tf (map -> imu) for ROS consumers."""
-    import shutil
-
+    """rosbag2 (MCAP) with nav_msgs/Odometry on /kls/odometry and /tf (map -> imu) for ROS consumers;
+    written as ``trajectory_bag.partial`` and renamed when complete (an older bag is replaced then)."""
+    from kls_fusion.geometry.so3 import quat_to_matrix
     from kls_fusion.io.bags import BagWriter
     from msg_adapters.builders import odometry_msg, tf_message
 
-    if path.exists():
-        shutil.rmtree(path)
-    from kls_fusion.geometry.so3 import quat_to_matrix
-
     R = quat_to_matrix(poses.q)
     v_body = np.einsum("nji,nj->ni", R, velocity_map)
-    with BagWriter(path) as writer:
-        writer.add_topic("/kls/odometry", "nav_msgs/msg/Odometry")
-        writer.add_topic("/tf", "tf2_msgs/msg/TFMessage")
-        for i in range(len(poses)):
-            t = int(poses.t_ns[i])
-            writer.write("/kls/odometry", t, odometry_msg(t, poses.p[i], poses.q[i], v=v_body[i], w=omega_body[i],
-                                                           frame_id="map", child_frame_id="imu"))
-            writer.write("/tf", t, tf_message([(t, "map", "imu", poses.p[i], poses.q[i])]))
+    # written as PATH.partial/NAME (the storage file inside is named after the bag folder), then moved
+    stage = partial_path(path)
+    remove_path(stage)
+    try:
+        stage.mkdir()
+        with BagWriter(stage / path.name) as writer:
+            writer.add_topic("/kls/odometry", "nav_msgs/msg/Odometry")
+            writer.add_topic("/tf", "tf2_msgs/msg/TFMessage")
+            for i in range(len(poses)):
+                t = int(poses.t_ns[i])
+                writer.write("/kls/odometry", t, odometry_msg(t, poses.p[i], poses.q[i], v=v_body[i],
+                                                               w=omega_body[i], frame_id="map", child_frame_id="imu"))
+                writer.write("/tf", t, tf_message([(t, "map", "imu", poses.p[i], poses.q[i])]))
+        commit(stage / path.name, path)
+    except OSError as exc:
+        raise output_error(exc, path) from exc
+    finally:
+        remove_path_quietly(stage)
 
 
 def _jsonable(obj: Any) -> Any:
@@ -500,7 +549,7 @@ def write_report(run: Run, final: Any) -> None:
             figs.series("Gyroscope bias at knots with 1-sigma", kt, np.degrees(np.asarray(calib["gyro_bias"])) * 3600,
                         ["x", "y", "z"], "deg/h", sigma=np.degrees(np.asarray(calib["gyro_bias_sigma"])) * 3600)
         run.report["summary"] = final_summary(run, final)
-    (run.ws.out / "report.html").write_text(render_html(run.report, figs))
+    write_text_atomic(run.ws.out / "report.html", render_html(run.report, figs))
 
 
 def final_summary(run: Run, final: Any) -> dict[str, Any]:
@@ -567,22 +616,55 @@ def print_summary(report: dict[str, Any], out: Path) -> None:
 
 
 def process(bag: str | Path, cfg: Config, out: str | Path, *, until: str = "cloud", resume: bool = False,
-            gnss_imu_cloud: bool = False, evaluate: Callable[[Path, Path], dict[str, Any]] | None = None,
-            log: Callable[[str], None] = _stderr) -> dict[str, Any]:
+            overwrite: bool = False, gnss_imu_cloud: bool = False,
+            evaluate: Callable[[Path, Path], dict[str, Any]] | None = None,
+            log: Callable[[str], None] = _stderr, command: str | None = None) -> dict[str, Any]:
     """Run the workflow up to step ``until``; returns the report dict (also in OUT/report.json).
 
     ``until='georeference'`` (or ``gnss_imu_cloud``) also writes OUT/cloud_gnss_imu.laz: the
     points through the step-3 (GNSS/IMU only) trajectory, for comparison with the final cloud.
     ``evaluate(cloud_path, trajectory_path) -> dict``: called on the final outputs when given
     (e.g. against a reference cloud); its result goes into the report under 'evaluation'.
+
+    The folder is locked for the run and must be new, empty, or hold results of the same bag
+    with ``resume``, or any run's results with ``overwrite`` (:mod:`kls_fusion.pipeline.workspace`).
+    Every final file appears under its name only when complete; report.json is written last
+    with ``run.status`` ``complete``.  A run that fails or is interrupted (Ctrl-C, SIGTERM)
+    writes report.json with status ``failed`` / ``interrupted``, the step and the error, and
+    says which steps are kept for ``--resume``.  ``command``: the command line recorded in the
+    lock file and the report (default: this process's argv).
     """
     if until not in STEPS:
         raise DataError(f"--until must be one of {', '.join(STEPS)}, got {until!r}")
+    check_rates(cfg)
     bag = Path(bag)
     out = Path(out)
-    ws = Workspace(out, bag, cfg, resume)
-    dump_config(cfg, out / "config.yaml")
+    ws = Workspace(out, bag, cfg, resume, overwrite=overwrite, until=until, command=command)
     run = Run(bag=bag, cfg=cfg, ws=ws, until=until, log=log)
+    if ws.config_changes:
+        log(f"[resume] config sections changed since the previous run: {', '.join(ws.config_changes)} "
+            "(the steps reading them are recomputed)")
+    restore = _terminate_as_interrupt()
+    try:
+        _process_steps(run, gnss_imu_cloud, evaluate)
+    except BaseException as exc:
+        stopped = _stopped(run, exc)
+        if stopped is exc:
+            raise
+        raise stopped from exc
+    finally:
+        restore()
+        ws.release()
+    print_summary(run.report, out)
+    return run.report
+
+
+def _process_steps(run: Run, gnss_imu_cloud: bool, evaluate: Callable[[Path, Path], dict[str, Any]] | None) -> None:
+    """The steps of :func:`process` into the locked, claimed workspace ``run.ws``."""
+    ws, cfg, until, out = run.ws, run.cfg, run.until, run.ws.out
+    ws.step = "load"
+    with atomic_output(out / "config.yaml") as tmp:
+        dump_config(cfg, tmp)
     t_start = time.perf_counter()
     load_inputs(run)
     mark_memory(run, "load")
@@ -606,6 +688,7 @@ def process(bag: str | Path, cfg: Config, out: str | Path, *, until: str = "clou
                     break
                 final = step_joint(run, final, features, f"joint.{k}")
     if run.wants("gnss_imu"):
+        ws.step = "outputs"
         write_trajectory_outputs(run, final, out, full=run.wants("cloud"))
     if run.wants("cloud"):
         t0 = time.perf_counter()
@@ -618,13 +701,52 @@ def process(bag: str | Path, cfg: Config, out: str | Path, *, until: str = "clou
     run.report["reused_steps"] = ws.reused
     run.report["warnings"] = run.warnings
     if evaluate is not None and run.wants("cloud"):
+        ws.step = "evaluation"
         t0 = time.perf_counter()
         run.report["memory_mb"]["before_evaluation"] = round(rss_mb(), 1)
         run.report["evaluation"] = _jsonable(evaluate(out / "cloud.laz", out / "trajectory.tum"))
         run.report["timings_s"]["evaluation"] = time.perf_counter() - t0
         run.report["memory_mb"]["peak_with_evaluation"] = round(peak_rss_mb(), 1)
+    ws.step = "report"
     write_report(run, final if run.wants("gnss_imu") else None)
     run.report["timings_s"]["total"] = time.perf_counter() - t_start
-    write_json(out / "report.json", run.report)
-    print_summary(run.report, out)
-    return run.report
+    ws.write_status("complete", run.report)  # last: report.json says the folder is complete
+
+
+def _stopped(run: Run, exc: BaseException) -> BaseException:
+    """Record a failed or interrupted run in report.json; the exception to raise (an OSError while
+    writing becomes an OutputError naming the file).  A run already recorded complete is left so."""
+    ws = run.ws
+    if ws.complete:  # report.json says complete (a later check raised)
+        return exc
+    interrupted = isinstance(exc, KeyboardInterrupt)
+    raised = exc
+    if isinstance(exc, OSError):
+        raised = output_error(exc, exc.filename or ws.out)
+    status = "interrupted" if interrupted else "failed"
+    error = (str(exc) or "SIGINT") if interrupted else (str(raised) or type(raised).__name__)
+    run.report["reused_steps"] = ws.reused
+    run.report["warnings"] = run.warnings
+    run.report.setdefault("timings_s", dict(ws.timings))
+    try:
+        ws.write_status(status, run.report, error=error)
+    except (OutputError, OSError, TypeError, ValueError) as exc2:  # a full disk: the message still says it
+        run.log(f"warning: could not record the {status} run in {ws.out / 'report.json'}: {exc2}")
+    if interrupted or isinstance(raised, KlsError):
+        run.log(f"kls-fusion process: {ws.stopped_message(status)}")
+    return raised
+
+
+def _terminate_as_interrupt() -> Callable[[], None]:
+    """SIGTERM raises KeyboardInterrupt('SIGTERM') in the main thread while a run lasts; returns the undo."""
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        return lambda: None
+
+    def on_term(signum: int, frame: Any) -> None:
+        raise KeyboardInterrupt("SIGTERM")
+
+    previous = signal.signal(signal.SIGTERM, on_term)
+    return lambda: signal.signal(signal.SIGTERM, previous)

@@ -12,12 +12,27 @@ the parent as it is.  ``workers <= 1``, or a platform without ``fork``, runs in-
 from __future__ import annotations
 
 import multiprocessing as mp
+import signal
+import sys
 import warnings
 from collections import deque
 from concurrent.futures import Future, ProcessPoolExecutor
 from typing import Any, Callable, Iterable, Iterator
 
 _CONTEXT: Any = None  # set in the parent before the pool forks; read by the workers
+
+
+def _worker_init() -> None:
+    """In each worker: Ctrl-C is the parent's to handle; die with the parent."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    if sys.platform.startswith("linux"):
+        try:
+            import ctypes
+
+            libc = ctypes.CDLL(None, use_errno=True)
+            libc.prctl(1, signal.SIGKILL, 0, 0, 0)  # PR_SET_PDEATHSIG
+        except (OSError, AttributeError):
+            pass
 
 
 def _call(fn: Callable[[Any, Any], Any], item: Any) -> tuple[Any, list[tuple[str, type]]]:
@@ -49,13 +64,20 @@ def ordered_map(fn: Callable[[Any, Any], Any], items: Iterable[Any], context: An
         raise RuntimeError("ordered_map is not re-entrant")
     _CONTEXT = context
     try:
-        with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("fork")) as pool:
-            pending: deque[Future] = deque()
+        pool = ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("fork"), initializer=_worker_init)
+        pending: deque[Future] = deque()
+        try:
             for item in items:
                 pending.append(pool.submit(_call, fn, item))
                 while len(pending) >= 2 * workers:
                     yield _result(pending.popleft())
             while pending:
                 yield _result(pending.popleft())
+        except BaseException:  # an error, Ctrl-C, or the consumer stopped: drop the queued items
+            for fut in pending:
+                fut.cancel()
+            pool.shutdown(wait=True, cancel_futures=True)
+            raise
+        pool.shutdown(wait=True)
     finally:
         _CONTEXT = None
