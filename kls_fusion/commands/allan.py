@@ -42,8 +42,8 @@ def read_imu(bag: str | Path, topic: str) -> Any:
     return ImuSamples.concat(parts)
 
 
-def plot_allan(report: Any, path: str | Path) -> None:
-    """Log-log Allan deviation of gyro and accelerometer with the fitted model (PNG)."""
+def plot_allan(report: Any, path: Any) -> None:
+    """Log-log Allan deviation of gyro and accelerometer with the fitted model (PNG; a path or a binary file)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -73,7 +73,7 @@ def plot_allan(report: Any, path: str | Path) -> None:
         ax.set_xlim(tau[0] * 0.8, tau[-1] * 1.25)
         ax.set_ylim(np.nanmin(curve.adev) * 0.5, np.nanmax(curve.adev) * 2.0)
     fig.suptitle("overlapping Allan deviation (solid) and fitted N/B/K model (dashed)")
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=110, format="png")
     plt.close(fig)
 
 
@@ -82,29 +82,45 @@ def write_outputs(report: Any, out: str | Path, *, source: str = "") -> dict[str
     import numpy as np
     import yaml
 
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    from kls_fusion.io.output_folder import atomic_output, make_folder, write_text_atomic
+
+    out = make_folder(out)
     paths = {"png": out / "allan.png", "csv": out / "allan.csv", "yaml": out / "allan.yaml"}
-    plot_allan(report, paths["png"])
+    with atomic_output(paths["png"]) as tmp, open(tmp, "wb") as fh:
+        plot_allan(report, fh)
     g, a = report.gyro_curve, report.accel_curve
     n = min(g.tau_s.shape[0], a.tau_s.shape[0])
     table = np.column_stack([g.tau_s[:n], g.adev[:n], a.adev[:n], g.edf[:n]])
-    np.savetxt(paths["csv"], table, delimiter=",", fmt="%.9g",
-               header="tau_s,gyro_x,gyro_y,gyro_z,accel_x,accel_y,accel_z,edf_white", comments="")
+    with atomic_output(paths["csv"]) as tmp, open(tmp, "wb") as fh:
+        np.savetxt(fh, table, delimiter=",", fmt="%.9g",
+                   header="tau_s,gyro_x,gyro_y,gyro_z,accel_x,accel_y,accel_z,edf_white", comments="")
     header = [f"# kls-fusion allan {source}".rstrip()] + [f"#   {line}" for line in report.summary_lines()]
-    paths["yaml"].write_text("\n".join(header) + "\n" + yaml.safe_dump(report.to_config_fragment(), sort_keys=False))
+    write_text_atomic(paths["yaml"], "\n".join(header) + "\n" + yaml.safe_dump(report.to_config_fragment(),
+                                                                              sort_keys=False))
     return paths
 
 
-def run(args: argparse.Namespace) -> int:
-    from kls_fusion.estimation.allan import analyze_imu_noise
+ALLAN_OUTPUTS = ("allan.png", "allan.csv", "allan.yaml")
 
-    imu = read_imu(args.bag, args.topic)
-    report = analyze_imu_noise(imu, topic=args.topic)
-    print(f"kls-fusion allan {args.bag}")
-    for line in report.summary_lines():
-        print("  " + line)
-    if args.out:
-        paths = write_outputs(report, args.out, source=f"{args.bag} --topic {args.topic}")
-        print(f"written: {', '.join(str(p) for p in paths.values())}")
+
+def run(args: argparse.Namespace) -> int:
+    from contextlib import nullcontext
+
+    from kls_fusion.errors import BagError
+    from kls_fusion.estimation.allan import analyze_imu_noise
+    from kls_fusion.io.output_folder import claim_folder
+
+    if not Path(args.bag).exists():
+        raise BagError(f"bag {args.bag} does not exist")
+    # the folder is checked and locked before the recording is read (an hours-long analysis)
+    lock = claim_folder(args.out, ALLAN_OUTPUTS, overwrite=getattr(args, "overwrite", False)) if args.out else None
+    with lock if lock is not None else nullcontext():
+        imu = read_imu(args.bag, args.topic)
+        report = analyze_imu_noise(imu, topic=args.topic)
+        print(f"kls-fusion allan {args.bag}")
+        for line in report.summary_lines():
+            print("  " + line)
+        if args.out:
+            paths = write_outputs(report, args.out, source=f"{args.bag} --topic {args.topic}")
+            print(f"written: {', '.join(str(p) for p in paths.values())}")
     return 0

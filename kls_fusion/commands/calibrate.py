@@ -59,22 +59,30 @@ def write_fragment(path: str | Path, result: Any, cfg: Any, *, source: str = "")
     returns the fragment."""
     import yaml
 
+    from kls_fusion.io.output_folder import check_file_target, write_text_atomic
+
     fragment = result.to_config_fragment(cfg.imu)
     header = [f"# kls-fusion calibrate {source}".rstrip(), "# estimates (1-sigma):"]
     header += [f"#   {line}" for line in result.summary_lines()]
     header.append(f"#   rotation axis in imu: {', '.join(f'{v:.6f}' for v in result.axis_imu)}")
     text = "\n".join(header) + "\n" + yaml.safe_dump(fragment, sort_keys=False)
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
-    Path(path).write_text(text)
+    check_file_target(path)
+    write_text_atomic(path, text)
     return fragment
 
 
 def run(args: argparse.Namespace) -> int:
     from kls_fusion.config import load_config
     from kls_fusion.geometry.earth import OMEGA_EARTH
+    from kls_fusion.errors import OutputError
+    from kls_fusion.io.output_folder import check_file_target
     from kls_fusion.io.sensor_data import load_sensor_data
 
     cfg = load_config(args.config)
+    if args.out:  # before the recording is read: a wrong --out is told at once
+        check_file_target(args.out)
+        if Path(args.out).exists() and not getattr(args, "overwrite", False):
+            raise OutputError(f"--out {args.out} exists; pass --overwrite to replace it or choose another file")
     data = load_sensor_data(args.bag, cfg)
     for w in data.warnings:
         print(f"note: {w}", file=sys.stderr)

@@ -4,6 +4,7 @@ Prints the evaluation of the GNSS/IMU-only cloud (step 3) and of the final holis
 (step 6) next to the paper's figures, and where the report is.  Everything lands in --out:
 ``sim/`` (the dataset), ``run/`` (the processing outputs and report.html),
 ``eval_gnss_imu/`` and ``eval_final/`` (tables, coloured clouds, plots), ``demo.json``.
+A folder holding an earlier demo is refused unless ``--overwrite``.
 """
 from __future__ import annotations
 
@@ -63,6 +64,17 @@ def format_rows(platform: str, rows: list[dict[str, Any]]) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
+    from kls_fusion.io.output_folder import claim_folder, write_text_atomic
+
+    out = Path(args.out)
+    with claim_folder(out, DEMO_OUTPUTS, overwrite=getattr(args, "overwrite", False)):
+        return _demo(args, out, write_text_atomic)
+
+
+DEMO_OUTPUTS = ("sim", "run", "eval_gnss_imu", "eval_final", "demo.json")
+
+
+def _demo(args: argparse.Namespace, out: Path, write_text_atomic: Any) -> int:
     from kls_fusion.commands.evaluate import evaluate_files, prepare_reference, viewpoints_of
     from kls_fusion.config import load_config
     from kls_fusion.evaluation.step_comparison import compare_steps, format_comparison
@@ -70,7 +82,6 @@ def run(args: argparse.Namespace) -> int:
     from kls_fusion.pipeline.process import process
     from kls_fusion.sim.dataset import SimSettings, simulate
 
-    out = Path(args.out)
     t0 = time.perf_counter()
     sim_dir = out / "sim"
     print(f"[demo] simulating {args.platform} for {args.duration:.0f} s -> {sim_dir}", file=sys.stderr)
@@ -98,7 +109,7 @@ def run(args: argparse.Namespace) -> int:
     comparison = compare_steps(evals["eval_final"], evals["eval_gnss_imu"])
     summary = {"platform": args.platform, "duration_s": args.duration, "rows": rows, "step_comparison": comparison,
                "seconds": {"simulate": t_sim, "process": t_proc, "evaluate": t_eval}}
-    (out / "demo.json").write_text(json.dumps(summary, indent=2))
+    write_text_atomic(out / "demo.json", json.dumps(summary, indent=2))
     print(table)
     print("\n" + format_comparison(comparison))
     print(f"\nsimulate {t_sim:.0f} s, process {t_proc:.0f} s, evaluate {t_eval:.0f} s")

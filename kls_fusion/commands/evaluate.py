@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 
 from kls_fusion.errors import ConfigError, DataError
+from kls_fusion.io.output_folder import claim_folder, write_text_atomic
 
 
 def _check_args(args: argparse.Namespace) -> None:
@@ -362,7 +363,7 @@ def evaluate_files(
         if traj_eval is not None:
             plots.plot_trajectory_errors(out_dir / "trajectory_errors.png", traj_eval.errors)
         report["outputs"] = sorted([p.name for p in out_dir.iterdir()] + ["evaluation.json"])
-        (out_dir / "evaluation.json").write_text(json.dumps(_clean(report), indent=2, default=_json_default))
+        write_text_atomic(out_dir / "evaluation.json", json.dumps(_clean(report), indent=2, default=_json_default))
     return report
 
 
@@ -430,26 +431,38 @@ def _precision_and_copy(cloud: Path, path: Path, own_planes: Any, max_distance: 
             plot_xyz.append(part.xyz[pick])
             plot_d.append(primary.distances[sl][pick])
             start += n
-    finally:
+    except BaseException:
         if writer is not None:
-            writer.close()
+            writer.abort()  # no half-written cloud_distances.laz
+        raise
+    if writer is not None:
+        writer.close()
     return np.concatenate(prec), np.concatenate(plot_xyz), np.concatenate(plot_d)
 
 
+EVALUATE_OUTPUTS = ("evaluation.json", "cloud_distances.laz", "distances_top.png", "distances_histogram.png",
+                    "trajectory_errors.png")
+
+
 def run(args: argparse.Namespace) -> int:
-    """CLI entry point: print the tables, write outputs to --out."""
+    """CLI entry point: print the tables, write outputs to --out (a folder holding an earlier
+    evaluation is refused unless --overwrite)."""
+    from contextlib import nullcontext
+
     _check_args(args)
-    report = evaluate_files(
-        args.cloud,
-        args.reference,
-        voxel=args.voxel,
-        min_points=args.min_points,
-        max_distance=args.max_distance,
-        mesh=getattr(args, "mesh", None),
-        trajectory=args.trajectory,
-        truth=args.truth,
-        out=args.out,
-    )
+    lock = claim_folder(args.out, EVALUATE_OUTPUTS, overwrite=getattr(args, "overwrite", False)) if args.out else None
+    with lock if lock is not None else nullcontext():
+        report = evaluate_files(
+            args.cloud,
+            args.reference,
+            voxel=args.voxel,
+            min_points=args.min_points,
+            max_distance=args.max_distance,
+            mesh=getattr(args, "mesh", None),
+            trajectory=args.trajectory,
+            truth=args.truth,
+            out=args.out,
+        )
     print(report["text"])
     if args.out:
         print(f"\nwrote {Path(args.out) / 'evaluation.json'} and figures")

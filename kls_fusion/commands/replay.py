@@ -12,6 +12,10 @@ and reordering are replayed), and writes
   does not depend on what else runs on the machine), the engine's final health, the map
   origin;
 * ``DIR/config.yaml``: the effective configuration.
+
+The folder is locked while the replay runs; one holding an earlier replay's outputs is refused
+unless ``--overwrite``.  trajectory.tum is written as ``trajectory.tum.partial`` and renamed at
+the end, replay.json last.
 """
 from __future__ import annotations
 
@@ -19,6 +23,7 @@ import argparse
 import json
 import time
 from array import array
+from contextlib import ExitStack
 from pathlib import Path
 from typing import Any
 
@@ -41,6 +46,7 @@ class _TumWriter:
     """Streams poses as TUM lines (t with ns resolution, same format as kls_fusion.io.tum)."""
 
     def __init__(self, path: Path) -> None:
+        self.path = path
         self.fh = open(path, "w")
         self.fh.write("# timestamp tx ty tz qx qy qz qw\n")
         self.n = 0
@@ -54,10 +60,22 @@ class _TumWriter:
         self.fh.close()
 
 
-def replay_bag(bag: str | Path, cfg: Config, out_dir: str | Path, *, chunk: int = 5000) -> dict[str, Any]:
+REPLAY_OUTPUTS = ("trajectory.tum", "replay.json", "config.yaml")
+
+
+def replay_bag(bag: str | Path, cfg: Config, out_dir: str | Path, *, chunk: int = 5000,
+               overwrite: bool = False) -> dict[str, Any]:
     """Run the engine over ``bag``; write the outputs into ``out_dir``; return the report."""
     from kls_fusion.config import dump_config
     from kls_fusion.io.bags import BagReader
+    from kls_fusion.io.output_folder import (
+        atomic_output,
+        claim_folder,
+        commit,
+        partial_path,
+        remove_path_quietly,
+        write_text_atomic,
+    )
     from kls_fusion.live.engine import LiveEngine
     from msg_adapters.joint_state import frame_angles_from_msgs
     from msg_adapters.navsatfix import gnss_from_msgs
@@ -74,15 +92,18 @@ def replay_bag(bag: str | Path, cfg: Config, out_dir: str | Path, *, chunk: int 
     first_log: list[int] = []
     last_log = [0]
 
-    with BagReader(bag) as reader:
+    with ExitStack() as stack, BagReader(bag) as reader:
         reader.require(tp.imu, "sensor_msgs/msg/Imu")
         reader.require(tp.gnss, "sensor_msgs/msg/NavSatFix")
         names = [tp.imu, tp.gnss] + ([tp.frame_angle] if tp.frame_angle in reader.topics else [])
         # the bag opened and holds the topics: only now is anything written
-        out.mkdir(parents=True, exist_ok=True)
-        dump_config(cfg, out / "config.yaml")
+        lock = claim_folder(out, REPLAY_OUTPUTS, overwrite=overwrite)
+        stack.callback(lock.release)
+        with atomic_output(out / "config.yaml") as tmp:
+            dump_config(cfg, tmp)
         engine = LiveEngine(cfg, auto_update=False)
-        tum = _TumWriter(out / "trajectory.tum")
+        tum = _TumWriter(partial_path(out / "trajectory.tum"))
+        stack.callback(lambda: tum.fh.closed or (tum.close(), remove_path_quietly(tum.path)))
 
         def feed(buf: list[tuple[str, int, Any]]) -> None:
             if not buf:
@@ -133,29 +154,37 @@ def replay_bag(bag: str | Path, cfg: Config, out_dir: str | Path, *, chunk: int 
                 feed(buf)
                 buf = []
         feed(buf)
-    tum.close()
+        tum.close()
+        commit(tum.path, out / "trajectory.tum")
+        report = _report(bag, engine, tum.n, per_imu, keyframes, engine_s[0], wall0, cpu0, first_log, last_log[0])
+        write_text_atomic(out / "replay.json", json.dumps(report, indent=2, default=str))
+    return report
+
+
+def _report(bag: str | Path, engine: Any, poses: int, per_imu: array, keyframes: list[Any], engine_s: float,
+            wall0: float, cpu0: float, first_log: list[int], last_log: int) -> dict[str, Any]:
+    """replay.json's content (see the module doc)."""
     wall = time.perf_counter() - wall0
     cpu = time.process_time() - cpu0
-    duration = (last_log[0] - first_log[0]) / NS if first_log else 0.0
+    duration = (last_log - first_log[0]) / NS if first_log else 0.0
     upd = np.array([k.duration_s for k in keyframes])
     upd_gnss = np.array([k.duration_s for k in keyframes if k.gnss])
     report = {
         "bag": str(bag),
         "duration_s": duration,
         "wall_s": wall,
-        "engine_wall_s": engine_s[0],
+        "engine_wall_s": engine_s,
         "throughput_x_realtime": duration / wall if wall > 0 else float("inf"),
         "cpu_s": cpu,
         "cpu_throughput_x_realtime": duration / cpu if cpu > 0 else float("inf"),
-        "engine_throughput_x_realtime": duration / engine_s[0] if engine_s[0] > 0 else float("inf"),
-        "poses": tum.n,
+        "engine_throughput_x_realtime": duration / engine_s if engine_s > 0 else float("inf"),
+        "poses": poses,
         "imu_message": _stats(np.frombuffer(per_imu, dtype=float)),
         "smoother_update": _stats(upd),
         "smoother_update_gnss_epoch": _stats(upd_gnss),
         "origin_lla": None if engine.origin_lla is None else [float(x) for x in engine.origin_lla],
         "health": {k: (float(v) if isinstance(v, (np.floating, float)) else v) for k, v in engine.health().items()},
     }
-    (out / "replay.json").write_text(json.dumps(report, indent=2, default=str))
     return report
 
 
@@ -163,7 +192,7 @@ def run(args: argparse.Namespace) -> int:
     from kls_fusion.config import load_config
 
     cfg = load_config(args.config)
-    rep = replay_bag(args.bag, cfg, args.out)
+    rep = replay_bag(args.bag, cfg, args.out, overwrite=getattr(args, "overwrite", False))
     im, up = rep["imu_message"], rep["smoother_update_gnss_epoch"]
     print(f"replayed {rep['duration_s']:.1f} s in {rep['wall_s']:.1f} s ({rep['throughput_x_realtime']:.1f}x real time), "
           f"{rep['poses']} poses -> {Path(args.out) / 'trajectory.tum'}")

@@ -5,7 +5,9 @@ import argparse
 
 
 def run(args: argparse.Namespace) -> int:
-    """Simulate ``--platform`` for ``--duration`` s (default: the full run) into ``--out``."""
+    """Simulate ``--platform`` for ``--duration`` s (default: the full run) into ``--out`` (locked while
+    it is written; a folder that holds a dataset already is refused by :func:`simulate`)."""
+    from kls_fusion.io.output_folder import lock_folder, make_folder
     from kls_fusion.sim.dataset import SimSettings, simulate
 
     kwargs: dict[str, object] = {
@@ -31,8 +33,10 @@ def run(args: argparse.Namespace) -> int:
             print(f"  {pct:3d} %", flush=True)
         last[0] = pct
 
+    folder = make_folder(args.out)
     print(f"simulating {settings.platform} (seed {settings.seed}) into {args.out} ...", flush=True)
-    res = simulate(settings, args.out, progress=progress)
+    with lock_folder(folder):
+        res = simulate(settings, folder, progress=progress)
     counts = ", ".join(f"{k} {v}" for k, v in res.message_counts.items())
     print(f"  {res.duration_s:.1f} s simulated in {res.wall_time_s:.1f} s wall time")
     print(f"  messages: {counts}")

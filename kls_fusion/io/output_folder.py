@@ -114,9 +114,10 @@ class FolderLock:
         self.folder = folder
         self.fd = fd
         self.info = info
+        self._pid = os.getpid()  # a forked child closed its copy of fd already: it must not touch the number
 
     def release(self) -> None:
-        if self.fd < 0:
+        if self.fd < 0 or os.getpid() != self._pid:
             return
         _HELD.discard(self.fd)
         try:
@@ -125,6 +126,9 @@ class FolderLock:
         except OSError:
             pass
         self.fd = -1
+
+    def __del__(self) -> None:  # a lock dropped without release() ends with its object
+        self.release()
 
     def __enter__(self) -> FolderLock:
         return self

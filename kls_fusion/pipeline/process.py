@@ -13,6 +13,7 @@ import sys
 import time
 import warnings
 from collections.abc import Callable
+from contextlib import closing
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -269,11 +270,12 @@ def step_features(run: Run, traj_res: Any, name: str = "features") -> Any:
                     if np.count_nonzero(inside) >= cfg.lidar.feature_min_points:
                         yield sid, scan.select(inside)
 
-            for n_used, feats in ordered_map(_segment_features, segment_scans(), (traj, mount, cfg.lidar),
-                                             cfg.lidar.workers):
-                n_points += n_used
-                if len(feats):
-                    parts.append(feats)
+            with closing(ordered_map(_segment_features, segment_scans(), (traj, mount, cfg.lidar),
+                                     cfg.lidar.workers)) as results:  # an interrupt stops the pool at once
+                for n_used, feats in results:
+                    n_points += n_used
+                    if len(feats):
+                        parts.append(feats)
         for w in scans.warnings:
             run.warn(w)
         features = PlaneFeatures.concat(parts) if parts else PlaneFeatures.empty()
@@ -364,15 +366,15 @@ def step_cloud(run: Run, res: Any, name: str = "cloud.laz") -> Path:
             if group:
                 yield group
 
-        for xyz, t_ns, intensity, rotation_id in ordered_map(_georeference_batch, batches(), context,
-                                                             cfg.lidar.workers):
-            if len(xyz) == 0:
-                continue
-            writer.write(xyz, t_ns=t_ns, intensity=intensity, rotation_id=rotation_id)
-            pick = slice((-n) % every, None, every)
-            sample_xyz.append(xyz[pick])
-            sample_t.append(t_ns[pick])
-            n += len(xyz)
+        with closing(ordered_map(_georeference_batch, batches(), context, cfg.lidar.workers)) as results:
+            for xyz, t_ns, intensity, rotation_id in results:
+                if len(xyz) == 0:
+                    continue
+                writer.write(xyz, t_ns=t_ns, intensity=intensity, rotation_id=rotation_id)
+                pick = slice((-n) % every, None, every)
+                sample_xyz.append(xyz[pick])
+                sample_t.append(t_ns[pick])
+                n += len(xyz)
     if sample_xyz:
         run.results["cloud_sample"] = (np.concatenate(sample_xyz), np.concatenate(sample_t))
     run.report.setdefault("cloud", {})[name] = {"points": n, "crs": crs.describe(),
