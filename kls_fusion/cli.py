@@ -121,7 +121,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _show_warning(message: Warning | str, category: type[Warning], filename: str, lineno: int,
                   file: TextIO | None = None, line: str | None = None) -> None:
-    print(textwrap.fill(f"kls-fusion: warning: {message}", width=100), file=sys.stderr)
+    print(textwrap.fill(f"kls-fusion: warning: {message}", width=100, break_on_hyphens=False,
+                        break_long_words=False), file=sys.stderr)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -138,7 +139,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KlsError as exc:
         if args.debug:
             raise
-        print(textwrap.fill(f"kls-fusion {args.command}: error: {exc}", width=100), file=sys.stderr)
+        print(textwrap.fill(f"kls-fusion {args.command}: error: {exc}", width=100, break_on_hyphens=False,
+                            break_long_words=False), file=sys.stderr)  # paths stay whole
         return exc.exit_code
     except KeyboardInterrupt:
         print(f"kls-fusion {args.command}: interrupted", file=sys.stderr)
