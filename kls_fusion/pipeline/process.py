@@ -12,8 +12,8 @@ import pickle
 import sys
 import time
 import warnings
-from collections.abc import Callable
-from contextlib import closing
+from collections.abc import Callable, Iterator
+from contextlib import closing, contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -650,7 +650,8 @@ def process(bag: str | Path, cfg: Config, out: str | Path, *, until: str = "clou
     try:
         _process_steps(run, gnss_imu_cloud, evaluate)
     except BaseException as exc:
-        stopped = _stopped(run, exc)
+        with _signals_deferred():  # a second Ctrl-C waits until the status is recorded
+            stopped = _stopped(run, exc)
         if stopped is exc:
             raise
         raise stopped from exc
@@ -726,7 +727,7 @@ def _stopped(run: Run, exc: BaseException) -> BaseException:
     if isinstance(exc, OSError):
         raised = output_error(exc, exc.filename or ws.out)
     status = "interrupted" if interrupted else "failed"
-    error = (str(exc) or "SIGINT") if interrupted else (str(raised) or type(raised).__name__)
+    error = f"interrupted by {str(exc) or 'SIGINT (Ctrl-C)'}" if interrupted else (str(raised) or type(raised).__name__)
     run.report["reused_steps"] = ws.reused
     run.report["warnings"] = run.warnings
     run.report.setdefault("timings_s", dict(ws.timings))
@@ -737,6 +738,27 @@ def _stopped(run: Run, exc: BaseException) -> BaseException:
     if interrupted or isinstance(raised, KlsError):
         run.log(f"kls-fusion process: {ws.stopped_message(status)}")
     return raised
+
+
+@contextmanager
+def _signals_deferred() -> Iterator[None]:
+    """SIGINT and SIGTERM are held back while the block runs (then raised as KeyboardInterrupt)."""
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    pending: list[int] = []
+    held = (signal.SIGINT, signal.SIGTERM)
+    previous = [signal.signal(sig, lambda signum, frame: pending.append(signum)) for sig in held]
+    try:
+        yield
+    finally:
+        for sig, handler in zip(held, previous):
+            signal.signal(sig, handler)
+    if pending:
+        raise KeyboardInterrupt(signal.Signals(pending[0]).name)
 
 
 def _terminate_as_interrupt() -> Callable[[], None]:

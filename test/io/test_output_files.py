@@ -152,7 +152,7 @@ def test_the_lock_is_exclusive_names_the_holder_and_dies_with_it(tmp_path: Path)
     # a killed holder leaves no stale lock
     holder = subprocess.Popen([sys.executable, "-c",
                                "import sys, time; from kls_fusion.io.output_folder import lock_folder; "
-                               "lock_folder(sys.argv[1]); print('locked', flush=True); time.sleep(60)",
+                               "lock = lock_folder(sys.argv[1]); print('locked', flush=True); time.sleep(60)",
                                str(tmp_path)], stdout=subprocess.PIPE, text=True)
     assert holder.stdout is not None and holder.stdout.readline().strip() == "locked"
     with pytest.raises(OutputError, match=f"pid {holder.pid}"):
