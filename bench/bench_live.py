@@ -193,7 +193,7 @@ def evaluate(data: Path, cfg: object, out: Path) -> list[tuple[str, str, str]]:
     from kls_fusion.live.feed import pose_errors
 
     with RssSampler() as rss, KeyframeTap() as records:
-        rep = replay_bag(data / "bag", cfg, out)  # type: ignore[arg-type]
+        rep = replay_bag(data / "bag", cfg, out, overwrite=True)  # type: ignore[arg-type]
     peak, growth = rss.growth()
     cpu_gnss = np.array([r.cpu_s for r in records if r.gnss]) * 1e3
     est = read_tum(out / "trajectory.tum")
