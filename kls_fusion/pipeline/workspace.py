@@ -113,7 +113,7 @@ def read_report(out: Path) -> dict[str, Any] | None:
 def describe_run(run: dict[str, Any]) -> str:
     """'complete run of bag B (pid ... started ...)' from a report's 'run' section."""
     if not run:
-        return "a run"
+        return "run (report.json without its details)"
     status = run.get("status", "?")
     if status == "running":
         status = "unfinished (killed?)"

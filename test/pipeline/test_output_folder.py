@@ -28,6 +28,8 @@ from kls_fusion.io.clouds import read_cloud, read_cloud_info
 from kls_fusion.io.output_folder import LOCK_NAME
 from kls_fusion.pipeline.process import process
 
+pytestmark = pytest.mark.slow  # whole simulate -> process chains
+
 ROOT = Path(__file__).resolve().parents[2]
 QUIET = {"log": lambda s: None}
 
