@@ -73,8 +73,8 @@ def write_fragment(path: str | Path, result: Any, cfg: Any, *, source: str = "")
 
 def run(args: argparse.Namespace) -> int:
     from kls_fusion.config import load_config
-    from kls_fusion.geometry.earth import OMEGA_EARTH
     from kls_fusion.errors import OutputError
+    from kls_fusion.geometry.earth import OMEGA_EARTH
     from kls_fusion.io.output_folder import check_file_target
     from kls_fusion.io.sensor_data import load_sensor_data
 

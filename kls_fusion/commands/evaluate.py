@@ -362,7 +362,8 @@ def evaluate_files(
         plots.plot_distance_histogram(out_dir / "distances_histogram.png", hist)
         if traj_eval is not None:
             plots.plot_trajectory_errors(out_dir / "trajectory_errors.png", traj_eval.errors)
-        report["outputs"] = sorted([p.name for p in out_dir.iterdir()] + ["evaluation.json"])
+        written = {p.name for p in out_dir.iterdir() if p.name in EVALUATE_OUTPUTS}
+        report["outputs"] = sorted(written | {"evaluation.json"})
         write_text_atomic(out_dir / "evaluation.json", json.dumps(_clean(report), indent=2, default=_json_default))
     return report
 

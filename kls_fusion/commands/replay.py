@@ -103,7 +103,13 @@ def replay_bag(bag: str | Path, cfg: Config, out_dir: str | Path, *, chunk: int 
             dump_config(cfg, tmp)
         engine = LiveEngine(cfg, auto_update=False)
         tum = _TumWriter(partial_path(out / "trajectory.tum"))
-        stack.callback(lambda: tum.fh.closed or (tum.close(), remove_path_quietly(tum.path)))
+
+        def discard() -> None:  # left by an error or an interrupt: no trajectory.tum, no partial file
+            if not tum.fh.closed:
+                tum.close()
+                remove_path_quietly(tum.path)
+
+        stack.callback(discard)
 
         def feed(buf: list[tuple[str, int, Any]]) -> None:
             if not buf:

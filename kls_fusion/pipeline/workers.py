@@ -16,8 +16,9 @@ import signal
 import sys
 import warnings
 from collections import deque
+from collections.abc import Callable, Generator, Iterable
 from concurrent.futures import Future, ProcessPoolExecutor
-from typing import Any, Callable, Iterable, Iterator
+from typing import Any
 
 _CONTEXT: Any = None  # set in the parent before the pool forks; read by the workers
 
@@ -53,7 +54,8 @@ def can_fork() -> bool:
     return "fork" in mp.get_all_start_methods()
 
 
-def ordered_map(fn: Callable[[Any, Any], Any], items: Iterable[Any], context: Any, workers: int) -> Iterator[Any]:
+def ordered_map(fn: Callable[[Any, Any], Any], items: Iterable[Any], context: Any,
+                workers: int) -> Generator[Any, None, None]:
     """fn(context, item) for each item, in order; fn must be a module-level function."""
     global _CONTEXT
     if workers <= 1 or not can_fork():

@@ -24,7 +24,7 @@ import pytest
 from kls_fusion.cli import main
 from kls_fusion.config import load_config, replace
 from kls_fusion.errors import ConfigError, OutputError
-from kls_fusion.io.clouds import read_cloud, read_cloud_info
+from kls_fusion.io.clouds import read_cloud
 from kls_fusion.io.output_folder import LOCK_NAME
 from kls_fusion.pipeline.process import process
 
@@ -162,7 +162,7 @@ def test_sigkill_leaves_no_cloud_and_no_lock_and_a_second_run_is_refused_meanwhi
     held = Held(dataset, out, tmp_path)
     # a second process into the same folder while the first writes it: refused at once, naming it
     second = subprocess.run([sys.executable, "-m", "kls_fusion", *_args(dataset, out, "--resume")], cwd=ROOT,
-                            capture_output=True, text=True, timeout=120)
+                            capture_output=True, text=True, timeout=120, check=False)
     assert second.returncode == 4, second.stderr
     text = " ".join(second.stderr.split())
     assert f"is being written by another run: pid {held.proc.pid} on" in text and "started" in text
