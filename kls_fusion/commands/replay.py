@@ -20,6 +20,10 @@ failed check raises :class:`~kls_fusion.errors.QualityError` (exit 3) after ever
 written; a bag without GNSS or IMU messages is a :class:`~kls_fusion.errors.DataError`
 (exit 1) before anything is written.  The engine's warnings (time jumps, clock
 disagreement) go to stderr as they happen.
+
+The folder is locked while the replay runs; one holding an earlier replay's outputs is refused
+unless ``--overwrite``.  trajectory.tum is written as ``trajectory.tum.partial`` and renamed at
+the end, replay.json last.
 """
 from __future__ import annotations
 
@@ -28,6 +32,7 @@ import json
 import sys
 import time
 from array import array
+from contextlib import ExitStack
 from pathlib import Path
 from typing import Any
 
@@ -50,6 +55,7 @@ class _TumWriter:
     """Streams poses as TUM lines (t with ns resolution, same format as kls_fusion.io.tum)."""
 
     def __init__(self, path: Path) -> None:
+        self.path = path
         self.fh = open(path, "w")
         self.fh.write("# timestamp tx ty tz qx qy qz qw\n")
         self.n = 0
@@ -105,16 +111,27 @@ def replay_checks(engine: Any, n_poses: int) -> list[Any]:
     return checks
 
 
+REPLAY_OUTPUTS = ("trajectory.tum", "replay.json", "config.yaml")
+
+
 def replay_bag(bag: str | Path, cfg: Config, out_dir: str | Path, *, chunk: int = 5000,
-               check: bool = True) -> dict[str, Any]:
+               check: bool = True, overwrite: bool = False) -> dict[str, Any]:
     """Run the engine over ``bag``; write the outputs into ``out_dir``; return the report.
 
     ``check``: raise :class:`~kls_fusion.errors.QualityError` (after writing) when a quality
-    check fails."""
+    check fails; ``overwrite``: replace an earlier replay's outputs in ``out_dir``."""
     from kls_fusion.config import dump_config
     from kls_fusion.errors import DataError, QualityError
     from kls_fusion.evaluation.quality import FAIL, verdict
     from kls_fusion.io.bags import BagReader
+    from kls_fusion.io.output_folder import (
+        atomic_output,
+        claim_folder,
+        commit,
+        partial_path,
+        remove_path_quietly,
+        write_text_atomic,
+    )
     from kls_fusion.live.engine import LiveEngine
     from msg_adapters.joint_state import frame_angles_from_msgs
     from msg_adapters.navsatfix import gnss_from_msgs
@@ -132,7 +149,7 @@ def replay_bag(bag: str | Path, cfg: Config, out_dir: str | Path, *, chunk: int 
     events: list[str] = []
     last_log = [0]
 
-    with BagReader(bag) as reader:
+    with ExitStack() as stack, BagReader(bag) as reader:
         imu_info = reader.require(tp.imu, "sensor_msgs/msg/Imu")
         gnss_info = reader.require(tp.gnss, "sensor_msgs/msg/NavSatFix")
         for topic, info in ((tp.imu, imu_info), (tp.gnss, gnss_info)):
@@ -141,10 +158,19 @@ def replay_bag(bag: str | Path, cfg: Config, out_dir: str | Path, *, chunk: int 
                                 "(check topics.imu / topics.gnss in the config)")
         names = [tp.imu, tp.gnss] + ([tp.frame_angle] if tp.frame_angle in reader.topics else [])
         # the bag opened and holds the topics: only now is anything written
-        out.mkdir(parents=True, exist_ok=True)
-        dump_config(cfg, out / "config.yaml")
+        lock = claim_folder(out, REPLAY_OUTPUTS, overwrite=overwrite)
+        stack.callback(lock.release)
+        with atomic_output(out / "config.yaml") as tmp:
+            dump_config(cfg, tmp)
         engine = LiveEngine(cfg, auto_update=False)
-        tum = _TumWriter(out / "trajectory.tum")
+        tum = _TumWriter(partial_path(out / "trajectory.tum"))
+
+        def discard() -> None:  # left by an error or an interrupt: no trajectory.tum, no partial file
+            if not tum.fh.closed:
+                tum.close()
+                remove_path_quietly(tum.path)
+
+        stack.callback(discard)
 
         def feed(buf: list[tuple[str, int, Any]]) -> None:
             if not buf:
@@ -199,22 +225,39 @@ def replay_bag(bag: str | Path, cfg: Config, out_dir: str | Path, *, chunk: int 
                 feed(buf)
                 buf = []
         feed(buf)
-    tum.close()
+        tum.close()
+        commit(tum.path, out / "trajectory.tum")
+        report = _report(bag, engine, tum.n, per_imu, keyframes, engine_s[0], wall0, cpu0, first_log, last_log[0],
+                         events)
+        checks = replay_checks(engine, tum.n)
+        report["checks"] = [c.to_dict() for c in checks]
+        report["quality"] = verdict(checks)
+        write_text_atomic(out / "replay.json", json.dumps(report, indent=2, default=str))
+    failed = [c for c in checks if c.status == FAIL]
+    if check and failed:
+        raise QualityError("; ".join(f"{c.name}: {c.reason}" for c in failed)
+                           + f" ({tum.n} poses in {out / 'trajectory.tum'}, report in {out / 'replay.json'})")
+    return report
+
+
+def _report(bag: str | Path, engine: Any, poses: int, per_imu: array, keyframes: list[Any], engine_s: float,
+            wall0: float, cpu0: float, first_log: list[int], last_log: int, events: list[str]) -> dict[str, Any]:
+    """replay.json's content (see the module doc)."""
     wall = time.perf_counter() - wall0
     cpu = time.process_time() - cpu0
-    duration = (last_log[0] - first_log[0]) / NS if first_log else 0.0
+    duration = (last_log - first_log[0]) / NS if first_log else 0.0
     upd = np.array([k.duration_s for k in keyframes])
     upd_gnss = np.array([k.duration_s for k in keyframes if k.gnss])
     report = {
         "bag": str(bag),
         "duration_s": duration,
         "wall_s": wall,
-        "engine_wall_s": engine_s[0],
+        "engine_wall_s": engine_s,
         "throughput_x_realtime": duration / wall if wall > 0 else float("inf"),
         "cpu_s": cpu,
         "cpu_throughput_x_realtime": duration / cpu if cpu > 0 else float("inf"),
-        "engine_throughput_x_realtime": duration / engine_s[0] if engine_s[0] > 0 else float("inf"),
-        "poses": tum.n,
+        "engine_throughput_x_realtime": duration / engine_s if engine_s > 0 else float("inf"),
+        "poses": poses,
         "imu_message": _stats(np.frombuffer(per_imu, dtype=float)),
         "smoother_update": _stats(upd),
         "smoother_update_gnss_epoch": _stats(upd_gnss),
@@ -224,14 +267,6 @@ def replay_bag(bag: str | Path, cfg: Config, out_dir: str | Path, *, chunk: int 
         "time_jumps": engine.time_jumps,
         "events": events,
     }
-    checks = replay_checks(engine, tum.n)
-    report["checks"] = [c.to_dict() for c in checks]
-    report["quality"] = verdict(checks)
-    (out / "replay.json").write_text(json.dumps(report, indent=2, default=str))
-    failed = [c for c in checks if c.status == FAIL]
-    if check and failed:
-        raise QualityError("; ".join(f"{c.name}: {c.reason}" for c in failed)
-                           + f" ({tum.n} poses in {out / 'trajectory.tum'}, report in {out / 'replay.json'})")
     return report
 
 
@@ -239,7 +274,7 @@ def run(args: argparse.Namespace) -> int:
     from kls_fusion.config import load_config
 
     cfg = load_config(args.config)
-    rep = replay_bag(args.bag, cfg, args.out)
+    rep = replay_bag(args.bag, cfg, args.out, overwrite=getattr(args, "overwrite", False))
     im, up = rep["imu_message"], rep["smoother_update_gnss_epoch"]
     print(f"replayed {rep['duration_s']:.1f} s in {rep['wall_s']:.1f} s ({rep['throughput_x_realtime']:.1f}x real time), "
           f"{rep['poses']} poses -> {Path(args.out) / 'trajectory.tum'}")
