@@ -113,8 +113,6 @@ GNSS_OUTSIDE_WARN = 0.05  # fraction of fixes whose residual lies outside their 
 GNSS_OUTSIDE_FAIL = 0.20
 AGREEMENT_WARN_SIGMA = 3.0  # RMS of the difference of two steps' trajectories in units of their combined 1-sigma
 AGREEMENT_FAIL_SIGMA = 5.0
-KF_REJECTED_WARN = 0.05  # fraction of the epochs the Kalman filter rejected by its innovation gate
-KF_REJECTED_FAIL = 0.20
 
 # residual groups of the step reports checked against RESIDUAL_*: what a large value means
 _GROUP_ADVICE = {
@@ -369,28 +367,6 @@ def agreement_check(name: str, first: str, second: str, what: str, difference: n
 
 
 # ------------------------------------------------------------------------ Kalman filter
-
-
-def kalman_checks(stats: Mapping[str, Any] | None) -> list[Check]:
-    """Step 2's filter statistics: the share of epochs its innovation gate rejected
-    (> :data:`KF_REJECTED_WARN` warns, > :data:`KF_REJECTED_FAIL` fails) and the epochs it had to
-    force in after a run of rejections (warn)."""
-    st = stats or {}
-    used = int(st.get("epochs_used_for_filter", 0) or 0)
-    if not used:
-        return []
-    out = []
-    rejected = int(st.get("epochs_rejected", 0) or 0)
-    out.append(_grade("kalman.gnss_rejected", rejected / used, KF_REJECTED_WARN, KF_REJECTED_FAIL,
-                      f"step 2 (Kalman/RTS): the innovation gate rejected {rejected} of {used} GNSS epochs "
-                      f"(NIS mean {float(st.get('nis_mean', float('nan'))):.2f}),",
-                      "the fixes do not fit the IMU's motion (lever arm, time offset, GNSS multipath, IMU noise model)",
-                      percent=True))
-    forced = int(st.get("epochs_forced", 0) or 0)
-    if forced:
-        out.append(Check("kalman.gnss_forced", WARN, f"step 2 (Kalman/RTS): {forced} GNSS epochs forced in after "
-                         "a run of rejections (the filter admitted it had lost the track)", forced, 0.0))
-    return out
 
 
 # ------------------------------------------------------------------------ folding

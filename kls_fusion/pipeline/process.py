@@ -681,7 +681,7 @@ def assemble_quality(run: Run, final: Any) -> dict[str, Any]:
     put into the report; with the run's key figures."""
     from kls_fusion.evaluation import quality as q
 
-    checks: list[Any] = q.kalman_checks(run.report.get("kalman", {}).get("stats"))
+    checks: list[Any] = []  # step 2 reports its own (report["kalman"]["stats"]["checks"], collected below)
     priors = q.calibration_priors(run.cfg)
     steps = _adjustment_steps(run)
     huber = [g for g, loss in (("gnss", run.cfg.gnss.robust_loss), ("plane", run.cfg.lidar.plane_robust_loss))

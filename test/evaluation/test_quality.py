@@ -174,18 +174,6 @@ def test_agreement_of_two_steps() -> None:
 # ------------------------------------------------------------------------ Kalman filter
 
 
-def test_kalman_rejections() -> None:
-    assert q.kalman_checks({"epochs_used_for_filter": 83, "epochs_rejected": 0})[0].status == q.PASS
-    checks = q.kalman_checks({"epochs_used_for_filter": 83, "epochs_rejected": 65, "epochs_forced": 9,
-                              "nis_mean": 9.6})
-    assert [c.status for c in checks] == [q.FAIL, q.WARN]
-    assert "65 of 83" in checks[0].reason and "9 GNSS epochs forced" in checks[1].reason
-    assert q.kalman_checks({}) == []
-
-
-# ------------------------------------------------------------------------ folding and the verdict
-
-
 def test_checks_of_other_parts_are_folded_in() -> None:
     theirs = q.Check("kalman.alignment", q.FAIL, "heading ambiguous").to_dict()
     report = {"kalman": {"stats": {"checks": [theirs, {"check": "x"}, {"check": "y", "status": "bad", "reason": "?"}]}},

@@ -57,7 +57,7 @@ def test_a_good_run_passes_with_a_quality_section(good: tuple[int, dict, Path]) 
     quality = report["quality"]
     assert quality["status"] in ("pass", "warn") and quality["counts"]["fail"] == 0
     checks = _statuses(report)
-    for name in ("kalman.gnss_rejected", "gnss_imu.convergence", "gnss_imu.residuals.gnss", "gnss_imu.prior.l_gnss",
+    for name in ("kalman.gnss_agreement", "gnss_imu.convergence", "gnss_imu.residuals.gnss", "gnss_imu.prior.l_gnss",
                  "gnss_imu.prior.imu_delay", "gnss_imu.gnss_covariance", "agreement.kalman_gnss_imu.position",
                  "gnss_imu.holdout"):
         assert checks[name] in ("pass", "warn"), name
@@ -144,7 +144,8 @@ def test_wrong_lever_arm_fails_with_exit_3_and_is_accepted_on_request(dataset: P
     assert "quality control failed" in err and "gnss_imu.prior.l_gnss" in err and "--accept-quality" in err
     checks = _statuses(report)
     assert report["quality"]["status"] == "fail" and checks["gnss_imu.prior.l_gnss"] == "fail"
-    assert checks["kalman.gnss_rejected"] == "fail"
+    # step 2 sees that the fixes do not fit the IMU's motion (a reset, its noise adaptation at the bound)
+    assert any(status != "pass" for name, status in checks.items() if name.startswith("kalman."))
     for name in TRAJECTORY_OUTPUTS:  # every output is written before the error
         assert (out / name).exists(), name
     rc, again = _process(dataset / "bag", path, out, "--resume", "--accept-quality")
