@@ -3,10 +3,17 @@
 ``simulate(settings, out_dir)`` writes::
 
     out_dir/bag/            rosbag2 (MCAP): /imu/data, /gnss/fix, /scanner/frame_angle, /scanner/points
-    out_dir/config.yaml     kls_fusion parameters ready for ``kls-fusion process`` (NOMINAL calibration)
+                            (the automotive platform: /imu/data and /gnss/fix only)
+    out_dir/config.yaml     kls_fusion parameters ready for ``kls-fusion process`` (NOMINAL calibration
+                            and datasheet noise in every variant)
     out_dir/truth/          trajectory.tum (imu, physical time), base_trajectory.tum, calibration.yaml,
                             biases.npz, frame_angle.npz, gnss.npz, scene.ply, scene_labels.npz,
                             reference.laz (static TLS-like scans), settings.yaml, [points.npz]
+                            (no frame_angle / scene / reference files without a head or scanner)
+
+``SimSettings.variant`` (:mod:`kls_fusion.sim.variants`): ``nominal`` (the default) or
+``random`` / ``random-tilt``: mounts, IMU delay, scale factors, noise level and GNSS error
+model drawn per seed; truth/calibration.yaml ``variant`` records what was drawn.
 
 The bag is written in time chunks (``chunk_s``, default 1 s of log time): trajectory
 evaluation, ray casting, message building and writing per chunk, so memory stays bounded
@@ -32,7 +39,8 @@ from typing import Any
 import numpy as np
 
 from kls_fusion.errors import ConfigError, DataError
-from kls_fusion.geometry.so3 import euler_zyx_to_matrix, matrix_to_quat
+from kls_fusion.geometry.so3 import euler_zyx_to_matrix, matrix_to_euler_zyx, matrix_to_quat
+from kls_fusion.geometry.so3 import log as so3_log
 from kls_fusion.sim.platforms import BaseTrajectory, build_base_trajectory, platform_spec
 from kls_fusion.sim.scene import CLASS_ALBEDO, RayCaster, Scene, SceneLayout, build_scene, scene_layout, write_scene
 from kls_fusion.sim.sensors import (
@@ -42,12 +50,14 @@ from kls_fusion.sim.sensors import (
     ImuErrorSpec,
     ScannerSpec,
     draw_gnss_errors,
+    draw_gnss_model_errors,
     draw_imu_errors,
     intensities,
     pulse_window,
     scanner_directions,
 )
 from kls_fusion.sim.trajectory import HeadProfile, TruthTrajectory, wrap_angle
+from kls_fusion.sim.variants import VARIANTS, Variation, axes_matrix, draw_variation
 
 SITE_ORIGIN_LLA = (48.1, 11.6, 520.0)
 START_TIME_NS = 1_718_179_200_000_000_000  # 2024-06-12T08:00:00Z
@@ -58,12 +68,20 @@ TOPICS = {
     "points": ("/scanner/points", "sensor_msgs/msg/PointCloud2"),
 }
 #: default GNSS events of the full runs (start s, length s); events after ``duration`` are dropped
-DEFAULT_OUTAGES = {"car": ((150.0, 30.0),), "bike": ((200.0, 30.0),), "foot": ((120.0, 30.0),)}
-DEFAULT_FLOATS = {"car": ((250.0, 25.0),), "bike": ((330.0, 25.0),), "foot": ((250.0, 20.0),)}
+DEFAULT_OUTAGES = {"car": ((150.0, 30.0),), "bike": ((200.0, 30.0),), "foot": ((120.0, 30.0),),
+                   "automotive": ((300.0, 20.0),)}
+DEFAULT_FLOATS = {"car": ((250.0, 25.0),), "bike": ((330.0, 25.0),), "foot": ((250.0, 20.0),), "automotive": ()}
 # design (nominal) mounting; the truth differs by a few mm / a few hundredths of a degree
 NOMINAL_L_GNSS = (0.10, 0.07, 0.32)
 NOMINAL_L_SCANNER = (-0.04, 0.03, 0.09)
 NOMINAL_R_AXIS_IMU = (0.035, -0.025, 0.0)
+# the automotive unit: the IMU under the centre console, the antenna on the roof; no head
+AUTOMOTIVE_L_GNSS = (-0.8, 0.0, 1.05)
+# an automotive-grade MEMS IMU's datasheet (gyro ARW 0.3 deg/sqrt(h), 10 deg/h instability)
+AUTOMOTIVE_IMU = ImuErrorSpec(gyro_noise_density=np.radians(0.3) / 60.0, accel_noise_density=0.1 / 60.0,
+                              gyro_bias_instability=np.radians(10.0) / 3600.0, accel_bias_instability=5.0e-4,
+                              gyro_turn_on_sigma=5.0e-3, accel_turn_on_sigma=0.05)
+AUTOMOTIVE_FIXED_MAX_SIGMA_H = 0.15  # m: the receiver's normal mode reports 5-10 cm
 _TIME_CONVENTIONS = ("relative_s", "relative_ns", "absolute_s")
 
 
@@ -77,15 +95,24 @@ class SimSettings:
     biases or scale factors; the delay is kept).  ``gnss_noise=False``: error-free GNSS fixes
     (the reported covariances, float status and outages as usual).  ``head_rotation=False``: the head stays
     at its initial angle.  ``save_point_truth``: truth/points.npz with the hit triangle
-    and true range of every point (for tests; large for long runs).
+    and true range of every point (for tests; large for long runs).  ``duration`` None: the
+    platform's default (automotive 480 s) or its whole route.  ``imu_rate_hz`` /
+    ``gnss_rate_hz`` None: the platform's (400 / 7 Hz; automotive 100 / 1 Hz).
+
+    Variants (:mod:`kls_fusion.sim.variants`): ``variant`` nominal | random | random-tilt;
+    ``noise_factor`` (IMU white noise over the datasheet's), ``gnss_model`` (rtk, white,
+    gauss_markov, multipath, float, mixed), ``gnss_tau_s``, ``axis_tilt_deg`` (IMU tilt against
+    the rotation axis), ``boresight_nominal_deg`` (the design's scanner boresight, e.g. a 90 deg
+    axis permutation) and ``imu_delay_s`` override the variant's choice (None: the variant's;
+    the nominal delay is 3 ms).
     """
 
     platform: str = "car"
     duration: float | None = None
     seed: int = 1
     scene_seed: int | None = None
-    imu_rate_hz: float = 400.0
-    gnss_rate_hz: float = 7.0
+    imu_rate_hz: float | None = None
+    gnss_rate_hz: float | None = None
     encoder_rate_hz: float = 100.0
     points_per_second: float = 600_000.0
     line_rate_hz: float = 120.0
@@ -94,7 +121,7 @@ class SimSettings:
     rotation_rate_deg_s: float = 150.0
     reversal_period_s: float = 15.0
     reversal_ramp_s: float = 0.8
-    imu_delay_s: float = 0.003
+    imu_delay_s: float | None = None
     imu_noise: bool = True
     gnss_noise: bool = True
     outages: tuple[tuple[float, float], ...] | None = None
@@ -117,9 +144,21 @@ class SimSettings:
     tum_rate_hz: float = 200.0
     site_origin_lla: tuple[float, float, float] = SITE_ORIGIN_LLA
     storage: str = "mcap"
+    variant: str = "nominal"
+    noise_factor: float | None = None
+    gnss_model: str | None = None
+    gnss_tau_s: float | None = None
+    axis_tilt_deg: float | None = None
+    boresight_nominal_deg: tuple[float, float, float] | None = None
 
     def __post_init__(self) -> None:
-        platform_spec(self.platform)
+        spec = platform_spec(self.platform)
+        if self.imu_rate_hz is None:
+            object.__setattr__(self, "imu_rate_hz", float(spec.imu_rate_hz))
+        if self.gnss_rate_hz is None:
+            object.__setattr__(self, "gnss_rate_hz", float(spec.gnss_rate_hz))
+        if self.variant not in VARIANTS:
+            raise ConfigError(f"simulate: variant must be one of {', '.join(VARIANTS)}, got {self.variant!r}")
         if self.time_convention not in _TIME_CONVENTIONS:
             raise ConfigError(f"simulate: time_convention must be one of {', '.join(_TIME_CONVENTIONS)}, "
                               f"got {self.time_convention!r}")
@@ -142,6 +181,9 @@ class TrueCalibration:
     l_gnss: antenna phase centre in imu axes; l_scanner, M_scanner: x_imu = M_s x_scanner +
     l_s; r_axis_imu: imu origin from the base origin (on the rotation axis) in imu axes
     (config ``extrinsics.l_base_imu``); boresight_rpy_deg: M_s = Rz(y) Ry(p) Rx(r).
+    axes: (3, 3) the nominal boresight (an axis permutation; None = identity): the scanner's
+    data come in its own axes, M_s = axes Exp(boresight_error), the beams as with the identity.
+    boresight_error_deg: (3,) that error's rotation vector in scanner axes (deg).
     """
 
     l_gnss: np.ndarray
@@ -150,6 +192,8 @@ class TrueCalibration:
     M_scanner: np.ndarray
     r_axis_imu: np.ndarray
     encoder_offset_deg: float = 0.0
+    axes: np.ndarray | None = None
+    boresight_error_deg: np.ndarray | None = None
 
 
 @dataclass(eq=False)
@@ -192,8 +236,62 @@ def _rng(seed: int, *tags: int) -> np.random.Generator:
     return np.random.default_rng(np.random.SeedSequence([int(seed), *tags]))
 
 
-def draw_calibration(seed: int) -> tuple[TrueCalibration, TrueCalibration]:
-    """(true, nominal) calibration of ``seed``: truth = nominal + a few mm, boresight a few 0.01 deg."""
+def draw_calibration(seed: int, variation: Variation | None = None, platform: str = "car"
+                     ) -> tuple[TrueCalibration, TrueCalibration]:
+    """(true, nominal) calibration of ``seed``.
+
+    Nominal variant: truth = nominal + a few mm, boresight a few 0.01 deg (after the nominal
+    axes).  Random variants (``variation.lever_fraction`` > 0): the errors are normal with
+    sigma = lever_fraction x the config's prior sigma (``extrinsics.l_gnss_sigma``,
+    ``l_scanner_sigma``, ``boresight_sigma_deg``), truncated at 2.5 sigma; the boresight error
+    is a right perturbation M_s = axes Exp(err) (the estimator's convention).
+    """
+    if variation is not None and variation.lever_fraction > 0:
+        return _draw_random_calibration(seed, variation, platform)
+    true, nominal = _draw_nominal_calibration(seed)
+    bore = np.zeros(3) if variation is None else np.asarray(variation.boresight_nominal_deg, dtype=float)
+    if platform == "automotive":
+        l_g = np.array(AUTOMOTIVE_L_GNSS)
+        true = dataclasses.replace(true, l_gnss=l_g + (true.l_gnss - nominal.l_gnss), r_axis_imu=np.zeros(3))
+        nominal = dataclasses.replace(nominal, l_gnss=l_g, r_axis_imu=np.zeros(3))
+    if np.any(bore != 0.0):
+        P = axes_matrix(bore)
+        M = P @ true.M_scanner
+        err = np.degrees(so3_log(true.M_scanner))
+        true = dataclasses.replace(true, M_scanner=M, boresight_rpy_deg=np.degrees(np.array(matrix_to_euler_zyx(M))),
+                                   axes=P, boresight_error_deg=err)
+        nominal = dataclasses.replace(nominal, M_scanner=P, boresight_rpy_deg=bore.copy(), axes=P,
+                                      boresight_error_deg=np.zeros(3))
+    return true, nominal
+
+
+def _draw_random_calibration(seed: int, variation: Variation, platform: str) -> tuple[TrueCalibration, TrueCalibration]:
+    from kls_fusion.config import ExtrinsicsConfig
+    from kls_fusion.geometry.so3 import exp as so3_exp
+    from kls_fusion.sim.sensors import truncated_normal
+
+    prior = ExtrinsicsConfig()
+    rng = _rng(seed, 11)
+    u = variation.lever_fraction
+    auto = platform == "automotive"
+    l_g_nom = np.array(AUTOMOTIVE_L_GNSS if auto else NOMINAL_L_GNSS, dtype=float)
+    l_s_nom = np.array(NOMINAL_L_SCANNER, dtype=float)
+    r_nom = np.zeros(3) if auto else np.array(NOMINAL_R_AXIS_IMU, dtype=float)
+    l_g = l_g_nom + truncated_normal(rng, 3) * u * prior.l_gnss_sigma
+    l_s = l_s_nom + truncated_normal(rng, 3) * u * prior.l_scanner_sigma
+    err_deg = truncated_normal(rng, 3) * u * prior.boresight_sigma_deg
+    r_true = r_nom if auto else r_nom + np.append(rng.uniform(-0.003, 0.003, 2), 0.0)
+    bore = np.asarray(variation.boresight_nominal_deg, dtype=float)
+    P = axes_matrix(bore)
+    M = P @ so3_exp(np.radians(err_deg))
+    true = TrueCalibration(l_gnss=l_g, l_scanner=l_s, boresight_rpy_deg=np.degrees(np.array(matrix_to_euler_zyx(M))),
+                           M_scanner=M, r_axis_imu=r_true, axes=P, boresight_error_deg=err_deg)
+    nominal = TrueCalibration(l_gnss=l_g_nom, l_scanner=l_s_nom, boresight_rpy_deg=bore.copy(), M_scanner=P,
+                              r_axis_imu=r_nom, axes=P, boresight_error_deg=np.zeros(3))
+    return true, nominal
+
+
+def _draw_nominal_calibration(seed: int) -> tuple[TrueCalibration, TrueCalibration]:
     rng = _rng(seed, 1)
 
     def mm_offsets() -> np.ndarray:
@@ -244,6 +342,18 @@ class SimRun:
     duration_s: float
     outages: list[tuple[float, float]]
     floats: list[tuple[float, float]]
+    variation: Variation | None = None
+    datasheet_imu: ImuErrorSpec | None = None  # the config's IMU (imu_spec: the data's, noise x factor)
+
+    @property
+    def lidar(self) -> bool:
+        """A scanner on the platform (points topic, scene, reference cloud)."""
+        return platform_spec(self.settings.platform).lidar
+
+    @property
+    def encoder(self) -> bool:
+        """An encoder topic in the bag."""
+        return platform_spec(self.settings.platform).rotating_head and self.settings.include_encoder_topic
 
 
 def prepare_run(settings: SimSettings, scene: Scene | None = None, *, build_mesh: bool = True) -> SimRun:
@@ -258,11 +368,16 @@ def prepare_run(settings: SimSettings, scene: Scene | None = None, *, build_mesh
     scene_seed = settings.seed if settings.scene_seed is None else settings.scene_seed
     if scene is not None and scene.seed != scene_seed:
         scene = None
-    if scene is None and build_mesh:
+    if scene is None and build_mesh and spec.lidar:
         scene = cached_scene(scene_seed)
     layout = scene.layout if scene is not None else scene_layout(scene_seed)
     base: BaseTrajectory = build_base_trajectory(spec, layout, settings.seed)
-    duration = base.t_end if settings.duration is None else float(settings.duration)
+    if settings.duration is not None:
+        duration = float(settings.duration)
+    elif spec.default_duration_s is not None:
+        duration = min(float(spec.default_duration_s), base.t_end)
+    else:
+        duration = base.t_end
     if duration > base.t_end + 1e-9:
         raise ConfigError(f"simulate: duration {duration:.1f} s exceeds the {settings.platform} run "
                           f"({base.t_end:.1f} s)")
@@ -274,28 +389,47 @@ def prepare_run(settings: SimSettings, scene: Scene | None = None, *, build_mesh
         theta0=float(rng.uniform(-np.pi, np.pi)),
         direction=1,
         first_reversal=settings.reversal_period_s,
-        enabled=settings.head_rotation,
+        enabled=settings.head_rotation and spec.rotating_head,
     )
-    true, nominal = draw_calibration(settings.seed)
+    auto = settings.platform == "automotive"
+    variation = draw_variation(settings, base.t_end, automotive=auto)
+    true, nominal = draw_calibration(settings.seed, variation, settings.platform)
     truth = TruthTrajectory(base=base, head=head, r_axis_imu=true.r_axis_imu,
-                            origin_lla=np.asarray(settings.site_origin_lla, dtype=float))
-    imu_spec = ImuErrorSpec(delay_s=settings.imu_delay_s, noise_free=not settings.imu_noise)
+                            origin_lla=np.asarray(settings.site_origin_lla, dtype=float),
+                            R_head_imu=variation.R_head_imu)
+    datasheet = dataclasses.replace(AUTOMOTIVE_IMU if auto else ImuErrorSpec(), delay_s=variation.imu_delay_s,
+                                    noise_free=not settings.imu_noise)
+    f = variation.noise_factor
+    imu_spec = datasheet if f == 1.0 else dataclasses.replace(
+        datasheet, gyro_noise_density=datasheet.gyro_noise_density * f,
+        accel_noise_density=datasheet.accel_noise_density * f)
+    imu_spec = dataclasses.replace(imu_spec, scale_sigma_ppm=variation.scale_sigma_ppm)
     imu_errors = draw_imu_errors(imu_spec, base.t_end, _rng(settings.seed, 2))
+    gm = variation.gnss
     gnss_spec = GnssSpec(rate_hz=settings.gnss_rate_hz, float_status=settings.float_status)
+    if auto:
+        gnss_spec = dataclasses.replace(gnss_spec, sigma_h=gm.sigma_h, sigma_v=gm.sigma_v)
     outages = _events(settings.outages, DEFAULT_OUTAGES[settings.platform], duration)
-    floats = _events(settings.float_periods, DEFAULT_FLOATS[settings.platform], duration)
+    default_floats = DEFAULT_FLOATS[settings.platform] if gm.kind == "rtk" else gm.floats
+    floats = _events(settings.float_periods, default_floats, duration)
     n_full = int(math.floor(base.t_end * settings.gnss_rate_hz)) + 1
     t_ns_full = np.round(np.arange(n_full) * (1e9 / settings.gnss_rate_hz)).astype(np.int64)
-    gnss_errors = draw_gnss_errors(gnss_spec, t_ns_full * 1e-9, floats, outages, _rng(settings.seed, 3))
+    if gm.kind == "rtk":
+        gnss_errors = draw_gnss_errors(gnss_spec, t_ns_full * 1e-9, floats, outages, _rng(settings.seed, 3))
+    else:
+        if settings.variant != "nominal":
+            gnss_spec = dataclasses.replace(gnss_spec, float_status=gm.float_status)
+        gnss_errors = draw_gnss_model_errors(gm, settings.gnss_rate_hz, t_ns_full * 1e-9, floats, outages,
+                                             _rng(settings.seed, 3))
     if not settings.gnss_noise:
         gnss_errors = dataclasses.replace(gnss_errors, error=np.zeros_like(gnss_errors.error))
     scanner = ScannerSpec(pulse_rate_hz=settings.points_per_second, line_rate_hz=settings.line_rate_hz,
                           range_noise=settings.range_noise, max_range=settings.max_range,
                           message_rate_hz=settings.scan_rate_hz)
     return SimRun(settings=settings, scene=scene, layout=layout, truth=truth, calibration=true, nominal=nominal,
-                imu_errors=imu_errors, imu_spec=imu_spec, gnss_spec=gnss_spec, gnss_errors=gnss_errors,
-                gnss_t_ns=t_ns_full[t_ns_full < round(duration * 1e9)], scanner=scanner, duration_s=duration,
-                outages=outages, floats=floats)
+                  imu_errors=imu_errors, imu_spec=imu_spec, gnss_spec=gnss_spec, gnss_errors=gnss_errors,
+                  gnss_t_ns=t_ns_full[t_ns_full < round(duration * 1e9)], scanner=scanner, duration_s=duration,
+                  outages=outages, floats=floats, variation=variation, datasheet_imu=datasheet)
 
 
 # ----------------------------------------------------------------------------------- per chunk
@@ -323,6 +457,8 @@ def _scan_chunk(run: SimRun, caster: RayCaster, w_first: int, w_last: int, end_n
     n_pulses = t_rel.size
     d_s = scanner_directions(el)
     cal = run.calibration
+    if cal.axes is not None:  # the same beams, the data in the scanner's own (permuted) axes
+        d_s = d_s @ cal.axes
     o_map, d_map = run.truth.imu_to_map(t_rel * 1e-9, cal.l_scanner, d_s @ cal.M_scanner.T)
     hits = caster.cast(o_map, d_map, sc.max_range)
     cos_inc = np.abs(np.einsum("ij,ij->i", hits.normal, d_map))
@@ -405,7 +541,7 @@ def simulate(settings: SimSettings, out_dir: str | Path, *, scene: Scene | None 
     truth_dir.mkdir(parents=True, exist_ok=True)
     run = prepare_run(settings, scene)
     st = settings
-    caster = RayCaster.for_scene(run.scene)
+    caster = RayCaster.for_scene(run.scene) if run.lidar else None
     frame = LocalFrame(st.site_origin_lla)
     start = int(st.start_time_ns)
     end_ns = int(round(run.duration_s * 1e9))
@@ -414,17 +550,19 @@ def simulate(settings: SimSettings, out_dir: str | Path, *, scene: Scene | None 
     gnss_latency_ns = int(round(run.gnss_spec.latency_s * 1e9))
     delay_ns = int(round(run.imu_errors.delay_s * 1e9))
     n_chunks = int(math.ceil((end_ns + max(scan_dt_ns, gnss_latency_ns, delay_ns) + 1) / chunk_ns))
-    counts = {name: 0 for name in TOPICS}
+    topics = {name: tm for name, tm in TOPICS.items()
+              if (name != "frame_angle" or run.encoder) and (name != "points" or run.lidar)}
+    counts = {name: 0 for name in topics}
     n_pulses = n_points = 0
     point_truth: list[dict[str, np.ndarray]] = []
     ge = run.gnss_errors
-    gyro_var = run.imu_spec.gyro_noise_density**2 * st.imu_rate_hz
-    accel_var = run.imu_spec.accel_noise_density**2 * st.imu_rate_hz
+    sheet = run.datasheet_imu or run.imu_spec  # the driver reports the datasheet's noise
+    gyro_var = sheet.gyro_noise_density**2 * st.imu_rate_hz
+    accel_var = sheet.accel_noise_density**2 * st.imu_rate_hz
 
     with BagWriter(bag_path, storage=st.storage) as writer:
-        for name, (topic, msgtype) in TOPICS.items():
-            if name != "frame_angle" or st.include_encoder_topic:
-                writer.add_topic(topic, msgtype)
+        for topic, msgtype in topics.values():
+            writer.add_topic(topic, msgtype)
         for c in range(n_chunks):
             lo, hi = c * chunk_ns, (c + 1) * chunk_ns
             out: list[tuple[int, int, str, Any]] = []  # (log ns, order, topic, msg)
@@ -436,7 +574,7 @@ def simulate(settings: SimSettings, out_dir: str | Path, *, scene: Scene | None 
                                    accel_variance=0.0 if not st.imu_noise else accel_var)
                 out += [(int(s), 0, TOPICS["imu"][0], m) for s, m in zip(stamp, msgs)]
             # encoder
-            if st.include_encoder_topic:
+            if run.encoder:
                 k = _grid(st.encoder_rate_hz, lo, min(hi, end_ns))
                 t_ns = np.round(k * (1e9 / st.encoder_rate_hz)).astype(np.int64)
                 if t_ns.size:
@@ -455,14 +593,14 @@ def simulate(settings: SimSettings, out_dir: str | Path, *, scene: Scene | None 
                 sig = ge.sigma[sel]
                 cov = np.zeros((sel.size, 3, 3))
                 cov[:, [0, 1, 2], [0, 1, 2]] = sig**2
-                status = np.where(ge.floating[sel], st.float_status, 2).astype(np.int8)
+                status = np.where(ge.floating[sel], run.gnss_spec.float_status, 2).astype(np.int8)
                 fixes = GnssFixes(t_ns=t_ns + start, lla=lla, cov=cov, status=status,
                                   cov_type=np.full(sel.size, run.gnss_spec.cov_type, dtype=np.int8))
                 msgs = gnss_to_msgs(fixes, frame_id="gnss")
                 out += [(int(s) + gnss_latency_ns, 2, TOPICS["gnss"][0], m) for s, m in zip(t_ns, msgs)]
             # point clouds: windows whose log time (window end) lies in [lo, hi)
             windows = [w for w in range(max(0, lo // scan_dt_ns - 1), hi // scan_dt_ns + 1)
-                       if lo <= (w + 1) * scan_dt_ns < hi and w * scan_dt_ns < end_ns]
+                       if lo <= (w + 1) * scan_dt_ns < hi and w * scan_dt_ns < end_ns] if run.lidar else []
             if windows:
                 w0, w1 = windows[0] * scan_dt_ns, (windows[-1] + 1) * scan_dt_ns
                 pts = _scan_chunk(run, caster, windows[0], windows[-1], end_ns)
@@ -481,7 +619,7 @@ def simulate(settings: SimSettings, out_dir: str | Path, *, scene: Scene | None 
             out.sort(key=lambda item: (item[0], item[1]))
             for log_ns, _, topic, msg in out:
                 writer.write(topic, start + log_ns, msg)
-            for name, (topic, _) in TOPICS.items():
+            for name, (topic, _) in topics.items():
                 counts[name] += sum(1 for item in out if item[2] == topic)
             if progress is not None:
                 progress((c + 1) / n_chunks)
@@ -491,9 +629,9 @@ def simulate(settings: SimSettings, out_dir: str | Path, *, scene: Scene | None 
     write_config(run, config_path)
     write_truth(run, truth_dir, point_truth)
     n_ref = 0
-    if st.reference_cloud:
+    if st.reference_cloud and caster is not None:
         n_ref = write_reference_cloud(run, caster, truth_dir / "reference.laz")
-    if st.write_scene:
+    if st.write_scene and run.scene is not None:
         write_scene(run.scene, truth_dir / "scene.ply", truth_dir / "scene_labels.npz", st.site_origin_lla)
     return SimResult(
         out_dir=out_dir, bag_path=bag_path, config_path=config_path, truth_dir=truth_dir, settings=st,
@@ -508,9 +646,17 @@ def simulate(settings: SimSettings, out_dir: str | Path, *, scene: Scene | None 
 
 
 def nominal_config_dict(run: SimRun) -> dict[str, Any]:
-    """The ``ros__parameters`` of the config.yaml written next to the bag (nominal calibration)."""
-    st, nom, spec = run.settings, run.nominal, run.imu_spec
-    return {
+    """The ``ros__parameters`` of the config.yaml written next to the bag: the nominal calibration
+    (CAD lever arms, the design's boresight) and the datasheet's noise in every variant.
+
+    Without a scanner (automotive): ``topics.points`` and ``topics.frame_angle`` are "" and
+    the GNSS classification accepts the receiver's normal 5-10 cm as fixed.
+    """
+    from kls_fusion.sim.variants import DELAY_PRIOR_SIGMA_S, SCALE_PRIOR_SIGMA_PPM
+
+    st, nom = run.settings, run.nominal
+    spec = run.datasheet_imu or run.imu_spec
+    out = {
         "frame": {"origin_lla": [float(v) for v in st.site_origin_lla]},
         "extrinsics": {
             "l_gnss": nom.l_gnss.tolist(),
@@ -534,10 +680,10 @@ def nominal_config_dict(run: SimRun) -> dict[str, Any]:
             "accel_bias_instability": float(spec.accel_bias_instability),
             "gyro_turn_on_bias_sigma": float(spec.gyro_turn_on_sigma),
             "accel_turn_on_bias_sigma": float(spec.accel_turn_on_sigma),
-            "gyro_scale_sigma_ppm": 1000.0,
-            "accel_scale_sigma_ppm": 1000.0,
+            "gyro_scale_sigma_ppm": SCALE_PRIOR_SIGMA_PPM,
+            "accel_scale_sigma_ppm": SCALE_PRIOR_SIGMA_PPM,
             "delay_s": 0.0,
-            "delay_sigma_s": 0.01,
+            "delay_sigma_s": DELAY_PRIOR_SIGMA_S,
         },
         "lidar": {"time_convention": st.time_convention},
         # wheeled platforms: the live smoother's motion constraint at the no-slip point p_ref
@@ -547,6 +693,11 @@ def nominal_config_dict(run: SimRun) -> dict[str, Any]:
             "nhc_point_base": (-np.asarray(run.truth.base.l_ref_axis, dtype=float)).tolist(),
         },
     }
+    if not run.lidar:
+        out["topics"] = {"points": "", "frame_angle": "" if not run.encoder else TOPICS["frame_angle"][0]}
+        out["extrinsics"].update(estimate_l_scanner=False, estimate_boresight=False)
+        out["gnss"] = {"fixed_max_sigma_h": AUTOMOTIVE_FIXED_MAX_SIGMA_H}
+    return out
 
 
 def write_config(run: SimRun, path: Path) -> None:
@@ -595,15 +746,22 @@ def write_truth(run: SimRun, truth_dir: Path, point_truth: list[dict[str, np.nda
     te_ns = np.round(ke * (1e9 / st.encoder_rate_hz)).astype(np.int64)
     te_ns = te_ns[te_ns < end_ns]
     theta, rate, acc = run.truth.head.angle(te_ns * 1e-9)
-    np.savez_compressed(truth_dir / "frame_angle.npz", t_ns=te_ns + start, angle=theta, rate=rate,
-                        acceleration=acc)
+    if run.encoder:
+        np.savez_compressed(truth_dir / "frame_angle.npz", t_ns=te_ns + start, angle=theta, rate=rate,
+                            acceleration=acc)
     n = run.gnss_t_ns.size
     tg = run.gnss_t_ns * 1e-9
     pg, Rg = run.truth.pose(tg)
     ge = run.gnss_errors
+    extra = {}
+    if ge.multipath is not None:
+        extra["multipath"] = ge.multipath[:n]
+    if ge.correlated is not None:
+        extra["correlated_enu"] = ge.correlated[:n]
+    model = run.variation.gnss.kind if run.variation is not None else "rtk"
     np.savez_compressed(truth_dir / "gnss.npz", t_ns=run.gnss_t_ns + start, antenna_enu=pg + Rg @ run.calibration.l_gnss,
                         error_enu=ge.error[:n], sigma=ge.sigma[:n], floating=ge.floating[:n],
-                        published=ge.published[:n])
+                        published=ge.published[:n], model=np.array(model), **extra)
     if point_truth:
         cat = {key: np.concatenate([d[key] for d in point_truth]) for key in point_truth[0]}
         np.savez_compressed(truth_dir / "points.npz", t_ns=cat["t_rel_ns"] + start, triangle=cat["triangle"],
@@ -614,6 +772,8 @@ def write_truth(run: SimRun, truth_dir: Path, point_truth: list[dict[str, np.nda
     settings["outages"] = [list(e) for e in run.outages]
     settings["float_periods"] = [list(e) for e in run.floats]
     settings["site_origin_lla"] = list(st.site_origin_lla)
+    if st.boresight_nominal_deg is not None:
+        settings["boresight_nominal_deg"] = [float(v) for v in st.boresight_nominal_deg]
     settings["duration"] = run.duration_s
     with open(truth_dir / "settings.yaml", "w") as fh:
         yaml.safe_dump(settings, fh, sort_keys=False)
@@ -622,6 +782,9 @@ def write_truth(run: SimRun, truth_dir: Path, point_truth: list[dict[str, np.nda
 def truth_calibration_dict(run: SimRun) -> dict[str, Any]:
     """The content of truth/calibration.yaml."""
     cal, ie, st, head = run.calibration, run.imu_errors, run.settings, run.truth.head
+    var = run.variation
+    sheet = run.datasheet_imu or ie.spec
+    gm = var.gnss.to_dict() if var is not None and var.gnss.kind != "rtk" else {"model": "rtk"}
     t = np.arange(0.0, run.duration_s, 0.1)
     bg, ba = ie.bias_at(t)
 
@@ -636,7 +799,10 @@ def truth_calibration_dict(run: SimRun) -> dict[str, Any]:
         "site_origin_lla": [float(v) for v in st.site_origin_lla],
         "conventions": {
             "imu_pose": "R_map_imu = R_map_base Rz(theta); p_imu = p_base + R_map_imu l_base_imu",
-            "scanner": "x_imu = M_s x_scanner + l_scanner (l_scanner in imu axes); M_s = Rz(y) Ry(p) Rx(r)",
+            "scanner": "x_imu = M_s x_scanner + l_scanner (l_scanner in imu axes); M_s = Rz(y) Ry(p) Rx(r) "
+                       "= scanner_axes Exp(boresight_error) (error in scanner axes)",
+            "tilt": "R_map_imu = R_map_base Rz(theta) R_head_imu; the imu origin at R_map_base Rz(theta) "
+                    "R_head_imu l_base_imu from the base origin",
             "gnss": "antenna = p_imu + R_map_imu l_gnss (l_gnss in imu axes)",
             "imu_model": "f~(s) = (1 + scale) f(s - delay) + bias(s - delay) + noise, same for omega",
             "times": "trajectory.tum in physical time; IMU header stamp = physical time + delay",
@@ -649,6 +815,11 @@ def truth_calibration_dict(run: SimRun) -> dict[str, Any]:
             "l_base_imu": lst(cal.r_axis_imu),
             "l_ref_axis_base": lst(run.truth.base.l_ref_axis),
             "encoder_offset_deg": float(cal.encoder_offset_deg),
+            "boresight_error_deg": lst(cal.boresight_error_deg if cal.boresight_error_deg is not None
+                                       else np.degrees(so3_log(cal.M_scanner))),
+            "scanner_axes": [lst(r) for r in (cal.axes if cal.axes is not None else np.eye(3))],
+            "imu_axis_tilt_deg": float(var.axis_tilt_deg) if var is not None else 0.0,
+            "R_head_imu": [lst(r) for r in (run.truth.R_head_imu if run.truth.R_head_imu is not None else np.eye(3))],
         },
         "nominal_extrinsics": {
             "l_gnss": lst(run.nominal.l_gnss),
@@ -667,6 +838,9 @@ def truth_calibration_dict(run: SimRun) -> dict[str, Any]:
             "biases_file": "biases.npz (t_ns, gyro_bias, accel_bias: piecewise linear, physical time)",
             "rate_hz": float(st.imu_rate_hz),
             "noise_free": bool(ie.spec.noise_free),
+            "noise_factor": float(var.noise_factor) if var is not None else 1.0,
+            "datasheet_gyro_noise_density": float(sheet.gyro_noise_density),
+            "datasheet_accel_noise_density": float(sheet.accel_noise_density),
             "allan": {
                 "gyro_noise_density": float(ie.spec.gyro_noise_density),
                 "accel_noise_density": float(ie.spec.accel_noise_density),
@@ -686,6 +860,7 @@ def truth_calibration_dict(run: SimRun) -> dict[str, Any]:
             "theta0_deg": float(np.degrees(head.theta0)),
             "frame_angle_file": "frame_angle.npz (t_ns, angle unwrapped, rate, acceleration)",
         },
+        "variant": var.to_dict() if var is not None else {"variant": "nominal"},
         "gnss": {
             "rate_hz": float(run.gnss_spec.rate_hz),
             "sigma_h": run.gnss_spec.sigma_h,
@@ -694,11 +869,13 @@ def truth_calibration_dict(run: SimRun) -> dict[str, Any]:
             "tau_s": run.gnss_spec.tau_s,
             "float_sigma_h": run.gnss_spec.float_sigma_h,
             "float_sigma_v": run.gnss_spec.float_sigma_v,
-            "float_status": int(st.float_status),
+            "float_status": int(run.gnss_spec.float_status),
             "latency_s": run.gnss_spec.latency_s,
             "outages": [list(e) for e in run.outages],
             "float_periods": [list(e) for e in run.floats],
-            "file": "gnss.npz (t_ns, antenna_enu true, error_enu, sigma, floating, published)",
+            "file": "gnss.npz (t_ns, antenna_enu true, error_enu, sigma, floating, published, model; "
+                    "models other than rtk: multipath (in a burst), correlated_enu (the Gauss-Markov part))",
+            **gm,
         },
         "scanner": {
             "pulse_rate_hz": float(run.scanner.pulse_rate_hz),
@@ -713,6 +890,7 @@ def truth_calibration_dict(run: SimRun) -> dict[str, Any]:
             "route_length_m": float(run.truth.base.route_length),
             "full_run_s": float(run.truth.base.t_end),
             "stops_s": list(run.truth.base.stop_times),
+            "potholes": [list(p) for p in run.truth.base.potholes],  # front-wheel time s, peak accel, duration s, side
         },
     }
 

@@ -1,4 +1,5 @@
-"""Carrier platforms: smooth base trajectories of a car, a cargo bike and a walker.
+"""Carrier platforms: smooth base trajectories of a car, a cargo bike, a walker and a plain
+automotive GNSS/IMU vehicle (no rotating head, no scanner).
 
 A base trajectory is the motion of the non-rotating base of the scanner.  It is built as:
 
@@ -8,10 +9,11 @@ A base trajectory is the motion of the non-rotating base of the scanner.  It is 
 2. a speed profile: cruise speeds varying slowly along the route, limited by lateral
    acceleration in curves, by the acceleration / braking limits (forward and backward
    passes), with a static start, stops (traffic) and a static end; smoothed in time;
-3. samples at 25 Hz of the reference point ``p_ref`` (x, y on the path plus sway, z on the
+3. samples at 25 Hz (``sample_rate_hz``) of the reference point ``p_ref`` (x, y on the path plus sway, z on the
    surface plus bounce) and of the ZYX Euler angles (heading along the path; pitch and roll
    from the terrain, from the dynamics - dive under braking, body roll or lean in curves -
-   and band-limited vibration (< 5 Hz) or the gait of a walker);
+   and band-limited vibration (< 5 Hz) or the gait of a walker; potholes: raised-cosine dips
+   of 0.15-0.3 s under the front, then the rear wheels, vertical acceleration ~10 m/s^2);
 4. one quintic interpolating B-spline (``scipy.interpolate.make_interp_spline``, k = 5,
    C4) through those samples: the spline *is* the truth, with exact analytic first and
    second derivatives.
@@ -73,6 +75,18 @@ class PlatformSpec:
     sway_yaw_deg: float = 0.0  # amplitude at bounce_hz / 2
     bounce_pitch_deg: float = 0.0  # amplitude at bounce_hz
     surge: float = 0.0  # m amplitude of along-track oscillation at bounce_hz
+    laps: int = 1  # the route driven this many times (figure8)
+    sample_rate_hz: float = SAMPLE_RATE_HZ  # spline samples of the base signals
+    potholes_per_km: float = 0.0  # potholes along the route (Poisson)
+    pothole_accel: tuple[float, float] = (5.0, 15.0)  # m/s^2, range of the peak vertical acceleration
+    pothole_length_s: tuple[float, float] = (0.15, 0.3)  # duration of one wheel's dip
+    wheelbase: float = 2.7  # m, front to rear wheel (the rear wheels hit the pothole wheelbase / v later)
+    track: float = 1.6  # m, left to right wheel (a pothole under one side rolls the body)
+    rotating_head: bool = True  # a rotating scanner head (encoder topic) on the base
+    lidar: bool = True  # a laser scanner (points topic)
+    default_duration_s: float | None = None  # s, the run's default length (None: the whole route)
+    imu_rate_hz: float = 400.0
+    gnss_rate_hz: float = 7.0
 
 
 PLATFORMS: dict[str, PlatformSpec] = {
@@ -101,11 +115,23 @@ PLATFORMS: dict[str, PlatformSpec] = {
         bounce_hz=1.9, bounce_z=0.018, sway_lateral=0.02, sway_roll_deg=1.5, sway_yaw_deg=2.0,
         bounce_pitch_deg=1.0, surge=0.012,
     ),
+    # a plain GNSS/IMU car: the IMU 1.2 m ahead of the rear axle (the no-slip point), urban speeds,
+    # traffic stops, potholes; 100 Hz IMU, 1 Hz GNSS; 8 minutes of three laps of the figure eight
+    "automotive": PlatformSpec(
+        name="automotive", route="figure8", lane_offset=1.6, corner_sigma=4.0, cruise_speed=(8.0, 13.0),
+        cruise_length=200.0, lat_accel_max=2.5, accel_max=1.8, brake_max=2.5, static_start_s=5.0,
+        static_end_s=3.0, stops=4, stop_s=(5.0, 20.0), ref_height=0.35, l_ref_axis=(1.2, 0.0, 0.3),
+        follows_terrain=True, pitch_per_accel=0.005, roll_per_lat_accel=0.008, lean=False,
+        vib_z=0.002, vib_roll_deg=0.08, vib_pitch_deg=0.1, vib_yaw_deg=0.03, vib_cutoff_hz=4.0,
+        bounce_hz=1.2, bounce_z=0.003, bounce_pitch_deg=0.06, laps=3, sample_rate_hz=50.0,
+        potholes_per_km=3.0, rotating_head=False, lidar=False, default_duration_s=480.0,
+        imu_rate_hz=100.0, gnss_rate_hz=1.0,
+    ),
 }
 
 
 def platform_spec(name: str) -> PlatformSpec:
-    """The :class:`PlatformSpec` of ``name`` (car, bike, foot)."""
+    """The :class:`PlatformSpec` of ``name`` (car, bike, foot, automotive)."""
     try:
         return PLATFORMS[name]
     except KeyError:
@@ -121,10 +147,12 @@ def route_waypoints(spec: PlatformSpec, layout: SceneLayout) -> np.ndarray:
     ys, yn = layout.ew_streets_y
     if spec.route == "figure8":
         # block A (west) counter-clockwise, block B (east) counter-clockwise, A clockwise, B clockwise
-        return np.array([
+        lap = np.array([
             (xm, ys + 20), (xm, yn), (xw, yn), (xw, ys), (xm, ys), (xe, ys), (xe, yn), (xm, yn), (xm, ys),
             (xw, ys), (xw, yn), (xm, yn), (xe, yn), (xe, ys), (xm, ys), (xm, yn - 26),
         ], dtype=float)
+        # a lap ends northbound on the middle street, the next one continues north from there
+        return np.vstack([lap] + [lap[1:]] * (max(int(spec.laps), 1) - 1))
     if spec.route == "sidewalk":
         block = min((b for b in layout.blocks if b.name.startswith("inner")), key=lambda b: b.x0)
         c = layout.sidewalk_width / 2
@@ -283,6 +311,7 @@ class BaseTrajectory:
     route_length: float
     path: SmoothPath
     stop_times: tuple[float, ...] = ()
+    potholes: tuple[tuple[float, ...], ...] = ()  # (front-wheel time s, peak accel m/s^2, duration s, side)
     _d1: BSpline = field(init=False, repr=False)
     _d2: BSpline = field(init=False, repr=False)
 
@@ -307,8 +336,8 @@ def build_base_trajectory(spec: PlatformSpec, layout: SceneLayout, seed: int) ->
     way = _offset_polyline(route_waypoints(spec, layout), spec.lane_offset)
     path = smooth_path(way, spec.corner_sigma)
     t_fine, s_fine = speed_profile(spec, path, rng)
-    step = int(round(FINE_RATE_HZ / SAMPLE_RATE_HZ))
-    fs = SAMPLE_RATE_HZ
+    step = int(round(FINE_RATE_HZ / spec.sample_rate_hz))
+    fs = FINE_RATE_HZ / step
     t = t_fine[::step]
     s = s_fine[::step]
     n = t.size
@@ -353,6 +382,12 @@ def build_base_trajectory(spec: PlatformSpec, layout: SceneLayout, seed: int) ->
                     + spec.bounce_pitch_deg * d2r * np.sin(bounce_phase + 1.1))
     yaw = heading + amp * (_band_noise(rng, n, spec.vib_yaw_deg * d2r, spec.vib_cutoff_hz, fs)
                            + spec.sway_yaw_deg * d2r * np.sin(sway_phase - 0.4))
+    potholes = np.zeros((0, 4))
+    if spec.potholes_per_km > 0:
+        dz, dpitch, droll, potholes = _pothole_signals(spec, t, t_fine, s_fine, path.length, seed)
+        z += dz
+        pitch += dpitch
+        roll += droll
     Y = np.column_stack([xy, z, roll, pitch, yaw])
     spline = make_interp_spline(t, Y, k=5)
     t_end = float(t_fine[-1] - PAD_S)
@@ -366,7 +401,41 @@ def build_base_trajectory(spec: PlatformSpec, layout: SceneLayout, seed: int) ->
         route_length=path.length,
         path=path,
         stop_times=stops,
+        potholes=tuple(tuple(float(v) for v in row) for row in potholes),
     )
+
+
+def _pothole_signals(spec: PlatformSpec, t: np.ndarray, t_fine: np.ndarray, s_fine: np.ndarray, length: float,
+                     seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(dz, dpitch, droll) (n,) at the sample times t and the potholes (k, 4): time of the front
+    wheels' hit s, peak vertical acceleration m/s^2, dip duration s, side (+1 left, -1 right, 0 both).
+
+    A wheel's dip is ``-A (1 - cos(2 pi u / T)) / 2`` for u in [0, T], A = a T^2 / pi^2; the body
+    moves by the mean of the two axles' dips, so its vertical acceleration peaks at a; the rear
+    wheels follow ``wheelbase`` later along the route.
+    """
+    rng = np.random.default_rng(np.random.SeedSequence([seed, 0x9071, sum(map(ord, spec.name))]))
+    k = int(rng.poisson(spec.potholes_per_km * length / 1000.0))
+    s_hole = np.sort(rng.uniform(0.05 * length, 0.95 * length, k))
+    accel = rng.uniform(*spec.pothole_accel, k)
+    dur = rng.uniform(*spec.pothole_length_s, k)
+    side = rng.choice([-1.0, 0.0, 1.0], k)
+    s_mono = s_fine + 1e-9 * np.arange(s_fine.size)  # strictly increasing for the inversion s -> t
+    t_front = np.interp(s_hole, s_mono, t_fine)
+    t_rear = np.interp(s_hole + spec.wheelbase, s_mono, t_fine)
+    dz, dpitch, droll = np.zeros(t.size), np.zeros(t.size), np.zeros(t.size)
+    for tf, tr, a, T, sd in zip(t_front, t_rear, accel, dur, side):
+        amp = a * T * T / np.pi**2  # half of it per axle: the body (dz) peaks at a
+
+        def dip(t0: float) -> np.ndarray:
+            u = t - t0
+            return np.where((u >= 0) & (u <= T), -0.5 * amp * (1.0 - np.cos(2.0 * np.pi * u / T)), 0.0)
+
+        front, rear = dip(tf), dip(tr)
+        dz += 0.5 * (front + rear)
+        dpitch += -(front - rear) / spec.wheelbase  # front down: nose down (+pitch)
+        droll += sd * 0.5 * (front + rear) / spec.track
+    return dz, dpitch, droll, np.column_stack([t_front, accel, dur, side]) if k else np.zeros((0, 4))
 
 
 def _stop_times(t: np.ndarray, moving: np.ndarray) -> tuple[float, ...]:

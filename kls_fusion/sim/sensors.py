@@ -13,7 +13,10 @@ truth is exactly that piecewise-linear function).
 
 GNSS: RTK fixes of the antenna, noise = white + first-order Gauss-Markov (correlated, tau
 60-300 s); float periods add a larger Gauss-Markov error and report a larger covariance;
-outages drop the fixes.  NavSatStatus has no RTK flag: fixed fixes carry status 2 (GBAS),
+outages drop the fixes.  :class:`GnssErrorModel` (:func:`draw_gnss_model_errors`) adds the
+models of the randomized variants: white, Gauss-Markov of a given correlation time,
+multipath bursts (a fast Gauss-Markov error of dm size while the receiver still reports a fix
+with a slightly larger covariance) and float periods, alone or mixed.  NavSatStatus has no RTK flag: fixed fixes carry status 2 (GBAS),
 float ones ``float_status`` (2 or 1) - only the covariance tells them apart.
 
 Scanner: a vertical line scanner (polygon mirror) sweeping elevation from ``el_min`` to
@@ -40,6 +43,8 @@ class ImuErrorSpec:
     ``*_turn_on_sigma``: sigma of the constant turn-on bias.  ``scale_ppm``: the range
     the per-axis |scale factor| is drawn from (random sign).  ``delay_s``: header stamp
     minus physical sample time.  ``noise_free``: no white noise, biases, scale (delay kept).
+    ``scale_sigma_ppm`` > 0: the scale factors are drawn normal with this sigma (truncated at
+    2.5 sigma) instead of from the ``scale_ppm`` range.
     """
 
     gyro_noise_density: float = np.radians(0.2) / 60.0  # 5.8e-5 rad/s/sqrt(Hz)
@@ -55,6 +60,7 @@ class ImuErrorSpec:
     delay_s: float = 0.003
     noise_free: bool = False
     bias_rate_hz: float = 10.0
+    scale_sigma_ppm: float = 0.0
 
 
 @dataclass(frozen=True, eq=False)
@@ -105,6 +111,16 @@ def _gauss_markov(rng: np.random.Generator, n: int, sigma: float, tau: float, dt
     return lfilter([1.0], [1.0, -phi], e, axis=0)
 
 
+def truncated_normal(rng: np.random.Generator, size: int | tuple[int, ...], limit: float = 2.5) -> np.ndarray:
+    """Standard normal samples of shape ``size`` with |x| <= limit (redrawn beyond)."""
+    x = rng.normal(size=size)
+    bad = np.abs(x) > limit
+    while bad.any():
+        x[bad] = rng.normal(size=int(bad.sum()))
+        bad = np.abs(x) > limit
+    return x
+
+
 def draw_imu_errors(spec: ImuErrorSpec, t_end: float, rng: np.random.Generator) -> ImuErrors:
     """Draw scale factors, turn-on biases and bias processes on [-2, t_end + 2] s."""
     dt = 1.0 / spec.bias_rate_hz
@@ -122,6 +138,9 @@ def draw_imu_errors(spec: ImuErrorSpec, t_end: float, rng: np.random.Generator) 
     rw_a -= rw_a[i0]
     gm_g = _gauss_markov(rng, m, spec.gyro_bias_instability, spec.bias_instability_tau_s, dt, 3)
     gm_a = _gauss_markov(rng, m, spec.accel_bias_instability, spec.bias_instability_tau_s, dt, 3)
+    if spec.scale_sigma_ppm > 0:
+        sg = truncated_normal(rng, 3) * spec.scale_sigma_ppm * 1e-6
+        sa = truncated_normal(rng, 3) * spec.scale_sigma_ppm * 1e-6
     if spec.noise_free:
         sg = sa = tg = ta = np.zeros(3)
         rw_g = rw_a = gm_g = gm_a = np.zeros((m, 3))
@@ -162,13 +181,17 @@ class GnssSpec:
 @dataclass(frozen=True, eq=False)
 class GnssErrors:
     """Errors at the GNSS epochs: t (k,) s; error (k, 3) ENU m; sigma (k, 3) reported 1-sigma;
-    floating (k,) bool; published (k,) bool (False inside outages)."""
+    floating (k,) bool; published (k,) bool (False inside outages); multipath (k,) bool inside
+    a multipath burst; correlated (k, 3) m the Gauss-Markov part of the fixed-epoch error
+    (``tau_s`` of the model); None when not separated."""
 
     t: np.ndarray
     error: np.ndarray
     sigma: np.ndarray
     floating: np.ndarray
     published: np.ndarray
+    multipath: np.ndarray | None = None
+    correlated: np.ndarray | None = None
 
 
 def _in_periods(t: np.ndarray, periods: list[tuple[float, float]]) -> np.ndarray:
@@ -195,6 +218,92 @@ def draw_gnss_errors(spec: GnssSpec, t: np.ndarray, floats: list[tuple[float, fl
     sigma = np.where(floating[:, None], np.sqrt(sig**2 + fsig**2), sig) * factor
     published = ~_in_periods(t, outages)
     return GnssErrors(t=t, error=error, sigma=sigma, floating=floating, published=published)
+
+
+GNSS_MODELS = ("rtk", "white", "gauss_markov", "multipath", "float", "mixed")
+
+
+@dataclass(frozen=True)
+class GnssErrorModel:
+    """A GNSS error model of a run (ENU metres, seconds); ``kind`` one of :data:`GNSS_MODELS`.
+
+    Fixed epochs: error = white (variance fraction 1 - ``correlated_fraction``) + first-order
+    Gauss-Markov (``correlated_fraction``, correlation time ``tau_s``), total 1-sigma
+    ``sigma_h`` per horizontal axis / ``sigma_v``; the receiver reports these sigmas times a
+    slowly varying factor (0.85-1.15).  ``bursts``: multipath bursts (start s, length s,
+    horizontal 1-sigma m): a Gauss-Markov error (``multipath_tau_s``; vertical 1.5 times the
+    horizontal) under a raised-cosine envelope (1 s ramps); the status stays fixed and the
+    reported sigma grows by only half the envelope (a receiver does not see its multipath).
+    ``floats``: float periods (start s, length s): a Gauss-Markov error ``float_sigma_h/v``
+    (``float_tau_s``) on top, reported sigma sqrt(sigma^2 + float_sigma^2), status
+    ``float_status``.  ``kind`` "rtk" is :class:`GnssSpec`'s model (the nominal variant).
+    """
+
+    kind: str = "rtk"
+    sigma_h: float = 0.015
+    sigma_v: float = 0.03
+    correlated_fraction: float = 0.7
+    tau_s: float = 120.0
+    bursts: tuple[tuple[float, float, float], ...] = ()
+    multipath_tau_s: float = 2.0
+    floats: tuple[tuple[float, float], ...] = ()
+    float_sigma_h: float = 0.2
+    float_sigma_v: float = 0.3
+    float_tau_s: float = 20.0
+    float_status: int = 2
+
+    def to_dict(self) -> dict[str, object]:
+        """Plain-YAML form (truth/calibration.yaml)."""
+        return {
+            "model": self.kind, "sigma_h": float(self.sigma_h), "sigma_v": float(self.sigma_v),
+            "correlated_fraction": float(self.correlated_fraction), "tau_s": float(self.tau_s),
+            "multipath_bursts": [[float(v) for v in b] for b in self.bursts],
+            "multipath_tau_s": float(self.multipath_tau_s),
+            "model_float_periods": [[float(v) for v in f] for f in self.floats],
+            "float_sigma_h": float(self.float_sigma_h), "float_sigma_v": float(self.float_sigma_v),
+            "float_tau_s": float(self.float_tau_s), "float_status": int(self.float_status),
+        }
+
+
+def _burst_envelope(t: np.ndarray, bursts: tuple[tuple[float, float, float], ...], ramp: float = 1.0
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """(envelope (k,) in [0, 1], horizontal sigma (k,) m) of the multipath bursts at t."""
+    env = np.zeros(t.shape)
+    amp = np.zeros(t.shape)
+    for start, length, sig in bursts:
+        u = t - start
+        r = min(ramp, 0.5 * length)
+        w = np.clip(np.minimum(u, length - u) / r, 0.0, 1.0)
+        w = np.sin(0.5 * np.pi * w) ** 2
+        amp = np.where(w > env, sig, amp)
+        env = np.maximum(env, w)
+    return env, amp
+
+
+def draw_gnss_model_errors(model: GnssErrorModel, rate_hz: float, t: np.ndarray, floats: list[tuple[float, float]],
+                           outages: list[tuple[float, float]], rng: np.random.Generator) -> GnssErrors:
+    """GNSS errors of ``model`` at epochs t (k,) s (uniform spacing 1/rate_hz).
+
+    ``floats``: the float periods of the run (the model's own, already clipped to the run,
+    and any given explicitly); ``outages``: epochs not published.
+    """
+    k = t.size
+    dt = 1.0 / rate_hz
+    sig = np.array([model.sigma_h, model.sigma_h, model.sigma_v])
+    c = float(np.clip(model.correlated_fraction, 0.0, 1.0))
+    white = rng.normal(size=(k, 3)) * sig * np.sqrt(1.0 - c)
+    correlated = _gauss_markov(rng, k, 1.0, model.tau_s, dt, 3) * sig * np.sqrt(c)
+    fsig = np.array([model.float_sigma_h, model.float_sigma_h, model.float_sigma_v])
+    gm_float = _gauss_markov(rng, k, 1.0, model.float_tau_s, dt, 3) * fsig
+    gm_burst = _gauss_markov(rng, k, 1.0, model.multipath_tau_s, dt, 3) * np.array([1.0, 1.0, 1.5])
+    factor = 1.0 + 0.15 * np.tanh(_gauss_markov(rng, k, 1.0, 30.0, dt, 1))
+    floating = _in_periods(t, floats)
+    env, amp = _burst_envelope(t, model.bursts)
+    burst = env[:, None] * amp[:, None] * gm_burst
+    error = white + correlated + burst + np.where(floating[:, None], gm_float, 0.0)
+    reported = np.where(floating[:, None], np.sqrt(sig**2 + fsig**2), sig) * (1.0 + 0.5 * env)[:, None]
+    return GnssErrors(t=t, error=error, sigma=reported * factor, floating=floating,
+                      published=~_in_periods(t, outages), multipath=env > 0.0, correlated=correlated)
 
 
 # ----------------------------------------------------------------------------------- scanner

@@ -9,6 +9,9 @@ base z axis (encoder offset 0):
     p_base(t)    = p_ref(t) + R_map_base(t) l_ref_axis = p_imu - R_map_imu r_axis_imu
 
 (``r_axis_imu``: the imu origin from the base origin, in imu axes; a few cm off the axis.)
+An IMU tilted against the rotation axis (``R_head_imu``, a small fixed rotation; identity by
+default) makes R_map_imu = R_map_base Rz(theta) R_head_imu and moves the imu origin by
+R_map_base Rz(theta) R_head_imu r_axis_imu.
 Velocity, acceleration and body rates follow analytically from the quintic base spline
 (exact derivatives), the Euler-rate kinematics and the closed-form head profile, so the
 IMU readings computed from them are exactly consistent with the poses (MATH.md strapdown):
@@ -137,13 +140,25 @@ class ImuKinematics:
 class TruthTrajectory:
     """The exact motion of the imu frame: ``base`` spline, ``head`` profile, ``r_axis_imu`` (3,) m.
 
-    ``origin_lla`` (3,) of the map frame (for gravity and Earth rate).
+    ``origin_lla`` (3,) of the map frame (for gravity and Earth rate); ``R_head_imu`` (3, 3):
+    the imu axes in the turning head's axes (its z the rotation axis), None = identity.
     """
 
     base: BaseTrajectory
     head: HeadProfile
     r_axis_imu: np.ndarray
     origin_lla: np.ndarray
+    R_head_imu: np.ndarray | None = None
+
+    @property
+    def _tilt(self) -> np.ndarray:
+        return np.eye(3) if self.R_head_imu is None else np.asarray(self.R_head_imu, dtype=float)
+
+    @property
+    def _r_head(self) -> np.ndarray:
+        """(3,) the imu origin from the base origin in head axes."""
+        r = np.asarray(self.r_axis_imu, dtype=float)
+        return r if self.R_head_imu is None else self._tilt @ r
 
     @property
     def t_end(self) -> float:
@@ -156,10 +171,12 @@ class TruthTrajectory:
         R_b = euler_zyx_to_matrix(y[:, 3], y[:, 4], y[:, 5])
         theta, _, _ = self.head.angle(t)
         c, s = np.cos(theta), np.sin(theta)
-        r = self.r_axis_imu
+        r = self._r_head
         x = self.base.l_ref_axis + np.stack([c * r[0] - s * r[1], s * r[0] + c * r[1], np.full_like(c, r[2])], axis=1)
         p = y[:, :3] + np.einsum("nij,nj->ni", R_b, x)
         R = R_b @ _rz(theta)
+        if self.R_head_imu is not None:
+            R = R @ self._tilt
         return p, R
 
     def imu_to_map(self, t: np.ndarray, x_imu: np.ndarray, d_imu: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -172,6 +189,8 @@ class TruthTrajectory:
         c, s = np.cos(theta), np.sin(theta)
         x = np.broadcast_to(np.asarray(x_imu, dtype=float) + self.r_axis_imu, (t.size, 3))
         d = np.asarray(d_imu, dtype=float)
+        if self.R_head_imu is not None:  # imu -> head axes
+            x, d = x @ self._tilt.T, np.broadcast_to(d, (t.size, 3)) @ self._tilt.T
         # Rz(theta): imu -> base axes
         xb = np.stack([c * x[:, 0] - s * x[:, 1], s * x[:, 0] + c * x[:, 1], x[:, 2]]) + self.base.l_ref_axis[:, None]
         db = np.stack([c * d[:, 0] - s * d[:, 1], s * d[:, 0] + c * d[:, 1], d[:, 2]])
@@ -201,7 +220,7 @@ class TruthTrajectory:
         theta, thd, thdd = self.head.angle(t)
         Rz = _rz(theta)
         ez = np.array([0.0, 0.0, 1.0])
-        rr = np.einsum("nij,j->ni", Rz, self.r_axis_imu)  # Rz(theta) r, base axes
+        rr = np.einsum("nij,j->ni", Rz, self._r_head)  # Rz(theta) r, base axes
         x = self.base.l_ref_axis + rr
         ez_rr = np.cross(ez, rr)
         xd = thd[:, None] * ez_rr
@@ -212,7 +231,10 @@ class TruthTrajectory:
         acc_b = np.cross(wd_b, x) + np.cross(w_b, wx) + 2.0 * np.cross(w_b, xd) + xdd
         a = ydd[:, :3] + np.einsum("nij,nj->ni", R_b, acc_b)
         R = R_b @ Rz
-        omega = np.einsum("nji,nj->ni", Rz, w_b) + thd[:, None] * ez
+        omega = np.einsum("nji,nj->ni", Rz, w_b) + thd[:, None] * ez  # head axes
+        if self.R_head_imu is not None:
+            R = R @ self._tilt
+            omega = omega @ self._tilt  # R_head_imu^T omega_head
         p_base = y[:, :3] + R_b @ self.base.l_ref_axis
         return ImuKinematics(p=p, v=v, a=a, R=R, omega=omega, theta=theta, theta_dot=thd, R_base=R_b, p_base=p_base)
 
