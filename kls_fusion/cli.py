@@ -15,6 +15,9 @@ from collections.abc import Sequence
 from typing import TextIO
 
 PLATFORMS = ("car", "bike", "foot")
+SIM_PLATFORMS = PLATFORMS + ("automotive",)  # automotive: a plain GNSS/IMU car (no head, no scanner)
+SIM_VARIANTS = ("nominal", "random", "random-tilt")
+GNSS_MODELS = ("rtk", "white", "gauss_markov", "multipath", "float", "mixed")
 STEPS = ("kalman", "gnss_imu", "georeference", "features", "joint", "cloud")
 
 
@@ -32,8 +35,10 @@ def build_parser() -> argparse.ArgumentParser:
     sub.required = True
 
     p = sub.add_parser("simulate", help="write a simulated dataset with exact truth")
-    p.add_argument("--platform", choices=PLATFORMS, default="car")
-    p.add_argument("--duration", type=float, default=None, help="seconds (default: the platform's full run)")
+    p.add_argument("--platform", choices=SIM_PLATFORMS, default="car",
+                   help="car, bike, foot (rotating head + scanner) or automotive (GNSS/IMU only)")
+    p.add_argument("--duration", type=float, default=None,
+                   help="seconds (default: the platform's full run; automotive 480)")
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--points-per-second", type=float, default=None)
     p.add_argument("--time-convention", default="relative_s",
@@ -46,6 +51,23 @@ def build_parser() -> argparse.ArgumentParser:
                    help="error-free IMU readings (no noise, biases or scale factors; the delay stays)")
     p.add_argument("--no-gnss-noise", action="store_true",
                    help="error-free GNSS fixes (the reported covariances stay as they would be)")
+    p.add_argument("--variant", choices=SIM_VARIANTS, default="nominal",
+                   help="nominal: the design's mounts and datasheet noise, truth a few mm off; random: mounts "
+                        "(incl. 90 deg scanner axis permutations), IMU delay / scale / biases, noise level and "
+                        "GNSS error model drawn per seed from the configured priors; random-tilt: random plus an "
+                        "IMU tilted up to 0.5 deg against the rotation axis. The config stays nominal")
+    p.add_argument("--noise-factor", type=float, default=None,
+                   help="IMU white noise over the datasheet density (default: the variant's; random 1-30)")
+    p.add_argument("--gnss-model", choices=GNSS_MODELS, default=None,
+                   help="GNSS error model (default: the variant's; nominal rtk, random drawn)")
+    p.add_argument("--gnss-tau", type=float, default=None, help="GNSS Gauss-Markov correlation time, s")
+    p.add_argument("--axis-tilt-deg", type=float, default=None,
+                   help="IMU tilt against the head's rotation axis, deg (the estimator has no parameter for it)")
+    p.add_argument("--boresight-nominal", type=float, nargs=3, default=None, metavar=("ROLL", "PITCH", "YAW"),
+                   help="the scanner's design boresight in deg (e.g. a 90 deg axis permutation), written to "
+                        "the config; the truth adds the variant's error")
+    p.add_argument("--float-period", type=float, nargs=2, action="append", metavar=("START", "LENGTH"),
+                   help="GNSS float period START s after the beginning, LENGTH s long (repeatable)")
     p.add_argument("--out", required=True)
 
     p = sub.add_parser("info", help="topics, rates, gaps, fix status and clock checks of a bag")

@@ -22,6 +22,15 @@ def run(args: argparse.Namespace) -> int:
         kwargs["imu_delay_s"] = float(args.imu_delay)
     if args.outage:
         kwargs["outages"] = tuple((float(a), float(b)) for a, b in args.outage)
+    if getattr(args, "float_period", None):
+        kwargs["float_periods"] = tuple((float(a), float(b)) for a, b in args.float_period)
+    kwargs["variant"] = getattr(args, "variant", "nominal")
+    for key, attr in (("noise_factor", "noise_factor"), ("gnss_model", "gnss_model"), ("gnss_tau_s", "gnss_tau"),
+                      ("axis_tilt_deg", "axis_tilt_deg")):
+        if getattr(args, attr, None) is not None:
+            kwargs[key] = getattr(args, attr)
+    if getattr(args, "boresight_nominal", None) is not None:
+        kwargs["boresight_nominal_deg"] = tuple(float(v) for v in args.boresight_nominal)
     settings = SimSettings(**kwargs)  # type: ignore[arg-type]
     last = [-1]
 
@@ -31,12 +40,19 @@ def run(args: argparse.Namespace) -> int:
             print(f"  {pct:3d} %", flush=True)
         last[0] = pct
 
-    print(f"simulating {settings.platform} (seed {settings.seed}) into {args.out} ...", flush=True)
+    print(f"simulating {settings.platform} (seed {settings.seed}, variant {settings.variant}) into {args.out} ...",
+          flush=True)
     res = simulate(settings, args.out, progress=progress)
     counts = ", ".join(f"{k} {v}" for k, v in res.message_counts.items())
     print(f"  {res.duration_s:.1f} s simulated in {res.wall_time_s:.1f} s wall time")
     print(f"  messages: {counts}")
-    print(f"  points: {res.n_points} of {res.n_pulses} pulses ({res.points_per_second:,.0f} points/s)")
+    v = res.variation
+    if v is not None:
+        print(f"  variant {v.variant}: IMU noise x{v.noise_factor:.2f}, GNSS model {v.gnss.kind}, "
+              f"IMU delay {1e3 * v.imu_delay_s:.1f} ms, nominal boresight {[float(a) for a in v.boresight_nominal_deg]} deg"
+              + (f", IMU tilt {v.axis_tilt_deg:.2f} deg" if v.axis_tilt_deg else ""))
+    if res.n_pulses:
+        print(f"  points: {res.n_points} of {res.n_pulses} pulses ({res.points_per_second:,.0f} points/s)")
     if res.n_reference_points:
         print(f"  reference cloud: {res.n_reference_points} points")
     print(f"  bag: {res.bag_path}\n  config (nominal calibration): {res.config_path}\n  truth: {res.truth_dir}")

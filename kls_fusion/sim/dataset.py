@@ -211,12 +211,13 @@ class SimResult:
     nominal: TrueCalibration
     imu_errors: ImuErrors
     gnss_errors: GnssErrors
-    scene: Scene
+    scene: Scene | None
     message_counts: dict[str, int] = field(default_factory=dict)
     n_pulses: int = 0
     n_points: int = 0
     n_reference_points: int = 0
     wall_time_s: float = 0.0
+    variation: Variation | None = None
 
     @property
     def points_per_second(self) -> float:
@@ -271,7 +272,7 @@ def _draw_random_calibration(seed: int, variation: Variation, platform: str) -> 
     from kls_fusion.sim.sensors import truncated_normal
 
     prior = ExtrinsicsConfig()
-    rng = _rng(seed, 11)
+    rng = _rng(seed, 11, sum(map(ord, platform)))
     u = variation.lever_fraction
     auto = platform == "automotive"
     l_g_nom = np.array(AUTOMOTIVE_L_GNSS if auto else NOMINAL_L_GNSS, dtype=float)
@@ -638,7 +639,7 @@ def simulate(settings: SimSettings, out_dir: str | Path, *, scene: Scene | None 
         duration_s=run.duration_s, truth=run.truth, calibration=run.calibration, nominal=run.nominal,
         imu_errors=run.imu_errors, gnss_errors=run.gnss_errors, scene=run.scene, message_counts=counts,
         n_pulses=n_pulses, n_points=n_points, n_reference_points=n_ref,
-        wall_time_s=time.perf_counter() - wall0,
+        wall_time_s=time.perf_counter() - wall0, variation=run.variation,
     )
 
 

@@ -78,7 +78,7 @@ class PlatformSpec:
     laps: int = 1  # the route driven this many times (figure8)
     sample_rate_hz: float = SAMPLE_RATE_HZ  # spline samples of the base signals
     potholes_per_km: float = 0.0  # potholes along the route (Poisson)
-    pothole_accel: tuple[float, float] = (5.0, 15.0)  # m/s^2, range of the peak vertical acceleration
+    pothole_accel: tuple[float, float] = (4.0, 10.0)  # m/s^2, peak vertical acceleration at p_ref (the IMU ahead of it: ~1.5x)
     pothole_length_s: tuple[float, float] = (0.15, 0.3)  # duration of one wheel's dip
     wheelbase: float = 2.7  # m, front to rear wheel (the rear wheels hit the pothole wheelbase / v later)
     track: float = 1.6  # m, left to right wheel (a pothole under one side rolls the body)
@@ -433,7 +433,7 @@ def _pothole_signals(spec: PlatformSpec, t: np.ndarray, t_fine: np.ndarray, s_fi
 
         front, rear = dip(tf), dip(tr)
         dz += 0.5 * (front + rear)
-        dpitch += -(front - rear) / spec.wheelbase  # front down: nose down (+pitch)
+        dpitch += -0.5 * (front - rear) / spec.wheelbase  # front down: nose down (+pitch), half through the suspension
         droll += sd * 0.5 * (front + rear) / spec.track
     return dz, dpitch, droll, np.column_stack([t_front, accel, dur, side]) if k else np.zeros((0, 4))
 

@@ -130,6 +130,11 @@ def _rng(seed: int, *tags: int) -> np.random.Generator:
     return np.random.default_rng(np.random.SeedSequence([int(seed), 10, *tags]))
 
 
+def _platform_seed(seed: int, platform: str) -> int:
+    """The seed of the variant's draws: the platforms of one seed draw differently."""
+    return int(seed) * 1000 + sum(map(ord, platform)) % 1000
+
+
 def _log_uniform(rng: np.random.Generator, lo: float, hi: float) -> float:
     return float(math.exp(rng.uniform(math.log(lo), math.log(hi))))
 
@@ -194,7 +199,7 @@ def draw_variation(settings: Any, t_end: float, *, automotive: bool = False) -> 
     if v not in VARIANTS:
         raise ConfigError(f"simulate: variant must be one of {', '.join(VARIANTS)}, got {v!r}")
     rand = v != "nominal"
-    seed = settings.seed
+    seed = _platform_seed(settings.seed, settings.platform)
     if settings.noise_factor is not None:
         noise = float(settings.noise_factor)
     elif rand:
