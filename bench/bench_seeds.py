@@ -3,6 +3,7 @@
     .venv/bin/python bench/bench_seeds.py [--platforms car,automotive] [--seeds 1,2,3]
         [--duration car=30,automotive=60] [--until car=joint,automotive=gnss_imu]
         [--variant random] [--no-nominal] [--points-per-second 20000] [--out DIR] [--json FILE]
+        [--sim KEY=VALUE ...]   (SimSettings overrides of the randomized runs, e.g. noise_factor=1)
 
 For every platform and seed: ``simulate`` (``--variant``, default random: mounts incl. 90 deg
 scanner axis permutations, lever arms, IMU delay / scale / biases, noise level and GNSS error
@@ -51,12 +52,13 @@ def _per_platform(text: str | None, default: dict[str, Any], cast: Any) -> dict[
     return out
 
 
-def simulate_run(platform: str, seed: int, variant: str, duration: float, pps: float, out: Path) -> dict[str, Any]:
+def simulate_run(platform: str, seed: int, variant: str, duration: float, pps: float, out: Path,
+                 overrides: dict[str, Any] | None = None) -> dict[str, Any]:
     """Simulate (no reference cloud, no scene files: the sweep evaluates trajectories) -> the variant's draws."""
     from kls_fusion.sim.dataset import SimSettings, simulate
 
     st = SimSettings(platform=platform, duration=duration, seed=seed, variant=variant, points_per_second=pps,
-                     reference_cloud=False, write_scene=False)
+                     reference_cloud=False, write_scene=False, **(overrides or {}))
     res = simulate(st, out)
     v = res.variation
     return {"noise_factor": v.noise_factor, "gnss_model": v.gnss.kind, "gnss_tau_s": v.gnss.tau_s,
@@ -143,7 +145,7 @@ def _ratio(a: float | None, b: float | None) -> str:
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--platforms", default="car,automotive", help="comma list of car, bike, foot, automotive")
+    parser.add_argument("--platforms", default="car,bike,foot,automotive", help="comma list of car, bike, foot, automotive")
     parser.add_argument("--seeds", default="1,2,3", help="comma list of seeds")
     parser.add_argument("--duration", default=None, help="s, one value or platform=value,...")
     parser.add_argument("--until", default=None, help="last step, one value or platform=step,...")
@@ -152,7 +154,17 @@ def main() -> int:
     parser.add_argument("--points-per-second", type=float, default=20000.0)
     parser.add_argument("--out", default="/tmp/kls_bench_seeds", help="working folder (datasets, outputs, logs)")
     parser.add_argument("--json", help="write every row to this file")
+    parser.add_argument("--sim", action="append", default=[], metavar="KEY=VALUE",
+                        help="SimSettings override of the randomized runs (YAML value; repeatable), "
+                             "e.g. noise_factor=1, gnss_model=rtk, boresight_nominal_deg=[0,0,0], imu_delay_s=0.003")
     args = parser.parse_args()
+    import yaml
+
+    overrides: dict[str, Any] = {}
+    for item in args.sim:
+        key, _, value = item.partition("=")
+        v = yaml.safe_load(value)
+        overrides[key.strip()] = tuple(v) if isinstance(v, list) else v
 
     platforms = [p.strip() for p in args.platforms.split(",") if p.strip()]
     seeds = [int(s) for s in args.seeds.split(",") if s.strip()]
@@ -163,7 +175,8 @@ def main() -> int:
     work.mkdir(parents=True, exist_ok=True)
     rows: list[dict[str, Any]] = []
     header = (f"{'platform':<11}{'seed':>4} {'variant':<8}{'noise':>6} {'gnss':<13}{'boresight':<17}{'delay':>6}"
-              f"{'rc':>4}{'pos mm':>9}{'datum mm':>9}{'head deg':>9}  |z| max: delay gscale ascale l_gnss l_scan bore")
+              f"{'rc':>4}{'pos mm':>9}{'datum mm':>9}{'head deg':>9}  |z| max: delay gscale ascale l_gnss l_scan bore"
+              "  verdict")
     print(header, flush=True)
     for platform in platforms:
         for seed in seeds:
@@ -177,7 +190,9 @@ def main() -> int:
                     shutil.rmtree(out, ignore_errors=True)
                 row: dict[str, Any] = {"platform": platform, "seed": seed, "variant": variant,
                                        "duration_s": durations[platform], "until": untils[platform]}
-                row.update(simulate_run(platform, seed, variant, durations[platform], args.points_per_second, ds))
+                row.update(simulate_run(platform, seed, variant, durations[platform], args.points_per_second, ds,
+                                        overrides if variant != "nominal" else None))
+                row["overrides"] = overrides if variant != "nominal" else {}
                 rc, reason, wall = process_run(ds, out, untils[platform])
                 row.update(exit_status=rc, reason=reason if rc else "", process_wall_s=wall)
                 row.update(evaluate_run(out, ds / "truth"))
@@ -192,7 +207,7 @@ def main() -> int:
                       f"{'-' if head is None else f'{head:.4f}':>9}  "
                       + " ".join(f"{_fmt_z(z.get(k)):>6}" for k in ("imu_delay", "gyro_scale", "accel_scale",
                                                                    "l_gnss", "l_scanner", "boresight"))
-                      + (f"  [{reason[:90]}]" if rc else ""), flush=True)
+                      + f"  {row.get('verdict') or '-'}" + (f"  [{reason[:90]}]" if rc else ""), flush=True)
     if not args.no_nominal:
         print("\nrandom / nominal (same platform and seed): position, about datum, heading")
         for r in rows:

@@ -15,6 +15,27 @@
 ``random`` / ``random-tilt``: mounts, IMU delay, scale factors, noise level and GNSS error
 model drawn per seed; truth/calibration.yaml ``variant`` records what was drawn.
 
+Truth files (absolute ns stamps ``t_ns``; ENU metres in the map frame at ``site_origin_lla``):
+
+* ``trajectory.tum`` / ``base_trajectory.tum``: imu / base_link poses at 200 Hz, physical time.
+* ``calibration.yaml``: ``extrinsics`` (the true l_gnss, l_scanner, M_scanner and its rpy,
+  ``scanner_axes`` the nominal axis permutation, ``boresight_error_deg`` the rotation vector of
+  scanner_axes^T M_scanner in scanner axes, l_base_imu, ``imu_axis_tilt_deg`` / ``R_head_imu``),
+  ``nominal_extrinsics`` (what config.yaml says), ``imu`` (delay, scale factors ppm, turn-on
+  biases, ``noise_factor`` and the datasheet densities next to the data's ``allan`` values),
+  ``variant`` (everything the variant drew), ``gnss`` (``model`` and its parameters: sigmas,
+  correlated fraction, ``tau_s``, ``multipath_bursts`` [start s, length s, sigma_h m],
+  float / outage periods, float status), ``head``, ``scanner``, ``trajectory`` (stops, potholes
+  [front-wheel time s, peak acceleration m/s^2, duration s, side]).
+* ``biases.npz``: t_ns, gyro_bias (k, 3) rad/s, accel_bias (k, 3) m/s^2 (piecewise linear in
+  physical time, turn-on bias included), gyro_scale, accel_scale (3,), delay_s.
+* ``gnss.npz``: per epoch t_ns, antenna_enu (true), error_enu (measured - true), sigma
+  (reported 1-sigma E, N, U), floating, published (False in outages), model (str); for models
+  other than rtk also multipath (in a burst) and correlated_enu (the Gauss-Markov part of the
+  error).  :mod:`kls_fusion.evaluation.gnss_datum` reads t_ns, error_enu, sigma, floating, published.
+* ``frame_angle.npz`` (head angle, rate, acceleration), ``scene.ply`` / ``scene_labels.npz``,
+  ``reference.laz``, ``settings.yaml``, ``points.npz`` (per point: triangle, true range).
+
 The bag is written in time chunks (``chunk_s``, default 1 s of log time): trajectory
 evaluation, ray casting, message building and writing per chunk, so memory stays bounded
 by one chunk.  Random streams are seeded per (seed, purpose, chunk), so a shorter run is an
