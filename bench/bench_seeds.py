@@ -4,6 +4,7 @@
         [--duration car=30,automotive=60] [--until car=joint,automotive=gnss_imu]
         [--variant random] [--no-nominal] [--points-per-second 20000] [--out DIR] [--json FILE]
         [--sim KEY=VALUE ...]   (SimSettings overrides of the randomized runs, e.g. noise_factor=1)
+        [--reuse]               (runs already in DIR are evaluated again, not simulated / processed)
 
 For every platform and seed: ``simulate`` (``--variant``, default random: mounts incl. 90 deg
 scanner axis permutations, lever arms, IMU delay / scale / biases, noise level and GNSS error
@@ -81,7 +82,7 @@ def _z(est: Any, sig: Any, true: Any, scale: float = 1.0) -> list[float] | None:
     if est is None or sig is None:
         return None
     e, s, t = (np.atleast_1d(np.asarray(x, dtype=float)) for x in (est, sig, true))
-    return ((e * scale - t) / np.where(s > 0, s * scale, np.nan)).tolist()
+    return ((e * scale - t) / np.where(s > 0, s * scale, np.nan)).ravel().tolist()
 
 
 def calibration_z(out: Path, truth_dir: Path) -> dict[str, list[float] | None]:
@@ -90,10 +91,16 @@ def calibration_z(out: Path, truth_dir: Path) -> dict[str, list[float] | None]:
 
     from kls_fusion.geometry.so3 import euler_zyx_to_matrix, log
 
-    path = out / "calibration.yaml"
+    path, rep = out / "calibration.yaml", out / "report.json"
     if not path.exists():
         return {}
     est = yaml.safe_load(path.read_text())
+    if rep.exists():  # the final step's full calibration (calibration.yaml leaves the bias knots out)
+        report = json.loads(rep.read_text())
+        steps = [k for k in report if k.startswith("joint") and isinstance(report[k], dict)
+                 and "calibration" in report[k]] or [k for k in ("gnss_imu",) if k in report]
+        if steps:
+            est = report[steps[-1]]["calibration"]
     tru = yaml.safe_load((truth_dir / "calibration.yaml").read_text())
     ti, te = tru["imu"], tru["extrinsics"]
     z = {
@@ -102,6 +109,15 @@ def calibration_z(out: Path, truth_dir: Path) -> dict[str, list[float] | None]:
         "accel_scale": _z(est.get("accel_scale_ppm"), est.get("accel_scale_sigma_ppm"), ti["accel_scale_ppm"]),
         "l_gnss": _z(est.get("l_gnss_m"), est.get("l_gnss_sigma_m"), te["l_gnss"]),
     }
+    kt = est.get("bias_knot_times_s")
+    if kt is not None and (truth_dir / "biases.npz").exists():
+        # bias control points (Greville times, s after the run's start) against the true bias there
+        b = np.load(truth_dir / "biases.npz")
+        t = (b["t_ns"] - int(tru["start_time_ns"])) * 1e-9
+        for name in ("gyro_bias", "accel_bias"):
+            if est.get(name) is not None and est.get(f"{name}_sigma") is not None:
+                true_b = np.stack([np.interp(kt, t, b[name][:, i]) for i in range(3)], axis=1)
+                z[name] = _z(est[name], est[f"{name}_sigma"], true_b)
     if est.get("l_scanner_m") is not None:
         z["l_scanner"] = _z(est["l_scanner_m"], est.get("l_scanner_sigma_m"), te["l_scanner"])
     if est.get("boresight_rpy_deg") is not None and est.get("boresight_sigma_deg") is not None:
@@ -154,6 +170,8 @@ def main() -> int:
     parser.add_argument("--points-per-second", type=float, default=20000.0)
     parser.add_argument("--out", default="/tmp/kls_bench_seeds", help="working folder (datasets, outputs, logs)")
     parser.add_argument("--json", help="write every row to this file")
+    parser.add_argument("--reuse", action="store_true",
+                        help="re-evaluate the runs already in --out (their saved row) instead of running them")
     parser.add_argument("--sim", action="append", default=[], metavar="KEY=VALUE",
                         help="SimSettings override of the randomized runs (YAML value; repeatable), "
                              "e.g. noise_factor=1, gnss_model=rtk, boresight_nominal_deg=[0,0,0], imu_delay_s=0.003")
@@ -175,26 +193,32 @@ def main() -> int:
     work.mkdir(parents=True, exist_ok=True)
     rows: list[dict[str, Any]] = []
     header = (f"{'platform':<11}{'seed':>4} {'variant':<8}{'noise':>6} {'gnss':<13}{'boresight':<17}{'delay':>6}"
-              f"{'rc':>4}{'pos mm':>9}{'datum mm':>9}{'head deg':>9}  |z| max: delay gscale ascale l_gnss l_scan bore"
+              f"{'rc':>4}{'pos mm':>9}{'datum mm':>9}{'head deg':>9}  |z| max: delay gscale ascale l_gnss gbias abias l_scan"
+              "   bore"
               "  verdict")
     print(header, flush=True)
     for platform in platforms:
         for seed in seeds:
             for variant in variants:
                 tag = f"{platform}_s{seed}_{variant}"
-                ds, out = work / f"{tag}_ds", work / f"{tag}_out"
-                if ds.exists() or out.exists():
-                    import shutil
+                ds, out, saved = work / f"{tag}_ds", work / f"{tag}_out", work / f"{tag}_row.json"
+                if args.reuse and saved.exists():
+                    row = json.loads(saved.read_text())
+                    rc, reason = row["exit_status"], row["reason"]
+                else:
+                    if ds.exists() or out.exists():
+                        import shutil
 
-                    shutil.rmtree(ds, ignore_errors=True)
-                    shutil.rmtree(out, ignore_errors=True)
-                row: dict[str, Any] = {"platform": platform, "seed": seed, "variant": variant,
-                                       "duration_s": durations[platform], "until": untils[platform]}
-                row.update(simulate_run(platform, seed, variant, durations[platform], args.points_per_second, ds,
-                                        overrides if variant != "nominal" else None))
-                row["overrides"] = overrides if variant != "nominal" else {}
-                rc, reason, wall = process_run(ds, out, untils[platform])
-                row.update(exit_status=rc, reason=reason if rc else "", process_wall_s=wall)
+                        shutil.rmtree(ds, ignore_errors=True)
+                        shutil.rmtree(out, ignore_errors=True)
+                    row = {"platform": platform, "seed": seed, "variant": variant,
+                           "duration_s": durations[platform], "until": untils[platform]}
+                    row.update(simulate_run(platform, seed, variant, durations[platform], args.points_per_second, ds,
+                                            overrides if variant != "nominal" else None))
+                    row["overrides"] = overrides if variant != "nominal" else {}
+                    rc, reason, wall = process_run(ds, out, untils[platform])
+                    row.update(exit_status=rc, reason=reason if rc else "", process_wall_s=wall)
+                    saved.write_text(json.dumps(row, default=float))
                 row.update(evaluate_run(out, ds / "truth"))
                 row["z"] = calibration_z(out, ds / "truth")
                 rows.append(row)
@@ -205,8 +229,8 @@ def main() -> int:
                       f"{bore:<17}{1e3 * row['imu_delay_s']:>6.1f}{rc:>4}"
                       f"{'-' if pos is None else f'{1e3 * pos:.1f}':>9}{'-' if dat is None else f'{1e3 * dat:.1f}':>9}"
                       f"{'-' if head is None else f'{head:.4f}':>9}  "
-                      + " ".join(f"{_fmt_z(z.get(k)):>6}" for k in ("imu_delay", "gyro_scale", "accel_scale",
-                                                                   "l_gnss", "l_scanner", "boresight"))
+                      + " ".join(f"{_fmt_z(z.get(k)):>6}" for k in ("imu_delay", "gyro_scale", "accel_scale", "l_gnss",
+                                                                   "gyro_bias", "accel_bias", "l_scanner", "boresight"))
                       + f"  {row.get('verdict') or '-'}" + (f"  [{reason[:90]}]" if rc else ""), flush=True)
     if not args.no_nominal:
         print("\nrandom / nominal (same platform and seed): position, about datum, heading")
