@@ -72,7 +72,7 @@ def process_run(ds: Path, out: Path, until: str) -> tuple[int, str, float]:
     t0 = time.perf_counter()
     cmd = [sys.executable, "-m", "kls_fusion", "process", str(ds / "bag"), "--config", str(ds / "config.yaml"),
            "--out", str(out), "--until", until]
-    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
+    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, check=False)
     (out.parent / f"{out.name}.log").write_text(proc.stdout + proc.stderr)
     lines = [ln for ln in proc.stderr.splitlines() if ln.strip() and not ln.startswith("[")]
     return proc.returncode, (lines[-1] if lines else ""), time.perf_counter() - t0

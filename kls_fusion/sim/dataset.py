@@ -60,10 +60,26 @@ from typing import Any
 import numpy as np
 
 from kls_fusion.errors import ConfigError, DataError
-from kls_fusion.geometry.so3 import euler_zyx_to_matrix, matrix_to_euler_zyx, matrix_to_quat
+from kls_fusion.geometry.so3 import (
+    euler_zyx_to_matrix,
+    matrix_to_euler_zyx,
+    matrix_to_quat,
+)
 from kls_fusion.geometry.so3 import log as so3_log
-from kls_fusion.sim.platforms import BaseTrajectory, build_base_trajectory, platform_spec
-from kls_fusion.sim.scene import CLASS_ALBEDO, RayCaster, Scene, SceneLayout, build_scene, scene_layout, write_scene
+from kls_fusion.sim.platforms import (
+    BaseTrajectory,
+    build_base_trajectory,
+    platform_spec,
+)
+from kls_fusion.sim.scene import (
+    CLASS_ALBEDO,
+    RayCaster,
+    Scene,
+    SceneLayout,
+    build_scene,
+    scene_layout,
+    write_scene,
+)
 from kls_fusion.sim.sensors import (
     GnssErrors,
     GnssSpec,
@@ -546,13 +562,12 @@ def simulate(settings: SimSettings, out_dir: str | Path, *, scene: Scene | None 
     ``out_dir/bag`` exists.
     """
     from kls_fusion.io.bags import BagWriter
+    from kls_fusion.io.geodesy import LocalFrame
     from msg_adapters.containers import FrameAngles, GnssFixes, ImuSamples, Scan
     from msg_adapters.imu import imu_to_msgs
     from msg_adapters.joint_state import frame_angles_to_msgs
     from msg_adapters.navsatfix import gnss_to_msgs
     from msg_adapters.pointcloud2 import scan_to_msg
-
-    from kls_fusion.io.geodesy import LocalFrame
 
     wall0 = time.perf_counter()
     out_dir = Path(out_dir)

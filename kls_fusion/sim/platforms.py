@@ -427,7 +427,7 @@ def _pothole_signals(spec: PlatformSpec, t: np.ndarray, t_fine: np.ndarray, s_fi
     for tf, tr, a, T, sd in zip(t_front, t_rear, accel, dur, side):
         amp = a * T * T / np.pi**2  # half of it per axle: the body (dz) peaks at a
 
-        def dip(t0: float) -> np.ndarray:
+        def dip(t0: float, T: float = T, amp: float = amp) -> np.ndarray:
             u = t - t0
             return np.where((u >= 0) & (u <= T), -0.5 * amp * (1.0 - np.cos(2.0 * np.pi * u / T)), 0.0)
 

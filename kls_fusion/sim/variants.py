@@ -35,7 +35,7 @@ from typing import Any
 import numpy as np
 
 from kls_fusion.errors import ConfigError
-from kls_fusion.geometry.so3 import euler_zyx_to_matrix, matrix_to_euler_zyx
+from kls_fusion.geometry.so3 import euler_zyx_to_matrix
 from kls_fusion.sim.sensors import GNSS_MODELS, GnssErrorModel, truncated_normal
 
 VARIANTS = ("nominal", "random", "random-tilt")

@@ -5,23 +5,36 @@ written next to the bag stays the nominal (datasheet / CAD) one.
 """
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import pytest
 import yaml
+from hypothesis import given
+from hypothesis import settings as hyp_settings
+from hypothesis import strategies as hs
 
 from kls_fusion.config import load_config
+from kls_fusion.errors import ConfigError
 from kls_fusion.evaluation.gnss_datum import read_gnss_datum
 from kls_fusion.geometry.so3 import log
 from kls_fusion.io.bags import BagReader
 from kls_fusion.io.sensor_data import iter_scans, load_sensor_data
-from kls_fusion.sim.dataset import (SimSettings, cached_scene, imu_samples, nominal_config_dict, prepare_run,
-                                   simulate, truth_calibration_dict)
+from kls_fusion.sim.dataset import (
+    SimSettings,
+    cached_scene,
+    imu_samples,
+    nominal_config_dict,
+    prepare_run,
+    simulate,
+    truth_calibration_dict,
+)
 from kls_fusion.sim.scene import point_plane_distance
 from kls_fusion.sim.sensors import GnssErrorModel, draw_gnss_model_errors
-from kls_fusion.sim.variants import axes_matrix, scanner_permutations
+from kls_fusion.sim.variants import axes_matrix, draw_variation, scanner_permutations
 
 SEED = 4
-SMALL = dict(points_per_second=30_000.0, reference_cloud=False, write_scene=False)
+SMALL = {"points_per_second": 30_000.0, "reference_cloud": False, "write_scene": False}
 
 
 def _run(**kw):
@@ -332,3 +345,40 @@ def test_cli_variant_flags(tmp_path):
     rc = main(["simulate", "--platform", "car", "--duration", "1", "--variant", "random", "--noise-factor", "-1",
                "--out", str(tmp_path / "bad")])
     assert rc == 1
+
+
+# ----------------------------------------------------------------------------- draws and bad input
+
+_PERMS = {tuple(r) for r in scanner_permutations().tolist()}
+
+
+@hyp_settings(max_examples=40, deadline=None)
+@given(seed=hs.integers(0, 2**31 - 1), platform=hs.sampled_from(["car", "bike", "foot", "automotive"]),
+       variant=hs.sampled_from(["random", "random-tilt"]))
+def test_every_drawn_variation_is_within_its_ranges(seed, platform, variant):
+    t_end = 400.0
+    v = draw_variation(SimSettings(platform=platform, seed=seed, variant=variant), t_end,
+                       automotive=platform == "automotive")
+    assert 1.0 <= v.noise_factor <= 30.0 and abs(v.imu_delay_s) <= 0.025 + 1e-12
+    assert 0.3 <= v.lever_fraction <= 1.0 and v.scale_sigma_ppm == 1000.0
+    assert tuple(v.boresight_nominal_deg.tolist()) in _PERMS
+    assert (platform != "automotive") or not np.any(v.boresight_nominal_deg)
+    assert (0.1 <= v.axis_tilt_deg <= 0.5) if variant == "random-tilt" else v.axis_tilt_deg == 0.0
+    g = v.gnss
+    assert 30.0 <= g.tau_s <= 300.0 and 0.0 <= g.correlated_fraction <= 0.95
+    lo, hi = (0.05, 0.10) if platform == "automotive" else (0.008, 0.025)
+    assert lo <= g.sigma_h <= hi and 1.5 * g.sigma_h <= g.sigma_v <= 2.5 * g.sigma_h
+    for events in (g.floats, [b[:2] for b in g.bursts]):
+        starts = [s for s, _ in events]
+        assert starts == sorted(starts) and all(5.0 <= s < t_end for s in starts)
+        assert all(s1 >= s0 + ln0 for (s0, ln0), (s1, _) in itertools.pairwise(events))  # no overlap
+    assert all(0.03 <= b[2] <= 0.3 for b in g.bursts) and g.float_status in (1, 2)
+
+
+@pytest.mark.parametrize("bad", [{"variant": "wild"}, {"variant": "random", "gnss_model": "rtk2"},
+                                 {"variant": "random", "noise_factor": 0.0}, {"gnss_tau_s": -5.0, "gnss_model": "white"},
+                                 {"axis_tilt_deg": 12.0}, {"boresight_nominal_deg": (0.0, 90.0)},
+                                 {"noise_factor": float("nan")}])
+def test_bad_variant_settings_name_the_setting(bad):
+    with pytest.raises(ConfigError, match="simulate: "):
+        prepare_run(SimSettings(platform="car", duration=2.0, seed=1, **bad), build_mesh=False)
