@@ -206,6 +206,11 @@ class SolverConfig:
     # covariances treat the slow directions (GNSS-held drifts, common shifts) exactly on a coarse
     # cubic B-spline of the trajectory at this spacing (estimation/coarse_space.py)
     covariance_coarse_spacing_s: float = 0.25
+    # steps 3 and 6: a calibration component whose posterior 1-sigma exceeds this fraction of its prior
+    # 1-sigma is held at the prior (not observable from the run); 0 (or >= 1) = none held
+    observable_max_sigma_ratio: float = 0.7
+    variance_components: bool = False  # steps 3 and 6: Helmert variance factors of gyro, accel, GNSS per fix class, plane offsets / tilts
+    variance_component_iterations: int = 6  # at most this many re-solves with updated factors
     # step 1, GNSS/INS Kalman filter + RTS smoother (estimation/kalman.py)
     kf_alignment_window_s: float = 30.0  # span over which the heading hypotheses are scored
     kf_heading_hypotheses: int = 24  # filters in the heading bank (evenly spaced); 1 = coarse heading only

@@ -17,6 +17,7 @@ period from ``imu.rate_hz`` or the median stamp interval).
 """
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass, field
 from typing import Any, Mapping
@@ -29,6 +30,9 @@ from kls_fusion.config import Config
 from kls_fusion.errors import DataError, EstimationError
 from kls_fusion.estimation import covariance as cov_mod
 from kls_fusion.estimation import lm
+from kls_fusion.estimation import observability as obs_mod
+from kls_fusion.estimation import step_checks as step_checks_mod
+from kls_fusion.estimation import variance_components as vc_mod
 from kls_fusion.estimation.bias_model import bias_grid, bias_process_density, random_walk_prior, turn_on_prior
 from kls_fusion.estimation.bspline import RdSpline, basis_weights, fit_grid
 from kls_fusion.estimation.coarse_space import coarse_space
@@ -37,7 +41,7 @@ from kls_fusion.estimation.gnss_residuals import GnssResidual, whitening
 from kls_fusion.estimation.imu_residuals import ImuResidual
 from kls_fusion.estimation.motion_prior import AngularAccelerationPrior, JerkPrior
 from kls_fusion.estimation.pose_sigma import PoseMap, PoseSpread, pose_spread, sigma_times_ns
-from kls_fusion.estimation.preprocess import QUALITY_FIXED
+from kls_fusion.estimation.preprocess import QUALITY_FIXED, QUALITY_NAMES
 from kls_fusion.estimation.problem import (
     JacobianBlock,
     Linearization,
@@ -310,8 +314,11 @@ def build_gnss_imu_problem(imu: ImuSamples, epochs: Any, cfg: Config, local_fram
     if bias is not None:
         prob.add_parameter(bias.parameter())
         prob.add_residual(GaussMarkovPrior(bias))
-    prob.add_residual(GnssResidual(model, t_g[use], epochs.enu[use], sqrt_info,
-                                   make_loss(cfg.gnss.robust_loss, cfg.gnss.robust_threshold), bias=bias))
+    gnss_res = GnssResidual(model, t_g[use], epochs.enu[use], sqrt_info,
+                            make_loss(cfg.gnss.robust_loss, cfg.gnss.robust_threshold), bias=bias)
+    # the fix class of each epoch: its own variance component (solver.variance_components)
+    gnss_res.fix_class = np.array([QUALITY_NAMES.get(int(q), "single") for q in np.asarray(epochs.quality)[use]])
+    prob.add_residual(gnss_res)
     prob.add_residual(random_walk_prior("gyro_bias_random_walk", GYRO_BIAS, bgrid, bias_process_density(
         cfg.imu.gyro_bias_random_walk, cfg.imu.gyro_bias_instability)))
     prob.add_residual(random_walk_prior("accel_bias_random_walk", ACCEL_BIAS, bgrid, bias_process_density(
@@ -507,6 +514,8 @@ class GnssImuResult:
             return None if x is None else np.asarray(x, dtype=float).tolist()
 
         s = self.sigmas
+        quality = self.info.get("quality", {})
+        obs = quality.get("observability")
         return {
             "calibration": {
                 "gyro_scale_ppm": arr(self.gyro_scale * 1e6),
@@ -523,17 +532,36 @@ class GnssImuResult:
                 "accel_bias": arr(s.get("accel_bias_at_knots")),
                 "accel_bias_sigma": arr(s.get(ACCEL_BIAS)),
                 **self._pose_sigma_report(),
+                **_observability_report(obs),
             },
             "residuals": self.stats,
             "convergence": self.lm,
-            "info": self.info,
+            "variance_factors": quality.get("variance_factors"),
+            "checks": list(quality.get("checks", [])),
+            "info": {k: v for k, v in self.info.items() if k != "quality"},
         }
+
+
+def _observability_report(obs: Mapping[str, Any] | None) -> dict[str, Any]:
+    """``<parameter>_observable`` / ``<parameter>_sigma_ratio`` per calibration parameter (lists per
+    axis) and the whole screening under ``observability`` (see :mod:`kls_fusion.estimation.observability`)."""
+    if not obs:
+        return {}
+    out: dict[str, Any] = {}
+    for e in obs["parameters"]:
+        out.setdefault(f"{e['parameter']}_observable", []).append(bool(e["observable"]))
+        out.setdefault(f"{e['parameter']}_sigma_ratio", []).append(float(e["sigma_ratio"]))
+    out["observability"] = {"max_sigma_ratio": obs["max_sigma_ratio"],
+                            "not_observable": [f"{e['parameter']}{('.' + e['axis']) if e['axis'] else ''}"
+                                               for e in obs["parameters"] if not e["observable"]],
+                            "parameters": obs["parameters"]}
+    return out
 
 
 def solve_gnss_imu(setup: GnssImuSetup, cfg: Config, *, global_names: tuple[str, ...] = GLOBALS,
                    on_iteration: Any = None, reuse_factor: bool = False,
-                   factorizer: Any = None, two_level_steps: bool = True) -> GnssImuResult:
-    """Solve a (possibly extended) GNSS/IMU problem and compute sigmas and statistics.
+                   factorizer: Any = None, two_level_steps: bool = True, step: str = "gnss_imu") -> GnssImuResult:
+    """Solve a (possibly extended) GNSS/IMU problem and compute sigmas, statistics and checks.
 
     global_names: the global parameter blocks whose marginal 1-sigma and joint covariance
     are reported (step 6 adds the scanner lever arm and boresight); on_iteration: passed to
@@ -542,18 +570,29 @@ def solve_gnss_imu(setup: GnssImuSetup, cfg: Config, *, global_names: tuple[str,
     two_level_steps: precondition the steps with the coarse basis (``lm.solve``'s ``coarse``): what
     the GNSS/IMU problem needs (its factor misses the GNSS-held directions: 50 CG steps per
     iteration without it, 1-3 with it); the joint problem's planes hold those directions, its
-    steps converge in one CG step, and the coarse products would only cost time.
+    steps converge in one CG step, and the coarse products would only cost time;
+    step: the name the checks carry (``gnss_imu``, ``joint``).
+
+    With ``solver.variance_components`` the sigmas of the observation groups are re-estimated
+    (:mod:`kls_fusion.estimation.variance_components`) and the problem solved again until the
+    factors settle.  Then every calibration component is screened
+    (:mod:`kls_fusion.estimation.observability`): those the data do not determine are held at
+    their priors and the problem is solved once more; the reported covariances are those of the
+    held estimate (:class:`~kls_fusion.estimation.observability.HeldPosterior`).
     """
     prob = setup.problem
     t0 = time.perf_counter()
     # the coarse basis serves the steps' preconditioner and the covariances (any basis is exact there)
     coarse = coarse_space(prob, {POSITION: "euclidean", ROTATION: "so3"}, cfg.solver.covariance_coarse_spacing_s)
-    res = lm.solve(prob, lm.LmOptions(max_iterations=cfg.solver.max_iterations, tolerance=cfg.solver.tolerance,
-                                      min_decrease=cfg.solver.min_cost_decrease, reuse_factor=reuse_factor),
-                   on_iteration, factorizer, coarse=coarse if two_level_steps else None)
-    t_solve = time.perf_counter() - t0
+    opts = lm.LmOptions(max_iterations=cfg.solver.max_iterations, tolerance=cfg.solver.tolerance,
+                        min_decrease=cfg.solver.min_cost_decrease, reuse_factor=reuse_factor)
+    res = lm.solve(prob, opts, on_iteration, factorizer, coarse=coarse if two_level_steps else None)
     if not np.isfinite(res.cost):
         raise EstimationError("GNSS/IMU adjustment diverged (non-finite cost)")
+    vce_report = None
+    if cfg.solver.variance_components:
+        res, vce_report = _variance_components(prob, res, opts, coarse if two_level_steps else None, coarse, cfg)
+    t_solve = time.perf_counter() - t0
     t1 = time.perf_counter()
     # marginal covariances: free globals + a selection of bias knots
     order = prob.ordering()
@@ -569,6 +608,13 @@ def solve_gnss_imu(setup: GnssImuSetup, cfg: Config, *, global_names: tuple[str,
     knots = np.unique(np.linspace(0, mb - 1, min(kmax, mb)).round().astype(int)) if kmax else np.zeros(0, int)
     bias_cols = np.concatenate([order[GYRO_BIAS].reshape(-1, 3)[knots].ravel(), order[ACCEL_BIAS].reshape(-1, 3)[knots].ravel()])
     glob_cols = np.concatenate(cols) if cols else np.zeros(0, int)
+    priors = obs_mod.calibration_priors(prob)
+    prior_cols = obs_mod.prior_columns(priors, order)
+    max_ratio = float(cfg.solver.observable_max_sigma_ratio)
+    # the exact block: the globals and the calibration priors' components (the turn-on biases)
+    cal_cols = np.unique(np.concatenate([glob_cols, prior_cols]))
+    extra = np.setdiff1d(cal_cols, glob_cols)
+    cal_cols = np.concatenate([glob_cols, extra]).astype(np.int64)
     n_pose = int(cfg.solver.pose_sigma_samples)
     # globals: exact marginals; trajectory and bias knots: from posterior samples (the bias knots
     # exactly when no samples are drawn)
@@ -577,52 +623,132 @@ def solve_gnss_imu(setup: GnssImuSetup, cfg: Config, *, global_names: tuple[str,
     bias_sig = np.zeros(bias_cols.shape[0])
     post = None
     timing: dict[str, float] = {}
+    screening: list[dict[str, Any]] = []
+    residual_factors: list[dict[str, Any]] = []
+    held = np.zeros(prior_cols.shape[0], bool)
     try:
-        if glob_cols.size or bias_cols.size or n_pose:
-            tc = time.perf_counter()
-            post = cov_mod.factor_posterior(res.H, coarse=coarse, factorizer=res.factorizer, min_ridge=res.ridge,
-                                            factor=res.factor)
-            timing["covariance_factor_s"] = time.perf_counter() - tc
-            timing["covariance_reused_lm_factor"] = float(res.factor is not None)
-            lo, hi = time_range_ns(setup.model, prob.params, tuple(setup.info["imu_span_s"]))
-            pmap = (trajectory_pose_map(setup.model, prob.params, order,
-                                        sigma_times_ns(lo, hi, cfg.solver.pose_sigma_rate_hz)) if n_pose else None)
-            tc = time.perf_counter()
-            if pmap is not None and post.can_sample:
-                spread, bias_sig = pose_spread(pmap, post, n_pose, np.random.default_rng(POSE_SIGMA_SEED), bias_cols)
-                timing["pose_sigma_s"] = time.perf_counter() - tc
-                tc = time.perf_counter()
-                C = post.covariance(glob_cols) if glob_cols.size else C
-            else:
-                C_all = post.covariance(np.concatenate([glob_cols, bias_cols]))
-                C, bias_sig = C_all[:n_glob, :n_glob], cov_mod.sigmas(C_all)[n_glob:]
-            timing["covariance_globals_s"] = time.perf_counter() - tc
+        tc = time.perf_counter()
+        post = cov_mod.factor_posterior(res.H, coarse=coarse, factorizer=res.factorizer, min_ridge=res.ridge,
+                                        factor=res.factor)
+        timing["covariance_factor_s"] = time.perf_counter() - tc
+        timing["covariance_reused_lm_factor"] = float(res.factor is not None)
+        tc = time.perf_counter()
+        # the groups' variance factors at the solution (Helmert): the residual checks' figures
+        residual_factors = vc_mod.estimate(prob, post, [g for g in vc_mod.variance_groups(prob) if not g.prior])
+        timing["redundancy_s"] = time.perf_counter() - tc
+        tc = time.perf_counter()
+        C_cal = post.covariance(cal_cols) if cal_cols.size else np.zeros((0, 0))
+        pos = {int(c): i for i, c in enumerate(cal_cols)}
+        pi = np.array([pos[int(c)] for c in prior_cols], dtype=np.int64)
+        screening = obs_mod.screen(priors, C_cal[np.ix_(pi, pi)], max_ratio)
+        held = np.array([not e["observable"] for e in screening], bool)
+        if held.any():
+            sig_h = np.concatenate([p.sigma for p in priors])[held]
+            post = obs_mod.HeldPosterior(post, prior_cols[held], sig_h)
+            C_cal = post.adjust(C_cal, cal_cols)
+        timing["covariance_globals_s"] = time.perf_counter() - tc
+        C = C_cal[:n_glob, :n_glob]
+        lo, hi = time_range_ns(setup.model, prob.params, tuple(setup.info["imu_span_s"]))
+        pmap = (trajectory_pose_map(setup.model, prob.params, order,
+                                    sigma_times_ns(lo, hi, cfg.solver.pose_sigma_rate_hz)) if n_pose else None)
+        tc = time.perf_counter()
+        if pmap is not None and post.can_sample:
+            spread, bias_sig = pose_spread(pmap, post, n_pose, np.random.default_rng(POSE_SIGMA_SEED), bias_cols)
+            timing["pose_sigma_s"] = time.perf_counter() - tc
+        elif bias_cols.size:
+            bias_sig = cov_mod.sigmas(post.covariance(bias_cols))
     finally:
         if post is not None:
             post.release()
         if res.factorizer is not None:
             res.factorizer.release_factor()
-    sig = cov_mod.sigmas(C)
+    cal_sig = cov_mod.sigmas(C_cal) if cal_cols.size else np.zeros(0)
+    lm_free = None
+    if held.any():
+        # the components the data do not determine go back to their priors: solve again with them held
+        for r in obs_mod.hold_residuals(priors, held):
+            prob.add_residual(r)
+        lm_free = res.summary()
+        res = lm.solve(prob, dataclasses.replace(opts, final_normal_equations=False), on_iteration, None,
+                       coarse=coarse if two_level_steps else None)
+        if not np.isfinite(res.cost):
+            raise EstimationError("GNSS/IMU adjustment diverged (non-finite cost) with the unobservable "
+                                  "calibration held at its prior")
+    sig = cal_sig[:n_glob]
     sigmas: dict[str, Any] = {}
-    pos = 0
+    pos0 = 0
     for name, c in zip(names, cols):
-        sigmas[name] = sig[pos : pos + c.shape[0]]
-        pos += c.shape[0]
+        sigmas[name] = sig[pos0 : pos0 + c.shape[0]]
+        pos0 += c.shape[0]
     nk = knots.shape[0]
     sigmas[GYRO_BIAS] = bias_sig[: 3 * nk].reshape(nk, 3)
     sigmas[ACCEL_BIAS] = bias_sig[3 * nk :].reshape(nk, 3)
     sigmas["bias_knot_times_s"] = setup.model.bias_grid.control_times(BIAS_ORDER)[knots]
     sigmas["gyro_bias_at_knots"] = prob.params[GYRO_BIAS].value[knots]
     sigmas["accel_bias_at_knots"] = prob.params[ACCEL_BIAS].value[knots]
+    for key, blk in (("gyro_bias_turn_on", GYRO_BIAS), ("accel_bias_turn_on", ACCEL_BIAS)):
+        c0 = order[blk][:3]
+        if np.all(c0 >= 0):
+            sigmas[key] = cal_sig[[int(np.flatnonzero(cal_cols == c)[0]) for c in c0]]
     if spread is not None:
         sigmas["pose_spread"] = spread
     t_cov = time.perf_counter() - t1
     stats = prob.statistics(res.evaluation)
+    # each component's estimate against its prior, and what the screening found
+    calibration = []
+    pos0 = 0
+    for p in priors:
+        dev = p.deviation(prob.params)
+        for j in range(p.index.shape[0]):
+            e = dict(screening[pos0])
+            e["deviation_prior_sigma"] = float(dev[j] / p.sigma[j])
+            e["held_at_prior"] = bool(held[pos0])
+            calibration.append(e)
+            pos0 += 1
     info = dict(setup.info)
     info.update({"solve_s": t_solve, "covariance_s": t_cov, "n_unknowns": int(prob.n_free), **timing})
+    summary = res.summary()
+    if lm_free is not None:
+        # one history: the free solve's iterations, then the held solve's (its cost includes the holds)
+        summary["before_holding"] = {k: lm_free[k] for k in ("converged", "reason", "iterations", "final_cost")}
+        summary["initial_cost"] = lm_free["initial_cost"]
+        summary["iterations"] = lm_free["iterations"] + summary["iterations"]
+        summary["history"] = list(lm_free["history"]) + [dict(h, held_at_prior=True) for h in summary["history"]]
+    # convergence is judged on the solve whose solution is reported (held or free)
+    checks = step_checks_mod.step_checks(step, lm_free if lm_free is not None and not lm_free["converged"] else summary,
+                                         residual_factors, calibration, vce_report,
+                                         max_iterations=cfg.solver.max_iterations, tolerance=cfg.solver.tolerance,
+                                         max_ratio=max_ratio)
+    info["quality"] = {"observability": {"max_sigma_ratio": max_ratio, "parameters": calibration},
+                       "variance_factors": vce_report, "checks": checks}
     params = {k: ParameterBlock(v.name, v.value.copy(), v.manifold, v.time_key, v.fixed) for k, v in prob.params.items()}
-    return GnssImuResult(setup.model, params, setup.local_frame, sigmas, C[:n_glob, :n_glob], names, stats,
-                         res.summary(), info)
+    return GnssImuResult(setup.model, params, setup.local_frame, sigmas, C, names, stats, summary, info)
+
+
+def _variance_components(prob: Problem, res: Any, opts: lm.LmOptions, coarse_steps: Any, coarse: Any,
+                         cfg: Config) -> tuple[Any, dict[str, Any]]:
+    """Re-estimate the variance factors of the observation groups and solve again until they settle
+    (each factor within 5 % of 1, at most ``solver.variance_component_iterations`` re-solves)."""
+    groups = vc_mod.variance_groups(prob)
+    last = None
+    converged = False
+    it = 0
+    for it in range(1, max(int(cfg.solver.variance_component_iterations), 0) + 1):
+        post = cov_mod.factor_posterior(res.H, coarse=coarse, factorizer=res.factorizer, min_ridge=res.ridge,
+                                        factor=res.factor)
+        try:
+            last = vc_mod.estimate(prob, post, groups)
+        finally:
+            post.release()
+        f = [e["factor"] for e in last]
+        if all(abs(x - 1.0) < 0.05 for x in f):
+            converged = True
+            break
+        vc_mod.apply(prob, groups, f)
+        res = lm.solve(prob, opts, None, res.factorizer, coarse=coarse_steps)
+        if not np.isfinite(res.cost):
+            raise EstimationError("GNSS/IMU adjustment diverged (non-finite cost) with re-estimated variance factors")
+    return res, vc_mod.report(groups, last, it, converged)
 
 
 def adjust_gnss_imu(imu: ImuSamples, epochs: Any, cfg: Config, local_frame: Any, init: Any,

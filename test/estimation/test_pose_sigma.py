@@ -79,7 +79,10 @@ def solved():
     ds = make_dataset(3.0, 100.0, 7.0, seed=2)
     cfg = replace(Config(), extrinsics={"l_gnss": (ds.l_gnss + [0.02, -0.01, 0.03]).tolist()},
                   gnss={"correlated_fraction": 0.0, "robust_loss": "none"},
-                  solver={"pose_sigma_samples": 600, "pose_sigma_rate_hz": 2.0})
+                  solver={"pose_sigma_samples": 600, "pose_sigma_rate_hz": 2.0,
+                          # compared with H^-1 of the solved problem: no component held at its prior
+                          # (the held estimate's covariance is not that; test_observability checks it)
+                          "observable_max_sigma_ratio": 0.0})
     setup = build_gnss_imu_problem(ds.imu, ds.epochs, cfg, ds.frame, perturbed_init(ds))
     res = solve_gnss_imu(setup, cfg)
     return setup, res
