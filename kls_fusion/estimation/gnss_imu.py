@@ -669,7 +669,7 @@ def solve_gnss_imu(setup: GnssImuSetup, cfg: Config, *, global_names: tuple[str,
         for r in obs_mod.hold_residuals(priors, held):
             prob.add_residual(r)
         lm_free = res.summary()
-        res = lm.solve(prob, dataclasses.replace(opts, final_normal_equations=False), on_iteration, None,
+        res = lm.solve(prob, dataclasses.replace(opts, final_normal_equations=False), on_iteration, res.factorizer,
                        coarse=coarse if two_level_steps else None)
         if not np.isfinite(res.cost):
             raise EstimationError("GNSS/IMU adjustment diverged (non-finite cost) with the unobservable "

@@ -554,7 +554,7 @@ def adjust_joint(
                                  "same_unknowns": cont is not None}
         if last:
             gres = solve_gnss_imu(setup, cfg, global_names=JOINT_GLOBALS, on_iteration=on_iteration,
-                                  reuse_factor=True, factorizer=factorizer, two_level_steps=False)
+                                  reuse_factor=True, factorizer=factorizer, two_level_steps=False, step="joint")
             summary = gres.lm
         else:
             res_k = lm.solve(prob, lm_opts, on_iteration, factorizer)
@@ -629,6 +629,7 @@ def adjust_joint(
     if hold_l_gnss_z:
         base_fields["sigmas"] = _held_l_gnss_sigma(gres.sigmas, getattr(init, "sigmas", {}))
         info["l_gnss_vertical_held_at_step3"] = True
+        info["quality"] = _with_step3_l_gnss_z(info.get("quality"), getattr(init, "info", {}).get("quality"))
     return JointResult(**base_fields, mount=_mount(final), planes=planes, plane_params=plane_prm,
                        association=out_assoc, lidar_report=lidar_report, outer=outer)
 
@@ -643,6 +644,22 @@ def _held_l_gnss_sigma(sigmas: dict[str, Any], step3_sigmas: dict[str, Any]) -> 
         s3 = step3_sigmas.get(L_GNSS)
         s[2] = float(np.asarray(s3, dtype=float)[2]) if s3 is not None else np.nan
         out[L_GNSS] = s
+    return out
+
+
+def _with_step3_l_gnss_z(quality: dict[str, Any] | None, step3: dict[str, Any] | None) -> dict[str, Any] | None:
+    """Step 6's screening with the GNSS lever's vertical entry of step 3 (step 6 holds that
+    component at its step-3 value, so step 3 decided whether it was observable)."""
+    if not quality or not step3:
+        return quality
+    entries = [e for e in step3.get("observability", {}).get("parameters", [])
+               if e["parameter"] == "l_gnss" and e["axis"] == "z"]
+    if not entries:
+        return quality
+    out = dict(quality)
+    obs = dict(out.get("observability", {}))
+    obs["parameters"] = list(obs.get("parameters", [])) + [dict(entries[0], decided_in="gnss_imu")]
+    out["observability"] = obs
     return out
 
 

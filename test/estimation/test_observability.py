@@ -1,0 +1,161 @@
+"""Calibration only of what the data observe (estimation/observability.py), the held estimate's
+covariance, and the step checks (estimation/step_checks.py), on the analytic GNSS/IMU truth of
+gnss_imu_truth.py: an 8 s car run with the head turning about the imu z axis, so the horizontal
+GNSS lever arm rotates with it (observed to ~1 cm) while the antenna height does not (its
+posterior sigma ~0.98 of the 5 cm prior)."""
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(Path(__file__).parent))
+from gnss_imu_truth import make_dataset, perturbed_init  # noqa: E402
+
+from kls_fusion.config import Config, replace  # noqa: E402
+from kls_fusion.estimation import covariance as cov_mod  # noqa: E402
+from kls_fusion.estimation import step_checks  # noqa: E402
+from kls_fusion.estimation.gnss_imu import adjust_gnss_imu  # noqa: E402
+from kls_fusion.estimation.observability import HeldPosterior, screen, CalibrationPrior  # noqa: E402
+from kls_fusion.evaluation.quality import Check  # noqa: E402
+
+
+def _cfg(l_prior, ratio=0.7, **solver):
+    return replace(Config(), extrinsics={"l_gnss": list(map(float, l_prior))},
+                   solver={"observable_max_sigma_ratio": ratio, **solver}, gnss={"correlated_fraction": 0.0})
+
+
+def _entry(rep, name, axis):
+    return [e for e in rep["calibration"]["observability"]["parameters"]
+            if e["parameter"] == name and e["axis"] == axis][0]
+
+
+@pytest.fixture(scope="module")
+def tilt_biased():
+    """True lever = prior; the GNSS fixes carry an unmodelled error that looks like a 6 cm higher
+    antenna through the vehicle's roll and pitch only (R(t) [0, 0, 0.06] minus its vertical part):
+    the data see the antenna height through that signal and nothing else."""
+    ds = make_dataset(8.0, 400.0, 7.0, seed=3)
+    t = ds.seconds(ds.epochs.t_ns)
+    dz = ds.truth.rotation(t) @ np.array([0.0, 0.0, 0.06])
+    dz[:, 2] -= 0.06
+    ds.epochs.enu[:] += dz
+    init = perturbed_init(ds)
+    held = adjust_gnss_imu(ds.imu, ds.epochs, _cfg(ds.l_gnss), ds.frame, init)
+    free = adjust_gnss_imu(ds.imu, ds.epochs, _cfg(ds.l_gnss, ratio=0.0), ds.frame, init)
+    return ds, held, free
+
+
+def test_barely_observable_antenna_height_stays_at_its_correct_prior(tilt_biased) -> None:
+    ds, held, free = tilt_biased
+    rep = held.to_report()
+    z = _entry(rep, "l_gnss", "z")
+    assert not z["observable"] and z["sigma_ratio"] > 0.7 and z["held_at_prior"]
+    assert rep["calibration"]["l_gnss_observable"][2] is False
+    assert "l_gnss.z" in rep["calibration"]["observability"]["not_observable"]
+    # held: exactly the prior, with the prior's sigma; free: pulled off it by the unmodelled error
+    assert abs(held.l_gnss[2] - ds.l_gnss[2]) < 1e-4
+    assert held.sigmas["l_gnss"][2] == pytest.approx(0.05, rel=1e-3)
+    assert abs(free.l_gnss[2] - ds.l_gnss[2]) > 0.002
+    # the reported deviation is judged against the prior: the free solve's is what a check would flag
+    assert _entry(free.to_report(), "l_gnss", "z")["observable"] is True  # screening off
+    obs = [c for c in rep["checks"] if c["check"] == "gnss_imu.observability"][0]
+    assert obs["status"] == "warn" and "l_gnss.z" in obs["reason"]
+
+
+def test_observed_horizontal_lever_is_still_estimated(tilt_biased) -> None:
+    ds, held, _ = tilt_biased
+    x, y = _entry(held.to_report(), "l_gnss", "x"), _entry(held.to_report(), "l_gnss", "y")
+    assert x["observable"] and y["observable"] and x["sigma_ratio"] < 0.3
+
+
+def test_wrong_horizontal_prior_is_corrected_and_height_kept() -> None:
+    ds = make_dataset(8.0, 400.0, 7.0, seed=0)
+    prior = ds.l_gnss + np.array([0.03, -0.02, 0.0])  # a tape measurement 3 / 2 cm off horizontally
+    res = adjust_gnss_imu(ds.imu, ds.epochs, _cfg(prior), ds.frame, perturbed_init(ds))
+    s = res.sigmas["l_gnss"]
+    assert np.all(np.abs(res.l_gnss[:2] - ds.l_gnss[:2]) < 3 * s[:2])
+    assert np.all(np.abs(res.l_gnss[:2] - prior[:2]) > 0.01)  # moved off the prior, to the truth
+    assert abs(res.l_gnss[2] - prior[2]) < 1e-4
+    rep = res.to_report()
+    assert rep["calibration"]["l_gnss_observable"] == [True, True, False]
+    assert len(rep["calibration"]["l_gnss_sigma_ratio"]) == 3
+    # history: the free solve, then the held one
+    assert any(h.get("held_at_prior") for h in rep["convergence"]["history"])
+    assert rep["convergence"]["before_holding"]["converged"]
+
+
+def _spd(n: int, seed: int) -> np.ndarray:
+    A = np.random.default_rng(seed).normal(size=(3 * n, n))
+    return A.T @ A + 0.1 * np.eye(n)
+
+
+def test_held_posterior_is_the_conditional_plus_the_prior_spread() -> None:
+    import scipy.sparse as sp
+
+    H = _spd(12, 1)
+    C = np.linalg.inv(H)
+    h = np.array([3, 7])
+    sig_h = np.array([0.9, 1.4]) * np.sqrt(np.diag(C)[h])  # priors wider than the posteriors
+    post = HeldPosterior(cov_mod.factor_posterior(sp.csc_matrix(H)), h, sig_h)
+    o = np.setdiff1d(np.arange(12), h)
+    G = C[np.ix_(o, h)] @ np.linalg.inv(C[np.ix_(h, h)])
+    cond = C[np.ix_(o, o)] - G @ C[np.ix_(h, o)]
+    expect_oo = cond + G @ np.diag(sig_h**2) @ G.T
+    got = post.covariance(np.arange(12))
+    assert np.allclose(got[np.ix_(o, o)], expect_oo, rtol=1e-8, atol=1e-12)
+    assert np.allclose(got[np.ix_(h, h)], np.diag(sig_h**2), rtol=1e-8, atol=1e-12)
+    if post.can_sample:
+        Z = post.samples(40000, np.random.default_rng(2))
+        emp = Z @ Z.T / Z.shape[1]
+        assert np.allclose(np.sqrt(np.diag(emp)), np.sqrt(np.diag(got)), rtol=0.03)
+
+
+def test_screen_flags_components_above_the_ratio() -> None:
+    p = CalibrationPrior("l_gnss", "l_gnss", np.arange(3), np.zeros(3), np.full(3, 0.05))
+    C = np.diag([0.005, 0.03, 0.049]) ** 2
+    e = screen([p], C, 0.7)
+    assert [x["observable"] for x in e] == [True, True, False]
+    assert e[2]["sigma_ratio"] == pytest.approx(0.98)
+    assert all(x["observable"] for x in screen([p], C, 0.0))  # 0: screening off
+
+
+def test_step_checks_grade_convergence_priors_and_factors() -> None:
+    lm = {"converged": False, "reason": "max_iterations", "iterations": 20,
+          "history": [{"cost": 100.0}, {"cost": 50.0}, {"cost": 45.0}]}
+    c = step_checks.convergence_check("gnss_imu", lm, 20, 1e-6)
+    assert c.status == "fail" and "max_iterations 20" in c.reason and "10 %" in c.reason
+    ok = step_checks.convergence_check("gnss_imu", {"converged": True, "iterations": 4, "reason": "x"}, 20, 1e-6)
+    assert ok.status == "pass"
+    entries = [{"parameter": "boresight", "axis": "y", "deviation_prior_sigma": 6.0},
+               {"parameter": "accel_scale", "axis": "z", "deviation_prior_sigma": -4.0},
+               {"parameter": "imu_delay", "axis": "", "deviation_prior_sigma": 1.0}]
+    st = [c.status for c in step_checks.prior_checks("joint", entries)]
+    assert st == ["fail", "warn", "pass"]
+    vf = {"groups": {"gyro": {"sigma_factor": 28.0}, "gnss_fixed": {"sigma_factor": 1.1}}, "converged": True}
+    f = step_checks.variance_factor_checks("gnss_imu", vf)
+    assert f[0].status == "warn" and "gyro noise 28x the configured density" in f[0].reason
+    assert f[1].status == "pass"
+    est = [{"group": "gnss_fixed", "n": 300, "redundancy": 250.0, "factor": 36.0, "estimable": True},
+           {"group": "gyro", "n": 9000, "redundancy": 20.0, "factor": 1.0, "estimable": False},
+           {"group": "plane_tilt", "n": 900, "redundancy": 800.0, "factor": 0.16, "estimable": True}]
+    r = step_checks.residual_checks("joint", est, False)
+    assert [c.status for c in r] == ["fail", "pass", "warn"]
+    assert "not testable" in r[1].reason
+    for d in step_checks.step_checks("joint", lm, est, [dict(entries[0], observable=False, sigma_ratio=0.9)], vf,
+                                     max_iterations=20, tolerance=1e-6, max_ratio=0.7):
+        assert Check.from_dict(d).status in ("pass", "warn", "fail")
+
+
+def test_report_has_checks_for_every_estimated_component() -> None:
+    ds = make_dataset(4.0, 200.0, 7.0, seed=5)
+    res = adjust_gnss_imu(ds.imu, ds.epochs, _cfg(ds.l_gnss), ds.frame, perturbed_init(ds))
+    rep = res.to_report()
+    names = {c["check"] for c in rep["checks"]}
+    for comp in ("l_gnss.x", "l_gnss.y", "l_gnss.z", "imu_delay", "gyro_scale.z", "accel_bias_turn_on.z"):
+        assert f"gnss_imu.prior.{comp}" in names
+    assert {"gnss_imu.convergence", "gnss_imu.observability", "gnss_imu.residuals.gyro"} <= names
+    assert "quality" not in rep["info"]
+    assert rep["variance_factors"] is None  # solver.variance_components off
