@@ -634,7 +634,7 @@ def solve_gnss_imu(setup: GnssImuSetup, cfg: Config, *, global_names: tuple[str,
         timing["covariance_reused_lm_factor"] = float(res.factor is not None)
         tc = time.perf_counter()
         # the groups' variance factors at the solution (Helmert): the residual checks' figures
-        residual_factors = vc_mod.estimate(prob, post, [g for g in vc_mod.variance_groups(prob) if not g.prior])
+        residual_factors = vc_mod.estimate(prob, post, vc_mod.variance_groups(prob))
         timing["redundancy_s"] = time.perf_counter() - tc
         tc = time.perf_counter()
         C_cal = post.covariance(cal_cols) if cal_cols.size else np.zeros((0, 0))

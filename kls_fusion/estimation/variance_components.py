@@ -21,7 +21,6 @@ import numpy as np
 
 from kls_fusion.estimation.gnss_residuals import GnssResidual
 from kls_fusion.estimation.imu_residuals import ImuResidual
-from kls_fusion.estimation.motion_prior import AngularAccelerationPrior, JerkPrior
 from kls_fusion.estimation.plane_block import PlaneBlock
 from kls_fusion.estimation.problem import Problem
 
@@ -29,7 +28,6 @@ SAMPLES = 24
 SEED = 20261222
 MIN_REDUNDANCY_FRACTION = 0.02  # a group with less redundancy (of its rows) keeps its factor
 STEP_LIMIT = 100.0  # largest change of a variance factor per iteration
-MIN_PRIOR_FACTOR = 1e-4  # a motion prior's density is kept above 1 % of the configured one
 
 
 @dataclass
@@ -41,7 +39,7 @@ class VarianceGroup:
     comps: slice
     mask: np.ndarray | None = None
     factor: float = 1.0  # variance factor applied so far (product over the iterations)
-    prior: bool = False  # a motion prior (its density), not a sensor
+
 
 def variance_groups(prob: Problem) -> list[VarianceGroup]:
     """The observation groups of a GNSS/IMU(/LiDAR) problem."""
@@ -59,8 +57,6 @@ def variance_groups(prob: Problem) -> list[VarianceGroup]:
                 out.append(VarianceGroup(f"gnss_{c}", blk, slice(0, 3), classes == c))
         elif isinstance(blk, PlaneBlock):
             out += [VarianceGroup("plane_offset", blk, slice(0, 1)), VarianceGroup("plane_tilt", blk, slice(1, 3))]
-        elif isinstance(blk, (JerkPrior, AngularAccelerationPrior)):
-            out.append(VarianceGroup(blk.name, blk, slice(0, 3), prior=True))
     return out
 
 
@@ -112,13 +108,10 @@ def estimate(prob: Problem, posterior: Any, groups: list[VarianceGroup], *,
 def apply(prob: Problem, groups: list[VarianceGroup], factors: list[float]) -> None:
     """Multiply each group's variances by its factor (sigmas by the square root), in place; a
     plane block is replaced in ``prob.residuals`` by its scaled copy.  A factor's change per call
-    is limited to ``STEP_LIMIT`` either way, a motion prior's total factor to ``MIN_PRIOR_FACTOR``
-    (below, the normal matrix's conditioning suffers)."""
+    is limited to ``STEP_LIMIT`` either way."""
     by_block: dict[int, list[tuple[VarianceGroup, float]]] = {}
     for g, f in zip(groups, factors):
         f = float(np.clip(f, 1.0 / STEP_LIMIT, STEP_LIMIT))
-        if g.prior:
-            f = max(f, MIN_PRIOR_FACTOR / g.factor)
         by_block.setdefault(id(g.block), []).append((g, float(f)))
     for items in by_block.values():
         blk = items[0][0].block
@@ -133,8 +126,6 @@ def apply(prob: Problem, groups: list[VarianceGroup], factors: list[float]) -> N
             for g, f in items:
                 scale[slice(None) if g.mask is None else g.mask] = 1.0 / np.sqrt(f)
             blk.sqrt_info = blk.sqrt_info * scale[:, None, None]
-        elif isinstance(blk, (JerkPrior, AngularAccelerationPrior)):
-            blk.scale = blk.scale / np.sqrt(items[0][1])
         elif isinstance(blk, PlaneBlock):
             f = {g.name: v for g, v in items}
             new = blk.scaled(float(np.sqrt(f.get("plane_offset", 1.0))), float(np.sqrt(f.get("plane_tilt", 1.0))))

@@ -159,3 +159,60 @@ def test_report_has_checks_for_every_estimated_component() -> None:
     assert {"gnss_imu.convergence", "gnss_imu.observability", "gnss_imu.residuals.gyro"} <= names
     assert "quality" not in rep["info"]
     assert rep["variance_factors"] is None  # solver.variance_components off
+
+
+# ----------------------------------------------------------------- variance components
+
+
+def _vce_run(ds, k_imu: float, k_gnss: float, on: bool = True):
+    """Step 3 with the IMU noise densities and the GNSS sigmas configured k times the truth (knots
+    every 4 IMU samples: the IMU rows keep redundancy, see variance_components)."""
+    from kls_fusion.estimation.preprocess import GnssEpochs
+
+    e = ds.epochs
+    epochs = GnssEpochs(e.t_ns, e.enu, e.cov * k_gnss**2, e.quality, e.weight, e.keep)
+    cfg = replace(Config(), extrinsics={"l_gnss": ds.l_gnss.tolist()}, gnss={"correlated_fraction": 0.0},
+                  imu={"gyro_noise_density": 1e-4 * k_imu, "accel_noise_density": 1e-3 * k_imu},
+                  solver={"variance_components": on, "knot_spacing_s": 0.01, "variance_component_iterations": 8})
+    res = adjust_gnss_imu(ds.imu, epochs, cfg, ds.frame, perturbed_init(ds))
+    tt = ds.imu.t_ns[40:-40] - int(ds.delay_s * 1e9)
+    rmse = float(np.sqrt(np.mean(np.sum((res.poses(tt).p - ds.true_poses(tt).p) ** 2, axis=1))))
+    return res, rmse
+
+
+@pytest.fixture(scope="module")
+def vce_data():
+    return make_dataset(6.0, 400.0, 7.0, seed=4)
+
+
+def test_variance_components_recover_wrong_sigmas(vce_data) -> None:
+    ds = vce_data
+    right, rmse_right = _vce_run(ds, 1.0, 1.0)
+    vf = right.to_report()["variance_factors"]
+    assert vf["converged"]
+    for g in ("gyro", "accel", "gnss_none"):
+        assert vf["groups"][g]["sigma_factor"] == pytest.approx(1.0, abs=0.12)
+    # IMU densities 10x too small and GNSS sigmas 10x too large: the estimated sigma factors undo it
+    wrong, rmse_wrong = _vce_run(ds, 0.1, 10.0)
+    g = wrong.to_report()["variance_factors"]["groups"]
+    assert g["gyro"]["sigma_factor"] == pytest.approx(10.0, rel=0.15)
+    assert g["accel"]["sigma_factor"] == pytest.approx(10.0, rel=0.15)
+    assert g["gnss_none"]["sigma_factor"] == pytest.approx(0.1, rel=0.15)
+    assert rmse_wrong < 1.2 * rmse_right
+    checks = {c["check"]: c for c in wrong.to_report()["checks"]}
+    assert checks["gnss_imu.variance_factor.gyro"]["status"] == "warn"
+    assert "x the configured density" in checks["gnss_imu.variance_factor.gyro"]["reason"]
+    # without the estimation, the same configuration's residual checks flag the GNSS sigmas
+    off, _ = _vce_run(ds, 0.1, 10.0, on=False)
+    res_gnss = {c["check"]: c for c in off.to_report()["checks"]}["gnss_imu.residuals.gnss_none"]
+    assert res_gnss["status"] == "warn" and res_gnss["value"] < 0.5
+
+
+def test_imu_components_not_estimable_with_knots_at_the_imu_rate() -> None:
+    ds = make_dataset(4.0, 200.0, 7.0, seed=6)
+    cfg = replace(Config(), extrinsics={"l_gnss": ds.l_gnss.tolist()}, gnss={"correlated_fraction": 0.0},
+                  solver={"variance_components": True})
+    rep = adjust_gnss_imu(ds.imu, ds.epochs, cfg, ds.frame, perturbed_init(ds)).to_report()
+    g = rep["variance_factors"]["groups"]
+    assert not g["gyro"]["estimable"] and g["gyro"]["variance_factor"] == 1.0
+    assert g["gnss_none"]["estimable"]
