@@ -29,7 +29,7 @@ def _drawn(seed: int, duration: float, cfg):
     from kls_fusion.geometry.earth import earth_rate_enu, gravity_enu
 
     rng = np.random.default_rng(1000 + seed)
-    delay = float(cfg.imu.delay_s + rng.normal() * min(cfg.imu.delay_sigma_s, 0.005))
+    delay = float(cfg.imu.delay_s + rng.normal() * cfg.imu.delay_sigma_s)
     ds = make_dataset(duration, 400.0, 7.0, seed=seed, delay_s=delay)
     gs = rng.normal(size=3) * cfg.imu.gyro_scale_sigma_ppm * 1e-6
     as_ = rng.normal(size=3) * cfg.imu.accel_scale_sigma_ppm * 1e-6
@@ -63,7 +63,7 @@ def run(seed: int, duration: float, ratio: float) -> dict[str, np.ndarray]:
     from kls_fusion.estimation.trajectory import ACCEL_BIAS, BIAS_ORDER, GYRO_BIAS
     from kls_fusion.geometry import so3
 
-    cfg = replace(Config(), gnss={"correlated_fraction": 0.0},
+    cfg = replace(Config(), gnss={"correlated_fraction": 0.0}, imu={"delay_sigma_s": 0.005},
                   solver={"observable_max_sigma_ratio": ratio, "pose_sigma_samples": 32})
     ds = _drawn(seed, duration, cfg)
     res = adjust_gnss_imu(ds.imu, ds.epochs, cfg, ds.frame, perturbed_init(ds))

@@ -12,6 +12,15 @@ For step 6 (planes), :func:`build_gnss_imu_problem` returns the problem before s
 further parameter blocks (planes, l_s, boresight) and residual blocks can be added, then
 :func:`solve_gnss_imu` / :func:`kls_fusion.estimation.lm.solve` runs it.
 
+After the solve, calibration components the data do not determine (posterior 1-sigma above
+``solver.observable_max_sigma_ratio`` of the prior's) are held at their priors and the problem
+solved again (:mod:`kls_fusion.estimation.observability`); with ``solver.variance_components``
+the sigmas of gyro, accelerometer and GNSS per fix class (and, in step 6, plane offsets and
+tilts) are re-estimated first (:mod:`kls_fusion.estimation.variance_components`).  The result's
+``to_report()`` carries the screening (``calibration.observability``, ``<name>_observable``,
+``<name>_sigma_ratio``), the variance factors and the step's quality checks
+(:mod:`kls_fusion.estimation.step_checks`).
+
 The encoder is not needed.  Any IMU rate / GNSS rate works (knot spacing defaults to the IMU
 period from ``imu.rate_hz`` or the median stamp interval).
 """

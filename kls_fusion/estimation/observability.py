@@ -19,7 +19,7 @@ it: :class:`HeldPosterior` turns the posterior of the free solve (covariance ``C
 components ``h``) into the one of the held estimate,
 ``C' = C + C[:, h] C_hh^-1 (Sigma_h - C_hh) C_hh^-1 C[h, :]`` -- the conditional covariance
 given h plus the prior's spread of h propagated through the regression of the others on it
-(``C'_hh = Sigma_h``).  Samples: ``z' = z + C[:, h] C_hh^-1 (L_Sigma L_C^-1 - I) z_h``.
+(``C'_hh = Sigma_h``).  Samples: ``z' = z + C[:, h] C_hh^-1 (Sigma_h^1/2 C_hh^-1/2 - I) z_h``.
 """
 from __future__ import annotations
 
@@ -183,8 +183,9 @@ class HeldPosterior:
         S = np.diag(np.asarray(sigma_h, float) ** 2)
         Ci = np.linalg.inv(C_hh)
         self.K = Ci @ (S - C_hh) @ Ci
-        L_C = np.linalg.cholesky(C_hh)
-        self.T = Ci @ (np.diag(np.asarray(sigma_h, float)) @ np.linalg.inv(L_C) - np.eye(C_hh.shape[0]))
+        w, U = np.linalg.eigh(C_hh)  # a square root C_hh^1/2 = U diag(sqrt w) U^T (any one works)
+        inv_sqrt = U @ np.diag(1.0 / np.sqrt(np.maximum(w, 1e-300))) @ U.T
+        self.T = Ci @ (np.diag(np.asarray(sigma_h, float)) @ inv_sqrt - np.eye(C_hh.shape[0]))
 
     @property
     def n(self) -> int:

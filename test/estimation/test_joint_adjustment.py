@@ -260,3 +260,40 @@ def test_variance_components_find_misstated_feature_sigmas(run: dict) -> None:
     assert run["joint"].lidar_report["variance_factors"] == {"offset": 1.0, "tilt": 1.0}
     rounds = [r for r in res.outer if "variance_factors" in r]
     assert rounds and rounds[-1]["variance_factors"] == [f["offset"], f["tilt"]]
+
+
+def test_joint_report_has_checks_and_the_observability_of_every_component(run: dict) -> None:
+    rep = run["joint"].to_report()
+    names = {c["check"]: c for c in rep["checks"]}
+    assert names["joint.convergence"]["status"] == "pass"
+    for comp in ("l_scanner.x", "l_scanner.y", "boresight.x", "boresight.y", "l_gnss.x", "imu_delay"):
+        assert f"joint.prior.{comp}" in names
+    assert "l_gnss.z" not in {f"{e['parameter']}.{e['axis']}" for e in rep["calibration"]["observability"]["parameters"]
+                              if e.get("decided_in") is None}  # step 6 holds it at step 3's value
+    cal = rep["calibration"]
+    assert cal["l_scanner_observable"][:2] == [True, True] and cal["boresight_observable"][:2] == [True, True]
+    assert len(cal["l_gnss_observable"]) == 3  # x, y from step 6, z from step 3
+    assert {"joint.residuals.plane_offset", "joint.residuals.plane_tilt", "joint.residuals.gnss_none"} <= set(names)
+    # the generator's feature noise is the claimed one: the normalized plane residuals are ~1
+    assert 0.7 < names["joint.residuals.plane_offset"]["value"] < 1.3
+    assert 0.7 < names["joint.residuals.plane_tilt"]["value"] < 1.3
+
+
+def test_helmert_variance_components_find_misstated_feature_sigmas(run: dict) -> None:
+    """The same misstated features with solver.variance_components: the Helmert factors account for
+    the redundancy (the fit's share of the residuals), so they come out at 0.5 and 1.6 times the
+    honest features' normalized RMS (0.80 / 0.85 in the default run: the generator's noise is a
+    little below the features' claimed sigmas), and the final normalized residuals at 1."""
+    ds, cfg = run["ds"], run["cfg"]
+    ref = {c["check"]: c["value"] for c in run["joint"].to_report()["checks"] if "residuals.plane" in c["check"]}
+    F, _ = make_features(ds, run["M_true"], L_TRUE, seed=3, noise_scale=(0.5, 1.6))
+    vcfg = replace(cfg, lidar={"plane_reassociate_shift": 0.0}, solver={"variance_components": True})
+    res = adjust_joint(ds.imu, ds.epochs, F, vcfg, ds.frame, run["step3"])
+    rep = res.to_report()
+    g = rep["variance_factors"]["groups"]
+    assert rep["variance_factors"]["converged"]
+    assert g["plane_offset"]["sigma_factor"] == pytest.approx(0.5 * ref["joint.residuals.plane_offset"], rel=0.12), g
+    assert g["plane_tilt"]["sigma_factor"] == pytest.approx(1.6 * ref["joint.residuals.plane_tilt"], rel=0.12), g
+    assert 0.8 < g["gnss_none"]["sigma_factor"] < 1.25, g
+    after = {c["check"]: c["value"] for c in rep["checks"] if "residuals.plane" in c["check"]}
+    assert all(0.9 < v < 1.1 for v in after.values()), after
