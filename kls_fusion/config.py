@@ -210,7 +210,7 @@ class SolverConfig:
     # 1-sigma is held at the prior (not observable from the run); 0 (or >= 1) = none held
     observable_max_sigma_ratio: float = 0.7
     variance_components: bool = False  # steps 3 and 6: Helmert variance factors of gyro, accel, GNSS per fix class, plane offsets / tilts
-    variance_component_iterations: int = 6  # at most this many re-solves with updated factors
+    variance_component_iterations: int = 10  # at most this many re-solves with updated factors
     # step 1, GNSS/INS Kalman filter + RTS smoother (estimation/kalman.py)
     kf_alignment_window_s: float = 30.0  # span over which the heading hypotheses are scored
     kf_heading_hypotheses: int = 24  # filters in the heading bank (evenly spaced); 1 = coarse heading only

@@ -750,9 +750,15 @@ def _variance_components(prob: Problem, res: Any, opts: lm.LmOptions, coarse_ste
         finally:
             post.release()
         f = [e["factor"] for e in last]
-        if all(abs(x - 1.0) < 0.05 for x in f):
+        if not all(e["valid"] for e in last):
+            break  # the information matrix's inverse was not exact there: keep the factors so far
+        if all(abs(x - 1.0) < 0.05 for x in f) and any(e["estimable"] for e in last):
             converged = True
             break
+        # the dominant misfits first: a group far off (a 30x too small IMU density) biases the others'
+        # estimates (the GNSS then looks worse than it is); groups within half its log factor wait
+        top = max(abs(np.log(max(x, 1e-300))) for x in f)
+        f = [x if abs(np.log(max(x, 1e-300))) >= 0.5 * top else 1.0 for x in f]
         vc_mod.apply(prob, groups, f)
         res = lm.solve(prob, opts, None, res.factorizer, coarse=coarse_steps)
         if not np.isfinite(res.cost):

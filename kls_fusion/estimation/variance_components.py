@@ -9,7 +9,11 @@ r_g and Jacobian rows J_g, the estimate of its variance factor is
 (n_g rows; u_g the share of the unknowns the group determines, the redundancy numbers summed).
 The traces come from samples z = H^-1 J^T v, v ~ N(0, I) over all rows, which are samples of
 N(0, H^-1) since H = J^T J: ``u_g = E |J_g z|^2``, with a standard error below sqrt(2 u_g / k)
-(k samples) -- a few units on groups of hundreds of rows.  The group's sigmas are multiplied by
+(k samples) -- a few units on groups of hundreds of rows.
+
+With the splines' knots at the IMU rate the unknowns follow the IMU rows (their redundancy is
+~0: Helmert's estimate is 0 / 0); the gyro and accelerometer factors then come from the samples'
+own high-frequency content (:func:`imu_noise_factor`), a direct estimate that needs no iteration.  The group's sigmas are multiplied by
 s_g and the problem solved again, until every factor changes by less than ``tolerance``.
 """
 from __future__ import annotations
@@ -27,7 +31,7 @@ from kls_fusion.estimation.problem import Problem
 SAMPLES = 24
 SEED = 20261222
 MIN_REDUNDANCY_FRACTION = 0.02  # a group with less redundancy (of its rows) keeps its factor
-STEP_LIMIT = 100.0  # largest change of a variance factor per iteration
+STEP_LIMIT = 10.0  # largest change of a variance factor per iteration (far from the solution the estimates are biased)
 
 
 @dataclass
@@ -100,9 +104,39 @@ def estimate(prob: Problem, posterior: Any, groups: list[VarianceGroup], *,
         u = float(np.sum(h[idx]))
         red = n - u
         ok = n > 0 and red > MIN_REDUNDANCY_FRACTION * n
-        out.append({"group": g.name, "n": n, "omega": omega, "parameter_share": u, "redundancy": red,
-                    "factor": omega / red if ok else 1.0, "estimable": bool(ok)})
+        # a share of the unknowns beyond the group's rows (by more than the estimate's noise) means the
+        # posterior solve is not H^-1 (a ridged, numerically indefinite factor): no estimate then
+        valid = bool(red > -4.0 * np.sqrt(2.0 * max(u, 1.0) / samples))
+        entry = {"group": g.name, "n": n, "omega": omega, "parameter_share": u, "redundancy": red,
+                 "factor": omega / red if ok else 1.0, "estimable": bool(ok), "valid": valid, "method": "helmert"}
+        if not ok and isinstance(g.block, ImuResidual):
+            f = imu_noise_factor(g.block, g.name)
+            if f is not None:
+                entry.update(factor=f, estimable=True, method="second_difference")
+        out.append(entry)
     return out
+
+
+def imu_noise_factor(blk: ImuResidual, which: str) -> float | None:
+    """Variance factor of the gyro (``which='gyro'``) or accelerometer white noise from the samples
+    themselves: for white noise of variance s^2 per sample, the second difference
+    x[k+1] - 2 x[k] + x[k-1] has variance 6 s^2, and the motion's own second difference at the
+    IMU rate is far below it (0.002 rad/s at 400 Hz for the head's 150 deg/s reversals); the
+    robust scale (1.4826 x median absolute value) keeps the manoeuvres' few large ones out.
+    Vibration at frequencies near the IMU's Nyquist rate counts as noise, as it does for the
+    spline.  Only triplets of equal stamp spacing (within 10 %) are used; None for < 30."""
+    x = blk.gyro if which == "gyro" else blk.accel
+    sigma = blk.sigma_gyro if which == "gyro" else blk.sigma_accel
+    t = blk.t_s
+    if x.shape[0] < 32:
+        return None
+    d1, d0 = np.diff(t)[1:], np.diff(t)[:-1]
+    ok = np.abs(d1 - d0) <= 0.1 * np.maximum(d0, 1e-12)
+    if np.count_nonzero(ok) < 30:
+        return None
+    d2 = (x[2:] - 2.0 * x[1:-1] + x[:-2])[ok]
+    s2 = (1.4826 * np.median(np.abs(d2 - np.median(d2, axis=0)), axis=0)) ** 2 / 6.0  # per axis
+    return float(np.mean(s2) / sigma**2)
 
 
 def apply(prob: Problem, groups: list[VarianceGroup], factors: list[float]) -> None:
@@ -146,5 +180,5 @@ def report(groups: list[VarianceGroup], last: list[dict[str, Any]] | None, itera
         e = est.get(g.name, {})
         out["groups"][g.name] = {"variance_factor": g.factor, "sigma_factor": float(np.sqrt(g.factor)),
                                  "n": e.get("n"), "redundancy": e.get("redundancy"),
-                                 "estimable": e.get("estimable", True)}
+                                 "estimable": e.get("estimable", True), "method": e.get("method")}
     return out

@@ -164,7 +164,7 @@ def test_report_has_checks_for_every_estimated_component() -> None:
 # ----------------------------------------------------------------- variance components
 
 
-def _vce_run(ds, k_imu: float, k_gnss: float, on: bool = True):
+def _vce_run(ds, k_imu: float, k_gnss: float, on: bool = True, knots: float = 0.01):
     """Step 3 with the IMU noise densities and the GNSS sigmas configured k times the truth (knots
     every 4 IMU samples: the IMU rows keep redundancy, see variance_components)."""
     from kls_fusion.estimation.preprocess import GnssEpochs
@@ -173,7 +173,7 @@ def _vce_run(ds, k_imu: float, k_gnss: float, on: bool = True):
     epochs = GnssEpochs(e.t_ns, e.enu, e.cov * k_gnss**2, e.quality, e.weight, e.keep)
     cfg = replace(Config(), extrinsics={"l_gnss": ds.l_gnss.tolist()}, gnss={"correlated_fraction": 0.0},
                   imu={"gyro_noise_density": 1e-4 * k_imu, "accel_noise_density": 1e-3 * k_imu},
-                  solver={"variance_components": on, "knot_spacing_s": 0.01, "variance_component_iterations": 8})
+                  solver={"variance_components": on, "knot_spacing_s": knots, "variance_component_iterations": 10})
     res = adjust_gnss_imu(ds.imu, epochs, cfg, ds.frame, perturbed_init(ds))
     tt = ds.imu.t_ns[40:-40] - int(ds.delay_s * 1e9)
     rmse = float(np.sqrt(np.mean(np.sum((res.poses(tt).p - ds.true_poses(tt).p) ** 2, axis=1))))
@@ -208,11 +208,18 @@ def test_variance_components_recover_wrong_sigmas(vce_data) -> None:
     assert res_gnss["status"] == "warn" and res_gnss["value"] < 0.5
 
 
-def test_imu_components_not_estimable_with_knots_at_the_imu_rate() -> None:
-    ds = make_dataset(4.0, 200.0, 7.0, seed=6)
-    cfg = replace(Config(), extrinsics={"l_gnss": ds.l_gnss.tolist()}, gnss={"correlated_fraction": 0.0},
-                  solver={"variance_components": True})
-    rep = adjust_gnss_imu(ds.imu, ds.epochs, cfg, ds.frame, perturbed_init(ds)).to_report()
-    g = rep["variance_factors"]["groups"]
-    assert not g["gyro"]["estimable"] and g["gyro"]["variance_factor"] == 1.0
-    assert g["gnss_none"]["estimable"]
+def test_imu_factors_from_the_samples_with_knots_at_the_imu_rate(vce_data) -> None:
+    """Knots at the IMU rate (the default): the splines follow the IMU rows, which keep no redundancy;
+    the gyro and accelerometer factors come from the samples' second differences instead, and a
+    30x too large IMU density (the heading 4x worse without the estimation) gives the solution of
+    the right one."""
+    ds = vce_data
+    right, rmse_right = _vce_run(ds, 1.0, 1.0, knots=0.0)
+    g = right.to_report()["variance_factors"]["groups"]
+    assert g["gyro"]["method"] == "second_difference" and g["gnss_none"]["method"] == "helmert"
+    assert g["gyro"]["sigma_factor"] == pytest.approx(1.0, abs=0.1)
+    assert g["accel"]["sigma_factor"] == pytest.approx(1.0, abs=0.1)
+    wrong, rmse_wrong = _vce_run(ds, 30.0, 1.0, knots=0.0)
+    g = wrong.to_report()["variance_factors"]["groups"]
+    assert g["gyro"]["sigma_factor"] == pytest.approx(1 / 30.0, rel=0.1)
+    assert rmse_wrong < 1.2 * rmse_right
