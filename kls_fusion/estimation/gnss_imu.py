@@ -678,11 +678,13 @@ def solve_gnss_imu(setup: GnssImuSetup, cfg: Config, *, global_names: tuple[str,
         for r in obs_mod.hold_residuals(priors, held):
             prob.add_residual(r)
         lm_free = res.summary()
+        t_held = time.perf_counter()
         res = lm.solve(prob, dataclasses.replace(opts, final_normal_equations=False), on_iteration, res.factorizer,
                        coarse=coarse if two_level_steps else None)
         if not np.isfinite(res.cost):
             raise EstimationError("GNSS/IMU adjustment diverged (non-finite cost) with the unobservable "
                                   "calibration held at its prior")
+        timing["held_solve_s"] = time.perf_counter() - t_held
     sig = cal_sig[:n_glob]
     sigmas: dict[str, Any] = {}
     pos0 = 0
@@ -701,7 +703,7 @@ def solve_gnss_imu(setup: GnssImuSetup, cfg: Config, *, global_names: tuple[str,
             sigmas[key] = cal_sig[[int(np.flatnonzero(cal_cols == c)[0]) for c in c0]]
     if spread is not None:
         sigmas["pose_spread"] = spread
-    t_cov = time.perf_counter() - t1
+    t_cov = time.perf_counter() - t1 - timing.get("held_solve_s", 0.0)
     stats = prob.statistics(res.evaluation)
     # each component's estimate against its prior, and what the screening found
     calibration = []
