@@ -47,7 +47,10 @@ feeds re-association) -> if the georeferenced feature centres moved by more than
 and mount -> whitened residuals at the new state -> :func:`reject_outliers` (``lidar.plane_reject_sigma``,
 planes keep their parameters through the plane map) -> solve again.  A round that changes
 nothing ends the loop early.  The final solve reports the marginal 1-sigma of the calibration
-(incl. l_scanner and boresight) from the information matrix at the solution.
+(incl. l_scanner and boresight) from the information matrix at the solution; components the
+data do not determine (posterior/prior sigma above ``solver.observable_max_sigma_ratio``; on the
+simulator's car runs the scanner lever arm, 0.73-1.0) are held at their priors and solved again
+(:func:`~kls_fusion.estimation.gnss_imu.solve_gnss_imu`), and the step's checks report them.
 """
 from __future__ import annotations
 
