@@ -180,5 +180,6 @@ def report(groups: list[VarianceGroup], last: list[dict[str, Any]] | None, itera
         e = est.get(g.name, {})
         out["groups"][g.name] = {"variance_factor": g.factor, "sigma_factor": float(np.sqrt(g.factor)),
                                  "n": e.get("n"), "redundancy": e.get("redundancy"),
-                                 "estimable": e.get("estimable", True), "method": e.get("method")}
+                                 "estimable": e.get("estimable", True), "method": e.get("method"),
+                                 "last_estimate": e.get("factor")}  # the factor still to apply (~1: settled)
     return out
