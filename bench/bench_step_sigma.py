@@ -53,9 +53,10 @@ def normalized_errors(report: dict, truth: dict, step: str) -> dict[str, np.ndar
 
 
 def main() -> int:
+    import pickle
+
     from kls_fusion.evaluation.trajectory_errors import sigma_consistency
     from kls_fusion.io.tum import read_tum
-    import pickle
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--work", required=True)

@@ -23,12 +23,20 @@ given h plus the prior's spread of h propagated through the regression of the ot
 """
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any, Mapping
+from typing import Any
 
 import numpy as np
 
-from kls_fusion.estimation.problem import JacobianBlock, Linearization, ParameterBlock, PriorResidual, Problem, RobustLoss
+from kls_fusion.estimation.problem import (
+    JacobianBlock,
+    Linearization,
+    ParameterBlock,
+    PriorResidual,
+    Problem,
+    RobustLoss,
+)
 from kls_fusion.geometry import so3
 
 DEFAULT_MAX_RATIO = 0.7

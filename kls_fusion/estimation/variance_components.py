@@ -163,7 +163,7 @@ def apply(prob: Problem, groups: list[VarianceGroup], factors: list[float]) -> N
         elif isinstance(blk, PlaneBlock):
             f = {g.name: v for g, v in items}
             new = blk.scaled(float(np.sqrt(f.get("plane_offset", 1.0))), float(np.sqrt(f.get("plane_tilt", 1.0))))
-            prob.residuals[[i for i, b in enumerate(prob.residuals) if b is blk][0]] = new
+            prob.residuals[next(i for i, b in enumerate(prob.residuals) if b is blk)] = new
             for g, _ in items:
                 g.block = new
         for g, f in items:

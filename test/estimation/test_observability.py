@@ -18,7 +18,7 @@ from kls_fusion.config import Config, replace  # noqa: E402
 from kls_fusion.estimation import covariance as cov_mod  # noqa: E402
 from kls_fusion.estimation import step_checks  # noqa: E402
 from kls_fusion.estimation.gnss_imu import adjust_gnss_imu  # noqa: E402
-from kls_fusion.estimation.observability import HeldPosterior, screen, CalibrationPrior  # noqa: E402
+from kls_fusion.estimation.observability import CalibrationPrior, HeldPosterior, screen  # noqa: E402
 from kls_fusion.evaluation.quality import Check  # noqa: E402
 
 
@@ -28,8 +28,8 @@ def _cfg(l_prior, ratio=0.7, **solver):
 
 
 def _entry(rep, name, axis):
-    return [e for e in rep["calibration"]["observability"]["parameters"]
-            if e["parameter"] == name and e["axis"] == axis][0]
+    return next(e for e in rep["calibration"]["observability"]["parameters"]
+                if e["parameter"] == name and e["axis"] == axis)
 
 
 @pytest.fixture(scope="module")
@@ -61,12 +61,12 @@ def test_barely_observable_antenna_height_stays_at_its_correct_prior(tilt_biased
     assert abs(free.l_gnss[2] - ds.l_gnss[2]) > 0.002
     # the reported deviation is judged against the prior: the free solve's is what a check would flag
     assert _entry(free.to_report(), "l_gnss", "z")["observable"] is True  # screening off
-    obs = [c for c in rep["checks"] if c["check"] == "gnss_imu.observability"][0]
+    obs = next(c for c in rep["checks"] if c["check"] == "gnss_imu.observability")
     assert obs["status"] == "warn" and "l_gnss.z" in obs["reason"]
 
 
 def test_observed_horizontal_lever_is_still_estimated(tilt_biased) -> None:
-    ds, held, _ = tilt_biased
+    _, held, _ = tilt_biased
     x, y = _entry(held.to_report(), "l_gnss", "x"), _entry(held.to_report(), "l_gnss", "y")
     assert x["observable"] and y["observable"] and x["sigma_ratio"] < 0.3
 
