@@ -90,8 +90,9 @@ def residual_checks(step: str, estimates: list[dict[str, Any]], vce_on: bool) ->
             continue
         rms = float(np.sqrt(max(float(e["factor"]), 0.0)))
         whom = "estimated" if vce_on else "configured"
-        txt = (f"normalized {words} residual RMS {rms:.3g} over a redundancy of {e['redundancy']:.4g} "
-               f"(with the {whom} sigmas; 1 = as modelled)")
+        basis = (f"over a redundancy of {e['redundancy']:.4g}" if e.get("method", "helmert") == "helmert" else
+                 "from the samples' second differences (the splines leave these rows no redundancy)")
+        txt = f"normalized {words} residual RMS {rms:.3g} {basis} (with the {whom} sigmas; 1 = as modelled)"
         if not rms <= RESIDUAL_FAIL_HIGH:
             out.append(Check(name, FAIL, txt + f", above the limit {RESIDUAL_FAIL_HIGH:g}: the {words} sigmas are "
                              "far too small, and so is every 1-sigma the step reports", rms, RESIDUAL_FAIL_HIGH))
