@@ -47,7 +47,10 @@ feeds re-association) -> if the georeferenced feature centres moved by more than
 and mount -> whitened residuals at the new state -> :func:`reject_outliers` (``lidar.plane_reject_sigma``,
 planes keep their parameters through the plane map) -> solve again.  A round that changes
 nothing ends the loop early.  The final solve reports the marginal 1-sigma of the calibration
-(incl. l_scanner and boresight) from the information matrix at the solution.
+(incl. l_scanner and boresight) from the information matrix at the solution; components the
+data do not determine (posterior/prior sigma above ``solver.observable_max_sigma_ratio``; on the
+simulator's car runs the scanner lever arm, 0.73-1.0) are held at their priors and solved again
+(:func:`~kls_fusion.estimation.gnss_imu.solve_gnss_imu`), and the step's checks report them.
 """
 from __future__ import annotations
 
@@ -554,7 +557,7 @@ def adjust_joint(
                                  "same_unknowns": cont is not None}
         if last:
             gres = solve_gnss_imu(setup, cfg, global_names=JOINT_GLOBALS, on_iteration=on_iteration,
-                                  reuse_factor=True, factorizer=factorizer, two_level_steps=False)
+                                  reuse_factor=True, factorizer=factorizer, two_level_steps=False, step="joint")
             summary = gres.lm
         else:
             res_k = lm.solve(prob, lm_opts, on_iteration, factorizer)
@@ -629,6 +632,7 @@ def adjust_joint(
     if hold_l_gnss_z:
         base_fields["sigmas"] = _held_l_gnss_sigma(gres.sigmas, getattr(init, "sigmas", {}))
         info["l_gnss_vertical_held_at_step3"] = True
+        info["quality"] = _with_step3_l_gnss_z(info.get("quality"), getattr(init, "info", {}).get("quality"))
     return JointResult(**base_fields, mount=_mount(final), planes=planes, plane_params=plane_prm,
                        association=out_assoc, lidar_report=lidar_report, outer=outer)
 
@@ -643,6 +647,22 @@ def _held_l_gnss_sigma(sigmas: dict[str, Any], step3_sigmas: dict[str, Any]) -> 
         s3 = step3_sigmas.get(L_GNSS)
         s[2] = float(np.asarray(s3, dtype=float)[2]) if s3 is not None else np.nan
         out[L_GNSS] = s
+    return out
+
+
+def _with_step3_l_gnss_z(quality: dict[str, Any] | None, step3: dict[str, Any] | None) -> dict[str, Any] | None:
+    """Step 6's screening with the GNSS lever's vertical entry of step 3 (step 6 holds that
+    component at its step-3 value, so step 3 decided whether it was observable)."""
+    if not quality or not step3:
+        return quality
+    entries = [e for e in step3.get("observability", {}).get("parameters", [])
+               if e["parameter"] == "l_gnss" and e["axis"] == "z"]
+    if not entries:
+        return quality
+    out = dict(quality)
+    obs = dict(out.get("observability", {}))
+    obs["parameters"] = list(obs.get("parameters", [])) + [dict(entries[0], decided_in="gnss_imu")]
+    out["observability"] = obs
     return out
 
 
