@@ -161,8 +161,8 @@ def test_imu_noise_100x_too_small_fails(dataset: Path, tmp_path: Path) -> None:
     rc, report = _process(dataset / "bag", path, tmp_path / "noise")
     assert rc == EXIT_QUALITY
     checks = _statuses(report)
-    assert checks["gnss_imu.residuals.gnss"] == checks["gnss_imu.gnss_covariance"] == "fail"
-    assert checks["agreement.kalman_gnss_imu.position"] == "fail"
+    # the IMU's own sample-to-sample scatter is 100x the configured noise, whatever the trajectory absorbs
+    assert checks["gnss_imu.residuals.gyro"] == checks["gnss_imu.residuals.accel"] == "fail"
 
 
 def test_gnss_stamps_half_a_second_late_fail(dataset: Path, tmp_path: Path) -> None:
