@@ -38,6 +38,13 @@ FACTOR_WORDS = {"gyro": "gyro noise", "accel": "accelerometer noise", "gnss": "G
                 "gnss_single": "GNSS sigma (single epochs)", "gnss_none": "GNSS sigma (epochs of no fix class)", "plane_offset": "plane offset sigma",
                 "plane_tilt": "plane tilt sigma"}
 FACTOR_REFERENCE = {"gyro": "the configured density", "accel": "the configured density"}
+# the config keys that set each calibration component's prior (named in a failed prior check)
+PRIOR_KEYS = {"l_gnss": "extrinsics.l_gnss / l_gnss_sigma", "l_scanner": "extrinsics.l_scanner / l_scanner_sigma",
+              "boresight": "extrinsics.boresight_rpy_deg / boresight_sigma_deg", "imu_delay": "imu.delay_s / delay_sigma_s",
+              "gyro_scale": "imu.gyro_scale_prior_ppm / gyro_scale_prior_sigma_ppm",
+              "accel_scale": "imu.accel_scale_sigma_ppm",
+              "gyro_bias_turn_on": "imu.gyro_bias_prior / gyro_bias_prior_sigma (gyro_turn_on_bias_sigma)",
+              "accel_bias_turn_on": "imu.accel_turn_on_bias_sigma"}
 
 
 def convergence_check(step: str, lm: Mapping[str, Any], max_iterations: int, tolerance: float) -> Check:
@@ -66,8 +73,9 @@ def prior_checks(step: str, entries: list[dict[str, Any]]) -> list[Check]:
         name = f"{step}.prior.{what}"
         txt = f"{what} is {z:.2g} prior sigmas from its configured value"
         if not z <= PRIOR_FAIL_SIGMA:
+            keys = PRIOR_KEYS.get(e["parameter"])
             out.append(Check(name, FAIL, txt + f" (limit {PRIOR_FAIL_SIGMA:g}): the configured value or its sigma "
-                             "is wrong, or the data are", z, PRIOR_FAIL_SIGMA))
+                             "is wrong, or the data are" + (f"; check {keys}" if keys else ""), z, PRIOR_FAIL_SIGMA))
         elif z > PRIOR_WARN_SIGMA:
             out.append(Check(name, WARN, txt + f" (above {PRIOR_WARN_SIGMA:g})", z, PRIOR_WARN_SIGMA))
         else:

@@ -101,34 +101,14 @@ def format_verdict(quality: Mapping[str, Any], *, limit: int = 12) -> str:
 
 # ------------------------------------------------------------------------ limits
 
-PRIOR_WARN_SIGMA = 3.0  # a calibration estimate this many prior sigma from its prior mean warns ...
-PRIOR_FAIL_SIGMA = 5.0  # ... and this many fails
-RESIDUAL_WARN_RMS = 2.0  # normalized residual RMS of a sensor group (1 = as the configured noise says)
-RESIDUAL_FAIL_RMS = 3.0
 DOWNWEIGHTED_WARN = 0.10  # fraction of a group's residuals the robust loss downweighted
 DOWNWEIGHTED_FAIL = 0.25
-STILL_FALLING = 1e-4  # relative cost decrease per iteration: above it at max_iterations the solver had not converged
 GNSS_CHI2_3DOF_999 = 16.27  # chi-square with 3 degrees of freedom, 99.9 %
 GNSS_OUTSIDE_WARN = 0.05  # fraction of fixes whose residual lies outside their reported covariance's 99.9 % ellipsoid
 GNSS_OUTSIDE_FAIL = 0.20
 AGREEMENT_WARN_SIGMA = 3.0  # RMS of the difference of two steps' trajectories in units of their combined 1-sigma
 AGREEMENT_FAIL_SIGMA = 5.0
 
-# residual groups of the step reports checked against RESIDUAL_*: what a large value means
-_GROUP_ADVICE = {
-    "gnss": "the fixes disagree with the trajectory more than their reported covariances allow (antenna lever "
-            "arm, GNSS/IMU time offset, too optimistic receiver covariances, or IMU noise set too small)",
-    "plane": "the scanned planes disagree more than their point scatter allows (scanner mount, point time, "
-             "or trajectory errors)",
-    "gyro": "the gyroscope readings disagree with the trajectory more than imu.gyro_noise_density allows",
-    "accel": "the accelerometer readings disagree with the trajectory more than imu.accel_noise_density allows",
-    "gyro_bias_random_walk": "the gyroscope bias drifts more than imu.gyro_bias_random_walk / "
-                             "gyro_bias_instability allow",
-    "accel_bias_random_walk": "the accelerometer bias drifts more than imu.accel_bias_random_walk / "
-                              "accel_bias_instability allow",
-}
-_GROUP_WORDS = {"gnss": "GNSS", "plane": "plane", "gyro": "gyroscope", "accel": "accelerometer",
-                "gyro_bias_random_walk": "gyroscope bias drift", "accel_bias_random_walk": "accelerometer bias drift"}
 _STEP_WORDS = {"kalman": "step 2 (Kalman/RTS)", "gnss_imu": "step 3 (GNSS/IMU adjustment)",
                "joint": "step 6 (GNSS/IMU/LiDAR adjustment)"}
 
@@ -160,161 +140,35 @@ def _axes(values: Any, fmt: str = "{:.2f}") -> str:
     return " / ".join(fmt.format(x) for x in v)
 
 
-# ------------------------------------------------------------------------ convergence
+# ------------------------------------------------------------------------ robust loss
 
 
-def convergence_checks(step: str, convergence: Mapping[str, Any] | None) -> list[Check]:
-    """The LM solver's stop: at ``max_iterations`` with the cost still falling by more than
-    :data:`STILL_FALLING` per iteration -> fail; at ``max_iterations`` nearly settled, or stopped
-    without a decreasing step while not converged -> warn; otherwise pass.
-
-    convergence: ``to_report()["convergence"]`` of a step (``reason``, ``iterations``,
-    ``converged``, ``history`` with the ``cost`` of every iteration)."""
-    if not convergence:
-        return []
-    name = f"{step}.convergence"
-    reason = str(convergence.get("reason", ""))
-    its = int(convergence.get("iterations", 0) or 0)
-    costs = [float(h["cost"]) for h in convergence.get("history", []) if h.get("cost") is not None]
-    rel = (costs[-2] - costs[-1]) / max(abs(costs[-2]), 1e-300) if len(costs) >= 2 else 0.0
-    where = step_words(step)
-    if reason == "max_iterations":
-        if rel > STILL_FALLING:
-            return [Check(name, FAIL, f"{where} stopped at max_iterations ({its}) with the cost still falling "
-                          f"{100 * rel:.3g} % per iteration (limit {100 * STILL_FALLING:.3g} %): the solution has "
-                          "not converged; raise solver.max_iterations or look for a gross input error "
-                          "(time offset, lever arm)", rel, STILL_FALLING)]
-        return [Check(name, WARN, f"{where} stopped at max_iterations ({its}); the cost changed only "
-                      f"{100 * rel:.3g} % in the last iteration", rel, STILL_FALLING)]
-    if not convergence.get("converged", True):
-        return [Check(name, WARN, f"{where} stopped without converging ({reason}, {its} iterations)")]
-    return [Check(name, PASS, f"{where} converged in {its} iterations ({reason.replace('_', ' ')})", rel,
-                  STILL_FALLING)]
+_ROBUST_ADVICE = {
+    "gnss": "the fixes disagree with the trajectory more than their reported covariances allow (antenna lever "
+            "arm, GNSS/IMU time offset, multipath, too optimistic receiver covariances)",
+    "plane": "the scanned planes disagree more than their point scatter allows (scanner mount, point time, "
+             "or trajectory errors)",
+}
+_ROBUST_WORDS = {"gnss": "GNSS", "plane": "plane"}
 
 
-# ------------------------------------------------------------------------ residuals
-
-
-def residual_checks(step: str, residuals: Mapping[str, Any] | None, *,
-                    huber: Iterable[str] = ("gnss",)) -> list[Check]:
-    """Normalized residual RMS per sensor group (``to_report()["residuals"]`` of steps 3 and 6):
-    the largest axis against :data:`RESIDUAL_WARN_RMS` / :data:`RESIDUAL_FAIL_RMS` (1 is what the
-    configured noise predicts); for the groups in ``huber`` (those with a Huber loss: it leaves
-    residuals inside its threshold whole, so its count of downweighted ones counts outliers; a
-    Cauchy loss downweights every residual) the share it downweighted against
-    :data:`DOWNWEIGHTED_WARN` / :data:`DOWNWEIGHTED_FAIL`."""
-    huber = tuple(huber)
+def robust_loss_checks(step: str, residuals: Mapping[str, Any] | None, *,
+                       huber: Iterable[str] = ("gnss",)) -> list[Check]:
+    """The share of a group's residuals the robust loss downweighted (``to_report()["residuals"]``
+    of steps 3 and 6), against :data:`DOWNWEIGHTED_WARN` / :data:`DOWNWEIGHTED_FAIL`, for the groups
+    in ``huber`` (a Huber loss leaves residuals inside its threshold whole, so its count of
+    downweighted ones counts outliers; a Cauchy loss downweights every residual).  The normalized
+    residual RMS, convergence and priors are the step's own checks
+    (:mod:`kls_fusion.estimation.step_checks`)."""
     out: list[Check] = []
-    for group, advice in _GROUP_ADVICE.items():
+    for group in tuple(huber):
         st = (residuals or {}).get(group)
-        if not isinstance(st, Mapping) or "rms" not in st or not st.get("n"):
+        if not isinstance(st, Mapping) or not st.get("n"):
             continue
-        rms = np.atleast_1d(np.asarray(st["rms"], dtype=float))
-        value = float(np.max(rms)) if np.all(np.isfinite(rms)) else float("nan")
-        words = f"{step_words(step)}: normalized {_GROUP_WORDS[group]} residual RMS {_axes(rms)}; largest"
-        out.append(_grade(f"{step}.residuals.{group}", value, RESIDUAL_WARN_RMS, RESIDUAL_FAIL_RMS, words, advice))
         n_down = int(st.get("downweighted", 0) or 0)
-        if group in huber and n_down:
-            share = n_down / int(st["n"])
-            out.append(_grade(f"{step}.residuals.{group}_downweighted", share, DOWNWEIGHTED_WARN, DOWNWEIGHTED_FAIL,
-                              f"{step_words(step)}: the robust loss downweighted {n_down} of {st['n']} "
-                              f"{_GROUP_WORDS[group]} residuals,", advice, percent=True))
-    return out
-
-
-# ------------------------------------------------------------------------ calibration priors
-
-
-@dataclass(frozen=True)
-class _Prior:
-    key: str  # calibration key of the estimate
-    sigma_key: str  # its posterior 1-sigma (None in the report = not estimated)
-    words: str
-    config: str  # the config keys a surveyor would look at
-    scale: float  # report unit -> display unit
-    unit: str
-
-
-_PRIORS = (
-    _Prior("l_gnss_m", "l_gnss_sigma_m", "GNSS antenna lever arm", "extrinsics.l_gnss / l_gnss_sigma", 1e3, "mm"),
-    _Prior("l_scanner_m", "l_scanner_sigma_m", "scanner lever arm", "extrinsics.l_scanner / l_scanner_sigma", 1e3,
-           "mm"),
-    _Prior("boresight_rpy_deg", "boresight_sigma_deg", "scanner boresight",
-           "extrinsics.boresight_rpy_deg / boresight_sigma_deg", 1.0, "deg"),
-    _Prior("imu_delay_s", "imu_delay_sigma_s", "IMU time delay", "imu.delay_s / delay_sigma_s", 1e3, "ms"),
-    _Prior("gyro_scale_ppm", "gyro_scale_sigma_ppm", "gyroscope scale factor",
-           "imu.gyro_scale_prior_ppm / gyro_scale_prior_sigma_ppm (gyro_scale_sigma_ppm)", 1.0, "ppm"),
-    _Prior("accel_scale_ppm", "accel_scale_sigma_ppm", "accelerometer scale factor", "imu.accel_scale_sigma_ppm",
-           1.0, "ppm"),
-    _Prior("gyro_bias", "gyro_bias_sigma", "gyroscope turn-on bias",
-           "imu.gyro_bias_prior / gyro_bias_prior_sigma (gyro_turn_on_bias_sigma)", 180.0 / np.pi * 3600.0, "deg/h"),
-    _Prior("accel_bias", "accel_bias_sigma", "accelerometer turn-on bias", "imu.accel_turn_on_bias_sigma", 1e3,
-           "mm/s^2"),
-)
-
-
-def calibration_priors(cfg: Any) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-    """Prior (mean, 1-sigma) per calibration key, in the report's units, of the parameters the
-    config estimates (``extrinsics.*``, ``imu.*``)."""
-    ex, imu = cfg.extrinsics, cfg.imu
-    out: dict[str, tuple[np.ndarray, np.ndarray]] = {}
-
-    def put(key: str, mean: Any, sigma: Any, on: bool) -> None:
-        if on:
-            m = np.atleast_1d(np.asarray(mean, dtype=float))
-            s = np.broadcast_to(np.atleast_1d(np.asarray(sigma, dtype=float)), m.shape)
-            out[key] = (m, s)
-
-    put("l_gnss_m", ex.l_gnss, ex.l_gnss_sigma, ex.estimate_l_gnss)
-    put("l_scanner_m", ex.l_scanner, ex.l_scanner_sigma, ex.estimate_l_scanner)
-    put("boresight_rpy_deg", ex.boresight_rpy_deg, ex.boresight_sigma_deg, ex.estimate_boresight)
-    put("imu_delay_s", imu.delay_s, imu.delay_sigma_s, imu.estimate_delay)
-    put("gyro_scale_ppm", imu.gyro_scale_prior_ppm, imu.gyro_scale_prior_sigma_ppm or imu.gyro_scale_sigma_ppm,
-        imu.estimate_scale)
-    put("accel_scale_ppm", [0.0, 0.0, 0.0], imu.accel_scale_sigma_ppm, imu.estimate_scale)
-    put("gyro_bias", imu.gyro_bias_prior, imu.gyro_bias_prior_sigma or imu.gyro_turn_on_bias_sigma, True)
-    put("accel_bias", [0.0, 0.0, 0.0], imu.accel_turn_on_bias_sigma, True)
-    return out
-
-
-def prior_checks(step: str, calibration: Mapping[str, Any] | None,
-                 priors: Mapping[str, tuple[np.ndarray, np.ndarray]]) -> list[Check]:
-    """Each estimated calibration parameter against its prior: the largest component's distance
-    from the prior mean in prior sigma, > :data:`PRIOR_WARN_SIGMA` warns, > :data:`PRIOR_FAIL_SIGMA`
-    fails (the data pull the estimate far from what the config says: the config is likely wrong).
-
-    calibration: ``to_report()["calibration"]`` of a step (biases: the first knot is the turn-on
-    bias); priors: :func:`calibration_priors`."""
-    out: list[Check] = []
-    cal = calibration or {}
-    for p in _PRIORS:
-        if p.key not in priors or cal.get(p.key) is None or cal.get(p.sigma_key) is None:
-            continue
-        est = np.asarray(cal[p.key], dtype=float)
-        if p.key in ("gyro_bias", "accel_bias"):
-            if est.ndim != 2 or not len(est):
-                continue
-            est = est[0]
-        est = np.atleast_1d(est)
-        mean, sigma = priors[p.key]
-        if est.shape != mean.shape or not np.all(sigma > 0):
-            continue
-        z = np.abs(est - mean) / sigma
-        k = int(np.argmax(np.where(np.isfinite(z), z, np.inf)))
-        value = float(z[k]) if np.all(np.isfinite(z)) else float("nan")
-        axis = "" if est.size == 1 else f" in {'xyz'[k] if p.key != 'boresight_rpy_deg' else ('roll', 'pitch', 'yaw')[k]}"
-        fmt = "{:.1f}" if p.unit in ("mm", "ppm", "deg/h") else "{:.3g}"
-        what = (f"{step_words(step)}: {p.words} {_axes(est * p.scale, fmt)} {p.unit} is {value:.3g} prior sigma "
-                f"({_axes(sigma * p.scale, fmt)} {p.unit}) from the prior {_axes(mean * p.scale, fmt)} {p.unit}{axis}")
-        name = f"{step}.prior.{p.key.removesuffix('_m').removesuffix('_s').removesuffix('_deg').removesuffix('_ppm')}"
-        if not value <= PRIOR_FAIL_SIGMA:
-            out.append(Check(name, FAIL, f"{what} (limit {PRIOR_FAIL_SIGMA:g}): the configured value is likely "
-                             f"wrong; check {p.config}", value, PRIOR_FAIL_SIGMA))
-        elif value > PRIOR_WARN_SIGMA:
-            out.append(Check(name, WARN, f"{what} (above {PRIOR_WARN_SIGMA:g}): check {p.config}", value,
-                             PRIOR_WARN_SIGMA))
-        else:
-            out.append(Check(name, PASS, f"{what} (limit {PRIOR_WARN_SIGMA:g})", value, PRIOR_WARN_SIGMA))
+        out.append(_grade(f"{step}.residuals.{group}_downweighted", n_down / int(st["n"]), DOWNWEIGHTED_WARN,
+                          DOWNWEIGHTED_FAIL, f"{step_words(step)}: the robust loss downweighted {n_down} of {st['n']} "
+                          f"{_ROBUST_WORDS.get(group, group)} residuals,", _ROBUST_ADVICE.get(group, ""), percent=True))
     return out
 
 
@@ -338,7 +192,7 @@ def gnss_covariance_check(step: str, residual_enu: np.ndarray, cov: np.ndarray) 
     what = (f"{step_words(step)}: GNSS residual RMS E/N/U {_axes(rms_cm, '{:.1f}')} cm, mean chi-square per axis "
             f"{float(np.mean(d2)) / 3:.2f} against the reported covariances; "
             f"{int(np.count_nonzero(d2 > GNSS_CHI2_3DOF_999))} of {len(r)} fixes outside their 99.9 % ellipsoid,")
-    return _grade(f"{step}.gnss_covariance", share, GNSS_OUTSIDE_WARN, GNSS_OUTSIDE_FAIL, what, _GROUP_ADVICE["gnss"],
+    return _grade(f"{step}.gnss_covariance", share, GNSS_OUTSIDE_WARN, GNSS_OUTSIDE_FAIL, what, _ROBUST_ADVICE["gnss"],
                   percent=True)
 
 

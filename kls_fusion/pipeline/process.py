@@ -674,23 +674,20 @@ def _step_agreement(run: Run, first: str, second: str) -> list[Any]:
 
 
 def assemble_quality(run: Run, final: Any) -> dict[str, Any]:
-    """The ``quality`` section (:func:`kls_fusion.evaluation.quality.verdict`): convergence,
-    normalized residuals, calibration against the priors and GNSS residuals against the reported
-    covariances of steps 3 and 6, the filter statistics of step 2, the agreement of steps 2, 3 and
-    6, the GNSS hold-out (also into ``run.report["holdout"]``), and every ``"checks"`` list the steps
-    put into the report; with the run's key figures."""
+    """The ``quality`` section (:func:`kls_fusion.evaluation.quality.verdict`): every ``"checks"``
+    list the steps put into the report (step 2's filter statistics; steps 3 and 6: convergence,
+    normalized residuals, calibration against the priors, observability, variance factors), and
+    what only the run as a whole shows: the share of outliers the robust loss downweighted and the
+    GNSS residuals against the reported covariances of steps 3 and 6, the agreement of steps 2, 3
+    and 6, the GNSS hold-out (also into ``run.report["holdout"]``); with the run's key figures."""
     from kls_fusion.evaluation import quality as q
 
-    checks: list[Any] = []  # step 2 reports its own (report["kalman"]["stats"]["checks"], collected below)
-    priors = q.calibration_priors(run.cfg)
+    checks: list[Any] = []
     steps = _adjustment_steps(run)
     huber = [g for g, loss in (("gnss", run.cfg.gnss.robust_loss), ("plane", run.cfg.lidar.plane_robust_loss))
              if loss == "huber"]
     for step in steps:
-        rep = run.report.get(step, {})
-        checks += q.convergence_checks(step, rep.get("convergence"))
-        checks += q.residual_checks(step, rep.get("residuals"), huber=huber)
-        checks += q.prior_checks(step, rep.get("calibration"), priors)
+        checks += q.robust_loss_checks(step, run.report.get(step, {}).get("residuals"), huber=huber)
         r, C = _gnss_fit(run, run.results[step])
         c = q.gnss_covariance_check(step, r, C)
         if c is not None:

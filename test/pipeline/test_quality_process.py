@@ -57,17 +57,17 @@ def test_a_good_run_passes_with_a_quality_section(good: tuple[int, dict, Path]) 
     quality = report["quality"]
     assert quality["status"] in ("pass", "warn") and quality["counts"]["fail"] == 0
     checks = _statuses(report)
-    for name in ("kalman.gnss_agreement", "gnss_imu.convergence", "gnss_imu.residuals.gnss", "gnss_imu.prior.l_gnss",
+    for name in ("kalman.gnss_agreement", "gnss_imu.convergence", "gnss_imu.residuals.gnss_fixed", "gnss_imu.prior.l_gnss.x",
                  "gnss_imu.prior.imu_delay", "gnss_imu.gnss_covariance", "agreement.kalman_gnss_imu.position",
                  "gnss_imu.holdout"):
         assert checks[name] in ("pass", "warn"), name
-    assert checks["gnss_imu.residuals.gnss"] == checks["gnss_imu.prior.l_gnss"] == "pass"
+    assert checks["gnss_imu.residuals.gnss_fixed"] == checks["gnss_imu.prior.l_gnss.x"] == "pass"
     assert "GNSS residual RMS E/N/U" in quality["figures"] and "GNSS hold-out RMSE 3D" in quality["figures"]
     # --until gnss_imu writes every trajectory format
     for name in TRAJECTORY_OUTPUTS:
         assert (out / name).exists(), name
     page = (out / "report.html").read_text()
-    assert "<h2>Quality</h2>" in page and "gnss_imu.prior.l_gnss" in page
+    assert "<h2>Quality</h2>" in page and "gnss_imu.prior.l_gnss.x" in page
 
 
 def test_the_holdout_figure_is_consistent_with_the_truth(good: tuple[int, dict, Path], dataset: Path) -> None:
@@ -141,9 +141,9 @@ def test_wrong_lever_arm_fails_with_exit_3_and_is_accepted_on_request(dataset: P
     rc, report = _process(dataset / "bag", path, out)
     err = capsys.readouterr().err
     assert rc == EXIT_QUALITY
-    assert "quality control failed" in err and "gnss_imu.prior.l_gnss" in err and "--accept-quality" in err
+    assert "quality control failed" in err and "gnss_imu.prior.l_gnss.x" in err and "--accept-quality" in err
     checks = _statuses(report)
-    assert report["quality"]["status"] == "fail" and checks["gnss_imu.prior.l_gnss"] == "fail"
+    assert report["quality"]["status"] == "fail" and checks["gnss_imu.prior.l_gnss.x"] == "fail"
     # step 2 sees that the fixes do not fit the IMU's motion (a reset, its noise adaptation at the bound)
     assert any(status != "pass" for name, status in checks.items() if name.startswith("kalman."))
     for name in TRAJECTORY_OUTPUTS:  # every output is written before the error
