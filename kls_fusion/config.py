@@ -298,6 +298,27 @@ class RecorderConfig:
 
 
 @dataclass(frozen=True)
+class InputsConfig:
+    """Input checks of the bag's sensor streams (kls_fusion.io.input_checks).
+
+    Per topic, header stamps that go back by more than max_backward_s, or jump ahead of the
+    bag's log time by more than clock_jump_s, are a time fault; so is a stretch without usable
+    data longer than the topic's ``*_max_gap_s`` (0 = no limit).  A fault ends ``process``
+    with the topic, the time and the size of the jump.  Isolated bad samples and messages
+    (non-finite values, malformed messages) are dropped and reported with their times; more
+    than max_bad_fraction of a topic refuses the bag.
+    """
+
+    max_backward_s: float = 0.05  # smaller steps back are reordering: sorted and reported
+    clock_jump_s: float = 1.0  # header step minus log-time step beyond this = a jump of the sensor clock
+    imu_max_gap_s: float = 1.0  # longest IMU stretch without usable samples the estimators bridge
+    gnss_max_gap_s: float = 300.0  # longest GNSS outage (the IMU dead-reckons through it); 0 = no limit
+    encoder_max_gap_s: float = 10.0  # 0 = no limit
+    points_max_gap_s: float = 10.0  # 0 = no limit
+    max_bad_fraction: float = 0.05  # of a topic's samples / messages dropped as unusable
+
+
+@dataclass(frozen=True)
 class Config:
     """The whole configuration."""
 
@@ -310,6 +331,7 @@ class Config:
     solver: SolverConfig = field(default_factory=SolverConfig)
     live: LiveConfig = field(default_factory=LiveConfig)
     recorder: RecorderConfig = field(default_factory=RecorderConfig)
+    inputs: InputsConfig = field(default_factory=InputsConfig)
 
 
 # fixed list lengths; every other list is free length
@@ -333,8 +355,26 @@ _CHOICES = {
 }
 _POSITIVE = {"live.nhc_sigma_lateral_mps", "live.nhc_sigma_vertical_mps", "lidar.workers",
              "gnss.correlation_time_s", "gnss.bias_knot_spacing_s", "solver.pose_sigma_rate_hz",
-             "solver.covariance_coarse_spacing_s"}  # > 0
-_UNIT_INTERVAL = {"gnss.correlated_fraction"}  # in [0, 1)
+             "solver.covariance_coarse_spacing_s",
+             # rates, intervals and limits without a documented meaning of 0
+             "solver.output_rate_hz", "solver.bias_knot_spacing_s", "solver.kf_max_interval_s",
+             "solver.kf_alignment_window_s", "solver.kf_gate_chi2", "solver.kf_heading_hypotheses",
+             "solver.max_iterations", "solver.outer_iterations", "lidar.trajectory_sample_hz",
+             "lidar.max_range", "lidar.feature_voxel", "lidar.feature_min_voxel", "lidar.feature_min_points",
+             "lidar.segment_static_window_s", "lidar.plane_outer_iterations", "lidar.plane_round_max_iterations",
+             "lidar.feature_max_points", "lidar.match_max_distance", "lidar.match_max_angle_deg",
+             "imu.gyro_saturation", "imu.accel_saturation", "gnss.fixed_max_sigma_h", "gnss.float_max_sigma_h",
+             "gnss.default_sigma_h", "gnss.default_sigma_v", "live.keyframe_rate_hz", "live.lag_s",
+             "live.init_max_s", "live.max_factor_slots", "live.path_decimation", "recorder.split_size_mb",
+             "recorder.split_duration_s", "inputs.clock_jump_s"}  # > 0
+_UNIT_INTERVAL = {"gnss.correlated_fraction", "inputs.max_bad_fraction"}  # in [0, 1)
+# sections whose defaults describe no real system: a file without them is loaded with a warning
+# naming what is assumed (lever arms and mounting angles, the map origin, the IMU error model)
+_ASSUMED_SECTIONS = {
+    "extrinsics": ("l_gnss", "l_scanner", "boresight_rpy_deg"),
+    "frame": ("origin_lla", "output_crs"),
+    "imu": ("gyro_noise_density", "accel_noise_density", "gyro_bias_instability", "accel_bias_instability"),
+}
 _NON_NEGATIVE = {"live.nhc_min_speed_mps", "solver.pose_sigma_samples"}  # >= 0, beside the suffixes below
 _NON_NEGATIVE_SUFFIXES = ("_sigma", "_density", "_random_walk", "_instability", "_ppm", "_hz", "_s", "_mb")
 
@@ -422,6 +462,57 @@ def _check_value(key: str, value: Any) -> None:
         raise ConfigError(f"config key '{key}': must be in [0, 1), got {value!r}")
 
 
+def _assumed(name: str, section: Any) -> str:
+    values = ", ".join(f"{k} {getattr(section, k)!r}" for k in _ASSUMED_SECTIONS[name])
+    if name == "frame":
+        values += " (the map origin is the first RTK-fixed fix, clouds in map ENU)"
+    return values
+
+
+def missing_section_warnings(data: Any) -> list[str]:
+    """Warnings for the sections of :data:`_ASSUMED_SECTIONS` that ``data`` (the parameter dict) lacks."""
+    data = data if isinstance(data, dict) else {}
+    defaults = Config()
+    return [f"config has no {name} section: assuming {_assumed(name, getattr(defaults, name))}"
+            for name in _ASSUMED_SECTIONS if name not in data]
+
+
+def check_config(cfg: Config) -> None:
+    """Checks across keys (ConfigError naming the keys): range limits, time windows, thresholds, CRS."""
+    lat = cfg.frame.origin_lla
+    if lat and not (-90.0 <= lat[0] <= 90.0 and -180.0 <= lat[1] <= 180.0):
+        raise ConfigError(f"config key 'frame.origin_lla': latitude/longitude out of range: {lat!r}")
+    pairs = (
+        ("lidar.min_range", cfg.lidar.min_range, "lidar.max_range", cfg.lidar.max_range),
+        ("lidar.feature_min_voxel", cfg.lidar.feature_min_voxel, "lidar.feature_voxel", cfg.lidar.feature_voxel),
+        ("live.init_min_s", cfg.live.init_min_s, "live.init_max_s", cfg.live.init_max_s),
+        ("gnss.fixed_max_sigma_h", cfg.gnss.fixed_max_sigma_h, "gnss.float_max_sigma_h", cfg.gnss.float_max_sigma_h),
+    )
+    for key_lo, lo, key_hi, hi in pairs:
+        strict = key_lo == "lidar.min_range"
+        if lo > hi or (strict and lo == hi):
+            relation = "below" if strict else "at most"
+            raise ConfigError(f"config key '{key_lo}' ({lo!r}) must be {relation} '{key_hi}' ({hi!r})")
+    if cfg.frame.output_crs:
+        check_crs(cfg.frame.output_crs)
+
+
+def check_crs(epsg: int, key: str = "frame.output_crs") -> None:
+    """ConfigError naming ``key`` unless ``epsg`` is an EPSG code pyproj knows (a projected or geographic CRS)."""
+    if epsg < 0:
+        raise ConfigError(f"config key '{key}': EPSG code must be positive (0 = map ENU), got {epsg}")
+    try:
+        from pyproj import CRS
+        from pyproj.exceptions import CRSError
+    except ImportError:  # pragma: no cover - pyproj is a dependency
+        return
+    try:
+        CRS.from_epsg(epsg)
+    except CRSError as exc:
+        raise ConfigError(f"config key '{key}': EPSG:{epsg} is not a coordinate reference system pyproj "
+                          f"knows ({exc}); use e.g. 25832 (ETRS89 / UTM 32N) or 0 for map ENU") from None
+
+
 def config_from_dict(data: Any) -> Config:
     """Config from the parsed YAML (with or without the ``kls_fusion/ros__parameters`` wrapper)."""
     if isinstance(data, dict) and ROOT_KEY in data:
@@ -432,9 +523,7 @@ def config_from_dict(data: Any) -> Config:
     if data is None:
         data = {}
     cfg = _build(Config, data, "")
-    lat = cfg.frame.origin_lla
-    if lat and not (-90.0 <= lat[0] <= 90.0 and -180.0 <= lat[1] <= 180.0):
-        raise ConfigError(f"config key 'frame.origin_lla': latitude/longitude out of range: {lat!r}")
+    check_config(cfg)
     return cfg
 
 
@@ -445,18 +534,37 @@ def load_config(path: str | Path | None) -> Config:
     if path is None:
         return Config()
     path = Path(path)
+    if path.is_dir():
+        raise ConfigError(f"config file {path} is a directory, not a parameter YAML")
     try:
-        text = path.read_text()
+        raw = path.read_bytes()
     except OSError as exc:
         raise ConfigError(f"cannot read config file {path}: {exc.strerror}") from exc
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"config file {path} is not a text (UTF-8) file: byte {exc.start} is "
+                          f"0x{raw[exc.start]:02x}; expected a ROS 2 parameter YAML") from None
+    if "\x00" in text:
+        raise ConfigError(f"config file {path} holds NUL bytes (a binary file?); expected a ROS 2 parameter YAML")
     try:
         data = yaml.safe_load(text)
     except yaml.YAMLError as exc:
         raise ConfigError(f"config file {path} is not valid YAML: {exc}") from exc
+    params = data[ROOT_KEY].get(PARAMS_KEY) if isinstance(data, dict) and isinstance(data.get(ROOT_KEY), dict) else data
+    if params is None or params == {}:
+        raise ConfigError(
+            f"config file {path} sets nothing (empty, or '{ROOT_KEY}: {PARAMS_KEY}:' without keys); its defaults "
+            "describe no real system (lever arms, mounting, IMU noise): start from config/vz600i_car.yaml or "
+            "give no --config where the defaults are meant"
+        )
     try:
-        return config_from_dict(data)
+        cfg = config_from_dict(data)
     except ConfigError as exc:
         raise ConfigError(f"{path}: {exc}") from exc
+    for text in missing_section_warnings(params):
+        warnings.warn(f"{path}: {text}", stacklevel=2)
+    return cfg
 
 
 def config_to_dict(cfg: Config) -> dict[str, Any]:

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -57,3 +58,13 @@ def where(topic: str, index: int, t_ns: int | None = None) -> str:
 def first_bad_row(ok: np.ndarray) -> int:
     """Index of the first False in a boolean (n,) array (caller checks that one exists)."""
     return int(np.flatnonzero(~ok)[0])
+
+
+@dataclass(frozen=True)
+class SkippedMessage:
+    """A message a tolerant decoder left out: its index in the topic, its header stamp (None if
+    unreadable) and why."""
+
+    index: int
+    t_ns: int | None
+    reason: str

@@ -13,22 +13,28 @@ from typing import Any
 import numpy as np
 
 from kls_fusion.errors import MessageError
-from msg_adapters.common import first_bad_row, header_msg, stamps_ns, where
+from msg_adapters.common import SkippedMessage, first_bad_row, header_msg, stamp_to_ns, stamps_ns, where
 from msg_adapters.containers import GnssFixes
 from msg_adapters.typesys import MessageTypes, resolve
 
 NAVSATFIX_TYPE = "sensor_msgs/msg/NavSatFix"
 
 
-def gnss_from_msgs(msgs: Sequence[Any], *, topic: str = "", first_index: int = 0) -> GnssFixes:
+def gnss_from_msgs(
+    msgs: Sequence[Any], *, topic: str = "", first_index: int = 0, skipped: list[SkippedMessage] | None = None
+) -> GnssFixes:
     """NavSatFix messages -> GnssFixes in message order (``t_ns`` = header stamp).
 
     Receivers publish NaN positions while they have no fix, so non-finite latitude,
     longitude or altitude are accepted only with ``status < 0`` (they stay NaN; consumers
     drop status -1/-2).  With ``status >= 0`` they raise MessageError naming topic, message
     index and stamp; so do non-finite covariances unless the covariance type is unknown (0),
-    in which case the entries are set to 0.
+    in which case the entries are set to 0.  With a ``skipped`` list (tolerant), such epochs
+    are left out and appended to it instead (a fix without a position is no fix), and so are
+    messages whose fields are not numbers of the NavSatFix layout.
     """
+    if skipped is not None:
+        return _gnss_tolerant(msgs, topic=topic, first_index=first_index, skipped=skipped)
     n = len(msgs)
     lla = np.array([(m.latitude, m.longitude, m.altitude) for m in msgs], dtype=np.float64).reshape(n, 3)
     cov = np.array([np.asarray(m.position_covariance, dtype=np.float64) for m in msgs]).reshape(n, 3, 3)
@@ -62,6 +68,56 @@ def gnss_from_msgs(msgs: Sequence[Any], *, topic: str = "", first_index: int = 0
         cov_type=cov_type,
         frame_id=str(msgs[0].header.frame_id) if n else "gnss",
     )
+
+
+def _row(m: Any) -> tuple[int, tuple[float, float, float], np.ndarray, int, int]:
+    cov = np.asarray(m.position_covariance, dtype=np.float64).reshape(9)
+    t = stamp_to_ns(m.header.stamp)
+    lla = (float(m.latitude), float(m.longitude), float(m.altitude))
+    return t, lla, cov, int(m.status.status), int(m.position_covariance_type)
+
+
+def _gnss_tolerant(msgs: Sequence[Any], *, topic: str, first_index: int, skipped: list[SkippedMessage]) -> GnssFixes:
+    """gnss_from_msgs leaving out (and recording) the epochs the strict rules refuse."""
+    rows = []
+    for k, m in enumerate(msgs):
+        try:
+            rows.append(_row(m))
+        except (AttributeError, TypeError, ValueError, OverflowError) as exc:
+            skipped.append(SkippedMessage(first_index + k, _stamp_of(m), f"not a NavSatFix: {exc}"))
+            rows.append(None)
+    keep = [k for k, r in enumerate(rows) if r is not None and -128 <= r[3] <= 127 and -128 <= r[4] <= 127]
+    kept = set(keep)
+    for k, r in enumerate(rows):
+        if r is not None and k not in kept:
+            skipped.append(SkippedMessage(first_index + k, r[0], f"status {r[3]} / covariance type {r[4]} out of range"))
+    good = [rows[k] for k in keep]
+    n = len(good)
+    t_ns = np.array([r[0] for r in good], dtype=np.int64).reshape(n)
+    lla = np.array([r[1] for r in good], dtype=np.float64).reshape(n, 3)
+    cov = np.array([r[2] for r in good], dtype=np.float64).reshape(n, 3, 3)
+    status = np.array([r[3] for r in good], dtype=np.int8).reshape(n)
+    cov_type = np.array([r[4] for r in good], dtype=np.int8).reshape(n)
+    has_fix = status >= 0
+    bad_pos = ~np.isfinite(lla).all(axis=1) & has_fix
+    bad_cov = ~np.isfinite(cov).all(axis=(1, 2)) & has_fix & (cov_type != 0) & ~bad_pos
+    for j in np.flatnonzero(bad_pos | bad_cov).tolist():
+        what = (f"non-finite position {lla[j].tolist()} with status {int(status[j])} (a fix)" if bad_pos[j]
+                else f"non-finite position_covariance (type {int(cov_type[j])})")
+        skipped.append(SkippedMessage(first_index + keep[j], int(t_ns[j]), what))
+    skipped.sort(key=lambda s: s.index)
+    ok = ~(bad_pos | bad_cov)
+    cov = np.where(np.isfinite(cov), cov, 0.0)
+    frame = str(msgs[keep[0]].header.frame_id) if keep else "gnss"
+    return GnssFixes(t_ns=t_ns[ok], lla=lla[ok], cov=cov[ok], status=status[ok], cov_type=cov_type[ok],
+                     frame_id=frame)
+
+
+def _stamp_of(m: Any) -> int | None:
+    try:
+        return stamp_to_ns(m.header.stamp)
+    except (AttributeError, TypeError, ValueError):
+        return None
 
 
 def gnss_to_msgs(

@@ -93,9 +93,16 @@ def cloud_fields(msg: Any, *, topic: str = "", index: int = 0) -> dict[str, Fiel
     point_step = int(msg.point_step)
     row_step = int(msg.row_step)
     width, height = int(msg.width), int(msg.height)
+    if min(point_step, row_step, width, height) < 0:
+        raise MessageError(
+            f"{_context(msg, topic, index)}: PointCloud2 with negative sizes (width {width}, height {height}, "
+            f"point_step {point_step}, row_step {row_step})"
+        )
     out: dict[str, FieldInfo] = {}
     for f in msg.fields:
         name, offset, datatype, count = str(f.name), int(f.offset), int(f.datatype), max(int(f.count), 1)
+        if offset < 0:
+            raise MessageError(f"{_context(msg, topic, index)}: PointCloud2 field {name!r} has offset {offset}")
         code = POINTFIELD_DTYPES.get(datatype)
         if code is None:
             raise MessageError(
@@ -180,14 +187,28 @@ def detect_time_convention(info: FieldInfo, values: np.ndarray) -> str:
     return "relative_s"
 
 
+# |time| above these cannot be a point time (and would overflow int64 ns): such points are dropped
+MAX_TIME = {"absolute_s": 9.0e9, "relative_s": 1.0e9, "relative_ns": 1.0e18}
+
+
+def usable_times(values: np.ndarray, convention: str) -> np.ndarray:
+    """(n,) bool: time values that are finite and within :data:`MAX_TIME` of ``convention``."""
+    if values.dtype.kind in "iu":
+        return np.ones(values.shape, dtype=bool)
+    limit = MAX_TIME.get(convention, MAX_TIME["relative_s"])
+    with np.errstate(invalid="ignore"):
+        return np.abs(values.astype(np.float64)) <= limit  # False for NaN
+
+
 def point_times_ns(values: np.ndarray, convention: str, stamp_ns: int) -> np.ndarray:
-    """Per-point int64 ns from a time column in ``convention`` (non-finite values give 0; mask them)."""
+    """Per-point int64 ns from a time column in ``convention`` (non-finite or out-of-range values
+    (:func:`usable_times`) give 0; mask them)."""
     if convention == "relative_ns" and values.dtype.kind in "iu":
         out = values.astype(np.int64)
         out += np.int64(stamp_ns)
         return out
     v = values.astype(np.float64)  # a fresh copy, modified in place below
-    finite = np.isfinite(v)
+    finite = usable_times(v, convention)
     if not finite.all():
         v[~finite] = 0.0
     if convention == "relative_ns":
@@ -285,7 +306,7 @@ def decode_cloud(
         tvals = _column(view, tname)
         conv = time_convention if time_convention != "auto" else detect_time_convention(fields[tname], tvals)
         if tvals.dtype.kind == "f":
-            keep &= np.isfinite(tvals)
+            keep &= usable_times(tvals, conv)
         t_ns = point_times_ns(tvals, conv, stamp_ns)
     else:
         conv = "header"

@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from kls_fusion.errors import MessageError
-from msg_adapters.common import where
+from msg_adapters.common import SkippedMessage, where
 from msg_adapters.containers import FrameAngles, ImuSamples
 from msg_adapters.imu import check_imu
 
@@ -83,8 +83,37 @@ class _Cursor:
         return sec * 1_000_000_000 + nsec, frame_id, stamp_end
 
 
+class _BadMessage(MessageError):
+    """A malformed message; ``reason`` without the topic/index context."""
+
+    def __init__(self, text: str, reason: str) -> None:
+        super().__init__(text)
+        self.reason = reason
+
+
 def _bad(topic: str, index: int, what: str, exc: Exception) -> MessageError:
-    return MessageError(f"{where(topic, index)}: cannot read serialized {what}: {exc}")
+    reason = f"cannot read serialized {what}: {exc}"
+    return _BadMessage(f"{where(topic, index)}: {reason}", reason)
+
+
+def _stamp_or_none(raw: Buffer, fmt: str) -> int | None:
+    try:
+        return stamps_from_prefixes([bytes(raw[:STAMP_PREFIX])], fmt).tolist()[0]  # type: ignore[no-any-return]
+    except (ValueError, IndexError):
+        return None
+
+
+def _skipper(raws: Sequence[Buffer], fmt: str, first_index: int,
+             skipped: list[SkippedMessage] | None) -> Callable[[int, MessageError], None] | None:
+    """The ``on_bad`` callback of :func:`_grouped` that records malformed messages (None = raise)."""
+    if skipped is None:
+        return None
+
+    def on_bad(k: int, exc: MessageError) -> None:
+        reason = getattr(exc, "reason", None) or str(exc)
+        skipped.append(SkippedMessage(first_index + k, _stamp_or_none(raws[k], fmt), reason))
+
+    return on_bad
 
 
 def header_stamp(raw: Buffer, fmt: str = "cdr") -> tuple[int, str]:
@@ -151,16 +180,29 @@ class _Layout:
 
 
 def _grouped(
-    raws: Sequence[Buffer], layout_of: Callable[[Buffer, int], _Layout], fmt: str
+    raws: Sequence[Buffer],
+    layout_of: Callable[[Buffer, int], _Layout],
+    fmt: str,
+    on_bad: Callable[[int, MessageError], None] | None = None,
 ) -> Iterator[tuple[np.ndarray, np.ndarray | None]]:
-    """Yield (message indices, records) per layout group, covering every message once."""
+    """Yield (message indices, records) per layout group, covering every message once.
+
+    A message whose layout cannot be read raises the MessageError of ``layout_of``, or, with
+    ``on_bad``, is handed to ``on_bad(index, error)`` and left out."""
     n = len(raws)
     lens = np.fromiter(map(len, raws), dtype=np.int64, count=n)
     remaining = np.arange(n)
     groups = 0
     while remaining.size:
         k0 = int(remaining[0])
-        lay = layout_of(raws[k0], k0)
+        try:
+            lay = layout_of(raws[k0], k0)
+        except MessageError as exc:
+            if on_bad is None:
+                raise
+            on_bad(k0, exc)
+            remaining = remaining[1:]
+            continue
         if groups >= _MAX_GROUPS:
             cand = remaining[:1]
         else:
@@ -198,9 +240,20 @@ def _records_to_ns(rec: np.ndarray) -> np.ndarray:
 
 
 def imu_from_raw(
-    raws: Sequence[Buffer], *, fmt: str = "cdr", topic: str = "", first_index: int = 0
+    raws: Sequence[Buffer],
+    *,
+    fmt: str = "cdr",
+    topic: str = "",
+    first_index: int = 0,
+    skipped: list[SkippedMessage] | None = None,
 ) -> ImuSamples:
-    """Serialized sensor_msgs/Imu messages -> ImuSamples (same result as :func:`imu_from_msgs`)."""
+    """Serialized sensor_msgs/Imu messages -> ImuSamples (same result as :func:`imu_from_msgs`).
+
+    Strict by default: a malformed message or a non-finite reading raises MessageError naming
+    topic, index and stamp.  With a ``skipped`` list (tolerant): malformed messages are left out
+    and appended to it, non-finite readings are kept for the cleaning rules to drop and report
+    (:func:`kls_fusion.estimation.preprocess.usable_imu`).
+    """
     n = len(raws)
     if n == 0:
         return ImuSamples(t_ns=np.zeros(0, np.int64), gyro=np.zeros((0, 3)), accel=np.zeros((0, 3)))
@@ -232,13 +285,17 @@ def imu_from_raw(
     t_ns = np.empty(n, dtype=np.int64)
     gyro = np.empty((n, 3))
     accel = np.empty((n, 3))
-    for idx, rec in _grouped(raws, layout_of, fmt):
+    read = np.zeros(n, dtype=bool)
+    for idx, rec in _grouped(raws, layout_of, fmt, _skipper(raws, fmt, first_index, skipped)):
         assert rec is not None
         t_ns[idx] = _records_to_ns(rec)
         d = rec["d"]
         gyro[idx] = d[:, 13:16]
         accel[idx] = d[:, 25:28]
+        read[idx] = True
     samples = ImuSamples(t_ns=t_ns, gyro=gyro, accel=accel, frame_id=frame_ids[0] if frame_ids else "imu")
+    if skipped is not None:
+        return samples if read.all() else samples.select(read)
     return check_imu(samples, topic=topic, first_index=first_index)
 
 
@@ -250,12 +307,14 @@ def frame_angles_from_raw(
     topic: str = "",
     first_index: int = 0,
     allow_missing: bool = False,
+    skipped: list[SkippedMessage] | None = None,
 ) -> FrameAngles:
     """Serialized JointState messages -> FrameAngles of ``joint_name``.
 
     Same result and errors as :func:`msg_adapters.joint_state.frame_angles_from_msgs`:
     messages without the joint are skipped; MessageError if none names it (unless
-    ``allow_missing``).
+    ``allow_missing``).  With a ``skipped`` list, malformed messages and non-finite positions
+    are left out and appended to it instead of raising.
     """
     n = len(raws)
     if n == 0:
@@ -297,19 +356,25 @@ def frame_angles_from_raw(
     t_ns = np.zeros(n, dtype=np.int64)
     angle = np.zeros(n)
     present = np.zeros(n, dtype=bool)
-    for idx, rec in _grouped(raws, layout_of, fmt):
+    for idx, rec in _grouped(raws, layout_of, fmt, _skipper(raws, fmt, first_index, skipped)):
         if rec is None:
             continue
         t_ns[idx] = _records_to_ns(rec)
         angle[idx] = rec["angle"]
         present[idx] = True
-    if not present.any() and not allow_missing:
+    if not present.any() and not allow_missing and not (skipped and len(skipped)):
         raise MessageError(
             f"{'topic ' + topic if topic else 'JointState messages'}: no message names joint "
             f"{joint_name!r} (names seen: {', '.join(sorted(seen)) or 'none'}); set topics.frame_joint_name"
         )
     ok = np.isfinite(angle) | ~present
     if not ok.all():
-        i = int(np.flatnonzero(~ok)[0])
-        raise MessageError(f"{where(topic, first_index + i, int(t_ns[i]))}: non-finite joint position")
+        bad = np.flatnonzero(~ok)
+        if skipped is None:
+            i = int(bad[0])
+            raise MessageError(f"{where(topic, first_index + i, int(t_ns[i]))}: non-finite joint position")
+        skipped.extend(SkippedMessage(first_index + i, int(t_ns[i]), f"non-finite joint position {angle[i]!r}")
+                       for i in bad.tolist())
+        skipped.sort(key=lambda s: s.index)
+        present &= ok
     return FrameAngles(t_ns=t_ns[present], angle=angle[present])

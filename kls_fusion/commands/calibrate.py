@@ -75,7 +75,7 @@ def run(args: argparse.Namespace) -> int:
     from kls_fusion.io.sensor_data import load_sensor_data
 
     cfg = load_config(args.config)
-    data = load_sensor_data(args.bag, cfg)
+    data = load_sensor_data(args.bag, cfg, points=False)
     for w in data.warnings:
         print(f"note: {w}", file=sys.stderr)
     lat = latitude_deg(cfg, data.gnss)

@@ -3,8 +3,11 @@
 IMU (``prepare_imu``): samples are sorted by stamp; repeated stamps keep the first sample;
 samples with a non-finite value are dropped; samples whose magnitude on any axis reaches
 ``imu.gyro_saturation`` / ``imu.accel_saturation`` are dropped (a clipped sample is a wrong
-sample); gaps longer than 3 nominal periods are reported with their start and length (the
-estimators bridge them through the trajectory model, the report says where).
+sample; :func:`usable_imu` is this per-sample rule); each rule's count and the first times
+it applied are reported.  Gaps longer than 3 nominal periods are reported with their start
+and length (the estimators bridge them through the trajectory model, the report says
+where); a stretch without usable samples longer than ``inputs.imu_max_gap_s``, or more
+dropped samples than ``inputs.max_bad_fraction``, is a DataError naming its time span.
 
 GNSS (``prepare_gnss``): epochs are sorted, repeated stamps keep the first; each epoch is
 classified from NavSatStatus and covariance (NavSatStatus has no RTK fixed/float flag):
@@ -31,6 +34,7 @@ import numpy as np
 from kls_fusion.config import Config
 from kls_fusion.errors import DataError
 from kls_fusion.io.geodesy import LocalFrame
+from msg_adapters.common import format_stamp
 from msg_adapters.containers import GnssFixes, ImuSamples
 
 QUALITY_NONE, QUALITY_SINGLE, QUALITY_FLOAT, QUALITY_FIXED = 0, 1, 2, 3
@@ -73,37 +77,86 @@ def _sort_unique(t_ns: np.ndarray) -> tuple[np.ndarray, int, int]:
     return order[first], non_monotonic, int(np.count_nonzero(~first))
 
 
+def usable_imu(imu: ImuSamples, cfg: Config) -> np.ndarray:
+    """(n,) bool: samples that pass the per-sample rules: finite, and below ``imu.gyro_saturation``
+    / ``imu.accel_saturation`` on every axis (the rule ``prepare_imu`` and the live path share)."""
+    finite = np.all(np.isfinite(imu.gyro), axis=1) & np.all(np.isfinite(imu.accel), axis=1)
+    with np.errstate(invalid="ignore"):
+        saturated = (np.max(np.abs(imu.gyro), axis=1) >= cfg.imu.gyro_saturation) | (
+            np.max(np.abs(imu.accel), axis=1) >= cfg.imu.accel_saturation
+        )
+    return finite & ~saturated
+
+
+def _times(t_ns: np.ndarray, t0_ns: int, limit: int = 20) -> list[float]:
+    return [round((int(t) - t0_ns) * 1e-9, 6) for t in t_ns[:limit].tolist()]
+
+
 def prepare_imu(imu: ImuSamples, cfg: Config) -> tuple[ImuSamples, dict[str, Any]]:
-    """Clean IMU samples by the rules in the module docstring; returns (samples, report)."""
+    """Clean IMU samples by the rules in the module docstring; returns (samples, report).
+
+    The report counts each rule and lists the first times (s from the first stamp) of the
+    samples it dropped.  DataError when the dropped samples exceed ``inputs.max_bad_fraction``
+    or leave a stretch without usable samples longer than ``inputs.imu_max_gap_s`` (named by
+    its time span).
+    """
+    from kls_fusion.io.input_checks import check_bad_fraction
+
+    topic = cfg.topics.imu
     if len(imu) < 2:
-        raise DataError(f"topic {cfg.topics.imu}: only {len(imu)} IMU samples")
+        raise DataError(f"topic {topic}: only {len(imu)} IMU samples")
+    t0 = int(imu.t_ns[0])
     index, non_monotonic, duplicates = _sort_unique(imu.t_ns)
+    order = np.argsort(imu.t_ns, kind="stable")
+    ts = imu.t_ns[order]
+    dup_t = ts[1:][ts[1:] == ts[:-1]]
     imu = imu.select(index)
     finite = np.all(np.isfinite(imu.gyro), axis=1) & np.all(np.isfinite(imu.accel), axis=1)
-    saturated = (np.max(np.abs(imu.gyro), axis=1) >= cfg.imu.gyro_saturation) | (
-        np.max(np.abs(imu.accel), axis=1) >= cfg.imu.accel_saturation
-    )
-    good = finite & ~saturated
-    imu = imu.select(good)
-    if len(imu) < 2:
-        raise DataError(f"topic {cfg.topics.imu}: no usable IMU samples after cleaning")
-    dt = np.diff(imu.t_ns)
+    good = usable_imu(imu, cfg)
+    saturated = ~good & finite
+    dropped_t = imu.t_ns[~good]
+    n_in = int(index.shape[0] + duplicates)
+    check_bad_fraction(topic, int(np.count_nonzero(~good)), n_in, cfg, "IMU samples (non-finite or saturated)")
+    kept = imu.select(good)
+    if len(kept) < 2:
+        raise DataError(f"topic {topic}: no usable IMU samples after cleaning ({int(np.count_nonzero(~finite))} "
+                        f"non-finite, {int(np.count_nonzero(saturated))} saturated of {n_in})")
+    dt = np.diff(kept.t_ns)
+    max_gap = cfg.inputs.imu_max_gap_s
+    long = np.flatnonzero(dt > max_gap * 1e9) if max_gap > 0 else np.zeros(0, np.int64)
+    if long.size:
+        i = int(long[0])
+        a, b = int(kept.t_ns[i]), int(kept.t_ns[i + 1])
+        inside = int(np.count_nonzero((dropped_t > a) & (dropped_t < b)))
+        what = (f"{inside} samples in it were dropped (non-finite or saturated)" if inside
+                else "the bag has no samples in it")
+        more = f" ({long.size - 1} more such stretches)" if long.size > 1 else ""
+        raise DataError(
+            f"topic {topic}: no usable IMU sample from {(a - t0) * 1e-9:.3f} s to {(b - t0) * 1e-9:.3f} s from the "
+            f"start (stamps {format_stamp(a)} to {format_stamp(b)}, {(b - a) * 1e-9:.3f} s): {what}{more}; the "
+            f"estimators bridge at most inputs.imu_max_gap_s = {max_gap:g} s; process the parts before and after "
+            "it as separate bags, or raise inputs.imu_max_gap_s"
+        )
     nominal = float(np.median(dt))
     rate = cfg.imu.rate_hz if cfg.imu.rate_hz > 0 else 1e9 / nominal
     gap_idx = np.flatnonzero(dt > 3.0 * 1e9 / rate)
-    gaps = [{"t_start_ns": int(imu.t_ns[i]), "length_s": float(dt[i] * 1e-9)} for i in gap_idx[:100]]
+    gaps = [{"t_start_ns": int(kept.t_ns[i]), "t_start_s": round((int(kept.t_ns[i]) - t0) * 1e-9, 6),
+             "length_s": float(dt[i] * 1e-9)} for i in gap_idx[:100]]
     report = {
-        "samples_in": int(index.shape[0] + duplicates),
-        "samples_used": len(imu),
+        "samples_in": n_in,
+        "samples_used": len(kept),
         "non_monotonic_stamps": non_monotonic,
         "duplicate_stamps": duplicates,
+        "duplicate_times_s": _times(dup_t, t0),
         "non_finite": int(np.count_nonzero(~finite)),
-        "saturated": int(np.count_nonzero(saturated & finite)),
+        "non_finite_times_s": _times(imu.t_ns[~finite], t0),
+        "saturated": int(np.count_nonzero(saturated)),
+        "saturated_times_s": _times(imu.t_ns[saturated], t0),
         "rate_hz": float(rate),
         "gaps": gaps,
         "n_gaps": int(gap_idx.shape[0]),
     }
-    return imu, report
+    return kept, report
 
 
 def _clean_covariances(gnss: GnssFixes, cfg: Config) -> tuple[np.ndarray, np.ndarray]:

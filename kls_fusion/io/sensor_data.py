@@ -15,8 +15,9 @@ from typing import Any
 import numpy as np
 
 from kls_fusion.config import Config
-from kls_fusion.errors import BagError, MessageError
+from kls_fusion.errors import BagError, DataError, MessageError
 from kls_fusion.io.bags import BagReader
+from msg_adapters.common import SkippedMessage, stamp_to_ns
 from msg_adapters.containers import FrameAngles, GnssFixes, ImuSamples, Scan
 
 IMU_TYPE = "sensor_msgs/msg/Imu"
@@ -33,13 +34,16 @@ class SensorData:
 
     imu: ImuSamples (header stamps, bag order); gnss: GnssFixes; frame_angles: FrameAngles,
     or None when the bag has no encoder topic (an IMU that does not rotate); warnings:
-    human-readable notes for the caller to log (clock problems, no-fix epochs, ...).
+    human-readable notes for the caller to log (clock problems, no-fix epochs, messages left
+    out, ...); report: per topic the message count and the messages left out (index, time from
+    the first IMU stamp, reason), the points topic's point count, the time faults found.
     """
 
     imu: ImuSamples
     gnss: GnssFixes
     frame_angles: FrameAngles | None
     warnings: list[str] = field(default_factory=list)
+    report: dict[str, Any] = field(default_factory=dict)
 
 
 class _Opened:
@@ -57,15 +61,23 @@ class _Opened:
             self.reader.close()
 
 
-def _stamp_checks(topic: str, t_ns: np.ndarray) -> list[str]:
+def _stamp_checks(topic: str, t_ns: np.ndarray, t0_ns: int | None = None) -> list[str]:
     out = []
     if t_ns.size > 1:
         dt = np.diff(t_ns)
         back, dup = int(np.count_nonzero(dt < 0)), int(np.count_nonzero(dt == 0))
+        t0 = int(t_ns[0]) if t0_ns is None else int(t0_ns)
+
+        def at(mask: np.ndarray) -> str:
+            times = t_ns[1:][mask][:5]
+            more = ", ..." if np.count_nonzero(mask) > 5 else ""
+            return ", ".join(f"{(int(x) - t0) * 1e-9:.3f}" for x in times.tolist()) + more + " s from the start"
+
         if back:
-            out.append(f"{topic}: {back} header stamps go backwards (non-monotonic sensor clock or reordering)")
+            out.append(f"{topic}: {back} header stamps go backwards (non-monotonic sensor clock or reordering; "
+                       f"sorted) at {at(dt < 0)}")
         if dup:
-            out.append(f"{topic}: {dup} duplicate header stamps")
+            out.append(f"{topic}: {dup} duplicate header stamps (the first of each is kept) at {at(dt == 0)}")
     return out
 
 
@@ -84,30 +96,80 @@ def clock_offset_warnings(offsets_ns: dict[str, float]) -> list[str]:
     ]
 
 
+@dataclass
+class _CloudIndex:
+    """What the load pass learns of the points topic without converting points."""
+
+    t_ns: list[int] = field(default_factory=list)  # header stamps of the usable messages
+    log_ns: list[int] = field(default_factory=list)
+    n_points: int = 0
+    n_messages: int = 0
+
+
+def cloud_problem(reader: BagReader, raw: bytes, msgtype: str, topic: str, index: int, t_log: int) -> tuple[Any, str]:
+    """(message, '') for a usable PointCloud2, (None or message, reason) for one that is left out.
+
+    The rule shared by the load pass and :class:`ScanIterator`: the message deserializes, its
+    layout is consistent (:func:`msg_adapters.pointcloud2.cloud_fields`) and it has x, y, z.
+    """
+    from msg_adapters.pointcloud2 import cloud_fields
+
+    try:
+        msg = reader.deserialize(raw, msgtype, topic=topic, t_ns=t_log)
+    except BagError as exc:
+        return None, f"does not deserialize ({str(exc).rsplit(': ', 1)[-1]})"
+    try:
+        fields = cloud_fields(msg, topic=topic, index=index)
+    except MessageError as exc:
+        return msg, str(exc).split("): ", 1)[-1]
+    missing = [c for c in "xyz" if c not in fields]
+    if missing and int(msg.width) * int(msg.height):
+        return msg, f"PointCloud2 lacks field(s) {', '.join(missing)} (fields: {', '.join(fields) or 'none'})"
+    return msg, ""
+
+
 def load_sensor_data(
     bag: str | Path | BagReader,
     cfg: Config,
     *,
     start_ns: int | None = None,
     end_ns: int | None = None,
+    points: bool | None = None,
 ) -> SensorData:
     """Read the IMU, GNSS and encoder topics of ``cfg.topics`` from ``bag`` in one pass.
 
     ``start_ns``/``end_ns`` filter on log time.  Missing IMU or GNSS topic (or one of
     another type, or without messages) -> BagError naming the topic and listing the bag's
-    topics; a missing encoder topic gives ``frame_angles=None`` and a warning.  Bad
-    messages -> MessageError naming topic, index and stamp.
+    topics; a missing encoder topic gives ``frame_angles=None`` and a warning.  ``points``:
+    also check the points topic (header stamps, layout, point counts; None = when
+    ``cfg.topics.points`` is set, '' meaning a GNSS/IMU-only system); a points topic that is
+    missing, empty or without a usable cloud is a BagError / DataError.
+
+    Bad messages are tolerated one at a time: a malformed message, a NavSatFix that claims a
+    fix without a finite position, a non-finite encoder angle are left out; non-finite IMU
+    readings are kept for ``prepare_imu`` to drop; each is reported with its time in
+    ``warnings`` and ``report``.  Time faults (``kls_fusion.io.input_checks``) and topics
+    that lose more than ``inputs.max_bad_fraction`` of their messages end with a DataError.
     """
+    from kls_fusion.io.input_checks import (check_bad_fraction, describe_skipped, skipped_report, stream_faults,
+                                            time_fault_error)
     from msg_adapters.navsatfix import gnss_from_msgs
     from msg_adapters.raw import frame_angles_from_raw, imu_from_raw
 
     tp = cfg.topics
+    with_points = bool(tp.points) if points is None else bool(points and tp.points)
     with _Opened(bag) as reader:
         warnings: list[str] = []
-        for topic, msgtype in ((tp.imu, IMU_TYPE), (tp.gnss, NAVSATFIX_TYPE)):
-            info = reader.require(topic, msgtype)
+        for topic, msgtype in ((tp.imu, IMU_TYPE), (tp.gnss, NAVSATFIX_TYPE)) + (
+                ((tp.points, POINTCLOUD2_TYPE),) if with_points else ()):
+            try:
+                info = reader.require(topic, msgtype)
+            except BagError as exc:
+                if topic == tp.points:
+                    raise BagError(f"{exc}; for a system without LiDAR set topics.points: \"\"") from None
+                raise
             if info.count == 0:
-                raise BagError(f"bag {reader.path}: topic {topic} has no messages")
+                raise BagError(f"bag {reader.path}: topic {topic} has no messages; the bag has: {reader.topic_list()}")
         topics = [tp.imu, tp.gnss]
         has_frame = tp.frame_angle in reader.topics and reader.topics[tp.frame_angle].count > 0
         if has_frame:
@@ -118,36 +180,62 @@ def load_sensor_data(
                 f"no encoder topic {tp.frame_angle} in the bag: treating the IMU as not rotating "
                 "(no head-angle constraints)"
             )
+        read_topics = topics + ([tp.points] if with_points else [])
         fmt = reader.format
         raw: dict[str, list[bytes]] = {t: [] for t in topics}
         logs: dict[str, list[int]] = {t: [] for t in topics}
         parts: dict[str, list[Any]] = {t: [] for t in topics}
         log_parts: dict[str, list[np.ndarray]] = {t: [] for t in topics}
         done = dict.fromkeys(topics, 0)
-        msgtypes: dict[str, str] = {}
+        skipped: dict[str, list[SkippedMessage]] = {t: [] for t in read_topics}
+        clouds = _CloudIndex()
 
         def flush(topic: str) -> None:
             chunk = raw[topic]
             if not chunk:
                 return
             first = done[topic]
+            bad = skipped[topic]
+            n_bad = len(bad)
             if topic == tp.imu:
-                part: Any = imu_from_raw(chunk, fmt=fmt, topic=topic, first_index=first)
+                part: Any = imu_from_raw(chunk, fmt=fmt, topic=topic, first_index=first, skipped=bad)
             elif topic == tp.gnss:
-                msgs = [reader.deserialize(r, msgtypes[topic], topic=topic) for r in chunk]
-                part = gnss_from_msgs(msgs, topic=topic, first_index=first)
+                msgs, index = [], []
+                for k, r in enumerate(chunk):
+                    try:
+                        msgs.append(reader.deserialize(r, NAVSATFIX_TYPE, topic=topic, t_ns=logs[topic][k]))
+                        index.append(k)
+                    except BagError as exc:
+                        bad.append(SkippedMessage(first + k, None, f"does not deserialize "
+                                                  f"({str(exc).rsplit(': ', 1)[-1]})"))
+                sub: list[SkippedMessage] = []
+                part = gnss_from_msgs(msgs, topic=topic, first_index=0, skipped=sub)
+                bad.extend(SkippedMessage(first + index[x.index], x.t_ns, x.reason) for x in sub)
             else:
-                part = frame_angles_from_raw(
-                    chunk, tp.frame_joint_name, fmt=fmt, topic=topic, first_index=first, allow_missing=True
-                )
+                part = frame_angles_from_raw(chunk, tp.frame_joint_name, fmt=fmt, topic=topic, first_index=first,
+                                             allow_missing=True, skipped=bad)
+            gone = {x.index - first for x in bad[n_bad:]}
+            log = np.asarray(logs[topic], dtype=np.int64)
+            if gone:
+                log = log[np.setdiff1d(np.arange(len(chunk)), np.fromiter(gone, np.int64))]
             parts[topic].append(part)
-            log_parts[topic].append(np.asarray(logs[topic], dtype=np.int64))
+            log_parts[topic].append(log)
             done[topic] += len(chunk)
             raw[topic] = []
             logs[topic] = []
 
-        for topic, _log_ns, data, msgtype in reader.raw_messages(topics, start_ns, end_ns):
-            msgtypes[topic] = msgtype
+        for topic, _log_ns, data, msgtype in reader.raw_messages(read_topics, start_ns, end_ns):
+            if topic == tp.points and with_points:
+                msg, why = cloud_problem(reader, data, msgtype, topic, clouds.n_messages, _log_ns)
+                if why:
+                    stamp = None if msg is None else stamp_to_ns(msg.header.stamp)
+                    skipped[topic].append(SkippedMessage(clouds.n_messages, stamp, why))
+                else:
+                    clouds.t_ns.append(stamp_to_ns(msg.header.stamp))
+                    clouds.log_ns.append(_log_ns)
+                    clouds.n_points += int(msg.width) * int(msg.height)
+                clouds.n_messages += 1
+                continue
             raw[topic].append(data)
             logs[topic].append(_log_ns)
             if len(raw[topic]) >= CHUNK:
@@ -156,10 +244,12 @@ def load_sensor_data(
             flush(topic)
 
         def joined(topic: str, cls: Any) -> Any:
-            if not parts[topic]:
+            if not parts[topic] or sum(len(p) for p in parts[topic]) == 0:
+                why = "has no messages" if not done[topic] else f"has no usable message (of {done[topic]})"
                 raise BagError(
-                    f"bag {reader.path}: topic {topic} has no messages"
+                    f"bag {reader.path}: topic {topic} {why}"
                     + ("" if start_ns is None and end_ns is None else " in the requested time range")
+                    + f"; the bag has: {reader.topic_list()}"
                 )
             return cls.concat(parts[topic])
 
@@ -168,31 +258,72 @@ def load_sensor_data(
         frame_angles: FrameAngles | None = None
         if has_frame and parts[tp.frame_angle]:
             frame_angles = FrameAngles.concat(parts[tp.frame_angle])
-            skipped = done[tp.frame_angle] - len(frame_angles)
-            if len(frame_angles) == 0:
+            n_enc_bad = len(skipped[tp.frame_angle])
+            missing = done[tp.frame_angle] - len(frame_angles) - n_enc_bad
+            if len(frame_angles) == 0 and not n_enc_bad:
                 raise MessageError(
                     f"topic {tp.frame_angle}: no JointState message names joint {tp.frame_joint_name!r}; "
                     "set topics.frame_joint_name"
                 )
-            if skipped:
+            if len(frame_angles) == 0:
+                raise DataError(f"topic {tp.frame_angle}: none of {done[tp.frame_angle]} encoder messages is usable "
+                                f"({skipped[tp.frame_angle][0].reason})")
+            if missing:
                 warnings.append(
-                    f"{tp.frame_angle}: {skipped} JointState messages without joint {tp.frame_joint_name!r} skipped"
+                    f"{tp.frame_angle}: {missing} JointState messages without joint {tp.frame_joint_name!r} skipped"
                 )
+        topic_list = reader.topic_list()
 
+    t0 = int(imu.t_ns[0])
+    counts = {tp.imu: done[tp.imu], tp.gnss: done[tp.gnss]}
+    if has_frame:
+        counts[tp.frame_angle] = done[tp.frame_angle]
+    if with_points:
+        counts[tp.points] = clouds.n_messages
+    report: dict[str, Any] = {"topics": {}, "t0_stamp": t0}
+    for topic, total in counts.items():
+        bad = skipped[topic]
+        report["topics"][topic] = {"messages": total, "skipped": len(bad), "skipped_first": skipped_report(bad, t0)}
+        if bad:
+            warnings.append(describe_skipped(topic, bad, t0, total))
+    if with_points:
+        report["topics"][tp.points] |= {"points": clouds.n_points}
+        if not clouds.t_ns:
+            raise DataError(f"topic {tp.points}: none of {clouds.n_messages} PointCloud2 messages is usable "
+                            f"({skipped[tp.points][0].reason if skipped[tp.points] else 'none in the time range'}); "
+                            f"the bag has: {topic_list}")
+        if clouds.n_points == 0:
+            raise DataError(f"topic {tp.points}: its {len(clouds.t_ns)} PointCloud2 messages hold no points "
+                            f"(width x height 0); the bag has: {topic_list}")
+    for topic, total in counts.items():
+        check_bad_fraction(topic, len(skipped[topic]), total, cfg)
+
+    def log_of(topic: str) -> np.ndarray:
+        return np.concatenate(log_parts[topic]) if log_parts[topic] else np.zeros(0, np.int64)
+
+    streams = [("imu", tp.imu, imu.t_ns, log_of(tp.imu)), ("gnss", tp.gnss, gnss.t_ns, log_of(tp.gnss))]
+    if frame_angles is not None:
+        enc_log = log_of(tp.frame_angle)
+        streams.append(("encoder", tp.frame_angle, frame_angles.t_ns,
+                        enc_log if len(enc_log) == len(frame_angles) else None))
+    if with_points:
+        streams.append(("points", tp.points, np.asarray(clouds.t_ns, np.int64), np.asarray(clouds.log_ns, np.int64)))
+    faults = []
     offsets: dict[str, float] = {}
-    for topic, stamps in ((tp.imu, imu.t_ns), (tp.gnss, gnss.t_ns)) + (
-        ((tp.frame_angle, frame_angles.t_ns),) if frame_angles is not None else ()
-    ):
-        warnings += _stamp_checks(topic, stamps)
-        log = np.concatenate(log_parts[topic]) if log_parts[topic] else np.zeros(0, np.int64)
-        if topic == tp.frame_angle and len(log) != len(stamps):
-            continue  # skipped messages: rows no longer pair up
-        offsets[topic] = float(np.median(stamps - log))
+    for kind, topic, stamps, log in streams:
+        faults += stream_faults(stamps, cfg, kind, topic, log)
+        warnings += _stamp_checks(topic, stamps, t0)
+        if log is not None and len(log) == len(stamps) and kind != "points":
+            offsets[topic] = float(np.median(stamps - log))
+    report["time_faults"] = [f.to_dict(t0) for f in faults]
+    if faults:
+        faults.sort(key=lambda f: f.t_before_ns)
+        raise time_fault_error(faults, t0)
     warnings += clock_offset_warnings(offsets)
     no_fix = int(np.count_nonzero(gnss.status < 0))
     if no_fix:
         warnings.append(f"{tp.gnss}: {no_fix} of {len(gnss)} epochs without a fix (status < 0)")
-    return SensorData(imu=imu, gnss=gnss, frame_angles=frame_angles, warnings=warnings)
+    return SensorData(imu=imu, gnss=gnss, frame_angles=frame_angles, warnings=warnings, report=report)
 
 
 class ScanIterator:
@@ -200,8 +331,10 @@ class ScanIterator:
 
     Streams (one message in memory at a time).  While/after iterating: ``n_messages``,
     ``n_points`` (kept), ``n_dropped`` (non-finite points removed), ``time_source`` (the
-    resolved convention) and ``warnings`` (e.g. clouds without a per-point time field: the
-    caller should tell the user that every point gets its message's header stamp).
+    resolved convention), ``skipped`` (unusable messages left out, :func:`cloud_problem` or a
+    decoding error, with index, stamp and reason) and ``warnings`` (e.g. clouds without a
+    per-point time field: the caller should tell the user that every point gets its
+    message's header stamp).
     The bag is opened on the first ``next()``; a missing topic raises BagError then.
     """
 
@@ -222,6 +355,7 @@ class ScanIterator:
         self.n_dropped = 0
         self.time_source = ""
         self.warnings: list[str] = []
+        self.skipped: list[SkippedMessage] = []
         self._gen: Iterator[Scan] | None = None
 
     def __iter__(self) -> ScanIterator:
@@ -245,8 +379,18 @@ class ScanIterator:
         time_field = self.cfg.lidar.time_field
         with _Opened(self.bag) as reader:
             reader.require(topic, POINTCLOUD2_TYPE)
-            for index, (_, t_log, msg) in enumerate(reader.messages(topic, self.start_ns, self.end_ns)):
-                dec = decode_cloud(msg, time_convention=convention, time_field=time_field, topic=topic, index=index)
+            for index, (_, t_log, raw, msgtype) in enumerate(reader.raw_messages(topic, self.start_ns, self.end_ns)):
+                msg, why = cloud_problem(reader, raw, msgtype, topic, index, t_log)
+                dec = None
+                if not why:
+                    try:
+                        dec = decode_cloud(msg, time_convention=convention, time_field=time_field, topic=topic,
+                                           index=index)
+                    except MessageError as exc:
+                        why = str(exc).split("): ", 1)[-1]
+                if dec is None:
+                    self._skip(topic, index, msg, why)
+                    continue
                 if convention == "auto" and dec.n_total:
                     convention = dec.scan.time_source  # decided once, on the first non-empty cloud
                     time_field = dec.time_field
@@ -265,6 +409,24 @@ class ScanIterator:
                         self.warnings.append(f"{topic}: clouds contain non-finite points; they are dropped")
                     self.n_dropped += dec.n_dropped
                 yield dec.scan
+            n_all = self.n_messages + len(self.skipped)
+            if self.skipped:
+                from kls_fusion.io.input_checks import describe_skipped
+
+                self.warnings.append(describe_skipped(topic, self.skipped, None, n_all))
+            if n_all and self.skipped and not self.n_messages:
+                raise DataError(f"topic {topic}: none of {n_all} PointCloud2 messages is usable "
+                                f"({self.skipped[0].reason})")
+
+    def _skip(self, topic: str, index: int, msg: Any, why: str) -> None:
+        """Leave out an unusable message (the rule of :func:`cloud_problem`), recorded in ``skipped``."""
+        stamp = None
+        if msg is not None:
+            try:
+                stamp = stamp_to_ns(msg.header.stamp)
+            except (AttributeError, TypeError, ValueError):
+                stamp = None
+        self.skipped.append(SkippedMessage(index, stamp, why))
 
 
 def iter_scans(

@@ -153,6 +153,7 @@ def load_inputs(run: Run) -> None:
         "gnss": run.epochs.report,
         "encoder_samples": 0 if data.frame_angles is None else len(data.frame_angles),
         "map_origin_lla": run.frame.origin_lla.tolist(),
+        "load": data.report,
     }
     run.ws.timings["load"] = time.perf_counter() - t0
     run.log(f"[load] {len(run.imu)} IMU samples, {len(run.epochs)} GNSS epochs "

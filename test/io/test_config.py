@@ -27,6 +27,8 @@ def _value(key: str, ann: Any, default: Any) -> st.SearchStrategy[Any]:
                                                 st.floats(-500, 5000)).map(list))
     if key in config_module._UNIT_INTERVAL:
         return st.floats(0.0, 0.99)
+    if key == "frame.output_crs":
+        return st.sampled_from([0, 25832, 32633, 4326, 2056])
     if ann is bool:
         return st.booleans()
     if ann is int:

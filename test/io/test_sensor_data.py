@@ -74,7 +74,7 @@ def test_missing_required_topics(tmp_path: Path, truth) -> None:  # type: ignore
 
 def test_missing_encoder_topic_is_not_an_error(tmp_path: Path, truth) -> None:  # type: ignore[no-untyped-def]
     topics = {k: TYPES[k] for k in ("/imu/data", "/gnss/fix")}
-    data = load_sensor_data(write_truth(tmp_path / "b", truth, topics=topics), Config())
+    data = load_sensor_data(write_truth(tmp_path / "b", truth, topics=topics), Config(), points=False)
     assert data.frame_angles is None
     assert any("no encoder topic /scanner/frame_angle" in w for w in data.warnings)
     np.testing.assert_array_equal(data.imu.t_ns, truth.imu.t_ns)
@@ -85,21 +85,22 @@ def test_remapped_topics_and_joint_name(tmp_path: Path, truth) -> None:  # type:
     msgs = [(ren.get(t, t), ts, m) for t, ts, m in truth.messages if t in ren]
     bag = write_bag(tmp_path / "b", {ren[k]: TYPES[k] for k in ren}, msgs)
     cfg = replace(Config(), topics={"imu": "/vz/imu", "gnss": "/rx/fix", "frame_angle": "/vz/joint"})
-    _same(load_sensor_data(bag, cfg), truth)
+    _same(load_sensor_data(bag, cfg, points=False), truth)
     wrong = replace(cfg, topics={"frame_joint_name": "head"})
     with pytest.raises(MessageError, match="/vz/joint.*'head'"):
-        load_sensor_data(bag, wrong)
+        load_sensor_data(bag, wrong, points=False)
 
 
-def test_nan_imu_in_bag_names_topic_and_index(tmp_path: Path, truth, monkeypatch) -> None:  # type: ignore[no-untyped-def]
+def test_nan_imu_in_bag_is_kept_for_the_cleaning_rules(tmp_path: Path, truth, monkeypatch) -> None:  # type: ignore[no-untyped-def]
     imu = truth.imu.select(np.arange(30))
     imu.gyro[23, 2] = np.nan
     msgs = [("/imu/data", int(t) + 1000, m) for t, m in zip(imu.t_ns, imu_to_msgs(imu))]
     msgs += [m for m in truth.messages if m[0] == "/gnss/fix"]
     bag = write_bag(tmp_path / "b", {k: TYPES[k] for k in ("/imu/data", "/gnss/fix")}, msgs)
-    monkeypatch.setattr(sensor_data, "CHUNK", 10)  # the index is counted over the whole topic
-    with pytest.raises(MessageError, match=r"topic /imu/data, message 23 \(stamp 1700000000.057500000\)"):
-        load_sensor_data(bag, Config())
+    monkeypatch.setattr(sensor_data, "CHUNK", 10)
+    data = load_sensor_data(bag, Config(), points=False)
+    assert len(data.imu) == 30 and np.isnan(data.imu.gyro[23, 2])  # prepare_imu drops and reports it
+    np.testing.assert_array_equal(data.imu.gyro[:23], imu.gyro[:23])
 
 
 def test_clock_disagreement_warns(tmp_path: Path) -> None:
