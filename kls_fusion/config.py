@@ -586,4 +586,5 @@ def replace(cfg: Config, **sections: dict[str, Any]) -> Config:
         section = getattr(out, name)
         merged = dataclasses.asdict(section) | values
         out = dataclasses.replace(out, **{name: _build(type(section), merged, name + ".")})
+    check_config(out)
     return out

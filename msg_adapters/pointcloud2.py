@@ -311,9 +311,8 @@ def decode_cloud(
     else:
         conv = "header"
         t_ns = np.full(n_total, stamp_ns, dtype=np.int64)
-    intensity = (
-        _column(view, iname).astype(np.float32) if iname else np.zeros(n_total, dtype=np.float32)
-    )
+    with np.errstate(over="ignore"):  # a float64 intensity beyond float32 becomes inf
+        intensity = _column(view, iname).astype(np.float32) if iname else np.zeros(n_total, dtype=np.float32)
     n_keep = int(np.count_nonzero(keep))
     if n_keep != n_total:
         xyz, intensity, t_ns = xyz[keep], intensity[keep], t_ns[keep]

@@ -61,14 +61,17 @@ class _Cursor:
         return value  # type: ignore[no-any-return]
 
     def string(self) -> str:
+        """A length-prefixed string; in CDR the length counts a terminating NUL (the rules of rosbags)."""
         n = int(self.unpack("I"))
         if self.pos + n > len(self.raw):
             raise ValueError("string runs past the end of the message")
         data = bytes(self.raw[self.pos : self.pos + n])
         self.pos += n
         if self.fmt == "cdr":
-            data = data[:-1] if data.endswith(b"\x00") else data
-        return data.decode("utf-8", errors="replace")
+            if n < 1 or not data.endswith(b"\x00"):
+                raise ValueError(f"CDR string of length {n} without its terminating NUL")
+            data = data[:-1]
+        return data.decode("utf-8")
 
     def header(self) -> tuple[int, str, int]:
         """std_msgs/Header -> (stamp ns, frame_id, byte offset where the stamp's nanosec ends)."""
@@ -96,7 +99,8 @@ def _bad(topic: str, index: int, what: str, exc: Exception) -> MessageError:
     return _BadMessage(f"{where(topic, index)}: {reason}", reason)
 
 
-def _stamp_or_none(raw: Buffer, fmt: str) -> int | None:
+def stamp_or_none(raw: Buffer, fmt: str = "cdr") -> int | None:
+    """The header stamp of a serialized message (for reports about a malformed one), None if too short."""
     try:
         return stamps_from_prefixes([bytes(raw[:STAMP_PREFIX])], fmt).tolist()[0]  # type: ignore[no-any-return]
     except (ValueError, IndexError):
@@ -111,7 +115,7 @@ def _skipper(raws: Sequence[Buffer], fmt: str, first_index: int,
 
     def on_bad(k: int, exc: MessageError) -> None:
         reason = getattr(exc, "reason", None) or str(exc)
-        skipped.append(SkippedMessage(first_index + k, _stamp_or_none(raws[k], fmt), reason))
+        skipped.append(SkippedMessage(first_index + k, stamp_or_none(raws[k], fmt), reason))
 
     return on_bad
 
@@ -229,6 +233,11 @@ def _grouped(
         remaining = np.setdiff1d(remaining, idx, assume_unique=True)
 
 
+def _max_tail(fmt: str) -> int:
+    """Bytes a message may carry after its last field: CDR pads to 4 (as rosbags accepts), ROS 1 none."""
+    return 3 if fmt == "cdr" else 0
+
+
 def _stamp_dtype_fields(fmt: str, end: str) -> tuple[list[str], list[str], list[int]]:
     if fmt == "ros1":
         return ["sec", "nsec"], [end + "u4", end + "u4"], [4, 8]
@@ -265,7 +274,7 @@ def imu_from_raw(
             _, frame, stamp_end = cur.header()
             cur.align(8)
             start = cur.pos
-            if start + 37 * 8 > len(raw) or len(raw) - (start + 37 * 8) > 7:
+            if start + 37 * 8 > len(raw) or len(raw) - (start + 37 * 8) > _max_tail(fmt):
                 raise ValueError(f"length {len(raw)} does not fit an Imu with frame_id {frame!r}")
         except (ValueError, struct.error) as exc:
             raise _bad(topic, first_index + k, "sensor_msgs/msg/Imu", exc) from None
@@ -325,21 +334,33 @@ def frame_angles_from_raw(
         try:
             cur = _Cursor(raw, fmt)
             t, _, stamp_end = cur.header()
-            names = [cur.string() for _ in range(int(cur.unpack("I")))]
+            n_names = int(cur.unpack("I"))
+            if cur.pos + 5 * n_names > len(raw):
+                raise ValueError(f"{n_names} joint names cannot fit in {len(raw)} bytes")
+            names = [cur.string() for _ in range(n_names)]
             seen.update(names)
             count = int(cur.unpack("I"))
+            sig_end = cur.pos
+            positions = 0
+            for what in ("position", "velocity", "effort"):  # the whole message must hold together
+                count_k = count if what == "position" else int(cur.unpack("I"))
+                if count_k:
+                    cur.align(8)  # CDR aligns the elements, an empty sequence has none
+                if what == "position":
+                    positions = cur.pos
+                cur.pos += 8 * count_k
+                if cur.pos > len(raw):
+                    raise ValueError(f"{what} array of {count_k} runs past the end of the message")
+            if len(raw) - cur.pos > _max_tail(fmt):
+                raise ValueError(f"{len(raw) - cur.pos} bytes after the effort array")
             if joint_name not in names:
-                return _Layout(length=len(raw), sig=(stamp_end, cur.pos), dtype=None)
+                return _Layout(length=len(raw), sig=(stamp_end, sig_end), dtype=None)
             col = names.index(joint_name)
             if count <= col:
                 raise MessageError(
                     f"{where(topic, first_index + k, t)}: JointState names {joint_name!r} but has {count} positions"
                 )
-            sig_end = cur.pos
-            cur.align(8)
-            offset = cur.pos + 8 * col
-            if offset + 8 > len(raw):
-                raise ValueError("position array runs past the end of the message")
+            offset = positions + 8 * col
         except (ValueError, struct.error) as exc:
             raise _bad(topic, first_index + k, "sensor_msgs/msg/JointState", exc) from None
         names_, formats, offsets = _stamp_dtype_fields(fmt, cur.end)

@@ -16,7 +16,7 @@ the start and the absolute stamp, the size of the jump and how to proceed); the 
 resets its engine at a fault.  :class:`StampMonitor` applies the same rule to a stream that
 arrives in pieces.  Isolated bad samples (non-finite readings, malformed messages) are
 dropped and reported by their times (:func:`describe_dropped`); a topic that loses more than
-``inputs.max_bad_fraction`` of its messages is refused (:func:`check_bad_fraction`).
+``inputs.max_bad_fraction`` of its messages (and at least 10) is refused (:func:`check_bad_fraction`).
 """
 from __future__ import annotations
 
@@ -193,11 +193,11 @@ def time_fault_error(faults: Sequence[TimeFault], t0_ns: int | None = None) -> D
 
 
 def describe_dropped(topic: str, what: str, t_ns: np.ndarray, t0_ns: int, total: int, limit: int = 5) -> str:
-    """``'/imu/data: 3 of 4800 samples dropped (non-finite reading) at 1.200, 1.205, 3.000 s'``."""
+    """``'/imu/data: 3 of 4800 <what> at 1.200, 1.205, 3.000 s from the start'``."""
     t = np.asarray(t_ns, dtype=np.int64)
     times = ", ".join(f"{(x - t0_ns) * 1e-9:.3f}" for x in t[:limit].tolist())
     tail = ", ..." if t.size > limit else ""
-    return f"{topic}: {t.size} of {total} dropped ({what}) at {times}{tail} s from the start"
+    return f"{topic}: {t.size} of {total} {what} at {times}{tail} s from the start"
 
 
 def describe_skipped(topic: str, skipped: Sequence[SkippedMessage], t0_ns: int | None, total: int,
@@ -221,9 +221,13 @@ def skipped_report(skipped: Sequence[SkippedMessage], t0_ns: int | None, limit: 
     return rows
 
 
+MIN_BAD_REFUSED = 10  # fewer unusable messages than this are isolated, whatever their fraction of a short bag
+
+
 def check_bad_fraction(topic: str, n_bad: int, total: int, cfg: Config, what: str = "messages") -> None:
-    """DataError when more than ``inputs.max_bad_fraction`` of a topic's ``total`` is unusable."""
-    if total and n_bad > cfg.inputs.max_bad_fraction * total:
+    """DataError when more than ``inputs.max_bad_fraction`` of a topic's ``total`` (and at least
+    :data:`MIN_BAD_REFUSED`) is unusable."""
+    if total and n_bad >= MIN_BAD_REFUSED and n_bad > cfg.inputs.max_bad_fraction * total:
         raise DataError(
             f"topic {topic}: {n_bad} of {total} {what} ({100.0 * n_bad / total:.1f} %) are unusable, more than "
             f"inputs.max_bad_fraction = {cfg.inputs.max_bad_fraction:g}: the sensor or its driver is faulty over "

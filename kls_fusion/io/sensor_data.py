@@ -96,6 +96,14 @@ def clock_offset_warnings(offsets_ns: dict[str, float]) -> list[str]:
     ]
 
 
+@dataclass(frozen=True)
+class _Skipped(SkippedMessage):
+    """A points message left out while streaming; ``decoded``: it passed :func:`cloud_problem`
+    but the points decoder refused it."""
+
+    decoded: bool = False
+
+
 @dataclass
 class _CloudIndex:
     """What the load pass learns of the points topic without converting points."""
@@ -154,7 +162,7 @@ def load_sensor_data(
     from kls_fusion.io.input_checks import (check_bad_fraction, describe_skipped, skipped_report, stream_faults,
                                             time_fault_error)
     from msg_adapters.navsatfix import gnss_from_msgs
-    from msg_adapters.raw import frame_angles_from_raw, imu_from_raw
+    from msg_adapters.raw import frame_angles_from_raw, imu_from_raw, stamp_or_none
 
     tp = cfg.topics
     with_points = bool(tp.points) if points is None else bool(points and tp.points)
@@ -228,7 +236,7 @@ def load_sensor_data(
             if topic == tp.points and with_points:
                 msg, why = cloud_problem(reader, data, msgtype, topic, clouds.n_messages, _log_ns)
                 if why:
-                    stamp = None if msg is None else stamp_to_ns(msg.header.stamp)
+                    stamp = stamp_or_none(data, fmt) if msg is None else stamp_to_ns(msg.header.stamp)
                     skipped[topic].append(SkippedMessage(clouds.n_messages, stamp, why))
                 else:
                     clouds.t_ns.append(stamp_to_ns(msg.header.stamp))
@@ -297,6 +305,12 @@ def load_sensor_data(
                             f"(width x height 0); the bag has: {topic_list}")
     for topic, total in counts.items():
         check_bad_fraction(topic, len(skipped[topic]), total, cfg)
+    finite = np.isfinite(imu.gyro).all(axis=1) & np.isfinite(imu.accel).all(axis=1)
+    if not finite.all():
+        from kls_fusion.io.input_checks import describe_dropped
+
+        warnings.append(describe_dropped(tp.imu, "samples with a non-finite reading, dropped by the IMU cleaning",
+                                         imu.t_ns[~finite], t0, len(imu)))
 
     def log_of(topic: str) -> np.ndarray:
         return np.concatenate(log_parts[topic]) if log_parts[topic] else np.zeros(0, np.int64)
@@ -355,7 +369,8 @@ class ScanIterator:
         self.n_dropped = 0
         self.time_source = ""
         self.warnings: list[str] = []
-        self.skipped: list[SkippedMessage] = []
+        self.skipped: list[_Skipped] = []
+        self.n_undecodable = 0
         self._gen: Iterator[Scan] | None = None
 
     def __iter__(self) -> ScanIterator:
@@ -381,6 +396,7 @@ class ScanIterator:
             reader.require(topic, POINTCLOUD2_TYPE)
             for index, (_, t_log, raw, msgtype) in enumerate(reader.raw_messages(topic, self.start_ns, self.end_ns)):
                 msg, why = cloud_problem(reader, raw, msgtype, topic, index, t_log)
+                msg_bad = bool(why)
                 dec = None
                 if not why:
                     try:
@@ -389,7 +405,7 @@ class ScanIterator:
                     except MessageError as exc:
                         why = str(exc).split("): ", 1)[-1]
                 if dec is None:
-                    self._skip(topic, index, msg, why)
+                    self._skip(topic, index, msg, why, raw, reader.format, decoded=not msg_bad)
                     continue
                 if convention == "auto" and dec.n_total:
                     convention = dec.scan.time_source  # decided once, on the first non-empty cloud
@@ -410,23 +426,27 @@ class ScanIterator:
                     self.n_dropped += dec.n_dropped
                 yield dec.scan
             n_all = self.n_messages + len(self.skipped)
-            if self.skipped:
+            if self.n_undecodable:  # the others were reported by load_sensor_data, by the same rule
                 from kls_fusion.io.input_checks import describe_skipped
 
-                self.warnings.append(describe_skipped(topic, self.skipped, None, n_all))
+                self.warnings.append(describe_skipped(topic, [s for s in self.skipped if s.decoded], None, n_all))
             if n_all and self.skipped and not self.n_messages:
                 raise DataError(f"topic {topic}: none of {n_all} PointCloud2 messages is usable "
                                 f"({self.skipped[0].reason})")
 
-    def _skip(self, topic: str, index: int, msg: Any, why: str) -> None:
-        """Leave out an unusable message (the rule of :func:`cloud_problem`), recorded in ``skipped``."""
-        stamp = None
+    def _skip(self, topic: str, index: int, msg: Any, why: str, raw: bytes, fmt: str, *, decoded: bool) -> None:
+        """Leave out an unusable message, recorded in ``skipped``: by the rule of :func:`cloud_problem`
+        (``decoded`` False; ``load_sensor_data`` reports those) or as the points decoder refused it."""
+        from msg_adapters.raw import stamp_or_none
+
+        stamp = stamp_or_none(raw, fmt)
         if msg is not None:
             try:
                 stamp = stamp_to_ns(msg.header.stamp)
             except (AttributeError, TypeError, ValueError):
-                stamp = None
-        self.skipped.append(SkippedMessage(index, stamp, why))
+                pass
+        self.skipped.append(_Skipped(index, stamp, why, decoded))
+        self.n_undecodable += int(decoded)
 
 
 def iter_scans(

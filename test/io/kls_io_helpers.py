@@ -111,3 +111,46 @@ def write_ros1(path: Path, truth: Truth, topics: dict[str, str] | None = None) -
         for topic, t_ns, msg in sorted((m for m in truth.messages if m[0] in topics), key=lambda m: m[1]):
             writer.write(conns[topic], t_ns, NOETIC.serialize_ros1(to_noetic(msg), topics[topic]))
     return path
+
+
+def set_stamp(raw: bytes, t_ns: int) -> bytes:
+    """Serialized CDR message (header first) with its header stamp set to ``t_ns``."""
+    import struct
+
+    sec, nsec = divmod(int(t_ns), 1_000_000_000)
+    end = "<" if raw[1] == 1 else ">"
+    return raw[:4] + struct.pack(end + "iI", sec, nsec) + raw[12:]
+
+
+def stamp_of(raw: bytes) -> int:
+    """Header stamp (ns) of a serialized CDR message."""
+    import struct
+
+    end = "<" if raw[1] == 1 else ">"
+    sec, nsec = struct.unpack_from(end + "iI", raw, 4)
+    return sec * 1_000_000_000 + nsec
+
+
+def rewrite_bag(src: Path, dst: Path, edit: Any = None, *, drop_topics: tuple[str, ...] = (),
+                empty_topics: tuple[str, ...] = ()) -> Path:
+    """Copy bag ``src`` to ``dst`` (MCAP) message by message, raw.
+
+    ``edit(topic, index_in_topic, log_ns, raw) -> raw | None`` may change or drop (None) a
+    message; ``drop_topics`` are left out entirely, ``empty_topics`` are kept without messages.
+    """
+    from kls_fusion.io.bags import BagReader, BagWriter
+
+    counts: dict[str, int] = {}
+    with BagReader(src) as reader, BagWriter(dst) as writer:
+        for topic, info in reader.topics.items():
+            if topic not in drop_topics:
+                writer.add_topic(topic, info.msgtype)
+        for topic, t_log, raw, _ in reader.raw_messages():
+            if topic in drop_topics or topic in empty_topics:
+                continue
+            k = counts.get(topic, 0)
+            counts[topic] = k + 1
+            out = bytes(raw) if edit is None else edit(topic, k, t_log, bytes(raw))
+            if out is not None:
+                writer.write_raw(topic, t_log, out)
+    return dst

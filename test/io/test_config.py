@@ -7,6 +7,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+import yaml
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -158,3 +159,103 @@ def test_the_cli_prints_a_retired_key_as_one_warning_line(tmp_path: Path, capsys
     assert err.count("kls-fusion: warning: config key 'lidar.range_noise' is not used") == 1
     assert "_build(" not in err and "UserWarning" not in err  # no source line, no category
     assert f"error: bag {tmp_path / 'no_bag'} does not exist" in err and not (tmp_path / "o").exists()
+
+
+# ------------------------------------------------------------------ files that carry no usable config
+
+
+@pytest.mark.parametrize("text", ["", "\n# only a comment\n", "kls_fusion:\n  ros__parameters:\n",
+                                  "kls_fusion:\n  ros__parameters: {}\n"])
+def test_an_empty_config_file_is_refused(tmp_path: Path, text: str) -> None:
+    path = tmp_path / "empty.yaml"
+    path.write_text(text)
+    with pytest.raises(ConfigError, match=r"empty.yaml sets nothing.*vz600i_car.yaml"):
+        load_config(path)
+
+
+@pytest.mark.parametrize("data", [bytes(range(256)), b"\x89PNG\r\n\x1a\n\x00\x00\x00\rIHDR", b"imu:\x00\x01"])
+def test_a_binary_config_file_is_a_clear_config_error(tmp_path: Path, data: bytes) -> None:
+    path = tmp_path / "cfg.bin"
+    path.write_bytes(data)
+    with pytest.raises(ConfigError, match=r"cfg.bin (is not a text \(UTF-8\) file|holds NUL bytes)"):
+        load_config(path)
+    with pytest.raises(ConfigError, match="is a directory"):
+        load_config(tmp_path)
+
+
+def test_missing_sections_with_extrinsics_origin_or_noise_warn_naming_the_assumed_values(tmp_path: Path) -> None:
+    path = tmp_path / "partial.yaml"
+    path.write_text("kls_fusion:\n  ros__parameters:\n    imu:\n      gyro_noise_density: 2.0e-4\n")
+    with pytest.warns(UserWarning) as caught:
+        cfg = load_config(path)
+    texts = [str(w.message) for w in caught]
+    assert any("no extrinsics section: assuming l_gnss [0.0, 0.0, 0.3], l_scanner [0.0, 0.0, 0.1], "
+               "boresight_rpy_deg [0.0, 0.0, 0.0]" in t for t in texts), texts
+    assert any("no frame section" in t and "first RTK-fixed fix" in t for t in texts)
+    assert not any("no imu section" in t for t in texts)
+    assert cfg.imu.gyro_noise_density == 2.0e-4 and cfg.extrinsics.l_gnss == [0.0, 0.0, 0.3]
+
+
+@pytest.mark.parametrize("name", ["vz600i_car.yaml", "vz600i_bike.yaml", "vz600i_backpack.yaml"])
+def test_shipped_config_files_load_without_warnings(name: str) -> None:
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        load_config(CONFIG_DIR / name)
+
+
+@pytest.mark.parametrize(
+    "section, values, match",
+    [
+        ("lidar", {"min_range": 90.0}, r"'lidar.min_range' \(90.0\) must be below 'lidar.max_range' \(80.0\)"),
+        ("lidar", {"min_range": 5.0, "max_range": 5.0}, "'lidar.min_range'.*below 'lidar.max_range'"),
+        ("lidar", {"feature_min_voxel": 2.0}, "'lidar.feature_min_voxel'.*at most 'lidar.feature_voxel'"),
+        ("live", {"init_min_s": 40.0}, "'live.init_min_s'.*at most 'live.init_max_s'"),
+        ("gnss", {"fixed_max_sigma_h": 1.0}, "'gnss.fixed_max_sigma_h'.*at most 'gnss.float_max_sigma_h'"),
+        ("solver", {"output_rate_hz": 0.0}, "'solver.output_rate_hz': must be positive"),
+        ("solver", {"bias_knot_spacing_s": 0.0}, "'solver.bias_knot_spacing_s': must be positive"),
+        ("lidar", {"trajectory_sample_hz": 0.0}, "'lidar.trajectory_sample_hz': must be positive"),
+        ("solver", {"max_iterations": 0}, "'solver.max_iterations': must be positive"),
+        ("live", {"keyframe_rate_hz": 0.0}, "'live.keyframe_rate_hz': must be positive"),
+        ("imu", {"gyro_saturation": 0.0}, "'imu.gyro_saturation': must be positive"),
+        ("inputs", {"max_bad_fraction": 1.0}, r"'inputs.max_bad_fraction': must be in \[0, 1\)"),
+        ("inputs", {"imu_max_gap_s": -1.0}, "'inputs.imu_max_gap_s': must not be negative"),
+        ("frame", {"output_crs": 99999}, "'frame.output_crs': EPSG:99999 is not a coordinate reference system"),
+        ("frame", {"output_crs": -25832}, "'frame.output_crs': EPSG code must be positive"),
+    ],
+)
+def test_cross_field_and_range_checks_name_the_keys(tmp_path: Path, section: str, values: dict[str, Any],
+                                                    match: str) -> None:
+    with pytest.raises(ConfigError, match=match):
+        config_from_dict({section: values})
+    path = tmp_path / "c.yaml"
+    path.write_text(yaml.safe_dump({"kls_fusion": {"ros__parameters": {**_FULL, section: values}}}))
+    with pytest.raises(ConfigError, match=f"c.yaml: config key {match}"):
+        load_config(path)
+    with pytest.raises(ConfigError, match=match):  # replace() validates as loading does
+        config_module.replace(Config(), **{section: values})
+
+
+def test_documented_zero_values_still_load() -> None:
+    cfg = config_from_dict({"solver": {"knot_spacing_s": 0.0, "jerk_prior_density": 0.0, "pose_sigma_samples": 0},
+                            "imu": {"rate_hz": 0.0}, "frame": {"output_crs": 0}, "lidar": {"match_radius": 0.0},
+                            "inputs": {"gnss_max_gap_s": 0.0, "points_max_gap_s": 0.0}, "live": {"publish_rate_hz": 0.0}})
+    assert cfg.solver.knot_spacing_s == 0.0 and cfg.inputs.gnss_max_gap_s == 0.0
+    assert config_from_dict({"frame": {"output_crs": 25832}}).frame.output_crs == 25832
+
+
+_FULL = {"extrinsics": {"l_gnss": [0.0, 0.0, 0.3]}, "frame": {"origin_lla": []},
+         "imu": {"gyro_noise_density": 1.0e-4}}
+
+
+def test_the_cli_refuses_a_bad_crs_before_reading_the_bag(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from kls_fusion.cli import main
+
+    cfg = tmp_path / "crs.yaml"
+    body = {**_FULL, "frame": {"output_crs": 99999}}
+    cfg.write_text(yaml.safe_dump({"kls_fusion": {"ros__parameters": body}}))
+    assert main(["process", str(tmp_path / "no_bag"), "--config", str(cfg), "--out", str(tmp_path / "o")]) == 1
+    err = " ".join(capsys.readouterr().err.split())
+    assert "error:" in err and "'frame.output_crs': EPSG:99999" in err and "Traceback" not in err
+    assert not (tmp_path / "o").exists()

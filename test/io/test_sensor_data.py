@@ -150,3 +150,172 @@ def test_iter_scans_warnings_and_errors(tmp_path: Path) -> None:
     assert any("non-finite" in w for w in it.warnings)
     with pytest.raises(BagError, match="no topic /lidar"):
         next(iter_scans(bag, replace(Config(), topics={"points": "/lidar"})))
+
+
+# ------------------------------------------------------------------ faults of the inputs
+
+NS = 1_000_000_000
+
+
+def _messages(seconds: float = 2.0, **kw):  # type: ignore[no-untyped-def]
+    """A fresh truth and its messages per topic: {topic: [(log ns, msg), ...]} in stamp order."""
+    t = sensor_truth(seconds=seconds, **kw)
+    out: dict[str, list] = {}
+    for topic, log, msg in t.messages:
+        out.setdefault(topic, []).append((log, msg))
+    return t, out
+
+
+def _write(path: Path, by_topic, raw_edit=None) -> Path:  # type: ignore[no-untyped-def]
+    """Write ``{topic: [(log, msg), ...]}``; ``raw_edit(topic, k, raw) -> raw`` may corrupt serialized bytes."""
+    from kls_fusion.io.bags import BagWriter
+    from msg_adapters.typesys import jazzy_typestore
+
+    ts = jazzy_typestore()
+    with BagWriter(path) as w:
+        for topic in by_topic:
+            w.add_topic(topic, TYPES[topic])
+        for topic, rows in by_topic.items():
+            for k, (log, msg) in enumerate(rows):
+                raw = bytes(ts.serialize_cdr(msg, TYPES[topic]))
+                if raw_edit is not None:
+                    raw = raw_edit(topic, k, raw)
+                w.write_raw(topic, log, raw)
+    return path
+
+
+def _shift(rows, start: int, dt_ns: int, *, log: bool = False) -> None:  # type: ignore[no-untyped-def]
+    """Move the header stamps (and with ``log`` the log times) of rows[start:] by dt_ns, in place."""
+    from msg_adapters.common import time_msg
+
+    for k in range(start, len(rows)):
+        lg, msg = rows[k]
+        s = msg.header.stamp
+        msg.header.stamp = time_msg(s.sec * NS + s.nanosec + dt_ns)
+        rows[k] = (lg + dt_ns if log else lg, msg)
+
+
+def test_imu_stamps_going_back_end_with_topic_time_jump_and_advice(tmp_path: Path) -> None:
+    from kls_fusion.errors import DataError
+
+    _, m = _messages()
+    _shift(m["/imu/data"], 400, -600_000_000)  # the IMU clock is set back by 0.6 s at 1 s
+    with pytest.raises(DataError) as err:
+        load_sensor_data(_write(tmp_path / "b", m), Config())
+    text = str(err.value)
+    assert "topic /imu/data: header stamps jump back by 0.598 s at 0.998 s from the start" in text
+    assert "stamp 1700000000.997500000, message 399" in text and "next stamp is 1700000000.400000000" in text
+    assert "process the parts before and after it as separate bags" in text
+
+
+def test_a_gnss_clock_jump_is_found_by_the_log_time(tmp_path: Path) -> None:
+    from kls_fusion.errors import DataError
+
+    _, m = _messages()
+    _shift(m["/gnss/fix"], 7, 5 * NS)  # header 5 s ahead, log time as before: not an outage
+    with pytest.raises(DataError, match=r"topic /gnss/fix: header stamps jump ahead by 5\.143 s .*"
+                                        r"log time advanced 0\.143 s.*inputs\.clock_jump_s = 1 s"):
+        load_sensor_data(_write(tmp_path / "b", m), Config())
+    _, m = _messages()
+    _shift(m["/gnss/fix"], 7, 5 * NS, log=True)  # header and log time: a 5 s outage, bridged
+    data = load_sensor_data(_write(tmp_path / "c", m), Config())
+    assert len(data.gnss) == 14
+
+
+def test_encoder_and_points_faults_name_their_topic(tmp_path: Path) -> None:
+    from kls_fusion.errors import DataError
+
+    _, m = _messages()
+    _shift(m["/scanner/frame_angle"], 100, -NS)
+    with pytest.raises(DataError, match=r"topic /scanner/frame_angle: header stamps jump back by 0\.990 s at 0\.990 s"):
+        load_sensor_data(_write(tmp_path / "a", m), Config())
+    _, m = _messages()
+    del m["/scanner/points"][5:11]  # 0.7 s without clouds (log time too)
+    bag = _write(tmp_path / "b", m)
+    assert len(load_sensor_data(bag, Config()).imu) == 800  # within inputs.points_max_gap_s = 10 s
+    cfg = replace(Config(), inputs={"points_max_gap_s": 0.5})
+    with pytest.raises(DataError, match=r"topic /scanner/points: no data for 0\.700 s after 0\.400 s from the start"
+                                        r".*inputs\.points_max_gap_s = 0\.5 s.*or raise inputs\.points_max_gap_s"):
+        load_sensor_data(bag, cfg)
+
+
+def test_an_imu_recording_gap_beyond_the_limit_is_refused_and_small_reordering_is_not(tmp_path: Path) -> None:
+    from kls_fusion.errors import DataError
+
+    _, m = _messages(seconds=3.0)
+    del m["/imu/data"][200:720]  # 1.3 s without IMU messages
+    with pytest.raises(DataError, match=r"topic /imu/data: no data for 1\.302 s after 0\.498 s.*"
+                                        r"inputs\.imu_max_gap_s = 1 s"):
+        load_sensor_data(_write(tmp_path / "a", m), Config())
+    _, m = _messages()
+    imu = m["/imu/data"]
+    imu[10], imu[11] = (imu[10][0], imu[11][1]), (imu[11][0], imu[10][1])  # two messages logged out of order
+    data = load_sensor_data(_write(tmp_path / "b", m), Config())
+    assert any("/imu/data: 1 header stamps go backwards" in w and "0.025 s from the start" in w
+               for w in data.warnings), data.warnings
+
+
+def test_required_topics_follow_the_config(tmp_path: Path) -> None:
+    from kls_fusion.errors import DataError
+
+    _, m = _messages()
+    rows = m.pop("/scanner/points")
+    no_points = _write(tmp_path / "a", m)
+    with pytest.raises(BagError, match=r"no topic /scanner/points; it has: .*/imu/data.*set topics\.points: \"\""):
+        load_sensor_data(no_points, Config())
+    data = load_sensor_data(no_points, replace(Config(), topics={"points": ""}))  # a GNSS/IMU-only system
+    assert len(data.imu) == 800 and "/scanner/points" not in data.report["topics"]
+    m["/scanner/points"] = []
+    with pytest.raises(BagError, match=r"topic /scanner/points has no messages; the bag has: .*PointCloud2, 0\)"):
+        load_sensor_data(_write(tmp_path / "b", m), Config())
+    m["/gnss/fix"] = []
+    with pytest.raises(BagError, match=r"topic /gnss/fix has no messages; the bag has: .*NavSatFix, 0\)"):
+        load_sensor_data(_write(tmp_path / "c", m), Config())
+    _, m = _messages()
+    for k, (log, msg) in enumerate(m["/scanner/points"]):  # every cloud empty
+        msg.width, msg.row_step, msg.data = 0, 0, np.zeros(0, np.uint8)
+    with pytest.raises(DataError, match=r"topic /scanner/points: its 20 PointCloud2 messages hold no points"):
+        load_sensor_data(_write(tmp_path / "d", m), Config())
+
+
+def test_isolated_bad_messages_are_left_out_and_reported_with_their_times(tmp_path: Path) -> None:
+    t, m = _messages()
+    m["/gnss/fix"][3][1].latitude = float("nan")  # a "fix" without a position
+    m["/imu/data"][500][1].angular_velocity.x = float("inf")
+
+    def corrupt(topic: str, k: int, raw: bytes) -> bytes:
+        if (topic, k) in (("/imu/data", 100), ("/scanner/points", 4), ("/scanner/frame_angle", 20)):
+            return raw[: len(raw) - 9]  # truncated
+        return raw
+
+    bag = _write(tmp_path / "b", m, corrupt)
+    data = load_sensor_data(bag, Config())
+    assert len(data.imu) == 799 and len(data.gnss) == 13 and len(data.frame_angles) == 199
+    assert np.isinf(data.imu.gyro).any()  # kept for prepare_imu, which drops and reports it
+    np.testing.assert_array_equal(data.gnss.t_ns, np.delete(t.gnss.t_ns, 3))
+    np.testing.assert_array_equal(data.imu.t_ns, np.delete(t.imu.t_ns, 100))
+    text = "\n".join(data.warnings)
+    assert "/gnss/fix: 1 of 14 messages unusable and left out (message 3 at 0.429 s: non-finite position" in text
+    assert "/imu/data: 1 of 800 messages unusable and left out (message 100 at 0.250 s: cannot read" in text
+    assert "/scanner/points: 1 of 20 messages unusable and left out (message 4 at 0.400 s" in text
+    assert "/scanner/frame_angle: 1 of 200 messages unusable" in text
+    assert "/imu/data: 1 of 799 samples with a non-finite reading, dropped by the IMU cleaning at 1.250" in text
+    rep = data.report["topics"]
+    assert rep["/gnss/fix"]["skipped"] == 1 and rep["/gnss/fix"]["skipped_first"][0]["t_s"] == pytest.approx(3 / 7)
+    assert rep["/scanner/points"]["points"] == 19 * 50
+    it = iter_scans(bag, Config())
+    scans = list(it)
+    assert len(scans) == 19 and [s.index for s in it.skipped] == [4]
+    assert not any("unusable" in w for w in it.warnings)  # load_sensor_data reported it already
+    np.testing.assert_array_equal(scans[4].xyz, t.scans[5].xyz.astype(np.float32))
+
+
+def test_a_topic_losing_more_than_the_bad_fraction_is_refused(tmp_path: Path) -> None:
+    from kls_fusion.errors import DataError
+
+    _, m = _messages()
+    bag = _write(tmp_path / "b", m, lambda topic, k, raw: raw[:-9] if topic == "/imu/data" and k % 10 == 3 else raw)
+    with pytest.raises(DataError, match=r"topic /imu/data: 80 of 800 messages \(10\.0 %\) are unusable, more than "
+                                        r"inputs\.max_bad_fraction = 0\.05"):
+        load_sensor_data(bag, Config())
+    assert len(load_sensor_data(bag, replace(Config(), inputs={"max_bad_fraction": 0.2})).imu) == 720
