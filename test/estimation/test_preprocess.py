@@ -71,3 +71,37 @@ def test_gnss_nothing_usable_names_topic() -> None:
     cfg = replace(Config(), frame={"origin_lla": [48.1, 11.6, 520.0]})
     with pytest.raises(DataError, match="/gnss/fix"):
         pp.prepare_gnss(fixes, cfg, pp.choose_origin(fixes, cfg))
+
+
+def test_imu_cleaning_reports_the_times_of_what_it_dropped() -> None:
+    imu = _imu()
+    gyro, accel, t = imu.gyro.copy(), imu.accel.copy(), imu.t_ns.copy()
+    gyro[50, 1] = np.inf
+    accel[80, 2] = np.nan
+    gyro[90, 0] = -9.0  # saturated
+    t[120] = t[119]
+    out, rep = pp.prepare_imu(ImuSamples(t, gyro, accel), Config())
+    period = (imu.t_ns[1] - imu.t_ns[0]) * 1e-9
+    assert rep["non_finite"] == 2 and rep["non_finite_times_s"] == pytest.approx([50 * period, 80 * period])
+    assert rep["saturated_times_s"] == pytest.approx([90 * period])
+    assert rep["duplicate_times_s"] == pytest.approx([119 * period])
+    assert len(out) == len(imu) - 4 and np.isfinite(out.gyro).all()
+    keep = pp.usable_imu(ImuSamples(t, gyro, accel), Config())
+    assert np.flatnonzero(~keep).tolist() == [50, 80, 90]  # the per-sample rule the live path shares
+
+
+def test_a_bad_imu_stretch_longer_than_the_limit_is_refused_with_its_span() -> None:
+    n = 1600  # 4 s at 400 Hz
+    t = np.arange(n, dtype=np.int64) * 2_500_000 + 10**18
+    gyro = np.zeros((n, 3))
+    gyro[400:900, 0] = np.nan  # 1.25 s of NaN from 1.0 s
+    imu = ImuSamples(t, gyro, np.tile([0.0, 0.0, 9.8], (n, 1)))
+    cfg = replace(Config(), inputs={"max_bad_fraction": 0.5})
+    with pytest.raises(DataError, match=r"topic /imu/data: no usable IMU sample from 0\.998 s to 2\.250 s from the start"
+                                        r" \(stamps 1000000000\.997500000 to 1000000002\.250000000, 1\.25\d s\): 500 "
+                                        r"samples in it were dropped.*inputs\.imu_max_gap_s = 1 s"):
+        pp.prepare_imu(imu, cfg)
+    out, rep = pp.prepare_imu(imu, replace(cfg, inputs={"imu_max_gap_s": 2.0}))  # bridged when allowed
+    assert rep["n_gaps"] == 1 and rep["gaps"][0]["t_start_s"] == pytest.approx(0.9975)
+    with pytest.raises(DataError, match=r"500 of 1600 IMU samples \(non-finite or saturated\) \(31\.2 %\)"):
+        pp.prepare_imu(imu, Config())
