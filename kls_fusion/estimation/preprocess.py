@@ -3,7 +3,7 @@
 IMU (``prepare_imu``): samples are sorted by stamp; repeated stamps keep the first sample;
 samples with a non-finite value are dropped; samples whose magnitude on any axis reaches
 ``imu.gyro_saturation`` / ``imu.accel_saturation`` are dropped (a clipped sample is a wrong
-sample; :func:`usable_imu` is this per-sample rule); each rule's count and the first times
+sample; :func:`kls_fusion.io.input_checks.usable_imu` is this per-sample rule); each rule's count and the first times
 it applied are reported.  Gaps longer than 3 nominal periods are reported with their start
 and length (the estimators bridge them through the trajectory model, the report says
 where); a stretch without usable samples longer than ``inputs.imu_max_gap_s``, or more
@@ -34,6 +34,7 @@ import numpy as np
 from kls_fusion.config import Config
 from kls_fusion.errors import DataError
 from kls_fusion.io.geodesy import LocalFrame
+from kls_fusion.io.input_checks import usable_imu
 from msg_adapters.common import format_stamp
 from msg_adapters.containers import GnssFixes, ImuSamples
 
@@ -75,17 +76,6 @@ def _sort_unique(t_ns: np.ndarray) -> tuple[np.ndarray, int, int]:
     first = np.ones(ts.shape[0], dtype=bool)
     first[1:] = ts[1:] != ts[:-1]
     return order[first], non_monotonic, int(np.count_nonzero(~first))
-
-
-def usable_imu(imu: ImuSamples, cfg: Config) -> np.ndarray:
-    """(n,) bool: samples that pass the per-sample rules: finite, and below ``imu.gyro_saturation``
-    / ``imu.accel_saturation`` on every axis (the rule ``prepare_imu`` and the live path share)."""
-    finite = np.all(np.isfinite(imu.gyro), axis=1) & np.all(np.isfinite(imu.accel), axis=1)
-    with np.errstate(invalid="ignore"):
-        saturated = (np.max(np.abs(imu.gyro), axis=1) >= cfg.imu.gyro_saturation) | (
-            np.max(np.abs(imu.accel), axis=1) >= cfg.imu.accel_saturation
-        )
-    return finite & ~saturated
 
 
 def _times(t_ns: np.ndarray, t0_ns: int, limit: int = 20) -> list[float]:

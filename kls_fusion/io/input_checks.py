@@ -29,6 +29,7 @@ import numpy as np
 from kls_fusion.config import Config, InputsConfig
 from kls_fusion.errors import DataError
 from msg_adapters.common import SkippedMessage, format_stamp
+from msg_adapters.containers import ImuSamples
 
 NS = 1_000_000_000
 FAULT_KINDS = ("backward", "clock_jump", "gap")
@@ -190,6 +191,33 @@ def time_fault_error(faults: Sequence[TimeFault], t0_ns: int | None = None) -> D
                   f"separate bags (cut at stamp {format_stamp(first.t_before_ns)}{t_cut}), or fix the stamps "
                   "(a sensor driver that takes its time from one clock)")
     return DataError(f"{first.describe(t0_ns)}{more}; {advice}")
+
+
+def usable_imu(imu: ImuSamples, cfg: Config) -> np.ndarray:
+    """(n,) bool: samples that pass the per-sample rules: finite, and below ``imu.gyro_saturation``
+    / ``imu.accel_saturation`` on every axis (the rule ``prepare_imu`` and the live path share)."""
+    finite = np.all(np.isfinite(imu.gyro), axis=1) & np.all(np.isfinite(imu.accel), axis=1)
+    with np.errstate(invalid="ignore"):
+        saturated = (np.max(np.abs(imu.gyro), axis=1) >= cfg.imu.gyro_saturation) | (
+            np.max(np.abs(imu.accel), axis=1) >= cfg.imu.accel_saturation
+        )
+    return finite & ~saturated
+
+
+def clean_imu_chunk(
+    raws: Sequence[bytes | memoryview], cfg: Config, *, fmt: str = "cdr", topic: str = "", first_index: int = 0
+) -> tuple[ImuSamples, list[SkippedMessage], np.ndarray]:
+    """Serialized Imu messages by the rules of ``process``: (usable samples in message order, the
+    malformed messages left out, the stamps (ns) of the samples :func:`usable_imu` dropped).
+
+    For a consumer that streams (the live replay): ``load_sensor_data`` + ``prepare_imu`` apply the
+    same rules to the whole topic (and sort, and drop repeated stamps)."""
+    from msg_adapters.raw import imu_from_raw
+
+    skipped: list[SkippedMessage] = []
+    imu = imu_from_raw(raws, fmt=fmt, topic=topic, first_index=first_index, skipped=skipped)
+    good = usable_imu(imu, cfg)
+    return (imu if good.all() else imu.select(good)), skipped, imu.t_ns[~good]
 
 
 def describe_dropped(topic: str, what: str, t_ns: np.ndarray, t0_ns: int, total: int, limit: int = 5) -> str:

@@ -106,12 +106,25 @@ class _Skipped(SkippedMessage):
 
 @dataclass
 class _CloudIndex:
-    """What the load pass learns of the points topic without converting points."""
+    """What the load pass learns of the points topic (the points of every RANGE_SAMPLE_EVERY-th cloud only)."""
 
     t_ns: list[int] = field(default_factory=list)  # header stamps of the usable messages
     log_ns: list[int] = field(default_factory=list)
     n_points: int = 0
     n_messages: int = 0
+    ranges: list[np.ndarray] = field(default_factory=list)  # ranges (m) of up to 1000 points per sampled cloud
+
+    def sample_ranges(self, msg: Any, topic: str, index: int) -> None:
+        from msg_adapters.pointcloud2 import decode_cloud
+
+        try:
+            xyz = decode_cloud(msg, time_convention="header", topic=topic, index=index).scan.xyz
+        except MessageError:
+            return  # ScanIterator reports it
+        self.ranges.append(np.linalg.norm(xyz[:: max(1, -(-len(xyz) // 1000))], axis=1))
+
+
+RANGE_SAMPLE_EVERY = 10  # the load pass checks the ranges of every 10th cloud against lidar.min/max_range
 
 
 def cloud_problem(reader: BagReader, raw: bytes, msgtype: str, topic: str, index: int, t_log: int) -> tuple[Any, str]:
@@ -242,6 +255,8 @@ def load_sensor_data(
                     clouds.t_ns.append(stamp_to_ns(msg.header.stamp))
                     clouds.log_ns.append(_log_ns)
                     clouds.n_points += int(msg.width) * int(msg.height)
+                    if (len(clouds.t_ns) - 1) % RANGE_SAMPLE_EVERY == 0:
+                        clouds.sample_ranges(msg, topic, clouds.n_messages)
                 clouds.n_messages += 1
                 continue
             raw[topic].append(data)
@@ -303,6 +318,8 @@ def load_sensor_data(
         if clouds.n_points == 0:
             raise DataError(f"topic {tp.points}: its {len(clouds.t_ns)} PointCloud2 messages hold no points "
                             f"(width x height 0); the bag has: {topic_list}")
+    if with_points:
+        _check_ranges(tp.points, clouds, cfg, warnings, report["topics"][tp.points])
     for topic, total in counts.items():
         check_bad_fraction(topic, len(skipped[topic]), total, cfg)
     finite = np.isfinite(imu.gyro).all(axis=1) & np.isfinite(imu.accel).all(axis=1)
@@ -338,6 +355,28 @@ def load_sensor_data(
     if no_fix:
         warnings.append(f"{tp.gnss}: {no_fix} of {len(gnss)} epochs without a fix (status < 0)")
     return SensorData(imu=imu, gnss=gnss, frame_angles=frame_angles, warnings=warnings, report=report)
+
+
+def _check_ranges(topic: str, clouds: _CloudIndex, cfg: Config, warnings: list[str], report: dict[str, Any]) -> None:
+    """DataError when no sampled point lies within lidar.min_range..max_range (the cloud would be
+    empty); a warning when fewer than 10 % do."""
+    r = np.concatenate(clouds.ranges) if clouds.ranges else np.zeros(0)
+    if r.size == 0:
+        return
+    lo, hi = cfg.lidar.min_range, cfg.lidar.max_range
+    inside = float(np.mean((r >= lo) & (r <= hi)))
+    report["sampled_points_within_range"] = inside
+    pct = np.percentile(r, [5, 50, 95])
+    spread = f"5 / 50 / 95 % of their ranges: {pct[0]:.3g} / {pct[1]:.3g} / {pct[2]:.3g} m"
+    if inside == 0.0:
+        raise DataError(
+            f"topic {topic}: none of {r.size} sampled points lies within lidar.min_range {lo:g} m .. "
+            f"lidar.max_range {hi:g} m ({spread}): the cloud would be empty; check the range limits, or the "
+            "cloud's units (x, y, z must be metres)"
+        )
+    if inside < 0.1:
+        warnings.append(f"{topic}: only {100 * inside:.1f} % of {r.size} sampled points lie within lidar.min_range "
+                        f"{lo:g} m .. lidar.max_range {hi:g} m ({spread})")
 
 
 class ScanIterator:

@@ -149,3 +149,48 @@ def test_process_refuses_a_config_with_min_range_above_max_range(small_dataset: 
     code, err = _cli("process", str(small_dataset / "bag"), "--config", str(cfg), "--out", str(tmp_path / "o"))
     assert code == 1 and "'lidar.min_range' (100.0) must be below 'lidar.max_range' (80.0)" in err, err
     assert not (tmp_path / "o").exists()
+
+
+def test_the_streaming_imu_rule_gives_what_process_uses(tmp_path: Path) -> None:
+    """clean_imu_chunk over pieces (the live replay) == load_sensor_data + prepare_imu (process)."""
+    from kls_io_helpers import sensor_truth, write_truth
+
+    from kls_fusion.estimation.preprocess import prepare_imu
+    from kls_fusion.io.bags import BagReader
+    from kls_fusion.io.input_checks import clean_imu_chunk
+    from kls_fusion.io.sensor_data import load_sensor_data
+    from msg_adapters.containers import ImuSamples
+    from msg_adapters.imu import imu_to_msgs
+    from msg_adapters.typesys import jazzy_typestore
+
+    truth = sensor_truth(seconds=1.0)
+    imu = truth.imu
+    imu.gyro[[30, 31, 200], 1] = [np.nan, np.inf, 9.5]  # two non-finite, one saturated
+    ts = jazzy_typestore()
+    raws = [bytes(ts.serialize_cdr(m, "sensor_msgs/msg/Imu")) for m in imu_to_msgs(imu)]
+    raws[100] = raws[100][:-20]
+    bag = tmp_path / "bag"
+    from kls_fusion.io.bags import BagWriter
+
+    with BagWriter(bag) as w:
+        w.add_topic("/imu/data", "sensor_msgs/msg/Imu")
+        w.add_topic("/gnss/fix", "sensor_msgs/msg/NavSatFix")
+        for k, raw in enumerate(raws):
+            w.write_raw("/imu/data", int(imu.t_ns[k]), raw)
+        for t, msg in [(lg, m) for tp, lg, m in truth.messages if tp == "/gnss/fix"]:
+            w.write("/gnss/fix", t, msg)
+    cfg = Config()
+    whole, _ = prepare_imu(load_sensor_data(bag, cfg, points=False).imu, cfg)
+    parts, skipped, dropped = [], [], []
+    with BagReader(bag) as reader:
+        stream = [raw for _, _, raw, _ in reader.raw_messages("/imu/data")]
+    for a in range(0, len(stream), 37):
+        part, sk, dr = clean_imu_chunk(stream[a:a + 37], cfg, topic="/imu/data", first_index=a)
+        parts.append(part)
+        skipped += sk
+        dropped.append(dr)
+    live = ImuSamples.concat(parts)
+    np.testing.assert_array_equal(live.t_ns, whole.t_ns)
+    np.testing.assert_array_equal(live.gyro, whole.gyro)
+    assert [s.index for s in skipped] == [100]
+    np.testing.assert_array_equal(np.concatenate(dropped), imu.t_ns[[30, 31, 200]])

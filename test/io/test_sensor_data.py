@@ -319,3 +319,20 @@ def test_a_topic_losing_more_than_the_bad_fraction_is_refused(tmp_path: Path) ->
                                         r"inputs\.max_bad_fraction = 0\.05"):
         load_sensor_data(bag, Config())
     assert len(load_sensor_data(bag, replace(Config(), inputs={"max_bad_fraction": 0.2})).imu) == 720
+
+
+def test_clouds_outside_the_range_limits_are_refused_before_they_make_an_empty_cloud(tmp_path: Path,
+                                                                                    monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    from kls_fusion.errors import DataError
+
+    monkeypatch.setattr(sensor_data, "RANGE_SAMPLE_EVERY", 1)
+    _, m = _messages()  # points ~ N(0, 20 m): most within 1 .. 80 m
+    bag = _write(tmp_path / "b", m)
+    data = load_sensor_data(bag, Config())
+    assert data.report["topics"]["/scanner/points"]["sampled_points_within_range"] > 0.9
+    with pytest.raises(DataError, match=r"topic /scanner/points: none of \d+ sampled points lies within "
+                                        r"lidar\.min_range 200 m \.\. lidar\.max_range 300 m .*metres"):
+        load_sensor_data(bag, replace(Config(), lidar={"min_range": 200.0, "max_range": 300.0}))
+    data = load_sensor_data(bag, replace(Config(), lidar={"min_range": 55.0}))
+    assert any("/scanner/points: only" in w and "of 1000 sampled points lie within lidar.min_range 55 m" in w
+               for w in data.warnings), data.warnings
