@@ -310,7 +310,7 @@ class InputsConfig:
     """
 
     max_backward_s: float = 0.05  # smaller steps back are reordering: sorted and reported
-    clock_jump_s: float = 1.0  # header step minus log-time step beyond this = a jump of the sensor clock
+    clock_jump_s: float = 1.0  # header step minus log-time step beyond this = a jump of the sensor clock; 0 = off (log times that are not receive times)
     imu_max_gap_s: float = 1.0  # longest IMU stretch without usable samples the estimators bridge
     gnss_max_gap_s: float = 300.0  # longest GNSS outage (the IMU dead-reckons through it); 0 = no limit
     encoder_max_gap_s: float = 10.0  # 0 = no limit
@@ -366,7 +366,7 @@ _POSITIVE = {"live.nhc_sigma_lateral_mps", "live.nhc_sigma_vertical_mps", "lidar
              "imu.gyro_saturation", "imu.accel_saturation", "gnss.fixed_max_sigma_h", "gnss.float_max_sigma_h",
              "gnss.default_sigma_h", "gnss.default_sigma_v", "live.keyframe_rate_hz", "live.lag_s",
              "live.init_max_s", "live.max_factor_slots", "live.path_decimation", "recorder.split_size_mb",
-             "recorder.split_duration_s", "inputs.clock_jump_s"}  # > 0
+             "recorder.split_duration_s"}  # > 0
 _UNIT_INTERVAL = {"gnss.correlated_fraction", "inputs.max_bad_fraction"}  # in [0, 1)
 # sections whose defaults describe no real system: a file without them is loaded with a warning
 # naming what is assumed (lever arms and mounting angles, the map origin, the IMU error model)

@@ -7,7 +7,8 @@ A stream is the header stamps of one topic in the bag's (log-time) order.  Fault
                 sensor clock reset, two clocks mixed in one topic); smaller steps back are
                 reordering, which the consumers sort out;
 ``clock_jump``  a stamp step exceeds the step of the bag's log time by more than
-                ``inputs.clock_jump_s`` (the sensor clock jumped ahead; data were not lost);
+                ``inputs.clock_jump_s`` (the sensor clock jumped ahead; data were not lost;
+                0 = off, for bags whose log times are not receive times);
 ``gap``         consecutive stamps more than the topic's ``*_max_gap_s`` apart (0 = no limit):
                 a stretch without data that the estimators cannot bridge.
 
@@ -121,7 +122,7 @@ def find_time_faults(
     dlog = None if log is None else np.diff(log)
     back = dt < -int(round(lim.max_backward_s * NS))
     jump = np.zeros_like(back)
-    if dlog is not None:
+    if dlog is not None and lim.clock_jump_s > 0:
         jump = (dt - dlog) > int(round(lim.clock_jump_s * NS))
     gap = np.zeros_like(back)
     if max_gap_s > 0:
@@ -190,6 +191,9 @@ def time_fault_error(faults: Sequence[TimeFault], t0_ns: int | None = None) -> D
         advice = (f"the stamps cannot be trusted across this point: process the parts before and after it as "
                   f"separate bags (cut at stamp {format_stamp(first.t_before_ns)}{t_cut}), or fix the stamps "
                   "(a sensor driver that takes its time from one clock)")
+        if first.kind == "clock_jump":
+            advice += ("; if the bag's log times are not receive times (a bag recorded from a faster playback), "
+                       "set inputs.clock_jump_s: 0")
     return DataError(f"{first.describe(t0_ns)}{more}; {advice}")
 
 

@@ -194,3 +194,11 @@ def test_the_streaming_imu_rule_gives_what_process_uses(tmp_path: Path) -> None:
     np.testing.assert_array_equal(live.gyro, whole.gyro)
     assert [s.index for s in skipped] == [100]
     np.testing.assert_array_equal(np.concatenate(dropped), imu.t_ns[[30, 31, 200]])
+
+
+def test_the_clock_jump_rule_can_be_switched_off_for_retimed_bags() -> None:
+    t = T0 + np.array([0, 10, 5_010, 5_020]) * MS
+    log = T0 + np.array([0, 1, 2, 3]) * MS  # a bag recorded from an as-fast-as-possible playback
+    (f,) = find_time_faults(t, topic="/g", log_ns=log)
+    assert f.kind == "clock_jump" and "inputs.clock_jump_s: 0" in str(time_fault_error([f]))
+    assert find_time_faults(t, topic="/g", log_ns=log, inputs=InputsConfig(clock_jump_s=0.0)) == []
