@@ -38,7 +38,7 @@ class FrameConfig:
     """Map frame: local ENU at origin_lla (deg, deg, m); empty list = first RTK-fixed fix."""
 
     origin_lla: list[float] = field(default_factory=list)
-    output_crs: int = 0  # EPSG code for output clouds; 0 = map ENU
+    output_crs: int = 0  # EPSG code (a projected CRS in metres) for output clouds; 0 = map ENU
 
 
 @dataclass(frozen=True)
@@ -498,7 +498,7 @@ def check_config(cfg: Config) -> None:
 
 
 def check_crs(epsg: int, key: str = "frame.output_crs") -> None:
-    """ConfigError naming ``key`` unless ``epsg`` is an EPSG code pyproj knows (a projected or geographic CRS)."""
+    """ConfigError naming ``key`` unless ``epsg`` is a projected CRS in metres that pyproj knows."""
     if epsg < 0:
         raise ConfigError(f"config key '{key}': EPSG code must be positive (0 = map ENU), got {epsg}")
     try:
@@ -507,10 +507,17 @@ def check_crs(epsg: int, key: str = "frame.output_crs") -> None:
     except ImportError:  # pragma: no cover - pyproj is a dependency
         return
     try:
-        CRS.from_epsg(epsg)
-    except CRSError as exc:
+        crs = CRS.from_epsg(epsg)
+    except (CRSError, OverflowError) as exc:
         raise ConfigError(f"config key '{key}': EPSG:{epsg} is not a coordinate reference system pyproj "
                           f"knows ({exc}); use e.g. 25832 (ETRS89 / UTM 32N) or 0 for map ENU") from None
+    if not crs.is_projected:
+        raise ConfigError(f"config key '{key}': EPSG:{epsg} ({crs.name}) is not a projected CRS; clouds are "
+                          "written as easting, northing (m) and ellipsoidal height: use e.g. 25832 (ETRS89 / UTM 32N)")
+    units = {a.unit_name for a in crs.axis_info[:2]}
+    if not units <= {"metre", "meter"}:
+        raise ConfigError(f"config key '{key}': EPSG:{epsg} ({crs.name}) has axes in {', '.join(sorted(units))}; "
+                          "clouds are written in metres (heights too): choose a CRS with metre axes")
 
 
 def config_from_dict(data: Any) -> Config:

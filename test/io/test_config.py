@@ -29,7 +29,7 @@ def _value(key: str, ann: Any, default: Any) -> st.SearchStrategy[Any]:
     if key in config_module._UNIT_INTERVAL:
         return st.floats(0.0, 0.99)
     if key == "frame.output_crs":
-        return st.sampled_from([0, 25832, 32633, 4326, 2056])
+        return st.sampled_from([0, 25832, 32633, 3857, 2056])
     if ann is bool:
         return st.booleans()
     if ann is int:
@@ -223,6 +223,8 @@ def test_shipped_config_files_load_without_warnings(name: str) -> None:
         ("inputs", {"imu_max_gap_s": -1.0}, "'inputs.imu_max_gap_s': must not be negative"),
         ("frame", {"output_crs": 99999}, "'frame.output_crs': EPSG:99999 is not a coordinate reference system"),
         ("frame", {"output_crs": -25832}, "'frame.output_crs': EPSG code must be positive"),
+        ("frame", {"output_crs": 4326}, r"'frame.output_crs': EPSG:4326 \(WGS 84\) is not a projected CRS"),
+        ("frame", {"output_crs": 2263}, r"'frame.output_crs': EPSG:2263 .* has axes in US survey foot"),
     ],
 )
 def test_cross_field_and_range_checks_name_the_keys(tmp_path: Path, section: str, values: dict[str, Any],
