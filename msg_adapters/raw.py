@@ -261,7 +261,7 @@ def imu_from_raw(
     Strict by default: a malformed message or a non-finite reading raises MessageError naming
     topic, index and stamp.  With a ``skipped`` list (tolerant): malformed messages are left out
     and appended to it, non-finite readings are kept for the cleaning rules to drop and report
-    (:func:`kls_fusion.estimation.preprocess.usable_imu`).
+    (:func:`kls_fusion.io.input_checks.usable_imu`).
     """
     n = len(raws)
     if n == 0:

@@ -98,10 +98,10 @@ def clock_offset_warnings(offsets_ns: dict[str, float]) -> list[str]:
 
 @dataclass(frozen=True)
 class _Skipped(SkippedMessage):
-    """A points message left out while streaming; ``decoded``: it passed :func:`cloud_problem`
-    but the points decoder refused it."""
+    """A points message left out while streaming; ``by_decoder``: it passed :func:`cloud_problem`
+    but the points decoder refused it (the load pass did not see that)."""
 
-    decoded: bool = False
+    by_decoder: bool = False
 
 
 @dataclass
@@ -444,7 +444,7 @@ class ScanIterator:
                     except MessageError as exc:
                         why = str(exc).split("): ", 1)[-1]
                 if dec is None:
-                    self._skip(topic, index, msg, why, raw, reader.format, decoded=not msg_bad)
+                    self._skip(topic, index, msg, why, raw, reader.format, by_decoder=not msg_bad)
                     continue
                 if convention == "auto" and dec.n_total:
                     convention = dec.scan.time_source  # decided once, on the first non-empty cloud
@@ -468,14 +468,14 @@ class ScanIterator:
             if self.n_undecodable:  # the others were reported by load_sensor_data, by the same rule
                 from kls_fusion.io.input_checks import describe_skipped
 
-                self.warnings.append(describe_skipped(topic, [s for s in self.skipped if s.decoded], None, n_all))
+                self.warnings.append(describe_skipped(topic, [s for s in self.skipped if s.by_decoder], None, n_all))
             if n_all and self.skipped and not self.n_messages:
                 raise DataError(f"topic {topic}: none of {n_all} PointCloud2 messages is usable "
                                 f"({self.skipped[0].reason})")
 
-    def _skip(self, topic: str, index: int, msg: Any, why: str, raw: bytes, fmt: str, *, decoded: bool) -> None:
+    def _skip(self, topic: str, index: int, msg: Any, why: str, raw: bytes, fmt: str, *, by_decoder: bool) -> None:
         """Leave out an unusable message, recorded in ``skipped``: by the rule of :func:`cloud_problem`
-        (``decoded`` False; ``load_sensor_data`` reports those) or as the points decoder refused it."""
+        (``load_sensor_data`` reports those) or as the points decoder refused it (``by_decoder``)."""
         from msg_adapters.raw import stamp_or_none
 
         stamp = stamp_or_none(raw, fmt)
@@ -484,8 +484,8 @@ class ScanIterator:
                 stamp = stamp_to_ns(msg.header.stamp)
             except (AttributeError, TypeError, ValueError):
                 pass
-        self.skipped.append(_Skipped(index, stamp, why, decoded))
-        self.n_undecodable += int(decoded)
+        self.skipped.append(_Skipped(index, stamp, why, by_decoder))
+        self.n_undecodable += int(by_decoder)
 
 
 def iter_scans(

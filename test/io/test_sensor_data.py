@@ -336,3 +336,15 @@ def test_clouds_outside_the_range_limits_are_refused_before_they_make_an_empty_c
     data = load_sensor_data(bag, replace(Config(), lidar={"min_range": 55.0}))
     assert any("/scanner/points: only" in w and "of 1000 sampled points lie within lidar.min_range 55 m" in w
                for w in data.warnings), data.warnings
+
+
+def test_a_cloud_the_decoder_refuses_is_left_out_while_streaming_and_reported_there(tmp_path: Path) -> None:
+    t, m = _messages()
+    m["/scanner/points"][7] = (m["/scanner/points"][7][0], scan_to_msg(t.scans[7], time_convention="header"))
+    bag = _write(tmp_path / "b", m)
+    cfg = replace(Config(), lidar={"time_convention": "relative_s"})
+    assert load_sensor_data(bag, cfg).report["topics"]["/scanner/points"]["skipped"] == 0  # layout is fine
+    it = iter_scans(bag, cfg)
+    assert len(list(it)) == 19 and [s.index for s in it.skipped] == [7]
+    assert any("/scanner/points: 1 of 20 messages unusable and left out (message 7: time convention "
+               "'relative_s' needs a time field" in w for w in it.warnings), it.warnings
