@@ -5,6 +5,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 from kls_io_helpers import T0, TYPES, sensor_truth, write_ros1, write_truth
 
 import kls_fusion.io.sensor_data as sensor_data
@@ -348,3 +350,55 @@ def test_a_cloud_the_decoder_refuses_is_left_out_while_streaming_and_reported_th
     assert len(list(it)) == 19 and [s.index for s in it.skipped] == [7]
     assert any("/scanner/points: 1 of 20 messages unusable and left out (message 7: time convention "
                "'relative_s' needs a time field" in w for w in it.warnings), it.warnings
+
+
+@pytest.fixture(scope="module")
+def fuzz_truth():  # type: ignore[no-untyped-def]
+    return _messages(seconds=1.0)
+
+
+def _corrupt_bytes(raw: bytes, kind: str, at: float, value: int) -> bytes:
+    k = int(at * (len(raw) - 1))
+    if kind == "truncate":
+        return raw[:k]
+    if kind == "flip":
+        return raw[:k] + bytes([value]) + raw[k + 1:]
+    return raw[:k] + bytes([value] * 4) + raw[k:]  # insert
+
+
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(st.lists(st.tuples(st.sampled_from(sorted(TYPES)), st.integers(0, 399),
+                          st.sampled_from(["truncate", "flip", "insert"]), st.floats(0, 1), st.integers(0, 255)),
+                min_size=1, max_size=6))
+def test_corrupted_messages_in_a_bag_are_left_out_or_refused_never_a_crash_or_a_wrong_value(
+        tmp_path_factory, fuzz_truth, hits) -> None:  # type: ignore[no-untyped-def]
+    from kls_fusion.errors import KlsError
+
+    truth, m = fuzz_truth
+    n_of = {topic: len(rows) for topic, rows in m.items()}
+    hit = {(topic, k % n_of[topic]): (kind, at, v) for topic, k, kind, at, v in hits}
+
+    def edit(topic: str, k: int, raw: bytes) -> bytes:
+        return _corrupt_bytes(raw, *hit[(topic, k)]) if (topic, k) in hit else raw
+
+    bag = _write(tmp_path_factory.mktemp("fz") / "b", m, edit)
+    try:
+        data = load_sensor_data(bag, Config())
+    except KlsError:
+        return
+    clean = np.ones(len(truth.imu), bool)
+    clean[[k for (topic, k) in hit if topic == "/imu/data"]] = False
+    stamps, counts = np.unique(data.imu.t_ns, return_counts=True)
+    ok = np.isin(data.imu.t_ns, truth.imu.t_ns[clean]) & np.isin(data.imu.t_ns, stamps[counts == 1])
+    index = np.searchsorted(truth.imu.t_ns, data.imu.t_ns[ok])
+    np.testing.assert_array_equal(data.imu.gyro[ok], truth.imu.gyro[index])  # untouched messages read right
+    np.testing.assert_array_equal(data.imu.accel[ok], truth.imu.accel[index])
+    assert np.isin(truth.imu.t_ns[clean], data.imu.t_ns).all()  # and none of them is lost
+    good_fix = np.ones(len(truth.gnss), bool)
+    good_fix[[k for (topic, k) in hit if topic == "/gnss/fix"]] = False
+    assert np.isin(truth.gnss.t_ns[good_fix], data.gnss.t_ns).all()
+    try:
+        scans = list(iter_scans(bag, Config()))
+    except KlsError:
+        return
+    assert len(scans) >= len(truth.scans) - sum(1 for (topic, _) in hit if topic == "/scanner/points")
