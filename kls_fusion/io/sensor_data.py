@@ -172,8 +172,6 @@ def load_sensor_data(
     ``warnings`` and ``report``.  Time faults (``kls_fusion.io.input_checks``) and topics
     that lose more than ``inputs.max_bad_fraction`` of their messages end with a DataError.
     """
-    from kls_fusion.io.input_checks import (check_bad_fraction, describe_skipped, skipped_report, stream_faults,
-                                            time_fault_error)
     from msg_adapters.navsatfix import gnss_from_msgs
     from msg_adapters.raw import frame_angles_from_raw, imu_from_raw, stamp_or_none
 
@@ -181,26 +179,7 @@ def load_sensor_data(
     with_points = bool(tp.points) if points is None else bool(points and tp.points)
     with _Opened(bag) as reader:
         warnings: list[str] = []
-        for topic, msgtype in ((tp.imu, IMU_TYPE), (tp.gnss, NAVSATFIX_TYPE)) + (
-                ((tp.points, POINTCLOUD2_TYPE),) if with_points else ()):
-            try:
-                info = reader.require(topic, msgtype)
-            except BagError as exc:
-                if topic == tp.points:
-                    raise BagError(f"{exc}; for a system without LiDAR set topics.points: \"\"") from None
-                raise
-            if info.count == 0:
-                raise BagError(f"bag {reader.path}: topic {topic} has no messages; the bag has: {reader.topic_list()}")
-        topics = [tp.imu, tp.gnss]
-        has_frame = tp.frame_angle in reader.topics and reader.topics[tp.frame_angle].count > 0
-        if has_frame:
-            reader.require(tp.frame_angle, JOINT_STATE_TYPE)
-            topics.append(tp.frame_angle)
-        else:
-            warnings.append(
-                f"no encoder topic {tp.frame_angle} in the bag: treating the IMU as not rotating "
-                "(no head-angle constraints)"
-            )
+        topics, has_frame = _required_topics(reader, cfg, with_points, warnings)
         read_topics = topics + ([tp.points] if with_points else [])
         fmt = reader.format
         raw: dict[str, list[bytes]] = {t: [] for t in topics}
@@ -297,19 +276,70 @@ def load_sensor_data(
                 )
         topic_list = reader.topic_list()
 
-    t0 = int(imu.t_ns[0])
     counts = {tp.imu: done[tp.imu], tp.gnss: done[tp.gnss]}
     if has_frame:
         counts[tp.frame_angle] = done[tp.frame_angle]
     if with_points:
         counts[tp.points] = clouds.n_messages
+    logs_of = {t: np.concatenate(log_parts[t]) if log_parts[t] else np.zeros(0, np.int64) for t in topics}
+    report = _check_inputs(cfg, imu, gnss, frame_angles, counts, skipped, logs_of, clouds if with_points else None,
+                           topic_list, warnings)
+    return SensorData(imu=imu, gnss=gnss, frame_angles=frame_angles, warnings=warnings, report=report)
+
+
+def _required_topics(reader: BagReader, cfg: Config, with_points: bool, warnings: list[str]) -> tuple[list[str], bool]:
+    """(topics to read besides the points, whether the encoder topic is there); BagError for a missing or
+    empty required topic, naming it and listing the bag's topics."""
+    tp = cfg.topics
+    for topic, msgtype in ((tp.imu, IMU_TYPE), (tp.gnss, NAVSATFIX_TYPE)) + (
+            ((tp.points, POINTCLOUD2_TYPE),) if with_points else ()):
+        try:
+            info = reader.require(topic, msgtype)
+        except BagError as exc:
+            if topic == tp.points:
+                raise BagError(f"{exc}; for a system without LiDAR set topics.points: \"\"") from None
+            raise
+        if info.count == 0:
+            raise BagError(f"bag {reader.path}: topic {topic} has no messages; the bag has: {reader.topic_list()}")
+    topics = [tp.imu, tp.gnss]
+    has_frame = tp.frame_angle in reader.topics and reader.topics[tp.frame_angle].count > 0
+    if has_frame:
+        reader.require(tp.frame_angle, JOINT_STATE_TYPE)
+        topics.append(tp.frame_angle)
+    else:
+        warnings.append(
+            f"no encoder topic {tp.frame_angle} in the bag: treating the IMU as not rotating "
+            "(no head-angle constraints)"
+        )
+    return topics, has_frame
+
+
+def _check_inputs(
+    cfg: Config,
+    imu: ImuSamples,
+    gnss: GnssFixes,
+    frame_angles: FrameAngles | None,
+    counts: dict[str, int],
+    skipped: dict[str, list[SkippedMessage]],
+    logs_of: dict[str, np.ndarray],
+    clouds: _CloudIndex | None,
+    topic_list: str,
+    warnings: list[str],
+) -> dict[str, Any]:
+    """The load report; the messages left out and the stamp checks as ``warnings``; DataError for
+    unusable points, too many bad messages, or a time fault (the earliest one)."""
+    from kls_fusion.io.input_checks import (check_bad_fraction, describe_dropped, describe_skipped, skipped_report,
+                                            stream_faults, time_fault_error)
+
+    tp = cfg.topics
+    t0 = int(imu.t_ns[0])
     report: dict[str, Any] = {"topics": {}, "t0_stamp": t0}
     for topic, total in counts.items():
         bad = skipped[topic]
         report["topics"][topic] = {"messages": total, "skipped": len(bad), "skipped_first": skipped_report(bad, t0)}
         if bad:
             warnings.append(describe_skipped(topic, bad, t0, total))
-    if with_points:
+    if clouds is not None:
         report["topics"][tp.points] |= {"points": clouds.n_points}
         if not clouds.t_ns:
             raise DataError(f"topic {tp.points}: none of {clouds.n_messages} PointCloud2 messages is usable "
@@ -318,26 +348,20 @@ def load_sensor_data(
         if clouds.n_points == 0:
             raise DataError(f"topic {tp.points}: its {len(clouds.t_ns)} PointCloud2 messages hold no points "
                             f"(width x height 0); the bag has: {topic_list}")
-    if with_points:
         _check_ranges(tp.points, clouds, cfg, warnings, report["topics"][tp.points])
     for topic, total in counts.items():
         check_bad_fraction(topic, len(skipped[topic]), total, cfg)
     finite = np.isfinite(imu.gyro).all(axis=1) & np.isfinite(imu.accel).all(axis=1)
     if not finite.all():
-        from kls_fusion.io.input_checks import describe_dropped
-
         warnings.append(describe_dropped(tp.imu, "samples with a non-finite reading, dropped by the IMU cleaning",
                                          imu.t_ns[~finite], t0, len(imu)))
-
-    def log_of(topic: str) -> np.ndarray:
-        return np.concatenate(log_parts[topic]) if log_parts[topic] else np.zeros(0, np.int64)
-
-    streams = [("imu", tp.imu, imu.t_ns, log_of(tp.imu)), ("gnss", tp.gnss, gnss.t_ns, log_of(tp.gnss))]
+    streams: list[tuple[str, str, np.ndarray, np.ndarray | None]] = [
+        ("imu", tp.imu, imu.t_ns, logs_of[tp.imu]), ("gnss", tp.gnss, gnss.t_ns, logs_of[tp.gnss])]
     if frame_angles is not None:
-        enc_log = log_of(tp.frame_angle)
+        enc_log = logs_of[tp.frame_angle]  # rows of messages without the joint do not pair up
         streams.append(("encoder", tp.frame_angle, frame_angles.t_ns,
                         enc_log if len(enc_log) == len(frame_angles) else None))
-    if with_points:
+    if clouds is not None:
         streams.append(("points", tp.points, np.asarray(clouds.t_ns, np.int64), np.asarray(clouds.log_ns, np.int64)))
     faults = []
     offsets: dict[str, float] = {}
@@ -354,7 +378,7 @@ def load_sensor_data(
     no_fix = int(np.count_nonzero(gnss.status < 0))
     if no_fix:
         warnings.append(f"{tp.gnss}: {no_fix} of {len(gnss)} epochs without a fix (status < 0)")
-    return SensorData(imu=imu, gnss=gnss, frame_angles=frame_angles, warnings=warnings, report=report)
+    return report
 
 
 def _check_ranges(topic: str, clouds: _CloudIndex, cfg: Config, warnings: list[str], report: dict[str, Any]) -> None:
