@@ -310,7 +310,9 @@ class InputsConfig:
     """
 
     max_backward_s: float = 0.05  # smaller steps back are reordering: sorted and reported
-    clock_jump_s: float = 1.0  # header step minus log-time step beyond this = a jump of the sensor clock; 0 = off (log times that are not receive times)
+    # a header stamp step that exceeds the log-time step by more than this is a jump of the sensor
+    # clock; 0 = off (for bags whose log times are not receive times)
+    clock_jump_s: float = 1.0
     imu_max_gap_s: float = 1.0  # longest IMU stretch without usable samples the estimators bridge
     gnss_max_gap_s: float = 300.0  # longest GNSS outage (the IMU dead-reckons through it); 0 = no limit
     encoder_max_gap_s: float = 10.0  # 0 = no limit

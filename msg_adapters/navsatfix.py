@@ -90,7 +90,8 @@ def _gnss_tolerant(msgs: Sequence[Any], *, topic: str, first_index: int, skipped
     kept = set(keep)
     for k, r in enumerate(rows):
         if r is not None and k not in kept:
-            skipped.append(SkippedMessage(first_index + k, r[0], f"status {r[3]} / covariance type {r[4]} out of range"))
+            reason = f"status {r[3]} / covariance type {r[4]} out of range"
+            skipped.append(SkippedMessage(first_index + k, r[0], reason))
     good = [rows[k] for k in keep]
     n = len(good)
     t_ns = np.array([r[0] for r in good], dtype=np.int64).reshape(n)

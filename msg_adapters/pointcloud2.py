@@ -93,9 +93,9 @@ def cloud_fields(msg: Any, *, topic: str = "", index: int = 0) -> dict[str, Fiel
     point_step = int(msg.point_step)
     row_step = int(msg.row_step)
     width, height = int(msg.width), int(msg.height)
-    if min(point_step, row_step, width, height) < 0:
+    if min(point_step, row_step, width, height) < 0 or point_step >= 2**31:
         raise MessageError(
-            f"{_context(msg, topic, index)}: PointCloud2 with negative sizes (width {width}, height {height}, "
+            f"{_context(msg, topic, index)}: PointCloud2 with impossible sizes (width {width}, height {height}, "
             f"point_step {point_step}, row_step {row_step})"
         )
     out: dict[str, FieldInfo] = {}

@@ -58,7 +58,8 @@ class TimeFault:
     def describe(self, t0_ns: int | None = None) -> str:
         """One sentence: what happened, where (seconds from ``t0_ns`` and the absolute stamp)."""
         t0 = self.t_before_ns if t0_ns is None else int(t0_ns)
-        at = f"{(self.t_before_ns - t0) * 1e-9:.3f} s from the start (stamp {format_stamp(self.t_before_ns)}, message {self.index - 1})"
+        at = (f"{(self.t_before_ns - t0) * 1e-9:.3f} s from the start (stamp {format_stamp(self.t_before_ns)}, "
+              f"message {self.index - 1})")
         log = "" if self.log_step_s is None else f" while the bag's log time advanced {self.log_step_s:.3f} s"
         if self.kind == "backward":
             return (f"topic {self.topic}: header stamps jump back by {-self.jump_s:.3f} s at {at}: the next stamp is "

@@ -328,8 +328,14 @@ def _check_inputs(
 ) -> dict[str, Any]:
     """The load report; the messages left out and the stamp checks as ``warnings``; DataError for
     unusable points, too many bad messages, or a time fault (the earliest one)."""
-    from kls_fusion.io.input_checks import (check_bad_fraction, describe_dropped, describe_skipped, skipped_report,
-                                            stream_faults, time_fault_error)
+    from kls_fusion.io.input_checks import (
+        check_bad_fraction,
+        describe_dropped,
+        describe_skipped,
+        skipped_report,
+        stream_faults,
+        time_fault_error,
+    )
 
     tp = cfg.topics
     t0 = int(imu.t_ns[0])

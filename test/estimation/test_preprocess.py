@@ -97,7 +97,8 @@ def test_a_bad_imu_stretch_longer_than_the_limit_is_refused_with_its_span() -> N
     gyro[400:900, 0] = np.nan  # 1.25 s of NaN from 1.0 s
     imu = ImuSamples(t, gyro, np.tile([0.0, 0.0, 9.8], (n, 1)))
     cfg = replace(Config(), inputs={"max_bad_fraction": 0.5})
-    with pytest.raises(DataError, match=r"topic /imu/data: no usable IMU sample from 0\.998 s to 2\.250 s from the start"
+    with pytest.raises(DataError, match=r"topic /imu/data: no usable IMU sample from 0\.998 s to 2\.250 s from the "
+                                        r"start"
                                         r" \(stamps 1000000000\.997500000 to 1000000002\.250000000, 1\.25\d s\): 500 "
                                         r"samples in it were dropped.*inputs\.imu_max_gap_s = 1 s"):
         pp.prepare_imu(imu, cfg)

@@ -242,7 +242,8 @@ def test_cross_field_and_range_checks_name_the_keys(tmp_path: Path, section: str
 def test_documented_zero_values_still_load() -> None:
     cfg = config_from_dict({"solver": {"knot_spacing_s": 0.0, "jerk_prior_density": 0.0, "pose_sigma_samples": 0},
                             "imu": {"rate_hz": 0.0}, "frame": {"output_crs": 0}, "lidar": {"match_radius": 0.0},
-                            "inputs": {"gnss_max_gap_s": 0.0, "points_max_gap_s": 0.0}, "live": {"publish_rate_hz": 0.0}})
+                            "inputs": {"gnss_max_gap_s": 0.0, "points_max_gap_s": 0.0},
+                            "live": {"publish_rate_hz": 0.0}})
     assert cfg.solver.knot_spacing_s == 0.0 and cfg.inputs.gnss_max_gap_s == 0.0
     assert config_from_dict({"frame": {"output_crs": 25832}}).frame.output_crs == 25832
 

@@ -11,7 +11,12 @@ from hypothesis import strategies as st
 
 from kls_fusion.config import Config, InputsConfig, replace
 from kls_fusion.errors import DataError
-from kls_fusion.io.input_checks import StampMonitor, check_bad_fraction, find_time_faults, time_fault_error
+from kls_fusion.io.input_checks import (
+    StampMonitor,
+    check_bad_fraction,
+    find_time_faults,
+    time_fault_error,
+)
 
 T0 = 1_700_000_000_000_000_000
 MS = 1_000_000
@@ -153,7 +158,7 @@ def test_process_refuses_a_config_with_min_range_above_max_range(small_dataset: 
 
 def test_the_streaming_imu_rule_gives_what_process_uses(tmp_path: Path) -> None:
     """clean_imu_chunk over pieces (the live replay) == load_sensor_data + prepare_imu (process)."""
-    from kls_io_helpers import sensor_truth, write_truth
+    from kls_io_helpers import sensor_truth
 
     from kls_fusion.estimation.preprocess import prepare_imu
     from kls_fusion.io.bags import BagReader

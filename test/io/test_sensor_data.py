@@ -261,7 +261,7 @@ def test_required_topics_follow_the_config(tmp_path: Path) -> None:
     from kls_fusion.errors import DataError
 
     _, m = _messages()
-    rows = m.pop("/scanner/points")
+    m.pop("/scanner/points")
     no_points = _write(tmp_path / "a", m)
     with pytest.raises(BagError, match=r"no topic /scanner/points; it has: .*/imu/data.*set topics\.points: \"\""):
         load_sensor_data(no_points, Config())

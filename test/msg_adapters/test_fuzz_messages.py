@@ -12,17 +12,17 @@ import struct
 from typing import Any
 
 import numpy as np
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
 from kls_fusion.errors import KlsError
 from msg_adapters.common import SkippedMessage
+from msg_adapters.containers import FrameAngles, GnssFixes, ImuSamples
 from msg_adapters.imu import imu_from_msgs, imu_to_msgs
 from msg_adapters.joint_state import frame_angles_from_msgs, frame_angles_to_msgs
 from msg_adapters.navsatfix import gnss_from_msgs, gnss_to_msgs
 from msg_adapters.pointcloud2 import POINTFIELD_DTYPES, decode_cloud
 from msg_adapters.raw import frame_angles_from_raw, imu_from_raw
-from msg_adapters.containers import FrameAngles, GnssFixes, ImuSamples
 from msg_adapters.typesys import jazzy_typestore
 
 TS = jazzy_typestore()
@@ -189,7 +189,8 @@ def joint_bytes(draw: st.DrawFn) -> tuple[bytes, float]:
     msg = frame_angles_to_msgs(fa, joint_name=draw(st.sampled_from(["frame", "frame2", ""])))[0]
     if draw(st.booleans()):
         msg.name = [draw(st.text(max_size=5)) for _ in range(draw(st.integers(0, 3)))] + list(msg.name)
-        msg.position = np.concatenate([np.zeros(len(msg.name) - 1), msg.position])[: draw(st.integers(0, len(msg.name)))]
+        positions = np.concatenate([np.zeros(len(msg.name) - 1), msg.position])
+        msg.position = positions[: draw(st.integers(0, len(msg.name)))]
     raw = bytes(TS.serialize_cdr(msg, "sensor_msgs/msg/JointState"))
     return draw(corrupted(raw)), angle
 
@@ -227,8 +228,11 @@ def reference_xyz(msg: Any) -> tuple[np.ndarray, int] | None:
     if any(c not in fields for c in "xyz"):
         return None
     n = msg.width * msg.height
+    if msg.point_step >= 2**31:  # no numpy item size: refused whatever the point count
+        return None
     data = bytes(np.asarray(msg.data, dtype=np.uint8).tobytes())
-    if n and (msg.point_step <= 0 or msg.row_step < msg.width * msg.point_step or len(data) != msg.row_step * msg.height):
+    short_rows = msg.row_step < msg.width * msg.point_step
+    if n and (msg.point_step <= 0 or short_rows or len(data) != msg.row_step * msg.height):
         return None
     for f in fields.values():
         code = POINTFIELD_DTYPES.get(f.datatype)
@@ -286,7 +290,8 @@ def bad_clouds(draw: st.DrawFn) -> Any:
             layout.remove(draw(st.sampled_from(layout)))
         elif what == "duplicate_field" and layout:
             layout.append(list(draw(st.sampled_from(layout))))
-    fields = [T["sensor_msgs/msg/PointField"](name=nm, offset=off, datatype=dt, count=cnt) for nm, off, dt, cnt in layout]
+    field_cls = T["sensor_msgs/msg/PointField"]
+    fields = [field_cls(name=nm, offset=off, datatype=dt, count=cnt) for nm, off, dt, cnt in layout]
     return T["sensor_msgs/msg/PointCloud2"](
         header=T["std_msgs/msg/Header"](stamp=T["builtin_interfaces/msg/Time"](sec=1_700_000_000, nanosec=5),
                                         frame_id="scanner"),
@@ -314,7 +319,10 @@ def test_corrupted_cloud_fields_give_a_clear_error_or_exactly_the_points_of_the_
 @given(st.data())
 def test_corrupted_cloud_bytes_deserialize_to_a_cloud_that_decodes_right_or_is_refused(data: st.DataObject) -> None:
     msg = data.draw(bad_clouds())
-    raw = bytes(TS.serialize_cdr(msg, "sensor_msgs/msg/PointCloud2"))
+    try:
+        raw = bytes(TS.serialize_cdr(msg, "sensor_msgs/msg/PointCloud2"))
+    except struct.error:  # a size beyond uint32 (or negative) cannot be serialized at all
+        assume(False)
     back = _oracle(data.draw(corrupted(raw)), "sensor_msgs/msg/PointCloud2")
     if back is None:
         return  # a BagError at deserialization: ScanIterator leaves the message out
