@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from kls_fusion.errors import MessageError
-from msg_adapters.common import where
+from msg_adapters.common import SkippedMessage, where
 from msg_adapters.containers import FrameAngles, ImuSamples
 from msg_adapters.imu import check_imu
 
@@ -61,14 +61,17 @@ class _Cursor:
         return value  # type: ignore[no-any-return]
 
     def string(self) -> str:
+        """A length-prefixed string; in CDR the length counts a terminating NUL (the rules of rosbags)."""
         n = int(self.unpack("I"))
         if self.pos + n > len(self.raw):
             raise ValueError("string runs past the end of the message")
         data = bytes(self.raw[self.pos : self.pos + n])
         self.pos += n
         if self.fmt == "cdr":
-            data = data[:-1] if data.endswith(b"\x00") else data
-        return data.decode("utf-8", errors="replace")
+            if n < 1 or not data.endswith(b"\x00"):
+                raise ValueError(f"CDR string of length {n} without its terminating NUL")
+            data = data[:-1]
+        return data.decode("utf-8")
 
     def header(self) -> tuple[int, str, int]:
         """std_msgs/Header -> (stamp ns, frame_id, byte offset where the stamp's nanosec ends)."""
@@ -83,8 +86,38 @@ class _Cursor:
         return sec * 1_000_000_000 + nsec, frame_id, stamp_end
 
 
+class _BadMessage(MessageError):
+    """A malformed message; ``reason`` without the topic/index context."""
+
+    def __init__(self, text: str, reason: str) -> None:
+        super().__init__(text)
+        self.reason = reason
+
+
 def _bad(topic: str, index: int, what: str, exc: Exception) -> MessageError:
-    return MessageError(f"{where(topic, index)}: cannot read serialized {what}: {exc}")
+    reason = f"cannot read serialized {what}: {exc}"
+    return _BadMessage(f"{where(topic, index)}: {reason}", reason)
+
+
+def stamp_or_none(raw: Buffer, fmt: str = "cdr") -> int | None:
+    """The header stamp of a serialized message (for reports about a malformed one), None if too short."""
+    try:
+        return stamps_from_prefixes([bytes(raw[:STAMP_PREFIX])], fmt).tolist()[0]  # type: ignore[no-any-return]
+    except (ValueError, IndexError):
+        return None
+
+
+def _skipper(raws: Sequence[Buffer], fmt: str, first_index: int,
+             skipped: list[SkippedMessage] | None) -> Callable[[int, MessageError], None] | None:
+    """The ``on_bad`` callback of :func:`_grouped` that records malformed messages (None = raise)."""
+    if skipped is None:
+        return None
+
+    def on_bad(k: int, exc: MessageError) -> None:
+        reason = getattr(exc, "reason", None) or str(exc)
+        skipped.append(SkippedMessage(first_index + k, stamp_or_none(raws[k], fmt), reason))
+
+    return on_bad
 
 
 def header_stamp(raw: Buffer, fmt: str = "cdr") -> tuple[int, str]:
@@ -151,16 +184,29 @@ class _Layout:
 
 
 def _grouped(
-    raws: Sequence[Buffer], layout_of: Callable[[Buffer, int], _Layout], fmt: str
+    raws: Sequence[Buffer],
+    layout_of: Callable[[Buffer, int], _Layout],
+    fmt: str,
+    on_bad: Callable[[int, MessageError], None] | None = None,
 ) -> Iterator[tuple[np.ndarray, np.ndarray | None]]:
-    """Yield (message indices, records) per layout group, covering every message once."""
+    """Yield (message indices, records) per layout group, covering every message once.
+
+    A message whose layout cannot be read raises the MessageError of ``layout_of``, or, with
+    ``on_bad``, is handed to ``on_bad(index, error)`` and left out."""
     n = len(raws)
     lens = np.fromiter(map(len, raws), dtype=np.int64, count=n)
     remaining = np.arange(n)
     groups = 0
     while remaining.size:
         k0 = int(remaining[0])
-        lay = layout_of(raws[k0], k0)
+        try:
+            lay = layout_of(raws[k0], k0)
+        except MessageError as exc:
+            if on_bad is None:
+                raise
+            on_bad(k0, exc)
+            remaining = remaining[1:]
+            continue
         if groups >= _MAX_GROUPS:
             cand = remaining[:1]
         else:
@@ -187,6 +233,11 @@ def _grouped(
         remaining = np.setdiff1d(remaining, idx, assume_unique=True)
 
 
+def _max_tail(fmt: str) -> int:
+    """Bytes a message may carry after its last field: CDR pads to 4 (as rosbags accepts), ROS 1 none."""
+    return 3 if fmt == "cdr" else 0
+
+
 def _stamp_dtype_fields(fmt: str, end: str) -> tuple[list[str], list[str], list[int]]:
     if fmt == "ros1":
         return ["sec", "nsec"], [end + "u4", end + "u4"], [4, 8]
@@ -198,9 +249,20 @@ def _records_to_ns(rec: np.ndarray) -> np.ndarray:
 
 
 def imu_from_raw(
-    raws: Sequence[Buffer], *, fmt: str = "cdr", topic: str = "", first_index: int = 0
+    raws: Sequence[Buffer],
+    *,
+    fmt: str = "cdr",
+    topic: str = "",
+    first_index: int = 0,
+    skipped: list[SkippedMessage] | None = None,
 ) -> ImuSamples:
-    """Serialized sensor_msgs/Imu messages -> ImuSamples (same result as :func:`imu_from_msgs`)."""
+    """Serialized sensor_msgs/Imu messages -> ImuSamples (same result as :func:`imu_from_msgs`).
+
+    Strict by default: a malformed message or a non-finite reading raises MessageError naming
+    topic, index and stamp.  With a ``skipped`` list (tolerant): malformed messages are left out
+    and appended to it, non-finite readings are kept for the cleaning rules to drop and report
+    (:func:`kls_fusion.io.input_checks.usable_imu`).
+    """
     n = len(raws)
     if n == 0:
         return ImuSamples(t_ns=np.zeros(0, np.int64), gyro=np.zeros((0, 3)), accel=np.zeros((0, 3)))
@@ -212,7 +274,7 @@ def imu_from_raw(
             _, frame, stamp_end = cur.header()
             cur.align(8)
             start = cur.pos
-            if start + 37 * 8 > len(raw) or len(raw) - (start + 37 * 8) > 7:
+            if start + 37 * 8 > len(raw) or len(raw) - (start + 37 * 8) > _max_tail(fmt):
                 raise ValueError(f"length {len(raw)} does not fit an Imu with frame_id {frame!r}")
         except (ValueError, struct.error) as exc:
             raise _bad(topic, first_index + k, "sensor_msgs/msg/Imu", exc) from None
@@ -232,13 +294,17 @@ def imu_from_raw(
     t_ns = np.empty(n, dtype=np.int64)
     gyro = np.empty((n, 3))
     accel = np.empty((n, 3))
-    for idx, rec in _grouped(raws, layout_of, fmt):
+    read = np.zeros(n, dtype=bool)
+    for idx, rec in _grouped(raws, layout_of, fmt, _skipper(raws, fmt, first_index, skipped)):
         assert rec is not None
         t_ns[idx] = _records_to_ns(rec)
         d = rec["d"]
         gyro[idx] = d[:, 13:16]
         accel[idx] = d[:, 25:28]
+        read[idx] = True
     samples = ImuSamples(t_ns=t_ns, gyro=gyro, accel=accel, frame_id=frame_ids[0] if frame_ids else "imu")
+    if skipped is not None:
+        return samples if read.all() else samples.select(read)
     return check_imu(samples, topic=topic, first_index=first_index)
 
 
@@ -250,12 +316,14 @@ def frame_angles_from_raw(
     topic: str = "",
     first_index: int = 0,
     allow_missing: bool = False,
+    skipped: list[SkippedMessage] | None = None,
 ) -> FrameAngles:
     """Serialized JointState messages -> FrameAngles of ``joint_name``.
 
     Same result and errors as :func:`msg_adapters.joint_state.frame_angles_from_msgs`:
     messages without the joint are skipped; MessageError if none names it (unless
-    ``allow_missing``).
+    ``allow_missing``).  With a ``skipped`` list, malformed messages and non-finite positions
+    are left out and appended to it instead of raising.
     """
     n = len(raws)
     if n == 0:
@@ -266,21 +334,33 @@ def frame_angles_from_raw(
         try:
             cur = _Cursor(raw, fmt)
             t, _, stamp_end = cur.header()
-            names = [cur.string() for _ in range(int(cur.unpack("I")))]
+            n_names = int(cur.unpack("I"))
+            if cur.pos + 5 * n_names > len(raw):
+                raise ValueError(f"{n_names} joint names cannot fit in {len(raw)} bytes")
+            names = [cur.string() for _ in range(n_names)]
             seen.update(names)
             count = int(cur.unpack("I"))
+            sig_end = cur.pos
+            positions = 0
+            for what in ("position", "velocity", "effort"):  # the whole message must hold together
+                count_k = count if what == "position" else int(cur.unpack("I"))
+                if count_k:
+                    cur.align(8)  # CDR aligns the elements, an empty sequence has none
+                if what == "position":
+                    positions = cur.pos
+                cur.pos += 8 * count_k
+                if cur.pos > len(raw):
+                    raise ValueError(f"{what} array of {count_k} runs past the end of the message")
+            if len(raw) - cur.pos > _max_tail(fmt):
+                raise ValueError(f"{len(raw) - cur.pos} bytes after the effort array")
             if joint_name not in names:
-                return _Layout(length=len(raw), sig=(stamp_end, cur.pos), dtype=None)
+                return _Layout(length=len(raw), sig=(stamp_end, sig_end), dtype=None)
             col = names.index(joint_name)
             if count <= col:
                 raise MessageError(
                     f"{where(topic, first_index + k, t)}: JointState names {joint_name!r} but has {count} positions"
                 )
-            sig_end = cur.pos
-            cur.align(8)
-            offset = cur.pos + 8 * col
-            if offset + 8 > len(raw):
-                raise ValueError("position array runs past the end of the message")
+            offset = positions + 8 * col
         except (ValueError, struct.error) as exc:
             raise _bad(topic, first_index + k, "sensor_msgs/msg/JointState", exc) from None
         names_, formats, offsets = _stamp_dtype_fields(fmt, cur.end)
@@ -297,19 +377,25 @@ def frame_angles_from_raw(
     t_ns = np.zeros(n, dtype=np.int64)
     angle = np.zeros(n)
     present = np.zeros(n, dtype=bool)
-    for idx, rec in _grouped(raws, layout_of, fmt):
+    for idx, rec in _grouped(raws, layout_of, fmt, _skipper(raws, fmt, first_index, skipped)):
         if rec is None:
             continue
         t_ns[idx] = _records_to_ns(rec)
         angle[idx] = rec["angle"]
         present[idx] = True
-    if not present.any() and not allow_missing:
+    if not present.any() and not allow_missing and not (skipped and len(skipped)):
         raise MessageError(
             f"{'topic ' + topic if topic else 'JointState messages'}: no message names joint "
             f"{joint_name!r} (names seen: {', '.join(sorted(seen)) or 'none'}); set topics.frame_joint_name"
         )
     ok = np.isfinite(angle) | ~present
     if not ok.all():
-        i = int(np.flatnonzero(~ok)[0])
-        raise MessageError(f"{where(topic, first_index + i, int(t_ns[i]))}: non-finite joint position")
+        bad = np.flatnonzero(~ok)
+        if skipped is None:
+            i = int(bad[0])
+            raise MessageError(f"{where(topic, first_index + i, int(t_ns[i]))}: non-finite joint position")
+        skipped.extend(SkippedMessage(first_index + i, int(t_ns[i]), f"non-finite joint position {angle[i]!r}")
+                       for i in bad.tolist())
+        skipped.sort(key=lambda s: s.index)
+        present &= ok
     return FrameAngles(t_ns=t_ns[present], angle=angle[present])

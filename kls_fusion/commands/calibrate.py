@@ -83,7 +83,7 @@ def run(args: argparse.Namespace) -> int:
         check_file_target(args.out)
         if Path(args.out).exists() and not getattr(args, "overwrite", False):
             raise OutputError(f"--out {args.out} exists; pass --overwrite to replace it or choose another file")
-    data = load_sensor_data(args.bag, cfg)
+    data = load_sensor_data(args.bag, cfg, points=False)
     for w in data.warnings:
         print(f"note: {w}", file=sys.stderr)
     lat = latitude_deg(cfg, data.gnss)

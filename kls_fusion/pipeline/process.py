@@ -164,7 +164,7 @@ def load_inputs(run: Run) -> None:
     from kls_fusion.io.sensor_data import load_sensor_data
 
     t0 = time.perf_counter()
-    data = load_sensor_data(run.bag, run.cfg)
+    data = load_sensor_data(run.bag, run.cfg, points=bool(run.cfg.topics.points) and run.wants("georeference"))
     for w in data.warnings:
         run.warn(w)
     run.imu, imu_report = prepare_imu(data.imu, run.cfg)
@@ -179,6 +179,7 @@ def load_inputs(run: Run) -> None:
         "gnss": run.epochs.report,
         "encoder_samples": 0 if data.frame_angles is None else len(data.frame_angles),
         "map_origin_lla": run.frame.origin_lla.tolist(),
+        "load": data.report,
     }
     run.ws.timings["load"] = time.perf_counter() - t0
     run.log(f"[load] {len(run.imu)} IMU samples, {len(run.epochs)} GNSS epochs "
@@ -189,33 +190,15 @@ def plan_lidar(run: Run) -> str:
     """The last step this run can reach with its LiDAR data; returns ``run.until`` (set).
 
     ``topics.points: ""`` says the system has no LiDAR: steps 2-3 run and every trajectory output is
-    written (a note says so).  A points topic the config names but the bag lacks (or that has no
-    PointCloud2 messages) is an error listing the bag's topics, before anything runs."""
-    from kls_fusion.errors import BagError
-    from kls_fusion.io.bags import BagReader
-    from kls_fusion.io.sensor_data import POINTCLOUD2_TYPE
-
-    topic = run.cfg.topics.points
-    if not topic:
+    written (a note says so).  A points topic the config names but the bag lacks or leaves empty is
+    refused by the load (:func:`kls_fusion.io.sensor_data.load_sensor_data`), listing the bag's topics."""
+    if not run.cfg.topics.points:
         run.report.setdefault("notes", []).append(
             "no LiDAR (topics.points is empty): a GNSS/IMU-only run, steps 2-3; the trajectory outputs "
             "(trajectory.tum, .csv, .sbet, trajectory_bag) come from the GNSS/IMU adjustment and no cloud is written")
         run.log(f"[plan] {run.report['notes'][-1]}")
         if run.wants("georeference"):
             run.until = "gnss_imu"
-        return run.until
-    if not run.wants("georeference"):
-        return run.until
-    hint = ("; set topics.points: \"\" in the config for a GNSS/IMU-only run (or --until gnss_imu), "
-            "or name the bag's PointCloud2 topic")
-    with BagReader(run.bag) as reader:
-        try:
-            info = reader.require(topic, POINTCLOUD2_TYPE)
-        except BagError as exc:
-            raise BagError(f"{exc} (topics.points){hint}") from None
-        if info.count == 0:
-            raise BagError(f"bag {run.bag}: the points topic {topic} (topics.points) has no messages; it has: "
-                           f"{reader.topic_list()}{hint}")
     return run.until
 
 
