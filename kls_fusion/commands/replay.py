@@ -121,7 +121,8 @@ def replay_bag(bag: str | Path, cfg: Config, out_dir: str | Path, *, chunk: int 
     ``check``: raise :class:`~kls_fusion.errors.QualityError` (after writing) when a quality
     check fails; ``overwrite``: replace an earlier replay's outputs in ``out_dir``."""
     from kls_fusion.config import dump_config
-    from kls_fusion.errors import DataError, QualityError
+    from kls_fusion.errors import DataError, MessageError, QualityError
+    from kls_fusion.io.input_checks import check_bad_fraction, describe_dropped, describe_skipped, usable_imu
     from kls_fusion.evaluation.quality import FAIL, verdict
     from kls_fusion.io.bags import BagReader
     from kls_fusion.io.output_folder import (
@@ -134,6 +135,7 @@ def replay_bag(bag: str | Path, cfg: Config, out_dir: str | Path, *, chunk: int 
     )
     from kls_fusion.live.engine import LiveEngine
     from msg_adapters.joint_state import frame_angles_from_msgs
+    from msg_adapters.common import SkippedMessage
     from msg_adapters.navsatfix import gnss_from_msgs
     from msg_adapters.raw import frame_angles_from_raw, imu_from_raw
 
@@ -148,6 +150,8 @@ def replay_bag(bag: str | Path, cfg: Config, out_dir: str | Path, *, chunk: int 
     first_log: list[int] = []
     events: list[str] = []
     last_log = [0]
+    skipped: dict[str, list[Any]] = {tp.imu: [], tp.gnss: [], tp.frame_angle: []}
+    unusable_imu_t_ns: list[int] = []
 
     with ExitStack() as stack, BagReader(bag) as reader:
         imu_info = reader.require(tp.imu, "sensor_msgs/msg/Imu")
@@ -172,42 +176,75 @@ def replay_bag(bag: str | Path, cfg: Config, out_dir: str | Path, *, chunk: int 
 
         stack.callback(discard)
 
+        seen = dict.fromkeys(names, 0)  # messages of each topic read so far
+
+        def left_out(topic: str, index: int, t_ns: int | None, reason: str) -> None:
+            skipped[topic].append(SkippedMessage(index, t_ns, reason))
+
         def feed(buf: list[tuple[str, int, Any]]) -> None:
             if not buf:
                 return
             imu_raw = [b[2] for b in buf if b[0] == tp.imu]
             enc_raw = [b[2] for b in buf if b[0] == tp.frame_angle]
-            imu = imu_from_raw(imu_raw, topic=tp.imu) if imu_raw else None
+            imu, usable, malformed = None, np.zeros(0, dtype=bool), set()
+            if imu_raw:  # the rules of process: malformed messages and unusable samples left out, counted
+                sk: list[SkippedMessage] = []
+                imu = imu_from_raw(imu_raw, topic=tp.imu, first_index=seen[tp.imu], skipped=sk)
+                malformed = {m.index - seen[tp.imu] for m in sk}
+                skipped[tp.imu] += sk
+                usable = usable_imu(imu, cfg)
+                unusable_imu_t_ns.extend(imu.t_ns[~usable].tolist())
             enc = None
             if enc_raw:
-                enc = frame_angles_from_raw(enc_raw, tp.frame_joint_name, topic=tp.frame_angle, allow_missing=True)
-                if len(enc) != len(enc_raw):  # some messages without the joint: map one by one
+                sk = []
+                enc = frame_angles_from_raw(enc_raw, tp.frame_joint_name, topic=tp.frame_angle, allow_missing=True,
+                                            first_index=seen[tp.frame_angle], skipped=sk)
+                if len(enc) != len(enc_raw):  # some messages without the joint or malformed: map one by one
                     enc = None
-            i_imu = i_enc = 0
+            k_imu = i_imu = i_enc = 0
             a0 = time.perf_counter()
             for topic, t_log, raw in buf:
+                index = seen[topic]
+                seen[topic] += 1
                 if topic == tp.imu:
                     assert imu is not None
+                    k, k_imu = k_imu, k_imu + 1
+                    if k in malformed:
+                        continue
+                    j, i_imu = i_imu, i_imu + 1
+                    if not usable[j]:
+                        continue
                     a = time.perf_counter()
-                    pose = engine.add_imu(int(imu.t_ns[i_imu]), imu.gyro[i_imu], imu.accel[i_imu])
+                    pose = engine.add_imu(int(imu.t_ns[j]), imu.gyro[j], imu.accel[j])
                     per_imu.append(time.perf_counter() - a)
                     engine.update()
-                    i_imu += 1
                     if pose is not None and pose.t_ns > last_t[0]:
                         last_t[0] = pose.t_ns
                         tum.write(pose.t_ns, pose.p, pose.q)
                 elif topic == tp.gnss:
-                    msg = reader.deserialize(raw, "sensor_msgs/msg/NavSatFix", topic=topic, t_ns=t_log)
-                    engine.add_gnss(gnss_from_msgs([msg], topic=topic))
+                    try:
+                        msg = reader.deserialize(raw, "sensor_msgs/msg/NavSatFix", topic=topic, t_ns=t_log)
+                    except MessageError as exc:
+                        left_out(topic, index, None, str(exc))
+                        continue
+                    sk = []
+                    fix = gnss_from_msgs([msg], topic=topic, first_index=index, skipped=sk)
+                    skipped[topic] += sk
+                    if len(fix):
+                        engine.add_gnss(fix)
                 else:
                     if enc is not None:
                         engine.add_frame_angles(enc.select(slice(i_enc, i_enc + 1)))
                         i_enc += 1
-                    else:
+                        continue
+                    try:
                         msg = reader.deserialize(raw, "sensor_msgs/msg/JointState", topic=topic, t_ns=t_log)
                         fa = frame_angles_from_msgs([msg], tp.frame_joint_name, topic=topic, allow_missing=True)
-                        if len(fa):
-                            engine.add_frame_angles(fa)
+                    except MessageError as exc:
+                        left_out(topic, index, None, str(exc))
+                        continue
+                    if len(fa):
+                        engine.add_frame_angles(fa)
             engine_s[0] += time.perf_counter() - a0
             keyframes.extend(engine.drain_keyframe_log())
             while engine.events:
@@ -227,12 +264,31 @@ def replay_bag(bag: str | Path, cfg: Config, out_dir: str | Path, *, chunk: int 
         feed(buf)
         tum.close()
         commit(tum.path, out / "trajectory.tum")
+        t0 = first_log[0] if first_log else 0
+        inputs_report: dict[str, Any] = {}
+        for topic in names:
+            if skipped[topic]:
+                text = describe_skipped(topic, skipped[topic], None, seen[topic])
+                events.append(text)
+                print(f"kls-fusion replay: warning: {text}", file=sys.stderr)
+                inputs_report[topic] = {"messages": seen[topic], "left_out": len(skipped[topic]),
+                                        "first": [{"index": m.index, "reason": m.reason} for m in skipped[topic][:20]]}
+        if unusable_imu_t_ns:
+            text = describe_dropped(tp.imu, "samples unusable (non-finite or saturated) and dropped",
+                                    np.asarray(unusable_imu_t_ns), t0, seen[tp.imu])
+            events.append(text)
+            print(f"kls-fusion replay: warning: {text}", file=sys.stderr)
+            inputs_report.setdefault(tp.imu, {})["unusable_samples"] = len(unusable_imu_t_ns)
         report = _report(bag, engine, tum.n, per_imu, keyframes, engine_s[0], wall0, cpu0, first_log, last_log[0],
                          events)
+        report["inputs"] = inputs_report
         checks = replay_checks(engine, tum.n)
         report["checks"] = [c.to_dict() for c in checks]
         report["quality"] = verdict(checks)
         write_text_atomic(out / "replay.json", json.dumps(report, indent=2, default=str))
+    for topic in names:  # the same refusal as process, after everything is written
+        check_bad_fraction(topic, len(skipped[topic]) + (len(unusable_imu_t_ns) if topic == tp.imu else 0),
+                           seen[topic], cfg)
     failed = [c for c in checks if c.status == FAIL]
     if check and failed:
         raise QualityError("; ".join(f"{c.name}: {c.reason}" for c in failed)

@@ -125,3 +125,46 @@ def test_a_gnss_topic_without_messages_is_an_input_error(tmp_path: Path,
     assert main(["replay", str(tmp_path / "bag"), "--config", str(tmp_path / "config.yaml"), "--out", str(out)]) == 1
     err = " ".join(capsys.readouterr().err.split())
     assert "/gnss/fix has 0 messages" in err and not out.exists()
+
+
+def test_isolated_bad_imu_messages_are_left_out_and_reported_as_process_does(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """One NaN IMU reading and one truncated Imu message: process drops them and goes on, and so
+    does replay (it reported nothing and refused the whole bag before)."""
+    from kls_fusion.io.bags import BagReader, BagWriter
+    from msg_adapters.containers import ImuSamples
+    from msg_adapters.imu import imu_to_msgs
+    from msg_adapters.typesys import jazzy_typestore
+
+    run = synthesize(SyntheticSettings(duration_s=10.0, seed=9, initial_yaw_deg=130.0))
+    clean = tmp_path / "clean"
+    write_bag(run, str(clean), points_hz=5.0, points_per_message=500)
+    gyro = run.imu.gyro.copy()
+    gyro[2000, 1] = np.nan
+    nan_msg = imu_to_msgs(ImuSamples(run.imu.t_ns[2000:2001], gyro[2000:2001], run.imu.accel[2000:2001]))[0]
+    bag = tmp_path / "bad"
+    k = 0
+    with BagReader(clean) as reader, BagWriter(str(bag)) as writer:
+        for topic, info in reader.topics.items():
+            writer.add_topic(topic, info.msgtype)
+        for topic, t_log, raw, _ in reader.raw_messages():
+            raw = bytes(raw)
+            if topic == "/imu/data":
+                if k == 2000:
+                    raw = bytes(jazzy_typestore().serialize_cdr(nan_msg, "sensor_msgs/msg/Imu"))
+                elif k == 3000:
+                    raw = raw[:20]  # truncated
+                k += 1
+            writer.write_raw(topic, t_log, raw)
+    cfg = tmp_path / "config.yaml"
+    dump_config(run.config, cfg)
+    out = tmp_path / "out"
+    assert main(["replay", str(bag), "--config", str(cfg), "--out", str(out)]) == 0
+    err = capsys.readouterr().err
+    assert "/imu/data: 1 of" in err and "unusable and left out" in err and "message 3000" in err
+    report = json.loads((out / "replay.json").read_text())
+    assert report["inputs"]["/imu/data"]["left_out"] == 1
+    assert report["inputs"]["/imu/data"]["unusable_samples"] == 1
+    est = read_tum(out / "trajectory.tum")
+    err_m, _ = pose_errors(est, run.truth)
+    assert np.sqrt(np.mean(err_m**2)) < 0.06

@@ -238,6 +238,8 @@ def reference_xyz(msg: Any) -> tuple[np.ndarray, int] | None:
         code = POINTFIELD_DTYPES.get(f.datatype)
         if code is None or f.offset + np.dtype(code).itemsize * max(f.count, 1) > msg.point_step:
             return None
+    if n == 0:  # no point whatever the rows say (a height of 2**31 with a width of 0 holds nothing)
+        return np.zeros((0, 3)), 0
     order = ">" if msg.is_bigendian else "<"
     rows = []
     for r in range(msg.height):
