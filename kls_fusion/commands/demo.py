@@ -15,7 +15,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-# the paper's robust (5/95 trimmed) RMSE against its TLS reference, cm (issue 5 / paper Table 1)
+# the paper's robust (5/95 trimmed) RMSE against its TLS reference, cm (paper Table 1)
 PAPER_ACCURACY_CM = {"car": 1.46, "bike": 0.94, "foot": 1.19}
 PAPER_PRECISION_MM = 5.0  # "< 5 mm precision on planes" (paper Table 2)
 DEMO_POINTS_PER_SECOND = 100_000.0

@@ -313,7 +313,7 @@ def read_cloud_info(path: str | Path) -> CloudInfo:
                 bounds = np.array([h.mins, h.maxs], dtype=float)
                 names = tuple(h.point_format.dimension_names)
                 return CloudInfo(path, int(h.point_count), bounds, _las_crs(h, path), names)
-        except (OSError, laspy.errors.LaspyException) as exc:
+        except _las_errors() as exc:
             raise DataError(f"{path}: cannot read LAS header ({exc})") from exc
     cloud = read_cloud(path)
     finite = cloud.xyz[np.all(np.isfinite(cloud.xyz), axis=1)]
@@ -344,6 +344,21 @@ def _las_crs(header: Any, path: Path) -> CloudCRS | None:
     return None if crs is None else CloudCRS.from_pyproj(crs)
 
 
+def _las_errors() -> tuple[type[BaseException], ...]:
+    """What laspy and its LAZ backend raise on a truncated or corrupt file (lazrs has its own type;
+    a short uncompressed record block surfaces as a ValueError from numpy)."""
+    import laspy
+
+    errors: tuple[type[BaseException], ...] = (OSError, ValueError, laspy.errors.LaspyException)
+    try:
+        import lazrs
+
+        errors += (lazrs.LazrsError,)
+    except (ImportError, AttributeError):
+        pass
+    return errors
+
+
 def _iter_las(path: Path, chunk: int, xyz_only: bool) -> Iterator[Cloud]:
     import laspy
 
@@ -351,8 +366,8 @@ def _iter_las(path: Path, chunk: int, xyz_only: bool) -> Iterator[Cloud]:
     kwargs = {"decompression_selection": sel} if sel is not None else {}
     try:
         reader = laspy.open(path, **kwargs)
-    except (OSError, laspy.errors.LaspyException) as exc:
-        raise DataError(f"{path}: cannot open LAS/LAZ ({exc})") from exc
+    except _las_errors() as exc:
+        raise DataError(f"{path}: cannot open LAS/LAZ ({exc}); the file may be truncated") from exc
     with reader:
         h = reader.header
         crs = _las_crs(h, path)
@@ -387,8 +402,8 @@ def _iter_las(path: Path, chunk: int, xyz_only: bool) -> Iterator[Cloud]:
                     extra=extra,
                     crs=crs,
                 )
-        except (OSError, laspy.errors.LaspyException) as exc:
-            raise DataError(f"{path}: corrupt LAS/LAZ data ({exc})") from exc
+        except _las_errors() as exc:
+            raise DataError(f"{path}: corrupt or truncated LAS/LAZ data ({exc})") from exc
 
 
 def _las_xyz(pts: Any, h: Any) -> np.ndarray:

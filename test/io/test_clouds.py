@@ -229,3 +229,19 @@ def test_bad_files(tmp_path: Path) -> None:
     (tmp_path / "x.xyz").write_text("1 2 3\n")
     with pytest.raises(DataError, match="unknown cloud format"):
         read_cloud(tmp_path / "x.xyz")
+
+
+@pytest.mark.parametrize("suffix", [".laz", ".las"])
+def test_a_truncated_cloud_is_a_clear_error(tmp_path: Path, suffix: str) -> None:
+    from kls_fusion.io.clouds import iter_cloud_chunks
+
+    rng = np.random.default_rng(4)
+    path = tmp_path / f"c{suffix}"
+    write_cloud(path, rng.normal(size=(200_000, 3)) * 30.0, t_ns=np.arange(200_000, dtype=np.int64) * 1000 + 10**18)
+    data = path.read_bytes()
+    for keep in (len(data) // 3, len(data) - 1000):
+        cut = tmp_path / f"cut{keep}{suffix}"
+        cut.write_bytes(data[:keep])
+        with pytest.raises(DataError, match="truncated"):
+            for _ in iter_cloud_chunks(cut, chunk=50_000):
+                pass
