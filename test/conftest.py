@@ -14,6 +14,8 @@ HERE = Path(__file__).resolve().parent
 SLOW_MODULES = {
     "pipeline/test_process_end_to_end.py",
     "pipeline/test_demo_command.py",
+    "pipeline/test_output_folder.py",
+    "pipeline/test_quality_process.py",
     "nodes/test_nodes_dds.py",
     "test_report_html.py",
     "sim/test_sim_dataset.py",

@@ -101,11 +101,13 @@ def residual_checks(step: str, estimates: list[dict[str, Any]], vce_on: bool) ->
         basis = (f"over a redundancy of {e['redundancy']:.4g}" if e.get("method", "helmert") == "helmert" else
                  "from the samples' second differences (the splines leave these rows no redundancy)")
         txt = f"normalized {words} residual RMS {rms:.3g} {basis} (with the {whom} sigmas; 1 = as modelled)"
+        remedy = "" if vce_on else "; solver.variance_components: true estimates them from the data"
         if not rms <= RESIDUAL_FAIL_HIGH:
             out.append(Check(name, FAIL, txt + f", above the limit {RESIDUAL_FAIL_HIGH:g}: the {words} sigmas are "
-                             "far too small, and so is every 1-sigma the step reports", rms, RESIDUAL_FAIL_HIGH))
+                             f"far too small, and so is every 1-sigma the step reports{remedy}", rms,
+                             RESIDUAL_FAIL_HIGH))
         elif rms > RESIDUAL_WARN_HIGH:
-            out.append(Check(name, WARN, txt + f", above {RESIDUAL_WARN_HIGH:g}", rms, RESIDUAL_WARN_HIGH))
+            out.append(Check(name, WARN, txt + f", above {RESIDUAL_WARN_HIGH:g}{remedy}", rms, RESIDUAL_WARN_HIGH))
         elif rms < RESIDUAL_WARN_LOW:
             out.append(Check(name, WARN, txt + f", below {RESIDUAL_WARN_LOW:g} (sigmas pessimistic)", rms,
                              RESIDUAL_WARN_LOW))

@@ -306,6 +306,8 @@ def _required_topics(reader: BagReader, cfg: Config, with_points: bool, warnings
     if has_frame:
         reader.require(tp.frame_angle, JOINT_STATE_TYPE)
         topics.append(tp.frame_angle)
+    elif not tp.frame_angle:
+        warnings.append("no encoder (topics.frame_angle is empty): treating the IMU as not rotating")
     else:
         warnings.append(
             f"no encoder topic {tp.frame_angle} in the bag: treating the IMU as not rotating "

@@ -171,8 +171,6 @@ def load_inputs(run: Run) -> None:
     run.frame = choose_origin(data.gnss, run.cfg)
     run.epochs = prepare_gnss(data.gnss, run.cfg, run.frame)
     run.data = data
-    if data.frame_angles is None:
-        run.warn(f"no encoder topic {run.cfg.topics.frame_angle}: processing as an IMU that does not rotate")
     run.report["inputs"] = {
         "bag": str(run.bag),
         "imu": imu_report,

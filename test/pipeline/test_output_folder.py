@@ -243,10 +243,13 @@ def test_overwrite_removes_the_previous_runs_outputs_and_steps(dataset: Path, re
 def test_a_resume_up_to_an_earlier_step_leaves_no_older_final_output(dataset: Path, reference: Path,
                                                                       tmp_path: Path) -> None:
     out = _copy(reference, tmp_path)
+    old = {name: (out / name).stat().st_mtime_ns for name in ("trajectory.csv", "trajectory.sbet")}
     process(dataset / "bag", load_config(dataset / "config.yaml"), out, resume=True, until="joint", **QUIET)
     names = {p.name for p in out.iterdir()}
-    assert {"trajectory.tum", "calibration.yaml", "report.json"} <= names
-    assert not names & {"cloud.laz", "trajectory.csv", "trajectory.sbet", "trajectory_smrmsg.out", "trajectory_bag"}
+    # every trajectory format is this run's (--until joint writes them all); the cloud is not
+    assert {"trajectory.tum", "calibration.yaml", "report.json", "trajectory.csv", "trajectory.sbet"} <= names
+    assert "cloud.laz" not in names
+    assert all((out / name).stat().st_mtime_ns > t for name, t in old.items())
     status = _status(out)
     assert status["status"] == "complete" and status["until"] == "joint"
 
