@@ -6,7 +6,8 @@ Each class carries the exit code the command line ends with (documented in the R
 0     success (a run that succeeds says how good it is: its ``quality`` section)
 1     bad input, bad config, unusable data (:class:`KlsError` and most subclasses)
 2     command-line usage error (argparse)
-3     quality control failed (:class:`QualityError`): results were written but are not trustworthy
+3     quality control failed (:class:`QualityError`: results were written but are not trustworthy), or an
+      estimation step could not produce a trustworthy result at all (:class:`EstimationError`)
 4     the output folder belongs to another run or holds other results (:class:`OutputError`)
 130   interrupted (Ctrl-C / SIGINT); the output folder says ``interrupted``
 ====  ==========================================================================
@@ -44,7 +45,9 @@ class DataError(KlsError):
 
 
 class EstimationError(KlsError):
-    """An estimation step cannot produce a trustworthy result."""
+    """An estimation step cannot produce a trustworthy result (a singular or diverging problem)."""
+
+    exit_code = EXIT_QUALITY
 
 
 class QualityError(KlsError):

@@ -19,7 +19,7 @@ def test_version_names_the_package_version_and_the_commit(capsys: pytest.Capture
 
 
 @pytest.mark.parametrize(("cls", "code"), [(errors.ConfigError, 1), (errors.DataError, 1), (errors.QualityError, 3),
-                                           (errors.OutputError, 4)])
+                                           (errors.EstimationError, 3), (errors.OutputError, 4)])
 def test_each_error_class_ends_the_command_with_its_exit_code(monkeypatch: pytest.MonkeyPatch,
                                                               capsys: pytest.CaptureFixture[str],
                                                               cls: type[errors.KlsError], code: int) -> None:

@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 
 from kls_fusion.config import Config, dump_config
-from kls_fusion.errors import ConfigError, DataError, KlsError, OutputError
+from kls_fusion.errors import ConfigError, DataError, EstimationError, KlsError, OutputError
 from kls_fusion.io.output_folder import (
     atomic_output,
     commit,
@@ -931,6 +931,8 @@ def _stopped(run: Run, exc: BaseException) -> BaseException:
     raised = exc
     if isinstance(exc, OSError):
         raised = output_error(exc, exc.filename or ws.out)
+    elif isinstance(exc, EstimationError):
+        raised = _with_earlier_findings(run, exc)
     status = "interrupted" if interrupted else "failed"
     error = f"interrupted by {str(exc) or 'SIGINT (Ctrl-C)'}" if interrupted else (str(raised) or type(raised).__name__)
     run.report["reused_steps"] = ws.reused
@@ -943,6 +945,20 @@ def _stopped(run: Run, exc: BaseException) -> BaseException:
     if interrupted or isinstance(raised, KlsError):
         run.log(f"kls-fusion process: {ws.stopped_message(status)}")
     return raised
+
+
+def _with_earlier_findings(run: Run, exc: EstimationError) -> EstimationError:
+    """A step that could not be solved, with what the steps before it already found (their warn /
+    fail checks): an estimation failure usually has its cause in the input (IMU axes, lever arm,
+    time offset, noise), which step 2's statistics name first."""
+    from kls_fusion.evaluation.quality import PASS, collect_checks
+
+    found = [c for c in collect_checks(run.report) if c.status != PASS]
+    if not found:
+        return exc
+    listed = "; ".join(f"{c.status}: {c.name}: {c.reason}" for c in found[:4])
+    return EstimationError(f"step {run.ws.step} could not be solved: {exc}. What the steps before it found: {listed}. "
+                           "Check the IMU axes and noise, the lever arms and the GNSS/IMU time offset in the config")
 
 
 @contextmanager

@@ -319,7 +319,7 @@ def test_an_error_in_a_step_records_failed_and_keeps_the_steps_before(
     with pytest.raises(EstimationError):
         process(dataset / "bag", load_config(dataset / "config.yaml"), out, resume=True, **QUIET)
     status = _status(out)
-    assert status["status"] == "failed" and status["error"] == "the adjustment diverged"
+    assert status["status"] == "failed" and "the adjustment diverged" in status["error"]
     assert status["steps_kept"] == ["kalman", "gnss_imu", "features"]
     assert not (out / "cloud.laz").exists() and not (out / "trajectory.tum").exists()  # none of the old run's
 

@@ -182,13 +182,20 @@ def test_a_holdout_of_one_is_a_usage_error(dataset: Path, tmp_path: Path, capsys
 
 
 def _copy_bag(src: Path, dst: Path, *, drop: str | None = None, shift_topic: str | None = None,
-              shift_ns: int = 0) -> None:
-    """A copy of a bag without topic ``drop``, the header stamps of ``shift_topic`` moved by ``shift_ns``."""
+              shift_ns: int = 0, swap_imu_xy: bool = False) -> None:
+    """A copy of a bag without topic ``drop``, the header stamps of ``shift_topic`` moved by ``shift_ns``,
+    with ``swap_imu_xy`` the IMU's x and y axes swapped (a driver's wrong axis mapping)."""
     with BagReader(src) as reader, BagWriter(dst) as writer:
         topics = [t for t in reader.topics if t != drop]
         for t in topics:
             writer.add_topic(t, reader.topics[t].msgtype)
         for topic, t_ns, raw, msgtype in reader.raw_messages(topics):
+            if swap_imu_xy and topic == "/imu/data":
+                msg = reader.deserialize(raw, msgtype)
+                for v in (msg.angular_velocity, msg.linear_acceleration):
+                    v.x, v.y = v.y, v.x
+                writer.write(topic, t_ns, msg)
+                continue
             if topic != shift_topic:
                 writer.write_raw(topic, t_ns, raw)
                 continue
@@ -197,3 +204,16 @@ def _copy_bag(src: Path, dst: Path, *, drop: str | None = None, shift_topic: str
             ns = stamp.sec * 1_000_000_000 + stamp.nanosec + shift_ns
             msg.header.stamp = dataclasses.replace(stamp, sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000)
             writer.write(topic, t_ns, msg)
+
+
+def test_swapped_imu_axes_end_with_exit_3_and_the_findings_of_step_2(dataset: Path, tmp_path: Path,
+                                                                     capsys: pytest.CaptureFixture[str]) -> None:
+    bag = tmp_path / "swapped"
+    _copy_bag(dataset / "bag", bag, swap_imu_xy=True)
+    rc, report = _process(bag, dataset / "config.yaml", tmp_path / "swap")
+    err = capsys.readouterr().err
+    assert rc == EXIT_QUALITY and "Traceback" not in err
+    if report.get("run", {}).get("status") == "failed":  # step 3 could not be solved: it names step 2's findings
+        assert "What the steps before it found" in err and "kalman." in err
+    else:  # solved: the verdict fails
+        assert report["quality"]["status"] == "fail"
