@@ -142,8 +142,9 @@ def evaluate_run(out: Path, truth_dir: Path) -> dict[str, Any]:
     rep = out / "report.json"
     if rep.exists():
         q = json.loads(rep.read_text()).get("quality")
-        if isinstance(q, dict):
-            res["verdict"] = q.get("verdict")
+        if isinstance(q, dict):  # the quality section: its status and the failed checks
+            failed = [c["check"] for c in q.get("checks", []) if c.get("status") == "fail"]
+            res["verdict"] = str(q.get("status", "-")) + (f" ({', '.join(failed[:3])})" if failed else "")
     return res
 
 
