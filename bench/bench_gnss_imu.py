@@ -27,8 +27,8 @@ def run_one(minutes: float, imu_rate: float, gnss_rate: float) -> dict:
     sys.path.insert(0, str(ROOT))
     sys.path.insert(0, str(ROOT / "test" / "estimation"))
     import numpy as np
-
     from gnss_imu_truth import make_dataset, perturbed_init
+
     from kls_fusion.config import Config, replace
     from kls_fusion.estimation.gnss_imu import adjust_gnss_imu
     from kls_fusion.estimation.sparse_solver import HAVE_CHOLMOD

@@ -6,11 +6,12 @@ The YAML is the project's ``kls_fusion: ros__parameters: {...}`` file; it is val
 flattened once here (kls_fusion.nodes.params.ros_parameters) and handed to both nodes, so
 the recorder (node name kls_recorder) gets the same values as the fusion node (kls_fusion).
 """
-from launch import LaunchDescription
 from launch.actions import DeclareLaunchArgument, OpaqueFunction
 from launch.conditions import IfCondition
 from launch.substitutions import LaunchConfiguration
 from launch_ros.actions import Node
+
+from launch import LaunchDescription
 
 
 def _nodes(context, *args, **kwargs):

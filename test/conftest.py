@@ -1,14 +1,22 @@
 """Test tiers: ``pytest test -q`` runs everything (CI); ``pytest test -q -m "not slow"`` is the fast loop.
 
 Slow are the tests that run whole simulate -> process chains, separate node processes over DDS or a
-browser. A module is marked by its path in :data:`SLOW_MODULES` (or by ``pytestmark = pytest.mark.slow``
+browser.  With ``CI`` set, hypothesis draws its examples deterministically. A module is marked by its path in :data:`SLOW_MODULES` (or by ``pytestmark = pytest.mark.slow``
 in the module itself).
 """
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import pytest
+from hypothesis import settings
+
+# CI draws the same examples every run (a property test that finds something new fails where a
+# developer runs it, not at random in CI); elsewhere hypothesis explores
+settings.register_profile("ci", derandomize=True)
+if os.environ.get("CI"):
+    settings.load_profile("ci")
 
 HERE = Path(__file__).resolve().parent
 SLOW_MODULES = {

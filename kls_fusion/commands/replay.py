@@ -122,9 +122,9 @@ def replay_bag(bag: str | Path, cfg: Config, out_dir: str | Path, *, chunk: int 
     check fails; ``overwrite``: replace an earlier replay's outputs in ``out_dir``."""
     from kls_fusion.config import dump_config
     from kls_fusion.errors import DataError, MessageError, QualityError
-    from kls_fusion.io.input_checks import check_bad_fraction, describe_dropped, describe_skipped, usable_imu
     from kls_fusion.evaluation.quality import FAIL, verdict
     from kls_fusion.io.bags import BagReader
+    from kls_fusion.io.input_checks import check_bad_fraction, describe_dropped, describe_skipped, usable_imu
     from kls_fusion.io.output_folder import (
         atomic_output,
         claim_folder,
@@ -134,8 +134,8 @@ def replay_bag(bag: str | Path, cfg: Config, out_dir: str | Path, *, chunk: int 
         write_text_atomic,
     )
     from kls_fusion.live.engine import LiveEngine
-    from msg_adapters.joint_state import frame_angles_from_msgs
     from msg_adapters.common import SkippedMessage
+    from msg_adapters.joint_state import frame_angles_from_msgs
     from msg_adapters.navsatfix import gnss_from_msgs
     from msg_adapters.raw import frame_angles_from_raw, imu_from_raw
 

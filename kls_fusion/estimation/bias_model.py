@@ -18,7 +18,6 @@ import numpy as np
 from kls_fusion.estimation.bspline import KnotGrid
 from kls_fusion.estimation.problem import DifferencePrior, PriorResidual
 
-
 BIAS_INSTABILITY_TIME_S = 100.0
 
 

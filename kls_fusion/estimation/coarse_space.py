@@ -18,7 +18,7 @@ can treat span(V) exactly and the ridged factor only its H-orthogonal complement
 """
 from __future__ import annotations
 
-from typing import Mapping
+from collections.abc import Mapping
 
 import numpy as np
 import scipy.sparse as sp

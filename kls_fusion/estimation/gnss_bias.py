@@ -18,8 +18,9 @@ known to sigma / sqrt(epochs), while the passes' biases differ by centimetres.
 """
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any, Mapping
+from typing import Any
 
 import numpy as np
 
@@ -40,7 +41,7 @@ class GnssBiasModel:
     tau_s: float
 
     @classmethod
-    def covering(cls, t_start_s: float, t_end_s: float, dt_s: float, sigma: np.ndarray, tau_s: float) -> "GnssBiasModel":
+    def covering(cls, t_start_s: float, t_end_s: float, dt_s: float, sigma: np.ndarray, tau_s: float) -> GnssBiasModel:
         """Knots every dt_s > 0 over [t_start_s, t_end_s] (the config's positivity rules hold dt_s, tau_s)."""
         m = int(np.floor((t_end_s - t_start_s) / dt_s)) + 2
         return cls(float(t_start_s), float(dt_s), m, np.asarray(sigma, float).reshape(3), float(tau_s))

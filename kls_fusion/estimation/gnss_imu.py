@@ -28,8 +28,9 @@ from __future__ import annotations
 
 import dataclasses
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any, Mapping
+from typing import Any
 
 import numpy as np
 import scipy.sparse as sp
@@ -744,7 +745,7 @@ def _variance_components(prob: Problem, res: Any, opts: lm.LmOptions, coarse_ste
     last = None
     converged = False
     it = 0
-    for it in range(1, max(int(cfg.solver.variance_component_iterations), 0) + 1):
+    for it in range(1, max(int(cfg.solver.variance_component_iterations), 0) + 1):  # noqa: B007 (reported after)
         post = cov_mod.factor_posterior(res.H, coarse=coarse, factorizer=res.factorizer, min_ridge=res.ridge,
                                         factor=res.factor)
         try:

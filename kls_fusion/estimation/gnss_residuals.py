@@ -16,7 +16,7 @@ perturbations), ``dr/dl_g = sqrt(weight) L^-1 R``.
 """
 from __future__ import annotations
 
-from typing import Mapping
+from collections.abc import Mapping
 
 import numpy as np
 

@@ -24,8 +24,8 @@ spline's angular acceleration and jerk.
 """
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Mapping
 
 import numpy as np
 

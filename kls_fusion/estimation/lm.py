@@ -14,8 +14,9 @@ iteration) is kept as plain dicts for report.json.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 import scipy.sparse as sp
@@ -24,7 +25,6 @@ from kls_fusion.errors import EstimationError
 from kls_fusion.estimation.covariance import Posterior
 from kls_fusion.estimation.problem import Evaluation, Problem
 from kls_fusion.estimation.sparse_solver import SpdFactorizer, jacobi_scale
-
 
 # an iteration that decreased the cost by less than this fraction is "near the minimum": the next CG
 # step is solved accurately, and two such iterations in a row extrapolate the decrease still to come

@@ -15,7 +15,7 @@ makes the normal matrix regular without measurably biasing the motion.
 """
 from __future__ import annotations
 
-from typing import Mapping
+from collections.abc import Mapping
 
 import numpy as np
 

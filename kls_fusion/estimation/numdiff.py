@@ -9,7 +9,8 @@ Jacobian w.r.t. a right perturbation ``R Exp(d)`` of a rotation is obtained with
 """
 from __future__ import annotations
 
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 

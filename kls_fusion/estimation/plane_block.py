@@ -25,7 +25,7 @@ IRLS weights).
 """
 from __future__ import annotations
 
-from typing import Mapping
+from collections.abc import Mapping
 
 import numpy as np
 
@@ -90,7 +90,7 @@ class PlaneBlock:
         self._windows = {POSITION: StickyWindows(POSITION_ORDER, knot_margin),
                          ROTATION: StickyWindows(ROTATION_ORDER, knot_margin)}
 
-    def select(self, keep: np.ndarray) -> "PlaneBlock":
+    def select(self, keep: np.ndarray) -> PlaneBlock:
         """A block with the rows ``keep`` (boolean mask) only.  Their spline windows are carried
         over, so the kept rows' Jacobian pattern -- and the normal matrix's, a subset of the
         present one -- stays as it is (no new symbolic analysis)."""
@@ -99,7 +99,7 @@ class PlaneBlock:
         out._windows = {key: w.select(keep) for key, w in self._windows.items()}
         return out
 
-    def scaled(self, f_offset: float, f_tilt: float) -> "PlaneBlock":
+    def scaled(self, f_offset: float, f_tilt: float) -> PlaneBlock:
         """The block with its offset rows' sigma times ``f_offset`` and its tilt rows' times ``f_tilt``
         (the whitening is block diagonal: offset, then the two tilts); pattern and windows kept."""
         if f_offset == 1.0 and f_tilt == 1.0:

@@ -66,7 +66,7 @@ class GnssEpochs:
     def __len__(self) -> int:
         return int(self.t_ns.shape[0])
 
-    def kept(self) -> "GnssEpochs":
+    def kept(self) -> GnssEpochs:
         """Only the epochs with keep = True."""
         k = self.keep
         return GnssEpochs(self.t_ns[k], self.enu[k], self.cov[k], self.quality[k], self.weight[k], self.keep[k], self.report)

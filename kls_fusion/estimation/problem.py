@@ -17,8 +17,9 @@ in by being added with :meth:`Problem.add_parameter` / :meth:`Problem.add_residu
 """
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Mapping, Protocol
+from typing import Protocol
 
 import numpy as np
 import scipy.sparse as sp
@@ -90,7 +91,7 @@ class Linearization:
 class ResidualBlock(Protocol):
     name: str
     dim: int
-    loss: "RobustLoss | None"
+    loss: RobustLoss | None
 
     def linearize(self, params: Mapping[str, ParameterBlock], jacobians: bool) -> Linearization: ...
 
@@ -219,7 +220,7 @@ class Problem:
         order = self.ordering()
         rows_all, cols_all, vals_all, r_all = [], [], [], []
         row0 = 0
-        for blk, lin, w in ev.parts:
+        for _blk, lin, w in ev.parts:
             n, dim = lin.r.shape
             sw = np.sqrt(w)
             r_all.append((lin.r * sw[:, None]).reshape(-1))

@@ -166,7 +166,7 @@ class SpdFactorizer:
         self._diag_src = np.flatnonzero(self._rows_src == self._cols_src)
         self._dst = None if dst is None else dst.astype(np.int32)
 
-    def _numeric(self, V: Any, n: int) -> "SpdSolver":
+    def _numeric(self, V: Any, n: int) -> SpdSolver:
         cm = cvxopt.cholmod
         old = dict(cm.options)
         try:
@@ -182,7 +182,7 @@ class SpdFactorizer:
             cm.options.update(old)
         return SpdSolver(n, "cholmod", F=self._F)
 
-    def factor(self, A: sp.spmatrix) -> "SpdSolver":
+    def factor(self, A: sp.spmatrix) -> SpdSolver:
         """Factorize A (CSC with sorted indices preferred)."""
         A = sp.csc_matrix(A)
         n = A.shape[0]
@@ -191,7 +191,7 @@ class SpdFactorizer:
         self._pattern(A)
         return self._numeric(self._scatter(A.data[self._src]), n)
 
-    def factor_scaled(self, H: sp.csc_matrix, S: np.ndarray, lam: float = 0.0) -> "SpdSolver":
+    def factor_scaled(self, H: sp.csc_matrix, S: np.ndarray, lam: float = 0.0) -> SpdSolver:
         """Factorize ``S H S + lam I`` without forming it (only the lower values are gathered)."""
         H = sp.csc_matrix(H)
         n = H.shape[0]

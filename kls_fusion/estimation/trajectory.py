@@ -23,8 +23,8 @@ width (one IMU period) and LM steps in delta larger than ~dt/4 fail.
 """
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Mapping
 
 import numpy as np
 
@@ -120,7 +120,7 @@ class StickyWindows:
         self.base: np.ndarray | None = None  # (n,) first control point of each row's window
         self.padded: np.ndarray | None = None  # (n,) rows holding the structural neighbour
 
-    def select(self, keep: np.ndarray) -> "StickyWindows":
+    def select(self, keep: np.ndarray) -> StickyWindows:
         """The windows of the rows ``keep`` (boolean mask or indices), for a block with only those rows."""
         out = StickyWindows(self.order, self.margin)
         if self.base is not None:

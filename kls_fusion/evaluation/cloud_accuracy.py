@@ -32,7 +32,7 @@ from __future__ import annotations
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Union
+from typing import Any
 
 import numpy as np
 
@@ -47,7 +47,7 @@ DEFAULT_MIN_POINTS = 16
 DEFAULT_MAX_DISTANCE = 0.25
 EVAL_CHUNK = 2_000_000
 
-PointSource = Union[np.ndarray, str, Path, Callable[[], Iterable[np.ndarray]]]
+PointSource = np.ndarray | str | Path | Callable[[], Iterable[np.ndarray]]
 """Points to evaluate: an (n, 3) float64 array, a cloud file path (read in chunks), or a
 callable returning a fresh iterable of (k, 3) chunks (called once per pass)."""
 

@@ -42,8 +42,9 @@ reproduces them.  Its covariance parameters follow MATH.md "Planes".
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Callable
+from typing import TYPE_CHECKING
 
 import numpy as np
 from scipy.special import erf
@@ -51,7 +52,7 @@ from scipy.special import erf
 from kls_fusion.errors import DataError
 from kls_fusion.lidar.georeference import PoseInterpolator, ScannerMount, georeference, vectors_to_scanner
 from kls_fusion.lidar.mount_sensitivity import mount_sensitivity
-from msg_adapters.containers import Scan, Container
+from msg_adapters.containers import Container, Scan
 
 if TYPE_CHECKING:
     from kls_fusion.config import LidarConfig
@@ -285,7 +286,7 @@ def detect_planes(
     active = np.arange(n)
     for v in levels:
         carry = []  # points that go down to the next level
-        for rnd in range(_ROUNDS_PER_LEVEL):
+        for _rnd in range(_ROUNDS_PER_LEVEL):
             if active.shape[0] < cfg.feature_min_points:
                 break
             res = _round(X, tf, active, v, origin, cfg, labels, n_found, t_ref, viewpoint)

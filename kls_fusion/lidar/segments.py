@@ -21,7 +21,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from kls_fusion.errors import DataError
-from msg_adapters.containers import FrameAngles, Scan, Container
+from msg_adapters.containers import Container, FrameAngles, Scan
 
 if TYPE_CHECKING:
     from kls_fusion.config import LidarConfig

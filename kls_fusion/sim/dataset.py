@@ -492,7 +492,6 @@ def _scan_chunk(run: SimRun, caster: RayCaster, w_first: int, w_last: int, end_n
     sc = run.scanner
     dt_ns = int(round(1e9 / sc.message_rate_hz))
     t_rel, el = pulse_window(sc, w_first * dt_ns, (w_last + 1) * dt_ns)
-    n_pulses = t_rel.size
     d_s = scanner_directions(el)
     cal = run.calibration
     if cal.axes is not None:  # the same beams, the data in the scanner's own (permuted) axes
@@ -639,7 +638,7 @@ def simulate(settings: SimSettings, out_dir: str | Path, *, scene: Scene | None 
             windows = [w for w in range(max(0, lo // scan_dt_ns - 1), hi // scan_dt_ns + 1)
                        if lo <= (w + 1) * scan_dt_ns < hi and w * scan_dt_ns < end_ns] if run.lidar else []
             if windows:
-                w0, w1 = windows[0] * scan_dt_ns, (windows[-1] + 1) * scan_dt_ns
+                _w0, w1 = windows[0] * scan_dt_ns, (windows[-1] + 1) * scan_dt_ns
                 pts = _scan_chunk(run, caster, windows[0], windows[-1], end_ns)
                 n_pulses += int(pts["n_pulses"])
                 n_points += int(pts["t_rel_ns"].size)

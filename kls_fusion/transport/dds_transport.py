@@ -169,6 +169,7 @@ class DdsTransport(Transport):
     def __init__(self, *, domain_id: int | None = None) -> None:
         from cyclonedds.core import GuardCondition, WaitSet
         from cyclonedds.domain import DomainParticipant
+
         from msg_adapters.typesys import jazzy_typestore
 
         if domain_id is None:

@@ -3,12 +3,11 @@ correlated covariance split, and that it stays at zero without anything to separ
 from __future__ import annotations
 
 import numpy as np
+from test_imu_gnss_residual_jacobians import _check_block, _params, _times  # noqa: E402  (same folder)
 
 from kls_fusion.estimation.gnss_bias import GNSS_BIAS, GaussMarkovPrior, GnssBiasModel, gnss_bias_model
 from kls_fusion.estimation.gnss_residuals import GnssResidual, whitening
 from kls_fusion.estimation.problem import ParameterBlock
-
-from test_imu_gnss_residual_jacobians import _check_block, _params, _times  # noqa: E402  (same folder)
 
 
 def _bias_params(model_b: GnssBiasModel, params: dict, seed: int) -> dict:

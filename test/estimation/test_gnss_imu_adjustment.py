@@ -145,9 +145,9 @@ def test_motion_priors_make_the_problem_regular() -> None:
 def test_initial_fit_reproduces_quadratic_motion_and_constant_rotation_rate() -> None:
     """The least-squares fit of the control points to sampled poses is exact for motion the
     splines represent exactly (quadratic position: zero jerk; constant body rate)."""
+    from kls_fusion.estimation.bias_model import bias_grid
     from kls_fusion.estimation.bspline import fit_grid
     from kls_fusion.estimation.gnss_imu import fit_position_control, fit_rotation_control
-    from kls_fusion.estimation.bias_model import bias_grid
     from kls_fusion.estimation.trajectory import TrajectoryModel
 
     t = np.arange(0.0, 2.0, 0.0025)

@@ -16,8 +16,8 @@ import warnings
 
 import numpy as np
 import pytest
-
 from gnss_imu_truth import Dataset, make_dataset, perturbed_init
+
 from kls_fusion.config import Config, replace
 from kls_fusion.estimation.gnss_imu import GnssImuResult, adjust_gnss_imu
 from kls_fusion.estimation.joint import JointResult, JointWarning, adjust_joint

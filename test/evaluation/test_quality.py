@@ -12,8 +12,6 @@ from hypothesis import strategies as st
 from kls_fusion.errors import EXIT_QUALITY, QualityError
 from kls_fusion.evaluation import quality as q
 
-
-
 # ------------------------------------------------------------------------ robust loss
 
 

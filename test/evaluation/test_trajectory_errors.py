@@ -7,8 +7,12 @@ import numpy as np
 import pytest
 
 from kls_fusion.errors import DataError
-from kls_fusion.evaluation.trajectory_errors import (format_trajectory_table, interpolate_poses, sigma_consistency,
-                                                   trajectory_errors)
+from kls_fusion.evaluation.trajectory_errors import (
+    format_trajectory_table,
+    interpolate_poses,
+    sigma_consistency,
+    trajectory_errors,
+)
 from kls_fusion.geometry import so3
 from kls_fusion.io.tum import read_tum, write_tum
 from msg_adapters.containers import PoseSamples

@@ -10,8 +10,8 @@ from kls_io_helpers import T0, TYPES, sensor_truth, write_ros1, write_truth
 import kls_fusion.io.baginfo as baginfo
 from kls_fusion.cli import main
 from kls_fusion.config import Config, dump_config, replace
-from kls_fusion.io.bags import write_bag
 from kls_fusion.io.baginfo import bag_info
+from kls_fusion.io.bags import write_bag
 from msg_adapters.builders import tf_message
 from msg_adapters.containers import ImuSamples
 from msg_adapters.imu import imu_to_msgs

@@ -274,7 +274,7 @@ def test_required_topics_follow_the_config(tmp_path: Path) -> None:
     with pytest.raises(BagError, match=r"topic /gnss/fix has no messages; the bag has: .*NavSatFix, 0\)"):
         load_sensor_data(_write(tmp_path / "c", m), Config())
     _, m = _messages()
-    for k, (log, msg) in enumerate(m["/scanner/points"]):  # every cloud empty
+    for _k, (_log, msg) in enumerate(m["/scanner/points"]):  # every cloud empty
         msg.width, msg.row_step, msg.data = 0, 0, np.zeros(0, np.uint8)
     with pytest.raises(DataError, match=r"topic /scanner/points: its 20 PointCloud2 messages hold no points"):
         load_sensor_data(_write(tmp_path / "d", m), Config())

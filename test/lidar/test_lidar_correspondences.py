@@ -1,10 +1,10 @@
 """Correspondences: features of one plane from two passes grouped, distinct planes kept apart."""
 from __future__ import annotations
 
+import lidar_synth as ls
 import numpy as np
 import pytest
 
-import lidar_synth as ls
 from kls_fusion.config import Config
 from kls_fusion.errors import DataError
 from kls_fusion.geometry import so3

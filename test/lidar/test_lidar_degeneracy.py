@@ -1,9 +1,9 @@
 """Degeneracy helper: a corridor leaves the direction of travel unconstrained."""
 from __future__ import annotations
 
+import lidar_synth as ls
 import numpy as np
 
-import lidar_synth as ls
 from kls_fusion.lidar.degeneracy import position_information, weak_directions
 from kls_fusion.lidar.georeference import georeference_vectors
 

@@ -4,10 +4,10 @@ from __future__ import annotations
 import subprocess
 import sys
 
+import lidar_synth as ls
 import numpy as np
 import pytest
 
-import lidar_synth as ls
 from kls_fusion.config import Config, replace
 from kls_fusion.errors import DataError
 from kls_fusion.geometry import so3

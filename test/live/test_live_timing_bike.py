@@ -11,10 +11,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from scipy.signal import butter, sosfiltfilt
+from test_live_timing import stream_arrays
 
 from kls_fusion.live.imu_timing import ReversalCalibrator, fit_reversal
 from kls_fusion.live.synthetic import SyntheticSettings, head_angle
-from test_live_timing import stream_arrays
 
 NS = 1_000_000_000
 G = 9.81

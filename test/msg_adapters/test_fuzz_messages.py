@@ -228,8 +228,8 @@ def reference_xyz(msg: Any) -> tuple[np.ndarray, int] | None:
     if any(c not in fields for c in "xyz"):
         return None
     n = msg.width * msg.height
-    if msg.point_step >= 2**31:  # no numpy item size: refused whatever the point count
-        return None
+    if msg.point_step >= 2**31 or min(msg.point_step, msg.row_step, msg.width, msg.height) < 0:
+        return None  # no numpy item size, or a negative size: refused whatever the point count
     data = bytes(np.asarray(msg.data, dtype=np.uint8).tobytes())
     short_rows = msg.row_step < msg.width * msg.point_step
     if n and (msg.point_step <= 0 or short_rows or len(data) != msg.row_step * msg.height):

@@ -13,9 +13,10 @@ launch_testing = pytest.importorskip(
 
 @pytest.mark.launch_test
 def generate_test_description():  # pragma: no cover - runs only under ROS 2 with launch_testing
-    import launch
     import launch.actions
     from launch.launch_description_sources import PythonLaunchDescriptionSource
+
+    import launch
 
     return launch.LaunchDescription([
         launch.actions.IncludeLaunchDescription(PythonLaunchDescriptionSource(str(ROOT / "launch" / "field.launch.py")),

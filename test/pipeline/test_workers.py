@@ -17,7 +17,7 @@ from kls_fusion.pipeline.workspace import Workspace
 def _scaled_sum(context, item):
     big, factor = context
     if item == 13:
-        warnings.warn(f"item {item} is unlucky", UserWarning)
+        warnings.warn(f"item {item} is unlucky", UserWarning, stacklevel=2)
     if item == -1:
         raise DataError("topic /scanner/points: message 7 is broken")
     return int(big[item] * factor), os.getpid()

@@ -15,8 +15,7 @@ from kls_fusion.io.bags import BagReader
 from kls_fusion.io.geodesy import LocalFrame
 from kls_fusion.io.sensor_data import iter_scans, load_sensor_data
 from kls_fusion.io.tum import read_tum
-from kls_fusion.sim.dataset import (SimSettings, cached_scene, imu_samples, prepare_run, simulate,
-                                   write_reference_cloud)
+from kls_fusion.sim.dataset import SimSettings, cached_scene, imu_samples, prepare_run, simulate, write_reference_cloud
 from kls_fusion.sim.scene import RayCaster, build_scene, point_plane_distance
 from kls_fusion.sim.trajectory import wrap_angle
 
