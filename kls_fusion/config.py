@@ -104,7 +104,9 @@ class GnssConfig:
     """GNSS classification and weighting.
 
     An epoch is 'fixed' when status >= fixed_min_status and horizontal sigma <=
-    fixed_max_sigma_h (m); 'float' when sigma <= float_max_sigma_h; otherwise 'single'.
+    fixed_max_sigma_h (m; a generous limit: the status decides for a receiver reporting 5-10 cm);
+    'float' when it reports a covariance with sigma <= float_max_sigma_h; otherwise 'single'
+    (one rule for the batch and the live engine: estimation.preprocess.classify_gnss).
     float_weight scales the information of float epochs (0 drops them); single epochs and
     status -1 are dropped.  Covariances with a sigma below cov_floor_sigma (m) are raised to it.
     """
@@ -216,7 +218,7 @@ class SolverConfig:
     kf_alignment_window_s: float = 30.0  # span over which the heading hypotheses are scored
     kf_heading_hypotheses: int = 24  # filters in the heading bank (evenly spaced); 1 = coarse heading only
     kf_gate_chi2: float = 16.27  # NIS gate of GNSS epochs (chi-square, 3 dof, 99.9 %)
-    kf_max_rejections: int = 7  # consecutive gated epochs before one is forced in (position covariance += nu nu^T)
+    kf_max_rejections: int = 7  # consecutive down-weighted epochs (and at least 15 s) before a persistent offset of the fixes is accepted
     kf_max_interval_s: float = 0.5  # longest prediction between filter nodes (outages are split)
     kf_static_accel_std: float = 0.1  # m/s^2, RMS of the gyro-compensated accelerometer of a static start
 
