@@ -131,10 +131,6 @@ def scaled(H: sp.csc_matrix, S: np.ndarray, lam: float = 0.0) -> sp.csc_matrix:
     return out
 
 
-def factorize(A: sp.spmatrix) -> Any:
-    """A factorization object with ``.solve(b)`` of a symmetric positive definite sparse A."""
-    return SpdFactorizer().factor(A)  # noqa: used by tests and other modules
-
 
 def solve_pcg(A: Any, M: Any, b: np.ndarray, *, tol: float = 1e-12, abs_tol: float = 0.0,
               max_iter: int = 50) -> tuple[np.ndarray, int]:
