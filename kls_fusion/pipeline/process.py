@@ -796,6 +796,8 @@ def _pm(value: Any, sigma: Any, scale: float = 1.0) -> str:
 def print_summary(report: dict[str, Any], out: Path) -> None:
     """The one-screen summary at the end of a run."""
     lines = ["", "kls-fusion process summary", "-" * 60]
+    if report.get("software"):
+        lines.append(f"  {'software':<28} {report['software']}")
     for k, v in report.get("summary", {}).items():
         lines.append(f"  {k:<28} {v}")
     lines.append(f"  {'timings (s)':<28} " + ", ".join(f"{k} {v:.1f}" for k, v in report.get("timings_s", {}).items()))
@@ -845,6 +847,9 @@ def process(bag: str | Path, cfg: Config, out: str | Path, *, until: str = "clou
     out = Path(out)
     ws = Workspace(out, bag, cfg, resume, overwrite=overwrite, until=until, command=command)
     run = Run(bag=bag, cfg=cfg, ws=ws, until=until, log=log)
+    from kls_fusion.version import describe
+
+    run.report["software"] = f"kls_fusion {describe()}"
     if ws.config_changes:
         log(f"[resume] config sections changed since the previous run: {', '.join(ws.config_changes)} "
             "(the steps reading them are recomputed)")

@@ -63,6 +63,7 @@ def test_a_good_run_passes_with_a_quality_section(good: tuple[int, dict, Path]) 
         assert checks[name] in ("pass", "warn"), name
     assert checks["gnss_imu.residuals.gnss_fixed"] == checks["gnss_imu.prior.l_gnss.x"] == "pass"
     assert "GNSS residual RMS E/N/U" in quality["figures"] and "GNSS hold-out RMSE 3D" in quality["figures"]
+    assert report["software"].startswith("kls_fusion 0.")  # the version (and commit) that made the results
     # --until gnss_imu writes every trajectory format
     for name in TRAJECTORY_OUTPUTS:
         assert (out / name).exists(), name
