@@ -36,6 +36,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from kls_fusion.estimation.alignment import wahba
+from kls_fusion.geometry import so3
+
 
 @dataclass(frozen=True)
 class AlignmentResult:
@@ -70,18 +73,6 @@ class AlignmentResult:
         C = self.cov_rot_map
         cond = C[0:2, 0:2] - np.outer(C[0:2, 2], C[2, 0:2]) / C[2, 2]
         return float(np.sqrt(max(cond[0, 0], cond[1, 1], 0.0)))
-
-
-def _skew(v: np.ndarray) -> np.ndarray:
-    z = np.zeros(v.shape[:-1])
-    return np.stack(
-        [
-            np.stack([z, -v[..., 2], v[..., 1]], -1),
-            np.stack([v[..., 2], z, -v[..., 0]], -1),
-            np.stack([-v[..., 1], v[..., 0], z], -1),
-        ],
-        -2,
-    )
 
 
 def align_in_motion(
@@ -132,7 +123,7 @@ def align_in_motion(
     c, v0 = beta[0], beta[1]
     cov_beta = s2 * Ninv
     p0 = c - R0 @ l_g
-    lever_cov = np.einsum("ij,jk,lk->il", _skew(R0 @ l_g), cov_rot, _skew(R0 @ l_g))
+    lever_cov = np.einsum("ij,jk,lk->il", so3.hat(R0 @ l_g), cov_rot, so3.hat(R0 @ l_g))
     return AlignmentResult(
         R_map_imu=R0,
         p_map_imu=p0,
@@ -144,21 +135,6 @@ def align_in_motion(
         variance_factor=s2,
         n_epochs=m,
     )
-
-
-def _wahba(Yt: np.ndarray, Ut: np.ndarray, w: np.ndarray) -> np.ndarray:
-    B = (Yt * w[:, None]).T @ Ut
-    Us, _, Vt = np.linalg.svd(B)
-    d = np.sign(np.linalg.det(Us) * np.linalg.det(Vt))
-    return Us @ np.diag([1.0, 1.0, d]) @ Vt
-
-
-def _exp_so3(phi: np.ndarray) -> np.ndarray:
-    a = float(np.linalg.norm(phi))
-    K = _skew(phi)
-    if a < 1e-12:
-        return np.eye(3) + K
-    return np.eye(3) + np.sin(a) / a * K + (1.0 - np.cos(a)) / (a * a) * (K @ K)
 
 
 def align_with_imu_errors(
@@ -197,7 +173,8 @@ def align_with_imu_errors(
     Y = a - 0.5 * np.outer(t * t, g_map)
     U0 = np.asarray(dP, dtype=float) + np.einsum("nij,j->ni", dR, l_g) - l_g
     # u_j(theta) = U0_j + C_j theta
-    C = np.asarray(P_theta, dtype=float) - np.einsum("nij,jk,nkl->nil", dR, _skew(l_g), np.asarray(A_theta, dtype=float))
+    C = np.asarray(P_theta, dtype=float) - np.einsum("nij,jk,nkl->nil", dR, so3.hat(l_g),
+                                                     np.asarray(A_theta, dtype=float))
     k = C.shape[2]
     ps = np.asarray(prior_sigma, dtype=float)
     X = np.stack([np.ones(m), t], axis=1)
@@ -206,48 +183,44 @@ def align_with_imu_errors(
     th0 = np.zeros(k) if theta_hat is None else np.asarray(theta_hat, dtype=float)
     theta = np.zeros(k)  # the increment over th0
     n_par = 9 + k
-    for _ in range(iterations):
+    prior_info = np.zeros((n_par, n_par))
+    prior_info[9:, 9:] = np.diag(1.0 / ps**2)
+
+    def linearize(theta: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(R0, c, v0, residual (m, 3) m, whitened Jacobian (3 m, n_par)) at the increment theta: the
+        rotation by Wahba's problem on the detrended points, c and v0 by weighted least squares."""
         U = U0 + C @ theta
-        R0 = _wahba(Y - proj @ Y, U - proj @ U, w)
+        R0 = wahba(Y - proj @ Y, U - proj @ U, w)[0]
         beta = np.linalg.solve(XtW @ X, XtW @ (Y - U @ R0.T))
         c, v0 = beta[0], beta[1]
         x = U @ R0.T
-        r = (Y - c - np.outer(t, v0) - x) * sw[:, None]  # (m, 3)
         J = np.zeros((m, 3, n_par))
-        J[:, :, 0:3] = _skew(x) * sw[:, None, None]
+        J[:, :, 0:3] = so3.hat(x) * sw[:, None, None]
         J[:, :, 3:6] = -np.eye(3) * sw[:, None, None]
         J[:, :, 6:9] = -np.eye(3) * (sw * t)[:, None, None]
         J[:, :, 9:] = -np.einsum("ij,njk->nik", R0, C) * sw[:, None, None]
-        Jm = J.reshape(3 * m, n_par)
-        Jp = np.zeros((k, n_par))
-        Jp[:, 9:] = np.diag(1.0 / ps)
-        H = Jm.T @ Jm + Jp.T @ Jp
-        gvec = Jm.T @ r.reshape(-1) + Jp.T @ ((th0 + theta) / ps)
-        dx = -np.linalg.solve(H + 1e-12 * np.trace(H) / n_par * np.eye(n_par), gvec)
+        return R0, c, v0, Y - c - np.outer(t, v0) - x, J.reshape(3 * m, n_par)
+
+    def regularized(H: np.ndarray) -> np.ndarray:
+        return H + 1e-12 * np.trace(H) / n_par * np.eye(n_par)
+
+    for _ in range(iterations):
+        _, _, _, resid, Jm = linearize(theta)
+        H = Jm.T @ Jm + prior_info
+        gvec = Jm.T @ (resid * sw[:, None]).reshape(-1)
+        gvec[9:] += (th0 + theta) / ps**2
+        dx = -np.linalg.solve(regularized(H), gvec)
         theta = theta + dx[9:]
         if np.all(np.abs(dx[9:]) < 1e-6 * ps) and np.linalg.norm(dx[0:3]) < 1e-9:
             break
-    U = U0 + C @ theta
-    R0 = _wahba(Y - proj @ Y, U - proj @ U, w)
-    beta = np.linalg.solve(XtW @ X, XtW @ (Y - U @ R0.T))
-    c, v0 = beta[0], beta[1]
-    x = U @ R0.T
-    resid = Y - c - np.outer(t, v0) - x
+    R0, c, v0, resid, Jm = linearize(theta)
     rss = float(np.sum(w[:, None] * resid * resid) + np.sum(((th0 + theta) / ps) ** 2))
     dof = max(3 * m - 9, 1)
     s2 = max(rss / dof, 1.0)
-    J = np.zeros((m, 3, n_par))
-    J[:, :, 0:3] = _skew(x) * sw[:, None, None]
-    J[:, :, 3:6] = -np.eye(3) * sw[:, None, None]
-    J[:, :, 6:9] = -np.eye(3) * (sw * t)[:, None, None]
-    J[:, :, 9:] = -np.einsum("ij,njk->nik", R0, C) * sw[:, None, None]
-    Jm = J.reshape(3 * m, n_par)
-    H = Jm.T @ Jm
-    H[9:, 9:] += np.diag(1.0 / ps**2)
-    cov = s2 * np.linalg.inv(H + 1e-12 * np.trace(H) / n_par * np.eye(n_par))
+    cov = s2 * np.linalg.inv(regularized(Jm.T @ Jm + prior_info))
     cov = 0.5 * (cov + cov.T)
     # p0 = c - R0 l: d p0 = d c + [R0 l]x d phi
-    L = _skew(R0 @ l_g)
+    L = so3.hat(R0 @ l_g)
     T = np.zeros((3, n_par))
     T[:, 3:6] = np.eye(3)
     T[:, 0:3] = L
