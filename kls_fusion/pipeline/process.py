@@ -543,16 +543,19 @@ def _jsonable(obj: Any) -> Any:
 # ------------------------------------------------------------------------ report
 
 
+def _used_epochs(run: Run, res: Any) -> np.ndarray:
+    """Mask (n,) of the GNSS epochs the adjustment used within the time range of ``res``."""
+    ep = run.epochs
+    t0, t1 = res.time_range_ns()
+    return ep.keep & (ep.weight > 0) & (ep.t_ns >= t0) & (ep.t_ns <= t1)
+
+
 def gnss_residuals(run: Run, res: Any) -> tuple[np.ndarray, np.ndarray]:
     """(t_s, residual (n,3) ENU m) of the used GNSS epochs within the trajectory: measured - modelled antenna."""
     ep = run.epochs
-    t0, t1 = res.time_range_ns()
-    m = ep.keep & (ep.weight > 0) & (ep.t_ns >= t0) & (ep.t_ns <= t1)
+    m = _used_epochs(run, res)
     t = ep.t_ns[m]
-    R = res.rotation_matrices(t)
-    p = res.poses(t).p
-    lever = np.asarray(res.to_report()["calibration"]["l_gnss_m"], dtype=float)
-    return (t - run.imu.t_ns[0]) * 1e-9, ep.enu[m] - (p + R @ lever)
+    return (t - run.imu.t_ns[0]) * 1e-9, ep.enu[m] - antenna_at(res, t)
 
 
 def antenna_at(res: Any, t_ns: np.ndarray) -> np.ndarray:
@@ -566,8 +569,7 @@ def antenna_at(res: Any, t_ns: np.ndarray) -> np.ndarray:
         t0, t1 = res.time_range_ns()
         m = (t_ns >= t0) & (t_ns <= t1)
         if np.any(m):
-            lever = np.asarray(res.to_report()["calibration"]["l_gnss_m"], dtype=float)
-            out[m] = res.poses(t_ns[m]).p + res.rotation_matrices(t_ns[m]) @ lever
+            out[m] = res.poses(t_ns[m]).p + res.rotation_matrices(t_ns[m]) @ np.asarray(res.l_gnss, dtype=float)
         return out
     from kls_fusion.geometry.so3 import quat_to_matrix
 
@@ -712,8 +714,7 @@ def assemble_quality(run: Run, final: Any) -> dict[str, Any]:
 def _gnss_fit(run: Run, res: Any) -> tuple[np.ndarray, np.ndarray]:
     """(residual (n, 3) m, covariance / weight (n, 3, 3) m^2) of the used GNSS epochs within ``res``."""
     ep = run.epochs
-    t0, t1 = res.time_range_ns()
-    m = ep.keep & (ep.weight > 0) & (ep.t_ns >= t0) & (ep.t_ns <= t1)
+    m = _used_epochs(run, res)
     _, r = gnss_residuals(run, res)
     return r, ep.cov[m] / ep.weight[m][:, None, None]
 
