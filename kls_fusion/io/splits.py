@@ -14,14 +14,11 @@ from __future__ import annotations
 
 import fcntl
 import json
-import os
-import socket
-import sys
-import time
 from pathlib import Path
 from typing import IO, Any
 
 from kls_fusion.errors import BagError
+from kls_fusion.io.output_folder import run_identity
 
 LOCK_NAME = "recording.lock"
 MCAP_MAGIC = b"\x89MCAP0\r\n"
@@ -49,8 +46,7 @@ class SplitLock:
             raise SplitInUseError(describe_holder(self.folder, lock_holder(self.folder) or {})) from None
         fh.seek(0)
         fh.truncate()
-        json.dump({"pid": os.getpid(), "host": socket.gethostname(), "command": " ".join(sys.argv),
-                   "since": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime())}, fh)
+        json.dump(run_identity(), fh)
         fh.flush()
         self._fh = fh
         return self
@@ -99,8 +95,8 @@ def describe_holder(folder: str | Path, holder: dict[str, Any]) -> str:
         who += f" ({holder['command']})"
     if holder.get("host"):
         who += f" on {holder['host']}"
-    if holder.get("since"):
-        who += f", recording since {holder['since']}"
+    if holder.get("started"):
+        who += f", recording since {holder['started']}"
     return (f"{folder} is being recorded by {who}; it becomes a complete bag when the recorder closes the split "
             "(at its size or duration limit, or when the recorder stops)")
 
