@@ -37,7 +37,7 @@ def main() -> int:
     parser.add_argument("--duration", type=float, default=120.0)
     args = parser.parse_args()
 
-    from kls_fusion.estimation.rotation_calibration import calibrate_rotation
+    from kls_fusion.estimation.calibration.rotation_calibration import calibrate_rotation
 
     make_recording = _generator()
     deg = 180.0 / math.pi

@@ -59,8 +59,8 @@ def run(seed: int, duration: float, ratio: float) -> dict[str, np.ndarray]:
     from gnss_imu_truth import perturbed_init
 
     from kls_fusion.config import Config, replace
-    from kls_fusion.estimation.gnss_imu import adjust_gnss_imu
-    from kls_fusion.estimation.trajectory import ACCEL_BIAS, BIAS_ORDER, GYRO_BIAS
+    from kls_fusion.estimation.spline.trajectory import ACCEL_BIAS, BIAS_ORDER, GYRO_BIAS
+    from kls_fusion.estimation.steps.gnss_imu import adjust_gnss_imu
     from kls_fusion.geometry import so3
 
     cfg = replace(Config(), gnss={"correlated_fraction": 0.0}, imu={"delay_sigma_s": 0.005},

@@ -23,8 +23,9 @@ sys.path.insert(0, str(ROOT / "test" / "lidar"))
 import lidar_synth as ls  # noqa: E402
 
 from kls_fusion.config import Config  # noqa: E402
+from kls_fusion.geometry.pose_interpolation import PoseInterpolator  # noqa: E402
 from kls_fusion.lidar.features import detect_planes, extract_features  # noqa: E402
-from kls_fusion.lidar.georeference import PoseInterpolator, georeference  # noqa: E402
+from kls_fusion.lidar.georeference import georeference  # noqa: E402
 
 
 def main() -> int:

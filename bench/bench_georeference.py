@@ -17,8 +17,9 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from kls_fusion.geometry import so3  # noqa: E402
-from kls_fusion.lidar.georeference import PoseInterpolator, ScannerMount, georeference, to_scanner  # noqa: E402
-from msg_adapters.containers import PoseSamples  # noqa: E402
+from kls_fusion.geometry.pose_interpolation import PoseInterpolator
+from kls_fusion.lidar.georeference import ScannerMount, georeference, to_scanner  # noqa: E402
+from kls_fusion.types import PoseSamples  # noqa: E402
 
 T0 = 1_700_000_000_000_000_000
 

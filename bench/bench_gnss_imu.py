@@ -30,8 +30,8 @@ def run_one(minutes: float, imu_rate: float, gnss_rate: float) -> dict:
     from gnss_imu_truth import make_dataset, perturbed_init
 
     from kls_fusion.config import Config, replace
-    from kls_fusion.estimation.gnss_imu import adjust_gnss_imu
-    from kls_fusion.estimation.sparse_solver import HAVE_CHOLMOD
+    from kls_fusion.estimation.solver.sparse_solver import HAVE_CHOLMOD
+    from kls_fusion.estimation.steps.gnss_imu import adjust_gnss_imu
     from kls_fusion.geometry import so3
 
     t0 = time.perf_counter()

@@ -60,9 +60,9 @@ def _pass_summary(joint, truth, true_cal, with_mount):  # type: ignore[no-untype
 
 def _features(bag, cfg, res, mount, frame_angles):  # type: ignore[no-untyped-def]
     """Steps 4-5: plane features of every segment, georeferenced through ``res`` and ``mount``."""
+    from kls_fusion.geometry.pose_interpolation import PoseInterpolator
     from kls_fusion.io.sensor_data import iter_scans
     from kls_fusion.lidar.features import PlaneFeatures, extract_features
-    from kls_fusion.lidar.georeference import PoseInterpolator
     from kls_fusion.lidar.segments import make_segments, split_by_segment
 
     lo, hi = res.time_range_ns()
@@ -83,9 +83,9 @@ def _features(bag, cfg, res, mount, frame_angles):  # type: ignore[no-untyped-de
 
 def _inputs(bag, cfg, times):  # type: ignore[no-untyped-def]
     """Everything up to step 6: sensor data, Kalman, step 3, features per segment."""
-    from kls_fusion.estimation.gnss_imu import adjust_gnss_imu
-    from kls_fusion.estimation.kalman import kalman_initialise
-    from kls_fusion.estimation.preprocess import choose_origin, prepare_gnss, prepare_imu
+    from kls_fusion.estimation.inertial.kalman import kalman_initialise
+    from kls_fusion.estimation.inertial.preprocess import choose_origin, prepare_gnss, prepare_imu
+    from kls_fusion.estimation.steps.gnss_imu import adjust_gnss_imu
     from kls_fusion.io.sensor_data import load_sensor_data
     from kls_fusion.lidar.georeference import ScannerMount
 
@@ -128,7 +128,7 @@ def main() -> int:
     import yaml
 
     from kls_fusion.config import load_config, replace
-    from kls_fusion.estimation.joint import adjust_joint
+    from kls_fusion.estimation.steps.joint import adjust_joint
     from kls_fusion.geometry import so3
     from kls_fusion.io.tum import read_tum
 

@@ -26,7 +26,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from kls_fusion.estimation.kalman import KalmanWarning, kalman_initialise  # noqa: E402
+from kls_fusion.estimation.inertial.kalman import KalmanWarning, kalman_initialise  # noqa: E402
 from kls_fusion.geometry import so3  # noqa: E402
 
 
@@ -82,7 +82,7 @@ def run_synth(args: argparse.Namespace) -> None:
 
 def run_sim(args: argparse.Namespace) -> None:
     from kls_fusion.config import load_config, replace
-    from kls_fusion.estimation.preprocess import choose_origin, prepare_gnss, prepare_imu
+    from kls_fusion.estimation.inertial.preprocess import choose_origin, prepare_gnss, prepare_imu
     from kls_fusion.io.sensor_data import load_sensor_data
     from kls_fusion.io.tum import read_tum
     from kls_fusion.sim.dataset import SimSettings, simulate

@@ -266,7 +266,7 @@ def long_replay(work: Path, minutes: float) -> None:
     """Memory over a long replay: a synthetic run of ``minutes`` through the engine."""
     from kls_fusion.live.engine import LiveEngine
     from kls_fusion.live.feed import run_engine
-    from kls_fusion.live.synthetic import SyntheticSettings, synthesize
+    from kls_fusion.sim.analytic_run import SyntheticSettings, synthesize
 
     run = synthesize(SyntheticSettings(duration_s=minutes * 60.0, seed=3))
     eng = LiveEngine(run.config, auto_update=False)

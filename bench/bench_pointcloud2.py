@@ -19,7 +19,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from msg_adapters.containers import Scan  # noqa: E402
+from kls_fusion.types import Scan  # noqa: E402
 from msg_adapters.pointcloud2 import cloud_msg, scan_from_msg, scan_to_msg  # noqa: E402
 from msg_adapters.typesys import jazzy_typestore  # noqa: E402
 

@@ -10,7 +10,7 @@ For every platform and seed: ``simulate`` (``--variant``, default random: mounts
 scanner axis permutations, lever arms, IMU delay / scale / biases, noise level and GNSS error
 model drawn from the seed; the config stays the nominal one) -> ``kls-fusion process`` (up to
 ``joint`` with a scanner, ``gnss_imu`` for the automotive platform) -> the final trajectory
-against the truth (:func:`kls_fusion.commands.evaluate.evaluate_trajectory`).  The same seed is
+against the truth (:func:`kls_fusion.evaluation.evaluate.evaluate_trajectory`).  The same seed is
 also run in the nominal variant (unless ``--no-nominal``) for the ratios.
 
 Printed per run: what the variant drew (IMU noise factor, GNSS model, nominal boresight, true
@@ -128,7 +128,7 @@ def calibration_z(out: Path, truth_dir: Path) -> dict[str, list[float] | None]:
 
 
 def evaluate_run(out: Path, truth_dir: Path) -> dict[str, Any]:
-    from kls_fusion.commands.evaluate import evaluate_trajectory
+    from kls_fusion.evaluation.evaluate import evaluate_trajectory
 
     traj = out / "trajectory.tum"
     if not traj.exists():

@@ -4,7 +4,7 @@
     .venv/bin/python bench/bench_soak.py --minutes 5 --rates 1,2,4,0
     .venv/bin/python bench/bench_soak.py --minutes 60 --rates 1   # an hour (needs ~2 x 26 GB of disk)
 
-A simulated bag (``kls_fusion.live.synthetic``: 400 Hz IMU, 7 Hz GNSS, 100 Hz encoder, and
+A simulated bag (``kls_fusion.sim.analytic_run``: 400 Hz IMU, 7 Hz GNSS, 100 Hz encoder, and
 PointCloud2 messages of random points at ``--points-hz`` carrying ``--points-per-second``
 points) is written once; then, per rate of ``--rates`` (0 = as fast as the machine allows),
 three processes run as in ``test/nodes/test_nodes_dds.py``: ``kls-fusion node fusion``,
@@ -54,7 +54,7 @@ LOOPBACK = (
 
 def make_bag(path: Path, minutes: float, points_per_second: float, points_hz: float, seed: int) -> tuple[Any, dict]:
     """Simulate and write the bag; returns (config, messages per topic)."""
-    from kls_fusion.live.synthetic import SyntheticSettings, synthesize, write_bag
+    from kls_fusion.sim.analytic_run import SyntheticSettings, synthesize, write_bag
 
     run = synthesize(SyntheticSettings(duration_s=minutes * 60.0, seed=seed))
     counts = write_bag(run, str(path), points_hz=points_hz, points_per_message=int(points_per_second / points_hz))

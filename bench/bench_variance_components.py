@@ -27,7 +27,7 @@ def run(k_imu: float, k_gnss: float, on: bool, knots: float) -> tuple[np.ndarray
     from gnss_imu_truth import make_dataset, perturbed_init
 
     from kls_fusion.config import Config, replace
-    from kls_fusion.estimation.gnss_imu import adjust_gnss_imu
+    from kls_fusion.estimation.steps.gnss_imu import adjust_gnss_imu
     from kls_fusion.geometry import so3
 
     ds = make_dataset(8.0, 400.0, 7.0, seed=0)

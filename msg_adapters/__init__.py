@@ -1,7 +1,8 @@
 """ROS message <-> numpy conversions that work on rclpy and rosbags message classes alike.
 
 Readers take lists of messages (any class with the ROS attribute layout) and return the
-typed containers; builders take ``types=`` (default: rosbags Jazzy classes,
+typed containers of :mod:`kls_fusion.types` (the data contract, the one module of the core
+this package depends on); builders take ``types=`` (default: rosbags Jazzy classes,
 :func:`rclpy_types` under rclpy).  :mod:`msg_adapters.raw` reads serialized messages
 directly (fast path for bags).
 """
@@ -15,7 +16,6 @@ from msg_adapters.builders import (
     tf_message,
     transform_stamped_msg,
 )
-from msg_adapters.containers import FrameAngles, GnssFixes, ImuSamples, PoseSamples, Scan
 from msg_adapters.imu import imu_from_msgs, imu_to_msgs
 from msg_adapters.joint_state import frame_angles_from_msgs, frame_angles_to_msgs
 from msg_adapters.navsatfix import gnss_from_msgs, gnss_to_msgs
@@ -32,11 +32,6 @@ from msg_adapters.typesys import jazzy_types, jazzy_typestore, rclpy_types
 __all__ = [
     "DecodedCloud",
     "Diagnostic",
-    "FrameAngles",
-    "GnssFixes",
-    "ImuSamples",
-    "PoseSamples",
-    "Scan",
     "cloud_msg",
     "decode_cloud",
     "diagnostic_array",

@@ -15,9 +15,8 @@ from typing import Any
 
 import numpy as np
 
-from kls_fusion.errors import MessageError
+from kls_fusion.types import MessageError, PoseSamples
 from msg_adapters.common import header_msg
-from msg_adapters.containers import PoseSamples
 from msg_adapters.typesys import MessageTypes, byte_value, resolve
 
 DIAGNOSTIC_LEVELS = {"OK": 0, "WARN": 1, "ERROR": 2, "STALE": 3}

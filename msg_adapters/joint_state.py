@@ -6,9 +6,8 @@ from typing import Any
 
 import numpy as np
 
-from kls_fusion.errors import MessageError
+from kls_fusion.types import FrameAngles, MessageError
 from msg_adapters.common import first_bad_row, header_msg, stamps_ns, where
-from msg_adapters.containers import FrameAngles
 from msg_adapters.typesys import MessageTypes, float_seq, resolve
 
 JOINT_STATE_TYPE = "sensor_msgs/msg/JointState"

@@ -12,9 +12,8 @@ from typing import Any
 
 import numpy as np
 
-from kls_fusion.errors import MessageError
+from kls_fusion.types import GnssFixes, MessageError
 from msg_adapters.common import SkippedMessage, first_bad_row, header_msg, stamp_to_ns, stamps_ns, where
-from msg_adapters.containers import GnssFixes
 from msg_adapters.typesys import MessageTypes, resolve
 
 NAVSATFIX_TYPE = "sensor_msgs/msg/NavSatFix"

@@ -25,9 +25,8 @@ from typing import Any
 
 import numpy as np
 
-from kls_fusion.errors import MessageError
+from kls_fusion.types import MessageError, Scan
 from msg_adapters.common import header_msg, stamp_to_ns, where
-from msg_adapters.containers import Scan
 from msg_adapters.typesys import MessageTypes, bytes_seq, is_rosbags_class, resolve
 
 POINTCLOUD2_TYPE = "sensor_msgs/msg/PointCloud2"

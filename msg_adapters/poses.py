@@ -6,10 +6,9 @@ from typing import Any
 
 import numpy as np
 
-from kls_fusion.errors import MessageError
+from kls_fusion.types import MessageError, PoseSamples
 from msg_adapters.builders import Diagnostic
 from msg_adapters.common import stamp_to_ns, stamps_ns
-from msg_adapters.containers import PoseSamples
 from msg_adapters.typesys import byte_to_int
 
 

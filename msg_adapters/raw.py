@@ -21,9 +21,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from kls_fusion.errors import MessageError
+from kls_fusion.types import FrameAngles, ImuSamples, MessageError
 from msg_adapters.common import SkippedMessage, where
-from msg_adapters.containers import FrameAngles, ImuSamples
 from msg_adapters.imu import check_imu
 
 RAW_FORMATS = ("cdr", "ros1")

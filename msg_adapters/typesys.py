@@ -27,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-from kls_fusion.errors import MessageError
+from kls_fusion.types import MessageError
 
 MessageTypes = Mapping[str, Any]
 """A mapping from ROS message type name (``pkg/msg/Name``) to the message class."""

@@ -20,7 +20,7 @@ def read_imu(bag: str | Path, topic: str) -> Any:
     """All ImuSamples of ``topic``, converted in chunks straight from the serialized messages."""
     from kls_fusion.errors import BagError
     from kls_fusion.io.bags import BagReader
-    from msg_adapters.containers import ImuSamples
+    from kls_fusion.types import ImuSamples
     from msg_adapters.raw import imu_from_raw
 
     with BagReader(bag) as reader:
@@ -107,7 +107,7 @@ def run(args: argparse.Namespace) -> int:
     from contextlib import nullcontext
 
     from kls_fusion.errors import BagError
-    from kls_fusion.estimation.allan import analyze_imu_noise
+    from kls_fusion.estimation.calibration.allan import analyze_imu_noise
     from kls_fusion.io.output_folder import claim_folder
 
     if not Path(args.bag).exists():

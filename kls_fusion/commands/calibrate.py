@@ -1,7 +1,7 @@
 """``kls-fusion calibrate BAG --config FILE [--out FRAGMENT.yaml] [--base-motion auto|static|moving]``.
 
 IMU delay, gyro z scale and bias, rotation-axis tilt and x/y biases from the rotating head
-(:mod:`kls_fusion.estimation.rotation_calibration`).  Prints the estimates with 1-sigma and,
+(:mod:`kls_fusion.estimation.calibration.rotation_calibration`).  Prints the estimates with 1-sigma and,
 with ``--out``, writes a config fragment ``kls_fusion: ros__parameters: imu: {...}`` whose
 keys (imu.delay_s, imu.delay_sigma_s, imu.gyro_scale_prior_ppm, imu.gyro_scale_prior_sigma_ppm,
 imu.gyro_bias_prior, imu.gyro_bias_prior_sigma) are priors for ``process``: merge it into the
@@ -33,7 +33,7 @@ def latitude_deg(cfg: Any, gnss: Any) -> float | None:
 
 def calibrate_from_data(imu: Any, frames: Any, cfg: Any, *, latitude: float | None, base_motion: str = "auto") -> Any:
     """Run the calibration with the settings and priors of ``cfg`` (an effective Config)."""
-    from kls_fusion.estimation.rotation_calibration import calibrate_rotation
+    from kls_fusion.estimation.calibration.rotation_calibration import calibrate_rotation
 
     ic = cfg.imu
     return calibrate_rotation(

@@ -75,8 +75,8 @@ DEMO_OUTPUTS = ("sim", "run", "eval_gnss_imu", "eval_final", "demo.json")
 
 
 def _demo(args: argparse.Namespace, out: Path, write_text_atomic: Any) -> int:
-    from kls_fusion.commands.evaluate import evaluate_files, prepare_reference, viewpoints_of
     from kls_fusion.config import load_config
+    from kls_fusion.evaluation.evaluate import evaluate_files, prepare_reference, viewpoints_of
     from kls_fusion.evaluation.step_comparison import compare_steps, format_comparison
     from kls_fusion.io.tum import read_tum
     from kls_fusion.pipeline.process import process

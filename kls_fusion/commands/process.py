@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
-    from kls_fusion.commands.evaluate import PreparedReference
+    from kls_fusion.evaluation.evaluate import PreparedReference
 
 
 def run(args: argparse.Namespace) -> int:
@@ -45,7 +45,7 @@ def run(args: argparse.Namespace) -> int:
         reference = truth / "reference.laz"
     evaluate = None
     if reference is not None:
-        from kls_fusion.commands.evaluate import evaluate_files, prepare_reference, viewpoints_of
+        from kls_fusion.evaluation.evaluate import evaluate_files, prepare_reference, viewpoints_of
         from kls_fusion.io.clouds import is_mesh_file
         from kls_fusion.io.tum import read_tum
 
@@ -90,7 +90,7 @@ def _compare_with_step3(final: dict[str, Any], trajectory: Path, truth: Path, cl
                         reference: PreparedReference, out: Path) -> tuple[dict[str, Any], list[dict[str, Any]]]:  # fmt: skip
     """The step-3 trajectory (and, when this run wrote it, the step-3 cloud) evaluated like the
     final ones, and the figure-by-figure ratios step 6 / step 3 (printed)."""
-    from kls_fusion.commands.evaluate import evaluate_files, evaluate_trajectory
+    from kls_fusion.evaluation.evaluate import evaluate_files, evaluate_trajectory
     from kls_fusion.evaluation.step_comparison import compare_steps, format_comparison
     from kls_fusion.io.output_folder import atomic_output
 

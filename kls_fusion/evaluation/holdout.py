@@ -61,7 +61,7 @@ def holdout_mask(keep: np.ndarray, weight: np.ndarray, t_ns: np.ndarray, every: 
 
 
 def apply_holdout(epochs: Any, every: int) -> tuple[Any, HeldOut]:
-    """A copy of ``epochs`` (:class:`~kls_fusion.estimation.preprocess.GnssEpochs`) with every
+    """A copy of ``epochs`` (:class:`~kls_fusion.estimation.inertial.preprocess.GnssEpochs`) with every
     ``every``-th used fix not kept, and the held-out set; the copy's report counts them
     (``held_out``)."""
     held = holdout_mask(epochs.keep, epochs.weight, epochs.t_ns, every)

@@ -159,7 +159,7 @@ def robust_loss_checks(step: str, residuals: Mapping[str, Any] | None, *,
     in ``huber`` (a Huber loss leaves residuals inside its threshold whole, so its count of
     downweighted ones counts outliers; a Cauchy loss downweights every residual).  The normalized
     residual RMS, convergence and priors are the step's own checks
-    (:mod:`kls_fusion.estimation.step_checks`)."""
+    (:mod:`kls_fusion.estimation.precision.step_checks`)."""
     out: list[Check] = []
     for group in tuple(huber):
         st = (residuals or {}).get(group)

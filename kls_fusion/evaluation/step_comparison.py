@@ -1,6 +1,6 @@
 """Step 6 against step 3 of the same run: each figure in both and their ratio (< 1: the planes helped).
 
-Works on the report dicts of :func:`kls_fusion.commands.evaluate.evaluate_files` (cloud and
+Works on the report dicts of :func:`kls_fusion.evaluation.evaluate.evaluate_files` (cloud and
 trajectory) or of a trajectory-only evaluation (``{"trajectory": summary}``); a figure enters
 when both reports carry it.
 """

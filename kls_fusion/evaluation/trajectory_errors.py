@@ -20,7 +20,7 @@ import numpy as np
 
 from kls_fusion.errors import DataError
 from kls_fusion.geometry import so3
-from msg_adapters.containers import PoseSamples
+from kls_fusion.types import PoseSamples
 
 
 @dataclass(frozen=True, eq=False)

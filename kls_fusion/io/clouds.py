@@ -28,7 +28,7 @@ LAS conventions used here
       this is the EPSG CRS as WKT1.  For the map ENU frame (the choice made here) it is a
       WKT2 projected CRS whose conversion is the EPSG "Geographic/topocentric conversions"
       method (9837) at the origin lat/lon/h on WGS 84: that is exactly the map frame of
-      :class:`kls_fusion.io.geodesy.LocalFrame` (topocentric ENU through ECEF), and PROJ
+      :class:`kls_fusion.geometry.local_frame.LocalFrame` (topocentric ENU through ECEF), and PROJ
       >= 6 can transform it (``pyproj.Transformer.from_crs('EPSG:4979', wkt)``).  Because
       WKT1-only readers cannot parse it, a second VLR (user id ``kls_fusion``, record 1)
       holds the same origin as JSON ``{"frame": "map_enu", "origin_lla": [lat, lon, h]}``.

@@ -29,8 +29,8 @@ import numpy as np
 
 from kls_fusion.config import Config, InputsConfig
 from kls_fusion.errors import DataError
+from kls_fusion.types import ImuSamples
 from msg_adapters.common import SkippedMessage, format_stamp
-from msg_adapters.containers import ImuSamples
 
 NS = 1_000_000_000
 FAULT_KINDS = ("backward", "clock_jump", "gap")

@@ -17,8 +17,8 @@ import numpy as np
 from kls_fusion.config import Config
 from kls_fusion.errors import BagError, DataError, MessageError
 from kls_fusion.io.bags import BagReader
+from kls_fusion.types import FrameAngles, GnssFixes, ImuSamples, Scan
 from msg_adapters.common import SkippedMessage, stamp_to_ns
-from msg_adapters.containers import FrameAngles, GnssFixes, ImuSamples, Scan
 
 IMU_TYPE = "sensor_msgs/msg/Imu"
 NAVSATFIX_TYPE = "sensor_msgs/msg/NavSatFix"

@@ -26,10 +26,10 @@ from pathlib import Path
 import numpy as np
 
 from kls_fusion.geometry import so3
-from kls_fusion.io.geodesy import LocalFrame
+from kls_fusion.geometry.local_frame import LocalFrame
 from kls_fusion.io.gps_time import unix_ns_to_gps_seconds, unix_ns_to_gps_week
 from kls_fusion.io.output_folder import atomic_output
-from msg_adapters.containers import PoseSamples
+from kls_fusion.types import PoseSamples
 
 _T_NED_ENU = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
 _T_FLU_FRD = np.diag([1.0, -1.0, -1.0])

@@ -7,7 +7,7 @@ import numpy as np
 
 from kls_fusion.errors import DataError
 from kls_fusion.io.output_folder import atomic_output
-from msg_adapters.containers import PoseSamples
+from kls_fusion.types import PoseSamples
 
 
 def write_tum(path: str | Path, poses: PoseSamples) -> None:

@@ -36,8 +36,9 @@ from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from kls_fusion.errors import DataError
+from kls_fusion.geometry.pose_interpolation import PoseInterpolator
 from kls_fusion.lidar.features import PlaneFeatures
-from kls_fusion.lidar.georeference import PoseInterpolator, ScannerMount, georeference_vectors
+from kls_fusion.lidar.georeference import ScannerMount, georeference_vectors
 
 if TYPE_CHECKING:
     from kls_fusion.config import LidarConfig

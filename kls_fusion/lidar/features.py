@@ -50,9 +50,10 @@ import numpy as np
 from scipy.special import erf
 
 from kls_fusion.errors import DataError
-from kls_fusion.lidar.georeference import PoseInterpolator, ScannerMount, georeference, vectors_to_scanner
+from kls_fusion.geometry.pose_interpolation import PoseInterpolator
+from kls_fusion.lidar.georeference import ScannerMount, georeference, vectors_to_scanner
 from kls_fusion.lidar.mount_sensitivity import mount_sensitivity
-from msg_adapters.containers import Container, Scan
+from kls_fusion.types import Container, Scan
 
 if TYPE_CHECKING:
     from kls_fusion.config import LidarConfig

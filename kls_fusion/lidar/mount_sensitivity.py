@@ -25,7 +25,7 @@ normal.  :func:`mount_sensitivity` returns the difference, rotated into the imu 
 
 and the plane constraints use ``y = M c_s + l + K_c dm`` and ``nu = M n_s + K_n dm`` with
 ``dm`` the departure from the extraction state
-(:func:`kls_fusion.estimation.plane_residuals.plane_residuals`).  At the extraction state
+(:func:`kls_fusion.estimation.residuals.plane_residuals.plane_residuals`).  At the extraction state
 the model is unchanged; its derivative is the swept fit's.
 
 The trajectory's own first-order motion over the sweep enters through a velocity change
@@ -36,7 +36,7 @@ the trajectory at t only, cannot produce.  K therefore has nine columns, ``dm = 
 the last three with ``A_i = (t_i - t) I`` and no rigid part.  A rotation of the trajectory,
 map-fixed over the sweep, turns each point about its own imu position: the rigid turn about
 the feature's plus the shear of ``dv = v x phi``; the plane constraints add it there
-(:mod:`kls_fusion.estimation.plane_residuals`).
+(:mod:`kls_fusion.estimation.residuals.plane_residuals`).
 
 K is a geometric property of the patch (its extent and the sweep of the head across it), so
 it is computed on at most ``max_points`` points per feature, evenly spaced in acquisition
@@ -49,7 +49,8 @@ from __future__ import annotations
 import numpy as np
 
 from kls_fusion.geometry import so3
-from kls_fusion.lidar.georeference import PoseInterpolator, ScannerMount
+from kls_fusion.geometry.pose_interpolation import PoseInterpolator
+from kls_fusion.lidar.georeference import ScannerMount
 
 
 def _group_mean(labels: np.ndarray, values: np.ndarray, counts: np.ndarray) -> np.ndarray:

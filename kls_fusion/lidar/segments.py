@@ -1,6 +1,6 @@
 """Segmentation of the point stream by acquisition time: one segment per half (or full) head rotation.
 
-The head angle comes from the encoder (:class:`~msg_adapters.containers.FrameAngles`).  The
+The head angle comes from the encoder (:class:`~kls_fusion.types.FrameAngles`).  The
 angle is unwrapped and its path length ``sum |d angle|`` accumulated: a segment ends when it
 reaches pi (``lidar.segment = "half"``) or 2 pi (``"full"``).  A reversal of the rotation
 direction also ends a segment (the next one starts a fresh sweep, so a segment never sees
@@ -21,7 +21,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from kls_fusion.errors import DataError
-from msg_adapters.containers import Container, FrameAngles, Scan
+from kls_fusion.types import Container, FrameAngles, Scan
 
 if TYPE_CHECKING:
     from kls_fusion.config import LidarConfig

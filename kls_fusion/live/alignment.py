@@ -36,7 +36,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from kls_fusion.estimation.alignment import wahba
+from kls_fusion.estimation.inertial.alignment import wahba
 from kls_fusion.geometry import so3
 
 

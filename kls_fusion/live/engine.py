@@ -124,13 +124,13 @@ import numpy as np
 from kls_fusion.config import Config
 from kls_fusion.errors import ConfigError
 from kls_fusion.geometry.earth import earth_rate_enu, gravity_enu
-from kls_fusion.io.geodesy import LocalFrame
+from kls_fusion.geometry.local_frame import LocalFrame
 from kls_fusion.live.alignment import AlignmentResult, align_with_imu_errors
 from kls_fusion.live.covariance import propagate_pose_cov
 from kls_fusion.live.factors import _bias, joint_prior_factor, scaled_imu_factor, velocity_constraint_factor
 from kls_fusion.live.gnss import FIXED, FLOAT, classify_fixes
 from kls_fusion.live.imu_timing import ReversalCalibrator, TimingEstimate
-from msg_adapters.containers import FrameAngles, GnssFixes, ImuSamples, PoseSamples
+from kls_fusion.types import FrameAngles, GnssFixes, ImuSamples, PoseSamples
 
 NS = 1_000_000_000
 

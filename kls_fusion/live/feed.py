@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 
 from kls_fusion.live.engine import KeyframeRecord, LiveEngine, LivePose
-from msg_adapters.containers import FrameAngles, GnssFixes, ImuSamples, PoseSamples
+from kls_fusion.types import FrameAngles, GnssFixes, ImuSamples, PoseSamples
 
 IMU, ENCODER, GNSS = 0, 1, 2
 

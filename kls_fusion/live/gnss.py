@@ -1,6 +1,6 @@
 """GNSS fix classification and weighting for the live engine.
 
-The rule is the batch estimators' one, :func:`kls_fusion.estimation.preprocess.classify_gnss`
+The rule is the batch estimators' one, :func:`kls_fusion.estimation.inertial.preprocess.classify_gnss`
 (NavSatStatus and covariance; see that module's docstring); here the covariance to use is
 returned with the float down-weighting applied (divided by ``gnss.float_weight``).
 """
@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 
 from kls_fusion.config import GnssConfig
-from kls_fusion.estimation.preprocess import (
+from kls_fusion.estimation.inertial.preprocess import (
     QUALITY_FIXED,
     QUALITY_FLOAT,
     QUALITY_NAMES,
@@ -17,7 +17,7 @@ from kls_fusion.estimation.preprocess import (
     QUALITY_SINGLE,
     classify_gnss,
 )
-from msg_adapters.containers import GnssFixes
+from kls_fusion.types import GnssFixes
 
 FIXED = QUALITY_FIXED
 FLOAT = QUALITY_FLOAT

@@ -177,8 +177,8 @@ class FusionNode:
                 self._path.append((pose.t_ns, pose.p.copy(), pose.q.copy()))
 
     def publish_path(self) -> None:
+        from kls_fusion.types import PoseSamples
         from msg_adapters.builders import path_msg
-        from msg_adapters.containers import PoseSamples
 
         if not self._path:
             return

@@ -83,7 +83,7 @@ def _stderr(text: str) -> None:
 
 
 def lm_printer(run: Run, step: str) -> Callable[[dict[str, Any]], None]:
-    """A callback for :func:`kls_fusion.estimation.lm.solve` logging one line per iteration."""
+    """A callback for :func:`kls_fusion.estimation.solver.lm.solve` logging one line per iteration."""
     last: list[float] = []
 
     def show(h: dict[str, Any]) -> None:
@@ -160,7 +160,7 @@ def mark_memory(run: Run, step: str) -> None:
 
 def load_inputs(run: Run) -> None:
     """Step 1: sensor data from the bag, cleaned (rules in estimation.preprocess)."""
-    from kls_fusion.estimation.preprocess import choose_origin, prepare_gnss, prepare_imu
+    from kls_fusion.estimation.inertial.preprocess import choose_origin, prepare_gnss, prepare_imu
     from kls_fusion.io.sensor_data import load_sensor_data
 
     t0 = time.perf_counter()
@@ -215,7 +215,7 @@ def apply_gnss_holdout(run: Run) -> None:
 
 
 def step_kalman(run: Run) -> Any:
-    from kls_fusion.estimation.kalman import kalman_initialise
+    from kls_fusion.estimation.inertial.kalman import kalman_initialise
     from kls_fusion.io.tum import write_tum
 
     def compute() -> Any:
@@ -231,7 +231,7 @@ def step_kalman(run: Run) -> Any:
 
 
 def step_gnss_imu(run: Run, kf: Any) -> Any:
-    from kls_fusion.estimation.gnss_imu import adjust_gnss_imu
+    from kls_fusion.estimation.steps.gnss_imu import adjust_gnss_imu
 
     def compute() -> Any:
         return adjust_gnss_imu(run.imu, run.epochs, run.cfg, run.frame, kf, lm_printer(run, "gnss_imu"))
@@ -247,7 +247,7 @@ def step_gnss_imu(run: Run, kf: Any) -> Any:
 
 def pose_grid(run: Run, res: Any) -> Any:
     """A PoseInterpolator over ``res`` sampled at lidar.trajectory_sample_hz (step 4's dense grid)."""
-    from kls_fusion.lidar.georeference import PoseInterpolator
+    from kls_fusion.geometry.pose_interpolation import PoseInterpolator
 
     t0, t1 = res.time_range_ns()
     step = int(round(1e9 / _rate(run.cfg.lidar.trajectory_sample_hz, "lidar.trajectory_sample_hz")))
@@ -334,7 +334,7 @@ def _segment_features(context: Any, item: tuple[int, Any]) -> tuple[int, Any]:
 
 def step_joint(run: Run, traj_res: Any, features: Any, name: str = "joint") -> Any:
     """Step 6: GNSS, IMU and plane constraints in one adjustment (from step 3 or a previous step 6)."""
-    from kls_fusion.estimation.joint import adjust_joint
+    from kls_fusion.estimation.steps.joint import adjust_joint
 
     def compute() -> Any:
         return adjust_joint(run.imu, run.epochs, features, run.cfg, run.frame, traj_res,

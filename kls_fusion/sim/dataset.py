@@ -540,7 +540,7 @@ def _imu_chunk(run: SimRun, lo_ns: int, hi_ns: int, chunk: int) -> tuple[np.ndar
 def imu_samples(run: SimRun, t0: float, t1: float) -> Any:
     """The IMU messages' content with stamps in [t0, t1) s (relative): ImuSamples with
     absolute stamps, bit-identical to what :func:`simulate` writes into the bag."""
-    from msg_adapters.containers import ImuSamples
+    from kls_fusion.types import ImuSamples
 
     chunk_ns = int(round(run.settings.chunk_s * 1e9))
     lo_ns, hi_ns = int(round(t0 * 1e9)), int(round(t1 * 1e9))
@@ -560,9 +560,9 @@ def simulate(settings: SimSettings, out_dir: str | Path, *, scene: Scene | None 
     optional callable(fraction) called after each chunk.  Raises DataError if
     ``out_dir/bag`` exists.
     """
+    from kls_fusion.geometry.local_frame import LocalFrame
     from kls_fusion.io.bags import BagWriter
-    from kls_fusion.io.geodesy import LocalFrame
-    from msg_adapters.containers import FrameAngles, GnssFixes, ImuSamples, Scan
+    from kls_fusion.types import FrameAngles, GnssFixes, ImuSamples, Scan
     from msg_adapters.imu import imu_to_msgs
     from msg_adapters.joint_state import frame_angles_to_msgs
     from msg_adapters.navsatfix import gnss_to_msgs
@@ -744,7 +744,7 @@ def write_config(run: SimRun, path: Path) -> None:
 
 
 def _pose_samples(t_ns_rel: np.ndarray, start: int, p: np.ndarray, R: np.ndarray) -> Any:
-    from msg_adapters.containers import PoseSamples
+    from kls_fusion.types import PoseSamples
 
     return PoseSamples(t_ns=t_ns_rel + start, p=p, q=matrix_to_quat(R))
 

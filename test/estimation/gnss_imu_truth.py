@@ -12,11 +12,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from kls_fusion.estimation.preprocess import GnssEpochs
+from kls_fusion.estimation.inertial.preprocess import GnssEpochs
 from kls_fusion.geometry import so3
 from kls_fusion.geometry.earth import earth_rate_enu, gravity_enu
-from kls_fusion.io.geodesy import LocalFrame
-from msg_adapters.containers import ImuSamples, PoseSamples
+from kls_fusion.geometry.local_frame import LocalFrame
+from kls_fusion.types import ImuSamples, PoseSamples
 
 ORIGIN = np.array([48.1, 11.6, 520.0])
 EX, EY, EZ = np.eye(3)

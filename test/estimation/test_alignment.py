@@ -9,8 +9,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from test_kalman_synth import SynthSettings, attitude_errors, make_dataset
 
-from kls_fusion.estimation import alignment as al
-from kls_fusion.estimation.kalman import KalmanWarning, kalman_initialise
+from kls_fusion.estimation.inertial import alignment as al
+from kls_fusion.estimation.inertial.kalman import KalmanWarning, kalman_initialise
 from kls_fusion.geometry import so3
 from kls_fusion.geometry.earth import gravity_enu
 

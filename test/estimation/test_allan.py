@@ -8,13 +8,13 @@ import numpy as np
 import pytest
 
 from kls_fusion.errors import DataError
-from kls_fusion.estimation.allan import (
+from kls_fusion.estimation.calibration.allan import (
     B_FACTOR,
     allan_deviation,
     analyze_imu_noise,
     fit_noise_model,
 )
-from msg_adapters.containers import ImuSamples
+from kls_fusion.types import ImuSamples
 
 RATE = 100.0
 T0 = 1_700_000_000_000_000_000

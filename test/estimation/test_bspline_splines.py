@@ -8,15 +8,15 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from kls_fusion.errors import EstimationError
-from kls_fusion.estimation.bspline import (
+from kls_fusion.estimation.residuals.numdiff import numerical_jacobian, so3_local, so3_retract
+from kls_fusion.estimation.spline.bspline import (
     KnotGrid,
     RdSpline,
     basis_matrix,
     basis_weights,
     cumulative_basis_matrix,
 )
-from kls_fusion.estimation.numdiff import numerical_jacobian, so3_local, so3_retract
-from kls_fusion.estimation.so3_spline import So3Spline, fit_control_rotations
+from kls_fusion.estimation.spline.so3_spline import So3Spline, fit_control_rotations
 from kls_fusion.geometry import so3
 
 M4 = np.array([[1, 4, 1, 0], [-3, 0, 3, 0], [3, -6, 3, 0], [-1, 3, -3, 1]]) / 6.0

@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 from test_imu_gnss_residual_jacobians import _check_block, _params, _times  # noqa: E402  (same folder)
 
-from kls_fusion.estimation.gnss_bias import GNSS_BIAS, GaussMarkovPrior, GnssBiasModel, gnss_bias_model
-from kls_fusion.estimation.gnss_residuals import GnssResidual, whitening
-from kls_fusion.estimation.problem import ParameterBlock
+from kls_fusion.estimation.residuals.gnss_bias import GNSS_BIAS, GaussMarkovPrior, GnssBiasModel, gnss_bias_model
+from kls_fusion.estimation.residuals.gnss_residuals import GnssResidual, whitening
+from kls_fusion.estimation.solver.problem import ParameterBlock
 
 
 def _bias_params(model_b: GnssBiasModel, params: dict, seed: int) -> dict:
@@ -75,8 +75,8 @@ def test_problem_splits_only_the_fixed_epochs_and_adds_the_process() -> None:
     from gnss_imu_truth import make_dataset, perturbed_init
 
     from kls_fusion.config import Config, replace
-    from kls_fusion.estimation.gnss_imu import build_gnss_imu_problem
-    from kls_fusion.estimation.preprocess import QUALITY_FIXED, QUALITY_FLOAT
+    from kls_fusion.estimation.inertial.preprocess import QUALITY_FIXED, QUALITY_FLOAT
+    from kls_fusion.estimation.steps.gnss_imu import build_gnss_imu_problem
 
     ds = make_dataset(4.0, 200.0, 7.0, seed=1)
     quality = np.full(len(ds.epochs), QUALITY_FIXED, dtype=np.asarray(ds.epochs.quality).dtype)

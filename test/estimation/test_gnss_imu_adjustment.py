@@ -16,7 +16,7 @@ from gnss_imu_truth import make_dataset, perturbed_init  # noqa: E402
 
 from kls_fusion.config import Config, replace  # noqa: E402
 from kls_fusion.errors import DataError  # noqa: E402
-from kls_fusion.estimation.gnss_imu import adjust_gnss_imu  # noqa: E402
+from kls_fusion.estimation.steps.gnss_imu import adjust_gnss_imu  # noqa: E402
 from kls_fusion.geometry import so3  # noqa: E402
 
 
@@ -145,10 +145,10 @@ def test_motion_priors_make_the_problem_regular() -> None:
 def test_initial_fit_reproduces_quadratic_motion_and_constant_rotation_rate() -> None:
     """The least-squares fit of the control points to sampled poses is exact for motion the
     splines represent exactly (quadratic position: zero jerk; constant body rate)."""
-    from kls_fusion.estimation.bias_model import bias_grid
-    from kls_fusion.estimation.bspline import fit_grid
-    from kls_fusion.estimation.gnss_imu import fit_position_control, fit_rotation_control
-    from kls_fusion.estimation.trajectory import TrajectoryModel
+    from kls_fusion.estimation.spline.bias_model import bias_grid
+    from kls_fusion.estimation.spline.bspline import fit_grid
+    from kls_fusion.estimation.spline.trajectory import TrajectoryModel
+    from kls_fusion.estimation.steps.gnss_imu import fit_position_control, fit_rotation_control
 
     t = np.arange(0.0, 2.0, 0.0025)
     grid = fit_grid(t[0], t[-1], 0.0025, margin_segments=2)
@@ -156,14 +156,14 @@ def test_initial_fit_reproduces_quadratic_motion_and_constant_rotation_rate() ->
     p = np.stack([3.0 * t, 1.0 - 0.5 * t**2, 0.1 * t + 0.2 * t**2], axis=1)
     v = np.stack([np.full_like(t, 3.0), -t, 0.1 + 0.4 * t], axis=1)
     ctrl = fit_position_control(model, t, p, v, 100.0)
-    from kls_fusion.estimation.bspline import RdSpline
+    from kls_fusion.estimation.spline.bspline import RdSpline
     spl = RdSpline(grid, ctrl, 4)
     assert np.abs(spl.evaluate(t) - p).max() < 1e-9
     assert np.abs(spl.evaluate(t, 2) - [0.0, -1.0, 0.4]).max() < 1e-5
     w = np.array([0.3, -2.6, 0.1])
     R = so3.exp(np.outer(t, w))
     ctrlR = fit_rotation_control(model, t, R, 10.0)
-    from kls_fusion.estimation.so3_spline import So3Spline
+    from kls_fusion.estimation.spline.so3_spline import So3Spline
     ev = So3Spline(grid, ctrlR, 3).evaluate(t)
     assert np.abs(so3.log(np.swapaxes(R, 1, 2) @ ev.R)).max() < 1e-9
     assert np.abs(ev.omega - w).max() < 1e-6

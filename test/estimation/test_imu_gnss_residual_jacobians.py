@@ -5,14 +5,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from kls_fusion.estimation.bias_model import bias_grid, random_walk_prior, turn_on_prior
-from kls_fusion.estimation.bspline import KnotGrid
-from kls_fusion.estimation.gnss_residuals import GnssResidual, whitening
-from kls_fusion.estimation.imu_residuals import ImuResidual
-from kls_fusion.estimation.motion_prior import AngularAccelerationPrior, JerkPrior
-from kls_fusion.estimation.numdiff import numerical_jacobian
-from kls_fusion.estimation.problem import ParameterBlock, PriorResidual, Problem, RobustLoss
-from kls_fusion.estimation.trajectory import (
+from kls_fusion.estimation.residuals.gnss_residuals import GnssResidual, whitening
+from kls_fusion.estimation.residuals.imu_residuals import ImuResidual
+from kls_fusion.estimation.residuals.numdiff import numerical_jacobian
+from kls_fusion.estimation.solver.problem import ParameterBlock, PriorResidual, Problem, RobustLoss
+from kls_fusion.estimation.spline.bias_model import bias_grid, random_walk_prior, turn_on_prior
+from kls_fusion.estimation.spline.bspline import KnotGrid
+from kls_fusion.estimation.spline.motion_prior import AngularAccelerationPrior, JerkPrior
+from kls_fusion.estimation.spline.trajectory import (
     ACCEL_BIAS,
     ACCEL_SCALE,
     GYRO_BIAS,

@@ -19,8 +19,8 @@ import pytest
 from gnss_imu_truth import Dataset, make_dataset, perturbed_init
 
 from kls_fusion.config import Config, replace
-from kls_fusion.estimation.gnss_imu import GnssImuResult, adjust_gnss_imu
-from kls_fusion.estimation.joint import JointResult, JointWarning, adjust_joint
+from kls_fusion.estimation.steps.gnss_imu import GnssImuResult, adjust_gnss_imu
+from kls_fusion.estimation.steps.joint import JointResult, JointWarning, adjust_joint
 from kls_fusion.geometry import so3
 from kls_fusion.lidar.features import PlaneFeatures, footprint_sigma
 

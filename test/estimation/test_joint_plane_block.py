@@ -6,13 +6,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from kls_fusion.estimation.bias_model import bias_grid
-from kls_fusion.estimation.bspline import KnotGrid
-from kls_fusion.estimation.numdiff import numerical_jacobian
-from kls_fusion.estimation.plane_block import BORESIGHT, L_SCANNER, PLANES, PlaneBlock, RotationPrior
-from kls_fusion.estimation.plane_residuals import PlaneRows
-from kls_fusion.estimation.problem import ParameterBlock, Problem
-from kls_fusion.estimation.trajectory import IMU_DELAY, POSITION, POSITION_ORDER, ROTATION, ROTATION_ORDER, TrajectoryModel
+from kls_fusion.estimation.residuals.numdiff import numerical_jacobian
+from kls_fusion.estimation.residuals.plane_block import BORESIGHT, L_SCANNER, PLANES, PlaneBlock, RotationPrior
+from kls_fusion.estimation.residuals.plane_residuals import PlaneRows
+from kls_fusion.estimation.solver.problem import ParameterBlock, Problem
+from kls_fusion.estimation.spline.bias_model import bias_grid
+from kls_fusion.estimation.spline.bspline import KnotGrid
+from kls_fusion.estimation.spline.trajectory import IMU_DELAY, POSITION, POSITION_ORDER, ROTATION, ROTATION_ORDER, TrajectoryModel
 from kls_fusion.geometry import so3
 from kls_fusion.lidar.correspondences import in_plane_axes
 
@@ -204,7 +204,7 @@ def test_plane_block_zero_on_consistent_features() -> None:
     block = PlaneBlock(model, rows, np.broadcast_to(np.eye(3), (30, 3, 3)).copy(), None)
     rot, _, _, (p,) = block.trajectory(params)
     M, lever = PlaneBlock.mount(params)
-    from kls_fusion.estimation.plane_residuals import object_plane
+    from kls_fusion.estimation.residuals.plane_residuals import object_plane
 
     c, n, _, _ = object_plane(params[PLANES].value[rows.plane], rows.c0, rows.n0, rows.k1_0, rows.k2_0)
     # a point on the plane, seen from the scanner: c_s = M^T (R^T (x - p) - l), n_s = M^T R^T n
@@ -232,7 +232,7 @@ def test_rotation_prior_jacobian() -> None:
 def test_tile_planes_cuts_a_curved_surface_into_planar_pieces() -> None:
     """A 60 m 'road' bent like the simulator's terrain (sag 5 cm) grouped into one object
     plane is cut into cubes of lidar.plane_max_extent; each piece is planar to < 1 mm."""
-    from kls_fusion.estimation.joint import tile_planes
+    from kls_fusion.estimation.steps.joint import tile_planes
     from kls_fusion.lidar.correspondences import ObjectPlanes, PlaneAssociation
     from kls_fusion.lidar.features import PlaneFeatures
 

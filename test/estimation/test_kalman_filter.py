@@ -11,10 +11,10 @@ import pytest
 from test_kalman_synth import SynthSettings, attitude_errors, make_dataset
 
 from kls_fusion.errors import DataError
-from kls_fusion.estimation.kalman import KalmanWarning, kalman_initialise
-from kls_fusion.estimation.preprocess import GnssEpochs
+from kls_fusion.estimation.inertial.kalman import KalmanWarning, kalman_initialise
+from kls_fusion.estimation.inertial.preprocess import GnssEpochs
 from kls_fusion.geometry import so3
-from msg_adapters.containers import ImuSamples
+from kls_fusion.types import ImuSamples
 
 
 def _errors(d, res):

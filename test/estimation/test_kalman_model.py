@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 from test_kalman_synth import ORIGIN, SynthSettings, make_dataset
 
-from kls_fusion.estimation import kalman as kf
-from kls_fusion.estimation.numdiff import numerical_jacobian
-from kls_fusion.estimation.strapdown import correct_imu, propagate
+from kls_fusion.estimation.inertial import kalman as kf
+from kls_fusion.estimation.inertial.strapdown import correct_imu, propagate
+from kls_fusion.estimation.residuals.numdiff import numerical_jacobian
 from kls_fusion.geometry import so3
 
 FIELDS = ("p", "v", "R", "bg", "ba", "sg", "sa", "lg")

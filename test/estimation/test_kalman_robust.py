@@ -17,9 +17,9 @@ from hypothesis import strategies as hst
 from test_kalman_synth import SynthSettings, make_dataset
 
 from kls_fusion.config import replace
-from kls_fusion.estimation.kalman import KalmanWarning, kalman_initialise, robust_weight
-from kls_fusion.estimation.preprocess import GnssEpochs
-from msg_adapters.containers import ImuSamples
+from kls_fusion.estimation.inertial.kalman import KalmanWarning, kalman_initialise, robust_weight
+from kls_fusion.estimation.inertial.preprocess import GnssEpochs
+from kls_fusion.types import ImuSamples
 
 GNSS_SIGMA = 0.07
 DURATION = 120.0
@@ -163,7 +163,7 @@ def test_robust_weight_properties(nis, gate):
 @given(hst.lists(hst.tuples(hst.floats(0.0, 1e9), hst.floats(0.0, 3.0), hst.floats(-5.0, 5.0)), min_size=1,
                  max_size=80))
 def test_adaptive_factors_stay_within_their_bounds(epochs):
-    from kls_fusion.estimation.kalman import Q_MAX, R_MAX, R_MIN, _Adaptive
+    from kls_fusion.estimation.inertial.kalman import Q_MAX, R_MAX, R_MIN, _Adaptive
 
     ad = _Adaptive(1)
     for nis, b, white in epochs:
@@ -174,7 +174,7 @@ def test_adaptive_factors_stay_within_their_bounds(epochs):
 
 def test_adaptive_process_noise_follows_correlated_excess_and_returns():
     """Blocks of NIS 10 with strongly correlated innovations raise q; consistent ones bring it down."""
-    from kls_fusion.estimation.kalman import _Adaptive
+    from kls_fusion.estimation.inertial.kalman import _Adaptive
 
     ad = _Adaptive(1)
     white = np.ones((1, 3)) * np.sqrt(10.0 / 3.0)  # NIS 10, lag-1 correlation 1

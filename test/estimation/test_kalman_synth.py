@@ -16,11 +16,11 @@ import numpy as np
 import pytest
 
 from kls_fusion.config import Config, replace
-from kls_fusion.estimation.preprocess import QUALITY_FIXED, GnssEpochs
+from kls_fusion.estimation.inertial.preprocess import QUALITY_FIXED, GnssEpochs
 from kls_fusion.geometry import so3
 from kls_fusion.geometry.earth import angular_rate, earth_rate_enu, gravity_enu, specific_force
-from kls_fusion.io.geodesy import LocalFrame
-from msg_adapters.containers import FrameAngles, ImuSamples
+from kls_fusion.geometry.local_frame import LocalFrame
+from kls_fusion.types import FrameAngles, ImuSamples
 
 T0_NS = 1_700_000_000 * 10**9
 ORIGIN = (48.2082, 16.3738, 180.0)

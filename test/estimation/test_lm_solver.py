@@ -5,11 +5,10 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 
-from kls_fusion.estimation import covariance as cov_mod
-from kls_fusion.estimation import lm
-from kls_fusion.estimation.bspline import KnotGrid
-from kls_fusion.estimation.numdiff import numerical_jacobian, so3_local, so3_retract
-from kls_fusion.estimation.problem import (
+from kls_fusion.estimation.residuals.numdiff import numerical_jacobian, so3_local, so3_retract
+from kls_fusion.estimation.solver import covariance as cov_mod
+from kls_fusion.estimation.solver import lm
+from kls_fusion.estimation.solver.problem import (
     JacobianBlock,
     Linearization,
     ParameterBlock,
@@ -17,9 +16,10 @@ from kls_fusion.estimation.problem import (
     Problem,
     RobustLoss,
 )
-from kls_fusion.estimation.so3_spline import So3Spline
-from kls_fusion.estimation.sparse_solver import HAVE_CHOLMOD, SpdFactorizer
-from kls_fusion.estimation.trajectory import ROTATION, TrajectoryModel, spline_columns
+from kls_fusion.estimation.solver.sparse_solver import HAVE_CHOLMOD, SpdFactorizer
+from kls_fusion.estimation.spline.bspline import KnotGrid
+from kls_fusion.estimation.spline.so3_spline import So3Spline
+from kls_fusion.estimation.spline.trajectory import ROTATION, TrajectoryModel, spline_columns
 from kls_fusion.geometry import so3
 
 BACKENDS = ["superlu"] + (["cholmod"] if HAVE_CHOLMOD else [])

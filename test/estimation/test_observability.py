@@ -15,10 +15,10 @@ sys.path.insert(0, str(Path(__file__).parent))
 from gnss_imu_truth import make_dataset, perturbed_init  # noqa: E402
 
 from kls_fusion.config import Config, replace  # noqa: E402
-from kls_fusion.estimation import covariance as cov_mod  # noqa: E402
-from kls_fusion.estimation import step_checks  # noqa: E402
-from kls_fusion.estimation.gnss_imu import adjust_gnss_imu  # noqa: E402
-from kls_fusion.estimation.observability import CalibrationPrior, HeldPosterior, screen  # noqa: E402
+from kls_fusion.estimation.precision import step_checks  # noqa: E402
+from kls_fusion.estimation.precision.observability import CalibrationPrior, HeldPosterior, screen  # noqa: E402
+from kls_fusion.estimation.solver import covariance as cov_mod  # noqa: E402
+from kls_fusion.estimation.steps.gnss_imu import adjust_gnss_imu  # noqa: E402
 from kls_fusion.evaluation.quality import Check  # noqa: E402
 
 
@@ -167,7 +167,7 @@ def test_report_has_checks_for_every_estimated_component() -> None:
 def _vce_run(ds, k_imu: float, k_gnss: float, on: bool = True, knots: float = 0.01):
     """Step 3 with the IMU noise densities and the GNSS sigmas configured k times the truth (knots
     every 4 IMU samples: the IMU rows keep redundancy, see variance_components)."""
-    from kls_fusion.estimation.preprocess import GnssEpochs
+    from kls_fusion.estimation.inertial.preprocess import GnssEpochs
 
     e = ds.epochs
     epochs = GnssEpochs(e.t_ns, e.enu, e.cov * k_gnss**2, e.quality, e.weight, e.keep)

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from kls_fusion.errors import ConfigError, DataError, EstimationError
-from kls_fusion.estimation.numdiff import numerical_jacobian, so3_retract
-from kls_fusion.estimation.plane_residuals import (
+from kls_fusion.estimation.residuals.numdiff import numerical_jacobian, so3_retract
+from kls_fusion.estimation.residuals.plane_residuals import (
     PlaneRows,
     evaluate_plane_rows,
     object_plane,

@@ -15,8 +15,8 @@ from gnss_imu_truth import make_dataset, perturbed_init  # noqa: E402
 
 from kls_fusion.config import Config, replace  # noqa: E402
 from kls_fusion.errors import EstimationError  # noqa: E402
-from kls_fusion.estimation import covariance as cov_mod  # noqa: E402
-from kls_fusion.estimation.gnss_imu import build_gnss_imu_problem, solve_gnss_imu, trajectory_poses  # noqa: E402
+from kls_fusion.estimation.solver import covariance as cov_mod  # noqa: E402
+from kls_fusion.estimation.steps.gnss_imu import build_gnss_imu_problem, solve_gnss_imu, trajectory_poses  # noqa: E402
 from kls_fusion.geometry import so3  # noqa: E402
 
 
@@ -136,7 +136,7 @@ def test_pose_sigma_in_report_and_off_switch(solved) -> None:
 
 
 def test_sigma_grid_ends_exactly_on_the_range() -> None:
-    from kls_fusion.estimation.pose_sigma import sigma_times_ns
+    from kls_fusion.estimation.precision.pose_sigma import sigma_times_ns
 
     lo, hi = 1_718_179_200_097_985_944, 1_718_179_608_522_985_943  # float64 cannot hold these
     t = sigma_times_ns(lo, hi, 2.0)
@@ -149,8 +149,8 @@ def test_coarse_basis_keeps_the_soft_directions_a_ridge_would_pin() -> None:
     # (as the full-length runs need) makes them 10-100x too sure; the coarse basis restores them.
     import warnings
 
-    from kls_fusion.estimation import lm
-    from kls_fusion.estimation.coarse_space import coarse_space
+    from kls_fusion.estimation.solver import lm
+    from kls_fusion.estimation.solver.coarse_space import coarse_space
 
     ds = make_dataset(12.0, 200.0, 7.0, seed=2)
     cfg = replace(Config(), gnss={"correlated_fraction": 0.7}, solver={"pose_sigma_samples": 0})

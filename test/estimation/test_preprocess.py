@@ -1,4 +1,4 @@
-"""Rules of kls_fusion.estimation.preprocess on inputs with known defects."""
+"""Rules of kls_fusion.estimation.inertial.preprocess on inputs with known defects."""
 from __future__ import annotations
 
 import numpy as np
@@ -6,8 +6,8 @@ import pytest
 
 from kls_fusion.config import Config, replace
 from kls_fusion.errors import DataError
-from kls_fusion.estimation import preprocess as pp
-from msg_adapters.containers import GnssFixes, ImuSamples
+from kls_fusion.estimation.inertial import preprocess as pp
+from kls_fusion.types import GnssFixes, ImuSamples
 
 
 def _imu(n: int = 400) -> ImuSamples:

@@ -18,10 +18,10 @@ import pytest
 from scipy.signal import lfilter
 
 from kls_fusion.errors import DataError
-from kls_fusion.estimation import rotation_calibration as rc
-from kls_fusion.estimation.numdiff import numerical_jacobian
+from kls_fusion.estimation.calibration import rotation_calibration as rc
+from kls_fusion.estimation.residuals.numdiff import numerical_jacobian
 from kls_fusion.geometry import so3
-from msg_adapters.containers import FrameAngles, GnssFixes, ImuSamples
+from kls_fusion.types import FrameAngles, GnssFixes, ImuSamples
 
 W_E = 7.292115e-5
 T0 = 1_700_000_000_000_000_000
@@ -285,7 +285,7 @@ def test_z_model_jacobian_matches_central_differences(moving: bool) -> None:
 
 def test_core_imports_no_rclpy() -> None:
     code = ("import sys; sys.modules['rclpy'] = None; "
-            "import kls_fusion.estimation.rotation_calibration, kls_fusion.estimation.allan; print('ok')")
+            "import kls_fusion.estimation.calibration.rotation_calibration, kls_fusion.estimation.calibration.allan; print('ok')")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=Path(__file__).parents[2])
     assert out.returncode == 0, out.stderr
     assert "rclpy" not in out.stderr

@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 
-from kls_fusion.estimation.trajectory import StickyWindows, spline_columns
+from kls_fusion.estimation.spline.trajectory import StickyWindows, spline_columns
 
 
 def _dense(cols: np.ndarray, vals: np.ndarray, n_cols: int) -> np.ndarray:

@@ -12,7 +12,7 @@ from kls_fusion.evaluation.mesh_distance import sample_mesh_surface
 from kls_fusion.evaluation.plots import distance_colors
 from kls_fusion.io.clouds import CloudCRS, read_cloud, write_cloud
 from kls_fusion.io.tum import write_tum
-from msg_adapters.containers import PoseSamples
+from kls_fusion.types import PoseSamples
 
 ORIGIN = (48.1, 11.5, 520.0)
 E0 = np.array([0.0, 0.0, 0.0])
@@ -103,7 +103,7 @@ def test_evaluate_against_reference_cloud(data: Path, tmp_path: Path, capsys: py
 
 
 def test_a_simulator_gnss_truth_beside_the_truth_adds_the_errors_about_its_datum(data: Path, tmp_path: Path) -> None:
-    from kls_fusion.commands.evaluate import evaluate_files
+    from kls_fusion.evaluation.evaluate import evaluate_files
 
     truth_dir = tmp_path / "truth"
     truth_dir.mkdir()
@@ -140,7 +140,7 @@ def test_evaluate_against_mesh_reports_true_surface_distances(data: Path, tmp_pa
 
 
 def test_reference_cloud_plus_truth_mesh(data: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    from kls_fusion.commands.evaluate import evaluate_files
+    from kls_fusion.evaluation.evaluate import evaluate_files
 
     rep = evaluate_files(data / "cloud.laz", data / "ref.laz", mesh=data / "scene.ply")
     assert rep["inputs"]["reference_kind"] == "cloud" and rep["inputs"]["mesh"].endswith("scene.ply")
@@ -154,8 +154,8 @@ def test_reference_cloud_plus_truth_mesh(data: Path, capsys: pytest.CaptureFixtu
 @pytest.mark.parametrize("reference", ["ref.laz", "scene.ply"])
 def test_a_prepared_reference_evaluates_a_second_cloud_like_a_fresh_read(data: Path, tmp_path: Path,
                                                                          reference: str) -> None:  # fmt: skip
-    from kls_fusion.commands.evaluate import evaluate_files, prepare_reference
     from kls_fusion.errors import ConfigError, DataError
+    from kls_fusion.evaluation.evaluate import evaluate_files, prepare_reference
 
     mesh = data / "scene.ply" if reference == "ref.laz" else None
     ev = read_cloud(data / "cloud.laz").xyz

@@ -8,7 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from kls_fusion.errors import ConfigError
-from kls_fusion.estimation.preprocess import GnssEpochs
+from kls_fusion.estimation.inertial.preprocess import GnssEpochs
 from kls_fusion.evaluation import holdout as h
 from kls_fusion.evaluation.quality import FAIL, PASS, WARN
 

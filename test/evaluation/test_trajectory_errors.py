@@ -15,7 +15,7 @@ from kls_fusion.evaluation.trajectory_errors import (
 )
 from kls_fusion.geometry import so3
 from kls_fusion.io.tum import read_tum, write_tum
-from msg_adapters.containers import PoseSamples
+from kls_fusion.types import PoseSamples
 
 T0 = 1_718_000_000_000_000_000
 

@@ -7,7 +7,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from kls_fusion.estimation.numdiff import numerical_jacobian, so3_local
+from kls_fusion.estimation.residuals.numdiff import numerical_jacobian, so3_local
 from kls_fusion.geometry import so3
 
 finite = st.floats(-1.0, 1.0, allow_nan=False)

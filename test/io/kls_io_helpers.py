@@ -10,7 +10,7 @@ import numpy as np
 from rosbags.typesys import Stores, get_typestore
 
 from kls_fusion.io.bags import write_bag
-from msg_adapters.containers import FrameAngles, GnssFixes, ImuSamples, Scan
+from kls_fusion.types import FrameAngles, GnssFixes, ImuSamples, Scan
 from msg_adapters.imu import imu_to_msgs
 from msg_adapters.joint_state import frame_angles_to_msgs
 from msg_adapters.navsatfix import gnss_to_msgs

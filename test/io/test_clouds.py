@@ -74,7 +74,7 @@ def test_enu_wkt_is_the_map_frame() -> None:
     """The WKT2 topocentric CRS transforms geodetic coordinates exactly like LocalFrame."""
     from pyproj import CRS, Transformer
 
-    from kls_fusion.io.geodesy import LocalFrame
+    from kls_fusion.geometry.local_frame import LocalFrame
 
     frame = LocalFrame(list(ORIGIN))
     rng = np.random.default_rng(3)

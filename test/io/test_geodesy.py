@@ -6,7 +6,7 @@ import pytest
 from scipy.integrate import quad
 
 from kls_fusion.errors import ConfigError
-from kls_fusion.io.geodesy import LocalFrame
+from kls_fusion.geometry.local_frame import LocalFrame
 
 A = 6378137.0
 F_WGS84 = 1 / 298.257223563

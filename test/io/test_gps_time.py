@@ -51,10 +51,10 @@ def test_adjusted_gps_round_trip(t_s: int, frac_ns: int) -> None:
 
 def test_csv_sbet_and_las_share_the_gps_time_before_2017(tmp_path: Path) -> None:
     from kls_fusion.geometry import so3
+    from kls_fusion.geometry.local_frame import LocalFrame
     from kls_fusion.io.clouds import CloudCRS, read_cloud, write_cloud
-    from kls_fusion.io.geodesy import LocalFrame
     from kls_fusion.io.trajectory_formats import read_sbet, write_geodetic_csv, write_sbet
-    from msg_adapters.containers import PoseSamples
+    from kls_fusion.types import PoseSamples
 
     t = (1_401_624_000 + np.arange(5)) * NS  # 2014: 16 leap seconds
     poses = PoseSamples(t.astype(np.int64), np.zeros((5, 3)), np.tile(so3.rotvec_to_quat(np.zeros(3)), (5, 1)))

@@ -12,8 +12,8 @@ from kls_fusion.cli import main
 from kls_fusion.config import Config, dump_config, replace
 from kls_fusion.io.baginfo import bag_info
 from kls_fusion.io.bags import write_bag
+from kls_fusion.types import ImuSamples
 from msg_adapters.builders import tf_message
-from msg_adapters.containers import ImuSamples
 from msg_adapters.imu import imu_to_msgs
 
 
@@ -174,7 +174,7 @@ def test_an_index_that_describes_other_data_is_flagged(tmp_path: Path, truth) ->
     rewrites the bag so that its index matches its messages."""
     import shutil
 
-    from kls_fusion.commands.repair import repair_bag
+    from kls_fusion.io.repair import repair_bag
 
     full = write_truth(tmp_path / "full", truth)
     short = write_truth(tmp_path / "short" / "full", sensor_truth(seconds=0.5, points=30))

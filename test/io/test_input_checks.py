@@ -160,11 +160,11 @@ def test_the_streaming_imu_rule_gives_what_process_uses(tmp_path: Path) -> None:
     """clean_imu_chunk over pieces (the live replay) == load_sensor_data + prepare_imu (process)."""
     from kls_io_helpers import sensor_truth
 
-    from kls_fusion.estimation.preprocess import prepare_imu
+    from kls_fusion.estimation.inertial.preprocess import prepare_imu
     from kls_fusion.io.bags import BagReader
     from kls_fusion.io.input_checks import clean_imu_chunk
     from kls_fusion.io.sensor_data import load_sensor_data
-    from msg_adapters.containers import ImuSamples
+    from kls_fusion.types import ImuSamples
     from msg_adapters.imu import imu_to_msgs
     from msg_adapters.typesys import jazzy_typestore
 

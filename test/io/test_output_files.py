@@ -15,12 +15,12 @@ import numpy as np
 import pytest
 
 from kls_fusion.errors import OutputError
+from kls_fusion.geometry.local_frame import LocalFrame
 from kls_fusion.io.clouds import CloudCRS, CloudWriter, read_cloud
-from kls_fusion.io.geodesy import LocalFrame
 from kls_fusion.io.output_folder import LOCK_NAME, atomic_output, claim_folder, lock_folder, make_folder
 from kls_fusion.io.trajectory_formats import read_sbet, write_geodetic_csv, write_sbet, write_smrmsg
 from kls_fusion.io.tum import read_tum, write_tum
-from msg_adapters.containers import PoseSamples
+from kls_fusion.types import PoseSamples
 
 ORIGIN = (48.1, 11.5, 520.0)
 

@@ -23,11 +23,11 @@ from hypothesis import strategies as st
 from kls_io_helpers import TYPES, sensor_truth
 
 from kls_fusion.cli import main
-from kls_fusion.commands.repair import repair_bag, salvage_mcap
 from kls_fusion.config import Config, replace
 from kls_fusion.errors import BagError, KlsError
 from kls_fusion.io.baginfo import bag_info
 from kls_fusion.io.bags import BagReader, BagWriter
+from kls_fusion.io.repair import repair_bag, salvage_mcap
 from kls_fusion.io.splits import (
     LOCK_NAME,
     SplitInUseError,

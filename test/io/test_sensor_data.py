@@ -14,7 +14,7 @@ from kls_fusion.config import Config, replace
 from kls_fusion.errors import BagError, MessageError
 from kls_fusion.io.bags import write_bag
 from kls_fusion.io.sensor_data import iter_scans, load_sensor_data
-from msg_adapters.containers import Scan
+from kls_fusion.types import Scan
 from msg_adapters.imu import imu_to_msgs
 from msg_adapters.pointcloud2 import scan_to_msg
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 
 from kls_fusion.geometry import so3
-from kls_fusion.io.geodesy import LocalFrame
+from kls_fusion.geometry.local_frame import LocalFrame
 from kls_fusion.io.gps_time import unix_ns_to_gps_seconds
 from kls_fusion.io.trajectory_formats import (
     navigation_angles,
@@ -15,7 +15,7 @@ from kls_fusion.io.trajectory_formats import (
     write_sbet,
     write_smrmsg,
 )
-from msg_adapters.containers import PoseSamples
+from kls_fusion.types import PoseSamples
 
 FRAME = LocalFrame([48.1, 11.6, 520.0])
 

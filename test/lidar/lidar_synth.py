@@ -15,7 +15,7 @@ import numpy as np
 
 from kls_fusion.geometry import so3
 from kls_fusion.lidar.georeference import ScannerMount
-from msg_adapters.containers import FrameAngles, PoseSamples, Scan
+from kls_fusion.types import FrameAngles, PoseSamples, Scan
 
 T0_NS = 1_700_000_000_000_000_000  # absolute epoch: precision must survive it
 
@@ -251,8 +251,8 @@ def one_segment():  # type: ignore[no-untyped-def]
     """(scan, hit, names, PoseInterpolator truth at 1 kHz, features, map_planes) of one half rotation, cached."""
     if "one" not in _CACHE:
         from kls_fusion.config import Config
+        from kls_fusion.geometry.pose_interpolation import PoseInterpolator
         from kls_fusion.lidar.features import extract_features
-        from kls_fusion.lidar.georeference import PoseInterpolator
 
         motion = Motion()
         sc, hit, names = scan(motion, 0.0, 1.2, seed=11)
@@ -274,8 +274,8 @@ def two_passes():  # type: ignore[no-untyped-def]
     """(TwoPasses, truth PoseSamples, features of 3 segments, majority object per feature, names), cached."""
     if "two" not in _CACHE:
         from kls_fusion.config import Config
+        from kls_fusion.geometry.pose_interpolation import PoseInterpolator
         from kls_fusion.lidar.features import PlaneFeatures, extract_features
-        from kls_fusion.lidar.georeference import PoseInterpolator
 
         tp = TwoPasses()
         grid = tp.samples()

@@ -8,6 +8,7 @@ import pytest
 from kls_fusion.config import Config
 from kls_fusion.errors import DataError
 from kls_fusion.geometry import so3
+from kls_fusion.geometry.pose_interpolation import PoseInterpolator
 from kls_fusion.lidar.correspondences import (
     associate,
     fit_planes,
@@ -15,8 +16,7 @@ from kls_fusion.lidar.correspondences import (
     in_plane_axes,
     reject_outliers,
 )
-from kls_fusion.lidar.georeference import PoseInterpolator
-from msg_adapters.containers import PoseSamples
+from kls_fusion.types import PoseSamples
 
 SHARED = ("facade", "wall", "road", "sidewalk", "curb")  # seen from both passes
 
@@ -122,10 +122,10 @@ def test_georeference_features_empty() -> None:
 
 def test_chain_segments_features_association_residuals() -> None:
     """What the pipeline does: encoder -> segments -> per-segment features -> object planes -> plane rows."""
-    from kls_fusion.estimation.plane_residuals import PlaneRows, evaluate_plane_rows
+    from kls_fusion.estimation.residuals.plane_residuals import PlaneRows, evaluate_plane_rows
     from kls_fusion.lidar.features import PlaneFeatures, extract_features
     from kls_fusion.lidar.segments import make_segments, split_by_segment
-    from msg_adapters.containers import Scan
+    from kls_fusion.types import Scan
 
     cfg = Config().lidar
     motion = ls.Motion()

@@ -11,16 +11,9 @@ import pytest
 from kls_fusion.config import Config, replace
 from kls_fusion.errors import DataError
 from kls_fusion.geometry import so3
-from kls_fusion.lidar.georeference import (
-    CHUNK,
-    PoseInterpolator,
-    ScannerMount,
-    georeference,
-    georeference_vectors,
-    to_scanner,
-    vectors_to_scanner,
-)
-from msg_adapters.containers import PoseSamples
+from kls_fusion.geometry.pose_interpolation import CHUNK, PoseInterpolator
+from kls_fusion.lidar.georeference import ScannerMount, georeference, georeference_vectors, to_scanner, vectors_to_scanner
+from kls_fusion.types import PoseSamples
 
 
 def _direct(R: np.ndarray, p: np.ndarray, x: np.ndarray, mount: ScannerMount) -> np.ndarray:
@@ -162,6 +155,6 @@ def test_lidar_core_imports_without_rclpy() -> None:
     code = (
         "import sys; sys.modules['rclpy'] = None; "
         "import kls_fusion.lidar.georeference, kls_fusion.lidar.segments, kls_fusion.lidar.features, "
-        "kls_fusion.lidar.correspondences, kls_fusion.lidar.degeneracy, kls_fusion.estimation.plane_residuals"
+        "kls_fusion.lidar.correspondences, kls_fusion.lidar.degeneracy, kls_fusion.estimation.residuals.plane_residuals"
     )
     subprocess.run([sys.executable, "-c", code], check=True, cwd=str(__import__("pathlib").Path(__file__).parents[2]))

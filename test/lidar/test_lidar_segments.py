@@ -7,7 +7,7 @@ import pytest
 from kls_fusion.config import Config, replace
 from kls_fusion.errors import DataError
 from kls_fusion.lidar.segments import Segments, assign_segments, make_segments, split_by_segment
-from msg_adapters.containers import FrameAngles, Scan
+from kls_fusion.types import FrameAngles, Scan
 
 T0 = 1_700_000_000_000_000_000
 W = np.deg2rad(150.0)

@@ -3,11 +3,12 @@ from __future__ import annotations
 
 import numpy as np
 
-from kls_fusion.estimation.plane_residuals import plane_residuals
+from kls_fusion.estimation.residuals.plane_residuals import plane_residuals
 from kls_fusion.geometry import so3
-from kls_fusion.lidar.georeference import PoseInterpolator, ScannerMount, vectors_to_scanner
+from kls_fusion.geometry.pose_interpolation import PoseInterpolator
+from kls_fusion.lidar.georeference import ScannerMount, vectors_to_scanner
 from kls_fusion.lidar.mount_sensitivity import mount_sensitivity
-from msg_adapters.containers import PoseSamples
+from kls_fusion.types import PoseSamples
 
 
 def _pca(x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:

@@ -6,7 +6,7 @@ import pytest
 
 from kls_fusion.geometry import so3
 from kls_fusion.live.alignment import align_in_motion
-from kls_fusion.live.synthetic import SyntheticSettings, synthesize
+from kls_fusion.sim.analytic_run import SyntheticSettings, synthesize
 
 G = np.array([0.0, 0.0, -9.81])
 

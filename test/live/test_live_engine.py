@@ -14,7 +14,7 @@ from kls_fusion.config import Config, config_from_dict, replace
 from kls_fusion.errors import ConfigError
 from kls_fusion.live.engine import DEAD_RECKONING, STATE_CODES, LiveEngine, LivePose
 from kls_fusion.live.feed import IMU, merge_events, pose_errors, run_engine
-from kls_fusion.live.synthetic import SyntheticRun, SyntheticSettings, _base_position, _base_rotation, synthesize
+from kls_fusion.sim.analytic_run import SyntheticRun, SyntheticSettings, _base_position, _base_rotation, synthesize
 
 NS = 1_000_000_000
 
@@ -128,7 +128,7 @@ def test_memory_stays_bounded_over_many_keyframes() -> None:
 def test_core_imports_without_ros() -> None:
     code = (
         "import sys; sys.modules['rclpy'] = None\n"
-        "import kls_fusion.live.engine, kls_fusion.live.feed, kls_fusion.live.synthetic\n"
+        "import kls_fusion.live.engine, kls_fusion.live.feed, kls_fusion.sim.analytic_run\n"
         "assert 'rclpy' not in [m for m in sys.modules if sys.modules[m] is not None]\n"
     )
     subprocess.run([sys.executable, "-c", code], check=True, cwd=str(__import__("pathlib").Path(__file__).parents[2]))

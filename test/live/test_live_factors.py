@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from gtsam.symbol_shorthand import B, L, S, V, X
 
-from kls_fusion.estimation.numdiff import numerical_jacobian
+from kls_fusion.estimation.residuals.numdiff import numerical_jacobian
 from kls_fusion.live.factors import joint_prior_factor, scaled_imu_factor, velocity_constraint_factor
 
 

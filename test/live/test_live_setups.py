@@ -10,8 +10,8 @@ import pytest
 from kls_fusion.config import replace
 from kls_fusion.live.engine import ALIGNING, STATE_CODES, TRACKING, WAITING, LiveEngine
 from kls_fusion.live.feed import merge_events, pose_errors, run_engine
-from kls_fusion.live.synthetic import AUTOMOTIVE_IMU, SyntheticRun, SyntheticSettings, synthesize
-from msg_adapters.containers import GnssFixes, ImuSamples
+from kls_fusion.sim.analytic_run import AUTOMOTIVE_IMU, SyntheticRun, SyntheticSettings, synthesize
+from kls_fusion.types import GnssFixes, ImuSamples
 
 NS = 1_000_000_000
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 
 from kls_fusion.live.imu_timing import ReversalCalibrator, fit_reversal
-from kls_fusion.live.synthetic import SyntheticSettings, head_angle, synthesize
+from kls_fusion.sim.analytic_run import SyntheticSettings, head_angle, synthesize
 
 
 def stream_arrays(cal: ReversalCalibrator, t_imu_ns: np.ndarray, gyro_z: np.ndarray, t_enc_ns: np.ndarray,

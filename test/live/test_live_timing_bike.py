@@ -14,7 +14,7 @@ from scipy.signal import butter, sosfiltfilt
 from test_live_timing import stream_arrays
 
 from kls_fusion.live.imu_timing import ReversalCalibrator, fit_reversal
-from kls_fusion.live.synthetic import SyntheticSettings, head_angle
+from kls_fusion.sim.analytic_run import SyntheticSettings, head_angle
 
 NS = 1_000_000_000
 G = 9.81

@@ -11,7 +11,7 @@ from kls_fusion.cli import main
 from kls_fusion.config import dump_config
 from kls_fusion.io.tum import read_tum
 from kls_fusion.live.feed import pose_errors
-from kls_fusion.live.synthetic import SyntheticSettings, synthesize, write_bag
+from kls_fusion.sim.analytic_run import SyntheticSettings, synthesize, write_bag
 
 
 def test_replay_writes_an_accurate_trajectory_and_its_report(tmp_path: Path,
@@ -43,7 +43,7 @@ def test_a_missing_bag_is_an_error_and_writes_nothing(tmp_path: Path, capsys: py
 def _bag_with_imu_stamps(run, path: Path, imu_stamps: np.ndarray) -> None:  # type: ignore[no-untyped-def]
     """The run as a bag whose IMU header stamps are ``imu_stamps`` (log times unchanged)."""
     from kls_fusion.io.bags import BagWriter
-    from msg_adapters.containers import ImuSamples
+    from kls_fusion.types import ImuSamples
     from msg_adapters.imu import imu_to_msgs
     from msg_adapters.joint_state import frame_angles_to_msgs
     from msg_adapters.navsatfix import gnss_to_msgs
@@ -99,7 +99,7 @@ def test_imu_time_jump_ends_with_a_reason_and_exit_3(tmp_path: Path, capsys: pyt
 
 def test_never_aligned_is_exit_3_with_the_reason(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     """1 Hz GNSS, no encoder, a parked car: 0 poses, the reason in words, exit 3."""
-    from kls_fusion.live.synthetic import AUTOMOTIVE_IMU
+    from kls_fusion.sim.analytic_run import AUTOMOTIVE_IMU
 
     run = synthesize(SyntheticSettings(duration_s=10.0, seed=1, imu_rate_hz=100.0, gnss_rate_hz=1.0,
                                        rotate_head=False, speed=0.0, wiggle_amplitude=0.0, **AUTOMOTIVE_IMU))
@@ -132,7 +132,7 @@ def test_isolated_bad_imu_messages_are_left_out_and_reported_as_process_does(
     """One NaN IMU reading and one truncated Imu message: process drops them and goes on, and so
     does replay (it reported nothing and refused the whole bag before)."""
     from kls_fusion.io.bags import BagReader, BagWriter
-    from msg_adapters.containers import ImuSamples
+    from kls_fusion.types import ImuSamples
     from msg_adapters.imu import imu_to_msgs
     from msg_adapters.typesys import jazzy_typestore
 

@@ -10,6 +10,7 @@ from rclpy_standin import FakeRclpyTypes
 from rosbags.typesys import Stores, get_typestore
 
 from kls_fusion.errors import MessageError
+from kls_fusion.types import FrameAngles, GnssFixes, ImuSamples, PoseSamples
 from msg_adapters.builders import (
     Diagnostic,
     diagnostic_array,
@@ -19,7 +20,6 @@ from msg_adapters.builders import (
     pose_stamped_msg,
     tf_message,
 )
-from msg_adapters.containers import FrameAngles, GnssFixes, ImuSamples, PoseSamples
 from msg_adapters.imu import imu_from_msgs, imu_to_msgs
 from msg_adapters.joint_state import frame_angles_from_msgs, frame_angles_to_msgs
 from msg_adapters.navsatfix import gnss_from_msgs, gnss_to_msgs
@@ -340,7 +340,7 @@ def test_diagnostic_array_roundtrip() -> None:
 
 
 def test_header_readers_on_raw_cloud() -> None:
-    from msg_adapters.containers import Scan
+    from kls_fusion.types import Scan
     from msg_adapters.pointcloud2 import scan_to_msg
 
     scan = Scan(t_ns=np.full(6, 3 * 10**9 + 7), xyz=np.ones((6, 3)), intensity=np.zeros(6, np.float32),

@@ -16,8 +16,8 @@ from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
 from kls_fusion.errors import KlsError
+from kls_fusion.types import FrameAngles, GnssFixes, ImuSamples
 from msg_adapters.common import SkippedMessage
-from msg_adapters.containers import FrameAngles, GnssFixes, ImuSamples
 from msg_adapters.imu import imu_from_msgs, imu_to_msgs
 from msg_adapters.joint_state import frame_angles_from_msgs, frame_angles_to_msgs
 from msg_adapters.navsatfix import gnss_from_msgs, gnss_to_msgs

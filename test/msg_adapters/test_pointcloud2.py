@@ -15,7 +15,7 @@ from hypothesis import strategies as st
 from rclpy_standin import FakeRclpyTypes
 
 from kls_fusion.errors import MessageError
-from msg_adapters.containers import Scan
+from kls_fusion.types import Scan
 from msg_adapters.pointcloud2 import (
     POINTFIELD_DTYPES,
     decode_cloud,

@@ -18,9 +18,9 @@ pytest.importorskip("cyclonedds")
 
 from kls_fusion.config import dump_config, replace  # noqa: E402
 from kls_fusion.live.feed import pose_errors  # noqa: E402
-from kls_fusion.live.synthetic import SyntheticSettings, synthesize, write_bag  # noqa: E402
+from kls_fusion.sim.analytic_run import SyntheticSettings, synthesize, write_bag  # noqa: E402
 from kls_fusion.transport.dds_transport import DdsTransport, _TypeBuilder, dds_topic_name, dds_type_name  # noqa: E402
-from msg_adapters.containers import PoseSamples  # noqa: E402
+from kls_fusion.types import PoseSamples  # noqa: E402
 from msg_adapters.typesys import jazzy_typestore  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -71,7 +71,7 @@ def test_dynamic_idl_types_serialize_like_rosbags(msgtype: str) -> None:
 
 def test_typed_and_raw_round_trip_between_participants(dds_env: dict[str, str]) -> None:
     run = synthesize(SyntheticSettings(duration_s=1.0))
-    from msg_adapters.containers import Scan
+    from kls_fusion.types import Scan
     from msg_adapters.pointcloud2 import scan_to_msg
 
     a, b = DdsTransport(), DdsTransport()

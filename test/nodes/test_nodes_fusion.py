@@ -7,10 +7,10 @@ import numpy as np
 
 from kls_fusion.geometry import so3
 from kls_fusion.live.feed import pose_errors
-from kls_fusion.live.synthetic import SyntheticRun, SyntheticSettings, head_angle, synthesize
 from kls_fusion.nodes.fusion_node import FusionNode, imu_from_cdr
+from kls_fusion.sim.analytic_run import SyntheticRun, SyntheticSettings, head_angle, synthesize
 from kls_fusion.transport.memory_transport import MemoryTransport
-from msg_adapters.containers import PoseSamples
+from kls_fusion.types import PoseSamples
 from msg_adapters.imu import imu_to_msgs
 from msg_adapters.joint_state import frame_angles_to_msgs
 from msg_adapters.navsatfix import gnss_to_msgs
@@ -148,7 +148,7 @@ def test_diagnostics_levels_follow_their_meaning() -> None:
     node = FusionNode(tr, run.config)
     stamps = run.imu.t_ns.copy()
     stamps[stamps >= run.settings.start_ns + 6 * 10**9] -= 2 * 10**9
-    from msg_adapters.containers import ImuSamples
+    from kls_fusion.types import ImuSamples
 
     jumped = ImuSamples(stamps, run.imu.gyro, run.imu.accel)
     events = [(t, 0, "/imu/data", ts.serialize_cdr(m, "sensor_msgs/msg/Imu"))

@@ -7,12 +7,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from kls_fusion.commands.repair import repair_bag, salvage_mcap
 from kls_fusion.config import Config, replace
 from kls_fusion.errors import ConfigError
 from kls_fusion.io.bags import BagReader
-from kls_fusion.live.synthetic import SyntheticSettings, synthesize, write_bag
+from kls_fusion.io.repair import repair_bag, salvage_mcap
 from kls_fusion.nodes.recorder_node import RecorderNode, recorded_topics
+from kls_fusion.sim.analytic_run import SyntheticSettings, synthesize, write_bag
 from kls_fusion.transport.memory_transport import MemoryTransport
 
 NS = 1_000_000_000

@@ -10,9 +10,9 @@ import pytest
 import yaml
 
 from kls_fusion.config import load_config
+from kls_fusion.geometry.local_frame import LocalFrame
 from kls_fusion.geometry.so3 import log, quat_slerp, quat_to_matrix
 from kls_fusion.io.bags import BagReader
-from kls_fusion.io.geodesy import LocalFrame
 from kls_fusion.io.sensor_data import iter_scans, load_sensor_data
 from kls_fusion.io.tum import read_tum
 from kls_fusion.sim.dataset import SimSettings, cached_scene, imu_samples, prepare_run, simulate, write_reference_cloud

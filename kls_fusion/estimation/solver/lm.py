@@ -1,0 +1,417 @@
+"""Sparse Levenberg-Marquardt on a :class:`~kls_fusion.estimation.solver.problem.Problem`.
+
+Each iteration solves ``(J^T W J + lambda D) dx = -J^T W r`` with ``D = diag(J^T W J)``
+(MATH.md, "Solving"); W are the IRLS weights of the robust losses at the linearization
+point.  The system is Jacobi-scaled first (``S H S + lambda I`` with ``S = D^-1/2``, the
+same step) and factorized by sparse Cholesky (CHOLMOD via cvxopt when installed, else
+SuperLU; :mod:`kls_fusion.estimation.solver.sparse_solver`) with AMD ordering and used as the
+preconditioner of conjugate gradients (the matrices have condition numbers near 1e12;
+a factorization that is numerically indefinite gets a tiny ridge and CG removes its effect); rotations
+are updated by right perturbations (``ParameterBlock.retracted``).  lambda follows
+Nielsen's gain-ratio rule.  The history (cost, lambda, step norm, gain ratio, timings per
+iteration) is kept as plain dicts for report.json.
+"""
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import scipy.sparse as sp
+
+from kls_fusion.errors import EstimationError
+from kls_fusion.estimation.solver.covariance import Posterior
+from kls_fusion.estimation.solver.problem import Evaluation, Problem
+from kls_fusion.estimation.solver.sparse_solver import SpdFactorizer, jacobi_scale
+
+# an iteration that decreased the cost by less than this fraction is "near the minimum": the next CG
+# step is solved accurately, and two such iterations in a row extrapolate the decrease still to come
+_NEAR_RELATIVE_DECREASE = 1e-3
+
+
+@dataclass(frozen=True)
+class LmOptions:
+    """max_iterations; tolerance: stop when the relative cost decrease is below it;
+    min_decrease: stop after a step whose predicted cost decrease is below this absolute
+    amount (in chi^2/2 units: 0.01 leaves a correction of ~0.14 sigma; 0 = off);
+    lambda_init: initial damping relative to the Jacobi-scaled diagonal (which is 1).  The
+    default 0 starts with Gauss-Newton steps: Marquardt's diag(H) damping shrinks the soft
+    global directions (a common offset of thousands of control points held only by GNSS)
+    by factors of thousands even at lambda = 1e-9, so damping starts only after a rejected
+    step (at lambda_restart) and returns to 0 below lambda_min; cg_tolerance / cg_max_iterations: the
+    step is solved by conjugate gradients preconditioned with the Cholesky factor, to this
+    relative accuracy of the model decrease (see :func:`solve_pcg`) -- ``cg_tolerance_far`` in the first
+    iteration and after one that decreased the cost by more than 1e-3 relative: far from the minimum an
+    inexact step costs nothing (the first step of the full car run's step 3 takes the cost from 386 058 to
+    3714; soft modes worth 1e-12 of that are found by the next steps); max_rejections: consecutive rejected steps before
+    giving up; final_normal_equations: return H and g (for covariances).
+
+    Both stopping rules (``tolerance`` relative, ``min_decrease`` absolute) also apply to a bound on
+    the decrease still to come after a step whose quadratic model was near exact
+    (:func:`model_error_decrease`), and to the decrease
+    still to come, extrapolated from the last two steps near the minimum (:func:`remaining_decrease`):
+    a step-3 solve whose CG steps recover the soft directions a little at a time (full car run: 2.0,
+    then 0.076, then 0.008) stops after the 0.076 step, whose successors are worth 0.003 by
+    extrapolation; step 6's final round (decreases 3.1, 0.64, 0.24, 0.13 at a cost of 149 306) after the
+    0.24 step (0.14 to come, below 1e-6 of the cost)."""
+
+    max_iterations: int = 20
+    tolerance: float = 1e-6
+    min_decrease: float = 0.0
+    lambda_init: float = 0.0
+    lambda_min: float = 1e-14
+    lambda_restart: float = 1e-12
+    cg_tolerance: float = 1e-12
+    cg_tolerance_far: float = 1e-6  # the CG accuracy while far from the minimum (inexact Newton)
+    cg_max_iterations: int = 50
+    lambda_max: float = 1e8
+    max_rejections: int = 8
+    final_normal_equations: bool = True
+    exact_final_information: bool = False  # re-linearize at the final point for H (else reuse the last)
+    # near the minimum (the previous step decreased the cost by less than reuse_factor_below, relative)
+    # keep the last Cholesky factor as the preconditioner and multiply by J^T J through J, without
+    # forming the normal matrix (see solve())
+    reuse_factor: bool = False
+    reuse_factor_below: float = 1e-2
+    reuse_factor_max_cg: int = 10  # after a step that needed more CG iterations the factor is renewed
+
+
+@dataclass
+class LmResult:
+    """converged; reason; final cost; history (list of dicts); final evaluation; the normal
+    matrix H = J^T W J (CSC, n_free x n_free) and gradient g of the last factorized linearization
+    (one converged step -- a relative cost change below the tolerance -- before the final point,
+    or a few such steps when the last iterations reused its factor (g is None then); the final
+    point itself with ``exact_final_information`` or when no such H is left); ``factor``: the
+    undamped factorization of that H when it is still valid."""
+
+    converged: bool
+    reason: str
+    cost: float
+    initial_cost: float
+    iterations: int
+    history: list[dict[str, Any]] = field(default_factory=list)
+    evaluation: Evaluation | None = None
+    H: sp.csc_matrix | None = None
+    g: np.ndarray | None = None
+    factorizer: Any = None  # the SpdFactorizer of the iterations (pattern of the scaled H)
+    ridge: float = 0.0  # the relative ridge the factorizations needed (0: none)
+    factor: Any = None  # SpdSolver of S H S + ridge I for this H (S = jacobi_scale(H)) when still valid
+
+    def summary(self) -> dict[str, Any]:
+        return {
+            "converged": self.converged,
+            "reason": self.reason,
+            "iterations": self.iterations,
+            "initial_cost": self.initial_cost,
+            "final_cost": self.cost,
+            "history": self.history,
+        }
+
+
+def normal_equations(J: sp.csr_matrix, r: np.ndarray | None) -> tuple[sp.csc_matrix, np.ndarray | None]:
+    """H = J^T J (CSC) and g = J^T r (None without r)."""
+    Jt = J.T.tocsr()
+    H = Jt @ J
+    # H is symmetric: its CSR arrays are its CSC arrays (no conversion)
+    H = sp.csc_matrix((H.data, H.indices, H.indptr), shape=H.shape)
+    H.sort_indices()
+    return H, None if r is None else Jt @ r
+
+
+def scaled(H: sp.csc_matrix, S: np.ndarray, lam: float = 0.0) -> sp.csc_matrix:
+    """S H S + lam I (CSC, same pattern) for a CSC matrix with all diagonal entries present."""
+    data = H.data * S[H.indices]
+    data *= np.repeat(S, np.diff(H.indptr))
+    out = sp.csc_matrix((data, H.indices, H.indptr), shape=H.shape)
+    if lam:
+        out.setdiag(out.diagonal() + lam)
+    return out
+
+
+
+def solve_pcg(A: Any, M: Any, b: np.ndarray, *, tol: float = 1e-12, abs_tol: float = 0.0,
+              max_iter: int = 50) -> tuple[np.ndarray, int]:
+    """x with A x = b by conjugate gradients preconditioned with the factorization ``M``.
+
+    The GNSS/IMU normal matrix is ill-conditioned (position from double-integrated
+    accelerations: condition numbers of 1e10-1e12 after Jacobi scaling, smallest eigenvalues
+    near 1e-14).  Its Cholesky factor is then exact only up to rounding that acts like a
+    ridge of about 1e-13: the step ``M.solve(b)`` misses most of the soft, GNSS-held
+    directions (a common time shift of the trajectory with the IMU delay, a slow heading
+    wave), and stationary iterative refinement recovers them at a rate ridge/(eigenvalue +
+    ridge) per step -- on the full car run 5 % per LM iteration, a linear convergence of the
+    whole adjustment.  CG with the same factor as preconditioner needs a few iterations.
+    The same holds for a factorization that needed an explicit ridge (numerically indefinite).
+
+    Stopping: CG increases the quadratic model's decrease ``q = b.x - x.A.x / 2``
+    monotonically, by ``rz^2 / (2 p.A.p)`` per iteration; iterations stop when an increment
+    is below ``tol`` times the decrease reached or below ``abs_tol`` (the increments of a
+    well-preconditioned CG fall geometrically, so the decrease still missed is of their
+    order).  A residual-norm test would stop too early: a soft mode's error hardly shows in
+    the residual.
+    Returns (x, iterations).
+    """
+    matvec = A if callable(A) else (lambda v: A @ v)
+    x = M.solve(b)
+    Ax = matvec(x)
+    r = b - Ax
+    q = float(b @ x - 0.5 * (x @ Ax))
+    z = M.solve(r)
+    rz = float(r @ z)
+    it = 0
+    if not (np.isfinite(rz) and np.isfinite(q)) or q <= 0.0:
+        return x, it
+    pvec = z
+    while it < max_iter and rz > 0.0:
+        Ap = matvec(pvec)
+        pAp = float(pvec @ Ap)
+        if not pAp > 0.0:  # the operator is not positive definite along pvec (rounding): stop
+            break
+        a = rz / pAp
+        x = x + a * pvec
+        r = r - a * Ap
+        gain = 0.5 * a * rz
+        q += gain
+        it += 1
+        if gain <= max(tol * q, abs_tol):
+            break
+        z = M.solve(r)
+        rz_new = float(r @ z)
+        pvec = z + (rz_new / rz) * pvec
+        rz = rz_new
+    return x, it
+
+
+def remaining_decrease(previous: float, last: float) -> float:
+    """The cost decrease still to come after two consecutive decreases ``previous`` and ``last`` of a
+    linearly converging iteration: the geometric series ``last * q / (1 - q)`` with ``q = last /
+    previous``; infinite unless the sequence contracts clearly (q < 1/2)."""
+    if not (np.isfinite(previous) and previous > 0.0 and last >= 0.0):
+        return np.inf
+    q = last / previous
+    return last * q / (1.0 - q) if q < 0.5 else np.inf
+
+
+def model_error_decrease(gain_ratio: float, decrease: float, cg_tolerance: float) -> float:
+    """A bound on the decrease still to come after a step whose quadratic model predicted the actual
+    decrease with gain ratio rho and whose conjugate gradients converged (to ``cg_tolerance`` of the
+    model decrease): for Newton's method the next decrease is of order (1 - rho)^2 times this one
+    (the cubic terms the model missed), so ``|1 - rho|`` times it (plus what CG left) bounds it
+    generously.  A robust loss's reweighting (rho 1.3-1.9 in the joint's final round) never passes;
+    step 3's second iteration (rho 1.015) does, and its successor decreased the cost by 1e-3 of it."""
+    return (abs(1.0 - gain_ratio) + cg_tolerance) * decrease
+
+
+class _ScaledTwoLevel:
+    """The two-level inverse of H (:class:`~kls_fusion.estimation.solver.covariance.Posterior`) as the CG
+    preconditioner in the Jacobi-scaled variables y = x / S: (S H S)^-1 = S^-1 H^-1 S^-1."""
+
+    def __init__(self, posterior: Any, S: np.ndarray) -> None:
+        self.posterior = posterior
+        self.S = S
+
+    def solve(self, b: np.ndarray) -> np.ndarray:
+        return self.posterior.solve(b / self.S) / self.S
+
+
+def solve(problem: Problem, options: LmOptions | None = None,
+          on_iteration: Callable[[dict[str, Any]], None] | None = None,
+          factorizer: SpdFactorizer | None = None, coarse: sp.csc_matrix | None = None) -> LmResult:
+    """Minimize the problem's cost from its current parameter values (updated in place).
+
+    on_iteration: called with each iteration's history entry (progress display); factorizer: the
+    ``LmResult.factorizer`` of a previous solve of a problem with the same unknowns whose normal
+    matrix's pattern covers this one's (its symbolic analysis is reused), or None; coarse: a
+    coarse basis of the unknowns (:mod:`kls_fusion.estimation.solver.coarse_space`) or None: the
+    undamped steps' conjugate gradients are then preconditioned with the two-level inverse
+    (span(coarse) exactly, the Cholesky factor on the rest), which recovers the soft, GNSS-held
+    directions a ridged or rounding-limited factor misses (see :func:`solve_pcg`).
+    """
+    opt = options or LmOptions()
+    t_start = time.perf_counter()
+    ev = problem.evaluate(jacobians=True)
+    cost0 = cost = ev.cost
+    lam = opt.lambda_init
+    nu = 2.0
+    history: list[dict[str, Any]] = [
+        {"iteration": 0, "cost": cost, "lambda": None, "step_norm": None, "time_s": time.perf_counter() - t_start}
+    ]
+    if on_iteration is not None:
+        on_iteration(history[0])
+    converged = False
+    reason = "max_iterations"
+    it = 0
+    H = g = None
+    factorizer = SpdFactorizer() if factorizer is None else factorizer
+    ridge0 = 0.0  # a ridge once needed (numerically indefinite) is kept: the next matrices are alike
+    damped_before = False  # an undamped (Gauss-Newton) step was rejected in this solve
+    rel = 1.0  # relative cost decrease of the previous iteration
+    near_decrease = np.inf  # the previous iteration's cost decrease when it was already near the minimum
+    chol = None  # the last factorization, of S H S + (chol_lam + ridge) I
+    prec = None  # the preconditioner built on it
+    chol_lam = -1.0
+    S = np.zeros(0)
+    n_cg = 0
+    H_fact = None  # the normal matrix `chol` factorizes, kept through iterations that reuse that factor
+    for it in range(1, opt.max_iterations + 1):
+        cg_tol = max(opt.cg_tolerance, opt.cg_tolerance_far) if rel > _NEAR_RELATIVE_DECREASE else opt.cg_tolerance
+        t0 = time.perf_counter()
+        # near the minimum the normal matrix hardly changes between iterations: the last factor
+        # stays a near-exact preconditioner, and J^T J is applied through J (two sparse products
+        # per CG iteration instead of forming and factorizing ~1e8 non-zeros)
+        reuse = (opt.reuse_factor and chol is not None and chol_lam == lam and rel < opt.reuse_factor_below
+                 and n_cg <= opt.reuse_factor_max_cg)
+        if reuse and opt.final_normal_equations and H is not None:
+            H_fact = H  # with its factor it serves the covariances if the iterations end reusing it
+        elif not reuse:
+            H_fact = None
+        H = g = None  # free the previous normal matrix before building the next
+        J, r = problem.assemble(ev, release=True)
+        if reuse:
+            g = J.T @ r
+        else:
+            H, g = normal_equations(J, r)
+            J = None
+            S = jacobi_scale(H)
+        del r
+        t_asm = time.perf_counter() - t0
+        gs = S * g
+        accepted = False
+        rejections = 0
+        t_fact = 0.0
+        t_eval = 0.0
+        while rejections <= opt.max_rejections:
+            tf = time.perf_counter()
+            if H is None and chol_lam != lam:  # a reused factor's step was rejected: form H after all
+                H = normal_equations(J, None)[0]
+                J = None
+                S = jacobi_scale(H)
+                gs = S * g
+
+            def hess(v: np.ndarray, H: Any = H, J: Any = J) -> np.ndarray:  # H v
+                return H @ v if H is not None else J.T @ (J @ v)
+
+            def matvec(v: np.ndarray, lam: float = lam) -> np.ndarray:  # (S H S + lam I) v
+                return S * hess(S * v) + lam * v
+
+            if H is not None:
+                # a numerically indefinite factorization (rounding in the near-null, GNSS-held directions
+                # of ~1e6 unknowns at condition 1e10-1e12) is redone with a tiny ridge and used only as a
+                # preconditioner: conjugate gradients on the undamped-by-ridge operator recover the step
+                chol, ridge = None, 0.0
+                for ridge in (r for r in (0.0, 1e-12, 1e-10, 1e-8) if r >= ridge0):
+                    try:
+                        chol = factorizer.factor_scaled(H, S, lam + ridge)
+                        break
+                    except EstimationError:
+                        continue
+                if chol is None:
+                    raise EstimationError("normal matrix is not positive definite even with a ridge of 1e-8; "
+                                          "a parameter is not observable")
+                ridge0, chol_lam = ridge, lam
+                prec = None  # (the previous one's coarse products go before the new ones are formed)
+                prec = (_ScaledTwoLevel(Posterior(H, chol, S, ridge, coarse), S)
+                        if coarse is not None and lam == 0.0 else chol)
+            y, n_cg = solve_pcg(matvec, prec, -gs, tol=cg_tol, abs_tol=1e-3 * opt.min_decrease,
+                                max_iter=opt.cg_max_iterations)
+            t_fact += time.perf_counter() - tf
+            dx = S * y
+            pred = float(-(g @ dx) - 0.5 * dx @ hess(dx))
+            te = time.perf_counter()
+            new_params = problem.retract(dx)
+            try:
+                ev_new = problem.evaluate(jacobians=True, params=new_params)
+                new_cost = ev_new.cost
+            except EstimationError:
+                new_cost = np.inf  # the step left the splines' range: shrink it
+            t_eval += time.perf_counter() - te
+            if new_cost < cost:
+                rho = (cost - new_cost) / pred if pred > 0 else 0.0
+                factor = 0.1 if rho > 0.75 else max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
+                lam = lam * factor
+                if lam < opt.lambda_min:
+                    # back to Gauss-Newton -- unless an undamped step was rejected before: then the
+                    # next one would likely be too (a robust loss's IRLS step overshooting along a
+                    # soft direction), and keeping the smallest damping saves a factorization
+                    lam = opt.lambda_restart if damped_before else 0.0
+                nu = 2.0
+                accepted = True
+                break
+            if lam == 0.0:
+                damped_before = True
+            lam = min(opt.lambda_max, max(lam * nu, opt.lambda_restart))
+            nu *= 2.0
+            rejections += 1
+        decrease = cost - new_cost if accepted else 0.0
+        rel = decrease / max(cost, 1e-300)
+        history.append(
+            {
+                "iteration": it,
+                "cost": new_cost if accepted else cost,
+                "lambda": lam,
+                "step_norm": float(np.linalg.norm(dx)),
+                "scaled_step_norm": float(np.linalg.norm(y)),
+                "gain_ratio": float(rho) if accepted else None,
+                "rejected_steps": rejections,
+                "ridge": ridge,
+                "cg_iterations": n_cg,
+                "time_s": time.perf_counter() - t0,
+                "assemble_s": t_asm,
+                "solve_s": t_fact,
+                "evaluate_s": t_eval,
+                "n_unknowns": int(g.shape[0]),
+                "nnz_H": int(H.nnz) if H is not None else None,
+                "reused_factor": H is None,
+            }
+        )
+        if on_iteration is not None:
+            on_iteration(history[-1])
+        if not accepted:
+            reason = "no_decrease"
+            converged = bool(np.linalg.norm(y) < 1e-6)
+            break
+        problem.set_params(new_params)
+        ev = ev_new
+        cost = new_cost
+        if rel < opt.tolerance:
+            converged = True
+            reason = "relative_decrease_below_tolerance"
+            break
+        if pred < opt.min_decrease:
+            converged = True
+            reason = "decrease_below_min_decrease"
+            break
+        enough = max(opt.min_decrease, opt.tolerance * new_cost)
+        if remaining_decrease(near_decrease, decrease) < enough:
+            converged = True
+            reason = "remaining_decrease_below_tolerance"
+            break
+        if n_cg < opt.cg_max_iterations and model_error_decrease(rho, decrease, cg_tol) < enough:
+            converged = True
+            reason = "quadratic_model_exact"
+            break
+        near_decrease = decrease if rel < _NEAR_RELATIVE_DECREASE else np.inf
+    # H is None when the last iteration reused the factor: the information matrix that factor belongs to
+    # serves (a few tiny steps before the final point, like the last iteration's H otherwise); without it
+    # (or asked to) the information is formed at the final point
+    factor = None
+    if opt.final_normal_equations and H is None and H_fact is not None and converged and chol_lam == 0.0 \
+            and not opt.exact_final_information:
+        H, g, factor = H_fact, None, chol
+    elif opt.final_normal_equations and (H is None or not converged or opt.exact_final_information):
+        H = g = chol = prec = None  # memory: the factor goes before the new normal matrix is formed (refactored later)
+        factorizer.release_factor()
+        J, r = problem.assemble(ev, release=True)
+        H, g = normal_equations(J, r)
+        del J, r
+    elif not opt.final_normal_equations:
+        H = g = None
+    else:  # the normal matrix of the last iteration, one converged (tiny) step before the final point,
+        # whose undamped factorization (if it was one) serves the covariances as it is
+        factor = chol if (chol is not None and chol_lam == 0.0) else None
+    for _, lin, _ in ev.parts:  # residuals are kept for statistics, Jacobians are not
+        lin.blocks = []
+    return LmResult(converged, reason, cost, cost0, it, history, ev, H, g, factorizer, ridge0, factor)
