@@ -7,10 +7,11 @@ plain frozen dataclasses: no ROS, no I/O.  ``concat`` joins containers of one ki
 
 The ROS adapters (:mod:`msg_adapters`) depend on this module and on nothing else of the core: it
 also re-exports :class:`~kls_fusion.errors.MessageError`, the error an adapter raises for a
-malformed message.
+malformed message.  :class:`Check` is the record of one quality finding, which every layer reports.
 """
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass, fields
 from typing import Any, TypeVar
 
@@ -18,7 +19,8 @@ import numpy as np
 
 from kls_fusion.errors import MessageError
 
-__all__ = ["Container", "FrameAngles", "GnssFixes", "ImuSamples", "MessageError", "PoseSamples", "Scan"]
+__all__ = ["FAIL", "PASS", "STATUS_RANK", "WARN", "Check", "Container", "FrameAngles", "GnssFixes", "ImuSamples", "MessageError", "PoseSamples",
+           "Scan"]
 
 T = TypeVar("T", bound="Container")
 
@@ -161,3 +163,41 @@ class PoseSamples(Container):
         self._check(p=(3,), q=(4,))
         if self.cov is not None:
             self._check(cov=(6, 6))
+
+
+# --- quality findings: every layer reports its checks in this record (kls_fusion.evaluation.quality folds them)
+
+PASS, WARN, FAIL = "pass", "warn", "fail"
+STATUS_RANK = {PASS: 0, WARN: 1, FAIL: 2}
+
+
+@dataclass(frozen=True)
+class Check:
+    """One quality finding.
+
+    name: dotted identifier, step first (``"kalman.gnss_rejections"``); status: pass | warn | fail;
+    reason: a sentence a surveyor can act on, with the numbers and the limit it was judged by;
+    value / limit: the measured figure and the threshold (optional, for tables and tests).
+    """
+
+    name: str
+    status: str
+    reason: str
+    value: float | None = None
+    limit: float | None = None
+
+    def __post_init__(self) -> None:
+        if self.status not in STATUS_RANK:
+            raise ValueError(f"check {self.name}: status must be pass, warn or fail, got {self.status!r}")
+
+    def to_dict(self) -> dict[str, Any]:
+        out: dict[str, Any] = {"check": self.name, "status": self.status, "reason": self.reason}
+        if self.value is not None:
+            out["value"] = float(self.value)
+        if self.limit is not None:
+            out["limit"] = float(self.limit)
+        return out
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> Check:
+        return cls(str(d["check"]), str(d["status"]), str(d["reason"]), d.get("value"), d.get("limit"))

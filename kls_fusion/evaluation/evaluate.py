@@ -182,7 +182,7 @@ def viewpoints_of(trajectory: Any) -> np.ndarray:
 
 def _counted(chunks: Iterable[Any], label: str, total: int) -> Iterator[Any]:
     """The chunks of a pass over a cloud, with a progress bar (rate, ETA) on stderr."""
-    from kls_fusion.pipeline.progress import Progress
+    from kls_fusion.io.progress import Progress
 
     with Progress(label, total=max(total, 1), unit="pts") as bar:
         for chunk in chunks:

@@ -9,45 +9,11 @@ run's ``quality`` section (the worst status wins).  A run whose verdict is ``fai
 from __future__ import annotations
 
 from collections.abc import Iterable, Mapping
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
-PASS, WARN, FAIL = "pass", "warn", "fail"
-_RANK = {PASS: 0, WARN: 1, FAIL: 2}
-
-
-@dataclass(frozen=True)
-class Check:
-    """One quality finding.
-
-    name: dotted identifier, step first (``"kalman.gnss_rejections"``); status: pass | warn | fail;
-    reason: a sentence a surveyor can act on, with the numbers and the limit it was judged by;
-    value / limit: the measured figure and the threshold (optional, for tables and tests).
-    """
-
-    name: str
-    status: str
-    reason: str
-    value: float | None = None
-    limit: float | None = None
-
-    def __post_init__(self) -> None:
-        if self.status not in _RANK:
-            raise ValueError(f"check {self.name}: status must be pass, warn or fail, got {self.status!r}")
-
-    def to_dict(self) -> dict[str, Any]:
-        out: dict[str, Any] = {"check": self.name, "status": self.status, "reason": self.reason}
-        if self.value is not None:
-            out["value"] = float(self.value)
-        if self.limit is not None:
-            out["limit"] = float(self.limit)
-        return out
-
-    @classmethod
-    def from_dict(cls, d: Mapping[str, Any]) -> Check:
-        return cls(str(d["check"]), str(d["status"]), str(d["reason"]), d.get("value"), d.get("limit"))
+from kls_fusion.types import FAIL, PASS, STATUS_RANK, WARN, Check
 
 
 def graded(name: str, value: float, warn_above: float, fail_above: float, what: str) -> Check:
@@ -62,7 +28,7 @@ def graded(name: str, value: float, warn_above: float, fail_above: float, what: 
 
 def worst(statuses: Iterable[str]) -> str:
     """The worst of pass / warn / fail (pass for none)."""
-    return max(statuses, key=_RANK.__getitem__, default=PASS)
+    return max(statuses, key=STATUS_RANK.__getitem__, default=PASS)
 
 
 def verdict(checks: Iterable[Check], figures: Mapping[str, Any] | None = None) -> dict[str, Any]:
@@ -70,7 +36,7 @@ def verdict(checks: Iterable[Check], figures: Mapping[str, Any] | None = None) -
     and warned reasons first, then every check; ``figures``: key figures of the run (name -> text
     or number) shown with the verdict."""
     items = list(checks)
-    order = sorted(items, key=lambda c: -_RANK[c.status])
+    order = sorted(items, key=lambda c: -STATUS_RANK[c.status])
     status = worst(c.status for c in items)
     bad = [c.name for c in order if c.status == status and status != PASS]
     summary = (f"{status}: " + ", ".join(bad[:6]) + (" ..." if len(bad) > 6 else "")) if bad else \
@@ -261,7 +227,7 @@ def merge_checks(*groups: Iterable[Check]) -> list[Check]:
     for group in groups:
         for c in group:
             old = by_name.get(c.name)
-            if old is None or _RANK[c.status] >= _RANK[old.status]:
+            if old is None or STATUS_RANK[c.status] >= STATUS_RANK[old.status]:
                 by_name[c.name] = c
     return list(by_name.values())
 

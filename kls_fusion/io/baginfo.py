@@ -2,7 +2,7 @@
 
 With a config, :func:`topic_checks` judges every configured topic (``topics.*``):
 present, of the expected type, not empty, stamps in order, no gap longer than
-``GAP_FACTOR`` mean intervals (pass / warn / fail :class:`~kls_fusion.evaluation.quality.Check`).
+``GAP_FACTOR`` mean intervals (pass / warn / fail :class:`~kls_fusion.types.Check`).
 A bag that cannot be read and looks unfinished gets the hint to run ``kls-fusion repair``.
 
 One streaming pass over the serialized messages.  Only headers are parsed (stamp,
@@ -24,9 +24,9 @@ import numpy as np
 
 from kls_fusion.config import Config
 from kls_fusion.errors import BagError
-from kls_fusion.evaluation.quality import FAIL, PASS, WARN, Check
 from kls_fusion.io.bags import BagReader
 from kls_fusion.io.splits import SplitInUseError, check_not_recording, unfinished_reason
+from kls_fusion.types import FAIL, PASS, WARN, Check
 
 CLOCK_TOLERANCE_S = 1.0
 GAP_FACTOR = 5.0  # a gap longer than this many mean stamp intervals is reported

@@ -1,5 +1,5 @@
-"""Calibration only of what the data observe (estimation/observability.py), the held estimate's
-covariance, and the step checks (estimation/step_checks.py), on the analytic GNSS/IMU truth of
+"""Calibration only of what the data observe (estimation/precision/observability.py), the held estimate's
+covariance, and the step checks (estimation/precision/step_checks.py), on the analytic GNSS/IMU truth of
 gnss_imu_truth.py: an 8 s car run with the head turning about the imu z axis, so the horizontal
 GNSS lever arm rotates with it (observed to ~1 cm) while the antenna height does not (its
 posterior sigma ~0.98 of the 5 cm prior)."""

@@ -7,8 +7,8 @@ from types import SimpleNamespace
 
 import pytest
 
-from kls_fusion.pipeline import progress
-from kls_fusion.pipeline.progress import Progress
+from kls_fusion.io import progress
+from kls_fusion.io.progress import Progress
 
 
 def test_a_line_every_ten_percent_and_one_final_line(monkeypatch: pytest.MonkeyPatch) -> None:
