@@ -273,9 +273,9 @@ def _bag_point_count(run: Run) -> int:
 def step_features(run: Run, traj_res: Any, name: str = "features") -> Any:
     """Steps 4-5: georeference each segment's points through ``traj_res`` (step 3, or the previous
     step 6 with its scanner mount), extract plane features."""
+    from kls_fusion.io.progress import Progress
     from kls_fusion.lidar.features import PlaneFeatures
     from kls_fusion.lidar.segments import make_segments, split_by_segment
-    from kls_fusion.io.progress import Progress
     from kls_fusion.pipeline.workers import ordered_map
 
     def compute() -> Any:
@@ -360,8 +360,8 @@ def mount_of(run: Run, res: Any) -> Any:
 def step_cloud(run: Run, res: Any, name: str = "cloud.laz") -> Path:
     """Step 7: every point through the final trajectory into a LAS 1.4 / LAZ file with time, intensity, rotation id."""
     from kls_fusion.io.clouds import CloudCRS, CloudWriter
-    from kls_fusion.lidar.segments import make_segments
     from kls_fusion.io.progress import Progress
+    from kls_fusion.lidar.segments import make_segments
     from kls_fusion.pipeline.workers import ordered_map
 
     cfg = run.cfg
