@@ -67,14 +67,16 @@ def build_parser() -> argparse.ArgumentParser:
                    help="nominal: the design's mounts and datasheet noise, truth a few mm off; random: mounts "
                         "(incl. 90 deg scanner axis permutations), IMU delay / scale / biases, noise level and "
                         "GNSS error model drawn per seed from the configured priors; random-tilt: random plus an "
-                        "IMU tilted up to 0.5 deg against the rotation axis. The config stays nominal")
+                        "IMU tilted up to 0.5 deg against the rotation axis and the encoder zero up to 1 deg off. The config stays nominal")
     p.add_argument("--noise-factor", type=float, default=None,
                    help="IMU white noise over the datasheet density (default: the variant's; random 1-30)")
     p.add_argument("--gnss-model", choices=GNSS_MODELS, default=None,
                    help="GNSS error model (default: the variant's; nominal rtk, random drawn)")
     p.add_argument("--gnss-tau", type=float, default=None, help="GNSS Gauss-Markov correlation time, s")
     p.add_argument("--axis-tilt-deg", type=float, default=None,
-                   help="IMU tilt against the head's rotation axis, deg (the estimator has no parameter for it)")
+                   help="IMU tilt against the head's rotation axis, deg (default: the variant's; random-tilt 0.1-0.5)")
+    p.add_argument("--encoder-offset-deg", type=float, default=None,
+                   help="head angle at an encoder reading of 0, deg (default: the variant's; random-tilt within +-1)")
     p.add_argument("--boresight-nominal", type=float, nargs=3, default=None, metavar=("ROLL", "PITCH", "YAW"),
                    help="the scanner's design boresight in deg (e.g. a 90 deg axis permutation), written to "
                         "the config; the truth adds the variant's error")

@@ -28,7 +28,7 @@ def run(args: argparse.Namespace) -> int:
         kwargs["float_periods"] = tuple((float(a), float(b)) for a, b in args.float_period)
     kwargs["variant"] = getattr(args, "variant", "nominal")
     for key, attr in (("noise_factor", "noise_factor"), ("gnss_model", "gnss_model"), ("gnss_tau_s", "gnss_tau"),
-                      ("axis_tilt_deg", "axis_tilt_deg")):
+                      ("axis_tilt_deg", "axis_tilt_deg"), ("encoder_offset_deg", "encoder_offset_deg")):
         if getattr(args, attr, None) is not None:
             kwargs[key] = getattr(args, attr)
     if getattr(args, "boresight_nominal", None) is not None:

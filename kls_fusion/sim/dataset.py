@@ -186,6 +186,7 @@ class SimSettings:
     gnss_model: str | None = None
     gnss_tau_s: float | None = None
     axis_tilt_deg: float | None = None
+    encoder_offset_deg: float | None = None
     boresight_nominal_deg: tuple[float, float, float] | None = None
 
     def __post_init__(self) -> None:
@@ -432,6 +433,7 @@ def prepare_run(settings: SimSettings, scene: Scene | None = None, *, build_mesh
     auto = settings.platform == "automotive"
     variation = draw_variation(settings, base.t_end, automotive=auto)
     true, nominal = draw_calibration(settings.seed, variation, settings.platform)
+    true = dataclasses.replace(true, encoder_offset_deg=variation.encoder_offset_deg)
     truth = TruthTrajectory(base=base, head=head, r_axis_imu=true.r_axis_imu,
                             origin_lla=np.asarray(settings.site_origin_lla, dtype=float),
                             R_head_imu=variation.R_head_imu)
@@ -615,7 +617,8 @@ def simulate(settings: SimSettings, out_dir: str | Path, *, scene: Scene | None 
                 t_ns = np.round(k * (1e9 / st.encoder_rate_hz)).astype(np.int64)
                 if t_ns.size:
                     theta, rate, _ = run.truth.head.angle(t_ns * 1e-9)
-                    msgs = frame_angles_to_msgs(FrameAngles(t_ns=t_ns + start, angle=wrap_angle(theta)),
+                    reading = theta - math.radians(run.variation.encoder_offset_deg) if run.variation else theta
+                    msgs = frame_angles_to_msgs(FrameAngles(t_ns=t_ns + start, angle=wrap_angle(reading)),
                                                 joint_name="frame", velocity=rate)
                     out += [(int(s), 1, TOPICS["frame_angle"][0], m) for s, m in zip(t_ns, msgs)]
             # GNSS (log time = stamp + latency)

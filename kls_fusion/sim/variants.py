@@ -18,10 +18,10 @@ truth departs from it:
     model among white, Gauss-Markov (correlation time 30-300 s), multipath bursts, float
     periods and a mix of them.
 ``random-tilt``
-    ``random`` plus the IMU tilted 0.1-0.5 deg against the head's rotation axis (a mounting
-    error the estimator has no parameter for).
+    ``random`` plus the head geometry: the IMU tilted 0.1-0.5 deg against the head's rotation
+    axis and the encoder's zero 0-1 deg (either sign) off the head frame's x axis.
 
-Explicit settings (``noise_factor``, ``gnss_model``, ``gnss_tau_s``, ``axis_tilt_deg``,
+Explicit settings (``noise_factor``, ``gnss_model``, ``gnss_tau_s``, ``axis_tilt_deg``, ``encoder_offset_deg``,
 ``boresight_nominal_deg``, ``imu_delay_s``) override the variant's choice.  Every draw comes
 from its own random stream of (seed, quantity), so overriding one leaves the others as they were.
 """
@@ -46,6 +46,7 @@ NOMINAL_DELAY_S = 0.003
 NOISE_FACTOR_RANGE = (1.0, 30.0)
 GNSS_TAU_RANGE_S = (30.0, 300.0)
 AXIS_TILT_RANGE_DEG = (0.1, 0.5)
+ENCODER_OFFSET_MAX_DEG = 1.0  # random-tilt: |encoder zero offset| up to this
 LEVER_FRACTION_RANGE = (0.3, 1.0)
 _RANDOM_GNSS = ("white", "gauss_markov", "multipath", "float", "mixed")
 _EVENT_START_S = 5.0  # multipath bursts and float periods begin after the static start
@@ -88,7 +89,9 @@ class Variation:
     and boresight error sigma over the config's prior sigma (0: the nominal variant's few mm);
     imu_delay_s: the true IMU delay; scale_sigma_ppm: sigma of the scale factors (0: the
     nominal 300-800 ppm range); axis_tilt_deg / axis_tilt_azimuth_deg: the IMU's tilt
-    against the rotation axis and the direction of its tilt axis in the head's x-y plane.
+    against the rotation axis and the direction of its tilt axis in the head's x-y plane;
+    encoder_offset_deg: the head angle at an encoder reading of 0 (the encoder reports
+    ``theta - encoder_offset``; kls_fusion.geometry.head.HeadModel adds it back).
     """
 
     variant: str
@@ -100,6 +103,7 @@ class Variation:
     scale_sigma_ppm: float
     axis_tilt_deg: float
     axis_tilt_azimuth_deg: float
+    encoder_offset_deg: float = 0.0
 
     @property
     def R_head_imu(self) -> np.ndarray | None:
@@ -122,6 +126,7 @@ class Variation:
             "scale_sigma_ppm": float(self.scale_sigma_ppm),
             "axis_tilt_deg": float(self.axis_tilt_deg),
             "axis_tilt_azimuth_deg": float(self.axis_tilt_azimuth_deg),
+            "encoder_offset_deg": float(self.encoder_offset_deg),
             "gnss_model": self.gnss.kind,
         }
 
@@ -233,6 +238,11 @@ def draw_variation(settings: Any, t_end: float, *, automotive: bool = False) -> 
         tilt = float(settings.axis_tilt_deg)
     if not 0.0 <= tilt <= 5.0:
         raise ConfigError(f"simulate: axis_tilt_deg must be within 0-5 deg, got {tilt!r}")
+    offset = float(_rng(seed, 7).uniform(-ENCODER_OFFSET_MAX_DEG, ENCODER_OFFSET_MAX_DEG)) if v == "random-tilt" else 0.0
+    if settings.encoder_offset_deg is not None:
+        offset = float(settings.encoder_offset_deg)
+    if not (math.isfinite(offset) and abs(offset) <= 180.0):
+        raise ConfigError(f"simulate: encoder_offset_deg must be within -180..180 deg, got {offset!r}")
     return Variation(variant=v, noise_factor=noise, gnss=gnss, boresight_nominal_deg=bore, lever_fraction=lever,
                      imu_delay_s=delay, scale_sigma_ppm=SCALE_PRIOR_SIGMA_PPM if rand else 0.0,
-                     axis_tilt_deg=tilt, axis_tilt_azimuth_deg=azimuth)
+                     axis_tilt_deg=tilt, axis_tilt_azimuth_deg=azimuth, encoder_offset_deg=offset)

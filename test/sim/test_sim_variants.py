@@ -215,6 +215,35 @@ def test_axis_tilt_only_when_asked_and_kinematically_exact():
     assert 0.1 <= tilted.variation.axis_tilt_deg <= 0.5
 
 
+def test_encoder_zero_offset_in_the_bag_and_the_head_model_recovers_the_base(tmp_path):
+    from kls_fusion.geometry.head import HeadModel
+
+    st = SimSettings(platform="car", duration=6.0, seed=3, variant="random-tilt", **SMALL)
+    v = draw_variation(st, 6.0)
+    assert v.encoder_offset_deg != 0.0 and abs(v.encoder_offset_deg) <= 1.0
+    assert _run(seed=3, variant="random", duration=5.0).variation.encoder_offset_deg == 0.0
+    assert draw_variation(SimSettings(platform="car", seed=3, variant="random-tilt", encoder_offset_deg=0.25),
+                          6.0).encoder_offset_deg == 0.25
+    res = simulate(st, tmp_path / "run")
+    data = load_sensor_data(res.bag_path, load_config(res.config_path))
+    t = (data.frame_angles.t_ns - st.start_time_ns) * 1e-9
+    inside = (t > 0.5) & (t < 5.5)
+    run = _run(seed=3, variant="random-tilt", duration=6.0)
+    theta, _, _ = run.truth.head.angle(t[inside])
+    offset = np.radians(v.encoder_offset_deg)
+    d = np.angle(np.exp(1j * (data.frame_angles.angle[inside] + offset - theta)))
+    assert np.abs(d).max() < 1e-6  # reading = theta - offset
+    truth = truth_calibration_dict(run)
+    assert truth["extrinsics"]["encoder_offset_deg"] == pytest.approx(v.encoder_offset_deg)
+    tilt = log(run.truth.R_head_imu)
+    head = HeadModel(tilt=tilt[:2], encoder_offset=offset, l_base_imu=run.calibration.r_axis_imu)
+    p, R = run.truth.pose(t[inside])
+    pb, Rb = run.truth.base_pose(t[inside])
+    R_est, p_est = head.base_from_imu(R, p, data.frame_angles.angle[inside])
+    assert np.abs(log(np.einsum("nji,njk->nik", Rb, R_est))).max() < 1e-6
+    assert np.abs(p_est - pb).max() < 1e-6
+
+
 # ----------------------------------------------------------------------------- GNSS
 
 
