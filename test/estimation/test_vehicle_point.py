@@ -67,3 +67,22 @@ def test_fit_over_seeds(seed):
     R, v, w = _drive(turns=True, seed=seed)
     fit = fit_vehicle_point(R, v, w)
     assert np.abs(fit.point - P_TRUE).max() < 0.1
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_encoder_zero_offset_and_pitch_misalignment_from_the_drive(seed):
+    """The base frame computed with a wrong encoder zero (and a pitched mount): the vehicle's frame is
+    R_map_base' Rz(-d_yaw) Ry(d_pitch); the fit finds both (the encoder-offset correction is d_yaw)."""
+    R, v, w = _drive(turns=True, seed=seed)
+    rng = np.random.default_rng(seed)
+    d_yaw, d_pitch = np.radians(rng.uniform(-1, 1)), np.radians(rng.uniform(-0.5, 0.5))
+    M = (so3.exp(np.array([0.0, 0.0, -d_yaw])) @ so3.exp(np.array([0.0, d_pitch, 0.0]))).T
+    R_wrong = R @ M
+    w_wrong = w @ M  # the rate in the computed frame's axes: M^T w
+    fit = fit_vehicle_point(R_wrong, v, w_wrong, misalignment=True)
+    assert abs(np.degrees(fit.yaw - d_yaw)) < 0.02 and abs(np.degrees(fit.pitch - d_pitch)) < 0.02
+    assert np.degrees(fit.yaw_sigma) < 0.02 and abs(fit.yaw - d_yaw) < 4 * fit.yaw_sigma + 1e-5
+    assert np.abs(fit.point - M.T @ P_TRUE).max() < 0.1
+    # without the misalignment columns the wrong frame shows as a poor fit
+    plain = fit_vehicle_point(R_wrong, v, w_wrong)
+    assert plain.rms > 1.5 * fit.rms
