@@ -14,11 +14,12 @@ import warnings
 from collections.abc import Sequence
 from typing import TextIO
 
+from kls_fusion.pipeline.step_records import STEPS
+
 PLATFORMS = ("car", "bike", "foot")
 SIM_PLATFORMS = PLATFORMS + ("automotive",)  # automotive: a plain GNSS/IMU car (no head, no scanner)
 SIM_VARIANTS = ("nominal", "random", "random-tilt")
 GNSS_MODELS = ("rtk", "white", "gauss_markov", "multipath", "float", "mixed")
-STEPS = ("kalman", "gnss_imu", "georeference", "features", "joint", "cloud")
 
 
 def _add_config(p: argparse.ArgumentParser, required: bool = False) -> None:

@@ -40,12 +40,13 @@ from kls_fusion.io.output_folder import (
     make_folder,
     remove_path,
 )
+from kls_fusion.pipeline.step_records import STEPS
 
 # the user-facing results in OUT itself (besides the step folders)
 FINAL_OUTPUTS = ("trajectory.tum", "trajectory.csv", "trajectory.sbet", "trajectory_smrmsg.out", "calibration.yaml",
                  "cloud.laz", "cloud_gnss_imu.laz", "trajectory_bag", "report.html", "config.yaml",
                  "evaluation", "evaluation_gnss_imu", "report.json")
-STEP_FOLDER = re.compile(r"^(kalman|gnss_imu|georeference|features|joint|cloud)(\.\d+)?$")
+STEP_FOLDER = re.compile(rf"^({'|'.join(STEPS)})(\.\d+)?$")
 
 
 def _json_default(obj: Any) -> Any:

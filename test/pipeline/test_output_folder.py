@@ -37,7 +37,7 @@ QUIET = {"log": lambda s: None}
 HOLD = """
 import sys, time
 import kls_fusion.io.clouds as clouds
-import kls_fusion.pipeline.process as steps
+import kls_fusion.pipeline.steps as steps
 from kls_fusion.cli import main
 
 steps.CLOUD_BATCH_POINTS = 20_000  # several chunks
@@ -307,7 +307,7 @@ def test_a_zero_output_rate_is_a_config_error_before_anything_is_written(dataset
 
 def test_an_error_in_a_step_records_failed_and_keeps_the_steps_before(
         dataset: Path, reference: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    import kls_fusion.pipeline.process as steps
+    import kls_fusion.pipeline.steps as steps
     from kls_fusion.errors import EstimationError
 
     out = _copy(reference, tmp_path)

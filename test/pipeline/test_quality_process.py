@@ -78,7 +78,7 @@ def test_the_holdout_figure_is_consistent_with_the_truth(good: tuple[int, dict, 
     import pickle
 
     from kls_fusion.evaluation.holdout import rmse
-    from kls_fusion.pipeline.process import antenna_at
+    from kls_fusion.pipeline.trajectories import AdjustedTrajectory
 
     _, report, out = good
     rep = report["holdout"]
@@ -88,7 +88,7 @@ def test_the_holdout_figure_is_consistent_with_the_truth(good: tuple[int, dict, 
     assert rep["held_out"] == len(held_t) >= 15
     res = pickle.loads((out / "gnss_imu" / "result.pkl").read_bytes())
     idx = np.searchsorted(truth["t_ns"], held_t)
-    antenna = antenna_at(res, held_t)
+    antenna = AdjustedTrajectory(res).antenna_at(held_t)
     true_antenna, fix_error = truth["antenna_enu"][idx], truth["error_enu"][idx]
     rebuilt = rmse((antenna - true_antenna) - fix_error)
     figure = rep["steps"]["gnss_imu"]

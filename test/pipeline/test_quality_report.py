@@ -6,8 +6,8 @@ from pathlib import Path
 import pytest
 
 from kls_fusion.evaluation.quality import FAIL, PASS, WARN, Check, verdict
-from kls_fusion.pipeline.process import print_summary
 from kls_fusion.pipeline.report import Figures, render_html
+from kls_fusion.pipeline.run_report import print_summary
 
 
 def _quality() -> dict:

@@ -1,0 +1,88 @@
+"""The trajectory outputs of an adjusted trajectory (steps 3 and 6): TUM, calibration YAML,
+geodetic CSV, SBET (+ SMRMSG 1-sigma) and a rosbag2 of nav_msgs/Odometry and /tf.
+
+Every file appears under its name only when complete (:mod:`kls_fusion.io.output_folder`).
+"""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from kls_fusion.io.output_folder import commit, output_error, partial_path, remove_path, remove_path_quietly, write_text_atomic
+
+if TYPE_CHECKING:
+    from kls_fusion.geometry.local_frame import LocalFrame
+    from kls_fusion.pipeline.trajectories import AdjustedTrajectory
+    from kls_fusion.types import PoseSamples
+
+_PER_KNOT = ("bias", "gyro_bias", "accel_bias")  # calibration keys of per-knot series (left out of the YAML)
+
+
+def calibration_yaml(traj: AdjustedTrajectory) -> str:
+    """calibration.yaml: the report's calibration section, per-knot bias series (> 3 values) left out."""
+    import yaml  # type: ignore[import-untyped]  # (no stubs installed)
+
+    from kls_fusion.pipeline.process import _jsonable
+
+    calib = _jsonable(traj.calibration())
+    calib = {k: v for k, v in calib.items() if not (isinstance(v, list) and len(v) > 3 and k.startswith(_PER_KNOT))}
+    return str(yaml.safe_dump(calib, sort_keys=False))
+
+
+def write_step_trajectory(folder: Path, traj: AdjustedTrajectory, t_ns: np.ndarray) -> PoseSamples:
+    """folder/trajectory.tum (the poses at t_ns) and folder/calibration.yaml; returns the poses."""
+    from kls_fusion.io.tum import write_tum
+
+    poses = traj.poses(t_ns)
+    write_tum(folder / "trajectory.tum", poses)
+    write_text_atomic(folder / "calibration.yaml", calibration_yaml(traj))
+    return poses
+
+
+def write_trajectory_outputs(folder: Path, traj: AdjustedTrajectory, t_ns: np.ndarray, frame: LocalFrame,
+                             sigma: np.ndarray | None) -> None:
+    """The final trajectory files in ``folder``: trajectory.tum, calibration.yaml, trajectory.csv,
+    trajectory.sbet, trajectory_bag/ and, with ``sigma`` ((n, 9) at t_ns,
+    :meth:`AdjustedTrajectory.navigation_sigma`), the CSV's sigma columns and trajectory_smrmsg.out."""
+    from kls_fusion.io.trajectory_formats import write_geodetic_csv, write_sbet, write_smrmsg
+
+    poses = write_step_trajectory(folder, traj, t_ns)
+    write_geodetic_csv(folder / "trajectory.csv", poses, frame, None if sigma is None else sigma[:, [0, 1, 2, 6, 7, 8]])
+    velocity, omega = traj.velocity(t_ns), traj.angular_velocity(t_ns)
+    write_sbet(folder / "trajectory.sbet", poses, frame, velocity_map=velocity, rate_body=omega)
+    if sigma is not None:
+        write_smrmsg(folder / "trajectory_smrmsg.out", t_ns, sigma)
+    write_trajectory_bag(folder / "trajectory_bag", poses, velocity, omega)
+
+
+def write_trajectory_bag(path: Path, poses: PoseSamples, velocity_map: np.ndarray, omega_body: np.ndarray) -> None:
+    """rosbag2 (MCAP) with nav_msgs/Odometry on /kls/odometry and /tf (map -> imu) for ROS consumers;
+    written as ``trajectory_bag.partial`` and renamed when complete (an older bag is replaced then).
+
+    velocity_map (n, 3) m/s in map; omega_body (n, 3) rad/s in imu axes (the Odometry twist is in imu axes)."""
+    from kls_fusion.geometry.so3 import quat_to_matrix
+    from kls_fusion.io.bags import BagWriter
+    from msg_adapters.builders import odometry_msg, tf_message
+
+    R = quat_to_matrix(poses.q)
+    v_body = np.einsum("nji,nj->ni", R, velocity_map)
+    # written as PATH.partial/NAME (the storage file inside is named after the bag folder), then moved
+    stage = partial_path(path)
+    remove_path(stage)
+    try:
+        stage.mkdir()
+        with BagWriter(stage / path.name) as writer:
+            writer.add_topic("/kls/odometry", "nav_msgs/msg/Odometry")
+            writer.add_topic("/tf", "tf2_msgs/msg/TFMessage")
+            for i in range(len(poses)):
+                t = int(poses.t_ns[i])
+                writer.write("/kls/odometry", t, odometry_msg(t, poses.p[i], poses.q[i], v=v_body[i],
+                                                               w=omega_body[i], frame_id="map", child_frame_id="imu"))
+                writer.write("/tf", t, tf_message([(t, "map", "imu", poses.p[i], poses.q[i])]))
+        commit(stage / path.name, path)
+    except OSError as exc:
+        raise output_error(exc, path) from exc
+    finally:
+        remove_path_quietly(stage)
