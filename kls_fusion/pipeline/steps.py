@@ -81,6 +81,7 @@ def lm_printer(run: Run, step: str) -> Callable[[dict[str, Any]], None]:
 
 
 def _jsonable(obj: object) -> Any:
+    """:func:`kls_fusion.pipeline.process._jsonable` (imported when called: the driver imports this module)."""
     from kls_fusion.pipeline.process import _jsonable
 
     return _jsonable(obj)
