@@ -38,7 +38,9 @@ class FrameConfig:
     """Map frame: local ENU at origin_lla (deg, deg, m); empty list = first RTK-fixed fix."""
 
     origin_lla: list[float] = field(default_factory=list)
-    output_crs: int = 0  # EPSG code (a projected CRS in metres) for output clouds; 0 = map ENU
+    # CRS of the output cloud: 0 = map ENU at the origin; an EPSG code (25832) or a CRS string PROJ reads
+    # ("EPSG:25832+7837" with gravity-related heights, WKT, PROJ JSON); see kls_fusion.io.crs
+    output_crs: int | str = 0
 
 
 @dataclass(frozen=True)
@@ -392,6 +394,10 @@ _NON_NEGATIVE_SUFFIXES = ("_sigma", "_density", "_random_walk", "_instability", 
 
 def _convert(key: str, value: Any, annotation: Any) -> Any:
     origin = typing.get_origin(annotation)
+    if set(typing.get_args(annotation)) == {int, str}:  # an EPSG code or a CRS string
+        if isinstance(value, bool) or not isinstance(value, (int, str)):
+            raise ConfigError(f"config key '{key}': expected an integer or a string, got {value!r}")
+        return value
     if annotation is bool:
         if not isinstance(value, bool):
             raise ConfigError(f"config key '{key}': expected true/false, got {value!r}")
@@ -508,27 +514,12 @@ def check_config(cfg: Config) -> None:
         check_crs(cfg.frame.output_crs)
 
 
-def check_crs(epsg: int, key: str = "frame.output_crs") -> None:
-    """ConfigError naming ``key`` unless ``epsg`` is a projected CRS in metres that pyproj knows."""
-    if epsg < 0:
-        raise ConfigError(f"config key '{key}': EPSG code must be positive (0 = map ENU), got {epsg}")
-    try:
-        from pyproj import CRS
-        from pyproj.exceptions import CRSError
-    except ImportError:  # pragma: no cover - pyproj is a dependency
-        return
-    try:
-        crs = CRS.from_epsg(epsg)
-    except (CRSError, OverflowError) as exc:
-        raise ConfigError(f"config key '{key}': EPSG:{epsg} is not a coordinate reference system pyproj "
-                          f"knows ({exc}); use e.g. 25832 (ETRS89 / UTM 32N) or 0 for map ENU") from None
-    if not crs.is_projected:
-        raise ConfigError(f"config key '{key}': EPSG:{epsg} ({crs.name}) is not a projected CRS; clouds are "
-                          "written as easting, northing (m) and ellipsoidal height: use e.g. 25832 (ETRS89 / UTM 32N)")
-    units = {a.unit_name for a in crs.axis_info[:2]}
-    if not units <= {"metre", "meter"}:
-        raise ConfigError(f"config key '{key}': EPSG:{epsg} ({crs.name}) has axes in {', '.join(sorted(units))}; "
-                          "clouds are written in metres (heights too): choose a CRS with metre axes")
+def check_crs(value: int | str, key: str = "frame.output_crs") -> None:
+    """ConfigError naming ``key`` unless ``value`` is 0 (map ENU) or a projected / compound CRS in metres
+    that pyproj knows (an EPSG code or a CRS string; :func:`kls_fusion.io.crs.check_output_crs`)."""
+    from kls_fusion.io.crs import check_output_crs
+
+    check_output_crs(value, key)
 
 
 def config_from_dict(data: Any) -> Config:

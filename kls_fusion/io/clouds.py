@@ -22,16 +22,31 @@ LAS conventions used here
     * Rotation id: the extra-bytes dimension ``rotation_id`` (uint32) carries it exactly;
       ``point_source_id`` gets ``rotation_id % 65536`` so viewers that colour by source id
       (CloudCompare, LAStools) separate rotations too.
-    * Intensity: stored as uint16 after rounding and clipping to 0..65535 (no scaling; scale
-      reflectances yourself, or pass them as a float ``extra`` dimension).
-    * CRS: an OGC WKT coordinate-system VLR (global-encoding WKT bit set).  For an EPSG code
-      this is the EPSG CRS as WKT1.  For the map ENU frame (the choice made here) it is a
-      WKT2 projected CRS whose conversion is the EPSG "Geographic/topocentric conversions"
-      method (9837) at the origin lat/lon/h on WGS 84: that is exactly the map frame of
-      :class:`kls_fusion.geometry.local_frame.LocalFrame` (topocentric ENU through ECEF), and PROJ
-      >= 6 can transform it (``pyproj.Transformer.from_crs('EPSG:4979', wkt)``).  Because
-      WKT1-only readers cannot parse it, a second VLR (user id ``kls_fusion``, record 1)
-      holds the same origin as JSON ``{"frame": "map_enu", "origin_lla": [lat, lon, h]}``.
+    * Returns: every point is return 1 of 1 unless the writer is given the scanner's own
+      ``return_number`` / ``number_of_returns`` (1..15); the header's points-by-return
+      counts follow from the records.  Classification 0 (never classified).
+    * Scan angle: the LAS 1.4 ``scan_angle`` (int16, 0.006 deg units, 0 = down, positive to
+      the right looking forward, +-180 deg = up) from ``scan_angle_deg`` when given
+      (:func:`kls_fusion.lidar.scan_angle.scan_angle_deg` derives it from the head and mirror
+      angles), else 0.
+    * Intensity: by default stored as uint16 after rounding and clipping to 0..65535.  With
+      ``reflectance=True`` the values passed as ``intensity`` (a scanner's float reflectance
+      in dB, or any float intensity) are kept exactly as the float32 extra-bytes field
+      ``reflectance``, and ``intensity`` holds ``round(65535 (r - lo) / (hi - lo))`` clipped to
+      0..65535, with ``lo, hi`` = ``intensity_range`` or, by default, the first chunk's
+      finite minimum and maximum widened by 10 % of their span on each side.  ``lo, hi``
+      are written into the extra-bytes description and the kls_fusion VLR
+      (``intensity_from_reflectance``).
+    * CRS: an OGC WKT coordinate-system VLR (global-encoding WKT bit set), WKT1 where the CRS
+      has a WKT1 form (:func:`kls_fusion.io.crs.las_wkt`): an EPSG projected CRS in its 3-D
+      form with ellipsoidal height (GDAL's ``COMPD_CS`` with an ellipsoidal ``VERT_CS``), a
+      compound CRS as ``COMPD_CS``, the map ENU frame as a WKT1 ``LOCAL_CS`` named with its
+      origin.  A second VLR (user id ``kls_fusion``, record 1) holds JSON: for the map frame
+      ``{"frame": "map_enu", "origin_lla": [lat, lon, h], "wkt2": ...}`` with the exact WKT2
+      (a projected CRS whose conversion is the EPSG "Geographic/topocentric conversions"
+      method 9837 at the origin on WGS 84, which PROJ >= 6 transforms:
+      ``pyproj.Transformer.from_crs('EPSG:4979', wkt2)``); otherwise the CRS text, its WKT2 and
+      the kind of height.
 
 PLY files carry the CRS as ``comment kls_crs epsg <code>`` or
 ``comment kls_crs origin_lla <lat> <lon> <h>`` header lines.
@@ -104,6 +119,15 @@ class CloudCRS:
             return enu_wkt(self.origin_lla)
         return self.to_pyproj().to_wkt()
 
+    @property
+    def spec(self) -> str:
+        """The CRS as text for :mod:`kls_fusion.io.crs` ('' for the map frame, 'EPSG:n', or the stored text)."""
+        if self.origin_lla is not None:
+            return ""
+        if self.epsg is not None:
+            return f"EPSG:{self.epsg}"
+        return self.wkt or ""
+
     def to_pyproj(self) -> Any:
         """The pyproj.CRS."""
         from pyproj import CRS
@@ -115,7 +139,7 @@ class CloudCRS:
             if self.origin_lla is not None:
                 return CRS.from_wkt(enu_wkt(self.origin_lla))
             if self.wkt:
-                return CRS.from_wkt(self.wkt)
+                return CRS.from_user_input(self.wkt)
         except CRSError as exc:
             raise ConfigError(f"crs: {self.describe()} is not a valid CRS ({exc})") from exc
         raise ConfigError("crs: empty CloudCRS")
@@ -128,6 +152,11 @@ class CloudCRS:
             vals = {p.code: p.value for p in op.params}
             if {"8834", "8835", "8836"} <= set(vals):
                 return cls(origin_lla=(vals["8834"], vals["8835"], vals["8836"]))
+        from kls_fusion.io.crs import origin_from_local_cs
+
+        origin = origin_from_local_cs(crs)
+        if origin is not None:
+            return cls(origin_lla=origin)
         code = crs.to_epsg(min_confidence=90)
         if code is not None:
             return cls(epsg=int(code))
@@ -335,6 +364,8 @@ def _las_crs(header: Any, path: Path) -> CloudCRS | None:
                     return CloudCRS(origin_lla=tuple(meta["origin_lla"]))
                 if meta.get("epsg"):
                     return CloudCRS(epsg=int(meta["epsg"]))
+                if meta.get("crs"):
+                    return CloudCRS(wkt=str(meta["crs"]))
             except (ValueError, KeyError, TypeError) as exc:
                 raise DataError(f"{path}: unreadable kls_fusion CRS VLR ({exc})") from exc
     try:
@@ -717,14 +748,72 @@ def is_mesh_file(path: str | Path) -> bool:
 def _las_wkt(crs: CloudCRS) -> str:
     """WKT for the LAS VLR: WKT1 (OGC 2001, what LAS 1.4 names) where it can express the CRS,
     WKT2 otherwise (the map ENU topocentric frame has no WKT1 form)."""
+    from kls_fusion.io.crs import las_wkt, local_cs_wkt, target_crs
+
     if crs.origin_lla is not None:
-        return enu_wkt(crs.origin_lla)
-    pc = crs.to_pyproj()
+        return local_cs_wkt(crs.origin_lla)
     try:
-        wkt1 = pc.to_wkt("WKT1_GDAL")
-    except Exception:  # pyproj raises CRSError or returns None for CRSs without a WKT1 form
-        wkt1 = None
-    return wkt1 or pc.to_wkt()
+        pc = target_crs(crs.spec)  # a projected CRS in its 3-D form
+    except ConfigError:  # a CRS read from a foreign file (geographic, feet, ...): written as it is
+        pc = crs.to_pyproj()
+    return las_wkt(pc)
+
+
+def _crs_meta(crs: CloudCRS) -> dict[str, Any]:
+    """The kls_fusion VLR's JSON for a CRS (see the module doc)."""
+    from kls_fusion.io.crs import crs_json_meta
+
+    if crs.origin_lla is not None:
+        return {"frame": "map_enu", "origin_lla": list(crs.origin_lla), "wkt2": enu_wkt(crs.origin_lla)}
+    try:
+        return crs_json_meta(crs.spec)
+    except ConfigError:
+        return {"epsg": crs.epsg, "wkt": crs.wkt}
+
+
+LAS_SCAN_ANGLE_UNIT_DEG = 0.006  # LAS 1.4 point formats 6-10
+
+
+def scan_angle_to_las(scan_angle_deg: np.ndarray) -> np.ndarray:
+    """(n,) degrees -> LAS 1.4 int16 scan angle (0.006 deg units, -30000..30000); NaN -> 0."""
+    a = np.asarray(scan_angle_deg, dtype=np.float64)
+    a = np.where(np.isfinite(a), a, 0.0)
+    out: np.ndarray = np.clip(np.round(a / LAS_SCAN_ANGLE_UNIT_DEG), -30000, 30000).astype(np.int16)
+    return out
+
+
+def reflectance_to_intensity(reflectance: np.ndarray, intensity_range: tuple[float, float]) -> np.ndarray:
+    """(n,) float reflectance -> uint16 intensity ``round(65535 (r - lo) / (hi - lo))`` clipped; NaN -> 0."""
+    lo, hi = intensity_range
+    u = (np.asarray(reflectance, dtype=np.float64) - lo) / (hi - lo)
+    out: np.ndarray = np.round(np.clip(np.nan_to_num(u, nan=0.0), 0.0, 1.0) * 65535).astype(np.uint16)
+    return out
+
+
+def _default_intensity_range(values: np.ndarray | None) -> tuple[float, float]:
+    """The first chunk's finite min and max widened by 10 % of their span on each side (1 when flat)."""
+    v = np.zeros(0) if values is None else np.asarray(values, dtype=np.float64)
+    v = v[np.isfinite(v)]
+    if not len(v):
+        return (0.0, 1.0)
+    lo, hi = float(v.min()), float(v.max())
+    pad = 0.1 * (hi - lo) if hi > lo else 1.0
+    return (lo - pad, hi + pad)
+
+
+def _check_returns(path: Path, n: int, number: np.ndarray | None,
+                   count: np.ndarray | None) -> tuple[np.ndarray, np.ndarray] | None:
+    """(return_number, number_of_returns) uint8 checked against LAS 1.4 (1..15, number <= count)."""
+    if number is None and count is None:
+        return None
+    if number is None or count is None:
+        raise DataError(f"{path}: give both return_number and number_of_returns, or neither")
+    rn, nr = np.asarray(number), np.asarray(count)
+    bad = (rn < 1) | (rn > 15) | (nr < 1) | (nr > 15) | (rn > nr)
+    if np.any(bad):
+        raise DataError(f"{path}: {int(bad.sum())} of {n} points have return numbers outside LAS 1.4's "
+                        "1 <= return_number <= number_of_returns <= 15")
+    return rn.astype(np.uint8), nr.astype(np.uint8)
 
 
 def _as_rgb16(rgb: np.ndarray) -> np.ndarray:
@@ -766,6 +855,8 @@ class CloudWriter:
         rotation_id: bool = False,
         rgb: bool = False,
         extra_dims: Mapping[str, Any] | None = None,
+        reflectance: bool = False,
+        intensity_range: tuple[float, float] | None = None,
     ) -> None:
         self.path = Path(path)
         self.crs = crs
@@ -775,8 +866,14 @@ class CloudWriter:
             raise DataError(f"{self.path}: cannot write cloud format {self._suffix!r} (use .las, .laz or .ply)")
         self._rotation_id = rotation_id
         self._rgb = rgb
+        self._reflectance = reflectance
+        self.intensity_range = None if intensity_range is None else (float(intensity_range[0]),
+                                                                     float(intensity_range[1]))
+        if self.intensity_range is not None and not self.intensity_range[1] > self.intensity_range[0]:
+            raise ConfigError(f"{self.path}: intensity_range {intensity_range!r} must be (low, high) with low < high")
         self._extra = {k: np.dtype(v) for k, v in (extra_dims or {}).items()}
-        reserved = {"x", "y", "z", "gps_time", "intensity", "rotation_id", "red", "green", "blue", "point_source_id"}
+        reserved = {"x", "y", "z", "gps_time", "intensity", "rotation_id", "red", "green", "blue", "point_source_id",
+                    "reflectance", "scan_angle", "return_number", "number_of_returns", "classification"}
         bad = reserved & set(self._extra)
         if bad:
             raise ConfigError(f"{self.path}: extra dimension names {sorted(bad)} clash with standard fields")
@@ -807,8 +904,10 @@ class CloudWriter:
             self.abort()
 
     # -- LAS
-    def _open_las(self, xyz: np.ndarray) -> None:
+    def _open_las(self, xyz: np.ndarray, intensity: np.ndarray | None) -> None:
         import laspy
+
+        from kls_fusion.version import describe
 
         header = laspy.LasHeader(point_format=7 if self._rgb else 6, version="1.4")
         if self._offset is None:
@@ -818,11 +917,18 @@ class CloudWriter:
         header.offsets = self._offset
         header.scales = np.full(3, LAS_SCALE)
         header.global_encoding.gps_time_type = laspy.header.GpsTimeType.STANDARD
-        header.generating_software = "kls_fusion"
-        header.system_identifier = "kls_fusion"
+        header.generating_software = f"kls_fusion {describe()}"[:32]
+        header.system_identifier = "kls_fusion KLS adjustment"
         if self._rotation_id:
             header.add_extra_dim(laspy.ExtraBytesParams(name="rotation_id", type=np.uint32,
                                                         description="head rotation id"))  # fmt: skip
+        if self._reflectance:
+            if self.intensity_range is None:
+                self.intensity_range = _default_intensity_range(intensity)
+            lo, hi = self.intensity_range
+            header.add_extra_dim(laspy.ExtraBytesParams(
+                name="reflectance", type=np.float32,
+                description=f"I=65535(r-{lo:.6g})/{hi - lo:.6g}"[:32]))
         for name, dt in self._extra.items():
             header.add_extra_dim(laspy.ExtraBytesParams(name=name, type=dt))
         if self.crs is not None:
@@ -830,10 +936,9 @@ class CloudWriter:
 
             header.vlrs.append(WktCoordinateSystemVlr(_las_wkt(self.crs)))
             header.global_encoding.wkt = True
-            if self.crs.origin_lla is not None:
-                meta = {"frame": "map_enu", "origin_lla": list(self.crs.origin_lla)}
-            else:
-                meta = {"epsg": self.crs.epsg, "wkt": self.crs.wkt}
+            meta = _crs_meta(self.crs)
+            if self.intensity_range is not None:
+                meta["intensity_from_reflectance"] = {"low": self.intensity_range[0], "high": self.intensity_range[1]}
             header.vlrs.append(
                 laspy.VLR(user_id=_KLS_VLR_USER, record_id=_KLS_VLR_RECORD, description="kls_fusion CRS",
                           record_data=json.dumps(meta).encode("utf-8"))  # fmt: skip
@@ -881,9 +986,14 @@ class CloudWriter:
         rotation_id: np.ndarray | None = None,
         rgb: np.ndarray | None = None,
         extra: Mapping[str, np.ndarray] | None = None,
+        scan_angle_deg: np.ndarray | None = None,
+        return_number: np.ndarray | None = None,
+        number_of_returns: np.ndarray | None = None,
     ) -> None:
         """Append points: xyz (n, 3) m; gps_time (n,) Adjusted Standard GPS s or t_ns (n,) int64 Unix ns;
-        intensity (n,); rotation_id (n,) uint32; rgb (n, 3) uint8/uint16/float 0..1; extra by name (n,).
+        intensity (n,) (the reflectance with ``reflectance=True``); rotation_id (n,) uint32; rgb (n, 3)
+        uint8/uint16/float 0..1; extra by name (n,); scan_angle_deg (n,) LAS convention;
+        return_number, number_of_returns (n,) 1..15 (default 1 of 1).
         NaN coordinates are a DataError for LAS/LAZ (integers), kept as NaN in PLY."""
         if self._closed:
             raise DataError(f"{self.path}: write after close")
@@ -910,9 +1020,11 @@ class CloudWriter:
 
         check("rotation_id", rotation_id, self._rotation_id)
         check("rgb", rgb, self._rgb)
-        for a, name in ((gps_time, "gps_time"), (intensity, "intensity")):
+        for a, name in ((gps_time, "gps_time"), (intensity, "intensity"), (scan_angle_deg, "scan_angle_deg"),
+                        (return_number, "return_number"), (number_of_returns, "number_of_returns")):
             if a is not None and len(a) != n:
                 raise DataError(f"{self.path}: {name} has {len(a)} values for {n} points")
+        returns = _check_returns(self.path, n, return_number, number_of_returns)
         if set(extra) != set(self._extra):
             raise DataError(
                 f"{self.path}: extra dimensions {sorted(extra)} differ from the declared {sorted(self._extra)}")
@@ -922,17 +1034,18 @@ class CloudWriter:
             if self._suffix == ".ply":
                 self._write_ply(xyz, gps_time, intensity, rotation_id, rgb, extra)
             else:
-                self._write_las(xyz, gps_time, intensity, rotation_id, rgb, extra)
+                self._write_las(xyz, gps_time, intensity, rotation_id, rgb, extra, scan_angle_deg, returns)
         except OSError as exc:
             raise output_error(exc, self.path) from exc
         self.count += n
 
     def _write_las(self, xyz: np.ndarray, gps_time: Any, intensity: Any, rotation_id: Any, rgb: Any,
-                   extra: dict[str, np.ndarray]) -> None:  # fmt: skip
+                   extra: dict[str, np.ndarray], scan_angle_deg: Any = None,
+                   returns: tuple[np.ndarray, np.ndarray] | None = None) -> None:  # fmt: skip
         import laspy
 
         if self._las is None:
-            self._open_las(xyz)
+            self._open_las(xyz, intensity)
         assert self._offset is not None
         ints = np.round((xyz - self._offset) / LAS_SCALE)
         if np.any(np.abs(ints) > _INT32_LIMIT):
@@ -945,8 +1058,19 @@ class CloudWriter:
         rec.X, rec.Y, rec.Z = (ints[:, i].astype(np.int32) for i in range(3))
         if gps_time is not None:
             rec.gps_time = np.asarray(gps_time, dtype=np.float64)
-        if intensity is not None:
+        if self._reflectance:
+            r = np.zeros(len(xyz)) if intensity is None else np.asarray(intensity, dtype=np.float64)
+            rec["reflectance"] = r.astype(np.float32)
+            rec.intensity = reflectance_to_intensity(r, self.intensity_range or (0.0, 1.0))
+        elif intensity is not None:
             rec.intensity = np.clip(np.round(np.asarray(intensity, dtype=np.float64)), 0, 65535).astype(np.uint16)
+        if returns is None:
+            rec.return_number = np.ones(len(xyz), dtype=np.uint8)
+            rec.number_of_returns = np.ones(len(xyz), dtype=np.uint8)
+        else:
+            rec.return_number, rec.number_of_returns = returns
+        if scan_angle_deg is not None:
+            rec.scan_angle = scan_angle_to_las(scan_angle_deg)
         if rotation_id is not None:
             rid = np.asarray(rotation_id).astype(np.uint32)
             rec["rotation_id"] = rid
@@ -993,7 +1117,7 @@ class CloudWriter:
                 self._ply.close()
             else:
                 if self._las is None:
-                    self._open_las(np.zeros((0, 3)))
+                    self._open_las(np.zeros((0, 3)), None)
                 self._las.close()
             commit(self._tmp, self.path)
         except BaseException as exc:
@@ -1080,6 +1204,8 @@ __all__ = [
     "read_cloud",
     "read_cloud_info",
     "read_mesh",
+    "reflectance_to_intensity",
+    "scan_angle_to_las",
     "unix_ns_to_adjusted_gps",
     "write_cloud",
 ]

@@ -44,6 +44,7 @@ from kls_fusion.io.output_folder import (
 # the user-facing results in OUT itself (besides the step folders)
 FINAL_OUTPUTS = ("trajectory.tum", "trajectory.csv", "trajectory.sbet", "trajectory_smrmsg.out", "calibration.yaml",
                  "cloud.laz", "cloud_gnss_imu.laz", "trajectory_bag", "report.html", "config.yaml",
+                 "trajectory_sbet.json", "process.log",
                  "evaluation", "evaluation_gnss_imu", "report.json")
 STEP_FOLDER = re.compile(r"^(kalman|gnss_imu|georeference|features|joint|cloud)(\.\d+)?$")
 
@@ -80,7 +81,9 @@ def bag_fingerprint(bag: Path) -> str:
     return h.hexdigest()[:16]
 
 
-NOT_IN_RESULTS = ("lidar.workers",)  # config keys left out of the step fingerprints
+# config keys left out of the step fingerprints: how a step runs (workers) or how its results are
+# written (the output CRS: the cloud is written anew by every run, `kls-fusion export` re-writes it)
+NOT_IN_RESULTS = ("lidar.workers", "frame.output_crs")
 
 
 def config_digests(cfg: Config) -> dict[str, str]:
