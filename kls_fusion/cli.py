@@ -103,6 +103,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--accept-quality", action="store_true",
                    help="end with exit code 0 even when quality control fails (the report still says fail)")
 
+    p = sub.add_parser("export", help="a finished output folder's cloud and trajectory in another CRS or format")
+    p.add_argument("out", help="output folder of a complete kls-fusion process run")
+    p.add_argument("--crs", required=True,
+                   help="target CRS: 0 = map ENU, an EPSG code, 'EPSG:25832+7837', WKT or PROJ JSON")
+    p.add_argument("--format", choices=("laz", "las", "copc"), default="laz", help="cloud format (default laz)")
+    p.add_argument("--dest", help="folder for the exported files (default OUT/export_<crs>)")
+    p.add_argument("--overwrite", action="store_true", help="replace the files of an earlier export in --dest")
+
     p = sub.add_parser("evaluate", help="cloud accuracy/precision vs a reference (paper Tables 1, 2)")
     p.add_argument("--cloud", required=True)
     p.add_argument("--reference", required=True)

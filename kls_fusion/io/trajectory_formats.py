@@ -9,7 +9,15 @@ north (the map frame's north is corrected by the meridian convergence at each po
 SBET: little-endian records of 17 float64: GPS seconds of week, latitude (rad),
 longitude (rad), ellipsoidal height (m), velocity x/y/z (m/s, the SBET wander-frame
 convention with wander angle 0: x north, y east, z down), roll, pitch, platform heading
-(rad), wander angle (0), body acceleration x/y/z (m/s^2), body angular rate x/y/z (rad/s).
+(rad), wander angle (0), body acceleration x/y/z (m/s^2: the kinematic acceleration of the imu
+origin, gravity not included), body angular rate x/y/z (rad/s, relative to the map frame), body
+axes x forward, y right, z down.  SBET has no week field: :func:`write_sbet` writes
+``NAME_sbet.json`` beside ``NAME.sbet`` with the GPS week of every record run (a run crossing a
+week boundary has two), GPS - UTC, the datum and the record layout.
+
+Times: every output converts the project's Unix/ROS nanoseconds through the one leap-second table
+of :mod:`kls_fusion.io.gps_time` (SBET and smrmsg: GPS seconds of week; CSV: GPS seconds since the
+GPS epoch; LAS: Adjusted Standard GPS Time).
 
 smrmsg (POSPac's "smoothed RMS" file beside the SBET): little-endian records of 10 float64:
 GPS seconds of week, north / east / down position RMS (m), north / east / down velocity RMS
@@ -21,14 +29,15 @@ differences taken, so the angle sigmas are in exactly the conventions written.
 """
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
 
 from kls_fusion.geometry import so3
 from kls_fusion.geometry.local_frame import LocalFrame
-from kls_fusion.io.gps_time import unix_ns_to_gps_seconds, unix_ns_to_gps_week
-from kls_fusion.io.output_folder import atomic_output
+from kls_fusion.io.gps_time import leap_seconds, unix_ns_to_gps_seconds, unix_ns_to_gps_week
+from kls_fusion.io.output_folder import atomic_output, write_text_atomic
 from kls_fusion.types import PoseSamples
 
 _T_NED_ENU = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
@@ -141,6 +150,38 @@ def write_sbet(
         rec[:, 14:17] = np.asarray(rate_body) @ _T_FLU_FRD
     with atomic_output(path) as tmp:
         rec.astype("<f8").tofile(tmp)
+    write_text_atomic(sbet_info_path(path), json.dumps(sbet_info(poses.t_ns), indent=2))
+
+
+SBET_FIELDS = ("gps_seconds_of_week", "latitude_rad", "longitude_rad", "ellipsoidal_height_m", "velocity_north_mps",
+               "velocity_east_mps", "velocity_down_mps", "roll_rad", "pitch_rad", "heading_rad", "wander_angle_rad",
+               "accel_x_mps2", "accel_y_mps2", "accel_z_mps2", "rate_x_radps", "rate_y_radps", "rate_z_radps")
+
+
+def sbet_info_path(path: str | Path) -> Path:
+    """``trajectory.sbet`` -> ``trajectory_sbet.json``."""
+    p = Path(path)
+    return p.with_name(p.stem + "_sbet.json")
+
+
+def sbet_info(t_ns: np.ndarray) -> dict[str, object]:
+    """The SBET's time base and layout: GPS week per run of records ``[[first_record, week], ...]``."""
+    t_ns = np.asarray(t_ns, dtype=np.int64)
+    week, _ = unix_ns_to_gps_week(t_ns)
+    starts = np.flatnonzero(np.r_[True, np.diff(week) != 0]) if len(week) else np.zeros(0, dtype=int)
+    return {
+        "format": "SBET, little-endian float64 records of 17 fields",
+        "fields": list(SBET_FIELDS),
+        "time": "GPS seconds of week (GPS time: no leap seconds)",
+        "gps_week": int(week[0]) if len(week) else None,
+        "gps_weeks": [[int(i), int(week[i])] for i in starts],
+        "gps_minus_utc_s": int(leap_seconds(t_ns[:1])[0]) if len(t_ns) else None,
+        "datum": "WGS 84 geographic 3-D (EPSG:4979): latitude, longitude, ellipsoidal height",
+        "body_axes": "x forward, y right, z down (imu frame)",
+        "acceleration": "kinematic acceleration of the imu origin, gravity not included, body axes",
+        "angular_rate": "body angular rate relative to the map frame, body axes",
+        "velocity": "north, east, down at the point (wander angle 0)",
+    }
 
 
 def read_sbet(path: str | Path) -> np.ndarray:

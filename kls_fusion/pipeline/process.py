@@ -359,8 +359,9 @@ def mount_of(run: Run, res: Any) -> Any:
 
 def step_cloud(run: Run, res: Any, name: str = "cloud.laz") -> Path:
     """Step 7: every point through the final trajectory into a LAS 1.4 / LAZ file with time, intensity, rotation id."""
-    from kls_fusion.io.clouds import CloudCRS, CloudWriter
+    from kls_fusion.io.clouds import CloudWriter
     from kls_fusion.lidar.segments import make_segments
+    from kls_fusion.pipeline.deliverables import output_crs_plan
     from kls_fusion.pipeline.progress import Progress
     from kls_fusion.pipeline.workers import ordered_map
 
@@ -369,8 +370,7 @@ def step_cloud(run: Run, res: Any, name: str = "cloud.laz") -> Path:
     mount = mount_of(run, res)
     t0, t1 = res.time_range_ns()
     segments = make_segments(run.data.frame_angles, cfg.lidar, t_start_ns=t0, t_end_ns=t1)
-    epsg = cfg.frame.output_crs
-    crs = CloudCRS(epsg=epsg) if epsg else CloudCRS(origin_lla=tuple(run.frame.origin_lla))
+    spec, crs, crs_report = output_crs_plan(cfg.frame.output_crs, run.frame.origin_lla)
     path = run.ws.out / name
     run.ws.step = "cloud" if name == "cloud.laz" else "georeference"
     run.log(f"[cloud] writing {path}")
@@ -379,9 +379,9 @@ def step_cloud(run: Run, res: Any, name: str = "cloud.laz") -> Path:
     scans = _scans_in(run, res)
     sample_xyz, sample_t = [], []
     every = 997  # a prime stride: about 0.1 % of the points for the report's top view
-    context = (traj, mount, cfg.lidar.min_range, cfg.lidar.max_range, t0, t1, segments,
-               run.frame if epsg else None, epsg)
-    with CloudWriter(path, crs=crs, rotation_id=True) as writer, \
+    context = (traj, mount, cfg.lidar.min_range, cfg.lidar.max_range, t0, t1, segments, run.frame, spec,
+               run.data.frame_angles, cfg.extrinsics.encoder_offset_deg)
+    with CloudWriter(path, crs=crs, rotation_id=True, reflectance=True) as writer, \
             Progress("cloud", total=max(_bag_point_count(run), 1), unit="msg") as bar:
         def batches() -> Any:  # consecutive messages, about CLOUD_BATCH_POINTS points each
             group: list[Any] = []
@@ -397,17 +397,18 @@ def step_cloud(run: Run, res: Any, name: str = "cloud.laz") -> Path:
                 yield group
 
         with closing(ordered_map(_georeference_batch, batches(), context, cfg.lidar.workers)) as results:
-            for xyz, t_ns, intensity, rotation_id in results:
+            for xyz, t_ns, intensity, rotation_id, scan_angle, xyz_map in results:
                 if len(xyz) == 0:
                     continue
-                writer.write(xyz, t_ns=t_ns, intensity=intensity, rotation_id=rotation_id)
+                writer.write(xyz, t_ns=t_ns, intensity=intensity, rotation_id=rotation_id, scan_angle_deg=scan_angle)
                 pick = slice((-n) % every, None, every)
-                sample_xyz.append(xyz[pick])
+                sample_xyz.append(xyz_map[pick])
                 sample_t.append(t_ns[pick])
                 n += len(xyz)
     if sample_xyz:
         run.results["cloud_sample"] = (np.concatenate(sample_xyz), np.concatenate(sample_t))
-    run.report.setdefault("cloud", {})[name] = {"points": n, "crs": crs.describe(),
+    run.report.setdefault("cloud", {})[name] = {"points": n, "crs": crs.describe(), "coordinates": crs_report,
+                                                "intensity_from_reflectance": writer.intensity_range,
                                                 "seconds": time.perf_counter() - t_start}
     run.log(f"[cloud] {n} points -> {path}")
     return path
@@ -416,21 +417,23 @@ def step_cloud(run: Run, res: Any, name: str = "cloud.laz") -> Path:
 CLOUD_BATCH_POINTS = 500_000  # points per worker task of step 7 (and per LAZ write: chunks compress in parallel)
 
 
-def _georeference_batch(context: Any, scans: list[Any]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """(xyz, t_ns, intensity, rotation id) of a batch of messages in the output frame (a worker task of
-    step 7): points outside the trajectory's time range or the range limits are dropped."""
+def _georeference_batch(context: Any, scans: list[Any]) -> tuple[np.ndarray, ...]:
+    """(xyz, t_ns, intensity, rotation id, scan angle deg, xyz map ENU) of a batch of messages, xyz in
+    the output CRS (a worker task of step 7): points outside the trajectory's time range or the range
+    limits are dropped."""
     from kls_fusion.lidar.georeference import georeference
     from kls_fusion.lidar.segments import assign_segments
+    from kls_fusion.pipeline.deliverables import map_to_output, point_scan_angles
 
-    traj, mount, min_range, max_range, t0, t1, segments, frame, epsg = context
+    traj, mount, min_range, max_range, t0, t1, segments, frame, spec, frame_angles, encoder_offset_deg = context
     scan = scans[0] if len(scans) == 1 else type(scans[0]).concat(scans)
     rng = np.linalg.norm(scan.xyz, axis=1)
     keep = (scan.t_ns >= t0) & (scan.t_ns <= t1) & (rng >= min_range) & (rng <= max_range)
     scan = scan.select(keep)
-    xyz = np.ascontiguousarray(georeference(scan.t_ns, scan.xyz, traj, mount))
-    if epsg:
-        xyz = frame.enu_to_crs(xyz, epsg)
-    return xyz, scan.t_ns, scan.intensity, assign_segments(scan.t_ns, segments).astype(np.uint32)
+    xyz_map = np.ascontiguousarray(georeference(scan.t_ns, scan.xyz, traj, mount))
+    angle = point_scan_angles(scan.t_ns, scan.xyz, mount, frame_angles, encoder_offset_deg)
+    return (map_to_output(xyz_map, frame, spec), scan.t_ns, scan.intensity,
+            assign_segments(scan.t_ns, segments).astype(np.uint32), angle, xyz_map)
 
 
 def _rate(hz: Any, key: str) -> float:
@@ -475,7 +478,8 @@ def write_trajectory_outputs(run: Run, res: Any, folder: Path, *, full: bool) ->
     sigma = trajectory_sigma(run, res, t)
     write_geodetic_csv(folder / "trajectory.csv", poses, run.frame, None if sigma is None else sigma[:, [0, 1, 2, 6, 7, 8]])
     velocity, omega = res.velocity(t), res.angular_velocity(t)
-    write_sbet(folder / "trajectory.sbet", poses, run.frame, velocity_map=velocity, rate_body=omega)
+    accel = np.einsum("nji,nj->ni", res.rotation_matrices(t), res.acceleration(t))  # imu axes
+    write_sbet(folder / "trajectory.sbet", poses, run.frame, velocity_map=velocity, accel_body=accel, rate_body=omega)
     if sigma is not None:
         write_smrmsg(folder / "trajectory_smrmsg.out", t, sigma)
     write_trajectory_bag(folder / "trajectory_bag", poses, velocity, omega, run)
@@ -733,10 +737,10 @@ def write_report(run: Run, final: Any) -> None:
             figs.trajectory_topview(traj, sample[0], (sample[1] - t_ref) * 1e-9)
         else:
             figs.trajectory_topview(traj, None, None)
-        tg, rg = gnss_residuals(run, final)
-        ep = run.epochs
-        figs.gnss((ep.t_ns - t_ref) * 1e-9, ep.quality, None)
-        figs.series("GNSS residuals (measured - modelled antenna)", tg, 100 * rg, ["E", "N", "U"], "cm")
+        from kls_fusion.pipeline.report_figures import add_run_figures, calibration_vs_prior
+
+        add_run_figures(figs, run, final)  # GNSS fixes and residuals, sigma over time, step 3 - step 6
+        run.report["calibration_vs_prior"] = calibration_vs_prior(run)
         t_s = (t - t_ref) * 1e-9
         calib = final.to_report()["calibration"]
         figs.series("Gyroscope bias", t_s, np.degrees(final.gyro_bias(t)) * 3600, ["x", "y", "z"], "deg/h")
@@ -844,9 +848,17 @@ def process(bag: str | Path, cfg: Config, out: str | Path, *, until: str = "clou
     if until not in STEPS:
         raise DataError(f"--until must be one of {', '.join(STEPS)}, got {until!r}")
     check_rates(cfg)
+    from kls_fusion.pipeline.deliverables import check_output_crs_early
+
+    check_output_crs_early(cfg.frame.output_crs, cfg.frame.origin_lla)  # a missing geoid grid: before any step
     bag = Path(bag)
     out = Path(out)
     ws = Workspace(out, bag, cfg, resume, overwrite=overwrite, until=until, command=command)
+    from kls_fusion.pipeline.run_log import RunLog
+
+    runlog = RunLog(ws.out / "process.log", log)  # every terminal line and debug detail into OUT/process.log
+    runlog.run_header(cfg, command, bag, ws.out)
+    log = runlog.line
     run = Run(bag=bag, cfg=cfg, ws=ws, until=until, log=log)
     from kls_fusion.version import describe
 
@@ -858,8 +870,10 @@ def process(bag: str | Path, cfg: Config, out: str | Path, *, until: str = "clou
     try:
         _process_steps(run, gnss_imu_cloud, evaluate)
     except BaseException as exc:
+        runlog.failed(exc)
         with _signals_deferred():  # a second Ctrl-C waits until the status is recorded
             stopped = _stopped(run, exc)
+        runlog.close(run.report)
         if stopped is exc:
             raise
         raise stopped from exc
@@ -867,6 +881,7 @@ def process(bag: str | Path, cfg: Config, out: str | Path, *, until: str = "clou
         restore()
         ws.release()
     print_summary(run.report, out)
+    runlog.close(run.report)
     return run.report
 
 

@@ -1,8 +1,13 @@
 """The processing report: report.json (numbers) and report.html (one self-contained file).
 
-``Figures`` collects PNGs drawn with matplotlib (Agg) from the arrays a run produces;
-``render_html`` lays the report dict out as tables and embeds the PNGs as base64, so the
-HTML opens anywhere without other files.
+``Figures`` collects PNGs drawn with matplotlib (Agg) from the arrays a run produces (the
+trajectory over the cloud; GNSS fix classes and residuals over time; position and attitude
+1-sigma over time; the separation of the step-3 and step-6 trajectories against their combined
+1-sigma; biases); ``render_html`` lays the report dict out as one self-contained page (PNGs
+embedded as base64): the software version and commit, the QC verdict with every check, the
+summary, the output coordinates (CRS, height, transformation), the calibration against its
+prior (:func:`calibration_rows`: units, prior, estimate, 1-sigma, whether the run observes it),
+the figures, then every other report section as tables.
 """
 from __future__ import annotations
 
@@ -52,9 +57,12 @@ class Figures:
         ax.legend(loc="upper right")
         self.add("Trajectory over the cloud (coloured by time)", fig)
 
-    def gnss(self, t: np.ndarray, quality: np.ndarray, residual_enu: np.ndarray | None) -> None:
-        """Fix classification over time, and GNSS residuals (m) when given."""
+    def gnss(self, t: np.ndarray, quality: np.ndarray, residual_enu: np.ndarray | None,
+             t_residual: np.ndarray | None = None) -> None:
+        """Fix classification over time (s), and GNSS residuals (n, 3) m when given (at ``t_residual``
+        when they belong to another set of epochs, e.g. the used ones)."""
         plt = _pyplot()
+        t_res = t if t_residual is None else t_residual
         rows = 1 if residual_enu is None else 2
         fig, axes = plt.subplots(rows, 1, figsize=(10, 2.5 * rows), sharex=True, squeeze=False)
         ax0 = axes[0, 0]
@@ -66,7 +74,7 @@ class Figures:
         ax0.set_title("GNSS fix classification")
         if residual_enu is not None:
             for k, name in enumerate("ENU"):
-                axes[1, 0].plot(t, 100 * residual_enu[:, k], lw=0.6, label=name)
+                axes[1, 0].plot(t_res, 100 * residual_enu[:, k], lw=0.6, label=name)
             axes[1, 0].set_ylabel("residual [cm]")
             axes[1, 0].legend(ncol=3)
         axes[-1, 0].set_xlabel("time [s]")
@@ -90,6 +98,121 @@ class Figures:
         ax.legend(ncol=len(labels))
         ax.set_title(title + (" (dashed: truth)" if truth is not None else ""))
         self.add(title, fig)
+
+
+    def sigma_over_time(self, t: np.ndarray, position_sigma_m: np.ndarray, attitude_sigma_deg: np.ndarray,
+                        title: str = "Trajectory 1-sigma over time") -> None:
+        """Position 1-sigma (n, 3) m about E/N/U and attitude 1-sigma (n, 3) deg about E/N/U over t (s)."""
+        plt = _pyplot()
+        fig, (ax0, ax1) = plt.subplots(2, 1, figsize=(10, 5), sharex=True)
+        for k, name in enumerate(("East", "North", "Up")):
+            ax0.plot(t, 1e3 * np.asarray(position_sigma_m)[:, k], lw=0.8, label=name)
+            ax1.plot(t, np.asarray(attitude_sigma_deg)[:, k], lw=0.8, label=f"about {name}")
+        ax0.set_ylabel("position 1-sigma [mm]")
+        ax1.set_ylabel("attitude 1-sigma [deg]")
+        ax1.set_xlabel("time [s]")
+        for ax in (ax0, ax1):
+            ax.legend(ncol=3, fontsize=8)
+            ax.grid(alpha=0.3)
+        ax0.set_title(title)
+        self.add(title, fig)
+
+    def step_separation(self, t: np.ndarray, dp_m: np.ndarray, dtheta_deg: np.ndarray, sigma_p_m: np.ndarray,
+                        sigma_a_deg: np.ndarray, first: str = "step 3", second: str = "step 6") -> None:
+        """Difference of two steps' trajectories over t (s): position (n, 3) m and attitude (n, 3) deg
+        about E/N/U, with their combined 1-sigma (n, 3) as bands."""
+        plt = _pyplot()
+        fig, (ax0, ax1) = plt.subplots(2, 1, figsize=(10, 5), sharex=True)
+        for k, name in enumerate("ENU"):
+            (line,) = ax0.plot(t, 1e3 * dp_m[:, k], lw=0.8, label=name)
+            ax0.fill_between(t, -1e3 * sigma_p_m[:, k], 1e3 * sigma_p_m[:, k], color=line.get_color(), alpha=0.12,
+                             lw=0)
+            (line,) = ax1.plot(t, dtheta_deg[:, k], lw=0.8, label=f"about {name}")
+            ax1.fill_between(t, -sigma_a_deg[:, k], sigma_a_deg[:, k], color=line.get_color(), alpha=0.12, lw=0)
+        ax0.set_ylabel("position [mm]")
+        ax1.set_ylabel("attitude [deg]")
+        ax1.set_xlabel("time [s]")
+        for ax in (ax0, ax1):
+            ax.legend(ncol=3, fontsize=8)
+            ax.grid(alpha=0.3)
+        title = f"Separation {first} - {second} (bands: combined 1-sigma)"
+        ax0.set_title(title)
+        self.add(title, fig)
+
+
+# calibration parameter -> (estimate key, sigma key, unit, factor of the estimate and its sigma to the
+# unit, factor of the observability screening's sigmas (parameter units) to the unit)
+CALIBRATION_UNITS: dict[str, tuple[str, str, str, float, float]] = {
+    "gyro_scale": ("gyro_scale_ppm", "gyro_scale_sigma_ppm", "ppm", 1.0, 1e6),
+    "accel_scale": ("accel_scale_ppm", "accel_scale_sigma_ppm", "ppm", 1.0, 1e6),
+    "imu_delay": ("imu_delay_s", "imu_delay_sigma_s", "ms", 1e3, 1e3),
+    "l_gnss": ("l_gnss_m", "l_gnss_sigma_m", "mm", 1e3, 1e3),
+    "l_scanner": ("l_scanner_m", "l_scanner_sigma_m", "mm", 1e3, 1e3),
+    "boresight": ("boresight_rpy_deg", "boresight_sigma_deg", "deg", 1.0, 180.0 / np.pi),
+}
+_AXIS_INDEX = {"": 0, "x": 0, "y": 1, "z": 2}
+
+
+def calibration_priors(cfg: Any) -> dict[str, list[float]]:
+    """Prior means of the calibration parameters in the units of :data:`CALIBRATION_UNITS`, from a Config."""
+    ext, imu = cfg.extrinsics, cfg.imu
+    return {"gyro_scale": [0.0, 0.0, 0.0], "accel_scale": [0.0, 0.0, 0.0], "imu_delay": [1e3 * float(imu.delay_s)],
+            "l_gnss": [1e3 * float(v) for v in ext.l_gnss], "l_scanner": [1e3 * float(v) for v in ext.l_scanner],
+            "boresight": [float(v) for v in ext.boresight_rpy_deg]}
+
+
+def calibration_rows(calibration: dict[str, Any], priors: dict[str, list[float]]) -> list[dict[str, Any]]:
+    """One row per calibration component: parameter, unit, prior mean and 1-sigma, estimate and its
+    1-sigma, (estimate - prior) / prior 1-sigma, sigma ratio and whether the run observes it.
+
+    ``calibration``: a step's ``to_report()["calibration"]`` (with ``observability.parameters``);
+    ``priors``: :func:`calibration_priors`.  Parameters the screening does not list (fixed ones) are
+    left out."""
+    screening = (calibration.get("observability") or {}).get("parameters") or []
+    rows: list[dict[str, Any]] = []
+    for e in screening:
+        name, axis = str(e.get("parameter")), str(e.get("axis") or "")
+        if name not in CALIBRATION_UNITS:
+            continue
+        key, skey, unit, f_est, f_obs = CALIBRATION_UNITS[name]
+        j = _AXIS_INDEX.get(axis, 0)
+        est = np.atleast_1d(np.asarray(calibration.get(key, np.nan), dtype=float))
+        sig = calibration.get(skey)
+        sig = np.atleast_1d(np.asarray(np.nan if sig is None else sig, dtype=float))
+        prior = priors.get(name, [np.nan] * 3)
+        p_mean = float(prior[j] if j < len(prior) else np.nan)
+        p_sigma = float(e.get("sigma_prior", np.nan)) * f_obs
+        value = float(est[j] if j < len(est) else np.nan) * f_est
+        rows.append({"parameter": name + (f".{axis}" if axis else ""), "unit": unit, "prior": p_mean,
+                     "prior_sigma": p_sigma, "estimate": value,
+                     "sigma": float(sig[j] if j < len(sig) else np.nan) * f_est,
+                     "change_in_prior_sigmas": (value - p_mean) / p_sigma if p_sigma > 0 else float("nan"),
+                     "sigma_ratio": float(e.get("sigma_ratio", np.nan)), "observable": bool(e.get("observable"))})
+    return rows
+
+
+def _calibration_html(rows: list[dict[str, Any]]) -> str:
+    head = ["parameter", "unit", "prior", "prior 1-sigma", "estimate", "1-sigma", "(estimate - prior) / prior sigma",
+            "posterior / prior sigma", "observable"]
+    body = [[r["parameter"], r["unit"], f"{r['prior']:.4g}", f"{r['prior_sigma']:.4g}", f"{r['estimate']:.4g}",
+             f"{r['sigma']:.3g}", f"{r['change_in_prior_sigmas']:+.2f}", f"{r['sigma_ratio']:.2f}",
+             "yes" if r["observable"] else "no (held at the prior)"] for r in rows]
+    return ("<h2>Calibration against its prior</h2><p>Components whose posterior 1-sigma is not well below the "
+            "prior's are not observable from this run and are held at the prior.</p>" + _table(body, head))
+
+
+def _coordinates_html(cloud: dict[str, Any]) -> str:
+    rows = []
+    for name, info in cloud.items():
+        if not isinstance(info, dict):
+            continue
+        coords = info.get("coordinates") or {}
+        rows.append([name, info.get("points"), coords.get("crs", info.get("crs")), coords.get("name", ""),
+                     coords.get("height", ""), coords.get("transformation", ""), coords.get("accuracy_m", "")])
+    if not rows:
+        return ""
+    return "<h2>Output coordinates</h2>" + _table(rows, ["file", "points", "CRS", "name", "height", "transformation",
+                                                          "accuracy [m]"])
 
 
 def _table(rows: list[list[Any]], header: list[str]) -> str:
@@ -154,6 +277,11 @@ def render_html(report: dict[str, Any], figures: Figures) -> str:
         "td.pass{color:#186}td.warn{color:#a60;font-weight:bold}td.fail{color:#c22;font-weight:bold}",
         "</style></head><body><h1>kls_fusion processing report</h1>",
     ]
+    run = report.get("run") or {}
+    facts = [("software", report.get("software", "")), ("bag", run.get("bag", "")), ("status", run.get("status", "")),
+             ("started", run.get("started", "")), ("finished", run.get("finished", ""))]
+    parts.append("<p class='meta'>" + "<br>".join(f"<b>{html.escape(k)}</b>: {html.escape(str(v))}"
+                                                   for k, v in facts if v) + "</p>")
     quality = report.get("quality")
     if quality:
         parts.append(_quality_html(quality))
@@ -164,6 +292,10 @@ def render_html(report: dict[str, Any], figures: Figures) -> str:
         parts.append("<h2>Summary</h2>" + _table(_dict_rows(summary), ["item", "value"]))
     for w in report.get("warnings", []):
         parts.append(f"<p class='warn'>&#9888; {html.escape(str(w))}</p>")
+    if isinstance(report.get("cloud"), dict):
+        parts.append(_coordinates_html(report["cloud"]))
+    if report.get("calibration_vs_prior"):
+        parts.append(_calibration_html(report["calibration_vs_prior"]))
     if figures.items:
         parts.append("<h2>Figures</h2>")
     for title, png in figures.items:
@@ -174,7 +306,7 @@ def render_html(report: dict[str, Any], figures: Figures) -> str:
         rows = [[k, "reused (--resume)" if k in reused else v] for k, v in report["timings_s"].items()]
         parts.append("<h2>Step timings</h2>" + _table(rows, ["step", "seconds"]))
     for key, value in report.items():
-        if key in ("summary", "warnings", "timings_s", "quality", "notes"):
+        if key in ("summary", "warnings", "timings_s", "quality", "notes", "software", "calibration_vs_prior"):
             continue
         parts.append(f"<h2>{html.escape(key)}</h2>")
         if isinstance(value, dict):

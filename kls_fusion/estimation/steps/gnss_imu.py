@@ -474,6 +474,10 @@ class GnssImuResult:
         """(n, 3) velocity of the imu origin in map (m/s)."""
         return self.model.position(self.params).evaluate(self._t(t_ns), 1)
 
+    def acceleration(self, t_ns: np.ndarray) -> np.ndarray:
+        """(n, 3) kinematic acceleration of the imu origin in map (m/s^2, gravity not included)."""
+        return self.model.position(self.params).evaluate(self._t(t_ns), 2)
+
     def angular_velocity(self, t_ns: np.ndarray) -> np.ndarray:
         """(n, 3) body angular velocity w.r.t. the map frame (rad/s, imu axes)."""
         return self.model.rotation(self.params).evaluate(self._t(t_ns)).omega
