@@ -215,6 +215,8 @@ def export(out: str | Path, crs: Any, *, fmt: str = "laz", dest: str | Path | No
     origin = (float(origin_list[0]), float(origin_list[1]), float(origin_list[2]))
     spec = check_output_crs(crs, "--crs")
     target = _target_crs(spec, origin)
+    if spec:
+        crs_transform(spec, origin)  # a missing geoid grid is refused before any file is written
     dest = Path(dest) if dest is not None else out / f"export_{spec_slug(spec)}"
     if dest.exists() and any(dest.iterdir()) and not overwrite:
         raise OutputError(f"{dest} exists and is not empty; pass --overwrite to replace its files or choose --dest")
