@@ -17,7 +17,7 @@ from kls_fusion.errors import ConfigError
 from kls_fusion.geometry import so3
 from kls_fusion.geometry.local_frame import LocalFrame
 from kls_fusion.io.clouds import CloudWriter, read_cloud, read_cloud_info
-from kls_fusion.io.crs import CrsTransform, check_output_crs, las_wkt, normalize_spec, target_crs
+from kls_fusion.io.crs import CrsTransform, check_output_crs, normalize_spec, target_crs
 from kls_fusion.io.gps_time import unix_ns_to_adjusted_gps
 from kls_fusion.io.trajectory_formats import read_sbet, sbet_info_path, write_geodetic_csv, write_sbet
 from kls_fusion.lidar.scan_angle import scan_angle_deg
@@ -213,7 +213,7 @@ def test_las_header_and_records_meet_las_1_4(tmp_path: Path) -> None:
     count = struct.unpack_from("<Q", raw, 247)[0]
     by_return = struct.unpack_from("<15Q", raw, 255)
     assert count == n and by_return[0] == 600 and by_return[1] == 400 and sum(by_return) == n
-    assert np.allclose(scale, 1e-4)
+    assert np.allclose(scale, 1e-4) and np.allclose(offset, np.round(offset))
     assert min_x <= xyz[:, 0].min() + 1e-4 and max_x >= xyz[:, 0].max() - 1e-4
     assert min_y <= xyz[:, 1].min() + 1e-4 and max_y >= xyz[:, 1].max() - 1e-4
     assert min_z <= xyz[:, 2].min() + 1e-4 and max_z >= xyz[:, 2].max() - 1e-4
