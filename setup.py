@@ -31,7 +31,8 @@ setup(
     ],
     extras_require={
         "dds": ["cyclonedds>=0.10"],
-        "test": ["pytest>=7", "hypothesis>=6", "cyclonedds>=0.10", "ruff>=0.6", "mypy>=1.10"],
+        "copc": ["copclib>=2.6"],  # kls-fusion export --format copc
+        "test": ["pytest>=7", "hypothesis>=6", "cyclonedds>=0.10", "ruff>=0.6", "mypy>=1.10", "copclib>=2.6"],
     },
     zip_safe=True,
     maintainer="kls_fusion developers",

@@ -166,12 +166,13 @@ def copc_available() -> bool:
 
 
 def _export_copc(src: Path, dst: Path, chain: _Chain, crs: CloudCRS) -> int:
-    from kls_fusion.io.clouds import _las_wkt
+    from kls_fusion.io.clouds import _crs_meta, _las_wkt
     from kls_fusion.io.copc import write_copc
 
+    meta = {k: v for k, v in _crs_meta(crs).items() if k not in ("wkt", "wkt2")}  # the WKT VLR has it
     tmp = partial_path(dst)
     try:
-        n = write_copc(src, tmp, chain, _las_wkt(crs))
+        n = write_copc(src, tmp, chain, _las_wkt(crs), meta)
         commit(tmp, dst)
     except BaseException:
         remove_path_quietly(tmp)

@@ -325,3 +325,55 @@ def test_sbet_week_rollover_is_recorded(tmp_path: Path) -> None:
     assert info["gps_weeks"] == [[0, 2299], [2, 2300]]
     sow = read_sbet(tmp_path / "w.sbet")[:, 0]
     assert np.allclose(sow, [604_799.0, 604_799.5, 0.0, 0.5])
+
+
+# ------------------------------------------------------------------ COPC
+
+
+def test_copc_octree_has_one_point_per_cell_and_no_empty_parents() -> None:
+    from kls_fusion.io.copc import CELLS, MAX_DEPTH, octree_levels
+
+    xyz = _enu_points(20_000, seed=4)
+    lo, hi = xyz.min(axis=0), xyz.max(axis=0)
+    edge = float(np.max(hi - lo)) + 1e-3
+    cube_min = 0.5 * (lo + hi) - 0.5 * edge
+    depth, node = octree_levels(xyz, cube_min, edge)
+    assert depth.min() == 0 and np.all(depth >= 0)
+    keys = {(int(d), *map(int, k)) for d, k in zip(depth, node)}
+    for d, x, y, z in keys:
+        if d:
+            assert (d - 1, x // 2, y // 2, z // 2) in keys
+    for d in range(min(int(depth.max()), MAX_DEPTH - 1) + 1):
+        at = depth == d
+        g = np.floor((xyz[at] - cube_min) / edge * CELLS * 2**d).astype(np.int64)
+        assert len(np.unique(g, axis=0)) == int(at.sum())  # one point per cell below the deepest level
+
+
+def test_copc_file_reads_back_with_laspy(tmp_path: Path) -> None:
+    pytest.importorskip("copclib")
+    from kls_fusion.io.copc import write_copc
+
+    spec, crs, _ = output_crs_plan(25832, ORIGIN)
+    enu = _enu_points(5000, seed=2)
+    refl = np.random.default_rng(3).normal(-10, 4, len(enu)).astype(np.float32)
+    _write(tmp_path / "in.laz", enu, output_crs_plan(0, ORIGIN)[1], reflectance=refl)
+    from kls_fusion.io.clouds import _las_wkt
+
+    n = write_copc(tmp_path / "in.laz", tmp_path / "out.copc.laz", lambda x: map_to_output(x, FRAME, spec),
+                   _las_wkt(crs), {"crs": spec})
+    assert n == len(enu)
+    with laspy.CopcReader.open(tmp_path / "out.copc.laz") as r:
+        assert r.header.point_count == n
+        everything = r.query()
+        assert len(everything) == n and 0 < len(r.query(level=0)) < n
+    las = laspy.read(tmp_path / "out.copc.laz")
+    src = laspy.read(tmp_path / "in.laz")
+    o, s = np.argsort(np.asarray(las.gps_time)), np.argsort(np.asarray(src.gps_time))
+    expect = map_to_output(np.column_stack([src.x, src.y, src.z])[s], FRAME, spec)
+    assert np.abs(np.column_stack([las.x, las.y, las.z])[o] - expect).max() < 2e-4
+    for name in ("reflectance", "rotation_id", "intensity", "scan_angle", "return_number"):
+        assert np.array_equal(np.asarray(las[name])[o], np.asarray(src[name])[s]), name
+    assert las.header.parse_crs().to_2d() == CRS.from_epsg(25832)
+    assert las.header.number_of_points_by_return[0] == n
+    meta = json.loads(bytes(next(v for v in las.header.vlrs if v.user_id == "kls_fusion").record_data))
+    assert meta == {"crs": spec}

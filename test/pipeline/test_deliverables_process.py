@@ -147,6 +147,14 @@ def test_export_to_another_crs_and_format_without_reprocessing(run: tuple[Path, 
         assert np.array_equal(np.asarray(src[name]), np.asarray(dst[name])), name
     traj = np.loadtxt(tmp_path / "utm" / "trajectory.csv", delimiter=",", skiprows=2)
     assert traj.shape[1] == 7 and 600_000 < np.median(traj[:, 1]) < 800_000
+    try:
+        import copclib  # noqa: F401
+    except ImportError:
+        pass
+    else:
+        assert main(["export", str(out), "--crs", "25832", "--format", "copc", "--dest", str(tmp_path / "copc")]) == 0
+        with laspy.CopcReader.open(tmp_path / "copc" / "cloud.copc.laz") as reader:
+            assert len(reader.query()) == len(src.points)
     # a grid this machine lacks: refused, nothing written
     code = main(["export", str(out), "--crs", "EPSG:25832+7837", "--dest", str(tmp_path / "dhhn")])
     from pyproj.transformer import TransformerGroup
