@@ -10,7 +10,7 @@ kls_fusion:
       frame_angle: /scanner/frame_angle
       points: /scanner/points
     frame:
-      output_crs: 0            # EPSG code of the output cloud, 0 = map ENU at the origin
+      output_crs: 0            # CRS of the output cloud: 0 = map ENU at the origin, an EPSG code or "EPSG:25832+7837"
     extrinsics:
       l_gnss: [0.12, -0.08, 0.42]
       l_gnss_sigma: 0.05

@@ -105,7 +105,7 @@ def test_trajectory_writers_are_atomic(tmp_path: Path, monkeypatch: pytest.Monke
     monkeypatch.setattr(np, "savetxt", _full)
     with pytest.raises(OutputError, match="trajectory.csv: the disk is full"):
         write_geodetic_csv(tmp_path / "trajectory.csv", poses, frame)
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["trajectory.sbet", "trajectory.tum"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["trajectory.sbet", "trajectory.tum", "trajectory_sbet.json"]
 
 
 def test_smrmsg_is_written_whole(tmp_path: Path) -> None:
