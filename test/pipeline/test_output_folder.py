@@ -236,7 +236,7 @@ def test_overwrite_removes_the_previous_runs_outputs_and_steps(dataset: Path, re
     os.utime(next(other.glob("*.mcap")), (1e9, 1e9))
     report = process(other, load_config(dataset / "config.yaml"), out, overwrite=True, until="kalman", **QUIET)
     names = sorted(p.name for p in out.iterdir())
-    assert names == sorted([LOCK_NAME, "config.yaml", "kalman", "report.html", "report.json"])
+    assert names == sorted([LOCK_NAME, "config.yaml", "kalman", "process.log", "report.html", "report.json"])
     assert report["reused_steps"] == [] and _status(out)["bag"] == str(other)
 
 
