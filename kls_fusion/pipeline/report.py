@@ -278,7 +278,8 @@ def render_html(report: dict[str, Any], figures: Figures) -> str:
         "</style></head><body><h1>kls_fusion processing report</h1>",
     ]
     run = report.get("run") or {}
-    facts = [("software", report.get("software", "")), ("bag", run.get("bag", "")), ("status", run.get("status", "")),
+    bag = run.get("bag") or (report.get("inputs") or {}).get("bag", "")
+    facts = [("software", report.get("software", "")), ("bag", bag), ("status", run.get("status", "")),
              ("started", run.get("started", "")), ("finished", run.get("finished", ""))]
     parts.append("<p class='meta'>" + "<br>".join(f"<b>{html.escape(k)}</b>: {html.escape(str(v))}"
                                                    for k, v in facts if v) + "</p>")
