@@ -135,9 +135,16 @@ def process(bag: str | Path, cfg: Config, out: str | Path, *, until: str = "clou
     if until not in STEPS:
         raise DataError(f"--until must be one of {', '.join(STEPS)}, got {until!r}")
     check_rates(cfg)
+    from kls_fusion.pipeline.deliverables import check_output_crs_early
+    from kls_fusion.pipeline.run_log import RunLog
+
+    check_output_crs_early(cfg.frame.output_crs, cfg.frame.origin_lla)  # a missing geoid grid: before any step
     bag = Path(bag)
     out = Path(out)
     ws = Workspace(out, bag, cfg, resume, overwrite=overwrite, until=until, command=command)
+    runlog = RunLog(ws.out / "process.log", log)  # every terminal line and debug detail into OUT/process.log
+    runlog.run_header(cfg, command, bag, ws.out)
+    log = runlog.line
     run = Run(bag=bag, cfg=cfg, ws=ws, until=until, log=log)
     from kls_fusion.version import describe
 
@@ -149,8 +156,10 @@ def process(bag: str | Path, cfg: Config, out: str | Path, *, until: str = "clou
     try:
         _process_steps(run, gnss_imu_cloud, evaluate)
     except BaseException as exc:
+        runlog.failed(exc)
         with _signals_deferred():  # a second Ctrl-C waits until the status is recorded
             stopped = _stopped(run, exc)
+        runlog.close(run.report)
         if stopped is exc:
             raise
         raise stopped from exc
@@ -158,6 +167,7 @@ def process(bag: str | Path, cfg: Config, out: str | Path, *, until: str = "clou
         restore()
         ws.release()
     run_report.print_summary(run.report, out)
+    runlog.close(run.report)
     return run.report
 
 

@@ -124,11 +124,10 @@ def write_report(run: Run, final: AdjustedTrajectory | None) -> None:
             figs.trajectory_topview(traj, sample[0], (sample[1] - t_ref) * 1e-9)
         else:
             figs.trajectory_topview(traj, None, None)
-        fit = gnss_fit(run.epochs, final)
-        ep = run.epochs
-        figs.gnss((ep.t_ns - t_ref) * 1e-9, ep.quality, None)
-        figs.series("GNSS residuals (measured - modelled antenna)", (fit.t_ns - t_ref) * 1e-9, 100 * fit.residual,
-                    ["E", "N", "U"], "cm")
+        from kls_fusion.pipeline.report_figures import add_run_figures, calibration_vs_prior
+
+        add_run_figures(figs, run, final)  # GNSS fixes and residuals, sigma over time, step 3 - step 6
+        run.report["calibration_vs_prior"] = calibration_vs_prior(run)
         t_s = (t - t_ref) * 1e-9
         calib = final.calibration()
         figs.series("Gyroscope bias", t_s, np.degrees(final.gyro_bias(t)) * 3600, ["x", "y", "z"], "deg/h")

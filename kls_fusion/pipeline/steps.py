@@ -31,7 +31,7 @@ if TYPE_CHECKING:
     from kls_fusion.lidar.features import PlaneFeatures
     from kls_fusion.lidar.georeference import ScannerMount
     from kls_fusion.lidar.segments import Segments
-    from kls_fusion.types import Scan
+    from kls_fusion.types import FrameAngles, Scan
 
 S = TypeVar("S")
 
@@ -333,8 +333,9 @@ CLOUD_SAMPLE_EVERY = 997  # a prime stride: about 0.1 % of the points for the re
 
 class CloudContext(NamedTuple):
     """What a worker of step 7 needs besides its messages: the trajectory and mount, the range
-    limits (m), the trajectory's time range (ns), the segments (rotation ids) and, for an output
-    CRS (EPSG code ``epsg``), the map frame."""
+    limits (m), the trajectory's time range (ns), the segments (rotation ids), the map frame and the
+    output CRS plan (:func:`kls_fusion.pipeline.deliverables.output_crs_plan`), and the encoder
+    angles with their zero offset (deg) for the scan angle."""
 
     traj: PoseInterpolator
     mount: ScannerMount
@@ -343,8 +344,10 @@ class CloudContext(NamedTuple):
     t0: int
     t1: int
     segments: Segments
-    frame: LocalFrame | None
-    epsg: int | None
+    frame: LocalFrame
+    spec: Any
+    frame_angles: FrameAngles | None
+    encoder_offset_deg: float
 
 
 def write_cloud(run: Run, traj: AdjustedTrajectory, name: str = "cloud.laz") -> Path:
@@ -352,19 +355,19 @@ def write_cloud(run: Run, traj: AdjustedTrajectory, name: str = "cloud.laz") -> 
     LAS 1.4 / LAZ file OUT/``name`` with time, intensity, rotation id."""
     import time
 
-    from kls_fusion.io.clouds import CloudCRS, CloudWriter
+    from kls_fusion.io.clouds import CloudWriter
     from kls_fusion.io.progress import Progress
     from kls_fusion.io.sensor_data import iter_scans
     from kls_fusion.lidar.segments import make_segments
+    from kls_fusion.pipeline.deliverables import output_crs_plan
     from kls_fusion.pipeline.workers import ordered_map
 
     cfg = run.cfg
     t0, t1 = traj.time_range_ns()
     segments = make_segments(run.data.frame_angles, cfg.lidar, t_start_ns=t0, t_end_ns=t1)
-    epsg = cfg.frame.output_crs
-    crs = CloudCRS(epsg=epsg) if epsg else CloudCRS(origin_lla=tuple(run.frame.origin_lla))
+    spec, crs, crs_report = output_crs_plan(cfg.frame.output_crs, run.frame.origin_lla)
     context = CloudContext(pose_grid(run, traj), traj.scanner_mount(cfg), cfg.lidar.min_range, cfg.lidar.max_range,
-                           t0, t1, segments, run.frame if epsg else None, epsg)
+                           t0, t1, segments, run.frame, spec, run.data.frame_angles, cfg.extrinsics.encoder_offset_deg)
     path = run.ws.out / name
     run.ws.step = "cloud" if name == "cloud.laz" else "georeference"
     run.log(f"[cloud] writing {path}")
@@ -374,7 +377,7 @@ def write_cloud(run: Run, traj: AdjustedTrajectory, name: str = "cloud.laz") -> 
     sample_xyz: list[np.ndarray] = []
     sample_t: list[np.ndarray] = []
     every = CLOUD_SAMPLE_EVERY
-    with CloudWriter(path, crs=crs, rotation_id=True) as writer, \
+    with CloudWriter(path, crs=crs, rotation_id=True, reflectance=True) as writer, \
             Progress("cloud", total=max(_bag_point_count(run), 1), unit="msg") as bar:
         def batches() -> Iterator[list[Scan]]:  # consecutive messages, about CLOUD_BATCH_POINTS points each
             group: list[Scan] = []
@@ -390,27 +393,30 @@ def write_cloud(run: Run, traj: AdjustedTrajectory, name: str = "cloud.laz") -> 
                 yield group
 
         with closing(ordered_map(_georeference_batch, batches(), context, cfg.lidar.workers)) as results:
-            for xyz, t_ns, intensity, rotation_id in results:
+            for xyz, t_ns, intensity, rotation_id, scan_angle, xyz_map in results:
                 if len(xyz) == 0:
                     continue
-                writer.write(xyz, t_ns=t_ns, intensity=intensity, rotation_id=rotation_id)
+                writer.write(xyz, t_ns=t_ns, intensity=intensity, rotation_id=rotation_id, scan_angle_deg=scan_angle)
                 pick = slice((-n) % every, None, every)
-                sample_xyz.append(xyz[pick])
+                sample_xyz.append(xyz_map[pick])
                 sample_t.append(t_ns[pick])
                 n += len(xyz)
     if sample_xyz:
         run.cloud_sample = (np.concatenate(sample_xyz), np.concatenate(sample_t))
-    run.report.setdefault("cloud", {})[name] = {"points": n, "crs": crs.describe(),
+    run.report.setdefault("cloud", {})[name] = {"points": n, "crs": crs.describe(), "coordinates": crs_report,
+                                                "intensity_from_reflectance": writer.intensity_range,
                                                 "seconds": time.perf_counter() - t_start}
     run.log(f"[cloud] {n} points -> {path}")
     return path
 
 
-def _georeference_batch(context: CloudContext, scans: list[Scan]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """(xyz, t_ns, intensity, rotation id) of a batch of messages in the output frame (a worker task of
-    step 7): points outside the trajectory's time range or the range limits are dropped."""
+def _georeference_batch(context: CloudContext, scans: list[Scan]) -> tuple[np.ndarray, ...]:
+    """(xyz, t_ns, intensity, rotation id, scan angle deg, xyz map ENU) of a batch of messages, xyz in
+    the output CRS (a worker task of step 7): points outside the trajectory's time range or the range
+    limits are dropped."""
     from kls_fusion.lidar.georeference import georeference
     from kls_fusion.lidar.segments import assign_segments
+    from kls_fusion.pipeline.deliverables import map_to_output, point_scan_angles
     from kls_fusion.types import Scan
 
     c = context
@@ -418,7 +424,7 @@ def _georeference_batch(context: CloudContext, scans: list[Scan]) -> tuple[np.nd
     rng = np.linalg.norm(scan.xyz, axis=1)
     keep = (scan.t_ns >= c.t0) & (scan.t_ns <= c.t1) & (rng >= c.min_range) & (rng <= c.max_range)
     scan = scan.select(keep)
-    xyz = np.ascontiguousarray(georeference(scan.t_ns, scan.xyz, c.traj, c.mount))
-    if c.frame is not None and c.epsg:
-        xyz = c.frame.enu_to_crs(xyz, c.epsg)
-    return xyz, scan.t_ns, scan.intensity, assign_segments(scan.t_ns, c.segments).astype(np.uint32)
+    xyz_map = np.ascontiguousarray(georeference(scan.t_ns, scan.xyz, c.traj, c.mount))
+    angle = point_scan_angles(scan.t_ns, scan.xyz, c.mount, c.frame_angles, c.encoder_offset_deg)
+    return (map_to_output(xyz_map, c.frame, c.spec), scan.t_ns, scan.intensity,
+            assign_segments(scan.t_ns, c.segments).astype(np.uint32), angle, xyz_map)

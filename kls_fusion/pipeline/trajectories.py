@@ -142,6 +142,14 @@ class AdjustedTrajectory(StepTrajectory):
         """(n, 3) angular velocity w.r.t. the map, imu axes, rad/s."""
         return self.result.angular_velocity(t_ns)
 
+    def acceleration(self, t_ns: np.ndarray) -> np.ndarray:
+        """(n, 3) acceleration of the imu origin in map, m/s^2."""
+        return self.result.acceleration(t_ns)
+
+    def rotation_matrices(self, t_ns: np.ndarray) -> np.ndarray:
+        """(n, 3, 3) R_map_imu."""
+        return self.result.rotation_matrices(t_ns)
+
     def gyro_bias(self, t_ns: np.ndarray) -> np.ndarray:
         """(n, 3) rad/s."""
         return self.result.gyro_bias(t_ns)

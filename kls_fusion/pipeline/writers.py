@@ -51,7 +51,8 @@ def write_trajectory_outputs(folder: Path, traj: AdjustedTrajectory, t_ns: np.nd
     poses = write_step_trajectory(folder, traj, t_ns)
     write_geodetic_csv(folder / "trajectory.csv", poses, frame, None if sigma is None else sigma[:, [0, 1, 2, 6, 7, 8]])
     velocity, omega = traj.velocity(t_ns), traj.angular_velocity(t_ns)
-    write_sbet(folder / "trajectory.sbet", poses, frame, velocity_map=velocity, rate_body=omega)
+    accel = np.einsum("nji,nj->ni", traj.rotation_matrices(t_ns), traj.acceleration(t_ns))  # imu axes
+    write_sbet(folder / "trajectory.sbet", poses, frame, velocity_map=velocity, accel_body=accel, rate_body=omega)
     if sigma is not None:
         write_smrmsg(folder / "trajectory_smrmsg.out", t_ns, sigma)
     write_trajectory_bag(folder / "trajectory_bag", poses, velocity, omega)
