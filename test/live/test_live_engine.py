@@ -114,7 +114,7 @@ def test_memory_stays_bounded_over_many_keyframes() -> None:
         else:
             eng.add_frame_angles(run.frame_angles.select(slice(i, i + 1)))
         if n % 2000 == 0 and eng.counters.keyframes > 100:
-            sizes.append((*eng.smoother_size(), len(eng._store), len(eng._gnss_heap)))
+            sizes.append((*eng.smoother_size(), len(eng._buffer), len(eng._gnss)))
     assert eng.counters.keyframes > 1000 and eng.counters.restarts >= 3
     sizes_a = np.array(sizes)
     lag_keys = 3 * (cfg.live.lag_s * cfg.live.keyframe_rate_hz + 2) + 1
@@ -140,7 +140,7 @@ def test_imu_without_gnss_keeps_memory_bounded() -> None:
     for t, g, a in zip(run.imu.t_ns.tolist(), run.imu.gyro, run.imu.accel):
         assert eng.add_imu(t, g, a) is None
     assert eng.state == "waiting"
-    assert len(eng._store) <= (run.config.live.init_max_s + 2.0) * 100 + 1024
+    assert len(eng._buffer) <= (run.config.live.init_max_s + 2.0) * 100 + 1024
 
 
 def _car_in_curves_with_outage() -> SyntheticRun:
@@ -189,7 +189,7 @@ def test_vehicle_motion_constraints_reduce_outage_drift() -> None:
     assert sigma_end[True] < sigma_end[False]
     # base_link from the encoder: the imu origin sits at l_base_imu (imu axes) from it
     eng = engines[True]
-    pose = eng._last_pose
+    pose = eng.last_pose
     assert pose is not None
     p_base, R_map_base = eng.base_pose(pose)  # type: ignore[misc]
     t = (pose.t_ns - run.settings.start_ns) / NS

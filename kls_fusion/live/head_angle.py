@@ -1,0 +1,96 @@
+"""The head angle track: the encoder's angle of the rotating head, unwrapped, against time.
+
+Model: the angle is piecewise linear between encoder samples (physical time, int64 ns) and
+extrapolated linearly for at most 0.1 s past the newest one; the rate is the central
+difference of that line over +-10 ms.  Samples that wrap at +-pi are unwrapped by the
+shortest step; stamps that do not increase are ignored.  The rotation of the head,
+R_base_imu = Rz(angle + extrinsics.encoder_offset_deg), is :func:`base_from_imu`
+(DESIGN.md, "Frames and conventions"; docs/live_engine.md, "Vehicle motion constraints").
+"""
+from __future__ import annotations
+
+import itertools
+import math
+from collections import deque
+
+import numpy as np
+
+NS = 1_000_000_000
+MAX_EXTRAPOLATION_NS = NS // 10
+
+
+def base_from_imu(angle: float) -> np.ndarray:
+    """R_base_imu (3, 3) = Rz(angle) for the head angle plus the encoder offset (rad)."""
+    c, s = math.cos(angle), math.sin(angle)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+class HeadAngleTrack:
+    """Unwrapped encoder angles (rad) at physical stamps (int64 ns), the newest ``maxlen``."""
+
+    def __init__(self, maxlen: int = 4096) -> None:
+        self._t: deque[int] = deque(maxlen=maxlen)
+        self._a: deque[float] = deque(maxlen=maxlen)
+        self._unwrapped = 0.0
+        self._last: float | None = None
+
+    def __len__(self) -> int:
+        return len(self._t)
+
+    def clear(self) -> None:
+        self._t.clear()
+        self._a.clear()
+        self._last = None
+
+    def add(self, t_ns: int, angle: float) -> bool:
+        """One encoder sample (rad, may wrap at +-pi); False (ignored) unless newer than the last."""
+        if self._t and t_ns <= self._t[-1]:
+            return False
+        if self._last is not None:
+            self._unwrapped += (angle - self._last + math.pi) % (2.0 * math.pi) - math.pi
+        else:
+            self._unwrapped = angle
+        self._last = angle
+        self._t.append(t_ns)
+        self._a.append(self._unwrapped)
+        return True
+
+    def angle_at(self, t_ns: int) -> float | None:
+        """Unwrapped angle (rad) at physical t (linear, extrapolated <= 0.1 s); None outside."""
+        if len(self._t) < 2:
+            return None
+        t1, t0 = self._t[-1], self._t[-2]
+        if t_ns >= t1:
+            if t_ns - t1 > MAX_EXTRAPOLATION_NS:
+                return None
+            a1, a0 = self._a[-1], self._a[-2]
+            return a1 + (a1 - a0) * (t_ns - t1) / max(t1 - t0, 1)
+        ts, angles = self._arrays(t_ns)
+        if t_ns < ts[0]:
+            return None
+        return float(np.interp(t_ns, ts, angles))
+
+    def angle_rate_at(self, t_ns: int, half_ns: int = NS // 100) -> tuple[float, float] | None:
+        """(angle rad, rate rad/s) at physical t: the angle as :meth:`angle_at` (linear,
+        extrapolated <= 0.1 s), the rate as the central difference over +-half_ns."""
+        if len(self._t) < 2 or t_ns - half_ns < self._t[0] or t_ns - self._t[-1] > MAX_EXTRAPOLATION_NS:
+            return None
+        ts, angles = self._arrays(t_ns - half_ns)
+        n = ts.shape[0]
+        qs = (t_ns - half_ns, t_ns, t_ns + half_ns)
+        out = []
+        for q, i in zip(qs, np.searchsorted(ts, qs, side="right").tolist()):
+            i = min(max(i, 1), n - 1)  # segment [i - 1, i]; past the newest sample, extrapolated
+            t0, t1, a0, a1 = int(ts[i - 1]), int(ts[i]), float(angles[i - 1]), float(angles[i])
+            out.append(a0 + (a1 - a0) * (q - t0) / max(t1 - t0, 1))
+        return out[1], (out[2] - out[0]) / (2.0 * half_ns / NS)
+
+    def _arrays(self, t_ns: int) -> tuple[np.ndarray, np.ndarray]:
+        """(stamps, unwrapped angles) of the stored samples, the newest 256 when they reach
+        back before t_ns (the usual case: keyframes trail the newest input by < 0.5 s)."""
+        n = len(self._t)
+        if n > 256 and self._t[-256] < t_ns:
+            ts = np.fromiter(itertools.islice(reversed(self._t), 256), dtype=np.int64, count=256)[::-1]
+            angles = np.fromiter(itertools.islice(reversed(self._a), 256), dtype=float, count=256)[::-1]
+            return ts, angles
+        return np.fromiter(self._t, dtype=np.int64, count=n), np.fromiter(self._a, dtype=float, count=n)
