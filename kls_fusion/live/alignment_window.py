@@ -23,6 +23,7 @@ from kls_fusion.config import Config
 from kls_fusion.geometry.earth import gravity_enu
 from kls_fusion.geometry.so3 import hat
 from kls_fusion.live.alignment import AlignmentResult, align_with_imu_errors
+from kls_fusion.live.counters import EngineCounters
 from kls_fusion.live.gnss import GnssQueue
 from kls_fusion.live.imu_buffer import NS, ImuBuffer, ImuNoise, combined_params
 
@@ -58,7 +59,7 @@ class AlignmentWindow:
     """The window's epochs, its composed deltas and the last fit's verdict (``status``, words)."""
 
     def __init__(self, gtsam: Any, cfg: Config, buffer: ImuBuffer, noise: ImuNoise, prior_sigmas: np.ndarray,
-                 counters: Any) -> None:
+                 counters: EngineCounters) -> None:
         self._gtsam = gtsam
         self._live = cfg.live
         self._buffer = buffer
@@ -94,6 +95,16 @@ class AlignmentWindow:
         self.last_try = 0
         self.tried = False
         self.status = status
+
+    def reason(self, rate: str) -> str:
+        """Why no fit is accepted yet, in words with numbers; ``rate`` describes the GNSS rate."""
+        if self.tried:
+            return self.status
+        n = len(self.epochs)
+        span = (self.epochs[-1][0] - self.epochs[0][0]) / NS if n else 0.0
+        extra = f"; {self.no_imu} fixes older than the first IMU sample" if self.no_imu else ""
+        return (f"the alignment window holds {n} usable GNSS epochs over {span:.1f} s{rate} "
+                f"(needs 4 and live.init_min_s {self._live.init_min_s:g} s{extra})")
 
     def _start(self, first: WindowEpoch) -> None:
         gtsam = self._gtsam
@@ -242,11 +253,13 @@ class AlignmentWindow:
                 break
             self._reintegrate(res.theta)
             res, dR, At = fit()
+        assert res.cov_full is not None  # align_with_imu_errors always gives the joint covariance
         # the heading at the window's end, where the output starts, carries the gyro errors too
         J_end = np.zeros((3, 16))
         J_end[:, 0:3] = np.eye(3)
         J_end[:, 9:16] = res.R_map_imu @ dR[-1] @ At[-1]
-        cov_end = J_end @ res.cov_full @ J_end.T
+        cov_full = res.cov_full
+        cov_end = J_end @ cov_full @ J_end.T
         heading = math.degrees(max(res.heading_sigma_rad, math.sqrt(max(cov_end[2, 2], 0.0))))
         rate = (len(eps) - 1) / t[-1] if t[-1] > 0 else 0.0
         window = f"{t[-1]:.1f} s window of {len(eps)} GNSS epochs ({rate:.1f} Hz)"
@@ -274,7 +287,7 @@ class AlignmentWindow:
         T[3:6, 0:3] = R0.T @ hat(R0 @ l_imu_gnss)
         T[6:9, 6:9] = np.eye(3)
         T[9:16, 9:16] = np.eye(7)
-        cov16 = T @ res.cov_full @ T.T
+        cov16 = T @ cov_full @ T.T
         bias = gtsam.imuBias.ConstantBias(theta[0:3], theta[3:6])
         cov16[3:9, 3:9] += 1e-4 * np.eye(6)
         return InitialState(t0, pose, res.v_map, bias, float(theta[6]), 0.5 * (cov16 + cov16.T), list(eps[1:]))

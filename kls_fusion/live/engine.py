@@ -26,7 +26,6 @@ from __future__ import annotations
 import math
 import time
 from collections import deque
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -37,8 +36,18 @@ from kls_fusion.geometry.earth import earth_rate_enu
 from kls_fusion.geometry.local_frame import LocalFrame
 from kls_fusion.live.alignment import AlignmentResult
 from kls_fusion.live.alignment_window import AlignmentWindow
-from kls_fusion.live.gnss import FIXED, FLOAT, FORCED, REJECTED, GnssGate, GnssQueue, antenna_nis, classify_fixes
-from kls_fusion.live.head_angle import HeadAngleTrack, base_from_imu
+from kls_fusion.live.counters import EngineCounters, KeyframeRecord
+from kls_fusion.live.gnss import (
+    FIXED,
+    FLOAT,
+    FORCED,
+    REJECTED,
+    GnssEpoch,
+    GnssGate,
+    GnssQueue,
+    classify_fixes,
+)
+from kls_fusion.live.head_angle import HeadAngleTrack
 from kls_fusion.live.imu_buffer import NS, ImuBuffer, ImuNoise
 from kls_fusion.live.imu_timing import ReversalCalibrator, TimingEstimate
 from kls_fusion.live.propagation import LivePose, OutputPropagator
@@ -63,47 +72,6 @@ def _gtsam() -> Any:
     return gtsam
 
 
-@dataclass
-class EngineCounters:
-    """Event counts since the engine started."""
-
-    imu: int = 0
-    imu_late: int = 0
-    imu_duplicate: int = 0
-    imu_out_of_order: int = 0
-    imu_gaps: int = 0
-    gnss: int = 0
-    gnss_used: int = 0
-    gnss_rejected: int = 0
-    gnss_forced: int = 0
-    gnss_late: int = 0
-    gnss_low_quality: int = 0
-    gnss_skipped: int = 0
-    encoder: int = 0
-    keyframes: int = 0
-    restarts: int = 0
-    update_failures: int = 0
-    alignments: int = 0
-    alignment_attempts: int = 0
-    time_jump_resets: int = 0
-    gnss_clock_mismatch: int = 0
-    timing_updates: int = 0
-    nhc_factors: int = 0
-
-
-@dataclass
-class KeyframeRecord:
-    """One smoother update: physical time, wall duration (s), whether it carried a GNSS factor,
-    the GNSS innovation chi^2, and the update's CPU time in this thread (s; unlike the wall
-    time not inflated by other processes on a loaded machine)."""
-
-    t_ns: int
-    duration_s: float
-    gnss: bool
-    nis: float = float("nan")
-    cpu_s: float = float("nan")
-
-
 class LiveEngine:
     """Sliding-window GNSS/IMU smoother with IMU-rate output; see the module docstring.
 
@@ -117,13 +85,11 @@ class LiveEngine:
     def __init__(self, cfg: Config, *, origin_lla: np.ndarray | list[float] | None = None,
                  auto_update: bool = True) -> None:
         gtsam = _gtsam()
-        self.cfg = cfg
-        self.auto_update = auto_update
+        self.cfg, self.auto_update = cfg, auto_update
         live, imu = cfg.live, cfg.imu
-        for key, value in (("keyframe_rate_hz", live.keyframe_rate_hz), ("lag_s", live.lag_s),
-                           ("max_time_jump_s", live.max_time_jump_s)):
-            if value <= 0:
-                raise ConfigError(f"config key 'live.{key}' must be positive, got {value}")
+        for key in ("keyframe_rate_hz", "lag_s", "max_time_jump_s"):
+            if getattr(live, key) <= 0:
+                raise ConfigError(f"config key 'live.{key}' must be positive, got {getattr(live, key)}")
         self._kf_period_ns = int(NS / live.keyframe_rate_hz)
         # timing model: physical = stamp - delay; gyro corrected = gyro / (1 + prior scale)
         given = list(getattr(imu, "gyro_scale_prior_ppm", []) or [])
@@ -131,34 +97,30 @@ class LiveEngine:
         self._buffer = ImuBuffer(int(round(imu.delay_s * NS)), 1.0 / (1.0 + prior_ppm * 1e-6))
         self.counters = EngineCounters()
         noise = ImuNoise.from_config(cfg)
-        self._session = SmootherSession(gtsam, cfg, self._buffer, noise, self.counters)
-        self._scale_sigma = self._session.scale_sigma
-        prior = np.concatenate([self._session.bias_prior_sigma, [self._scale_sigma]])
+        self._session = s = SmootherSession(gtsam, cfg, self._buffer, noise, self.counters)
+        prior = np.concatenate([s.bias_prior_sigma, [s.scale_sigma]])
         self._window = AlignmentWindow(gtsam, cfg, self._buffer, noise, prior, self.counters)
         self._output = OutputPropagator(gtsam, self._buffer)
-        self._head = HeadAngleTrack()
+        self._head = HeadAngleTrack(math.radians(cfg.extrinsics.encoder_offset_deg),
+                                    np.asarray(cfg.extrinsics.l_base_imu, dtype=float))
         self._gnss = GnssQueue(int(live.reorder_buffer_s * NS))
         self._gate = GnssGate(live.gnss_gate_chi2, live.gnss_reset_s)
         self._vehicle = VehicleConstraint(cfg) if live.nhc_enabled else None  # keys validated on config load
-        self._watch = StampWatch(int(live.reorder_buffer_s * NS), int(live.max_time_jump_s * NS))
-        self._encoder_offset = math.radians(cfg.extrinsics.encoder_offset_deg)
-        self._l_base_imu = np.asarray(cfg.extrinsics.l_base_imu, dtype=float)  # imu origin, imu axes
+        self._watch = StampWatch(live.reorder_buffer_s, live.max_time_jump_s)
         origin = origin_lla if origin_lla is not None else (cfg.frame.origin_lla or None)
         self.frame: LocalFrame | None = None
         if origin is not None:
             self._set_frame(LocalFrame(origin))
         self.timing: TimingEstimate | None = None
-        self._timing_pending: TimingEstimate | None = None
+        self._timing_pending: TimingEstimate | None = None  # applied after the next keyframe
         self._calibrator = self._new_calibrator()
-        self.events: deque[str] = deque(maxlen=200)  # warnings in words (time jumps, clock mismatch)
-        self.time_jumps: list[dict[str, Any]] = []
         self.state = WAITING
         self.keyframe_log: deque[KeyframeRecord] = deque(maxlen=200_000)
         self._last_gnss_ns: int | None = None
 
     def _new_calibrator(self) -> ReversalCalibrator | None:
-        est = self.cfg.live.estimate_imu_timing
-        return ReversalCalibrator(max_scale_error=3.0 * self._scale_sigma) if est else None
+        max_scale = 3.0 * self._session.scale_sigma
+        return ReversalCalibrator(max_scale_error=max_scale) if self.cfg.live.estimate_imu_timing else None
 
     def _set_frame(self, frame: LocalFrame) -> None:
         self.frame = frame
@@ -192,42 +154,55 @@ class LiveEngine:
         """The newest pose of the output propagation (None before tracking)."""
         return self._output.last_pose
 
+    @property
+    def events(self) -> deque[str]:
+        """Warnings in words (time jumps, clock mismatch), the newest 200; the caller may pop them."""
+        return self._watch.events
+
+    @property
+    def time_jumps(self) -> list[dict[str, Any]]:
+        """One entry per reset for a time jump: topic, from_s, to_s, jump_s, state."""
+        return self._watch.time_jumps
+
+    @property
+    def tracking(self) -> bool:
+        """Tracking or dead reckoning: poses are published."""
+        return self.state in (TRACKING, DEAD_RECKONING)
+
+    @property
+    def gnss_clock_disagrees(self) -> bool:
+        """The last three or more GNSS fixes were dropped for stamps off the IMU's."""
+        return self._gnss.mismatch_run >= 3
+
     def add_imu(self, t_ns: int, gyro: np.ndarray, accel: np.ndarray) -> LivePose | None:
         """One IMU sample (raw stamp int ns, rad/s, m/s^2 in imu axes) -> the pose at it, or None.
 
         None while waiting/aligning, and for samples that arrive late or out of order
         (those are inserted into the window when still possible; the next pose includes them).
         """
-        t_ns = int(t_ns)
+        t_ns, g, a = int(t_ns), np.asarray(gyro, dtype=float), np.asarray(accel, dtype=float)
         self.counters.imu += 1
-        g = np.asarray(gyro, dtype=float)
-        a = np.asarray(accel, dtype=float)
         if self._calibrator is not None:
             self._calibrator.add_imu(t_ns, float(g[2]))
         w = self._watch
         if w.newest is not None and t_ns <= w.newest:
-            if w.is_behind(t_ns):
-                run = w.backward(t_ns, g, a, self.counters)
-                if run is not None:  # a clock that jumped back: reset, the run is the new start
-                    self._time_jump("IMU", w.newest, run[0][0])
-                    for t, gg, aa in run:
-                        self.add_imu(t, gg, aa)
-                    return None
-            self._late_imu(t_ns, g, a)
+            run = w.backward(t_ns, g, a, self.counters) if w.is_behind(t_ns) else None
+            if run is None:
+                self._late_imu(t_ns, g, a)
+            else:  # a clock that jumped back: reset, the run is the new start
+                self._reset_for_jump("IMU", w.newest, run[0][0])
+                for t, gg, aa in run:
+                    self.add_imu(t, gg, aa)
             return None
         w.forward()
         if w.newest is not None and t_ns - w.newest > w.max_jump_ns:
-            self._time_jump("IMU", w.newest, t_ns)
-        if self._session.epoch_ns is None:
-            self._session.epoch_ns = t_ns
-        if w.first is None:
-            w.first = t_ns
+            self._reset_for_jump("IMU", w.newest, t_ns)
         if w.newest is not None and t_ns - w.newest > NS // 2:
             self.counters.imu_gaps += 1
         if w.newest is not None and t_ns - w.newest > w.reorder_ns:
             self._imu_gap(w.newest, t_ns, g)
-            if w.newest is None:  # the gap reset the engine
-                self._session.epoch_ns = w.first = t_ns
+        if w.newest is None:  # the first sample since the (re)start
+            self._session.epoch_ns = w.first = t_ns
         self._buffer.append(t_ns, g, a)
         w.newest = t_ns
         if self._session.kf is None and len(self._buffer) % 1024 == 0:
@@ -242,11 +217,6 @@ class LiveEngine:
         pose = self._output.step(t_phys, g, a, self.state)
         return None if w.hold_since is not None else pose
 
-    @property
-    def tracking(self) -> bool:
-        """Tracking or dead reckoning: poses are published."""
-        return self.state in (TRACKING, DEAD_RECKONING)
-
     def update(self) -> int:
         """Release buffered GNSS epochs, align or add keyframes up to the watermark and run
         the smoother; returns the number of keyframes added."""
@@ -256,7 +226,9 @@ class LiveEngine:
 
     def add_imu_batch(self, imu: ImuSamples) -> PoseSamples:
         """Feed many samples; the poses produced (one per accepted in-order sample)."""
-        t_out, p_out, q_out = [], [], []
+        t_out: list[int] = []
+        p_out: list[np.ndarray] = []
+        q_out: list[np.ndarray] = []
         for t, g, a in zip(imu.t_ns.tolist(), imu.gyro, imu.accel):
             pose = self.add_imu(t, g, a)
             if pose is not None and (not t_out or pose.t_ns > t_out[-1]):
@@ -269,10 +241,9 @@ class LiveEngine:
 
     def add_gnss(self, fixes: GnssFixes) -> None:
         """GNSS fixes (one or more); they wait in the reorder buffer until the IMU passes them."""
-        n = len(fixes)
+        n, c = len(fixes), self.counters
         if n == 0:
             return
-        c = self.counters
         c.gnss += n
         quality, cov = classify_fixes(fixes, self.cfg.gnss)
         usable = (quality == FIXED) | (quality == FLOAT)
@@ -280,7 +251,7 @@ class LiveEngine:
         if not usable.any():
             return
         if self.frame is None:
-            if not (quality == FIXED).any():
+            if not (quality == FIXED).any():  # no fixed epoch to place the map origin
                 c.gnss_low_quality += int(usable.sum())
                 return
             self._set_frame(LocalFrame(fixes.lla[int(np.flatnonzero(quality == FIXED)[0])]))
@@ -289,15 +260,9 @@ class LiveEngine:
             if not usable.any():
                 return
         assert self.frame is not None
-        enu = self.frame.lla_to_enu(fixes.lla[usable])
-        self._gnss.note_stamps(fixes.t_ns[usable].tolist())
         kf = self._session.kf
-        for t, e, cv, q in zip(fixes.t_ns[usable].tolist(), enu, cov[usable], quality[usable].tolist()):
-            if kf is not None and t <= kf.t_ns:
-                c.gnss_late += 1
-                continue
-            self._gnss.push(t, e, cv, q)
-        self._gnss.bound()  # a bounded buffer even if the IMU never comes
+        self._gnss.add(fixes.t_ns[usable].tolist(), self.frame.lla_to_enu(fixes.lla[usable]), cov[usable],
+                       quality[usable].tolist(), None if kf is None else kf.t_ns, c)
         if self.state == WAITING:
             self.state = ALIGNING
 
@@ -309,15 +274,13 @@ class LiveEngine:
                 self._calibrator.add_encoder(t, ang)
             self._head.add(t, ang)
         est = self._calibrator.poll() if self._calibrator is not None else None
-        if est is None:
-            return
-        if self._session.kf is not None:
-            self._timing_pending = est  # applied after the next keyframe
-            return
-        if self._timing_differs(est):
-            self._apply_timing(est)
-            self._window.clear()  # restart the alignment window with the new timing
-        self.timing = est
+        if est is not None and self._session.kf is not None:
+            self._timing_pending = est
+        elif est is not None:
+            if self._timing_differs(est):
+                self._apply_timing(est)
+                self._window.clear()  # restart the alignment window with the new timing
+            self.timing = est
 
     def frame_angle_at(self, t_ns: int) -> float | None:
         """Unwrapped encoder angle (rad) at physical time t (linear, extrapolated <= 0.1 s)."""
@@ -331,109 +294,14 @@ class LiveEngine:
         the head's axis, in imu axes -- the vector that is fixed on the rotating head; the
         simulator's convention, truth/calibration.yaml).
         """
-        ang = self._head.angle_at(pose.t_ns)
-        if ang is None:
-            return None
-        R_map_imu = pose.R_map_imu
-        return pose.p - R_map_imu @ self._l_base_imu, R_map_imu @ base_from_imu(ang + self._encoder_offset).T
-
-    # ------------------------------------------------------------------ time jumps, reset
-
-    def _late_imu(self, t_ns: int, g: np.ndarray, a: np.ndarray) -> None:
-        """A sample not newer than the newest: inserted when newer than the last keyframe (or
-        the alignment window's end), else dropped; counted either way."""
-        c = self.counters
-        if t_ns == self._watch.newest:
-            c.imu_duplicate += 1
-            return
-        kf = self._session.kf
-        floor = kf.t_ns if kf is not None else (
-            self._window.t if self.state == ALIGNING and self._window.active else -(2**62))
-        if t_ns - self._buffer.delay_ns <= floor or t_ns <= self._buffer.floor:
-            c.imu_late += 1
-        elif not self._buffer.insert(t_ns, g, a):
-            c.imu_duplicate += 1
-        else:
-            c.imu_out_of_order += 1
-            if self.tracking:
-                self._rebuild_output()
-
-    def _imu_gap(self, newest: int, t_ns: int, g: np.ndarray) -> None:
-        """An IMU gap longer than the reorder buffer (shorter than live.max_time_jump_s).
-
-        Tracking, it is bridged by interpolation and the output holds until a GNSS fix after
-        it agrees with the IMU's stamps; a turn of more than 45 deg across it cannot be
-        bridged: reset (docs/live_engine.md, "Time jumps").  Aligning, the window restarts."""
-        turn, text = self._watch.gap_turn(newest, t_ns, g, self._buffer.last_gyro())
-        if self.tracking:
-            if turn > 45.0:
-                self.events.append(text)
-                self._record_jump("IMU", newest, t_ns, gap=True)
-                self.reset()
-                return
-            self._watch.hold_since = t_ns - self._buffer.delay_ns
-        elif self.state == ALIGNING and self._window.active:
-            self._window.clear()
-
-    def _clock_check(self, t_ns: np.ndarray) -> np.ndarray:
-        """Mask of GNSS stamps within live.reorder_buffer_s of the newest IMU stamp (physical
-        time).  The others are dropped (ahead: gnss_clock_mismatch; behind: gnss_late); three
-        in a row make a warning, and a reset when tracking: the clocks disagree."""
-        newest = self._watch.newest
-        assert newest is not None
-        chk = self._gnss.check_clock(t_ns, newest - self._buffer.delay_ns, stop_on_alarm=self.tracking)
-        self.counters.gnss_clock_mismatch += chk.ahead
-        self.counters.gnss_late += chk.behind
-        hold = self._watch.hold_since
-        if hold is not None and chk.newest_good_ns is not None and chk.newest_good_ns >= hold:
-            self._watch.hold_since = None
-        for dd in chk.alarms_ns:
-            self._warn(f"GNSS stamps {abs(dd) / NS:.3f} s {'ahead of' if dd > 0 else 'behind'} the newest "
-                       f"IMU stamp for 3 fixes (limit live.reorder_buffer_s {self.cfg.live.reorder_buffer_s:g} "
-                       "s): the clocks disagree or a sensor stalled; such fixes are dropped"
-                       + ("; engine reset" if chk.stopped else ""))
-            if chk.stopped:
-                self.time_jumps.append({"topic": "GNSS", "from_s": newest / NS, "to_s": newest / NS,
-                                        "jump_s": dd / NS, "state": self.state})
-                self.counters.time_jump_resets += 1
-                self.reset()
-                self._gnss.mismatch_run, self._gnss.mismatch_s = 3, dd / NS
-        return chk.ok
-
-    def _warn(self, text: str) -> None:
-        t = self._watch.newest
-        self.events.append(text if t is None else f"at IMU stamp {t / NS:.3f} s: {text}")
-
-    def _record_jump(self, topic: str, old_ns: int, new_ns: int, gap: bool = False) -> None:
-        entry: dict[str, Any] = {"topic": topic, "from_s": old_ns / NS, "to_s": new_ns / NS,
-                                 "jump_s": (new_ns - old_ns) / NS, "state": self.state}
-        if gap:
-            entry["gap"] = True
-        self.time_jumps.append(entry)
-        self.counters.time_jump_resets += 1
-
-    def _time_jump(self, topic: str, old_ns: int, new_ns: int) -> None:
-        """Stamps of ``topic`` jumped from old_ns to new_ns: warn, count, reset."""
-        dt = (new_ns - old_ns) / NS
-        limit = (f"the reorder buffer live.reorder_buffer_s {self.cfg.live.reorder_buffer_s:g} s" if dt < 0
-                 else f"live.max_time_jump_s {self.cfg.live.max_time_jump_s:g} s")
-        self.events.append(f"{topic} stamps jumped {'back' if dt < 0 else 'forward'} {abs(dt):.3f} s at stamp "
-                           f"{old_ns / NS:.3f} s (beyond {limit}): engine reset"
-                           + (", aligning again" if self.tracking else ""))
-        self._record_jump(topic, old_ns, new_ns)
-        self.reset()
+        return self._head.base_pose(pose.t_ns, pose.p, pose.R_map_imu)
 
     def reset(self) -> None:
         """Forget the inputs and the smoother (a time jump): waiting for GNSS and aligning
         again.  Kept: the map frame, the IMU delay, the lever arm estimate, counters and events."""
         self.state = WAITING
-        self._buffer.clear()
-        self._watch.clear()
-        self._gnss.clear()
-        self._gate.clear()
-        self._head.clear()
-        self._session.clear()
-        self._output.clear()
+        for part in (self._buffer, self._watch, self._gnss, self._gate, self._head, self._session, self._output):
+            part.clear()
         self._last_gnss_ns = None
         self._timing_pending = None
         if self._calibrator is not None:
@@ -442,21 +310,16 @@ class LiveEngine:
 
     # ------------------------------------------------------------------ reports
 
-    @property
-    def gnss_clock_disagrees(self) -> bool:
-        """The last three or more GNSS fixes were dropped for stamps off the IMU's."""
-        return self._gnss.mismatch_run >= 3
-
     def not_aligned_reason(self) -> str | None:
         """Why the engine is not tracking, in words with numbers (None while tracking)."""
         if self.tracking:
             return None
-        c, w, win = self.counters, self._watch, self._window
-        since = f" since the reset at stamp {self.time_jumps[-1]['to_s']:.3f} s" if self.time_jumps else ""
-        head = f"not aligned after {w.elapsed_s():.1f} s of IMU{since}: "
+        c, jumps = self.counters, self.time_jumps
+        since = f" since the reset at stamp {jumps[-1]['to_s']:.3f} s" if jumps else ""
+        head = f"not aligned after {self._watch.elapsed_s():.1f} s of IMU{since}: "
         period = self.gnss_period_s()
         rate = f" at {1.0 / period:.1f} Hz GNSS" if math.isfinite(period) and period > 0 else ""
-        if w.newest is None:
+        if self._watch.newest is None:
             return head + "no IMU sample" + (f" ({c.gnss} GNSS fixes received)" if c.gnss else "")
         if c.gnss == 0:
             return head + "no GNSS fix received"
@@ -470,13 +333,7 @@ class LiveEngine:
                            "<= gnss.fixed_max_sigma_h) to place the map origin; set frame.origin_lla")
         if c.gnss_low_quality >= c.gnss and self.state == WAITING:
             return head + f"none of {c.gnss} GNSS fixes is usable (single or no fix)"
-        if not win.tried:
-            n = len(win.epochs)
-            span = (win.epochs[-1][0] - win.epochs[0][0]) / NS if n else 0.0
-            extra = f"; {win.no_imu} fixes older than the first IMU sample" if win.no_imu else ""
-            return head + (f"the alignment window holds {n} usable GNSS epochs over {span:.1f} s{rate} "
-                           f"(needs 4 and live.init_min_s {self.cfg.live.init_min_s:g} s{extra})")
-        return head + win.status
+        return head + self._window.reason(rate)
 
     def gnss_period_s(self) -> float:
         """Median interval of the recent usable GNSS epochs (s; nan before two)."""
@@ -495,20 +352,16 @@ class LiveEngine:
     def health(self) -> dict[str, Any]:
         """A flat summary for /diagnostics and replay reports."""
         slots, values = self.smoother_size()
-        h: dict[str, Any] = {"state": self.state, "factor_slots": slots, "values": values}
-        h.update(self.counters.__dict__)
-        s, last, newest = self._session, self._output.last_pose, self._watch.newest
+        h: dict[str, Any] = {"state": self.state, "factor_slots": slots, "values": values, **self.counters.__dict__}
+        last, newest = self._output.last_pose, self._watch.newest
         if last is not None and newest is not None:
             cov = last.cov
             h["sigma_position_m"] = float(math.sqrt(max(cov[0, 0] + cov[1, 1] + cov[2, 2], 0.0)))
             h["sigma_heading_deg"] = math.degrees(math.sqrt(max(cov[5, 5], 0.0)))
-            newest_phys = newest - self._buffer.delay_ns
-            h["gnss_age_s"] = (newest_phys - self._last_gnss_ns) / NS if self._last_gnss_ns else float("inf")
+            age_ns = newest - self._buffer.delay_ns - (self._last_gnss_ns or 0)
+            h["gnss_age_s"] = age_ns / NS if self._last_gnss_ns else float("inf")
         h["imu_delay_s"] = self.delay_s
-        h["gyro_z_scale"] = float((1.0 + s.s_hat) / self._buffer.inv_scale[2])
-        h["gyro_z_scale_sigma_ppm"] = float(math.sqrt(max(s.s_var, 0.0)) * 1e6)
-        h["l_gnss"] = [round(float(x), 4) for x in s.l_imu_gnss]
-        h["l_gnss_sigma_m"] = float(math.sqrt(max(np.trace(s.l_var) / 3.0, 0.0)))
+        h.update(self._session.calibration_health(float(self._buffer.inv_scale[2])))
         h["timing_reversals"] = self.timing.n_reversals if self.timing else 0
         h["alignment"] = self.not_aligned_reason() or self.align_status
         h["aligning_s"] = 0.0 if self.tracking else self._watch.elapsed_s()
@@ -522,6 +375,64 @@ class LiveEngine:
         out = list(self.keyframe_log)
         self.keyframe_log.clear()
         return out
+
+    # ------------------------------------------------------------------ input out of line
+
+    def _late_imu(self, t_ns: int, g: np.ndarray, a: np.ndarray) -> None:
+        """A sample not newer than the newest: inserted when newer than the last keyframe (or
+        the alignment window's end), else dropped; counted either way."""
+        c, kf = self.counters, self._session.kf
+        if t_ns == self._watch.newest:
+            c.imu_duplicate += 1
+            return
+        floor = kf.t_ns if kf is not None else (
+            self._window.t if self.state == ALIGNING and self._window.active else -(2**62))
+        if t_ns - self._buffer.delay_ns <= floor or t_ns <= self._buffer.floor:
+            c.imu_late += 1
+        elif not self._buffer.insert(t_ns, g, a):
+            c.imu_duplicate += 1
+        else:
+            c.imu_out_of_order += 1
+            if self.tracking:
+                self._rebuild_output()
+
+    def _imu_gap(self, newest: int, t_ns: int, g: np.ndarray) -> None:
+        """An IMU gap longer than the reorder buffer (shorter than live.max_time_jump_s):
+        tracking, bridged with the output held until GNSS agrees, or a reset when the body
+        turns too far across it; aligning, the window restarts after it."""
+        if self.tracking:
+            if self._watch.unbridgeable_gap(newest, t_ns, g, self._buffer.last_gyro(), self.state):
+                self._count_reset()
+            else:
+                self._watch.hold_since = t_ns - self._buffer.delay_ns
+        elif self.state == ALIGNING and self._window.active:
+            self._window.clear()
+
+    def _clock_check(self, t_ns: np.ndarray) -> np.ndarray:
+        """Mask of GNSS stamps within live.reorder_buffer_s of the newest IMU stamp (physical
+        time); the others are dropped (ahead: gnss_clock_mismatch; behind: gnss_late).  Three
+        in a row make a warning, and a reset when tracking: the clocks disagree."""
+        w = self._watch
+        assert w.newest is not None
+        chk = self._gnss.check_clock(t_ns, w.newest - self._buffer.delay_ns, stop_on_alarm=self.tracking)
+        self.counters.gnss_clock_mismatch += chk.ahead
+        self.counters.gnss_late += chk.behind
+        if w.hold_since is not None and chk.newest_good_ns is not None and chk.newest_good_ns >= w.hold_since:
+            w.hold_since = None
+        for offset in chk.alarms_ns:
+            w.clock_alarm(offset, self.state, chk.stopped)
+        if chk.stopped:
+            self._count_reset()
+            self._gnss.mismatch_run, self._gnss.mismatch_s = 3, chk.alarms_ns[-1] / NS
+        return chk.ok
+
+    def _reset_for_jump(self, topic: str, old_ns: int, new_ns: int) -> None:
+        self._watch.jump(topic, old_ns, new_ns, self.state, self.tracking)
+        self._count_reset()
+
+    def _count_reset(self) -> None:
+        self.counters.time_jump_resets += 1
+        self.reset()
 
     # ------------------------------------------------------------------ the event loop
 
@@ -549,32 +460,14 @@ class LiveEngine:
             self._align(wm)
             if self.state != TRACKING:
                 return
-        if self._session.kf is None:
+        s = self._session
+        if s.kf is None:
             return
-        heap, period = self._gnss.heap, self._kf_period_ns
-        while True:
-            kf_t = self._session.kf.t_ns
-            while heap and heap[0][0] <= kf_t:
-                self._gnss.pop()
-                self.counters.gnss_late += 1
-            if heap and heap[0][0] <= wm:
-                t_g = heap[0][0]
-                if t_g - kf_t < period // 2:
-                    self._gnss.pop()
-                    self.counters.gnss_skipped += 1
-                    continue
-                if t_g <= kf_t + (3 * period) // 2:
-                    _, _, enu, cov_g, _ = self._gnss.pop()
-                    self._keyframe(t_g, (enu, cov_g))
-                    continue
-            if wm >= kf_t + (3 * period) // 2:
-                self._keyframe(kf_t + period, None)
-                continue
-            break
+        while (nxt := self._gnss.next_keyframe(s.kf.t_ns, wm, self._kf_period_ns, self.counters)) is not None:
+            self._keyframe(*nxt)
         if self.tracking:
-            newest_phys = newest - self._buffer.delay_ns
-            last = self._last_gnss_ns if self._last_gnss_ns is not None else self._session.kf.t_ns
-            self.state = DEAD_RECKONING if newest_phys - last > self.outage_ns() else TRACKING
+            last = self._last_gnss_ns if self._last_gnss_ns is not None else s.kf.t_ns
+            self.state = DEAD_RECKONING if newest - self._buffer.delay_ns - last > self.outage_ns() else TRACKING
 
     def _align(self, wm: int) -> None:
         """Feed the alignment window; once it is accepted, start the smoother at its first
@@ -597,8 +490,8 @@ class LiveEngine:
         self.state = TRACKING
         self._advance()
 
-    def _keyframe(self, t_new: int, gnss: tuple[np.ndarray, np.ndarray] | None) -> None:
-        """Add keyframe k+1 at physical t_new (with the GNSS epoch (ENU, cov) if given) and update."""
+    def _keyframe(self, t_new: int, epoch: GnssEpoch | None) -> None:
+        """Add the keyframe at physical t_new (with the GNSS epoch if given) and update."""
         from gtsam.symbol_shorthand import V, X
 
         wall0, cpu0 = time.perf_counter(), time.thread_time()
@@ -613,34 +506,28 @@ class LiveEngine:
                 factors.append(f)
                 c.nhc_factors += 1
         nis, used = float("nan"), None
-        if gnss is not None:
-            enu, cov_g = gnss
-            R_pred = pred.nav.attitude().matrix()
-            nis = antenna_nis(pred.pose_cov(), R_pred, pred.nav.position(), s.l_imu_gnss, enu, cov_g)
-            verdict, cov_g = self._gate.decide(t_new, nis, cov_g)
-            if verdict == REJECTED:
-                c.gnss_rejected += 1
-            else:
-                if verdict == FORCED:
-                    c.gnss_forced += 1
+        if epoch is not None:
+            enu = epoch[2]
+            verdict, nis, cov_g = self._gate.check(t_new, pred, s.l_imu_gnss, enu, epoch[3])
+            c.gnss_rejected += verdict == REJECTED
+            c.gnss_forced += verdict == FORCED
+            if verdict != REJECTED:
                 c.gnss_used += 1
                 self._last_gnss_ns = t_new
                 used = (enu, cov_g)
         ok = s.update(pred, factors, used)
         c.keyframes += 1
-        if ok:
-            live = self.cfg.live
-            if self._timing_pending is not None:
-                est, self._timing_pending = self._timing_pending, None
-                if self._timing_differs(est):
-                    self._apply_timing(est)
-                else:
-                    self.timing = est
-            elif (live.restart_keyframes > 0 and s.kf_since_restart >= live.restart_keyframes) or (
-                s.kf_since_restart % 64 == 0 and s.smoother.getFactors().size() > live.max_factor_slots
-            ):
-                s.restart()
-                self._rebuild_output()
+        live = self.cfg.live
+        if ok and self._timing_pending is not None:
+            est, self._timing_pending = self._timing_pending, None
+            if self._timing_differs(est):
+                self._apply_timing(est)
+            else:
+                self.timing = est
+        elif ok and ((live.restart_keyframes > 0 and s.kf_since_restart >= live.restart_keyframes) or (
+                s.kf_since_restart % 64 == 0 and s.smoother.getFactors().size() > live.max_factor_slots)):
+            s.restart()
+            self._rebuild_output()
         self._rebuild_output()
         self.keyframe_log.append(KeyframeRecord(t_new, time.perf_counter() - wall0, used is not None, nis,
                                                 time.thread_time() - cpu0))

@@ -20,6 +20,7 @@ from __future__ import annotations
 import heapq
 from collections import deque
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -33,7 +34,11 @@ from kls_fusion.estimation.inertial.preprocess import (
     classify_gnss,
 )
 from kls_fusion.geometry.so3 import hat
+from kls_fusion.live.counters import EngineCounters
 from kls_fusion.types import GnssFixes
+
+if TYPE_CHECKING:
+    from kls_fusion.live.smoother import Prediction
 
 FIXED = QUALITY_FIXED
 FLOAT = QUALITY_FLOAT
@@ -117,6 +122,18 @@ class GnssQueue:
             if self.newest is None or t > self.newest:
                 self.newest = int(t)
 
+    def add(self, t_ns: list[int], enu: np.ndarray, cov: np.ndarray, quality: list[int], after_ns: int | None,
+            counters: EngineCounters) -> None:
+        """Usable epochs (stamps, ENU (n, 3) m, cov (n, 3, 3) m^2, quality) into the buffer; those
+        not after ``after_ns`` (the last keyframe) are dropped as ``gnss_late``."""
+        self.note_stamps(t_ns)
+        for t, e, cv, q in zip(t_ns, enu, cov, quality):
+            if after_ns is not None and t <= after_ns:
+                counters.gnss_late += 1
+            else:
+                self.push(t, e, cv, q)
+        self.bound()  # a bounded buffer even if the IMU never comes
+
     def push(self, t_ns: int, enu: np.ndarray, cov: np.ndarray, quality: int) -> None:
         heapq.heappush(self.heap, (int(t_ns), self._seq, enu, cov, int(quality)))
         self._seq += 1
@@ -133,6 +150,29 @@ class GnssQueue:
 
     def pop(self) -> GnssEpoch:
         return heapq.heappop(self.heap)
+
+    def next_keyframe(self, kf_ns: int, wm_ns: int, period_ns: int, counters: EngineCounters) -> tuple[int, GnssEpoch | None] | None:
+        """(time, epoch or None) of the keyframe after the one at kf_ns, with input up to the
+        watermark wm_ns; None: wait for more.  A keyframe comes at the oldest waiting epoch
+        when it lies within 1.5 keyframe periods, else one period after kf_ns once the
+        watermark has passed 1.5 periods; epochs within half a period of kf_ns are skipped
+        (``gnss_skipped``), epochs not after it dropped (``gnss_late``)."""
+        heap = self.heap
+        while True:
+            while heap and heap[0][0] <= kf_ns:
+                heapq.heappop(heap)
+                counters.gnss_late += 1
+            if heap and heap[0][0] <= wm_ns:
+                t_g = heap[0][0]
+                if t_g - kf_ns < period_ns // 2:
+                    heapq.heappop(heap)
+                    counters.gnss_skipped += 1
+                    continue
+                if t_g <= kf_ns + (3 * period_ns) // 2:
+                    return t_g, heapq.heappop(heap)
+            if wm_ns >= kf_ns + (3 * period_ns) // 2:
+                return kf_ns + period_ns, None
+            return None
 
     def check_clock(self, t_ns: np.ndarray, newest_phys_ns: int, *, stop_on_alarm: bool) -> ClockCheck:
         """Which fixes (stamps (n,) ns) lie within the reorder buffer of the newest IMU stamp
@@ -189,6 +229,15 @@ class GnssGate:
 
     def clear(self) -> None:
         self.reject_since_ns = None
+
+    def check(self, t_ns: int, pred: Prediction, l_imu_gnss: np.ndarray, enu: np.ndarray,
+              cov: np.ndarray) -> tuple[str, float, np.ndarray]:
+        """(verdict, chi^2, the covariance to use) of the antenna at ``enu`` (3,) m, cov (3, 3)
+        m^2 at t_ns against the prediction ``pred`` of the imu pose, lever arm l_imu_gnss."""
+        nav = pred.nav
+        nis = antenna_nis(pred.pose_cov(), nav.attitude().matrix(), nav.position(), l_imu_gnss, enu, cov)
+        verdict, cov_use = self.decide(t_ns, nis, cov)
+        return verdict, nis, cov_use
 
     def decide(self, t_ns: int, nis: float, cov: np.ndarray) -> tuple[str, np.ndarray]:
         """(USED, FORCED or REJECTED, the covariance to use) for the epoch at t_ns with ``nis``."""

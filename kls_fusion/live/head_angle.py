@@ -26,9 +26,13 @@ def base_from_imu(angle: float) -> np.ndarray:
 
 
 class HeadAngleTrack:
-    """Unwrapped encoder angles (rad) at physical stamps (int64 ns), the newest ``maxlen``."""
+    """Unwrapped encoder angles (rad) at physical stamps (int64 ns), the newest ``maxlen``;
+    ``offset`` rad (extrinsics.encoder_offset_deg) and ``l_base_imu`` (3,) m (the imu origin
+    from the base origin on the head's axis, imu axes) relate the imu to base_link."""
 
-    def __init__(self, maxlen: int = 4096) -> None:
+    def __init__(self, offset: float = 0.0, l_base_imu: np.ndarray | None = None, maxlen: int = 4096) -> None:
+        self.offset = offset
+        self.l_base_imu = np.zeros(3) if l_base_imu is None else np.asarray(l_base_imu, dtype=float)
         self._t: deque[int] = deque(maxlen=maxlen)
         self._a: deque[float] = deque(maxlen=maxlen)
         self._unwrapped = 0.0
@@ -69,6 +73,19 @@ class HeadAngleTrack:
         if t_ns < ts[0]:
             return None
         return float(np.interp(t_ns, ts, angles))
+
+    def R_base_imu(self, angle: float) -> np.ndarray:
+        """R_base_imu (3, 3) at the encoder angle (rad): Rz(angle + offset)."""
+        return base_from_imu(angle + self.offset)
+
+    def base_pose(self, t_ns: int, p_map_imu: np.ndarray, R_map_imu: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+        """(p_map_base (3,), R_map_base (3, 3)) of the imu pose at physical t_ns, or None without
+        an angle then: p_map_base = p_map_imu - R_map_imu l_base_imu, R_map_base =
+        R_map_imu R_base_imu^T (the simulator's convention, truth/calibration.yaml)."""
+        ang = self.angle_at(t_ns)
+        if ang is None:
+            return None
+        return p_map_imu - R_map_imu @ self.l_base_imu, R_map_imu @ self.R_base_imu(ang).T
 
     def angle_rate_at(self, t_ns: int, half_ns: int = NS // 100) -> tuple[float, float] | None:
         """(angle rad, rate rad/s) at physical t: the angle as :meth:`angle_at` (linear,

@@ -13,6 +13,7 @@ throws restarts it from the prediction with its covariance doubled within sane b
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -21,6 +22,7 @@ import numpy as np
 from kls_fusion.config import Config
 from kls_fusion.geometry.earth import gravity_enu
 from kls_fusion.geometry.local_frame import LocalFrame
+from kls_fusion.live.counters import EngineCounters
 from kls_fusion.live.covariance import propagate_pose_cov
 from kls_fusion.live.factors import _bias, joint_prior_factor, scaled_imu_factor
 from kls_fusion.live.imu_buffer import NS, ImuBuffer, ImuNoise, combined_params
@@ -73,7 +75,7 @@ class SmootherSession:
     smoother's float seconds count from.  The joint state vector (dim 16 or 19): Pose3
     tangent (rot, trans body), velocity (map), bias (acc, gyro), s, [l_gnss]."""
 
-    def __init__(self, gtsam: Any, cfg: Config, buffer: ImuBuffer, noise: ImuNoise, counters: Any) -> None:
+    def __init__(self, gtsam: Any, cfg: Config, buffer: ImuBuffer, noise: ImuNoise, counters: EngineCounters) -> None:
         self._gtsam = gtsam
         self._buffer = buffer
         self._noise = noise
@@ -111,6 +113,14 @@ class SmootherSession:
     def set_frame(self, frame: LocalFrame, w_ie: np.ndarray) -> None:
         self.frame = frame
         self.w_ie = w_ie
+
+    def calibration_health(self, gyro_inv_scale_z: float) -> dict[str, Any]:
+        """The calibration states for the diagnostics: the gyro-z scale factor (with the fixed
+        prior correction ``gyro_inv_scale_z`` undone) and its sigma, the lever arm and its sigma."""
+        return {"gyro_z_scale": float((1.0 + self.s_hat) / gyro_inv_scale_z),
+                "gyro_z_scale_sigma_ppm": float(math.sqrt(max(self.s_var, 0.0)) * 1e6),
+                "l_gnss": [round(float(x), 4) for x in self.l_imu_gnss],
+                "l_gnss_sigma_m": float(math.sqrt(max(np.trace(self.l_var) / 3.0, 0.0)))}
 
     def rel_s(self, t_ns: int) -> float:
         return (t_ns - (self.epoch_ns or 0)) / NS

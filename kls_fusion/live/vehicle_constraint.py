@@ -15,14 +15,13 @@ with an encoder angle and a predicted speed of at least ``live.nhc_min_speed_mps
 """
 from __future__ import annotations
 
-import math
 from typing import Any
 
 import numpy as np
 
 from kls_fusion.config import Config
 from kls_fusion.live.factors import velocity_constraint_factor
-from kls_fusion.live.head_angle import HeadAngleTrack, base_from_imu
+from kls_fusion.live.head_angle import HeadAngleTrack
 from kls_fusion.live.imu_buffer import ImuBuffer
 
 
@@ -41,7 +40,8 @@ def lever_velocity(R_base_imu: np.ndarray, omega_imu: np.ndarray, theta_dot: flo
     origin from the base origin in imu axes."""
     omega_b = R_base_imu @ omega_imu
     omega_b[2] -= theta_dot  # base w.r.t. map, base axes
-    return _cross3(omega_b, P_base) - R_base_imu @ _cross3(omega_imu, l_base_imu)
+    u: np.ndarray = _cross3(omega_b, P_base) - R_base_imu @ _cross3(omega_imu, l_base_imu)
+    return u
 
 
 class VehicleConstraint:
@@ -53,7 +53,6 @@ class VehicleConstraint:
         self.min_speed2 = float(live.nhc_min_speed_mps) ** 2
         self.point = np.asarray(live.nhc_point_base, dtype=float)
         self.l_base_imu = np.asarray(cfg.extrinsics.l_base_imu, dtype=float)
-        self.encoder_offset = math.radians(cfg.extrinsics.encoder_offset_deg)
 
     def factor(self, kx: int, kv: int, t_ns: int, nav: Any, bias: Any, head: HeadAngleTrack, buffer: ImuBuffer,
                inv_scale: np.ndarray, w_ie: np.ndarray) -> Any:
@@ -67,7 +66,7 @@ class VehicleConstraint:
         if enc is None:
             return None
         ang, theta_dot = enc
-        R_bi = base_from_imu(ang + self.encoder_offset)
+        R_bi = head.R_base_imu(ang)
         g = buffer.raw_gyro_at(t_ns)
         if g is None:
             return None
