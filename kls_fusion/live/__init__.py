@@ -1,8 +1,14 @@
 """The live (on-vehicle) sliding-window smoother on GTSAM, fed with plain containers, no ROS.
 
-engine: :class:`~kls_fusion.live.engine.LiveEngine`; alignment: closed-form initial
-attitude from any heading; imu_timing: IMU delay from the head's reversals; factors:
-custom GTSAM factors (gyro-z scale, joint marginal prior); covariance: GTSAM <-> ROS pose
-covariance; gnss: fix classification; feed: run/time the engine over containers;
-synthetic: a fast, exactly consistent synthetic run for tests and benchmarks.
+engine: :class:`~kls_fusion.live.engine.LiveEngine`, the coordinator of the parts below
+(their model: docs/live_engine.md).  Parts: imu_buffer (raw IMU samples, trapezoid
+integration into GTSAM preintegration); head_angle (the encoder's head angle track, base_link
+from the imu); gnss (fix classification, the reorder buffer and keyframe schedule, the
+innovation gate); alignment_window (the initial alignment window) over alignment (the
+closed-form fit from any heading); smoother (the GTSAM fixed-lag smoother session, restarts,
+marginals); propagation (the IMU-rate output between keyframes); vehicle_constraint (the
+non-holonomic constraint); stamp_watch (time jumps, gaps, clock events); imu_timing (the IMU
+delay from the head's reversals); counters (event counts, keyframe records).  Helpers:
+factors (custom GTSAM factors: gyro-z scale, joint marginal prior, velocity constraint);
+covariance (GTSAM <-> ROS pose covariance); feed (run and time the engine over containers).
 """

@@ -15,7 +15,7 @@ described in docs/live_engine.md.
 (:class:`~kls_fusion.live.smoother.SmootherSession`), the IMU-rate output
 (:class:`~kls_fusion.live.propagation.OutputPropagator`), the vehicle motion constraint
 (:class:`~kls_fusion.live.vehicle_constraint.VehicleConstraint`), the IMU delay
-(:class:`~kls_fusion.live.imu_timing.ReversalCalibrator`) and the input clocks
+(:class:`~kls_fusion.live.imu_timing.DelayTracker`) and the input clocks
 (:class:`~kls_fusion.live.stamp_watch.StampWatch`).  It owns the state machine (waiting,
 aligning, tracking, dead reckoning), the event loop that turns buffered input into
 keyframes, the resets, and the reports (:meth:`LiveEngine.health`,
@@ -49,7 +49,7 @@ from kls_fusion.live.gnss import (
 )
 from kls_fusion.live.head_angle import HeadAngleTrack
 from kls_fusion.live.imu_buffer import NS, ImuBuffer, ImuNoise
-from kls_fusion.live.imu_timing import ReversalCalibrator, TimingEstimate
+from kls_fusion.live.imu_timing import DelayTracker, TimingEstimate
 from kls_fusion.live.propagation import LivePose, OutputPropagator
 from kls_fusion.live.smoother import SmootherSession
 from kls_fusion.live.stamp_watch import StampWatch
@@ -111,16 +111,10 @@ class LiveEngine:
         self.frame: LocalFrame | None = None
         if origin is not None:
             self._set_frame(LocalFrame(origin))
-        self.timing: TimingEstimate | None = None
-        self._timing_pending: TimingEstimate | None = None  # applied after the next keyframe
-        self._calibrator = self._new_calibrator()
+        self._delay = DelayTracker(live.estimate_imu_timing, 3.0 * s.scale_sigma)
         self.state = WAITING
         self.keyframe_log: deque[KeyframeRecord] = deque(maxlen=200_000)
         self._last_gnss_ns: int | None = None
-
-    def _new_calibrator(self) -> ReversalCalibrator | None:
-        max_scale = 3.0 * self._session.scale_sigma
-        return ReversalCalibrator(max_scale_error=max_scale) if self.cfg.live.estimate_imu_timing else None
 
     def _set_frame(self, frame: LocalFrame) -> None:
         self.frame = frame
@@ -135,6 +129,11 @@ class LiveEngine:
     @property
     def delay_s(self) -> float:
         return self._buffer.delay_ns / NS
+
+    @property
+    def timing(self) -> TimingEstimate | None:
+        """The IMU delay estimate in use (None before the first reversal)."""
+        return self._delay.timing
 
     @property
     def l_imu_gnss(self) -> np.ndarray:
@@ -182,8 +181,7 @@ class LiveEngine:
         """
         t_ns, g, a = int(t_ns), np.asarray(gyro, dtype=float), np.asarray(accel, dtype=float)
         self.counters.imu += 1
-        if self._calibrator is not None:
-            self._calibrator.add_imu(t_ns, float(g[2]))
+        self._delay.add_imu(t_ns, float(g[2]))
         w = self._watch
         if w.newest is not None and t_ns <= w.newest:
             run = w.backward(t_ns, g, a, self.counters) if w.is_behind(t_ns) else None
@@ -270,17 +268,16 @@ class LiveEngine:
         """Encoder angles of the head (rad, may wrap at +-pi); stamps are physical time."""
         for t, ang in zip(angles.t_ns.tolist(), angles.angle.tolist()):
             self.counters.encoder += 1
-            if self._calibrator is not None:
-                self._calibrator.add_encoder(t, ang)
+            self._delay.add_encoder(t, ang)
             self._head.add(t, ang)
-        est = self._calibrator.poll() if self._calibrator is not None else None
+        est = self._delay.poll()
         if est is not None and self._session.kf is not None:
-            self._timing_pending = est
+            self._delay.pending = est  # applied after the next keyframe
         elif est is not None:
-            if self._timing_differs(est):
+            if self._delay.differs(est, self.delay_s):
                 self._apply_timing(est)
                 self._window.clear()  # restart the alignment window with the new timing
-            self.timing = est
+            self._delay.timing = est
 
     def frame_angle_at(self, t_ns: int) -> float | None:
         """Unwrapped encoder angle (rad) at physical time t (linear, extrapolated <= 0.1 s)."""
@@ -300,12 +297,10 @@ class LiveEngine:
         """Forget the inputs and the smoother (a time jump): waiting for GNSS and aligning
         again.  Kept: the map frame, the IMU delay, the lever arm estimate, counters and events."""
         self.state = WAITING
-        for part in (self._buffer, self._watch, self._gnss, self._gate, self._head, self._session, self._output):
+        for part in (self._buffer, self._watch, self._gnss, self._gate, self._head, self._session, self._output,
+                     self._delay):
             part.clear()
         self._last_gnss_ns = None
-        self._timing_pending = None
-        if self._calibrator is not None:
-            self._calibrator = self._new_calibrator()
         self._window.reset("reset after a time jump; no GNSS fix since")
 
     # ------------------------------------------------------------------ reports
@@ -517,29 +512,24 @@ class LiveEngine:
                 used = (enu, cov_g)
         ok = s.update(pred, factors, used)
         c.keyframes += 1
-        live = self.cfg.live
-        if ok and self._timing_pending is not None:
-            est, self._timing_pending = self._timing_pending, None
-            if self._timing_differs(est):
+        est = self._delay.take_pending() if ok else None
+        if est is not None:
+            if self._delay.differs(est, self.delay_s):
                 self._apply_timing(est)
             else:
-                self.timing = est
-        elif ok and ((live.restart_keyframes > 0 and s.kf_since_restart >= live.restart_keyframes) or (
-                s.kf_since_restart % 64 == 0 and s.smoother.getFactors().size() > live.max_factor_slots)):
+                self._delay.timing = est
+        elif ok and s.restart_due():
             s.restart()
             self._rebuild_output()
         self._rebuild_output()
         self.keyframe_log.append(KeyframeRecord(t_new, time.perf_counter() - wall0, used is not None, nis,
                                                 time.thread_time() - cpu0))
 
-    def _timing_differs(self, est: TimingEstimate) -> bool:
-        return abs(est.delay_s - self.delay_s) > max(3.0 * est.delay_sigma_s, 5e-5)
-
     def _apply_timing(self, est: TimingEstimate) -> None:
         """Switch to a new IMU delay; restart with the attitude advanced by omega * (new - old delay)."""
         old_delay = self._buffer.delay_ns
         self._buffer.delay_ns = int(round(est.delay_s * NS))
-        self.timing = est
+        self._delay.timing = est
         self.counters.timing_updates += 1
         kf = self._session.kf
         if kf is None or self._session.smoother is None:

@@ -344,3 +344,47 @@ class ReversalCalibrator:
             self._new = False
             return self.fused
         return None
+
+
+class DelayTracker:
+    """The delay estimates as the live engine takes them (``live.estimate_imu_timing``).
+
+    The calibrator (None when disabled) sees every raw sample; after each analysed reversal
+    :meth:`poll` gives the fused estimate.  ``timing`` is the estimate in use; one that comes
+    while the smoother runs waits in ``pending`` for the next keyframe.  An estimate replaces
+    the delay in use only when it differs by more than 3 of its sigmas (and 50 us):
+    :meth:`differs`.
+    """
+
+    def __init__(self, enabled: bool, max_scale_error: float) -> None:
+        self._enabled = enabled
+        self._max_scale_error = max_scale_error
+        self.calibrator = ReversalCalibrator(max_scale_error=max_scale_error) if enabled else None
+        self.timing: TimingEstimate | None = None
+        self.pending: TimingEstimate | None = None
+
+    def clear(self) -> None:
+        """A fresh calibrator and nothing pending (an engine reset); ``timing`` is kept."""
+        self.pending = None
+        if self.calibrator is not None:
+            self.calibrator = ReversalCalibrator(max_scale_error=self._max_scale_error)
+
+    def add_imu(self, t_ns: int, gyro_z: float) -> None:
+        if self.calibrator is not None:
+            self.calibrator.add_imu(t_ns, gyro_z)
+
+    def add_encoder(self, t_ns: int, angle: float) -> None:
+        if self.calibrator is not None:
+            self.calibrator.add_encoder(t_ns, angle)
+
+    def poll(self) -> TimingEstimate | None:
+        return self.calibrator.poll() if self.calibrator is not None else None
+
+    def take_pending(self) -> TimingEstimate | None:
+        est, self.pending = self.pending, None
+        return est
+
+    @staticmethod
+    def differs(est: TimingEstimate, delay_s: float) -> bool:
+        """Whether ``est`` should replace the delay in use, delay_s."""
+        return abs(est.delay_s - delay_s) > max(3.0 * est.delay_sigma_s, 5e-5)

@@ -14,6 +14,7 @@ from typing import Any
 
 import numpy as np
 
+from kls_fusion.geometry import so3
 from kls_fusion.live.covariance import propagate_pose_cov
 from kls_fusion.live.imu_buffer import NS, ImuBuffer, trapezoid_accel
 from kls_fusion.live.smoother import Keyframe
@@ -48,12 +49,8 @@ class LivePose:
 
     @property
     def R_map_imu(self) -> np.ndarray:
-        x, y, z, w = self.q
-        return np.array([
-            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-        ])
+        """Rotation (3, 3) imu -> map of ``q``."""
+        return so3.quat_to_matrix(self.q)
 
 
 class OutputPropagator:

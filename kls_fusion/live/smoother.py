@@ -81,6 +81,8 @@ class SmootherSession:
         self._noise = noise
         self._counters = counters
         self.lag_s = cfg.live.lag_s
+        self.restart_keyframes = cfg.live.restart_keyframes
+        self.max_factor_slots = cfg.live.max_factor_slots
         imu = cfg.imu
         self.bias_prior_sigma = np.array([imu.accel_turn_on_bias_sigma] * 3 + [imu.gyro_turn_on_bias_sigma] * 3)
         self.scale_sigma = max(imu.gyro_scale_sigma_ppm, 1.0) * 1e-6
@@ -143,6 +145,13 @@ class SmootherSession:
         if self.smoother is None:
             return 0, 0
         return int(self.smoother.getFactors().size()), int(self.smoother.calculateEstimate().size())
+
+    def restart_due(self) -> bool:
+        """Every live.restart_keyframes keyframes if set, and when the graph holds more than
+        live.max_factor_slots (checked every 64 keyframes)."""
+        n = self.kf_since_restart
+        return (self.restart_keyframes > 0 and n >= self.restart_keyframes) or (
+            n % 64 == 0 and self.smoother.getFactors().size() > self.max_factor_slots)
 
     def _new_smoother(self) -> Any:
         gtsam = self._gtsam

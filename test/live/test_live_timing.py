@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from kls_fusion.live.imu_timing import ReversalCalibrator, fit_reversal
+from kls_fusion.live.imu_timing import DelayTracker, ReversalCalibrator, TimingEstimate, fit_reversal
 from kls_fusion.sim.analytic_run import SyntheticSettings, head_angle, synthesize
 
 
@@ -69,3 +69,20 @@ def test_head_angle_profile() -> None:
     assert np.allclose(rate[(t > 16) & (t < 29)], -w, atol=1e-6)
     # continuous rate: the largest step is the peak ramp acceleration (w pi / T) times the grid step
     assert np.abs(np.diff(rate)).max() < 1.02 * w * np.pi / s.ramp_s * 1e-4
+
+
+def test_delay_tracker_takes_an_estimate_only_beyond_3_sigma_and_50_us() -> None:
+    est = lambda d, s: TimingEstimate(delay_s=d, delay_sigma_s=s, gyro_z_scale=1.0, gyro_z_scale_sigma=1e-4,
+                                      n_reversals=3, t_ns=0)
+    assert not DelayTracker.differs(est(0.0031, 1e-4), 0.003)  # 0.1 ms < 3 sigma
+    assert DelayTracker.differs(est(0.0035, 1e-4), 0.003)  # 0.5 ms > 3 sigma
+    assert not DelayTracker.differs(est(0.00304, 1e-6), 0.003)  # 40 us: below the 50 us floor
+    tr = DelayTracker(enabled=False, max_scale_error=0.003)
+    tr.add_imu(0, 1.0)
+    tr.add_encoder(0, 0.0)
+    assert tr.calibrator is None and tr.poll() is None
+    tr = DelayTracker(enabled=True, max_scale_error=0.003)
+    tr.pending = est(0.004, 1e-4)
+    first = tr.calibrator
+    tr.clear()
+    assert tr.pending is None and tr.take_pending() is None and tr.calibrator is not first
