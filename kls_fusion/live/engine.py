@@ -105,7 +105,7 @@ class LiveEngine:
                                     np.asarray(cfg.extrinsics.l_base_imu, dtype=float))
         self._gnss = GnssQueue(int(live.reorder_buffer_s * NS))
         self._gate = GnssGate(live.gnss_gate_chi2, live.gnss_reset_s)
-        self._vehicle = VehicleConstraint(cfg) if live.nhc_enabled else None  # keys validated on config load
+        self._vehicle = VehicleConstraint(cfg, self._head, self._buffer) if live.nhc_enabled else None
         self._watch = StampWatch(live.reorder_buffer_s, live.max_time_jump_s)
         origin = origin_lla if origin_lla is not None else (cfg.frame.origin_lla or None)
         self.frame: LocalFrame | None = None
@@ -495,8 +495,7 @@ class LiveEngine:
         factors = []
         if self._vehicle is not None:
             k1 = pred.kf.index + 1
-            f = self._vehicle.factor(X(k1), V(k1), t_new, pred.nav, pred.kf.bias, self._head, self._buffer,
-                                     self._output.inv_scale, s.w_ie)
+            f = self._vehicle.factor(X(k1), V(k1), t_new, pred.nav, pred.kf.bias, self._output.inv_scale, s.w_ie)
             if f is not None:
                 factors.append(f)
                 c.nhc_factors += 1

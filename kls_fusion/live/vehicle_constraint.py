@@ -45,29 +45,31 @@ def lever_velocity(R_base_imu: np.ndarray, omega_imu: np.ndarray, theta_dot: flo
 
 
 class VehicleConstraint:
-    """The constraint's configuration and its factor at a keyframe."""
+    """The constraint's configuration and its factor at a keyframe, from the head angle
+    track ``head`` and the gyro in ``buffer``."""
 
-    def __init__(self, cfg: Config) -> None:
+    def __init__(self, cfg: Config, head: HeadAngleTrack, buffer: ImuBuffer) -> None:
+        self._head = head
+        self._buffer = buffer
         live = cfg.live  # its keys are validated on config load (config._POSITIVE)
         self.sigmas = np.array([live.nhc_sigma_lateral_mps, live.nhc_sigma_vertical_mps], dtype=float)
         self.min_speed2 = float(live.nhc_min_speed_mps) ** 2
         self.point = np.asarray(live.nhc_point_base, dtype=float)
         self.l_base_imu = np.asarray(cfg.extrinsics.l_base_imu, dtype=float)
 
-    def factor(self, kx: int, kv: int, t_ns: int, nav: Any, bias: Any, head: HeadAngleTrack, buffer: ImuBuffer,
-               inv_scale: np.ndarray, w_ie: np.ndarray) -> Any:
+    def factor(self, kx: int, kv: int, t_ns: int, nav: Any, bias: Any, inv_scale: np.ndarray, w_ie: np.ndarray) -> Any:
         """The factor on keys (kx, kv) at physical t_ns for the predicted ``nav``
-        (gtsam.NavState) and ``bias``; gyro from ``buffer`` times ``inv_scale``, the Earth rate
-        ``w_ie`` (3,) map.  None when the encoder angle is unknown or the speed is below the gate."""
+        (gtsam.NavState) and ``bias``; the gyro times ``inv_scale``, the Earth rate ``w_ie``
+        (3,) map.  None when the encoder angle is unknown or the speed is below the gate."""
         v = nav.velocity()
         if float(v @ v) < self.min_speed2:
             return None
-        enc = head.angle_rate_at(t_ns)
+        enc = self._head.angle_rate_at(t_ns)
         if enc is None:
             return None
         ang, theta_dot = enc
-        R_bi = head.R_base_imu(ang)
-        g = buffer.raw_gyro_at(t_ns)
+        R_bi = self._head.R_base_imu(ang)
+        g = self._buffer.raw_gyro_at(t_ns)
         if g is None:
             return None
         gyro = g * inv_scale  # at t_ns, linear

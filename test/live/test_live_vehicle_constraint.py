@@ -57,9 +57,9 @@ def test_factor_error_is_the_side_slip_of_the_base_point() -> None:
 
     cfg = config_from_dict({"live": {"nhc_enabled": True, "nhc_point_base": P_BASE.tolist(), "nhc_min_speed_mps": 1.0},
                             "extrinsics": {"l_base_imu": L_BASE_IMU.tolist()}})
-    vc = VehicleConstraint(cfg)
     w_ie = np.array([0.0, 4.9e-5, 5.4e-5])
     buf, head = ImuBuffer(), HeadAngleTrack()
+    vc = VehicleConstraint(cfg, head, buf)
     for tk in np.arange(0.0, 3.0, 0.0025):
         R_mi = _motion(tk)[3]
         buf.append(int(round(tk * NS)), _rates(tk)[3] + R_mi.T @ w_ie, np.zeros(3))
@@ -69,7 +69,7 @@ def test_factor_error_is_the_side_slip_of_the_base_point() -> None:
     _, R_mb, _, R_mi, p_mi = _motion(t)
     v_imu, v_P, _, _ = _rates(t)
     nav = gtsam.NavState(gtsam.Pose3(gtsam.Rot3(R_mi), p_mi), v_imu)
-    f = vc.factor(X(1), V(1), int(round(t * NS)), nav, gtsam.imuBias.ConstantBias(), head, buf, np.ones(3), w_ie)
+    f = vc.factor(X(1), V(1), int(round(t * NS)), nav, gtsam.imuBias.ConstantBias(), np.ones(3), w_ie)
     values = gtsam.Values()
     values.insert(X(1), nav.pose())
     values.insert(V(1), v_imu)
@@ -78,6 +78,5 @@ def test_factor_error_is_the_side_slip_of_the_base_point() -> None:
     assert np.allclose(f.unwhitenedError(values), slip, atol=2e-3)
     # gates: too slow, no encoder angle at that time
     slow = gtsam.NavState(nav.pose(), v_imu * 0.1)
-    assert vc.factor(X(1), V(1), int(round(t * NS)), slow, gtsam.imuBias.ConstantBias(), head, buf, np.ones(3),
-                     w_ie) is None
-    assert vc.factor(X(1), V(1), int(3.2 * NS), nav, gtsam.imuBias.ConstantBias(), head, buf, np.ones(3), w_ie) is None
+    assert vc.factor(X(1), V(1), int(round(t * NS)), slow, gtsam.imuBias.ConstantBias(), np.ones(3), w_ie) is None
+    assert vc.factor(X(1), V(1), int(3.2 * NS), nav, gtsam.imuBias.ConstantBias(), np.ones(3), w_ie) is None
