@@ -83,6 +83,13 @@ class AlignmentWindow:
     def active(self) -> bool:
         return self.pim is not None
 
+    @property
+    def deltas(self) -> Deltas:
+        """(dR, dv, dp) of the IMU from the window's first epoch to its last (start frame,
+        gravity-free, with theta removed) and their Jacobians (A rotation right, V, P) (3, 7)
+        w.r.t. theta."""
+        return self._acc
+
     def clear(self) -> None:
         """No window (the next epoch starts one)."""
         self.pim = None
@@ -208,7 +215,7 @@ class AlignmentWindow:
         out: np.ndarray = self._buffer.inv_scale * np.array([1.0, 1.0, 1.0 / (1.0 + float(theta[6]))])
         return out
 
-    def _reintegrate(self, theta: np.ndarray) -> None:
+    def reintegrate(self, theta: np.ndarray) -> None:
         """Re-integrate the window with the IMU errors theta (7,) removed: the new
         linearization point of its first-order Jacobians (kept for the epochs to come)."""
         eps = self.epochs
@@ -251,7 +258,7 @@ class AlignmentWindow:
             d = res.theta - self.theta
             if float(np.linalg.norm(d[3:6]) * t[-1] + abs(d[6]) * math.pi) < 2e-3:
                 break
-            self._reintegrate(res.theta)
+            self.reintegrate(res.theta)
             res, dR, At = fit()
         assert res.cov_full is not None  # align_with_imu_errors always gives the joint covariance
         # the heading at the window's end, where the output starts, carries the gyro errors too
