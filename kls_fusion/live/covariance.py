@@ -30,14 +30,16 @@ def pose3_cov_to_ros(R_map_imu: np.ndarray, cov_gtsam: np.ndarray) -> np.ndarray
     """ROS-order (x, y, z, rotX, rotY, rotZ) covariance (6, 6) from a GTSAM Pose3 marginal (6, 6)."""
     J = gtsam_to_ros_jacobian(np.asarray(R_map_imu, dtype=float))
     out = J @ np.asarray(cov_gtsam, dtype=float) @ J.T
-    return 0.5 * (out + out.T)
+    sym: np.ndarray = 0.5 * (out + out.T)
+    return sym
 
 
 def ros_cov_to_pose3(R_map_imu: np.ndarray, cov_ros: np.ndarray) -> np.ndarray:
     """Inverse of :func:`pose3_cov_to_ros`: GTSAM Pose3 tangent covariance from a ROS one."""
     J = gtsam_to_ros_jacobian(np.asarray(R_map_imu, dtype=float))
     out = J.T @ np.asarray(cov_ros, dtype=float) @ J
-    return 0.5 * (out + out.T)
+    sym: np.ndarray = 0.5 * (out + out.T)
+    return sym
 
 
 def propagate_pose_cov(

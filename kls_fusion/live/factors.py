@@ -123,7 +123,8 @@ def joint_prior_factor(keys: tuple[int, int, int], pose: Any, vel: np.ndarray, b
             H[2] = A[:, 9:15].copy()
             for j in range(len(extra)):
                 H[3 + j] = A[:, offs[j]:offs[j + 1]].copy()
-        return A @ delta
+        e: np.ndarray = A @ delta
+        return e
 
     return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(n), [kx, kv, kb] + [k for k, _ in extra], error)
 
@@ -158,6 +159,7 @@ def velocity_constraint_factor(keys: tuple[int, int], R_base_imu: np.ndarray, u_
             Hx[:, 0:3] = A @ wx
             H[0] = Hx
             H[1] = A @ R.T
-        return A @ w + u
+        e: np.ndarray = A @ w + u
+        return e
 
     return gtsam.CustomFactor(gtsam.noiseModel.Diagonal.Sigmas(sig), [kx, kv], error)
