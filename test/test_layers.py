@@ -10,7 +10,8 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 # top to bottom; the entry points (cli, commands) may import everything
 ORDER = ["cli", "commands", "nodes", "transport", "pipeline", "live", "estimation", "lidar", "sim", "evaluation",
-         "io", "msg_adapters", "geometry", "config", "types", "errors", "version"]
+         "io", "msg_adapters", "geometry", "types", "errors", "version"]
+SAME_LAYER = {"config": "io"}  # loading and checking the config file (CRS, ...) is I/O
 
 
 def _layer(module: str) -> str | None:
@@ -19,7 +20,7 @@ def _layer(module: str) -> str | None:
         return "msg_adapters"
     if parts[0] != "kls_fusion" or len(parts) < 2:
         return None
-    return parts[1]
+    return SAME_LAYER.get(parts[1], parts[1])
 
 
 def _imports(path: Path) -> list[str]:

@@ -35,6 +35,8 @@ from typing import Any
 
 import numpy as np
 
+from kls_fusion.geometry.so3 import hat
+
 _IMU_DIMS = (6, 3, 6, 3, 6, 6)
 
 
@@ -121,7 +123,8 @@ def joint_prior_factor(keys: tuple[int, int, int], pose: Any, vel: np.ndarray, b
             H[2] = A[:, 9:15].copy()
             for j in range(len(extra)):
                 H[3 + j] = A[:, offs[j]:offs[j + 1]].copy()
-        return A @ delta
+        e: np.ndarray = A @ delta
+        return e
 
     return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(n), [kx, kv, kb] + [k for k, _ in extra], error)
 
@@ -151,11 +154,12 @@ def velocity_constraint_factor(keys: tuple[int, int], R_base_imu: np.ndarray, u_
         v = values.atVector(kv)
         w = R.T @ v  # imu origin velocity, imu axes
         if H is not None:
-            wx = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+            wx = hat(w)
             Hx = np.zeros((m, 6), order="F")
             Hx[:, 0:3] = A @ wx
             H[0] = Hx
             H[1] = A @ R.T
-        return A @ w + u
+        e: np.ndarray = A @ w + u
+        return e
 
     return gtsam.CustomFactor(gtsam.noiseModel.Diagonal.Sigmas(sig), [kx, kv], error)
