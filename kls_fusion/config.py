@@ -330,6 +330,33 @@ class InputsConfig:
 
 
 @dataclass(frozen=True)
+class RosConfig:
+    """ROS 2 interface of the nodes (REP-105 frames, TF, queues, output topics).
+
+    Frames: map_frame (ENU at the datum), odom_frame (continuous, drifting; "" = none: TF
+    map -> base_link), base_link_frame (the vehicle), imu_frame (on the rotating head),
+    scanner_frame and gnss_frame (fixed on the head, on /tf_static from the extrinsics).
+    publish_tf: broadcast map -> odom -> base_link and base_link -> imu on /tf (off when
+    another node owns them).  odometry_child: the Odometry's child frame, base_link or imu.  imu_queue_depth: IMU subscription queue, messages (default 2 s at 400 Hz).
+    Output topics without a leading '/' are relative to the node's namespace.
+    """
+
+    map_frame: str = "map"
+    odom_frame: str = "odom"
+    base_link_frame: str = "base_link"
+    imu_frame: str = "imu"
+    scanner_frame: str = "scanner"
+    gnss_frame: str = "gnss"
+    publish_tf: bool = True
+    odometry_child: str = "base_link"  # base_link or imu
+    imu_queue_depth: int = 800  # messages; 2 s at 400 Hz
+    odometry_topic: str = "kls/odometry"
+    path_topic: str = "kls/path"
+    fix_topic: str = "kls/fix"  # fused sensor_msgs/NavSatFix of base_link
+    datum_topic: str = "kls/datum"  # the map origin, latched (sensor_msgs/NavSatFix)
+
+
+@dataclass(frozen=True)
 class Config:
     """The whole configuration."""
 
@@ -343,6 +370,7 @@ class Config:
     live: LiveConfig = field(default_factory=LiveConfig)
     recorder: RecorderConfig = field(default_factory=RecorderConfig)
     inputs: InputsConfig = field(default_factory=InputsConfig)
+    ros: RosConfig = field(default_factory=RosConfig)
 
 
 # fixed list lengths; every other list is free length
@@ -363,6 +391,7 @@ _CHOICES = {
     "lidar.plane_robust_loss": ("huber", "cauchy", "none"),
     "lidar.time_convention": ("auto", "relative_s", "relative_ns", "absolute_s", "header"),
     "lidar.segment": ("half", "full"),
+    "ros.odometry_child": ("base_link", "imu"),
 }
 _POSITIVE = {"live.nhc_sigma_lateral_mps", "live.nhc_sigma_vertical_mps", "lidar.workers",
              "gnss.correlation_time_s", "gnss.bias_knot_spacing_s", "solver.pose_sigma_rate_hz",
@@ -377,7 +406,7 @@ _POSITIVE = {"live.nhc_sigma_lateral_mps", "live.nhc_sigma_vertical_mps", "lidar
              "imu.gyro_saturation", "imu.accel_saturation", "gnss.fixed_max_sigma_h", "gnss.float_max_sigma_h",
              "gnss.default_sigma_h", "gnss.default_sigma_v", "live.keyframe_rate_hz", "live.lag_s",
              "live.init_max_s", "live.max_factor_slots", "live.path_decimation", "recorder.split_size_mb",
-             "recorder.split_duration_s"}  # > 0
+             "recorder.split_duration_s", "ros.imu_queue_depth"}  # > 0
 _UNIT_INTERVAL = {"gnss.correlated_fraction", "inputs.max_bad_fraction"}  # in [0, 1)
 # sections whose defaults describe no real system: a file without them is loaded with a warning
 # naming what is assumed (lever arms and mounting angles, the map origin, the IMU error model)
@@ -533,13 +562,13 @@ def check_crs(epsg: int, key: str = "frame.output_crs") -> None:
 
 def config_from_dict(data: Any) -> Config:
     """Config from the parsed YAML (with or without the ``kls_fusion/ros__parameters`` wrapper)."""
+    from kls_fusion.ros_params import node_parameters
+
     if isinstance(data, dict) and ROOT_KEY in data:
         node = data[ROOT_KEY]
         if not isinstance(node, dict) or PARAMS_KEY not in node:
             raise ConfigError(f"config key '{ROOT_KEY}': expected '{PARAMS_KEY}' under it")
-        data = node[PARAMS_KEY]
-    if data is None:
-        data = {}
+    data, _ros_reserved = node_parameters(data)  # '/**', '/ns/node' keys, dotted names; use_sim_time apart
     cfg = _build(Config, data, "")
     check_config(cfg)
     return cfg
@@ -569,7 +598,9 @@ def load_config(path: str | Path | None) -> Config:
         data = yaml.safe_load(text)
     except yaml.YAMLError as exc:
         raise ConfigError(f"config file {path} is not valid YAML: {exc}") from exc
-    params = data[ROOT_KEY].get(PARAMS_KEY) if isinstance(data, dict) and isinstance(data.get(ROOT_KEY), dict) else data
+    from kls_fusion.ros_params import node_parameters
+
+    params = node_parameters(data)[0] if isinstance(data, dict) else data
     if params is None or params == {}:
         raise ConfigError(
             f"config file {path} sets nothing (empty, or '{ROOT_KEY}: {PARAMS_KEY}:' without keys); its defaults "

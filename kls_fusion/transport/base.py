@@ -6,6 +6,11 @@ CDR bytes untouched (the recorder), ``publish_raw`` sends such bytes.  Time come
 ``now_ns()`` (the node clock: ROS time / sim time under rclpy, wall clock over DDS).
 Callbacks and timers run in the thread that calls ``spin``/``spin_once`` (one at a time,
 like rclpy's single-threaded executor).
+
+Names follow ROS: ``/abs``, ``rel`` (in the node's namespace) and ``~/private`` (under the
+node's name), resolved by :func:`resolve_name` where the middleware does not do it (rclpy
+does).  Services (``create_service``) take ``callback(request, response) -> response``
+like rclpy, for ``pkg/srv/Name`` types (:mod:`kls_fusion.transport.services`).
 """
 from __future__ import annotations
 
@@ -56,6 +61,27 @@ class Subscription(ABC):
     def close(self) -> None: ...
 
 
+class Service(ABC):
+    """A service server; ``close()`` ends it."""
+
+    name: str
+    srvtype: str
+
+    @abstractmethod
+    def close(self) -> None: ...
+
+
+def resolve_name(name: str, namespace: str = "/", node_name: str = "") -> str:
+    """ROS name resolution: '/a' stays, 'a' -> '/ns/a', '~/a' -> '/ns/node/a'."""
+    ns = "/" + namespace.strip("/") if namespace.strip("/") else ""
+    if name.startswith("/"):
+        return name
+    if name.startswith("~"):
+        rest = name[1:].lstrip("/")
+        return f"{ns}/{node_name}" + (f"/{rest}" if rest else "")
+    return f"{ns}/{name}"
+
+
 class Timer(ABC):
     """A periodic callback; ``cancel()`` stops it."""
 
@@ -67,6 +93,12 @@ class Transport(ABC):
     """The interface; see the module docstring."""
 
     types: Mapping[str, Any]
+    namespace: str = "/"
+    node_name: str = "kls_fusion"
+
+    def resolve(self, name: str) -> str:
+        """The fully qualified name of a topic or service name (see :func:`resolve_name`)."""
+        return resolve_name(name, self.namespace, self.node_name)
 
     @abstractmethod
     def create_publisher(self, topic: str, msgtype: str, qos: QosProfile = DEFAULT_QOS) -> Publisher: ...
@@ -81,6 +113,12 @@ class Transport(ABC):
         raw: bool = False,
     ) -> Subscription:
         """``callback(msg)``, or ``callback(data: bytes)`` when ``raw``."""
+
+    def create_service(self, name: str, srvtype: str, callback: Callable[[Any, Any], Any]) -> Service:
+        """A service server for ``srvtype`` (``pkg/srv/Name``); ``callback(request, response) -> response``."""
+        from kls_fusion.errors import KlsError
+
+        raise KlsError(f"{type(self).__name__} offers no services (asked for {name}, {srvtype})")
 
     @abstractmethod
     def now_ns(self) -> int:
@@ -108,6 +146,10 @@ class Transport(ABC):
     def config(self, default: Config) -> Config:
         """The configuration in effect: ``default`` here; rclpy declares it as parameters."""
         return default
+
+    def on_set(self, handler: Callable[[str, Any], str | None]) -> None:
+        """Register ``handler(name, value)`` for parameters set at run time (rclpy only; here kept unused)."""
+        self._on_set = handler
 
     def log(self, level: str, text: str) -> None:
         """Log a line (``level``: debug, info, warn, error)."""

@@ -4,7 +4,10 @@ Publishing serializes with the rosbags typestore (as on the wire) and queues the
 ``spin_once`` delivers queued messages to the subscriptions of that topic (deserialized,
 or raw) and runs due timers.  The clock is manual (``set_time_ns``/``advance``) unless
 ``wall_clock=True``.  Every published message is also kept in ``published[topic]`` as
-(time, bytes), which tests read back.
+(time, bytes), which tests read back.  Names are resolved against ``namespace`` and
+``node_name``; ``published`` is keyed by the resolved name.  Services are called in place
+with :meth:`MemoryTransport.call` (request and response serialized on the way, as on the
+wire).
 """
 from __future__ import annotations
 
@@ -13,7 +16,16 @@ from collections import defaultdict, deque
 from collections.abc import Callable
 from typing import Any
 
-from kls_fusion.transport.base import DEFAULT_QOS, SENSOR_QOS, Publisher, QosProfile, Subscription, Timer, Transport
+from kls_fusion.transport.base import (
+    DEFAULT_QOS,
+    SENSOR_QOS,
+    Publisher,
+    QosProfile,
+    Service,
+    Subscription,
+    Timer,
+    Transport,
+)
 
 
 class _Pub(Publisher):
@@ -41,6 +53,17 @@ class _Sub(Subscription):
         self._bus._subs[self.topic].remove(self)
 
 
+class _Service(Service):
+    def __init__(self, bus: MemoryTransport, name: str, srvtype: str, cb: Callable[[Any, Any], Any]) -> None:
+        self.name = name
+        self.srvtype = srvtype
+        self.cb = cb
+        self._bus = bus
+
+    def close(self) -> None:
+        self._bus.services.pop(self.name, None)
+
+
 class _Timer(Timer):
     def __init__(self, period_ns: int, cb: Callable[[], None], due: int) -> None:
         self.period_ns = period_ns
@@ -55,10 +78,16 @@ class _Timer(Timer):
 class MemoryTransport(Transport):
     """See the module docstring."""
 
-    def __init__(self, *, wall_clock: bool = False, keep_published: bool = True) -> None:
+    def __init__(self, *, wall_clock: bool = False, keep_published: bool = True, namespace: str = "/",
+                 node_name: str = "kls_fusion") -> None:
+        from kls_fusion.transport.services import register_service_types
         from msg_adapters.typesys import jazzy_typestore
 
-        self.ts = jazzy_typestore()
+        self.ts = register_service_types(jazzy_typestore())
+        self.namespace = namespace
+        self.node_name = node_name
+        self.services: dict[str, _Service] = {}
+        self.qos: dict[str, QosProfile] = {}
         self.types = self.ts.types
         self._subs: dict[str, list[_Sub]] = defaultdict(list)
         self._pending: deque[tuple[str, str, bytes]] = deque()
@@ -75,13 +104,36 @@ class MemoryTransport(Transport):
         self._pending.append((topic, msgtype, data))
 
     def create_publisher(self, topic: str, msgtype: str, qos: QosProfile = DEFAULT_QOS) -> Publisher:
+        topic = self.resolve(topic)
+        self.qos[topic] = qos
         return _Pub(self, topic, msgtype)
 
     def create_subscription(self, topic: str, msgtype: str, callback: Callable[[Any], None],
                             qos: QosProfile = SENSOR_QOS, raw: bool = False) -> Subscription:
+        topic = self.resolve(topic)
+        self.qos.setdefault(topic, qos)
         sub = _Sub(self, topic, msgtype, callback, raw)
         self._subs[topic].append(sub)
         return sub
+
+    def create_service(self, name: str, srvtype: str, callback: Callable[[Any, Any], Any]) -> Service:
+        name = self.resolve(name)
+        srv = _Service(self, name, srvtype, callback)
+        self.services[name] = srv
+        return srv
+
+    def call(self, name: str, request: Any) -> Any:
+        """Call the service ``name`` (resolved like a topic) with a rosbags request message."""
+        from kls_fusion.errors import KlsError
+        from kls_fusion.transport.services import default_message
+
+        srv = self.services.get(self.resolve(name))
+        if srv is None:
+            raise KlsError(f"no service {self.resolve(name)} (offered: {', '.join(sorted(self.services)) or 'none'})")
+        req_t, resp_t = srv.srvtype + "_Request", srv.srvtype + "_Response"
+        req = self.ts.deserialize_cdr(self.ts.serialize_cdr(request, req_t), req_t)
+        resp = srv.cb(req, default_message(self.ts, resp_t))
+        return self.ts.deserialize_cdr(self.ts.serialize_cdr(resp, resp_t), resp_t)
 
     def now_ns(self) -> int:
         return time.time_ns() if self._wall else self._now

@@ -5,7 +5,11 @@ Raw subscriptions use ``create_subscription(..., raw=True)`` (serialized bytes, 
 deserialization), raw publishing passes bytes to ``Publisher.publish`` (rclpy accepts
 serialized messages).  Time is the node clock, so ``use_sim_time`` and bag replays work.
 The configuration is declared as typed ROS parameters (``section.field``, defaults from
-the dataclasses), so the same YAML works with ``--ros-args --params-file``.
+the dataclasses, descriptors from the config documentation), so the same YAML works with
+``--ros-args --params-file``; ``on_set`` registers the node's handler for the runtime keys.
+Subscriptions accept ``qos_overrides./topic.subscription.*`` (rclpy's QoS overriding
+options: depth, history, reliability, durability); relative names resolve in the node's
+namespace (rclpy), services are rclpy services.
 """
 from __future__ import annotations
 
@@ -15,7 +19,16 @@ from collections.abc import Callable
 from typing import Any
 
 from kls_fusion.config import Config, config_from_dict
-from kls_fusion.transport.base import DEFAULT_QOS, SENSOR_QOS, Publisher, QosProfile, Subscription, Timer, Transport
+from kls_fusion.transport.base import (
+    DEFAULT_QOS,
+    SENSOR_QOS,
+    Publisher,
+    QosProfile,
+    Service,
+    Subscription,
+    Timer,
+    Transport,
+)
 
 
 def _qos(qos: QosProfile) -> Any:
@@ -54,6 +67,17 @@ class _Sub(Subscription):
         self._node.destroy_subscription(self._sub)
 
 
+class _Service(Service):
+    def __init__(self, node: Any, srv: Any, name: str, srvtype: str) -> None:
+        self._node = node
+        self._srv = srv
+        self.name = name
+        self.srvtype = srvtype
+
+    def close(self) -> None:
+        self._node.destroy_service(self._srv)
+
+
 class _Timer(Timer):
     def __init__(self, timer: Any) -> None:
         self._timer = timer
@@ -62,12 +86,46 @@ class _Timer(Timer):
         self._timer.cancel()
 
 
-def declare_config(node: Any, cfg: Config) -> Config:
-    """Declare every config field as a typed parameter ``section.field`` and read them back."""
+def _descriptor(node: Any, name: str, doc: Any, ptype: Any = None) -> Any:
     from rcl_interfaces.msg import ParameterDescriptor
-    from rclpy.exceptions import ParameterUninitializedException
+
+    desc = ParameterDescriptor(name=name, description=doc.description if doc else f"kls_fusion config {name}",
+                               read_only=bool(doc.read_only) if doc else True)
+    if ptype is not None:
+        desc.type = int(ptype)
+    if doc is not None and doc.choices:
+        desc.additional_constraints = "one of: " + ", ".join(doc.choices)
+    return desc
+
+
+def _with_range(desc: Any, doc: Any, value: Any) -> Any:
+    from rcl_interfaces.msg import FloatingPointRange, IntegerRange
+
+    if doc is None or doc.low is None or isinstance(value, bool):
+        return desc
+    if isinstance(value, float):
+        desc.floating_point_range = [FloatingPointRange(from_value=float(doc.low),
+                                                        to_value=float(doc.high if doc.high is not None else 1e308))]
+    elif isinstance(value, int):
+        desc.integer_range = [IntegerRange(from_value=int(doc.low), to_value=int(doc.high or 2**62), step=0)]
+    return desc
+
+
+def declare_config(node: Any, cfg: Config) -> Config:
+    """Declare every config field as a typed parameter ``section.field`` and read them back.
+
+    Descriptors from :func:`kls_fusion.nodes.params.parameter_docs` (description with the
+    unit, range, read-only unless a runtime key).  A value of the wrong type in the params
+    file is a ConfigError naming the parameter (an integer where a double is declared: write
+    ``5.0``).
+    """
+    from rclpy.exceptions import InvalidParameterTypeException, ParameterUninitializedException
     from rclpy.parameter import Parameter
 
+    from kls_fusion.errors import ConfigError
+    from kls_fusion.nodes.params import parameter_docs
+
+    docs = parameter_docs(cfg)
     data: dict[str, dict[str, Any]] = {}
     for sec in dataclasses.fields(cfg):
         section = getattr(cfg, sec.name)
@@ -77,17 +135,19 @@ def declare_config(node: Any, cfg: Config) -> Config:
             name = f"{sec.name}.{f.name}"
             value = getattr(section, f.name)
             ann = hints[f.name]
-            if isinstance(value, list) and not value:
-                # an empty default has no type: declare it typed (and uninitialized)
-                item = typing.get_args(ann)[0]
-                ptype = {float: Parameter.Type.DOUBLE_ARRAY, int: Parameter.Type.INTEGER_ARRAY,
-                         str: Parameter.Type.STRING_ARRAY, bool: Parameter.Type.BOOL_ARRAY}[item]
-                node.declare_parameter(name, ptype, ParameterDescriptor(description=f"kls_fusion config {name}"))
-            else:
-                # dynamic typing: a YAML '5' for a float field must not be a type error here;
-                # config_from_dict below checks the types and names the key
-                desc = ParameterDescriptor(description=f"kls_fusion config {name}", dynamic_typing=True)
-                node.declare_parameter(name, value, desc)
+            doc = docs.get(name)
+            try:
+                if isinstance(value, list) and not value:
+                    # an empty default has no type: declare it typed (and uninitialized)
+                    item = typing.get_args(ann)[0]
+                    ptype = {float: Parameter.Type.DOUBLE_ARRAY, int: Parameter.Type.INTEGER_ARRAY,
+                             str: Parameter.Type.STRING_ARRAY, bool: Parameter.Type.BOOL_ARRAY}[item]
+                    node.declare_parameter(name, ptype, _descriptor(node, name, doc))
+                else:
+                    node.declare_parameter(name, value, _with_range(_descriptor(node, name, doc), doc, value))
+            except InvalidParameterTypeException as exc:
+                raise ConfigError(f"parameter '{name}' of node {node.get_fully_qualified_name()}: {exc}; "
+                                  f"the default is {value!r} ({type(value).__name__})") from None
             try:
                 got = node.get_parameter(name).value
             except ParameterUninitializedException:
@@ -112,14 +172,36 @@ class RclpyTransport(Transport):
         self._rclpy = rclpy
         self.node = Node(node_name)
         self.types = rclpy_types()
+        self.namespace = self.node.get_namespace()
+        self.node_name = self.node.get_name()
 
     def create_publisher(self, topic: str, msgtype: str, qos: QosProfile = DEFAULT_QOS) -> Publisher:
         return _Pub(self.node.create_publisher(self.types[msgtype], topic, _qos(qos)), topic, msgtype)
 
     def create_subscription(self, topic: str, msgtype: str, callback: Callable[[Any], None],
                             qos: QosProfile = SENSOR_QOS, raw: bool = False) -> Subscription:
-        sub = self.node.create_subscription(self.types[msgtype], topic, callback, _qos(qos), raw=raw)
+        from rclpy.qos_overriding_options import QoSOverridingOptions
+
+        sub = self.node.create_subscription(self.types[msgtype], topic, callback, _qos(qos), raw=raw,
+                                            qos_overriding_options=QoSOverridingOptions.with_default_policies())
         return _Sub(self.node, sub, topic, msgtype)
+
+    def create_service(self, name: str, srvtype: str, callback: Callable[[Any, Any], Any]) -> Service:
+        srv = self.node.create_service(self.types[srvtype], name, callback)
+        return _Service(self.node, srv, name, srvtype)
+
+    def on_set(self, handler: Callable[[str, Any], str | None]) -> None:
+        """``handler(name, value)`` for every parameter set at run time: None accepts, a text refuses."""
+        from rcl_interfaces.msg import SetParametersResult
+
+        def _cb(params: list[Any]) -> Any:
+            for prm in params:
+                why = handler(prm.name, prm.value)
+                if why:
+                    return SetParametersResult(successful=False, reason=why)
+            return SetParametersResult(successful=True)
+
+        self.node.add_on_set_parameters_callback(_cb)
 
     def now_ns(self) -> int:
         return int(self.node.get_clock().now().nanoseconds)

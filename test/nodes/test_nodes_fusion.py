@@ -63,34 +63,67 @@ def test_fusion_node_publishes_odometry_tf_path_diagnostics() -> None:
     ts = tr.ts
     odom = [ts.deserialize_cdr(d, "nav_msgs/msg/Odometry") for _, d in tr.published["/kls/odometry"]]
     assert len(odom) > 0.7 * len(run.imu)  # one per IMU sample once aligned
-    assert {m.header.frame_id for m in odom} == {"map"} and {m.child_frame_id for m in odom} == {"imu"}
+    # REP-105: Odometry of base_link (the vehicle, not the spinning head) in map
+    assert {m.header.frame_id for m in odom} == {"map"} and {m.child_frame_id for m in odom} == {"base_link"}
     t = np.array([m.header.stamp.sec * 10**9 + m.header.stamp.nanosec for m in odom], dtype=np.int64)
     p = np.array([[m.pose.pose.position.x, m.pose.pose.position.y, m.pose.pose.position.z] for m in odom])
     q = np.array([[m.pose.pose.orientation.x, m.pose.pose.orientation.y, m.pose.pose.orientation.z,
                    m.pose.pose.orientation.w] for m in odom])
-    err, _ = pose_errors(PoseSamples(t_ns=t, p=p, q=q), run.truth)
+    # base_link -> imu from the true head angle turns the base poses back into imu poses: scored against the truth
+    theta = head_angle(run.settings, (t - run.settings.start_ns) / 1e9)
+    R_base = so3.quat_to_matrix(q)
+    Rz = np.stack([so3.euler_zyx_to_matrix(np.zeros(()), np.zeros(()), np.asarray(a)) for a in theta])
+    q_imu = so3.matrix_to_quat(R_base @ Rz)
+    err, _ = pose_errors(PoseSamples(t_ns=t, p=p, q=q_imu), run.truth)
     assert np.sqrt(np.mean(err[len(err) // 2:] ** 2)) < 0.05
     cov = np.array(odom[-1].pose.covariance).reshape(6, 6)
     # ROS order: position (cm^2-level) first, rotation (small) last, symmetric positive definite
     assert 1e-6 < cov[0, 0] < 1e-2 and cov[5, 5] < 1e-3 and np.allclose(cov, cov.T)
     assert np.all(np.linalg.eigvalsh(cov) > 0)
-    # twist in the imu frame: |v| equals the map speed
+    # twist in base_link: |v| equals the map speed; the base turns slowly (the head's 150 deg/s is not in it)
     v_body = np.array([odom[-1].twist.twist.linear.x, odom[-1].twist.twist.linear.y, odom[-1].twist.twist.linear.z])
     assert abs(np.linalg.norm(v_body) - np.linalg.norm(run.truth_velocity[-1])) < 0.1
+    w_base = np.array([[m.twist.twist.angular.x, m.twist.twist.angular.y, m.twist.twist.angular.z] for m in odom])
+    assert np.percentile(np.abs(w_base[:, 2]), 50) < 1.0  # rad/s; the head turns at 2.6 rad/s
+    tcov = np.array(odom[-1].twist.covariance).reshape(6, 6)
+    assert np.all(np.diag(tcov) > 0) and np.allclose(tcov, tcov.T) and np.all(np.linalg.eigvalsh(tcov) > -1e-15)
+    assert 1e-8 < tcov[0, 0] < 1e-2 and 1e-9 < tcov[5, 5] < 1e-3
 
     tfs = [ts.deserialize_cdr(d, "tf2_msgs/msg/TFMessage") for _, d in tr.published["/tf"]]
     assert 0.8 * 50 * (t[-1] - t[0]) / 1e9 < len(tfs) < 1.2 * 50 * (t[-1] - t[0]) / 1e9 + 2  # 50 Hz
-    last = {x.child_frame_id: x for x in tfs[-1].transforms}
-    assert set(last) == {"imu", "base_link"}
-    # base_link = imu turned back by the encoder angle: their headings differ by theta
-    rot = last["imu"].transform.rotation
-    R_imu = so3.quat_to_matrix(np.array([rot.x, rot.y, rot.z, rot.w]))
-    rb = last["base_link"].transform.rotation
-    R_base = so3.quat_to_matrix(np.array([rb.x, rb.y, rb.z, rb.w]))
-    stamp = last["imu"].header.stamp
+    last = {(x.header.frame_id, x.child_frame_id): x for x in tfs[-1].transforms}
+    assert set(last) == {("map", "odom"), ("odom", "base_link"), ("base_link", "imu")}
+    # base_link -> imu is the head at the encoder angle
+    rot = last[("base_link", "imu")].transform.rotation
+    d = so3.log(so3.quat_to_matrix(np.array([rot.x, rot.y, rot.z, rot.w])))
+    stamp = last[("base_link", "imu")].header.stamp
     theta = head_angle(run.settings, np.array([(stamp.sec * 10**9 + stamp.nanosec - run.settings.start_ns) / 1e9]))[0]
-    d = so3.log(R_base.T @ R_imu)
-    assert abs(np.arctan2(np.sin(d[2] - theta), np.cos(d[2] - theta))) < 1e-3 and np.linalg.norm(d[:2]) < 1e-6
+    assert abs(np.arctan2(np.sin(d[2] - theta), np.cos(d[2] - theta))) < 1e-3 and np.linalg.norm(d[:2]) < 1e-9
+    # map -> odom -> base_link composes to the Odometry's pose at that stamp
+    def tr_of(x):  # noqa: ANN001, ANN202
+        r, v = x.transform.rotation, x.transform.translation
+        return np.array([v.x, v.y, v.z]), so3.quat_to_matrix(np.array([r.x, r.y, r.z, r.w]))
+
+    (p_mo, R_mo), (p_ob, R_ob) = tr_of(last[("map", "odom")]), tr_of(last[("odom", "base_link")])
+    k = int(np.flatnonzero(t == stamp.sec * 10**9 + stamp.nanosec)[0])
+    assert np.allclose(p_mo + R_mo @ p_ob, p[k], atol=1e-6) and np.allclose(R_mo @ R_ob, R_base[k], atol=1e-9)
+    # odom is continuous: no step in odom -> base_link beyond the motion in one tf period
+    p_odom = np.array([tr_of({(x.header.frame_id, x.child_frame_id): x for x in m.transforms}[("odom", "base_link")])[0]
+                       for m in tfs])
+    steps = np.linalg.norm(np.diff(p_odom, axis=0), axis=1)
+    assert steps.max() < 1.5 * 0.02 * np.linalg.norm(run.truth_velocity, axis=1).max() + 1e-3
+    static = [ts.deserialize_cdr(d, "tf2_msgs/msg/TFMessage") for _, d in tr.published["/tf_static"]]
+    assert {(x.header.frame_id, x.child_frame_id) for x in static[0].transforms} == {("imu", "scanner"), ("imu", "gnss")}
+    assert tr.qos["/tf_static"].durability == "transient_local"
+    g = {x.child_frame_id: x for x in static[-1].transforms}["gnss"].transform.translation
+    assert np.allclose([g.x, g.y, g.z], node.engine.l_imu_gnss, atol=1.5e-3)  # republished as estimated
+    datum = [ts.deserialize_cdr(d, "sensor_msgs/msg/NavSatFix") for _, d in tr.published["/kls/datum"]]
+    assert len(datum) == 1 and np.allclose([datum[0].latitude, datum[0].longitude, datum[0].altitude],
+                                           node.engine.origin_lla)
+    fixes = [ts.deserialize_cdr(d, "sensor_msgs/msg/NavSatFix") for _, d in tr.published["/kls/fix"]]
+    assert len(fixes) > 100 and fixes[-1].position_covariance_type == 3
+    enu = node.engine.frame.lla_to_enu(np.array([[fixes[-1].latitude, fixes[-1].longitude, fixes[-1].altitude]]))[0]
+    assert np.allclose(enu, p[-1] if fixes[-1].header.stamp == odom[-1].header.stamp else enu, atol=1e-3)
 
     paths = [ts.deserialize_cdr(d, "nav_msgs/msg/Path") for _, d in tr.published["/kls/path"]]
     assert paths and 0 < len(paths[-1].poses) <= run.config.live.path_max_poses
