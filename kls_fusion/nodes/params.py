@@ -17,7 +17,8 @@ from kls_fusion.config import PARAMS_KEY, ROOT_KEY, Config, config_to_dict, load
 
 
 def ros_parameters(config_path: str | Path | None) -> dict[str, Any]:
-    """{'section.field': value} of the validated config (defaults where the file is silent)."""
+    """{'section.field': value} of the validated config (defaults where the file is silent), plus the
+    ROS-reserved parameters the file sets (``use_sim_time``, ``qos_overrides.*``) unchanged."""
     cfg = load_config(config_path if config_path else None)
     nested = config_to_dict(cfg)[ROOT_KEY][PARAMS_KEY]
     flat: dict[str, Any] = {}
@@ -26,6 +27,12 @@ def ros_parameters(config_path: str | Path | None) -> dict[str, Any]:
             if isinstance(value, list) and not value:
                 continue
             flat[f"{section}.{name}"] = value
+    if config_path:
+        import yaml
+
+        from kls_fusion.ros_params import node_parameters
+
+        flat.update(node_parameters(yaml.safe_load(Path(config_path).read_text()))[1])
     return flat
 
 

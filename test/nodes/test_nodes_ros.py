@@ -1,0 +1,189 @@
+"""ROS citizenship without ROS: params files (/**, node names, reserved keys), descriptors,
+services (~/reset, ~/set_datum), the node clock jumping back, frame options, name resolution."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from kls_fusion.config import Config, load_config, replace
+from kls_fusion.errors import ConfigError
+from kls_fusion.nodes import frames as F
+from kls_fusion.nodes.fusion_node import FusionNode
+from kls_fusion.nodes.params import parameter_docs
+from kls_fusion.ros_params import matches, node_parameters
+from kls_fusion.transport.base import resolve_name
+from kls_fusion.transport.memory_transport import MemoryTransport
+from kls_fusion.transport.services import SET_DATUM, TRIGGER, default_message
+
+PARAMS = """
+/**:
+  ros__parameters:
+    use_sim_time: true
+    qos_overrides:
+      /imu/data:
+        subscription:
+          depth: 2000
+    live:
+      lag_s: 4.0
+/field/kls_fusion:
+  ros__parameters:
+    live.outage_s: 2.0
+    ros:
+      odom_frame: ""
+ekf_node:
+  ros__parameters:
+    frequency: 30.0
+"""
+
+
+@pytest.mark.filterwarnings("ignore:.*config has no")
+def test_params_file_wildcards_node_names_and_reserved_keys(tmp_path: Path) -> None:
+    path = tmp_path / "p.yaml"
+    path.write_text(PARAMS)
+    cfg = load_config(path)  # the CLI: every entry for kls_fusion / kls_recorder / wildcards
+    assert cfg.live.lag_s == 4.0 and cfg.live.outage_s == 2.0 and cfg.ros.odom_frame == ""
+    import yaml
+
+    data = yaml.safe_load(PARAMS)
+    own, ros = node_parameters(data, "/field/kls_fusion")
+    assert own == {"live": {"lag_s": 4.0, "outage_s": 2.0}, "ros": {"odom_frame": ""}}
+    assert ros == {"use_sim_time": True, "qos_overrides./imu/data.subscription.depth": 2000}
+    own, _ = node_parameters(data, "/other/kls_fusion")  # only /** applies
+    assert own == {"live": {"lag_s": 4.0}}
+    assert matches("/**/kls_fusion", "/kls_fusion") and matches("/**", "/a/b") and not matches("/a/*", "/b/x")
+    assert matches("kls_recorder", "/kls_recorder") and not matches("/kls_fusion", "/ns/kls_fusion")
+    path.write_text("ekf_node:\n  ros__parameters:\n    frequency: 30.0\n")
+    with pytest.raises(ConfigError, match="no entry for kls_fusion or kls_recorder"):
+        load_config(path)
+    path.write_text("/**:\n  ros__parameters:\n    live:\n      lagg_s: 1.0\n")
+    with pytest.raises(ConfigError, match="unknown config key 'live.lagg_s'"):
+        load_config(path)
+
+
+def test_parameter_descriptors_have_units_ranges_and_read_only() -> None:
+    docs = parameter_docs()
+    assert set(docs) >= {"live.lag_s", "ros.imu_queue_depth", "ros.map_frame"}
+    lag = docs["live.lag_s"]
+    assert lag.unit == "s" and "[s]" in lag.description and "window" in lag.description
+    assert lag.low == 0.0 and lag.read_only
+    assert not docs["live.publish_rate_hz"].read_only and docs["live.publish_rate_hz"].unit == "Hz"
+    assert not docs["ros.publish_tf"].read_only
+    assert docs["ros.odometry_child"].choices == ("base_link", "imu")
+    assert docs["imu.delay_s"].low is None  # a delay may be negative
+
+
+def test_names_resolve_like_ros() -> None:
+    assert resolve_name("kls/odometry", "/field") == "/field/kls/odometry"
+    assert resolve_name("/tf", "/field") == "/tf"
+    assert resolve_name("~/reset", "/field", "kls_fusion") == "/field/kls_fusion/reset"
+    assert resolve_name("kls/odometry") == "/kls/odometry"
+
+
+def test_frame_names_are_checked() -> None:
+    with pytest.raises(ConfigError, match="ros.base_link_frame"):
+        F.check_frames(replace(Config(), ros={"base_link_frame": "/base_link"}))
+    with pytest.raises(ConfigError, match="also ros.map_frame"):
+        F.check_frames(replace(Config(), ros={"odom_frame": "map"}))
+    F.check_frames(replace(Config(), ros={"odom_frame": ""}))
+
+
+def test_lever_covariance_and_odom_integrator_against_known_motion() -> None:
+    # a point 1 m east of the imu: a yaw variance of s^2 gives it a north variance of s^2 (1 m lever)
+    cov = np.diag([1e-4, 1e-4, 1e-4, 0.0, 0.0, 4e-4])
+    out = F.lever_pose_cov(cov, np.array([1.0, 0.0, 0.0]))
+    assert np.isclose(out[1, 1], 1e-4 + 4e-4) and np.isclose(out[0, 0], 1e-4) and np.isclose(out[1, 5], 4e-4)
+    # a base driving a circle (radius 10 m at 1 m/s) with the head spinning at 2.6 rad/s: the integrated odom
+    # pose follows the true one (only the head's angle and the gyro enter the rotation)
+    odo = F.OdomIntegrator()
+    w_yaw, r, head = 0.1, 10.0, 2.6
+    for k in range(0, 4001):
+        t = k * 0.0025
+        yaw = w_yaw * t
+        R_mb = F.rot_z(yaw)
+        p = np.array([r * np.sin(yaw), r * (1 - np.cos(yaw)), 0.0])
+        R_bi = F.rot_z(head * t)
+        s = F.ChildState(int(round(t * 1e9)), p, R_mb, np.array([r * w_yaw, 0.0, 0.0]), np.array([0, 0, w_yaw]),
+                         np.eye(6), np.eye(6))
+        omega_imu = np.array([0.0, 0.0, w_yaw + head])  # imu rate in imu axes (about the common z axis)
+        po, Ro = odo.step(s, R_bi, omega_imu)
+    assert np.allclose(po, p, atol=2e-4) and np.allclose(Ro, R_mb, atol=1e-6)
+    p_mo, R_mo = odo.map_to_odom(s)
+    assert np.allclose(p_mo, 0.0, atol=2e-4) and np.allclose(R_mo, np.eye(3), atol=1e-6)
+
+
+def _sim():  # noqa: ANN202
+    from test_nodes_fusion import _drive, _run
+
+    return _run(), _drive
+
+
+def test_services_reset_and_set_datum_and_a_replay_after_a_clock_jump() -> None:
+    """A bag played twice into a running node gives Odometry both times (clock back -> reset with a
+    WARN); ~/reset and ~/set_datum answer and restart the engine."""
+    import logging
+
+    run, drive = _sim()
+    tr = MemoryTransport(namespace="/field")
+    node = FusionNode(tr, run.config)
+    records: list[str] = []
+    tr.log = lambda level, text: records.append(f"{level}: {text}")  # type: ignore[method-assign]
+    logging.getLogger("kls_fusion").setLevel(logging.INFO)
+
+    def _pubs() -> int:
+        return len(tr.published["/field/kls/odometry"])
+
+    drive(tr, run)
+    first = _pubs()
+    assert first > 0.6 * len(run.imu)
+    drive(tr, run)  # the same bag again: clock and stamps go back 14 s
+    second = _pubs() - first
+    assert second > 0.6 * len(run.imu), records[-10:]
+    assert any(r.startswith("warn") and "jumped back" in r for r in records)
+    assert node.resets["clock"] == 1
+
+    resp = tr.call("~/reset", default_message(tr.ts, TRIGGER + "_Request"))
+    assert resp.success and "was tracking" in resp.message and node.engine.state == "waiting"
+    assert "/field/kls_fusion/reset" in tr.services and "/field/kls_fusion/set_datum" in tr.services
+    req = default_message(tr.ts, SET_DATUM + "_Request")
+    req.geo_pose.position.latitude, req.geo_pose.position.longitude, req.geo_pose.position.altitude = 48.2, 11.5, 500.0
+    req.geo_pose.orientation.w = 1.0
+    tr.call("~/set_datum", req)
+    assert np.allclose(node.engine.origin_lla, [48.2, 11.5, 500.0])
+    datum = [tr.ts.deserialize_cdr(d, "sensor_msgs/msg/NavSatFix") for _, d in tr.published["/field/kls/datum"]]
+    assert [round(d.latitude, 6) for d in datum][-1] == 48.2
+    assert any("datum set to" in r for r in records) and any(r.startswith("info: kls_fusion: aligned") for r in records)
+
+
+def test_tf_off_no_odom_frame_and_imu_child() -> None:
+    run, drive = _sim()
+    cfg = replace(run.config, ros={"publish_tf": False, "odometry_child": "imu"})
+    tr = MemoryTransport()
+    FusionNode(tr, cfg)
+    drive(tr, run)
+    assert not tr.published.get("/tf")
+    odom = tr.ts.deserialize_cdr(tr.published["/kls/odometry"][-1][1], "nav_msgs/msg/Odometry")
+    assert odom.child_frame_id == "imu"
+    cfg = replace(run.config, ros={"odom_frame": ""})
+    tr = MemoryTransport()
+    FusionNode(tr, cfg)
+    drive(tr, run)
+    last = tr.ts.deserialize_cdr(tr.published["/tf"][-1][1], "tf2_msgs/msg/TFMessage")
+    assert {(x.header.frame_id, x.child_frame_id) for x in last.transforms} == {("map", "base_link"),
+                                                                                ("base_link", "imu")}
+
+
+@pytest.mark.filterwarnings("ignore:.*config has no")
+def test_launch_parameters_pass_reserved_keys_and_declare_the_arguments(tmp_path: Path) -> None:
+    from kls_fusion.nodes.params import ros_parameters
+
+    path = tmp_path / "p.yaml"
+    path.write_text(PARAMS)
+    flat = ros_parameters(path)
+    assert flat["use_sim_time"] is True and flat["qos_overrides./imu/data.subscription.depth"] == 2000
+    assert flat["live.lag_s"] == 4.0 and flat["ros.odom_frame"] == ""
+    src = (Path(__file__).resolve().parents[2] / "launch" / "field.launch.py").read_text()
+    for arg in ("config", "record", "namespace", "use_sim_time", "log_level"):
+        assert f'DeclareLaunchArgument("{arg}"' in src
+    assert "namespace=ns" in src and '"--log-level"' in src
