@@ -263,3 +263,98 @@ class OdomIntegrator:
         """(p_map_odom, R_map_odom) with the base at ``s`` in map and at the integrated pose in odom."""
         R_mo = s.R @ self.R.T
         return s.p - R_mo @ self.p, R_mo
+
+
+TRAJECTORY_BAG_TOPICS = {"/kls/odometry": "nav_msgs/msg/Odometry", "/tf": "tf2_msgs/msg/TFMessage",
+                         "/tf_static": "tf2_msgs/msg/TFMessage"}
+
+
+def sigma_to_pose_cov(sigma: np.ndarray, R_map_imu: np.ndarray) -> np.ndarray:
+    """(n, 6, 6) ROS-order pose covariances from navigation 1-sigma rows (n, 9): east, north, up (m),
+    velocity (m/s), roll, pitch, heading (deg).  Heading is about the map's up axis; roll and
+    pitch about the body's forward and right axes turned into map x, y by the heading."""
+    sig = np.asarray(sigma, dtype=float)
+    n = sig.shape[0]
+    cov = np.zeros((n, 6, 6))
+    cov[:, [0, 1, 2], [0, 1, 2]] = sig[:, 0:3] ** 2
+    r2, p2 = np.radians(sig[:, 6]) ** 2, np.radians(sig[:, 7]) ** 2
+    psi = np.arctan2(R_map_imu[:, 1, 0], R_map_imu[:, 0, 0])  # body x heading in ENU
+    c, s = np.cos(psi), np.sin(psi)
+    cov[:, 3, 3] = c * c * r2 + s * s * p2
+    cov[:, 4, 4] = s * s * r2 + c * c * p2
+    cov[:, 3, 4] = cov[:, 4, 3] = c * s * (r2 - p2)
+    cov[:, 5, 5] = np.radians(sig[:, 8]) ** 2
+    return cov
+
+
+def trajectory_bag_messages(cfg: Config, poses: Any, velocity_map: np.ndarray, omega_body: np.ndarray, *,
+                            frame_angles: Any = None, sigma: np.ndarray | None = None, l_gnss: Any = None,
+                            l_scanner: Any = None, boresight_rpy_deg: Any = None,
+                            types: Any = None) -> Any:
+    """(topic, t_ns, message) of the offline trajectory bag, in time order (a generator).
+
+    The same frames as the live node: ``/tf_static`` imu -> scanner, imu -> gnss (the
+    calibrated values given, else the configured ones) first; per pose ``/tf`` map -> odom
+    (identity: the smoothed trajectory has no jumps, so odom equals map), odom -> base_link
+    and base_link -> imu (the encoder angle interpolated at the pose; without ``frame_angles``
+    map -> imu is the only dynamic transform) and ``/kls/odometry`` of the Odometry's child
+    (``ros.odometry_child``) with the pose covariance from ``sigma`` (rows of
+    navigation_sigma; zeros without) and the twist covariance (velocity sigma rotated into
+    the child; the gyro's rate variance).
+    """
+    from msg_adapters.builders import odometry_msg, tf_message
+
+    ros = cfg.ros
+    n = len(poses)
+    R = so3.quat_to_matrix(poses.q)
+    v_map = np.asarray(velocity_map, dtype=float)
+    w = np.asarray(omega_body, dtype=float)
+    pose_cov = sigma_to_pose_cov(sigma, R) if sigma is not None else np.zeros((n, 6, 6))
+    cov_v = np.zeros((n, 3, 3))
+    if sigma is not None:
+        cov_v[:, [0, 1, 2], [0, 1, 2]] = np.asarray(sigma, dtype=float)[:, 3:6] ** 2
+    var_w = gyro_rate_variance(cfg, cfg.imu.rate_hz or 400.0)
+    t0 = int(poses.t_ns[0]) if n else 0
+    static = static_transforms(cfg, l_gnss=l_gnss, l_scanner=l_scanner, boresight_rpy_deg=boresight_rpy_deg)
+    yield "/tf_static", t0, tf_message([(t0, a, b, p, q) for a, b, p, q in static], types=types)
+    have_angles = frame_angles is not None and len(frame_angles) >= 2
+    if have_angles:
+        ang = np.interp(poses.t_ns.astype(float), frame_angles.t_ns.astype(float), np.unwrap(frame_angles.angle))
+        ang = ang + math.radians(cfg.extrinsics.encoder_offset_deg)
+        rate = np.gradient(ang, poses.t_ns.astype(float) * 1e-9) if n > 1 else np.zeros(n)
+        c, s = np.cos(ang), np.sin(ang)
+        R_bi = np.zeros((n, 3, 3))
+        R_bi[:, 0, 0], R_bi[:, 0, 1], R_bi[:, 1, 0], R_bi[:, 1, 1], R_bi[:, 2, 2] = c, -s, s, c, 1.0
+        l = np.asarray(cfg.extrinsics.l_base_imu, dtype=float)
+        lever_map = np.einsum("nij,j->ni", R, l)
+        R_mb = R @ np.transpose(R_bi, (0, 2, 1))
+        p_mb = poses.p - lever_map
+        v_b_map = v_map - np.einsum("nij,nj->ni", R, np.cross(w, l))
+        v_b = np.einsum("nji,nj->ni", R_mb, v_b_map)
+        w_b = np.einsum("nij,nj->ni", R_bi, w) - rate[:, None] * np.array([0.0, 0.0, 1.0])
+        p_bi = np.einsum("nij,j->ni", R_bi, l)
+    identity = np.array([0.0, 0.0, 0.0, 1.0])
+    zero = np.zeros(3)
+    for i in range(n):
+        t = int(poses.t_ns[i])
+        if have_angles:
+            q_mb = quat_of(R_mb[i])
+            if ros.odom_frame:
+                tfs = [(t, ros.map_frame, ros.odom_frame, zero, identity),
+                       (t, ros.odom_frame, ros.base_link_frame, p_mb[i], q_mb)]
+            else:
+                tfs = [(t, ros.map_frame, ros.base_link_frame, p_mb[i], q_mb)]
+            tfs.append((t, ros.base_link_frame, ros.imu_frame, p_bi[i], quat_of(R_bi[i])))
+        else:
+            tfs = [(t, ros.map_frame, ros.imu_frame, poses.p[i], poses.q[i])]
+        yield "/tf", t, tf_message(tfs, types=types)
+        if ros.odometry_child == "base_link" and have_angles:
+            pc = lever_pose_cov(pose_cov[i], -lever_map[i])
+            tc = twist_cov(R_mb[i], cov_v[i], var_w, R_bi[i], p_bi[i])
+            msg = odometry_msg(t, p_mb[i], q_mb, frame_id=ros.map_frame, child_frame_id=ros.base_link_frame,
+                               pose_cov=pc, v=v_b[i], w=w_b[i], twist_cov=tc, types=types)
+        else:
+            tc = twist_cov(R[i], cov_v[i], var_w, np.eye(3))
+            msg = odometry_msg(t, poses.p[i], poses.q[i], frame_id=ros.map_frame, child_frame_id=ros.imu_frame,
+                               pose_cov=pose_cov[i], v=R[i].T @ v_map[i], w=w[i], twist_cov=tc, types=types)
+        yield "/kls/odometry", t, msg

@@ -478,7 +478,7 @@ def write_trajectory_outputs(run: Run, res: Any, folder: Path, *, full: bool) ->
     write_sbet(folder / "trajectory.sbet", poses, run.frame, velocity_map=velocity, rate_body=omega)
     if sigma is not None:
         write_smrmsg(folder / "trajectory_smrmsg.out", t, sigma)
-    write_trajectory_bag(folder / "trajectory_bag", poses, velocity, omega, run)
+    write_trajectory_bag(folder / "trajectory_bag", poses, velocity, omega, run, res, sigma)
 
 
 def trajectory_sigma(run: Run, res: Any, t_ns: np.ndarray, *, quiet: bool = False) -> np.ndarray | None:
@@ -498,28 +498,29 @@ def trajectory_sigma(run: Run, res: Any, t_ns: np.ndarray, *, quiet: bool = Fals
     return np.stack([np.interp(tq, ts, sig[:, j]) for j in range(sig.shape[1])], axis=1)
 
 
-def write_trajectory_bag(path: Path, poses: Any, velocity_map: np.ndarray, omega_body: np.ndarray, run: Run) -> None:
-    """rosbag2 (MCAP) with nav_msgs/Odometry on /kls/odometry and /tf (map -> imu) for ROS consumers;
-    written as ``trajectory_bag.partial`` and renamed when complete (an older bag is replaced then)."""
-    from kls_fusion.geometry.so3 import quat_to_matrix
+def write_trajectory_bag(path: Path, poses: Any, velocity_map: np.ndarray, omega_body: np.ndarray, run: Run,
+                         res: Any = None, sigma: np.ndarray | None = None) -> None:
+    """rosbag2 (MCAP) for ROS consumers: /kls/odometry (pose and twist covariance), /tf (REP-105:
+    map -> odom -> base_link -> imu) and /tf_static (the calibrated imu -> scanner, imu -> gnss),
+    as :func:`kls_fusion.nodes.frames.trajectory_bag_messages` makes them; written as
+    ``trajectory_bag.partial`` and renamed when complete (an older bag is replaced then)."""
     from kls_fusion.io.bags import BagWriter
-    from msg_adapters.builders import odometry_msg, tf_message
+    from kls_fusion.nodes.frames import TRAJECTORY_BAG_TOPICS, trajectory_bag_messages
 
-    R = quat_to_matrix(poses.q)
-    v_body = np.einsum("nji,nj->ni", R, velocity_map)
+    calib = {name: getattr(res, name, None) for name in ("l_gnss", "l_scanner", "boresight_rpy_deg")}
+    messages = trajectory_bag_messages(run.cfg, poses, velocity_map, omega_body,
+                                       frame_angles=getattr(run.data, "frame_angles", None), sigma=sigma,
+                                       **{k: (None if v is None else np.asarray(v, dtype=float)) for k, v in calib.items()})
     # written as PATH.partial/NAME (the storage file inside is named after the bag folder), then moved
     stage = partial_path(path)
     remove_path(stage)
     try:
         stage.mkdir()
         with BagWriter(stage / path.name) as writer:
-            writer.add_topic("/kls/odometry", "nav_msgs/msg/Odometry")
-            writer.add_topic("/tf", "tf2_msgs/msg/TFMessage")
-            for i in range(len(poses)):
-                t = int(poses.t_ns[i])
-                writer.write("/kls/odometry", t, odometry_msg(t, poses.p[i], poses.q[i], v=v_body[i],
-                                                               w=omega_body[i], frame_id="map", child_frame_id="imu"))
-                writer.write("/tf", t, tf_message([(t, "map", "imu", poses.p[i], poses.q[i])]))
+            for topic, msgtype in TRAJECTORY_BAG_TOPICS.items():
+                writer.add_topic(topic, msgtype, latched=topic == "/tf_static")
+            for topic, t, msg in messages:
+                writer.write(topic, t, msg)
         commit(stage / path.name, path)
     except OSError as exc:
         raise output_error(exc, path) from exc

@@ -187,3 +187,37 @@ def test_launch_parameters_pass_reserved_keys_and_declare_the_arguments(tmp_path
     for arg in ("config", "record", "namespace", "use_sim_time", "log_level"):
         assert f'DeclareLaunchArgument("{arg}"' in src
     assert "namespace=ns" in src and '"--log-level"' in src
+
+
+def test_trajectory_bag_messages_carry_the_frames_and_covariances() -> None:
+    from kls_fusion.geometry import so3
+
+    run, _ = _sim()
+    truth = run.truth.select(slice(0, 2000, 50))
+    n = len(truth)
+    vel = np.asarray(run.truth_velocity)[0:2000:50]
+    sigma = np.tile([0.01, 0.02, 0.03, 0.001, 0.001, 0.002, 0.01, 0.02, 0.05], (n, 1))
+    msgs = list(F.trajectory_bag_messages(run.config, truth, vel, np.zeros((n, 3)), frame_angles=run.frame_angles,
+                                          sigma=sigma, l_gnss=[0.1, 0.0, 0.3]))
+    assert msgs[0][0] == "/tf_static"
+    assert {(x.header.frame_id, x.child_frame_id) for x in msgs[0][2].transforms} == {("imu", "scanner"),
+                                                                                      ("imu", "gnss")}
+    odom = [m for topic, _, m in msgs if topic == "/kls/odometry"]
+    tfs = [m for topic, _, m in msgs if topic == "/tf"]
+    assert len(odom) == len(tfs) == n and odom[0].child_frame_id == "base_link"
+    cov = np.array(odom[5].pose.covariance).reshape(6, 6)
+    assert np.all(np.diag(cov)[:3] >= np.array([0.01, 0.02, 0.03]) ** 2 - 1e-12)
+    assert np.isclose(cov[5, 5], np.radians(0.05) ** 2) and np.allclose(cov, cov.T)
+    tcov = np.array(odom[5].twist.covariance).reshape(6, 6)
+    assert np.isclose(np.trace(tcov[:3, :3]), 0.001**2 + 0.001**2 + 0.002**2, rtol=1e-3)
+    # map -> odom -> base_link -> imu composes to the truth imu pose
+    T = {(x.header.frame_id, x.child_frame_id): x.transform for x in tfs[5].transforms}
+
+    def mat(tr):  # noqa: ANN001, ANN202
+        r, v = tr.rotation, tr.translation
+        return np.array([v.x, v.y, v.z]), so3.quat_to_matrix(np.array([r.x, r.y, r.z, r.w]))
+
+    (p1, R1), (p2, R2), (p3, R3) = mat(T[("map", "odom")]), mat(T[("odom", "base_link")]), mat(T[("base_link", "imu")])
+    R = R1 @ R2 @ R3
+    p = p1 + R1 @ (p2 + R2 @ p3)
+    assert np.allclose(p, truth.p[5], atol=1e-9) and np.allclose(R, so3.quat_to_matrix(truth.q[5]), atol=1e-6)
