@@ -7,13 +7,22 @@ library - a missing or truncated file, a corrupt chunk, a message that does not
 deserialize, an unknown topic - surfaces as :class:`~kls_fusion.errors.BagError` naming
 the bag and, where it applies, the topic and log time (and listing the topics the bag has).
 
-Paths: a rosbag2 directory (with metadata.yaml), a bare ``.mcap`` or ``.db3`` file, or a
-ROS 1 ``.bag`` file.  Times are int64 nanoseconds; ``start_ns``/``end_ns`` filter on the
-log (receive) time, ``[start_ns, end_ns)``.
+Paths: a rosbag2 directory (with metadata.yaml; one or several storage files, the layout of
+``ros2 bag record --max-bag-size``), a bare ``.mcap`` or ``.db3`` file, or a ROS 1 ``.bag``
+file.  Several bags of one drive are read as one, merged in log-time order: pass a list of
+paths, or a folder holding the bags (no metadata.yaml of its own: the bag folders and bag
+files in it, e.g. a recorder session folder of an earlier version with ``split_*`` bags).
+:func:`bag_paths` lists what a path stands for.  Times are int64 nanoseconds;
+``start_ns``/``end_ns`` filter on the log (receive) time, ``[start_ns, end_ns)``.
+
+:class:`SplitBagWriter` writes one rosbag2 of several MCAP storage files (the recorder):
+each file is complete when closed and ``metadata.yaml`` lists the closed ones, so a killed
+writer leaves a readable bag of every closed file and one unfinished file
+(``kls-fusion repair`` salvages it).
 """
 from __future__ import annotations
 
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
@@ -44,6 +53,41 @@ def _describe(exc: BaseException) -> str:
     return f"{type(exc).__name__}: {text}" if type(exc).__name__ not in text else text
 
 
+BagPath = str | Path | Sequence[str | Path]
+
+
+def _is_bag(p: Path) -> bool:
+    if p.is_file():
+        return p.suffix in (".mcap", ".db3", ".bag")
+    return p.is_dir() and ((p / "metadata.yaml").exists() or any(p.glob("*.mcap")) or any(p.glob("*.db3")))
+
+
+def bag_paths(path: BagPath) -> list[Path]:
+    """The bags ``path`` stands for: a bag itself, each of a list, or the bags in a folder of bags.
+
+    A folder without metadata.yaml and without storage files of its own stands for the bags in
+    it (folders and .mcap/.db3/.bag files, sorted by name; readers merge them by log time).
+    BagError for a missing path or a folder with no bag.
+    """
+    if isinstance(path, (str, Path)):
+        p = Path(path)
+        if not p.exists():
+            raise BagError(f"bag {p} does not exist")
+        if _is_bag(p) or not p.is_dir():
+            return [p]
+        inner = sorted(q for q in p.iterdir() if not q.name.startswith(".") and not q.name.endswith(".unfinished")
+                       and _is_bag(q))
+        if not inner:
+            raise BagError(f"bag {p} is a folder with no rosbag2 (metadata.yaml, .mcap, .db3) or ROS 1 bag in it")
+        return inner
+    out: list[Path] = []
+    for item in path:
+        out.extend(bag_paths(item))
+    if not out:
+        raise BagError("no bag given")
+    return out
+
+
 class BagReader:
     """Read a bag (context manager).
 
@@ -53,8 +97,10 @@ class BagReader:
     ``'ros1'`` - the serialization of the raw data.
     """
 
-    def __init__(self, path: str | Path) -> None:
-        self.path = Path(path)
+    def __init__(self, path: BagPath) -> None:
+        self.spec = path
+        self.path = Path(path) if isinstance(path, (str, Path)) else Path(path[0])
+        self.paths: list[Path] = []
         self._reader: Any = None
         self._topics: dict[str, TopicInfo] = {}
 
@@ -63,17 +109,19 @@ class BagReader:
         """Open the bag; BagError if it is missing, truncated or not a bag."""
         if self._reader is not None:
             return self
-        if not self.path.exists():
-            raise BagError(f"bag {self.path} does not exist")
+        self.paths = bag_paths(self.spec)
+        if len(self.paths) > 1 and len({p.suffix == ".bag" for p in self.paths}) > 1:
+            raise BagError(f"bags {', '.join(map(str, self.paths))} mix ROS 1 and ROS 2 bags; read them apart")
         from rosbags.highlevel import AnyReader
 
         from msg_adapters.typesys import jazzy_typestore
 
         try:
-            reader = AnyReader([self.path], default_typestore=jazzy_typestore())
+            reader = AnyReader(list(self.paths), default_typestore=jazzy_typestore())
             reader.open()
         except Exception as exc:  # rosbags raises many kinds (ReaderError, sqlite3, struct, OSError, ...)
-            raise BagError(f"cannot open bag {self.path}: {_describe(exc)}") from exc
+            which = self.path if len(self.paths) == 1 else ", ".join(map(str, self.paths))
+            raise BagError(f"cannot open bag {which}: {_describe(exc)}") from exc
         self._reader = reader
         topics = {}
         for name, info in reader.topics.items():
@@ -354,3 +402,194 @@ def write_bag(
         for topic, t_ns, msg in messages:
             writer.write(topic, t_ns, msg)
     return Path(path)
+
+
+def qos_profile(reliable: bool = True, depth: int = 10, transient_local: bool = False) -> Any:
+    """A rosbags Qos (for ``offered_qos_profiles`` in metadata.yaml)."""
+    from rosbags.interfaces import Qos, QosDurability, QosHistory, QosLiveliness, QosReliability, QosTime
+
+    never = QosTime(sec=2147483647, nsec=4294967295)
+    return Qos(
+        history=QosHistory.KEEP_LAST,
+        depth=int(depth),
+        reliability=QosReliability.RELIABLE if reliable else QosReliability.BEST_EFFORT,
+        durability=QosDurability.TRANSIENT_LOCAL if transient_local else QosDurability.VOLATILE,
+        deadline=never,
+        lifespan=never,
+        liveliness=QosLiveliness.AUTOMATIC,
+        liveliness_lease_duration=never,
+        avoid_ros_namespace_conventions=False,
+    )
+
+
+def _file_target(target: Path) -> Path:
+    """A path whose ``/ name`` is ``target``: rosbags' MCAP storage opens ``path / f'{path.name}.mcap'``,
+    so this lets it write a storage file of any name straight into an existing bag folder."""
+
+    class _Target(type(Path())):  # type: ignore[misc]
+        def __truediv__(self, key: Any) -> Path:
+            return target
+
+    return _Target(target.with_suffix(""))  # type: ignore[no-any-return]
+
+
+class SplitBagWriter:
+    """One rosbag2 (MCAP) of several storage files in ``folder``: ``<stem>_0.mcap``, ``<stem>_1.mcap`` ...
+
+    The layout of ``ros2 bag record --max-bag-size``: ``add_topic`` first (``qos``: the offered
+    QoS profiles to record, or ``latched``), ``write_raw``; :meth:`split` closes the open file
+    (its index and summary written) and opens the next; after each close ``metadata.yaml`` is
+    rewritten (atomically) to list every closed file with its start, duration and message
+    count.  ``folder`` may exist (other files in it are left alone) but must hold no
+    metadata.yaml.  ``writer`` is the open file's rosbags writer (for
+    :func:`kls_fusion.nodes.recorder_node.flush_bag`).
+    """
+
+    def __init__(self, folder: str | Path, *, stem: str | None = None) -> None:
+        self.folder = Path(folder)
+        self.stem = stem or self.folder.name
+        self._topics: dict[str, tuple[str, tuple[Any, ...]]] = {}
+        self._writer: Any = None
+        self._conns: dict[str, Any] = {}
+        self.files: list[dict[str, Any]] = []  # closed files: path, start, duration, count, per topic
+        self.index = 0
+        self.current: Path | None = None
+
+    @property
+    def metadata_path(self) -> Path:
+        return self.folder / "metadata.yaml"
+
+    def open(self) -> SplitBagWriter:
+        self.folder.mkdir(parents=True, exist_ok=True)
+        if self.metadata_path.exists():
+            raise BagError(f"cannot write bag {self.folder}: it holds a bag already (metadata.yaml)")
+        return self
+
+    def add_topic(self, topic: str, msgtype: str, *, latched: bool = False, qos: Sequence[Any] = ()) -> None:
+        self._topics[topic] = (msgtype, tuple(qos) if qos else (_latched_qos() if latched else ()))
+        if self._writer is not None and topic not in self._conns:
+            self._add(topic)
+
+    def _add(self, topic: str) -> None:
+        from msg_adapters.typesys import jazzy_typestore
+
+        msgtype, qos = self._topics[topic]
+        try:
+            self._conns[topic] = self._writer.add_connection(topic, msgtype, typestore=jazzy_typestore(),
+                                                             offered_qos_profiles=qos)
+        except Exception as exc:
+            raise BagError(f"bag {self.folder}: cannot add topic {topic} ({msgtype}): {_describe(exc)}") from exc
+
+    def _open_file(self) -> None:
+        from rosbags.rosbag2 import StoragePlugin, Writer
+
+        target = self.folder / f"{self.stem}_{self.index}.mcap"
+        if target.exists():
+            raise BagError(f"cannot write bag {self.folder}: {target.name} exists already")
+
+        class _FileWriter(Writer):  # type: ignore[misc]
+            def open(self) -> None:  # the folder exists; the storage file is ``target``
+                self.storage = self.STORAGE_PLUGINS[self.storage_plugin](_file_target(target), self.compression_mode)
+
+        try:
+            writer = _FileWriter(self.folder / f".{target.stem}", version=ROS2_BAG_VERSION,
+                                 storage_plugin=StoragePlugin.MCAP)
+            writer.metapath = self.folder / f".{target.stem}.metadata.yaml"
+            writer.open()
+            bio = getattr(writer.storage, "bio", None)
+            if bio is not None:
+                bio.flush()  # the MCAP header on disk: an unfinished file is recognisably MCAP
+        except Exception as exc:
+            raise BagError(f"cannot write bag {self.folder} ({target.name}): {_describe(exc)}") from exc
+        self._writer = writer
+        self._conns = {}
+        self.current = target
+        for topic in self._topics:
+            self._add(topic)
+
+    @property
+    def writer(self) -> Any:
+        if self._writer is None:
+            self._open_file()
+        return self._writer
+
+    def write_raw(self, topic: str, t_ns: int, data: bytes | memoryview) -> None:
+        writer = self.writer
+        conn = self._conns.get(topic)
+        if conn is None:
+            raise BagError(f"bag {self.folder}: topic {topic} was not added (call add_topic first)")
+        writer.write(conn, int(t_ns), data)
+
+    def _close_file(self) -> None:
+        import yaml
+
+        writer, self._writer = self._writer, None
+        if writer is None:
+            return
+        try:
+            writer.close()
+        except Exception as exc:
+            raise BagError(f"cannot finish bag {self.folder} ({self.current}): {_describe(exc)}") from exc
+        part = writer.metapath
+        info = yaml.safe_load(part.read_text())["rosbag2_bagfile_information"]
+        part.unlink()
+        assert self.current is not None
+        self.files.append({"path": self.current.name, "info": info})
+        self.index += 1
+        self._write_metadata()
+
+    def _write_metadata(self) -> None:
+        import yaml
+
+        files = [f for f in self.files if f["info"]["message_count"] > 0] or self.files[:1]
+        topics: dict[str, dict[str, Any]] = {}
+        for f in files:
+            for t in f["info"]["topics_with_message_count"]:
+                name = t["topic_metadata"]["name"]
+                if name in topics:
+                    topics[name]["message_count"] += t["message_count"]
+                else:
+                    topics[name] = {"topic_metadata": t["topic_metadata"], "message_count": t["message_count"]}
+        starts = [f["info"]["starting_time"]["nanoseconds_since_epoch"] for f in files if f["info"]["message_count"]]
+        ends = [f["info"]["starting_time"]["nanoseconds_since_epoch"] + f["info"]["duration"]["nanoseconds"]
+                for f in files if f["info"]["message_count"]]
+        start = min(starts) if starts else 0
+        first = files[0]["info"]
+        meta = {"rosbag2_bagfile_information": {
+            "version": first["version"],
+            "storage_identifier": "mcap",
+            "relative_file_paths": [f["path"] for f in files],
+            "duration": {"nanoseconds": (max(ends) - start) if ends else 0},
+            "starting_time": {"nanoseconds_since_epoch": start},
+            "message_count": sum(f["info"]["message_count"] for f in files),
+            "topics_with_message_count": list(topics.values()),
+            "compression_format": "",
+            "compression_mode": "",
+            "files": [{"path": f["path"], "starting_time": f["info"]["starting_time"],
+                       "duration": f["info"]["duration"], "message_count": f["info"]["message_count"]}
+                      for f in files],
+            "custom_data": None,
+            "ros_distro": "rosbags",
+        }}
+        for f in self.files:  # empty files (a split with no message) are not part of the bag
+            if f not in files:
+                (self.folder / f["path"]).unlink(missing_ok=True)
+        tmp = self.metadata_path.with_suffix(".yaml.tmp")
+        tmp.write_text(yaml.safe_dump(meta, sort_keys=False))
+        tmp.replace(self.metadata_path)
+
+    def split(self) -> None:
+        """Close the open storage file (if any); the next write opens the next one."""
+        self._close_file()
+
+    def close(self) -> None:
+        """Close the open file and write metadata.yaml (a bag with no file gets one empty file)."""
+        if self._writer is None and not self.files:
+            self._open_file()
+        self._close_file()
+
+    def __enter__(self) -> SplitBagWriter:
+        return self.open()
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()

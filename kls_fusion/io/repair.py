@@ -37,7 +37,7 @@ from pathlib import Path
 from typing import BinaryIO
 
 from kls_fusion.errors import BagError
-from kls_fusion.io.splits import check_not_recording
+from kls_fusion.io.splits import check_not_recording, unfinished_reason
 
 MAGIC = b"\x89MCAP0\r\n"
 OP_HEADER, OP_FOOTER, OP_SCHEMA, OP_CHANNEL, OP_MESSAGE, OP_CHUNK = 0x01, 0x02, 0x03, 0x04, 0x05, 0x06
@@ -323,9 +323,10 @@ def repair_bag(bag: str | Path, *, keep_original: bool = True) -> dict[str, obje
                 raise BagError(f"cannot repair {path}: it is a recording session, not a split; its unfinished "
                                f"split(s): {', '.join(str(p) for p in splits)}")
             raise BagError(f"cannot repair {path}: no .mcap file in it (only MCAP splits can be repaired)")
-        if (path / "metadata.yaml").exists() and _readable(path):
+        if (path / "metadata.yaml").exists() and _readable(path) and unfinished_reason(path) is None:
             return {"bag": str(path), "repaired": False, "reason": "bag is readable already"}
-        target = path
+        target = path  # (a bag of several files with an unfinished one: every file merged into one)
+        files = [f for f in files if f.stat().st_size > 0] or files  # a file opened but never written: nothing in it
     else:
         if path.suffix != ".mcap":
             raise BagError(f"cannot repair {path}: not an .mcap file (only MCAP recordings can be repaired)")

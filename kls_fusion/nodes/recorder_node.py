@@ -1,17 +1,22 @@
-"""The recorder node: the configured topics as serialized messages into rosbag2 MCAP splits.
+"""The recorder node: the configured topics as serialized messages into one rosbag2 (MCAP) of several files.
 
-Raw subscriptions (no deserialization) -> :meth:`kls_fusion.io.bags.BagWriter.write_raw`
-at the receive time of the node clock.  A session folder ``recorder.output_dir/kls_<UTC>/``
-holds one complete rosbag2 per split (``split_0000`` ...); a split is closed (metadata.yaml
-written) and the next one opened when it exceeds ``recorder.split_size_mb`` or
-``recorder.split_duration_s``.  Every ``recorder.flush_interval_s`` the open split's
-pending MCAP chunk is written out and fsync'ed, so a hard kill loses at most that much
-and leaves every earlier split readable; ``kls-fusion repair SPLIT`` makes the unfinished
-one readable.  While a split is open the node holds an ``fcntl.flock`` on
-``SPLIT/recording.lock`` (:class:`kls_fusion.io.splits.SplitLock`), released and removed
-when the split is closed; ``repair`` refuses a split whose lock is held.  A disk-space guard stops recording below ``recorder.min_free_space_mb``.
-Health (per-topic counts and rates, bytes, split, free space) goes to /diagnostics.
-``recorder.process_on_stop`` starts ``kls-fusion process`` on the splits when it stops.
+Raw subscriptions (no deserialization) -> :class:`kls_fusion.io.bags.SplitBagWriter` at the
+receive time of the node clock.  The session folder ``recorder.output_dir/kls_<UTC>/`` is
+one rosbag2 (the ``ros2 bag record --max-bag-size`` layout): storage files
+``kls_<UTC>_0.mcap``, ``_1.mcap`` ..., the next one opened when the open one exceeds
+``recorder.split_size_mb`` or ``recorder.split_duration_s``; ``metadata.yaml`` is rewritten
+after each file is closed and lists the closed ones, with the QoS each topic's publishers
+offered (as matched, where the transport tells; else the subscription's) -- ``/tf_static``
+is subscribed transient local (reliable) and recorded as latched.  ``config.yaml`` beside
+them is the configuration in effect.  Every ``recorder.flush_interval_s`` the open file's
+pending MCAP chunk is written out and fsync'ed, so a hard kill loses at most that much and
+leaves the bag of every closed file readable; ``kls-fusion repair SESSION`` merges the
+unfinished file in.  While recording the node holds an ``fcntl.flock`` on
+``SESSION/recording.lock`` (:class:`kls_fusion.io.splits.SplitLock`), released and removed
+when it stops; ``repair`` refuses a session whose lock is held.  A disk-space guard stops
+recording below ``recorder.min_free_space_mb``.  Health (per-topic counts and rates, bytes,
+file, free space) goes to /diagnostics.  ``recorder.process_on_stop`` starts ``kls-fusion
+process`` on the bag when it stops.
 """
 from __future__ import annotations
 
@@ -26,7 +31,7 @@ from typing import Any
 from kls_fusion.config import Config, dump_config
 from kls_fusion.errors import ConfigError
 from kls_fusion.io.splits import SplitLock
-from kls_fusion.transport.base import DEFAULT_QOS, SENSOR_QOS, QosProfile, Transport
+from kls_fusion.transport.base import DEFAULT_QOS, LATCHED_QOS, QosProfile, Transport
 
 KNOWN_TYPES = {
     "/kls/odometry": "nav_msgs/msg/Odometry",
@@ -63,10 +68,10 @@ def recorded_topics(cfg: Config) -> dict[str, str]:
 
 
 def flush_bag(writer: Any) -> bool:
-    """Write out the pending MCAP chunk of an open BagWriter and fsync; False if not possible.
+    """Write out the pending MCAP chunk of an open BagWriter / SplitBagWriter and fsync; False if not possible.
 
     Reaches through :class:`kls_fusion.io.bags.BagWriter` to rosbags' MCAP storage
-    (``Writer.storage.close_chunk()`` and its file); without them only whole splits are safe.
+    (``Writer.storage.close_chunk()`` and its file); without them only whole files are safe.
     """
     storage = getattr(getattr(writer, "_writer", None), "storage", None)
     chunk = getattr(storage, "chunk", None)
@@ -85,12 +90,11 @@ class RecorderNode:
 
     def __init__(self, transport: Transport, cfg: Config, out_dir: str | Path | None = None,
                  config_path: str | Path | None = None) -> None:
-        from kls_fusion.io.bags import BagWriter
+        from kls_fusion.io.bags import SplitBagWriter
 
         self.t = transport
         self.cfg = cfg
         rc = cfg.recorder
-        self._BagWriter = BagWriter
         self.topics = recorded_topics(cfg)
         root = Path(out_dir if out_dir is not None else rc.output_dir)
         root.mkdir(parents=True, exist_ok=True)
@@ -103,11 +107,10 @@ class RecorderNode:
         self.session.mkdir()
         dump_config(cfg, self.session / "config.yaml")
         self.config_path = Path(config_path) if config_path else self.session / "config.yaml"
-        self.splits: list[Path] = []
-        self._writer: Any = None
-        self._lock: SplitLock | None = None
-        self._split_t0 = 0
-        self._split_bytes = 0
+        self.bag = SplitBagWriter(self.session).open()
+        self._lock: SplitLock | None = SplitLock(self.session).acquire()
+        self._file_t0 = transport.now_ns()
+        self._file_bytes = 0
         self.bytes_total = 0
         self.counts = {t: 0 for t in self.topics}
         self._rate_counts = dict(self.counts)
@@ -116,98 +119,119 @@ class RecorderNode:
         self.stopped_reason = ""
         self.flushable = True
         self._last_error = ""
+        self._offered_known: set[str] = set()
         qos = QosProfile("reliable", 1000) if rc.reliable else QosProfile("best_effort", 1000)
+        self._qos = {topic: (LATCHED_QOS if topic == "/tf_static" else qos) for topic in self.topics}
+        from kls_fusion.io.bags import qos_profile
+
+        for topic, msgtype in self.topics.items():
+            q = self._qos[topic]
+            self.bag.add_topic(topic, msgtype, qos=[qos_profile(q.reliability == "reliable", q.depth,
+                                                                q.durability == "transient_local")])
         self._subs = [
-            transport.create_subscription(topic, msgtype, self._callback(topic), qos, raw=True)
+            transport.create_subscription(topic, msgtype, self._callback(topic), self._qos[topic], raw=True)
             for topic, msgtype in self.topics.items()
         ]
         self.pub_diag = transport.create_publisher("/diagnostics", "diagnostic_msgs/msg/DiagnosticArray", DEFAULT_QOS)
-        self._open_split()
         self._timers = [
             transport.create_timer(max(rc.flush_interval_s, 0.05), self.flush),
             transport.create_timer(1.0, self.publish_diagnostics),
         ]
-        _ = SENSOR_QOS
+        transport.log("info", f"kls_recorder: recording {', '.join(self.topics)} to {self.session} (files of "
+                              f"{rc.split_size_mb:g} MB / {rc.split_duration_s:g} s)")
 
-    # ------------------------------------------------------------------ splits
+    @property
+    def files(self) -> list[Path]:
+        """The bag's storage files so far (closed ones, then the open one)."""
+        out = [self.session / f["path"] for f in self.bag.files]
+        if self.bag.current is not None and self.bag._writer is not None:
+            out.append(self.bag.current)
+        return out
 
-    def _open_split(self) -> None:
-        path = self.session / f"split_{len(self.splits):04d}"
-        writer = self._BagWriter(path)
-        writer.open()
-        self._lock = SplitLock(path).acquire()
-        for topic, msgtype in self.topics.items():
-            writer.add_topic(topic, msgtype)
-        self._writer = writer
-        self.splits.append(path)
-        self._split_t0 = self.t.now_ns()
-        self._split_bytes = 0
+    @property
+    def splits(self) -> list[Path]:
+        """The recorded bag (one: the session folder), as a list for callers of earlier versions."""
+        return [self.session]
 
-    def _close_split(self) -> None:
-        if self._writer is not None:
-            writer, self._writer = self._writer, None
-            try:
-                writer.close()
-            finally:
-                if self._lock is not None:
-                    self._lock.release()
-                    self._lock = None
+    # ------------------------------------------------------------------ files
+
+    def _offered(self, topic: str) -> None:
+        """Record the QoS the topic's publishers offer (once per topic, where the transport tells)."""
+        self._offered_known.add(topic)
+        profiles = self.t.offered_qos(topic)
+        if profiles:
+            from kls_fusion.io.bags import qos_profile
+
+            msgtype = self.topics[topic]
+            self.bag.add_topic(topic, msgtype, qos=[qos_profile(q.reliability == "reliable", q.depth,
+                                                                q.durability == "transient_local") for q in profiles])
+
+    def _close_file(self) -> None:
+        self.bag.split()
+        self._file_t0 = self.t.now_ns()
+        self._file_bytes = 0
 
     def _callback(self, topic: str) -> Any:
         def on_message(data: bytes | memoryview) -> None:
-            if not self.recording or self._writer is None:
+            if not self.recording:
                 return
+            if topic not in self._offered_known:
+                self._offered(topic)
             now = self.t.now_ns()
             try:
-                self._writer.write_raw(topic, now, data)
+                self.bag.write_raw(topic, now, data)
             except Exception as exc:  # keep recording the other topics
                 self._last_error = f"{topic}: {exc}"
                 return
             size = len(data)
             self.counts[topic] += 1
             self._rate_counts[topic] += 1
-            self._split_bytes += size
+            self._file_bytes += size
             self.bytes_total += size
             rc = self.cfg.recorder
-            if self._split_bytes > rc.split_size_mb * 1e6 or now - self._split_t0 > rc.split_duration_s * 1e9:
-                self._close_split()
-                self._open_split()
+            if self._file_bytes > rc.split_size_mb * 1e6 or now - self._file_t0 > rc.split_duration_s * 1e9:
+                self._close_file()
 
         return on_message
 
     def flush(self) -> None:
         """Flush the open split; check the free disk space."""
-        if self._writer is not None and self.flushable:
-            self.flushable = flush_bag(self._writer)
+        if self.bag._writer is not None and self.flushable:
+            self.flushable = flush_bag(self.bag)
         free_mb = shutil.disk_usage(self.session).free / 1e6
         if self.recording and free_mb < self.cfg.recorder.min_free_space_mb:
             self.recording = False
             self.stopped_reason = f"free disk space {free_mb:.0f} MB below recorder.min_free_space_mb"
-            self._close_split()
+            self._finish()
             self.t.log("error", f"recorder stopped: {self.stopped_reason}")
 
+    def _finish(self) -> None:
+        """Close the bag (metadata.yaml final) and release the lock (idempotent)."""
+        if self._lock is None:
+            return
+        try:
+            self.bag.close()
+        finally:
+            self._lock.release()
+            self._lock = None
+
     def stop(self) -> list[Path]:
-        """Close the open split (clean shutdown) and start processing if configured."""
+        """Close the bag (clean shutdown) and start processing if configured; returns [the bag]."""
         self.recording = False
-        self._close_split()
+        self._finish()
         if self.cfg.recorder.process_on_stop:
             self.start_processing()
         return self.splits
 
     def start_processing(self) -> subprocess.Popen[bytes] | None:
-        """Start ``kls-fusion process`` on every non-empty split, detached from this process."""
-        cmds = []
-        for i, split in enumerate(self.splits):
-            if not (split / "metadata.yaml").exists():
-                continue
-            out = self.session / f"processed_{i:04d}"
-            cmds.append([sys.executable, "-m", "kls_fusion", "process", str(split), "--config",
-                         str(self.config_path), "--out", str(out)])
-        if not cmds:
+        """Start ``kls-fusion process`` on the bag, detached from this process."""
+        if not (self.session / "metadata.yaml").exists():
             return None
-        script = " ; ".join(" ".join(f"'{a}'" for a in c) for c in cmds)
-        log = open(self.session / "process.log", "ab")
-        return subprocess.Popen(["sh", "-c", script], stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+        out = self.session.with_name(self.session.name + "_processed")
+        cmd = [sys.executable, "-m", "kls_fusion", "process", str(self.session), "--config", str(self.config_path),
+               "--out", str(out)]
+        log = open(self.session.with_name(self.session.name + "_process.log"), "ab")
+        return subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
 
     # ------------------------------------------------------------------ health
 
@@ -221,8 +245,9 @@ class RecorderNode:
         self._rate_counts = {k: 0 for k in self._rate_counts}
         self._rate_t0 = now
         free_mb = shutil.disk_usage(self.session).free / 1e6
-        values.update({"bytes": self.bytes_total, "split": str(self.splits[-1]) if self.splits else "",
-                       "splits": len(self.splits), "free_mb": round(free_mb, 1), "flushing": self.flushable})
+        files = self.files
+        values.update({"bytes": self.bytes_total, "bag": str(self.session), "file": str(files[-1]) if files else "",
+                       "files": len(files), "free_mb": round(free_mb, 1), "flushing": self.flushable})
         if not self.recording:
             level, msg = 2, f"not recording: {self.stopped_reason or 'stopped'}"
         elif self._last_error:

@@ -147,6 +147,10 @@ class Transport(ABC):
         """The configuration in effect: ``default`` here; rclpy declares it as parameters."""
         return default
 
+    def offered_qos(self, topic: str) -> list[QosProfile]:
+        """The QoS offered by the publishers of ``topic`` matched so far ([] where the transport cannot tell)."""
+        return []
+
     def on_set(self, handler: Callable[[str, Any], str | None]) -> None:
         """Register ``handler(name, value)`` for parameters set at run time (rclpy only; here kept unused)."""
         self._on_set = handler

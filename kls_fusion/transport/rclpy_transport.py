@@ -190,6 +190,18 @@ class RclpyTransport(Transport):
         srv = self.node.create_service(self.types[srvtype], name, callback)
         return _Service(self.node, srv, name, srvtype)
 
+    def offered_qos(self, topic: str) -> list[QosProfile]:
+        from rclpy.qos import DurabilityPolicy, ReliabilityPolicy
+
+        out = []
+        for info in self.node.get_publishers_info_by_topic(topic):
+            q = info.qos_profile
+            out.append(QosProfile("reliable" if q.reliability == ReliabilityPolicy.RELIABLE else "best_effort",
+                                  int(q.depth or 1),
+                                  "transient_local" if q.durability == DurabilityPolicy.TRANSIENT_LOCAL
+                                  else "volatile"))
+        return out
+
     def on_set(self, handler: Callable[[str, Any], str | None]) -> None:
         """``handler(name, value)`` for every parameter set at run time: None accepts, a text refuses."""
         from rcl_interfaces.msg import SetParametersResult

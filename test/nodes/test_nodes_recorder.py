@@ -1,4 +1,5 @@
-"""Recorder node over the in-memory transport, and `kls-fusion repair` on unfinished splits."""
+"""Recorder node over the in-memory transport (one rosbag2 of several files), and `kls-fusion repair`
+on a recording killed mid-file."""
 from __future__ import annotations
 
 import shutil
@@ -64,19 +65,62 @@ def _read(bag: Path) -> list[tuple[str, int, bytes]]:
         return [(t, n, bytes(raw)) for t, n, raw, _ in r.raw_messages()]
 
 
-def test_recorder_writes_identical_messages_in_size_splits(tmp_path: Path, source_bag: Path) -> None:
+def test_recorder_writes_one_bag_of_several_files_with_identical_messages(tmp_path: Path, source_bag: Path) -> None:
+    import yaml
+
     cfg = _config(split_size_mb=0.3)
     tr = MemoryTransport()
     node = RecorderNode(tr, cfg, out_dir=tmp_path)
     sent = _play(tr, source_bag)
-    splits = node.stop()
-    assert len(splits) >= 3  # 6 s of 3000-point clouds at 10 Hz: ~3 MB over 0.3 MB splits
-    got = [m for s in splits for m in _read(s)]
+    (bag,) = node.stop()
+    assert bag == node.session and len(node.files) >= 3  # 6 s of 3000-point clouds at 10 Hz over 0.3 MB files
+    meta = yaml.safe_load((bag / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    # the ros2 bag record --max-bag-size layout: one metadata.yaml listing every storage file
+    assert meta["relative_file_paths"] == [f.name for f in node.files] == [f["path"] for f in meta["files"]]
+    assert sorted(p.name for p in bag.glob("*.mcap")) == sorted(meta["relative_file_paths"])
+    assert meta["message_count"] == len(sent) == sum(f["message_count"] for f in meta["files"])
+    qos = {t["topic_metadata"]["name"]: t["topic_metadata"]["offered_qos_profiles"]
+           for t in meta["topics_with_message_count"]}
+    assert qos["/imu/data"] and qos["/imu/data"][0]["reliability"] == "best_effort"
+    got = _read(bag)
     # byte-identical, per topic in order, at the receive time (manual clock = log time)
     assert _by_topic(got) == _by_topic(sent)
     assert (node.session / "config.yaml").exists()
     diag = node.diagnostics()[0]
     assert diag.level == 2 and diag.values["count /imu/data"] == sum(1 for m in sent if m[0] == "/imu/data")
+
+
+def test_tf_static_is_subscribed_transient_local_and_recorded_latched(tmp_path: Path) -> None:
+    import yaml
+
+    cfg = _config(topics=["/imu/data", "/tf_static"])
+    tr = MemoryTransport()
+    node = RecorderNode(tr, cfg, out_dir=tmp_path)
+    assert tr.qos["/tf_static"].durability == "transient_local"
+    node.stop()
+    meta = yaml.safe_load((node.session / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    qos = {t["topic_metadata"]["name"]: t["topic_metadata"]["offered_qos_profiles"]
+           for t in meta["topics_with_message_count"]}
+    assert qos["/tf_static"][0]["durability"] == "transient_local"
+
+
+def test_several_bags_of_one_drive_read_as_one_in_time_order(tmp_path: Path, source_bag: Path) -> None:
+    """Two recordings of one drive (a recorder restarted): a list of bags, or their folder, reads as one."""
+    msgs = _read(source_bag)
+    half = len(msgs) // 2
+    drive = tmp_path / "drive"
+    for name, part in (("b_second", msgs[half:]), ("a_first", msgs[:half])):
+        tr = MemoryTransport()
+        node = RecorderNode(tr, _config(split_size_mb=0.5), out_dir=drive / name)
+        _play(tr, source_bag, messages=part)
+        node.stop()
+    bags = sorted(drive.glob("*/kls_*"))
+    merged = _read(tuple(bags))  # type: ignore[arg-type]
+    assert _by_topic(merged) == _by_topic(msgs)
+    assert [m[1] for m in merged] == sorted(m[1] for m in merged)
+    for p in bags:  # the folder of the bags (no metadata.yaml of its own) stands for them
+        shutil.move(str(p), str(drive / p.parent.name / ".." / p.name))
+    assert _by_topic(_read(drive)) == _by_topic(msgs)
 
 
 def test_disk_space_guard_stops_recording(tmp_path: Path, source_bag: Path) -> None:
@@ -87,37 +131,41 @@ def test_disk_space_guard_stops_recording(tmp_path: Path, source_bag: Path) -> N
     node.flush()
     assert not node.recording and "free disk space" in node.stopped_reason
     assert node.diagnostics()[0].level == 2
-    assert _read(node.splits[0])  # what came before the stop is a complete bag
+    assert _read(node.session)  # what came before the stop is a complete bag
 
 
-def test_unfinished_split_is_repaired_up_to_the_last_flush(tmp_path: Path, source_bag: Path) -> None:
-    cfg = _config()
+def test_a_recording_killed_mid_file_is_repaired_up_to_the_last_flush(tmp_path: Path, source_bag: Path) -> None:
+    cfg = _config(split_size_mb=1.0)
     tr = MemoryTransport()
-    tr.set_time_ns(_read(source_bag)[0][1])  # the node starts when the data does (one split)
+    tr.set_time_ns(_read(source_bag)[0][1])  # the node starts when the data does
     node = RecorderNode(tr, cfg, out_dir=tmp_path / "rec")
     sent = _play(tr, source_bag, upto_s=3.0)
     node.flush()  # what the flush timer does every recorder.flush_interval_s
     flushed = len(sent)
     everything = _read(source_bag)
     sent += _play(tr, source_bag, messages=everything[flushed:flushed + 300])  # more, never flushed
-    # a hard kill: the split as it is on disk now, without summary, footer or metadata.yaml
-    split = node.splits[-1]
-    killed = tmp_path / "killed" / split.name
-    killed.mkdir(parents=True)
-    shutil.copy(next(split.glob("*.mcap")), killed / f"{split.name}.mcap")
-    assert not (killed / "metadata.yaml").exists()
-    partial = salvage_mcap(next(killed.glob("*.mcap")))
-    assert not partial.complete and partial.chunks >= 1
+    closed = len(node.bag.files)
+    assert closed >= 1  # ~1.5 MB in 3 s: at least one file closed, one open
+    # a hard kill: the bag as it is on disk now (the open file without summary or footer)
+    killed = tmp_path / "killed" / node.session.name
+    shutil.copytree(node.session, killed, ignore=shutil.ignore_patterns("recording.lock"))
+    before = _read(killed)  # the closed files read as a bag already
+    assert 0 < len(before) < len(sent)
     rep = repair_bag(killed)
     assert rep["repaired"] and (killed / "metadata.yaml").exists()
     got = _read(killed)
-    assert flushed <= len(got) < len(sent)  # everything up to the flush, not what came after
+    # everything up to the flush or the last closed file, not what came after
+    assert max(flushed, len(before)) <= len(got) < len(sent)
     # per topic: exactly the first messages that were sent, byte-identical, same receive times
     sent_t, got_t = _by_topic(sent), _by_topic(got)
     for topic, msgs in got_t.items():
         assert msgs == sent_t[topic][:len(msgs)]
-    assert (tmp_path / "killed" / f"{split.name}.unfinished").exists()
+    assert (tmp_path / "killed" / f"{node.session.name}.unfinished").exists()
     assert repair_bag(killed)["repaired"] is False  # readable now: nothing to do
+    # the last file alone, as salvaged
+    last = sorted(node.session.glob("*.mcap"))[-1]
+    partial = salvage_mcap(last)
+    assert not partial.complete
     node.stop()
 
 
@@ -131,8 +179,8 @@ def test_recorded_topics_from_config() -> None:
     assert np.isfinite(cfg.recorder.flush_interval_s)
 
 
-def test_process_on_stop_starts_kls_fusion_process_per_split(tmp_path: Path, source_bag: Path,
-                                                             monkeypatch: pytest.MonkeyPatch) -> None:
+def test_process_on_stop_starts_kls_fusion_process_on_the_bag(tmp_path: Path, source_bag: Path,
+                                                               monkeypatch: pytest.MonkeyPatch) -> None:
     import subprocess
 
     started = []
@@ -147,15 +195,14 @@ def test_process_on_stop_starts_kls_fusion_process_per_split(tmp_path: Path, sou
     tr.set_time_ns(_read(source_bag)[0][1])
     node = RecorderNode(tr, cfg, out_dir=tmp_path)
     _play(tr, source_bag)
-    splits = node.stop()
-    assert len(splits) >= 2  # ~3 MB over 1 MB splits
+    (bag,) = node.stop()
+    assert len(node.files) >= 2  # ~3 MB over 1 MB files
     assert len(started) == 1 and started[0][1].get("start_new_session") is True  # detached
-    script = started[0][0][2]
-    for i, split in enumerate(splits):
-        assert f"'process' '{split}' '--config'" in script and f"processed_{i:04d}" in script
+    args = started[0][0]
+    assert args[3:5] == ["process", str(bag)] and args[-1] == str(bag) + "_processed"
 
 
-def test_only_the_open_split_is_locked_and_repair_refuses_it(tmp_path: Path, source_bag: Path) -> None:
+def test_the_recording_is_locked_until_it_stops_and_repair_refuses_it(tmp_path: Path, source_bag: Path) -> None:
     import os
 
     from kls_fusion.io.splits import LOCK_NAME, SplitInUseError, lock_holder
@@ -165,17 +212,25 @@ def test_only_the_open_split_is_locked_and_repair_refuses_it(tmp_path: Path, sou
     node = RecorderNode(tr, cfg, out_dir=tmp_path)
     _play(tr, source_bag, upto_s=3.0)
     node.flush()
-    *closed, open_split = node.splits
-    assert closed  # the size limit rotated the splits
-    for split in closed:  # closed: complete, unlocked, nothing to repair
-        assert not (split / LOCK_NAME).exists() and lock_holder(split) is None
-        assert repair_bag(split)["repaired"] is False
-    holder = lock_holder(open_split)
+    assert len(node.bag.files) >= 1  # the size limit rotated the files
+    holder = lock_holder(node.session)
     assert holder is not None and holder["pid"] == os.getpid()
-    with pytest.raises(SplitInUseError, match=f"{open_split} is being recorded by process {os.getpid()}"):
-        repair_bag(open_split)
-    assert not (open_split / "metadata.yaml").exists() and not list(tmp_path.rglob("*.unfinished*"))
+    with pytest.raises(SplitInUseError, match=f"{node.session} is being recorded by process {os.getpid()}"):
+        repair_bag(node.session)
+    assert not list(tmp_path.rglob("*.unfinished*"))
     node.stop()
-    assert not list(tmp_path.rglob(LOCK_NAME)) and (open_split / "metadata.yaml").exists()
-    with BagReader(open_split) as r:  # the index the recorder wrote matches the messages in the file
+    assert not list(tmp_path.rglob(LOCK_NAME)) and (node.session / "metadata.yaml").exists()
+    assert repair_bag(node.session)["repaired"] is False
+    with BagReader(node.session) as r:  # the index the recorder wrote matches the messages in the files
         assert sum(1 for _ in r.raw_messages()) == r.message_count > 0
+
+
+def test_a_folder_without_a_bag_is_refused_naming_it(tmp_path: Path) -> None:
+    from kls_fusion.errors import BagError
+    from kls_fusion.io.bags import bag_paths
+
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(BagError, match="no rosbag2 .* in it"):
+        bag_paths(tmp_path / "empty")
+    with pytest.raises(BagError, match="does not exist"):
+        bag_paths([tmp_path / "nope"])
