@@ -30,8 +30,8 @@ setup(
         "cvxopt>=1.3",  # CHOLMOD sparse Cholesky for the batch adjustment (wheel bundles SuiteSparse)
     ],
     extras_require={
-        "dds": ["cyclonedds>=0.10"],
-        "test": ["pytest>=7", "hypothesis>=6", "cyclonedds>=0.10", "ruff>=0.6", "mypy>=1.10"],
+        "dds": ["cyclonedds>=11.0.1,<11.1"],
+        "test": ["pytest>=7", "hypothesis>=6", "cyclonedds>=11.0.1,<11.1", "ruff>=0.6", "mypy>=1.10"],
     },
     zip_safe=True,
     maintainer="kls_fusion developers",

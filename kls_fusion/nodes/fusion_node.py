@@ -78,6 +78,8 @@ def imu_from_cdr(data: bytes | memoryview) -> tuple[int, np.ndarray, np.ndarray]
     covariance (9).
     """
     buf = memoryview(data)
+    if buf[0] != 0 or buf[1] > 1:
+        raise ValueError(f"encapsulation 0x{bytes(buf[:2]).hex()} is not XCDR1 (CDR_BE/CDR_LE)")
     little = buf[1] == 1
     end = "<" if little else ">"
     sec, nsec, n = struct.unpack_from(end + "iII", buf, 4)
@@ -558,7 +560,7 @@ def run_dds(cfg: Config, *, until: Any = None) -> int:
 
     from kls_fusion.transport.dds_transport import DdsTransport
 
-    transport = DdsTransport()
+    transport = DdsTransport(node_name="kls_fusion")
     node = FusionNode(transport, cfg)
     stop = {"flag": False}
 

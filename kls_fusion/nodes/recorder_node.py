@@ -270,7 +270,7 @@ def run_dds(cfg: Config, *, out_dir: str | Path | None = None, config_path: str 
 
     from kls_fusion.transport.dds_transport import DdsTransport
 
-    transport = DdsTransport()
+    transport = DdsTransport(node_name="kls_recorder")
     node = RecorderNode(transport, cfg, out_dir=out_dir, config_path=config_path)
 
     def _stop(*_: Any) -> None:

@@ -212,3 +212,130 @@ def test_end_to_end_player_fusion_node_and_recorders(tmp_path: Path, dds_env: di
     finally:
         for p_ in procs:
             _stop(p_, signal.SIGKILL, 5.0)
+
+
+def test_discovery_environment_becomes_cyclone_configuration() -> None:
+    from kls_fusion.transport.dds_transport import TransportError, discovery_config
+
+    assert discovery_config({}) is None  # SUBNET: Cyclone's multicast discovery as is
+    local = discovery_config({"ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST", "ROS_STATIC_PEERS": "10.0.0.2; robot"})
+    assert "<AllowMulticast>false</AllowMulticast>" in local and '<Peer address="localhost"/>' in local
+    assert '<Peer address="10.0.0.2"/>' in local and '<Peer address="robot"/>' in local
+    off = discovery_config({"ROS_AUTOMATIC_DISCOVERY_RANGE": "OFF", "ROS_STATIC_PEERS": "10.0.0.2"})
+    assert "<Peers></Peers>" in off and "AllowMulticast>false" in off
+    subnet = discovery_config({"ROS_STATIC_PEERS": "10.0.0.2"})
+    assert '<Peer address="10.0.0.2"/>' in subnet and "AllowMulticast" not in subnet
+    assert discovery_config({"ROS_AUTOMATIC_DISCOVERY_RANGE": "SYSTEM_DEFAULT"}) is None
+    with pytest.raises(TransportError, match="ROS_AUTOMATIC_DISCOVERY_RANGE"):
+        discovery_config({"ROS_AUTOMATIC_DISCOVERY_RANGE": "everywhere"})
+
+
+def test_xcdr2_decoded_other_encapsulations_refused_type_hash_and_graph_info(dds_env: dict[str, str]) -> None:
+    from cyclonedds.core import Policy
+    from cyclonedds.qos import Qos
+    from cyclonedds.sub import DataReader
+    from cyclonedds.topic import Topic
+
+    from kls_fusion.transport.base import LATCHED_QOS
+    from kls_fusion.transport.dds_transport import DISCOVERY_TOPIC, DISCOVERY_TYPE, _to_idl
+    from msg_adapters.imu import imu_to_msgs
+
+    run = synthesize(SyntheticSettings(duration_s=0.1))
+    ts = jazzy_typestore()
+    msgs = imu_to_msgs(run.imu.select(slice(0, 3)), frame_id="imu_link")
+    a, b = DdsTransport(node_name="player"), DdsTransport(node_name="kls_fusion", namespace="/field")
+    try:
+        raw, typed = [], []
+        b.create_subscription("/imu/data", "sensor_msgs/msg/Imu", raw.append, raw=True)
+        b.create_subscription("/imu/data", "sensor_msgs/msg/Imu", typed.append)
+        pub = a.create_publisher("/imu/data", "sensor_msgs/msg/Imu")
+        assert a.wait_for_subscribers(pub, 2, timeout_s=10.0)
+        builder = _TypeBuilder(ts)
+        x2 = [_to_idl(builder, "sensor_msgs/msg/Imu", m) for m in msgs]
+        pub.publish_raw(x2[0].__idl__.serialize(x2[0], use_version_2=True))  # XCDR2 little endian
+        pub.publish(msgs[1])
+        end = time.monotonic() + 10.0
+        while len(raw) < 2 and time.monotonic() < end:
+            b.spin_once(0.05)
+        expect = [bytes(ts.serialize_cdr(m, "sensor_msgs/msg/Imu")) for m in (msgs[0], msgs[1])]
+        assert [bytes(r)[: len(e)] for r, e in zip(raw, expect)] == expect  # XCDR1 for the XCDR2 sample too
+        assert len(typed) == 2 and typed[0].header.frame_id == "imu_link"
+        assert b.refused == {}
+        # Cyclone's writers refuse parameter-list data; a remote one that sends it is refused here
+        assert b.to_xcdr1(b"\x00\x03\x00\x00" + bytes(40), "sensor_msgs/msg/Imu", "/imu/data") is None
+        assert b.to_xcdr1(b"\x00\x07\x00\x00" + bytes(3), "sensor_msgs/msg/Imu", "/imu/data") is None  # bad XCDR2
+        assert b.refused == {"/imu/data": 2}
+        # USER_DATA typehash as rmw_cyclonedds sets it
+        rd = b._subs[0].reader
+        matched = [rd.get_matched_publication_data(h) for h in rd.get_matched_publications()]
+        assert any(bytes(e.qos[Policy.Userdata].data).startswith(b"typehash=RIHS01_") for e in matched)
+        assert b.offered_qos("/imu/data")[0].reliability == "reliable"
+        # ros_discovery_info names the node and its readers
+        topic = Topic(a._dp, DISCOVERY_TOPIC, _TypeBuilder(ts).build(DISCOVERY_TYPE))
+        reader = DataReader(a._dp, topic, qos=Qos(Policy.Reliability.Reliable(0), Policy.Durability.TransientLocal,
+                                                  Policy.History.KeepLast(5)))
+        nodes = {}
+        end = time.monotonic() + 10.0
+        while "kls_fusion" not in nodes and time.monotonic() < end:
+            for s in reader.take(N=50):
+                info = ts.deserialize_cdr(s.__dict__["_kls_raw"], DISCOVERY_TYPE)
+                for n in info.node_entities_info_seq:
+                    nodes[n.node_name] = n
+            time.sleep(0.05)
+        assert nodes["kls_fusion"].node_namespace == "/field" and len(nodes["kls_fusion"].reader_gid_seq) == 2
+        gid = bytes(nodes["kls_fusion"].reader_gid_seq[0].data)
+        assert gid == b._subs[0].reader.guid.bytes
+        _ = LATCHED_QOS
+    finally:
+        a.shutdown()
+        b.shutdown()
+
+
+def test_services_answer_over_dds_like_rmw_cyclonedds(dds_env: dict[str, str]) -> None:
+    """A client as rmw_cyclonedds makes one: a request with its header on rq/...Request, the reply with the
+    same header on rr/...Reply."""
+    import struct
+
+    from cyclonedds.core import Policy
+    from cyclonedds.pub import DataWriter
+    from cyclonedds.qos import Qos
+    from cyclonedds.sub import DataReader
+    from cyclonedds.topic import Topic
+
+    from kls_fusion.transport.services import TRIGGER, default_message
+
+    server, client = DdsTransport(node_name="kls_fusion"), DdsTransport(node_name="client")
+    try:
+        calls = []
+
+        def on_reset(req, resp):  # noqa: ANN001, ANN202
+            calls.append(req)
+            resp.success, resp.message = True, "reset"
+            return resp
+
+        server.create_service("~/reset", TRIGGER, on_reset)
+        b = client._builder
+        req_cls = b.build(TRIGGER + "_Request", dds_name="std_srvs::srv::dds_::Trigger_Request_", header=True)
+        resp_cls = b.build(TRIGGER + "_Response", dds_name="std_srvs::srv::dds_::Trigger_Response_", header=True)
+        qos = Qos(Policy.Reliability.Reliable(int(1e8)), Policy.History.KeepLast(10))
+        writer = DataWriter(client._dp, Topic(client._dp, "rq/kls_fusion/resetRequest", req_cls), qos=qos)
+        reader = DataReader(client._dp, Topic(client._dp, "rr/kls_fusion/resetReply", resp_cls), qos=qos)
+        end = time.monotonic() + 10.0
+        while not writer.get_matched_subscriptions() and time.monotonic() < end:
+            time.sleep(0.02)
+        body = bytes(client._ts.serialize_cdr(default_message(client._ts, TRIGGER + "_Request"), TRIGGER + "_Request"))
+        header = struct.pack("<Qq", 0x1234_5678_9ABC_DEF0, 7)
+        writer.write(req_cls.wrap(body[:4] + header + body[4:]))
+        replies = []
+        end = time.monotonic() + 10.0
+        while not replies and time.monotonic() < end:
+            server.spin_once(0.05)
+            replies += reader.take(N=5)
+        assert len(calls) == 1 and replies
+        raw = replies[0].__dict__["_kls_raw"]
+        assert raw[4:20] == header
+        resp = client._ts.deserialize_cdr(raw[:4] + raw[20:], TRIGGER + "_Response")
+        assert resp.success and resp.message == "reset"
+    finally:
+        server.shutdown()
+        client.shutdown()
