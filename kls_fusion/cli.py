@@ -152,6 +152,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--transport", choices=("dds",), default="dds")
     p.add_argument("--rate", type=float, default=1.0, help="playback speed factor (0 = as fast as possible)")
     p.add_argument("--start-delay", type=float, default=1.0, help="seconds for DDS discovery before the first message")
+    p.add_argument("--clock", type=float, nargs="?", const=40.0, default=0.0, metavar="HZ",
+                   help="publish /clock with the bag's time (default 40 Hz)")
+    p.add_argument("--loop", type=int, nargs="?", const=0, default=1, metavar="N",
+                   help="play N times (no N: until interrupted)")
+    p.add_argument("--topics", nargs="+", help="play only these topics")
+    p.add_argument("--remap", nargs="+", metavar="FROM:=TO", help="publish topic FROM as TO")
 
     p = sub.add_parser("repair", help="make an unfinished recording split readable")
     p.add_argument("bag")

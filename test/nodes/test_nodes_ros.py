@@ -221,3 +221,26 @@ def test_trajectory_bag_messages_carry_the_frames_and_covariances() -> None:
     R = R1 @ R2 @ R3
     p = p1 + R1 @ (p2 + R2 @ p3)
     assert np.allclose(p, truth.p[5], atol=1e-9) and np.allclose(R, so3.quat_to_matrix(truth.q[5]), atol=1e-6)
+
+
+def test_play_clock_loop_topics_remap(tmp_path: Path) -> None:
+    from kls_fusion.commands.play import parse_remaps, play_bag
+    from kls_fusion.errors import KlsError
+    from kls_fusion.sim.analytic_run import SyntheticSettings, synthesize, write_bag
+
+    run = synthesize(SyntheticSettings(duration_s=1.0, seed=3))
+    bag = tmp_path / "bag"
+    write_bag(run, str(bag), points_hz=2.0, points_per_message=100)
+    tr = MemoryTransport()
+    counts = play_bag(bag, rate=0.0, start_delay_s=0.0, transport=tr, topics=["/imu/data", "/gnss/fix"],
+                      loops=2, clock_hz=1e6, remap=parse_remaps(["/imu/data:=/imu_raw"]))
+    n_imu = len(run.imu)
+    assert counts == {"/imu_raw": 2 * n_imu, "/gnss/fix": 2 * len(run.gnss)}
+    assert "/scanner/points" not in tr.published and "/imu/data" not in tr.published
+    clocks = [tr.ts.deserialize_cdr(d, "rosgraph_msgs/msg/Clock").clock for _, d in tr.published["/clock"]]
+    t = np.array([c.sec * 10**9 + c.nanosec for c in clocks])
+    assert len(t) > n_imu and t.min() == run.imu.t_ns.min() and np.count_nonzero(np.diff(t) < 0) == 1  # one loop back
+    with pytest.raises(KlsError, match="FROM:=TO"):
+        parse_remaps(["/a=/b"])
+    with pytest.raises(KlsError, match="no such topic"):
+        play_bag(bag, rate=0.0, start_delay_s=0.0, transport=MemoryTransport(), topics=["/nope"])
