@@ -14,7 +14,7 @@ def run(args: argparse.Namespace) -> int:
     if args.which == "fusion":
         from kls_fusion.nodes.fusion_node import run_dds
 
-        return run_dds(cfg)
+        return run_dds(cfg, config_path=args.config)
     from kls_fusion.nodes.recorder_node import run_dds as run_recorder
 
     return run_recorder(cfg, out_dir=args.out, config_path=args.config)

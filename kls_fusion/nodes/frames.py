@@ -123,10 +123,17 @@ def lever_pose_cov(cov_imu: np.ndarray, lever_map: np.ndarray) -> np.ndarray:
     ``R' = Exp(dtheta) R``, the lever turns by ``dtheta x lever``, so
     ``[dp; dtheta]_point = J [dp; dtheta]_imu``, ``J = [[I, -[lever]x], [0, I]]``.
     """
-    J = np.eye(6)
-    J[0:3, 3:6] = -so3.hat(np.asarray(lever_map, dtype=float))
-    out = J @ np.asarray(cov_imu, dtype=float).reshape(6, 6) @ J.T
-    return np.asarray(0.5 * (out + out.T))
+    cov = np.asarray(cov_imu, dtype=float).reshape(6, 6)
+    lever = np.asarray(lever_map, dtype=float)
+    if not lever.any():
+        return cov
+    L = -so3.hat(lever)
+    out = cov.copy()
+    A = cov[0:3, 3:6] @ L.T
+    out[0:3, 0:3] += A + A.T + L @ cov[3:6, 3:6] @ L.T
+    out[0:3, 3:6] += L @ cov[3:6, 3:6]
+    out[3:6, 0:3] = out[0:3, 3:6].T
+    return out
 
 
 def gyro_rate_variance(cfg: Config, imu_rate_hz: float) -> float:
@@ -161,18 +168,18 @@ def twist_cov(R_map_child: np.ndarray, cov_v_map: np.ndarray | None, var_gyro: f
 
     Linear: ``R^T cov_v R`` of the map velocity (zeros when unknown) plus, for a child away
     from the imu, the lever term ``[l]x cov_w [l]x^T`` (``v_child = v_imu - w x l``);
-    angular: the gyro variance rotated into the child (isotropic: unchanged).
+    angular: the gyro variance, isotropic (the same in every frame; ``R_child_imu`` kept for
+    the signature).
     """
     cov = np.zeros((6, 6))
-    cw = var_gyro * np.eye(3)
     if cov_v_map is not None:
         cov[0:3, 0:3] = R_map_child.T @ cov_v_map @ R_map_child
-    if lever_child is not None:
+    if lever_child is not None and np.asarray(lever_child).any():
         L = so3.hat(np.asarray(lever_child, dtype=float))
-        cov[0:3, 0:3] += L @ cw @ L.T
-        cov[0:3, 3:6] = L @ cw  # v = v_imu - w x l = v_imu + [l]x w
+        cov[0:3, 0:3] += var_gyro * (L @ L.T)
+        cov[0:3, 3:6] = var_gyro * L  # v = v_imu - w x l = v_imu + [l]x w
         cov[3:6, 0:3] = cov[0:3, 3:6].T
-    cov[3:6, 3:6] = R_child_imu @ cw @ R_child_imu.T
+    cov[3, 3] = cov[4, 4] = cov[5, 5] = var_gyro
     return cov
 
 

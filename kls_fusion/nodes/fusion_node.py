@@ -146,6 +146,8 @@ class FusionNode:
         self._datum_sent: np.ndarray | None = None
         self._imu_rate_hz = float(cfg.imu.rate_hz or 0.0)
         self._last_imu_t: int | None = None
+        self._prev_angle: tuple[int, float] | None = None
+        self._prev_rate = 0.0
         self.publish_static()
         period = 1.0 / cfg.live.diagnostics_rate_hz if cfg.live.diagnostics_rate_hz > 0 else 1.0
         self._timers = [transport.create_timer(period, self.publish_diagnostics),
@@ -352,8 +354,10 @@ class FusionNode:
         R_bi = None
         ang = self.engine.frame_angle_at(pose.t_ns)
         if ang is not None:
-            prev = self.engine.frame_angle_at(pose.t_ns - 20_000_000)
-            rate = (ang - prev) / 0.02 if prev is not None else 0.0
+            prev = self._prev_angle  # the head's rate from the angles at this and the previous pose
+            dt = (pose.t_ns - prev[0]) / 1e9 if prev is not None else 0.0
+            rate = (ang - prev[1]) / dt if prev is not None and 0.0 < dt < 0.05 else self._prev_rate
+            self._prev_angle, self._prev_rate = (pose.t_ns, ang), rate
             _, R_bi = F.base_imu_transform(ang, self.cfg)
             base = F.base_state(pose, R_bi, np.asarray(self.cfg.extrinsics.l_base_imu, dtype=float), rate, var_w,
                                 cov_v)
@@ -554,13 +558,17 @@ def _navsatfix(types: Any, t_ns: int, frame_id: str, lla: np.ndarray, cov_enu: n
         position_covariance_type=int(cov_type))
 
 
-def run_dds(cfg: Config, *, until: Any = None) -> int:
-    """Run the fusion node over plain DDS until SIGINT/SIGTERM (or ``until()``)."""
+def run_dds(cfg: Config, *, until: Any = None, config_path: Any = None) -> int:
+    """Run the fusion node over plain DDS until SIGINT/SIGTERM (or ``until()``); the params file's
+    ``qos_overrides`` (``config_path``) apply to its publishers and subscriptions."""
     import signal
 
+    from kls_fusion.nodes.params import qos_overrides_of
+    from kls_fusion.transport.base import setup_logging
     from kls_fusion.transport.dds_transport import DdsTransport
 
-    transport = DdsTransport(node_name="kls_fusion")
+    setup_logging("kls_fusion")
+    transport = DdsTransport(node_name="kls_fusion", qos_overrides=qos_overrides_of(config_path))
     node = FusionNode(transport, cfg)
     stop = {"flag": False}
 

@@ -36,6 +36,18 @@ def ros_parameters(config_path: str | Path | None) -> dict[str, Any]:
     return flat
 
 
+def qos_overrides_of(config_path: str | Path | None, node_fqn: str | None = None) -> dict[str, Any]:
+    """{'/topic.subscription.depth': 2000, ...}: the params file's ``qos_overrides.*`` for the node."""
+    if not config_path:
+        return {}
+    import yaml
+
+    from kls_fusion.ros_params import node_parameters
+
+    reserved = node_parameters(yaml.safe_load(Path(config_path).read_text()), node_fqn)[1]
+    return {k.split(".", 1)[1]: v for k, v in reserved.items() if k.startswith("qos_overrides.")}
+
+
 # parameters the running fusion node takes without a restart (its own output pacing); every
 # other key configures the engine or a subscription when the node starts: read-only
 RUNTIME_KEYS = frozenset({"live.publish_rate_hz", "live.path_decimation", "live.diagnostics_rate_hz",

@@ -268,9 +268,12 @@ def run_dds(cfg: Config, *, out_dir: str | Path | None = None, config_path: str 
     """Run the recorder over plain DDS until SIGINT/SIGTERM; closes the split cleanly."""
     import signal
 
+    from kls_fusion.nodes.params import qos_overrides_of
+    from kls_fusion.transport.base import setup_logging
     from kls_fusion.transport.dds_transport import DdsTransport
 
-    transport = DdsTransport(node_name="kls_recorder")
+    setup_logging("kls_recorder")
+    transport = DdsTransport(node_name="kls_recorder", qos_overrides=qos_overrides_of(config_path))
     node = RecorderNode(transport, cfg, out_dir=out_dir, config_path=config_path)
 
     def _stop(*_: Any) -> None:

@@ -36,6 +36,61 @@ DEFAULT_QOS = QosProfile("reliable", 50)
 LATCHED_QOS = QosProfile("reliable", 1, "transient_local")
 
 
+QOS_POLICIES = ("reliability", "depth", "durability", "history")
+
+
+def apply_qos_overrides(qos: QosProfile, overrides: Mapping[str, Any], topic: str, kind: str) -> QosProfile:
+    """``qos`` with the params-file overrides of ``topic`` applied (rclpy's
+    ``qos_overrides./topic.{publisher,subscription}.{reliability,depth,durability,history}``,
+    keys here without the ``qos_overrides.`` prefix); KlsError naming a bad value."""
+    from dataclasses import replace
+
+    from kls_fusion.errors import ConfigError
+
+    out = qos
+    for policy in QOS_POLICIES:
+        key = f"{topic}.{kind}.{policy}"
+        if key not in overrides:
+            continue
+        value = overrides[key]
+        name = f"qos_overrides.{key}"
+        if policy == "depth":
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ConfigError(f"parameter '{name}': expected a positive integer, got {value!r}")
+            out = replace(out, depth=int(value))
+        elif policy == "reliability":
+            if value not in ("reliable", "best_effort"):
+                raise ConfigError(f"parameter '{name}': expected reliable or best_effort, got {value!r}")
+            out = replace(out, reliability=value)
+        elif policy == "durability":
+            if value not in ("volatile", "transient_local"):
+                raise ConfigError(f"parameter '{name}': expected volatile or transient_local, got {value!r}")
+            out = replace(out, durability=value)
+        elif value not in ("keep_last", "keep_all"):
+            raise ConfigError(f"parameter '{name}': expected keep_last or keep_all, got {value!r}")
+        elif value == "keep_all":
+            out = replace(out, depth=max(out.depth, 100_000))
+    return out
+
+
+def setup_logging(node_name: str, level: str = "info") -> None:
+    """Log lines like rclpy's console output: ``[WARN] [1703.123456789] [kls_fusion]: text`` (stderr)."""
+    import logging
+    import sys
+
+    class _Fmt(logging.Formatter):
+        def format(self, record: logging.LogRecord) -> str:
+            lvl = {"WARNING": "WARN", "CRITICAL": "FATAL"}.get(record.levelname, record.levelname)
+            return f"[{lvl}] [{record.created:.9f}] [{node_name}]: {record.getMessage()}"
+
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(_Fmt())
+    logger = logging.getLogger("kls_fusion")
+    logger.handlers[:] = [handler]
+    logger.setLevel(level.upper())
+    logger.propagate = False
+
+
 class Publisher(ABC):
     """Publishes one topic."""
 
@@ -95,6 +150,7 @@ class Transport(ABC):
     types: Mapping[str, Any]
     namespace: str = "/"
     node_name: str = "kls_fusion"
+    qos_overrides: Mapping[str, Any] = {}
 
     def resolve(self, name: str) -> str:
         """The fully qualified name of a topic or service name (see :func:`resolve_name`)."""

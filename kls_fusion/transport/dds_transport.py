@@ -22,6 +22,8 @@ Like rmw_cyclonedds (Jazzy):
   ``ros2 node info`` see it;
 * services ``rq/<name>Request`` / ``rr/<name>Reply`` with the request header (client GUID,
   sequence number) before the payload;
+* ``qos_overrides`` (the params file's ``qos_overrides./topic.subscription.reliability`` ...,
+  :func:`~kls_fusion.transport.base.apply_qos_overrides`) on publishers and subscriptions;
 * ``ROS_DOMAIN_ID`` (default 0), ``ROS_AUTOMATIC_DISCOVERY_RANGE`` (SUBNET default;
   LOCALHOST: no multicast, localhost as peer; OFF: no multicast, no peers; SYSTEM_DEFAULT:
   Cyclone's own configuration) and ``ROS_STATIC_PEERS`` (';'-separated, for SUBNET and
@@ -31,7 +33,10 @@ Encapsulations: XCDR1 (CDR_LE, CDR_BE) is passed on as is; XCDR2 (plain CDR2, ei
 endian) is decoded with the topic's IDL type and re-serialized as XCDR1 (so raw
 subscribers and the recorder see XCDR1 only); parameter-list and delimited encodings
 (mutable or appendable types, which ROS messages are not) are refused, counted per topic in
-``refused`` and logged once per topic.  Wall-clock time (no /clock over plain DDS).
+``refused`` and logged once per topic.  Each ``spin_once`` takes what every subscription has
+waiting and delivers it in the order it was sent (source timestamps), so a backlog on one
+topic (the 400 Hz IMU after a CPU stall) does not overtake the others.  Wall-clock time (no
+/clock over plain DDS).
 """
 from __future__ import annotations
 
@@ -54,6 +59,7 @@ from kls_fusion.transport.base import (
     Subscription,
     Timer,
     Transport,
+    apply_qos_overrides,
 )
 
 TESTED_CYCLONEDDS = ("11.0.1",)
@@ -349,7 +355,8 @@ class DdsTransport(Transport):
     relative and private (``~/``) names.
     """
 
-    def __init__(self, *, domain_id: int | None = None, node_name: str = "kls_fusion", namespace: str = "/") -> None:
+    def __init__(self, *, domain_id: int | None = None, node_name: str = "kls_fusion", namespace: str = "/",
+                 qos_overrides: Any = None) -> None:
         from cyclonedds.core import GuardCondition, Policy, WaitSet
         from cyclonedds.domain import Domain, DomainParticipant
         from cyclonedds.qos import Qos
@@ -361,6 +368,7 @@ class DdsTransport(Transport):
             domain_id = int(os.environ.get("ROS_DOMAIN_ID", "0") or 0)
         self.node_name = node_name
         self.namespace = "/" + namespace.strip("/") if namespace.strip("/") else "/"
+        self.qos_overrides = dict(qos_overrides or {})
         extra = discovery_config()
         try:
             self._domain = None
@@ -482,6 +490,7 @@ class DdsTransport(Transport):
         from cyclonedds.pub import DataWriter
 
         topic = self.resolve(topic)
+        qos = apply_qos_overrides(qos, self.qos_overrides, topic, "publisher")
         writer = DataWriter(self._dp, self._topic(topic, msgtype), qos=self._type_hash_qos(qos, msgtype))
         self._writers.append(writer)
         self.publish_discovery_info()
@@ -493,6 +502,7 @@ class DdsTransport(Transport):
         from cyclonedds.sub import DataReader
 
         topic = self.resolve(topic)
+        qos = apply_qos_overrides(qos, self.qos_overrides, topic, "subscription")
         reader = DataReader(self._dp, self._topic(topic, msgtype), qos=self._type_hash_qos(qos, msgtype))
         cond = ReadCondition(reader, SampleState.Any | ViewState.Any | InstanceState.Any)
         self._waitset.attach(cond)
@@ -576,7 +586,8 @@ class DdsTransport(Transport):
 
     # -------------------------------------------------------------- executor
 
-    def _take(self, sub: _DdsSubscription) -> int:
+    def _take(self, sub: _DdsSubscription, out: list[tuple[int, int, _DdsSubscription, bytes]]) -> int:
+        """Append every sample waiting on ``sub`` as (source timestamp, arrival, sub, XCDR1 bytes)."""
         n = 0
         while True:
             try:
@@ -592,13 +603,27 @@ class DdsTransport(Transport):
                 data = self.to_xcdr1(sample.__dict__.get("_kls_raw", b""), sub.msgtype, sub.topic)
                 if data is None:
                     continue
+                out.append((int(info.source_timestamp), len(out), sub, data))
                 n += 1
-                if sub.raw:
-                    sub.callback(data)
-                else:
-                    sub.callback(self.deserialize(data, sub.msgtype))
             if len(samples) < 256:
                 return n
+
+    def _dispatch(self) -> int:
+        """Deliver what every subscription has waiting in the order it was sent (source timestamps):
+        after a stall the IMU backlog does not run ahead of the GNSS and encoder messages sent
+        between its samples."""
+        batch: list[tuple[int, int, _DdsSubscription, bytes]] = []
+        for sub in list(self._subs):
+            self._take(sub, batch)
+        batch.sort(key=lambda e: (e[0], e[1]))
+        for _t, _k, sub, data in batch:
+            if sub not in self._subs:
+                continue
+            if sub.raw:
+                sub.callback(data)
+            else:
+                sub.callback(self.deserialize(data, sub.msgtype))
+        return len(batch)
 
     def _serve(self, svc: _DdsService) -> None:
         from kls_fusion.transport.services import default_message
@@ -650,8 +675,7 @@ class DdsTransport(Transport):
         wait_ns = min(int(timeout_s * 1e9), max(self._run_timers(), 0))
         if wait_ns > 0:
             self._waitset.wait(duration(nanoseconds=wait_ns))
-        for sub in list(self._subs):
-            self._take(sub)
+        self._dispatch()
         for svc in list(self._services):
             self._serve(svc)
         self._run_timers()

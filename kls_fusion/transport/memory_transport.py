@@ -25,6 +25,7 @@ from kls_fusion.transport.base import (
     Subscription,
     Timer,
     Transport,
+    apply_qos_overrides,
 )
 
 
@@ -79,13 +80,14 @@ class MemoryTransport(Transport):
     """See the module docstring."""
 
     def __init__(self, *, wall_clock: bool = False, keep_published: bool = True, namespace: str = "/",
-                 node_name: str = "kls_fusion") -> None:
+                 node_name: str = "kls_fusion", qos_overrides: Any = None) -> None:
         from kls_fusion.transport.services import register_service_types
         from msg_adapters.typesys import jazzy_typestore
 
         self.ts = register_service_types(jazzy_typestore())
         self.namespace = namespace
         self.node_name = node_name
+        self.qos_overrides = dict(qos_overrides or {})
         self.services: dict[str, _Service] = {}
         self.qos: dict[str, QosProfile] = {}
         self.types = self.ts.types
@@ -105,13 +107,13 @@ class MemoryTransport(Transport):
 
     def create_publisher(self, topic: str, msgtype: str, qos: QosProfile = DEFAULT_QOS) -> Publisher:
         topic = self.resolve(topic)
-        self.qos[topic] = qos
+        self.qos[topic] = apply_qos_overrides(qos, self.qos_overrides, topic, "publisher")
         return _Pub(self, topic, msgtype)
 
     def create_subscription(self, topic: str, msgtype: str, callback: Callable[[Any], None],
                             qos: QosProfile = SENSOR_QOS, raw: bool = False) -> Subscription:
         topic = self.resolve(topic)
-        self.qos.setdefault(topic, qos)
+        self.qos.setdefault(topic, apply_qos_overrides(qos, self.qos_overrides, topic, "subscription"))
         sub = _Sub(self, topic, msgtype, callback, raw)
         self._subs[topic].append(sub)
         return sub

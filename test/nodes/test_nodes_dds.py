@@ -1,6 +1,7 @@
 """The DDS transport (ROS 2 wire format) in-process, and end to end in separate processes:
-player -> fusion node -> scored /kls/odometry; player -> recorder -> message-by-message
-comparison; a recorder killed hard -> `kls-fusion repair`.  Loopback only, bounded by timeouts."""
+player (the bag twice) -> fusion node -> scored /kls/odometry, /tf, /tf_static; player ->
+recorder -> message-by-message comparison; a recorder killed hard -> `kls-fusion repair`.
+Loopback only, bounded by timeouts."""
 from __future__ import annotations
 
 import os
@@ -122,13 +123,31 @@ def _stop(proc: subprocess.Popen[bytes], sig: int = signal.SIGINT, timeout: floa
         return -999
 
 
+def _stamp(m) -> int:  # noqa: ANN001
+    return m.header.stamp.sec * 10**9 + m.header.stamp.nanosec
+
+
 def test_end_to_end_player_fusion_node_and_recorders(tmp_path: Path, dds_env: dict[str, str]) -> None:
+    """The bag played twice (``play --loop 2``) into running nodes: Odometry both times; an independent
+    subscriber sees the REP-105 tree, the latched static transforms and the covariances; the recorder's
+    one bag holds every message of both passes; a recorder killed hard is repaired."""
     run = synthesize(SyntheticSettings(duration_s=10.0, seed=9, initial_yaw_deg=130.0))
     bag = tmp_path / "bag"
     write_bag(run, str(bag), points_hz=5.0, points_per_message=2000)
-    cfg = replace(run.config, recorder={"reliable": True, "flush_interval_s": 0.25, "min_free_space_mb": 1.0})
+    cfg = replace(run.config, recorder={"reliable": True, "flush_interval_s": 0.25, "min_free_space_mb": 1.0,
+                                        "split_size_mb": 2.0})
     cfg_path = tmp_path / "config.yaml"
     dump_config(cfg, cfg_path)
+    # the sensor subscriptions of the fusion node reliable through the params file's qos_overrides (a
+    # loaded 2-core machine drops best-effort loopback samples: measured gaps of 0.5 s in the IMU)
+    import yaml
+
+    data = yaml.safe_load(cfg_path.read_text())
+    # and deep enough to hold the whole run while the node catches up (nothing lost, only late)
+    data["kls_fusion"]["ros__parameters"]["qos_overrides"] = {
+        t: {"subscription": {"reliability": "reliable", "depth": 20000}}
+        for t in ("/imu/data", "/gnss/fix", "/scanner/frame_angle")}
+    cfg_path.write_text(yaml.safe_dump(data, sort_keys=False))
     procs = []
     try:
         fusion = _spawn(["node", "fusion", "--transport", "dds", "--config", str(cfg_path)], dds_env,
@@ -138,48 +157,83 @@ def test_end_to_end_player_fusion_node_and_recorders(tmp_path: Path, dds_env: di
         killed = _spawn(["node", "recorder", "--transport", "dds", "--config", str(cfg_path), "--out",
                          str(tmp_path / "killed")], dds_env, tmp_path / "killed.log")
         procs += [fusion, rec, killed]
-        scorer = DdsTransport()
-        odom = []
-        from kls_fusion.transport.base import QosProfile
+        scorer = DdsTransport(node_name="scorer")
+        odom: list = []
+        from kls_fusion.transport.base import LATCHED_QOS, QosProfile
 
         scorer.create_subscription("/kls/odometry", "nav_msgs/msg/Odometry", odom.append, QosProfile("reliable", 5000))
-        diags = []
+        diags: list = []
         scorer.create_subscription("/diagnostics", "diagnostic_msgs/msg/DiagnosticArray", diags.append)
+        tfs: list = []
+        scorer.create_subscription("/tf", "tf2_msgs/msg/TFMessage", tfs.append, QosProfile("reliable", 2000))
         # wait until the three nodes are up (their /diagnostics arrive), then play in real time
-        end = time.monotonic() + 60.0
+        end = time.monotonic() + 90.0
         while time.monotonic() < end and len({s.name for d in diags for s in d.status}) < 3:
             scorer.spin_once(0.1)
         assert len({s.name for d in diags for s in d.status}) >= 3, (tmp_path / "fusion.log").read_text()
-        player = _spawn(["play", str(bag), "--transport", "dds", "--rate", "1", "--start-delay", "1.5"], dds_env,
-                        tmp_path / "play.log")
+        static: list = []  # subscribed after the node published it: transient local delivers it late
+        scorer.create_subscription("/tf_static", "tf2_msgs/msg/TFMessage", static.append, LATCHED_QOS)
+        player = _spawn(["play", str(bag), "--transport", "dds", "--rate", "1", "--start-delay", "1.5", "--loop",
+                         "2"], dds_env, tmp_path / "play.log")
         procs.append(player)
-        t_kill = time.monotonic() + 1.5 + 5.0  # about 5 s of bag time into the 10 s playback
+        imu_seen = [0]
+        scorer.create_subscription("/imu/data", "sensor_msgs/msg/Imu", lambda _d: imu_seen.__setitem__(0, imu_seen[0] + 1),
+                                   QosProfile("reliable", 5000), raw=True)
         killed_rc = None
-        while player.poll() is None and time.monotonic() < end + 60.0:
+        while player.poll() is None and time.monotonic() < end + 120.0:
             scorer.spin_once(0.05)
-            if killed_rc is None and time.monotonic() > t_kill:
+            if killed_rc is None and imu_seen[0] >= len(run.imu) // 2:  # 5 s of bag time into the first pass
                 killed.kill()  # SIGKILL: no clean close
                 killed_rc = killed.wait(timeout=10)
         assert player.returncode == 0, (tmp_path / "play.log").read_text()
-        t_end = time.monotonic() + 2.0
-        while time.monotonic() < t_end:
+        # the node may lag on a loaded machine: wait until its odometry has stopped for 3 s
+        quiet, n_seen, t_stop = time.monotonic(), len(odom), time.monotonic() + 180.0
+        while time.monotonic() - quiet < 3.0 and time.monotonic() < t_stop:
             scorer.spin_once(0.05)
+            if len(odom) != n_seen:
+                quiet, n_seen = time.monotonic(), len(odom)
         scorer.shutdown()
         assert _stop(fusion) == 0
         assert _stop(rec) == 0
+        log = (tmp_path / "fusion.log").read_text()
 
-        # fusion node: odometry of the whole run after alignment, accurate against the truth
-        # (a pose per IMU sample once aligned after ~4 s; a loaded machine may drop a few)
-        assert len(odom) > 0.45 * len(run.imu), (tmp_path / "fusion.log").read_text()
-        t = np.array([m.header.stamp.sec * 10**9 + m.header.stamp.nanosec for m in odom], dtype=np.int64)
-        p = np.array([[m.pose.pose.position.x, m.pose.pose.position.y, m.pose.pose.position.z] for m in odom])
+        # fusion node: odometry in both passes (the clock and stamps go back 10 s between them: reset, WARN)
+        t = np.array([_stamp(m) for m in odom], dtype=np.int64)
+        back = np.flatnonzero(np.diff(t) < -10**9)
+        assert len(back) == 1, log
+        passes = [slice(0, back[0] + 1), slice(back[0] + 1, None)]
+        for part in passes:
+            sel = odom[part]
+            # a pose per IMU sample once aligned after ~4 s; a loaded machine may drop a few
+            assert len(sel) > 0.4 * len(run.imu), log
+        assert "[INFO]" in log and "[kls_fusion]: kls_fusion: inputs imu /imu/data (queue" in log
+        assert any(line.startswith("[WARN]") and "jumped back" in line for line in log.splitlines()), log
+        assert log.count("kls_fusion: aligned") >= 2, log
+        # REP-105: base_link in map, base_link -> imu from the head angle; scored as imu poses against the truth
+        from kls_fusion.geometry import so3
+        from kls_fusion.sim.analytic_run import head_angle
+
+        sel = odom[passes[1]]
+        assert {m.header.frame_id for m in sel} == {"map"} and {m.child_frame_id for m in sel} == {"base_link"}
+        tt = np.array([_stamp(m) for m in sel], dtype=np.int64)
+        p = np.array([[m.pose.pose.position.x, m.pose.pose.position.y, m.pose.pose.position.z] for m in sel])
         q = np.array([[m.pose.pose.orientation.x, m.pose.pose.orientation.y, m.pose.pose.orientation.z,
-                       m.pose.pose.orientation.w] for m in odom])
-        order = np.argsort(t, kind="stable")
-        err, _ = pose_errors(PoseSamples(t_ns=t[order], p=p[order], q=q[order]), run.truth)
+                       m.pose.pose.orientation.w] for m in sel])
+        theta = head_angle(run.settings, (tt - run.settings.start_ns) / 1e9)
+        Rz = so3.euler_zyx_to_matrix(np.zeros_like(theta), np.zeros_like(theta), theta)
+        q_imu = so3.matrix_to_quat(so3.quat_to_matrix(q) @ Rz)
+        order = np.argsort(tt, kind="stable")
+        err, _ = pose_errors(PoseSamples(t_ns=tt[order], p=p[order], q=q_imu[order]), run.truth)
         assert np.sqrt(np.mean(err**2)) < 0.06
+        cov = np.array(sel[-1].pose.covariance).reshape(6, 6)
+        tcov = np.array(sel[-1].twist.covariance).reshape(6, 6)
+        assert np.all(np.diag(cov) > 0) and np.all(np.diag(tcov) > 0) and np.allclose(tcov, tcov.T)
+        edges = {(x.header.frame_id, x.child_frame_id) for m in tfs for x in m.transforms}
+        assert edges == {("map", "odom"), ("odom", "base_link"), ("base_link", "imu")}
+        assert static and {(x.header.frame_id, x.child_frame_id) for x in static[-1].transforms} == {
+            ("imu", "scanner"), ("imu", "gnss")}
 
-        # recorder: every message of the source, byte-identical, per topic in order
+        # recorder: one bag of several files, every message of both passes, byte-identical, per topic in order
         from kls_fusion.io.bags import BagReader
 
         def by_topic(path: Path) -> dict[str, list[bytes]]:
@@ -190,22 +244,20 @@ def test_end_to_end_player_fusion_node_and_recorders(tmp_path: Path, dds_env: di
             return out
 
         source = by_topic(bag)
-        splits = sorted((tmp_path / "rec").glob("kls_*/split_*"))
-        recorded: dict[str, list[bytes]] = {}
-        for s in splits:
-            for topic, msgs in by_topic(s).items():
-                recorded.setdefault(topic, []).extend(msgs)
-        trimmed = {k: [m[: len(ref)] for m, ref in zip(v, source[k])] for k, v in recorded.items()}
-        assert {k: len(v) for k, v in recorded.items()} == {k: len(v) for k, v in source.items()}
-        assert trimmed == source  # (payloads may carry up to 3 bytes of DDS alignment padding)
+        (session,) = sorted((tmp_path / "rec").glob("kls_*"))
+        assert len(list(session.glob("*.mcap"))) >= 2 and (session / "metadata.yaml").exists()
+        recorded = by_topic(session)
+        twice = {k: v + v for k, v in source.items()}
+        trimmed = {k: [m[: len(ref)] for m, ref in zip(v, twice[k])] for k, v in recorded.items()}
+        assert {k: len(v) for k, v in recorded.items()} == {k: len(v) for k, v in twice.items()}
+        assert trimmed == twice  # (payloads may carry up to 3 bytes of DDS alignment padding)
 
         # the recorder killed with SIGKILL: repair gives back the first part of the source
-        split = sorted((tmp_path / "killed").glob("kls_*/split_*"))[-1]
-        assert not (split / "metadata.yaml").exists()
-        rep = subprocess.run([sys.executable, "-m", "kls_fusion", "repair", str(split)], env=dds_env,
+        (ksession,) = sorted((tmp_path / "killed").glob("kls_*"))
+        rep = subprocess.run([sys.executable, "-m", "kls_fusion", "repair", str(ksession)], env=dds_env,
                              cwd=str(ROOT), capture_output=True, text=True, timeout=60)
         assert rep.returncode == 0, rep.stderr
-        salvaged = by_topic(split)
+        salvaged = by_topic(ksession)
         assert 0.2 * len(source["/imu/data"]) < len(salvaged["/imu/data"]) < len(source["/imu/data"])
         for topic, msgs in salvaged.items():
             assert [m[: len(r)] for m, r in zip(msgs, source[topic])] == source[topic][: len(msgs)]

@@ -244,3 +244,23 @@ def test_play_clock_loop_topics_remap(tmp_path: Path) -> None:
         parse_remaps(["/a=/b"])
     with pytest.raises(KlsError, match="no such topic"):
         play_bag(bag, rate=0.0, start_delay_s=0.0, transport=MemoryTransport(), topics=["/nope"])
+
+
+def test_qos_overrides_from_the_params_file(tmp_path: Path) -> None:
+    from kls_fusion.nodes.params import qos_overrides_of
+    from kls_fusion.transport.base import QosProfile, apply_qos_overrides
+
+    path = tmp_path / "p.yaml"
+    path.write_text(PARAMS.replace("depth: 2000", "depth: 2000\n          reliability: reliable"))
+    over = qos_overrides_of(path)
+    assert over == {"/imu/data.subscription.depth": 2000, "/imu/data.subscription.reliability": "reliable"}
+    q = apply_qos_overrides(QosProfile("best_effort", 800), over, "/imu/data", "subscription")
+    assert q == QosProfile("reliable", 2000)
+    assert apply_qos_overrides(QosProfile("best_effort", 8), over, "/imu/data", "publisher") == QosProfile(
+        "best_effort", 8)
+    tr = MemoryTransport(qos_overrides=over)
+    run, _ = _sim()
+    FusionNode(tr, run.config)
+    assert tr.qos["/imu/data"] == QosProfile("reliable", 2000)
+    with pytest.raises(ConfigError, match="qos_overrides./imu/data.subscription.depth"):
+        apply_qos_overrides(QosProfile(), {"/imu/data.subscription.depth": 0}, "/imu/data", "subscription")
