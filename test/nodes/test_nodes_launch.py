@@ -55,8 +55,16 @@ def test_fusion_node_over_rclpy_declares_typed_parameters() -> None:
         cfg = tr.config(Config())
         assert cfg.live.lag_s == 4.0
         assert tr.node.get_parameter("frame.origin_lla").type_ is not None
-        FusionNode(tr, cfg)
+        (lag,) = tr.node.describe_parameters(["live.lag_s"])
+        assert lag.read_only and "[s]" in lag.description and lag.floating_point_range
+        node = FusionNode(tr, cfg)
         tr.spin_once(0.1)
+        names = {n for n, _ in tr.node.get_service_names_and_types()}
+        assert "/kls_fusion/reset" in names
+        from rclpy.parameter import Parameter
+
+        tr.node.set_parameters([Parameter("ros.publish_tf", value=False)])
+        assert node._publish_tf is False  # a runtime key, applied by the on-set callback
     finally:
         tr.shutdown()
         rclpy.try_shutdown()
