@@ -36,6 +36,9 @@ from kls_fusion.transport.base import DEFAULT_QOS, LATCHED_QOS, QosProfile, Tran
 KNOWN_TYPES = {
     "/kls/odometry": "nav_msgs/msg/Odometry",
     "/kls/path": "nav_msgs/msg/Path",
+    "/kls/fix": "sensor_msgs/msg/NavSatFix",
+    "/kls/datum": "sensor_msgs/msg/NavSatFix",
+    "/clock": "rosgraph_msgs/msg/Clock",
     "/tf": "tf2_msgs/msg/TFMessage",
     "/tf_static": "tf2_msgs/msg/TFMessage",
     "/diagnostics": "diagnostic_msgs/msg/DiagnosticArray",
