@@ -119,6 +119,7 @@ def _sim():  # noqa: ANN202
     return _run(), _drive
 
 
+@pytest.mark.slow
 def test_services_reset_and_set_datum_and_a_replay_after_a_clock_jump() -> None:
     """A bag played twice into a running node gives Odometry both times (clock back -> reset with a
     WARN); ~/reset and ~/set_datum answer and restart the engine."""
@@ -156,6 +157,7 @@ def test_services_reset_and_set_datum_and_a_replay_after_a_clock_jump() -> None:
     assert any("datum set to" in r for r in records) and any(r.startswith("info: kls_fusion: aligned") for r in records)
 
 
+@pytest.mark.slow
 def test_tf_off_no_odom_frame_and_imu_child() -> None:
     run, drive = _sim()
     cfg = replace(run.config, ros={"publish_tf": False, "odometry_child": "imu"})
@@ -264,3 +266,10 @@ def test_qos_overrides_from_the_params_file(tmp_path: Path) -> None:
     assert tr.qos["/imu/data"] == QosProfile("reliable", 2000)
     with pytest.raises(ConfigError, match="qos_overrides./imu/data.subscription.depth"):
         apply_qos_overrides(QosProfile(), {"/imu/data.subscription.depth": 0}, "/imu/data", "subscription")
+
+
+def test_imu_decoder_refuses_other_encapsulations() -> None:
+    from kls_fusion.nodes.fusion_node import imu_from_cdr
+
+    with pytest.raises(ValueError, match="not XCDR1"):
+        imu_from_cdr(b"\x00\x07\x00\x00" + bytes(320))
