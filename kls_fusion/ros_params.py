@@ -46,7 +46,7 @@ def flatten(params: Any, prefix: str = "") -> dict[str, Any]:
     out: dict[str, Any] = {}
     for k, v in params.items():
         name = f"{prefix}{k}"
-        if isinstance(v, dict):
+        if isinstance(v, dict) and v:
             out.update(flatten(v, name + "."))
         else:
             out[name] = v
@@ -64,6 +64,8 @@ def unflatten(flat: dict[str, Any]) -> dict[str, Any]:
             if not isinstance(nxt, dict):
                 raise ConfigError(f"config key '{key}': '{p}' is also set as a value")
             node = nxt
+        if value == {} and isinstance(node.get(parts[-1]), dict):
+            continue  # an empty section beside dotted keys of it
         node[parts[-1]] = value
     return out
 
