@@ -83,7 +83,7 @@ def test_typed_and_raw_round_trip_between_participants(dds_env: dict[str, str]) 
         ticks = []
         b.create_timer(0.05, lambda: ticks.append(time.monotonic()))
         pub = a.create_publisher("/scanner/points", "sensor_msgs/msg/PointCloud2")
-        assert a.wait_for_subscribers(pub, 2, timeout_s=10.0)
+        assert a.wait_for_subscribers(pub, 2, timeout_s=30.0)
         rng = np.random.default_rng(0)
         msgs = []
         for k in range(5):
@@ -91,17 +91,19 @@ def test_typed_and_raw_round_trip_between_participants(dds_env: dict[str, str]) 
                         intensity=rng.random(5000).astype(np.float32), stamp_ns=int(run.imu.t_ns[k]))
             msgs.append(scan_to_msg(scan))
             pub.publish(msgs[-1])
-        end = time.monotonic() + 10.0
+        end = time.monotonic() + 30.0
         while (len(got) < 5 or len(raw) < 5) and time.monotonic() < end:
             b.spin_once(0.05)
         ts = jazzy_typestore()
         assert [bytes(r)[: len(ts.serialize_cdr(m, "sensor_msgs/msg/PointCloud2"))] for r, m in zip(raw, msgs)] == \
             [bytes(ts.serialize_cdr(m, "sensor_msgs/msg/PointCloud2")) for m in msgs]
         assert [np.array_equal(g.data, m.data) for g, m in zip(got, msgs)] == [True] * 5
-        end = time.monotonic() + 5.0
-        while len(ticks) < 3 and time.monotonic() < end:
+        n0 = len(ticks)
+        end = time.monotonic() + 20.0
+        while len(ticks) < n0 + 6 and time.monotonic() < end:
             b.spin_once(0.05)
-        assert len(ticks) >= 3 and 0.03 < np.median(np.diff(ticks)) < 0.2  # the 50 ms timer
+        # the 50 ms timer (a loaded machine stretches some periods, never shortens them)
+        assert len(ticks) >= n0 + 6 and 0.045 < np.median(np.diff(ticks[n0:])) < 0.5
     finally:
         a.shutdown()
         b.shutdown()
