@@ -510,8 +510,14 @@ class FusionNode:
             inputs = (3, f"no IMU message received yet on {imu_topic}")
         else:
             inputs = (2, f"IMU silent on {imu_topic} for {dt:.1f} s: no odometry")
+        in_values = dict(rates)
+        refused = dict(getattr(self.t, "refused", {}) or {})  # samples the transport could not decode
+        in_values.update({f"refused {k}": v for k, v in refused.items()})
+        if refused and inputs[0] == 0:
+            inputs = (1, "refused samples in an encoding other than XCDR1/XCDR2: " +
+                      ", ".join(f"{k} {v}" for k, v in sorted(refused.items())))
         out.append(Diagnostic(name="kls_fusion: inputs", level=inputs[0], message=inputs[1], hardware_id="kls_fusion",
-                              values=rates))
+                              values=in_values))
         return out
 
     def _take_events(self) -> None:

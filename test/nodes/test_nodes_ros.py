@@ -273,3 +273,15 @@ def test_imu_decoder_refuses_other_encapsulations() -> None:
 
     with pytest.raises(ValueError, match="not XCDR1"):
         imu_from_cdr(b"\x00\x07\x00\x00" + bytes(320))
+
+
+def test_refused_samples_warn_in_the_diagnostics() -> None:
+    run, _ = _sim()
+    tr = MemoryTransport()
+    node = FusionNode(tr, run.config)
+    tr.refused = {"/imu/data": 3}  # type: ignore[attr-defined]
+    tr.set_time_ns(10**9)
+    node._imu_total = 1
+    node._counts["/imu/data"] = 400
+    inputs = {d.name: d for d in node.diagnostics()}["kls_fusion: inputs"]
+    assert inputs.level == 1 and "/imu/data 3" in inputs.message and inputs.values["refused /imu/data"] == 3
