@@ -30,9 +30,9 @@ setup(
         "cvxopt>=1.3",  # CHOLMOD sparse Cholesky for the batch adjustment (wheel bundles SuiteSparse)
     ],
     extras_require={
-        "dds": ["cyclonedds>=0.10"],
+        "dds": ["cyclonedds>=11.0.1,<11.1"],
         "copc": ["copclib>=2.6"],  # kls-fusion export --format copc
-        "test": ["pytest>=7", "hypothesis>=6", "cyclonedds>=0.10", "ruff>=0.6", "mypy>=1.10", "copclib>=2.6"],
+        "test": ["pytest>=7", "hypothesis>=6", "cyclonedds>=11.0.1,<11.1", "ruff>=0.6", "mypy>=1.10", "copclib>=2.6"],
     },
     zip_safe=True,
     maintainer="kls_fusion developers",

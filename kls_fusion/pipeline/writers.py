@@ -13,9 +13,10 @@ import numpy as np
 from kls_fusion.io.output_folder import commit, output_error, partial_path, remove_path, remove_path_quietly, write_text_atomic
 
 if TYPE_CHECKING:
+    from kls_fusion.config import Config
     from kls_fusion.geometry.local_frame import LocalFrame
     from kls_fusion.pipeline.trajectories import AdjustedTrajectory
-    from kls_fusion.types import PoseSamples
+    from kls_fusion.types import FrameAngles, PoseSamples
 
 _PER_KNOT = ("bias", "gyro_bias", "accel_bias")  # calibration keys of per-knot series (left out of the YAML)
 
@@ -42,7 +43,7 @@ def write_step_trajectory(folder: Path, traj: AdjustedTrajectory, t_ns: np.ndarr
 
 
 def write_trajectory_outputs(folder: Path, traj: AdjustedTrajectory, t_ns: np.ndarray, frame: LocalFrame,
-                             sigma: np.ndarray | None) -> None:
+                             sigma: np.ndarray | None, cfg: Config, frame_angles: FrameAngles | None) -> None:
     """The final trajectory files in ``folder``: trajectory.tum, calibration.yaml, trajectory.csv,
     trajectory.sbet, trajectory_bag/ and, with ``sigma`` ((n, 9) at t_ns,
     :meth:`AdjustedTrajectory.navigation_sigma`), the CSV's sigma columns and trajectory_smrmsg.out."""
@@ -55,33 +56,36 @@ def write_trajectory_outputs(folder: Path, traj: AdjustedTrajectory, t_ns: np.nd
     write_sbet(folder / "trajectory.sbet", poses, frame, velocity_map=velocity, accel_body=accel, rate_body=omega)
     if sigma is not None:
         write_smrmsg(folder / "trajectory_smrmsg.out", t_ns, sigma)
-    write_trajectory_bag(folder / "trajectory_bag", poses, velocity, omega)
+    write_trajectory_bag(folder / "trajectory_bag", poses, velocity, omega, cfg, traj, frame_angles, sigma)
 
 
-def write_trajectory_bag(path: Path, poses: PoseSamples, velocity_map: np.ndarray, omega_body: np.ndarray) -> None:
-    """rosbag2 (MCAP) with nav_msgs/Odometry on /kls/odometry and /tf (map -> imu) for ROS consumers;
-    written as ``trajectory_bag.partial`` and renamed when complete (an older bag is replaced then).
+def write_trajectory_bag(path: Path, poses: PoseSamples, velocity_map: np.ndarray, omega_body: np.ndarray,
+                         cfg: Config, traj: AdjustedTrajectory, frame_angles: FrameAngles | None,
+                         sigma: np.ndarray | None) -> None:
+    """rosbag2 (MCAP) for ROS consumers: /kls/odometry (pose and twist covariance), /tf (REP-105:
+    map -> odom -> base_link -> imu) and /tf_static (the calibrated imu -> scanner, imu -> gnss), as
+    :func:`kls_fusion.io.ros_frames.trajectory_bag_messages` makes them; written as
+    ``trajectory_bag.partial`` and renamed when complete (an older bag is replaced then).
 
-    velocity_map (n, 3) m/s in map; omega_body (n, 3) rad/s in imu axes (the Odometry twist is in imu axes)."""
-    from kls_fusion.geometry.so3 import quat_to_matrix
+    velocity_map (n, 3) m/s in map; omega_body (n, 3) rad/s in imu axes; sigma (n, 9) or None."""
     from kls_fusion.io.bags import BagWriter
-    from msg_adapters.builders import odometry_msg, tf_message
+    from kls_fusion.io.ros_frames import TRAJECTORY_BAG_TOPICS, trajectory_bag_messages
 
-    R = quat_to_matrix(poses.q)
-    v_body = np.einsum("nji,nj->ni", R, velocity_map)
+    res = traj.result
+    calib = {name: getattr(res, name, None) for name in ("l_gnss", "l_scanner", "boresight_rpy_deg")}
+    messages = trajectory_bag_messages(cfg, poses, velocity_map, omega_body, frame_angles=frame_angles, sigma=sigma,
+                                       **{k: (None if v is None else np.asarray(v, dtype=float))
+                                          for k, v in calib.items()})
     # written as PATH.partial/NAME (the storage file inside is named after the bag folder), then moved
     stage = partial_path(path)
     remove_path(stage)
     try:
         stage.mkdir()
         with BagWriter(stage / path.name) as writer:
-            writer.add_topic("/kls/odometry", "nav_msgs/msg/Odometry")
-            writer.add_topic("/tf", "tf2_msgs/msg/TFMessage")
-            for i in range(len(poses)):
-                t = int(poses.t_ns[i])
-                writer.write("/kls/odometry", t, odometry_msg(t, poses.p[i], poses.q[i], v=v_body[i],
-                                                               w=omega_body[i], frame_id="map", child_frame_id="imu"))
-                writer.write("/tf", t, tf_message([(t, "map", "imu", poses.p[i], poses.q[i])]))
+            for topic, msgtype in TRAJECTORY_BAG_TOPICS.items():
+                writer.add_topic(topic, msgtype, latched=topic == "/tf_static")
+            for topic, t, msg in messages:
+                writer.write(topic, t, msg)
         commit(stage / path.name, path)
     except OSError as exc:
         raise output_error(exc, path) from exc
