@@ -14,8 +14,6 @@ Outputs in ``out`` (if given): ``evaluation.json`` (all tables), ``cloud_distanc
 """
 from __future__ import annotations
 
-import json
-import math
 import sys
 import time
 from collections.abc import Iterable, Iterator
@@ -26,26 +24,8 @@ from typing import Any
 import numpy as np
 
 from kls_fusion.errors import ConfigError, DataError
+from kls_fusion.io import json_safe
 from kls_fusion.io.output_folder import write_text_atomic
-
-
-def _json_default(o: Any) -> Any:
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    raise TypeError(type(o).__name__)
-
-
-def _clean(o: Any) -> Any:
-    """NaN/inf -> None so that the JSON is strict."""
-    if isinstance(o, dict):
-        return {k: _clean(v) for k, v in o.items()}
-    if isinstance(o, (list, tuple)):
-        return [_clean(v) for v in o]
-    if isinstance(o, float) and not math.isfinite(o):
-        return None
-    return o
 
 
 @dataclass(frozen=True, eq=False)
@@ -353,7 +333,7 @@ def evaluate_files(
             plots.plot_trajectory_errors(out_dir / "trajectory_errors.png", traj_eval.errors)
         written = {p.name for p in out_dir.iterdir() if p.name in EVALUATE_OUTPUTS}
         report["outputs"] = sorted(written | {"evaluation.json"})
-        write_text_atomic(out_dir / "evaluation.json", json.dumps(_clean(report), indent=2, default=_json_default))
+        write_text_atomic(out_dir / "evaluation.json", json_safe.dumps(report, indent=2))
     return report
 
 

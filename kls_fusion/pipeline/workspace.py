@@ -32,6 +32,7 @@ from typing import Any
 
 from kls_fusion.config import Config
 from kls_fusion.errors import BagError, OutputError
+from kls_fusion.io import json_safe
 from kls_fusion.io.output_folder import (
     PARTIAL_SUFFIX,
     atomic_output,
@@ -48,21 +49,9 @@ FINAL_OUTPUTS = ("trajectory.tum", "trajectory.csv", "trajectory.sbet", "traject
 STEP_FOLDER = re.compile(r"^(kalman|gnss_imu|georeference|features|joint|cloud)(\.\d+)?$")
 
 
-def _json_default(obj: Any) -> Any:
-    import numpy as np
-
-    if isinstance(obj, np.generic):
-        return obj.item()
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, Path):
-        return str(obj)
-    raise TypeError(f"not JSON serializable: {type(obj).__name__}")
-
-
 def write_json(path: Path, data: Any) -> None:
     """JSON with numpy values converted; written to a partial file then renamed (never half-written)."""
-    text = json.dumps(data, indent=2, default=_json_default)
+    text = json_safe.dumps(data, indent=2)
     with atomic_output(path) as tmp:
         tmp.write_text(text)
 
