@@ -1,7 +1,7 @@
 """Benchmark of step 1 (GNSS/INS Kalman filter + RTS smoother): run time, memory, accuracy.
 
 Sources:
-  synth  the analytic generator of the tests (test/estimation/test_kalman_synth.py): car-like
+  synth  the analytic generator of the tests (kls_fusion/sim/kalman_synth.py): car-like
          path, head turning +-150 deg/s, 400 Hz IMU with noise/bias/scale, 7 Hz GNSS 2 cm white.
   sim    kls_fusion.sim (car platform): bag -> load_sensor_data -> prepare_imu/prepare_gnss ->
          kalman_initialise, compared with DIR/truth/trajectory.tum.  Its GNSS errors are 70 %
@@ -61,8 +61,7 @@ def _print_result(res, wall: float) -> None:
 
 
 def run_synth(args: argparse.Namespace) -> None:
-    sys.path.insert(0, str(ROOT / "test" / "estimation"))
-    from test_kalman_synth import SynthSettings, make_dataset
+    from kls_fusion.sim.kalman_synth import SynthSettings, make_dataset
 
     s = SynthSettings(duration=args.duration, seed=args.seed, yaw0=1.3, head0=-0.4,
                       outages=[(args.duration * 0.5, 20.0)] if args.outage else [])
@@ -83,6 +82,7 @@ def run_synth(args: argparse.Namespace) -> None:
 def run_sim(args: argparse.Namespace) -> None:
     from kls_fusion.config import load_config, replace
     from kls_fusion.estimation.inertial.preprocess import choose_origin, prepare_gnss, prepare_imu
+    from kls_fusion.evaluation.trajectory_errors import interpolate_poses
     from kls_fusion.io.sensor_data import load_sensor_data
     from kls_fusion.io.tum import read_tum
     from kls_fusion.sim.dataset import SimSettings, simulate
@@ -107,12 +107,9 @@ def run_sim(args: argparse.Namespace) -> None:
     _print_result(res, wall)
     truth = read_tum(out / "truth" / "trajectory.tum")
     t_ref = int(res.poses.t_ns[0])
-    ts = (truth.t_ns - t_ref) * 1e-9
     tq = (res.poses.t_ns - t_ref) * 1e-9
-    ok = (tq >= ts[0]) & (tq <= ts[-1])
-    p_true = np.stack([np.interp(tq[ok], ts, truth.p[:, i]) for i in range(3)], axis=1)
-    j = np.clip(np.searchsorted(ts, tq[ok]) - 1, 0, ts.shape[0] - 2)
-    R_true = so3.quat_to_matrix(so3.quat_slerp(truth.q[j], truth.q[j + 1], (tq[ok] - ts[j]) / (ts[j + 1] - ts[j])))
+    p_true, q_true, ok = interpolate_poses(truth, res.poses.t_ns)
+    R_true = so3.quat_to_matrix(q_true)
     _report("RTS", tq[ok], res.poses.p[ok], res.poses.q[ok], p_true, R_true,
             res.sigma_position[ok], res.sigma_attitude[ok])
     _report("forward", tq[ok], res.forward.p[ok], res.forward.q[ok], p_true, R_true)

@@ -1,7 +1,7 @@
 """Absolute trajectory errors of an estimate against a truth, both in the map frame (no alignment).
 
-The truth is interpolated at the estimate's stamps: positions linearly, rotations by slerp
-between the bracketing truth samples.  Estimate stamps outside the truth's time span or in
+The truth is interpolated at the estimate's stamps (:func:`interpolate_poses`): positions
+linearly, rotations along the geodesic between the bracketing truth samples.  Estimate stamps outside the truth's time span or in
 a truth gap longer than ``max_gap_s`` are dropped (counted).
 
 Errors (estimate minus truth):
@@ -20,6 +20,7 @@ import numpy as np
 
 from kls_fusion.errors import DataError
 from kls_fusion.geometry import so3
+from kls_fusion.geometry.pose_interpolation import PoseInterpolator
 from kls_fusion.types import PoseSamples
 
 
@@ -71,24 +72,23 @@ class TrajectoryErrors:
 def interpolate_poses(truth: PoseSamples, t_ns: np.ndarray, *, max_gap_s: float = 1.0
                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
     """Truth at stamps t_ns (n,): positions (k, 3), quaternions xyzw (k, 4) and the mask (n,) of
-    stamps that could be interpolated (inside the span, bracketing samples <= max_gap_s apart)."""
+    stamps that could be interpolated (inside the span, bracketing samples <= max_gap_s apart).
+
+    The truth may be unsorted and repeat stamps (sorted, the first of equal stamps kept); the
+    interpolation is :class:`~kls_fusion.geometry.pose_interpolation.PoseInterpolator`'s
+    (linear position, geodesic rotation).  Nothing is extrapolated: stamps outside the truth's
+    span or in a longer gap are left out of the result and marked False in the mask."""
     order = np.argsort(truth.t_ns, kind="stable")
-    tt = truth.t_ns[order]
+    tt = np.asarray(truth.t_ns, dtype=np.int64)[order]
     keep = np.r_[True, np.diff(tt) > 0]  # drop duplicate stamps
     tt, p, q = tt[keep], truth.p[order][keep], so3.quat_normalize(truth.q[order][keep])
     t_ns = np.asarray(t_ns, dtype=np.int64)
     if len(tt) < 2:
         raise DataError("truth trajectory needs at least two distinct stamps")
-    j = np.searchsorted(tt, t_ns, side="right") - 1
-    ok = (t_ns >= tt[0]) & (t_ns <= tt[-1])
-    j = np.clip(j, 0, len(tt) - 2)
-    gap = (tt[j + 1] - tt[j]) * 1e-9
-    ok &= gap <= max_gap_s
-    j = j[ok]
-    s = ((t_ns[ok] - tt[j]).astype(np.float64) / (tt[j + 1] - tt[j]).astype(np.float64))
-    p_i = p[j] + s[:, None] * (p[j + 1] - p[j])
-    q_i = so3.quat_slerp(q[j], q[j + 1], s)
-    return p_i, q_i, ok
+    j = np.clip(np.searchsorted(tt, t_ns, side="right") - 1, 0, len(tt) - 2)
+    ok = (t_ns >= tt[0]) & (t_ns <= tt[-1]) & ((tt[j + 1] - tt[j]) * 1e-9 <= max_gap_s)
+    R_i, p_i = PoseInterpolator(PoseSamples(t_ns=tt, p=p, q=q)).pose_at(t_ns[ok])
+    return p_i, so3.matrix_to_quat(R_i), ok
 
 
 def trajectory_errors(estimate: PoseSamples, truth: PoseSamples, *, max_gap_s: float = 1.0) -> TrajectoryErrors:

@@ -140,16 +140,18 @@ def run_engine(
 
 def pose_errors(poses: PoseSamples, truth: PoseSamples) -> tuple[np.ndarray, np.ndarray]:
     """(position error norm (n,) m, heading error (n,) rad) of poses against truth at the
-    same times (truth interpolated: linear position, slerp rotation).  Heading error = the
-    rotation about map up of R_est R_true^T."""
+    same times (truth interpolated by :func:`kls_fusion.evaluation.trajectory_errors.interpolate_poses`).
+    Heading error = the rotation about map up of R_est R_true^T.  Poses outside the truth's time
+    span (or in a truth gap over 1 s) have no truth: NaN in both (never extrapolated)."""
+    from kls_fusion.evaluation.trajectory_errors import interpolate_poses
     from kls_fusion.geometry import so3
 
-    t = poses.t_ns
-    tt = truth.t_ns
-    j = np.clip(np.searchsorted(tt, t) - 1, 0, len(tt) - 2)
-    s = ((t - tt[j]) / np.maximum(tt[j + 1] - tt[j], 1)).clip(0.0, 1.0)
-    p_true = truth.p[j] + s[:, None] * (truth.p[j + 1] - truth.p[j])
-    q_true = so3.quat_slerp(truth.q[j], truth.q[j + 1], s)
-    R_rel = so3.quat_to_matrix(poses.q) @ np.swapaxes(so3.quat_to_matrix(q_true), -1, -2)
-    heading = np.arctan2(R_rel[:, 1, 0] - R_rel[:, 0, 1], R_rel[:, 0, 0] + R_rel[:, 1, 1])
-    return np.linalg.norm(poses.p - p_true, axis=1), heading
+    err = np.full(len(poses), np.nan)
+    heading = np.full(len(poses), np.nan)
+    if len(poses) == 0:
+        return err, heading
+    p_true, q_true, ok = interpolate_poses(truth, poses.t_ns)
+    R_rel = so3.quat_to_matrix(poses.q[ok]) @ np.swapaxes(so3.quat_to_matrix(q_true), -1, -2)
+    heading[ok] = np.arctan2(R_rel[:, 1, 0] - R_rel[:, 0, 1], R_rel[:, 0, 0] + R_rel[:, 1, 1])
+    err[ok] = np.linalg.norm(poses.p[ok] - p_true, axis=1)
+    return err, heading

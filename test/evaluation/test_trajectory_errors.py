@@ -120,3 +120,20 @@ def test_sigma_consistency_of_known_errors() -> None:
     assert c["rms_normalized_attitude_enu"][2] == pytest.approx(np.sqrt(1.0 + 0.25), rel=0.05)
     assert c["mean_rotation_error_deg"][2] == pytest.approx(0.005, abs=5e-4)
     assert c["median_sigma_position_m"] == pytest.approx(sig_p.tolist())
+
+
+def test_live_pose_errors_are_nan_without_truth_never_extrapolated() -> None:
+    from kls_fusion.live.feed import pose_errors
+
+    truth = _truth(duration=5.0)
+    t = truth.t_ns[[0, 10, -1]]
+    est_t = np.r_[truth.t_ns[0] - 1_000_000, t, truth.t_ns[-1] + 3_000_000]
+    p_true, q_true, ok = interpolate_poses(truth, est_t)
+    assert ok.tolist() == [False, True, True, True, False]
+    est = PoseSamples(est_t, np.zeros((5, 3)), np.tile([0.0, 0.0, 0.0, 1.0], (5, 1)))
+    est.p[ok] = p_true + [0.0, 0.03, 0.04]
+    est.q[ok] = so3.matrix_to_quat(so3.exp(np.array([0.0, 0.0, 0.01])) @ so3.quat_to_matrix(q_true))
+    err, heading = pose_errors(est, truth)
+    assert np.isnan(err[[0, 4]]).all() and np.isnan(heading[[0, 4]]).all()
+    np.testing.assert_allclose(err[1:4], 0.05, atol=1e-12)
+    np.testing.assert_allclose(heading[1:4], 0.01, atol=1e-12)

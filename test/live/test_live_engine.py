@@ -33,7 +33,7 @@ def test_tracks_truth_from_any_heading(yaw_deg: float) -> None:
     run = _run(duration_s=50.0 if yaw_deg < 0 else 32.0, seed=3, initial_yaw_deg=yaw_deg)
     eng = LiveEngine(run.config, auto_update=False)
     res = run_engine(eng, run.imu, run.gnss, run.frame_angles, gnss_latency_ns=50_000_000)
-    err, heading = pose_errors(res.poses, run.truth)
+    err, heading = pose_errors(res.poses, run.truth_at(res.poses.t_ns))
     rel = _rel(run, res.poses.t_ns)
     assert rel[0] < 6.0  # aligned within a few seconds, from whatever heading
     assert np.sqrt(np.mean(err**2)) < 0.05
@@ -51,7 +51,7 @@ def test_gnss_outage_dead_reckoning_and_recovery() -> None:
     run = _run(duration_s=64.0, seed=3, initial_yaw_deg=-150.0, outages=((30.0, 30.0),))
     eng = LiveEngine(run.config, auto_update=False)
     res = run_engine(eng, run.imu, run.gnss, run.frame_angles, with_cov=True, gnss_latency_ns=50_000_000)
-    err, _ = pose_errors(res.poses, run.truth)
+    err, _ = pose_errors(res.poses, run.truth_at(res.poses.t_ns))
     rel = _rel(run, res.poses.t_ns)
     sigma = np.sqrt(res.cov_diag[:, 0:3].sum(axis=1))
     before, end = np.searchsorted(rel, 29.9), np.searchsorted(rel, 59.99)
@@ -78,8 +78,8 @@ def test_out_of_order_input_within_the_buffer() -> None:
     h = shuffled.health
     assert h["imu_out_of_order"] > 500 and h["imu_late"] == 0 and h["gnss_late"] == 0
     assert h["gnss_used"] >= inorder.health["gnss_used"] - 1
-    err_s, _ = pose_errors(shuffled.poses, run.truth)
-    err_i, _ = pose_errors(inorder.poses, run.truth)
+    err_s, _ = pose_errors(shuffled.poses, run.truth_at(shuffled.poses.t_ns))
+    err_i, _ = pose_errors(inorder.poses, run.truth_at(inorder.poses.t_ns))
     assert np.sqrt(np.mean(err_s**2)) < 0.05
     assert abs(np.sqrt(np.mean(err_s**2)) - np.sqrt(np.mean(err_i**2))) < 0.01
 
@@ -94,7 +94,7 @@ def test_late_messages_are_dropped_and_counted() -> None:
     order = merge_events(run.imu, run.gnss, run.frame_angles, imu_arrival_ns=imu_arr, gnss_arrival_ns=gnss_arr)
     res = run_engine(LiveEngine(run.config, auto_update=False), run.imu, run.gnss, run.frame_angles, order=order)
     assert res.health["imu_late"] == 10 and res.health["gnss_late"] == 1
-    err, _ = pose_errors(res.poses, run.truth)
+    err, _ = pose_errors(res.poses, run.truth_at(res.poses.t_ns))
     assert np.sqrt(np.mean(err**2)) < 0.05
 
 
@@ -170,7 +170,7 @@ def test_vehicle_motion_constraints_reduce_outage_drift() -> None:
                 last[:] = [pose]
 
         res = run_engine(eng, run.imu, run.gnss, run.frame_angles, gnss_latency_ns=50_000_000, on_pose=keep)
-        err, _ = pose_errors(res.poses, run.truth)
+        err, _ = pose_errors(res.poses, run.truth_at(res.poses.t_ns))
         rel = _rel(run, res.poses.t_ns)
         end = np.searchsorted(res.poses.t_ns, last[-1].t_ns)
         end_err[enabled] = err[end]

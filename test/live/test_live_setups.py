@@ -42,7 +42,7 @@ def test_aligns_at_1hz_gnss_100hz_automotive_imu_without_encoder(seed: int) -> N
     assert len(res.poses) > 0, eng.not_aligned_reason()
     rel = _rel(run, res.poses.t_ns)
     assert rel[0] < 30.0
-    err, heading = pose_errors(res.poses, run.truth)
+    err, heading = pose_errors(res.poses, run.truth_at(res.poses.t_ns))
     assert np.sqrt(np.mean(err**2)) < 0.1 and err.max() < 0.25
     assert np.degrees(np.sqrt(np.mean(heading**2))) < 1.5
     # between 1 Hz epochs the state is tracking, not dead reckoning
@@ -113,7 +113,7 @@ def test_imu_clock_jump_resets_and_publishes_no_wrong_pose(jump_s: float, head_r
     res = run_engine(eng, imu, run.gnss, run.frame_angles, order=order)
     h = res.health
     assert h["time_jump_resets"] == 1 and len(eng.time_jumps) == 1
-    err, _ = pose_errors(res.poses, run.truth)  # truth at the stamp = physical time before the jump
+    err, _ = pose_errors(res.poses, run.truth_at(res.poses.t_ns))  # truth at the stamp = physical time before the jump
     rel = _rel(run, res.poses.t_ns)
     before = rel < at_s
     assert before.sum() > 500 and np.all(err[before] < 0.1)
@@ -144,7 +144,7 @@ def test_imu_dropout(gap_s: float) -> None:
     imu = run.imu.select(~((rel > 6.0) & (rel < 6.0 + gap_s)))
     eng = LiveEngine(run.config, auto_update=False)
     res = run_engine(eng, imu, run.gnss, run.frame_angles, gnss_latency_ns=50_000_000)
-    err, _ = pose_errors(res.poses, run.truth)
+    err, _ = pose_errors(res.poses, run.truth_at(res.poses.t_ns))
     r = _rel(run, res.poses.t_ns)
     after = r > 6.0 + gap_s
     assert eng.state == TRACKING and np.sqrt(np.mean(err[after] ** 2)) < 0.05 and err.max() < 0.1
@@ -166,7 +166,7 @@ def test_dropout_in_the_alignment_window_restarts_it() -> None:
     imu = run.imu.select(~((rel > 6.0) & (rel < 6.5)))
     eng = LiveEngine(replace(run.config, live={"estimate_imu_timing": False}), auto_update=False)
     res = run_engine(eng, imu, run.gnss, None, gnss_latency_ns=50_000_000)
-    err, _ = pose_errors(res.poses, run.truth)
+    err, _ = pose_errors(res.poses, run.truth_at(res.poses.t_ns))
     assert len(err) > 0 and _rel(run, res.poses.t_ns)[0] > 6.5
     assert np.sqrt(np.mean(err**2)) < 0.05 and res.health["time_jump_resets"] == 0
 

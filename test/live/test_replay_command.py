@@ -27,7 +27,7 @@ def test_replay_writes_an_accurate_trajectory_and_its_report(tmp_path: Path,
     est = read_tum(out / "trajectory.tum")
     assert report["poses"] == len(est) > 0.45 * len(run.imu)  # a pose per IMU sample once aligned (~4 s)
     assert report["duration_s"] == pytest.approx(10.0, abs=0.1) and report["throughput_x_realtime"] > 0
-    err, _ = pose_errors(est, run.truth)
+    err, _ = pose_errors(est, run.truth_at(est.t_ns))
     assert np.sqrt(np.mean(err**2)) < 0.06
     assert (out / "config.yaml").exists()
 
@@ -93,7 +93,7 @@ def test_imu_time_jump_ends_with_a_reason_and_exit_3(tmp_path: Path, capsys: pyt
     assert {c["check"]: c["status"] for c in report["checks"]}["replay.time_jumps"] == "warn"
     est = read_tum(out / "trajectory.tum")
     assert len(est) == report["poses"] > 500
-    e, _ = pose_errors(est, run.truth)
+    e, _ = pose_errors(est, run.truth_at(est.t_ns))
     assert e.max() < 0.1  # no pose metres off (before: 6.3 m RMS, 17.6 m max, exit 0)
 
 
@@ -166,5 +166,5 @@ def test_isolated_bad_imu_messages_are_left_out_and_reported_as_process_does(
     assert report["inputs"]["/imu/data"]["left_out"] == 1
     assert report["inputs"]["/imu/data"]["unusable_samples"] == 1
     est = read_tum(out / "trajectory.tum")
-    err_m, _ = pose_errors(est, run.truth)
+    err_m, _ = pose_errors(est, run.truth_at(est.t_ns))
     assert np.sqrt(np.mean(err_m**2)) < 0.06

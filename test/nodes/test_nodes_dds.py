@@ -176,7 +176,7 @@ def test_end_to_end_player_fusion_node_and_recorders(tmp_path: Path, dds_env: di
         q = np.array([[m.pose.pose.orientation.x, m.pose.pose.orientation.y, m.pose.pose.orientation.z,
                        m.pose.pose.orientation.w] for m in odom])
         order = np.argsort(t, kind="stable")
-        err, _ = pose_errors(PoseSamples(t_ns=t[order], p=p[order], q=q[order]), run.truth)
+        err, _ = pose_errors(PoseSamples(t_ns=t[order], p=p[order], q=q[order]), run.truth_at(t[order]))
         assert np.sqrt(np.mean(err**2)) < 0.06
 
         # recorder: every message of the source, byte-identical, per topic in order
