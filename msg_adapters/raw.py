@@ -307,6 +307,27 @@ def imu_from_raw(
     return check_imu(samples, topic=topic, first_index=first_index)
 
 
+def imu_from_cdr(data: Buffer) -> tuple[int, np.ndarray, np.ndarray]:
+    """(stamp ns, gyro (3,), accel (3,)) of one serialized sensor_msgs/Imu (XCDR1, either endian).
+
+    The single-message form of :func:`imu_from_raw` for a live subscription.  Layout after the
+    4-byte encapsulation header: int32 sec, uint32 nanosec, string frame_id (uint32 length incl.
+    NUL, bytes), padding to 8, then 37 float64: orientation (4), its covariance (9),
+    angular_velocity (3), covariance (9), linear_acceleration (3), covariance (9).  ValueError
+    (or struct.error) for a message that is not such an Imu.
+    """
+    buf = memoryview(data)
+    if len(buf) < 16 or buf[0] != 0 or buf[1] not in (0, 1):
+        raise ValueError("not a plain CDR message (bad encapsulation header)")
+    end = "<" if buf[1] == 1 else ">"
+    sec, nsec, n = struct.unpack_from(end + "iII", buf, 4)
+    pos = 4 + ((12 + n + 7) & ~7)  # payload offset of the end of frame_id, aligned to 8
+    if pos + 37 * 8 > len(buf):
+        raise ValueError(f"length {len(buf)} does not fit an Imu with a {n}-byte frame_id")
+    d = np.frombuffer(buf, dtype=np.dtype(end + "f8"), count=37, offset=pos)
+    return sec * 1_000_000_000 + nsec, d[13:16].astype(float), d[25:28].astype(float)
+
+
 def frame_angles_from_raw(
     raws: Sequence[Buffer],
     joint_name: str = "frame",

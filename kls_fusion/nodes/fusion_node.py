@@ -29,6 +29,7 @@ import numpy as np
 
 from kls_fusion.config import Config
 from kls_fusion.transport.base import DEFAULT_QOS, SENSOR_QOS, Transport
+from msg_adapters.raw import imu_from_cdr
 
 IMU_TYPE = "sensor_msgs/msg/Imu"
 NAVSATFIX_TYPE = "sensor_msgs/msg/NavSatFix"
@@ -42,24 +43,6 @@ ODOMETRY_TOPIC = "/kls/odometry"
 PATH_TOPIC = "/kls/path"
 TF_TOPIC = "/tf"
 DIAGNOSTICS_TOPIC = "/diagnostics"
-
-
-def imu_from_cdr(data: bytes | memoryview) -> tuple[int, np.ndarray, np.ndarray]:
-    """(stamp ns, gyro (3,), accel (3,)) of one serialized sensor_msgs/Imu (XCDR1, either endian).
-
-    Layout after the 4-byte encapsulation header: int32 sec, uint32 nanosec, string
-    frame_id (uint32 length incl. NUL, bytes), padding to 8, then 37 float64: orientation
-    (4), its covariance (9), angular_velocity (3), covariance (9), linear_acceleration (3),
-    covariance (9).
-    """
-    buf = memoryview(data)
-    little = buf[1] == 1
-    end = "<" if little else ">"
-    sec, nsec, n = struct.unpack_from(end + "iII", buf, 4)
-    pos = 12 + 4 + n - 4  # payload offset of the end of frame_id (header = 4 bytes)
-    pos = 4 + ((pos + 7) & ~7)
-    d = np.frombuffer(buf, dtype=np.dtype(end + "f8"), count=37, offset=pos)
-    return sec * 1_000_000_000 + nsec, d[13:16].astype(float), d[25:28].astype(float)
 
 
 class FusionNode:

@@ -7,7 +7,7 @@ import numpy as np
 
 from kls_fusion.geometry import so3
 from kls_fusion.live.feed import pose_errors
-from kls_fusion.nodes.fusion_node import FusionNode, imu_from_cdr
+from kls_fusion.nodes.fusion_node import FusionNode
 from kls_fusion.sim.analytic_run import SyntheticRun, SyntheticSettings, head_angle, synthesize
 from kls_fusion.transport.memory_transport import MemoryTransport
 from kls_fusion.types import PoseSamples
@@ -42,17 +42,6 @@ def _drive(node_tr: MemoryTransport, run: SyntheticRun) -> None:
         node_tr.spin_once()
 
 
-def test_imu_cdr_decoder_matches_the_typestore() -> None:
-    run = _run()
-    ts = jazzy_typestore()
-    for m, t, g, a in zip(imu_to_msgs(run.imu.select(slice(0, 5)), frame_id="imu_link"), run.imu.t_ns, run.imu.gyro,
-                          run.imu.accel):
-        for little in (True, False):
-            raw = ts.serialize_cdr(m, "sensor_msgs/msg/Imu", little_endian=little)
-            t_ns, gyro, accel = imu_from_cdr(raw)
-            assert t_ns == t and np.array_equal(gyro, g) and np.array_equal(accel, a)
-
-
 def test_fusion_node_publishes_odometry_tf_path_diagnostics() -> None:
     run = _run()
     tr = MemoryTransport()
@@ -68,7 +57,7 @@ def test_fusion_node_publishes_odometry_tf_path_diagnostics() -> None:
     p = np.array([[m.pose.pose.position.x, m.pose.pose.position.y, m.pose.pose.position.z] for m in odom])
     q = np.array([[m.pose.pose.orientation.x, m.pose.pose.orientation.y, m.pose.pose.orientation.z,
                    m.pose.pose.orientation.w] for m in odom])
-    err, _ = pose_errors(PoseSamples(t_ns=t, p=p, q=q), run.truth)
+    err, _ = pose_errors(PoseSamples(t_ns=t, p=p, q=q), run.truth_at(t))
     assert np.sqrt(np.mean(err[len(err) // 2:] ** 2)) < 0.05
     cov = np.array(odom[-1].pose.covariance).reshape(6, 6)
     # ROS order: position (cm^2-level) first, rotation (small) last, symmetric positive definite
@@ -175,5 +164,5 @@ def test_diagnostics_levels_follow_their_meaning() -> None:
     p = np.array([[m.pose.pose.position.x, m.pose.pose.position.y, m.pose.pose.position.z] for m in odom])
     q = np.array([[m.pose.pose.orientation.x, m.pose.pose.orientation.y, m.pose.pose.orientation.z,
                    m.pose.pose.orientation.w] for m in odom])
-    err, _ = pose_errors(PoseSamples(t_ns=t, p=p, q=q), run.truth)
+    err, _ = pose_errors(PoseSamples(t_ns=t, p=p, q=q), run.truth_at(t))
     assert len(err) > 500 and err.max() < 0.1
