@@ -107,10 +107,7 @@ def align_in_motion(
     proj = X @ (Ninv @ XtW)  # (m, m) weighted hat matrix
     Yt = Y - proj @ Y
     Ut = U - proj @ U
-    B = (Yt * w[:, None]).T @ Ut
-    Us, _, Vt = np.linalg.svd(B)
-    d = np.sign(np.linalg.det(Us) * np.linalg.det(Vt))
-    R0 = Us @ np.diag([1.0, 1.0, d]) @ Vt
+    R0, _ = wahba(Yt, Ut, w)
     resid = Yt - Ut @ R0.T
     rss = float(np.sum(w[:, None] * resid * resid))
     dof = max(3 * m - 3 - 6, 1)

@@ -15,6 +15,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from kls_fusion.geometry import so3
+
 
 def gtsam_to_ros_jacobian(R_map_imu: np.ndarray) -> np.ndarray:
     """J (6, 6) mapping a GTSAM Pose3 tangent [rot, trans] (body) to ROS [pos, rot] (map)."""
@@ -36,10 +38,6 @@ def ros_cov_to_pose3(R_map_imu: np.ndarray, cov_ros: np.ndarray) -> np.ndarray:
     J = gtsam_to_ros_jacobian(np.asarray(R_map_imu, dtype=float))
     out = J.T @ np.asarray(cov_ros, dtype=float) @ J
     return 0.5 * (out + out.T)
-
-
-def _hat(v: np.ndarray) -> np.ndarray:
-    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
 
 
 def propagate_pose_cov(
@@ -65,7 +63,7 @@ def propagate_pose_cov(
     The effect of the bias uncertainty over one keyframe interval is neglected.
     """
     J = np.zeros((6, 9))
-    J[0:3, 0:3] = -R_map_k @ _hat(dp_k)
+    J[0:3, 0:3] = -R_map_k @ so3.hat(dp_k)
     J[0:3, 3:6] = R_map_k
     J[0:3, 6:9] = dt_s * np.eye(3)
     J[3:6, 0:3] = R_map_k

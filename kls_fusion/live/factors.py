@@ -35,6 +35,8 @@ from typing import Any
 
 import numpy as np
 
+from kls_fusion.geometry import so3
+
 _IMU_DIMS = (6, 3, 6, 3, 6, 6)
 
 
@@ -151,7 +153,7 @@ def velocity_constraint_factor(keys: tuple[int, int], R_base_imu: np.ndarray, u_
         v = values.atVector(kv)
         w = R.T @ v  # imu origin velocity, imu axes
         if H is not None:
-            wx = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+            wx = so3.hat(w)
             Hx = np.zeros((m, 6), order="F")
             Hx[:, 0:3] = A @ wx
             H[0] = Hx
