@@ -1,5 +1,5 @@
 """How honest step 3's 1-sigma are: RMS(error / sigma) over seeds, per calibration component and
-for the trajectory, on the analytic GNSS/IMU truth of test/estimation/gnss_imu_truth.py.
+for the trajectory, on the analytic GNSS/IMU truth of kls_fusion/sim/gnss_imu_truth.py.
 
     .venv/bin/python bench/bench_calibration_sigma.py [--seeds 12] [--duration 8] [--ratio 0.7] [--json FILE]
 
@@ -20,13 +20,11 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "test" / "estimation"))
 
 
 def _drawn(seed: int, duration: float, cfg):
-    from gnss_imu_truth import make_dataset
-
-    from kls_fusion.geometry.earth import earth_rate_enu, gravity_enu
+    from kls_fusion.geometry.earth import ideal_imu
+    from kls_fusion.sim.gnss_imu_truth import make_dataset
 
     rng = np.random.default_rng(1000 + seed)
     delay = float(cfg.imu.delay_s + rng.normal() * cfg.imu.delay_sigma_s)
@@ -39,11 +37,8 @@ def _drawn(seed: int, duration: float, cfg):
     # rewrite the measurements with the drawn calibration
     t = (ds.imu.t_ns - ds.t0_ns) * 1e-9 - delay
     R = ds.truth.rotation(t)
-    RT = np.swapaxes(R, 1, 2)
     p, v, a = ds.truth.position(t), ds.truth.position(t, 1), ds.truth.position(t, 2)
-    w_ie = earth_rate_enu(np.radians(ds.frame.origin_lla[0]))
-    omega = ds.truth.omega_body(t) + RT @ w_ie
-    f = np.einsum("nij,nj->ni", RT, a + 2 * np.cross(w_ie, v) - gravity_enu(p, ds.frame.origin_lla))
+    omega, f = ideal_imu(R, p, v, a, ds.truth.omega_body(t), np.asarray(ds.frame.origin_lla, dtype=float))
     b0g, b0a = ds.gyro_bias[0].copy(), ds.accel_bias[0].copy()
     ds.imu.gyro[:] += (gs - ds.gyro_scale) * omega + (bg - b0g)
     ds.imu.accel[:] += (as_ - ds.accel_scale) * f + (ba - b0a)
@@ -56,12 +51,11 @@ def _drawn(seed: int, duration: float, cfg):
 
 
 def run(seed: int, duration: float, ratio: float) -> dict[str, np.ndarray]:
-    from gnss_imu_truth import perturbed_init
-
     from kls_fusion.config import Config, replace
     from kls_fusion.estimation.spline.trajectory import ACCEL_BIAS, BIAS_ORDER, GYRO_BIAS
     from kls_fusion.estimation.steps.gnss_imu import adjust_gnss_imu
     from kls_fusion.geometry import so3
+    from kls_fusion.sim.gnss_imu_truth import perturbed_init
 
     cfg = replace(Config(), gnss={"correlated_fraction": 0.0}, imu={"delay_sigma_s": 0.005},
                   solver={"observable_max_sigma_ratio": ratio, "pose_sigma_samples": 32})

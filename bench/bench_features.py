@@ -2,7 +2,7 @@
 
     .venv/bin/python bench/bench_features.py [--points-per-line 2000] [--line-rate 150] [--repeat 3]
 
-The scene and scanner are the LiDAR tests' (test/lidar/lidar_synth.py): road, 12 cm curb,
+The scene and scanner are the LiDAR tests' (kls_fusion/sim/lidar_synth.py): road, 12 cm curb,
 sidewalk, facade, wall, a 0.6 m pillar, a tree volume and a see-through fence.  Prints points
 per second of ``extract_features`` (georeference + detection + scanner-frame features) and
 of the detection alone, and what was found.
@@ -18,14 +18,12 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "test" / "lidar"))
-
-import lidar_synth as ls  # noqa: E402
 
 from kls_fusion.config import Config  # noqa: E402
 from kls_fusion.geometry.pose_interpolation import PoseInterpolator  # noqa: E402
 from kls_fusion.lidar.features import detect_planes, extract_features  # noqa: E402
 from kls_fusion.lidar.georeference import georeference  # noqa: E402
+from kls_fusion.sim import lidar_synth as ls  # noqa: E402
 
 
 def main() -> int:

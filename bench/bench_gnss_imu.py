@@ -6,7 +6,7 @@ Each duration runs in its own subprocess (so the peak RSS is its own) and prints
 LM iterations, time per iteration (assemble / solve / evaluate), initial fit, covariance
 and total time, peak RSS, and position / attitude errors against the analytic truth; the
 last line gives how the total time grows with duration (log-log slope).  The truth
-generator is test/estimation/gnss_imu_truth.py (car at 8 m/s with turns, head at
+generator is kls_fusion/sim/gnss_imu_truth.py (car at 8 m/s with turns, head at
 +-150 deg/s reversing every 15 s, noisy IMU with scale/bias/2 ms delay, 7 Hz GNSS 1-2 cm).
 """
 from __future__ import annotations
@@ -25,14 +25,13 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def run_one(minutes: float, imu_rate: float, gnss_rate: float) -> dict:
     sys.path.insert(0, str(ROOT))
-    sys.path.insert(0, str(ROOT / "test" / "estimation"))
     import numpy as np
-    from gnss_imu_truth import make_dataset, perturbed_init
 
     from kls_fusion.config import Config, replace
     from kls_fusion.estimation.solver.sparse_solver import HAVE_CHOLMOD
     from kls_fusion.estimation.steps.gnss_imu import adjust_gnss_imu
     from kls_fusion.geometry import so3
+    from kls_fusion.sim.gnss_imu_truth import make_dataset, perturbed_init
 
     t0 = time.perf_counter()
     ds = make_dataset(minutes * 60.0, imu_rate, gnss_rate, seed=7)

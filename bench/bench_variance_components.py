@@ -1,5 +1,5 @@
 """Step 3 started from misstated sigmas, with and without variance-component estimation, on the
-analytic GNSS/IMU truth of test/estimation/gnss_imu_truth.py (8 s, 400 Hz, seed 0).
+analytic GNSS/IMU truth of kls_fusion/sim/gnss_imu_truth.py (8 s, 400 Hz, seed 0).
 
     .venv/bin/python bench/bench_variance_components.py [--knots 0] [--cases "30 1" "1 0.0333" ...]
 
@@ -18,17 +18,15 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "test" / "estimation"))
 
 CASES = ["1 1", "10 1", "0.1 1", "30 1", "0.0333 1", "1 10", "1 0.1", "1 30", "1 0.0333"]
 
 
 def run(k_imu: float, k_gnss: float, on: bool, knots: float) -> tuple[np.ndarray, np.ndarray, dict]:
-    from gnss_imu_truth import make_dataset, perturbed_init
-
     from kls_fusion.config import Config, replace
     from kls_fusion.estimation.steps.gnss_imu import adjust_gnss_imu
     from kls_fusion.geometry import so3
+    from kls_fusion.sim.gnss_imu_truth import make_dataset, perturbed_init
 
     ds = make_dataset(8.0, 400.0, 7.0, seed=0)
     ds.epochs.cov[:] *= k_gnss**2

@@ -81,3 +81,22 @@ def angular_rate(R_map_imu: np.ndarray, omega_body: np.ndarray, w_ie: np.ndarray
     """omega = omega_body + R^T w_ie in imu axes (rad/s); R (n,3,3), omega_body (n,3)."""
     out: np.ndarray = omega_body + np.einsum("nji,j->ni", R_map_imu, w_ie)
     return out
+
+
+def ideal_imu(
+    R_map_imu: np.ndarray, p_map: np.ndarray, v: np.ndarray, a: np.ndarray, omega_body: np.ndarray,
+    origin_lla: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Error-free IMU readings of a known motion: (angular rate (n, 3) rad/s, specific force (n, 3) m/s^2)
+    in imu axes.
+
+    R_map_imu (n, 3, 3), position p_map, velocity v, acceleration a (n, 3) in the map ENU frame,
+    omega_body (n, 3) the imu's rate relative to the map in imu axes; origin_lla (lat deg, lon deg,
+    h m) of the map.  Normal gravity at the point and Earth rate (MATH.md, "Strapdown model"):
+    ``omega = omega_body + R^T w_ie``, ``f = R^T (a + 2 w_ie x v - g(p))``.  The one IMU
+    measurement model of the simulators and the analytic test runs.
+    """
+    origin = np.asarray(origin_lla, dtype=float)
+    w_ie = earth_rate_enu(float(np.radians(origin[0])))
+    g = gravity_enu(p_map, origin)
+    return angular_rate(R_map_imu, omega_body, w_ie), specific_force(R_map_imu, v, a, g, w_ie)

@@ -27,7 +27,7 @@ import numpy as np
 
 from kls_fusion.config import Config, config_from_dict
 from kls_fusion.geometry import so3
-from kls_fusion.geometry.earth import earth_rate_enu, gravity_enu
+from kls_fusion.geometry.earth import ideal_imu
 from kls_fusion.geometry.local_frame import LocalFrame
 from kls_fusion.types import FrameAngles, GnssFixes, ImuSamples, PoseSamples
 
@@ -261,15 +261,12 @@ def synthesize(settings: SyntheticSettings | None = None) -> SyntheticRun:
     rng = np.random.default_rng(s.seed)
     origin = np.asarray(s.origin_lla, dtype=float)
     frame = LocalFrame(origin)
-    w_ie = earth_rate_enu(np.radians(origin[0]))
 
     # IMU at physical times k / rate (stamps = physical + delay)
     n_imu = int(np.floor(s.duration_s * s.imu_rate_hz)) + 1
     t_imu = np.arange(n_imu) / s.imu_rate_hz
     p, v, a, R, omega_body = _derivatives(s, t_imu)
-    g = gravity_enu(p, origin)
-    f_true = np.einsum("nji,nj->ni", R, a + 2.0 * np.cross(w_ie, v) - g)
-    w_true = omega_body + np.einsum("nji,j->ni", R, w_ie)
+    w_true, f_true = ideal_imu(R, p, v, a, omega_body, origin)
     dt = 1.0 / s.imu_rate_hz
     if s.noise:
         bg = rng.normal(0.0, s.gyro_turn_on_bias, 3) + np.cumsum(

@@ -4,7 +4,8 @@ R_map_imu(t) = Rz(yaw) Ry(pitch) Rx(roll) Rz(head), every angle an analytic func
 body angular velocity is exact: omega = sum_i (R_{i+1} ... R_4)^T e_i angle_i'.  Position is
 analytic with exact v and a.  IMU readings follow MATH.md's model (normal gravity at the
 point, Earth rate, Coriolis) with scale factors, biases, a delay and white noise; GNSS
-antenna fixes p + R l_g plus noise.  Not a test module (no ``test_`` prefix).
+antenna fixes p + R l_g plus noise (:func:`kls_fusion.geometry.earth.ideal_imu` for the
+error-free readings).  Used by the GNSS/IMU and joint-adjustment tests and their benches.
 """
 from __future__ import annotations
 
@@ -14,7 +15,7 @@ import numpy as np
 
 from kls_fusion.estimation.inertial.preprocess import GnssEpochs
 from kls_fusion.geometry import so3
-from kls_fusion.geometry.earth import earth_rate_enu, gravity_enu
+from kls_fusion.geometry.earth import ideal_imu
 from kls_fusion.geometry.local_frame import LocalFrame
 from kls_fusion.types import ImuSamples, PoseSamples
 
@@ -124,15 +125,12 @@ def make_dataset(
     rng = np.random.default_rng(seed)
     truth = Truth()
     frame = LocalFrame(ORIGIN)
-    w_ie = earth_rate_enu(np.radians(ORIGIN[0]))
     n = int(round(duration * imu_rate)) + 1
     stamps = np.arange(n) / imu_rate
     t = stamps - delay_s
     R = truth.rotation(t)
     p, v, a = truth.position(t), truth.position(t, 1), truth.position(t, 2)
-    RT = np.swapaxes(R, 1, 2)
-    f = np.einsum("nij,nj->ni", RT, a + 2 * np.cross(w_ie, v) - gravity_enu(p, ORIGIN))
-    omega = truth.omega_body(t) + RT @ w_ie
+    omega, f = ideal_imu(R, p, v, a, truth.omega_body(t), ORIGIN)
     gs = np.array([300.0, -200.0, 450.0]) * 1e-6
     as_ = np.array([-150.0, 250.0, 100.0]) * 1e-6
     # biases: turn-on value + random walk with the densities of the default config

@@ -17,7 +17,7 @@ import numpy as np
 from kls_fusion.config import Config, replace
 from kls_fusion.estimation.inertial.preprocess import QUALITY_FIXED, GnssEpochs
 from kls_fusion.geometry import so3
-from kls_fusion.geometry.earth import angular_rate, earth_rate_enu, gravity_enu, specific_force
+from kls_fusion.geometry.earth import ideal_imu
 from kls_fusion.geometry.local_frame import LocalFrame
 from kls_fusion.types import FrameAngles, ImuSamples
 
@@ -89,7 +89,7 @@ def _path(u: np.ndarray, V: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return np.stack([x, y, z], 1), np.stack([xu, yu, zu], 1), np.stack([xuu, yuu, zuu], 1)
 
 
-def _head(t: np.ndarray, s: SynthSettings) -> tuple[np.ndarray, np.ndarray]:
+def head_profile(t: np.ndarray, s: SynthSettings) -> tuple[np.ndarray, np.ndarray]:
     """Head angle alpha(t) (rad, alpha(0) = head0) and rate (rad/s): smoothed square-wave rate +-150 deg/s."""
     if not s.rotate:
         return np.full_like(t, s.head0), np.zeros_like(t)
@@ -134,7 +134,7 @@ def truth(t: np.ndarray, s: SynthSettings) -> dict[str, np.ndarray]:
         axis=1,
     )
     R_base = so3.euler_zyx_to_matrix(ph, th, psi)
-    alpha, alpha_dot = _head(t, s)
+    alpha, alpha_dot = head_profile(t, s)
     Rh = so3.euler_zyx_to_matrix(np.zeros_like(alpha), np.zeros_like(alpha), alpha)
     R = R_base @ Rh
     w_imu = np.einsum("nji,nj->ni", Rh, w_base) + np.stack([0 * alpha, 0 * alpha, alpha_dot], 1)
@@ -167,10 +167,7 @@ def make_dataset(s: SynthSettings, **cfg_sections: dict) -> Synth:
     k = np.arange(n)
     t = k / s.rate
     tr = truth(t, s)
-    w_ie = earth_rate_enu(np.radians(ORIGIN[0]))
-    g = gravity_enu(tr["p"], np.array(ORIGIN))
-    gyro_true = angular_rate(tr["R"], tr["omega_body"], w_ie)
-    accel_true = specific_force(tr["R"], tr["v"], tr["a"], g, w_ie)
+    gyro_true, accel_true = ideal_imu(tr["R"], tr["p"], tr["v"], tr["a"], tr["omega_body"], np.array(ORIGIN))
     bg0 = rng.normal(0, 1e-3, 3) if s.gyro_bias is None else np.array(s.gyro_bias)
     ba0 = rng.normal(0, 2e-2, 3) if s.accel_bias is None else np.array(s.accel_bias)
     sg = rng.normal(0, s.scale_ppm * 1e-6, 3)
@@ -211,7 +208,7 @@ def make_dataset(s: SynthSettings, **cfg_sections: dict) -> Synth:
         keep=np.ones(m, dtype=bool),
     )
     tf = np.arange(0.0, s.duration, 1.0 / s.frame_rate)
-    alpha, _ = _head(tf, s)
+    alpha, _ = head_profile(tf, s)
     frame_angles = FrameAngles(
         t_ns=T0_NS + np.round(tf * 1e9).astype(np.int64), angle=np.angle(np.exp(1j * alpha))
     )

@@ -243,8 +243,5 @@ class TruthTrajectory:
         angular rate (n, 3) rad/s) in imu axes, REP-145, with normal gravity at the point
         and Earth rotation (MATH.md)."""
         k = self.kinematics(t)
-        w_ie = earth.earth_rate_enu(np.radians(self.origin_lla[0]))
-        g = earth.gravity_enu(k.p, self.origin_lla)
-        f = earth.specific_force(k.R, k.v, k.a, g, w_ie)
-        w = earth.angular_rate(k.R, k.omega, w_ie)
+        w, f = earth.ideal_imu(k.R, k.p, k.v, k.a, k.omega, np.asarray(self.origin_lla, dtype=float))
         return f, w

@@ -7,12 +7,12 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from test_kalman_synth import SynthSettings, attitude_errors, make_dataset
 
 from kls_fusion.estimation.inertial import alignment as al
 from kls_fusion.estimation.inertial.kalman import KalmanWarning, kalman_initialise
 from kls_fusion.geometry import so3
 from kls_fusion.geometry.earth import gravity_enu
+from kls_fusion.sim.kalman_synth import SynthSettings, attitude_errors, make_dataset
 
 angles = st.floats(min_value=-0.5, max_value=0.5)
 

@@ -3,7 +3,7 @@ correlated covariance split, and that it stays at zero without anything to separ
 from __future__ import annotations
 
 import numpy as np
-from test_imu_gnss_residual_jacobians import _check_block, _params, _times  # noqa: E402  (same folder)
+from support.jacobian_checks import check_block, knot_clear_times, random_problem
 
 from kls_fusion.estimation.residuals.gnss_bias import GNSS_BIAS, GaussMarkovPrior, GnssBiasModel, gnss_bias_model
 from kls_fusion.estimation.residuals.gnss_residuals import GnssResidual, whitening
@@ -19,14 +19,14 @@ def _bias_params(model_b: GnssBiasModel, params: dict, seed: int) -> dict:
 
 
 def test_gnss_residual_with_bias_jacobians_and_value() -> None:
-    model, params = _params(2)
-    t = _times(model, 9, 5)
+    model, params = random_problem(2)
+    t = knot_clear_times(model, 9, 5)
     bm = GnssBiasModel.covering(float(t.min()), float(t.max()), 0.05, np.array([0.01, 0.01, 0.02]), 120.0)
     params = _bias_params(bm, params, 1)
     cov = np.array([np.diag([1e-4, 2e-4, 5e-4]) for _ in t])
     enu = model.position(params).evaluate(t)
     blk = GnssResidual(model, t, enu, whitening(cov), None, bias=bm)
-    _check_block(blk, params)
+    check_block(blk, params)
     # the residual is the antenna model plus the linearly interpolated bias
     plain = GnssResidual(model, t, enu, whitening(cov), None).linearize(params, False).raw
     with_b = blk.linearize(params, False).raw
@@ -42,7 +42,7 @@ def test_gauss_markov_prior_jacobian_and_whitening_of_a_simulated_process() -> N
     prior = GaussMarkovPrior(bm)
     params = {GNSS_BIAS: ParameterBlock(GNSS_BIAS, np.zeros((bm.m, 3)))}
     small = GnssBiasModel(0.0, 5.0, 6, sigma, 120.0)
-    _check_block(GaussMarkovPrior(small), _bias_params(small, {}, 2))
+    check_block(GaussMarkovPrior(small), _bias_params(small, {}, 2))
     # a process drawn with the model's own statistics whitens to unit variance
     rng = np.random.default_rng(3)
     b = np.zeros((bm.m, 3))
@@ -72,11 +72,10 @@ def test_bias_sigma_from_the_fixed_epochs() -> None:
 def test_problem_splits_only_the_fixed_epochs_and_adds_the_process() -> None:
     import dataclasses
 
-    from gnss_imu_truth import make_dataset, perturbed_init
-
     from kls_fusion.config import Config, replace
     from kls_fusion.estimation.inertial.preprocess import QUALITY_FIXED, QUALITY_FLOAT
     from kls_fusion.estimation.steps.gnss_imu import build_gnss_imu_problem
+    from kls_fusion.sim.gnss_imu_truth import make_dataset, perturbed_init
 
     ds = make_dataset(4.0, 200.0, 7.0, seed=1)
     quality = np.full(len(ds.epochs), QUALITY_FIXED, dtype=np.asarray(ds.epochs.quality).dtype)

@@ -5,19 +5,15 @@ the initial trajectory is the truth with 5 cm / 0.3 deg smooth errors."""
 from __future__ import annotations
 
 import json
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
-
-sys.path.insert(0, str(Path(__file__).parent))
-from gnss_imu_truth import make_dataset, perturbed_init  # noqa: E402
 
 from kls_fusion.config import Config, replace  # noqa: E402
 from kls_fusion.errors import DataError  # noqa: E402
 from kls_fusion.estimation.steps.gnss_imu import adjust_gnss_imu  # noqa: E402
 from kls_fusion.geometry import so3  # noqa: E402
+from kls_fusion.sim.gnss_imu_truth import make_dataset, perturbed_init  # noqa: E402
 
 
 def _cfg(ds, sigma_knots: int = 24):

@@ -16,13 +16,13 @@ import warnings
 
 import numpy as np
 import pytest
-from gnss_imu_truth import Dataset, make_dataset, perturbed_init
 
 from kls_fusion.config import Config, replace
 from kls_fusion.estimation.steps.gnss_imu import GnssImuResult, adjust_gnss_imu
 from kls_fusion.estimation.steps.joint import JointResult, JointWarning, adjust_joint
 from kls_fusion.geometry import so3
 from kls_fusion.lidar.features import PlaneFeatures, footprint_sigma
+from kls_fusion.sim.gnss_imu_truth import Dataset, make_dataset, perturbed_init
 
 RPY_TRUE_DEG = np.array([0.3, -0.2, 0.8])
 L_TRUE = np.array([0.05, -0.03, 0.15])

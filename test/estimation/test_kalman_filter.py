@@ -8,12 +8,12 @@ import warnings
 
 import numpy as np
 import pytest
-from test_kalman_synth import SynthSettings, attitude_errors, make_dataset
 
 from kls_fusion.errors import DataError
 from kls_fusion.estimation.inertial.kalman import KalmanWarning, kalman_initialise
 from kls_fusion.estimation.inertial.preprocess import GnssEpochs
 from kls_fusion.geometry import so3
+from kls_fusion.sim.kalman_synth import SynthSettings, attitude_errors, make_dataset
 from kls_fusion.types import ImuSamples
 
 
@@ -96,10 +96,10 @@ def test_output_times_and_alignment_report(main_run):
 
 
 def _head0(d, j):
-    from test_kalman_synth import _head
+    from kls_fusion.sim.kalman_synth import head_profile
 
     s = SynthSettings(duration=60.0, seed=11, yaw0=1.0, head0=2.0, delay=0.005)
-    return float(_head(np.array([d.t[j]]), s)[0][0])
+    return float(head_profile(np.array([d.t[j]]), s)[0][0])
 
 
 def test_gnss_outage_is_bridged():

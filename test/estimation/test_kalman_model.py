@@ -9,12 +9,12 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from test_kalman_synth import ORIGIN, SynthSettings, make_dataset
 
 from kls_fusion.estimation.inertial import kalman as kf
 from kls_fusion.estimation.inertial.strapdown import correct_imu, propagate
 from kls_fusion.estimation.residuals.numdiff import numerical_jacobian
 from kls_fusion.geometry import so3
+from kls_fusion.sim.kalman_synth import ORIGIN, SynthSettings, make_dataset
 
 FIELDS = ("p", "v", "R", "bg", "ba", "sg", "sa", "lg")
 

@@ -14,11 +14,11 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as hst
-from test_kalman_synth import SynthSettings, make_dataset
 
 from kls_fusion.config import replace
 from kls_fusion.estimation.inertial.kalman import KalmanWarning, kalman_initialise, robust_weight
 from kls_fusion.estimation.inertial.preprocess import GnssEpochs
+from kls_fusion.sim.kalman_synth import SynthSettings, make_dataset
 from kls_fusion.types import ImuSamples
 
 GNSS_SIGMA = 0.07

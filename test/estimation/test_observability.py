@@ -5,14 +5,8 @@ GNSS lever arm rotates with it (observed to ~1 cm) while the antenna height does
 posterior sigma ~0.98 of the 5 cm prior)."""
 from __future__ import annotations
 
-import sys
-from pathlib import Path
-
 import numpy as np
 import pytest
-
-sys.path.insert(0, str(Path(__file__).parent))
-from gnss_imu_truth import make_dataset, perturbed_init  # noqa: E402
 
 from kls_fusion.config import Config, replace  # noqa: E402
 from kls_fusion.estimation.precision import step_checks  # noqa: E402
@@ -20,6 +14,7 @@ from kls_fusion.estimation.precision.observability import CalibrationPrior, Held
 from kls_fusion.estimation.solver import covariance as cov_mod  # noqa: E402
 from kls_fusion.estimation.steps.gnss_imu import adjust_gnss_imu  # noqa: E402
 from kls_fusion.evaluation.quality import Check  # noqa: E402
+from kls_fusion.sim.gnss_imu_truth import make_dataset, perturbed_init  # noqa: E402
 
 
 def _cfg(l_prior, ratio=0.7, **solver):

@@ -3,21 +3,16 @@ spread of a solved GNSS/IMU problem matches the exact marginal covariance of its
 (numerical pose Jacobian times the dense inverse of the information matrix)."""
 from __future__ import annotations
 
-import sys
-from pathlib import Path
-
 import numpy as np
 import pytest
 import scipy.sparse as sp
-
-sys.path.insert(0, str(Path(__file__).parent))
-from gnss_imu_truth import make_dataset, perturbed_init  # noqa: E402
 
 from kls_fusion.config import Config, replace  # noqa: E402
 from kls_fusion.errors import EstimationError  # noqa: E402
 from kls_fusion.estimation.solver import covariance as cov_mod  # noqa: E402
 from kls_fusion.estimation.steps.gnss_imu import build_gnss_imu_problem, solve_gnss_imu, trajectory_poses  # noqa: E402
 from kls_fusion.geometry import so3  # noqa: E402
+from kls_fusion.sim.gnss_imu_truth import make_dataset, perturbed_init  # noqa: E402
 
 
 def trajectory_state(model, params, t_ns):  # type: ignore[no-untyped-def]

@@ -5,11 +5,11 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from test_kalman_synth import ORIGIN, SynthSettings, attitude_errors, make_dataset
 
 from kls_fusion.estimation.inertial import strapdown as sd
 from kls_fusion.geometry import so3
 from kls_fusion.geometry.earth import earth_rate_enu, gravity_enu
+from kls_fusion.sim.kalman_synth import ORIGIN, SynthSettings, attitude_errors, make_dataset
 
 
 def _free_inertial(d):

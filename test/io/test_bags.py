@@ -5,7 +5,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from kls_io_helpers import T0, TYPES, sensor_truth, write_ros1, write_truth
+from support.kls_io_helpers import T0, TYPES, sensor_truth, write_ros1, write_truth
 
 from kls_fusion.errors import BagError
 from kls_fusion.io.bags import BagReader, BagWriter, write_bag

@@ -121,7 +121,7 @@ def _cli(*args: str) -> tuple[int, str]:
 
 
 def test_process_refuses_a_bag_whose_imu_clock_goes_back(small_dataset: Path, tmp_path: Path) -> None:
-    from kls_io_helpers import rewrite_bag, set_stamp, stamp_of
+    from support.kls_io_helpers import rewrite_bag, set_stamp, stamp_of
 
     def back(topic: str, k: int, log: int, raw: bytes) -> bytes:
         return set_stamp(raw, stamp_of(raw) - 2_000_000_000) if topic == "/imu/data" and k >= 800 else raw
@@ -134,7 +134,7 @@ def test_process_refuses_a_bag_whose_imu_clock_goes_back(small_dataset: Path, tm
 
 
 def test_process_refuses_empty_points_and_gnss_topics_naming_them(small_dataset: Path, tmp_path: Path) -> None:
-    from kls_io_helpers import rewrite_bag
+    from support.kls_io_helpers import rewrite_bag
 
     for topic in ("/scanner/points", "/gnss/fix"):
         bag = rewrite_bag(small_dataset / "bag", tmp_path / topic.strip("/").replace("/", "_"), empty_topics=(topic,))
@@ -158,7 +158,7 @@ def test_process_refuses_a_config_with_min_range_above_max_range(small_dataset: 
 
 def test_the_streaming_imu_rule_gives_what_process_uses(tmp_path: Path) -> None:
     """clean_imu_chunk over pieces (the live replay) == load_sensor_data + prepare_imu (process)."""
-    from kls_io_helpers import sensor_truth
+    from support.kls_io_helpers import sensor_truth
 
     from kls_fusion.estimation.inertial.preprocess import prepare_imu
     from kls_fusion.io.bags import BagReader

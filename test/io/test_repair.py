@@ -20,7 +20,7 @@ from pathlib import Path
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from kls_io_helpers import TYPES, sensor_truth
+from support.kls_io_helpers import TYPES, sensor_truth
 
 from kls_fusion.cli import main
 from kls_fusion.config import Config, replace

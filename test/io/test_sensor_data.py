@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from kls_io_helpers import T0, TYPES, sensor_truth, write_ros1, write_truth
+from support.kls_io_helpers import T0, TYPES, sensor_truth, write_ros1, write_truth
 
 import kls_fusion.io.sensor_data as sensor_data
 from kls_fusion.config import Config, replace

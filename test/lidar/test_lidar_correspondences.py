@@ -1,7 +1,6 @@
 """Correspondences: features of one plane from two passes grouped, distinct planes kept apart."""
 from __future__ import annotations
 
-import lidar_synth as ls
 import numpy as np
 import pytest
 
@@ -16,6 +15,7 @@ from kls_fusion.lidar.correspondences import (
     in_plane_axes,
     reject_outliers,
 )
+from kls_fusion.sim import lidar_synth as ls
 from kls_fusion.types import PoseSamples
 
 SHARED = ("facade", "wall", "road", "sidewalk", "curb")  # seen from both passes

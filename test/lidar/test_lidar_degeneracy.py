@@ -1,11 +1,11 @@
 """Degeneracy helper: a corridor leaves the direction of travel unconstrained."""
 from __future__ import annotations
 
-import lidar_synth as ls
 import numpy as np
 
 from kls_fusion.lidar.degeneracy import position_information, weak_directions
 from kls_fusion.lidar.georeference import georeference_vectors
+from kls_fusion.sim import lidar_synth as ls
 
 
 def test_corridor_is_weak_along_its_axis_and_a_box_is_not() -> None:

@@ -1,12 +1,12 @@
 """Plane features: true normals within their sigma, curb and chimney found, tree and fence rejected."""
 from __future__ import annotations
 
-import lidar_synth as ls
 import numpy as np
 
 from kls_fusion.config import Config, replace
 from kls_fusion.lidar.features import PlaneFeatures, detect_planes, footprint_sigma
 from kls_fusion.lidar.georeference import georeference_vectors
+from kls_fusion.sim import lidar_synth as ls
 
 BIG = ("road", "sidewalk", "facade", "wall")
 

@@ -4,7 +4,6 @@ from __future__ import annotations
 import subprocess
 import sys
 
-import lidar_synth as ls
 import numpy as np
 import pytest
 
@@ -13,6 +12,7 @@ from kls_fusion.errors import DataError
 from kls_fusion.geometry import so3
 from kls_fusion.geometry.pose_interpolation import CHUNK, PoseInterpolator
 from kls_fusion.lidar.georeference import ScannerMount, georeference, georeference_vectors, to_scanner, vectors_to_scanner
+from kls_fusion.sim import lidar_synth as ls
 from kls_fusion.types import PoseSamples
 
 

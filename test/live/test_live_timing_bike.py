@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from scipy.signal import butter, sosfiltfilt
-from test_live_timing import stream_arrays
+from support.live_streams import stream_arrays
 
 from kls_fusion.live.imu_timing import ReversalCalibrator, fit_reversal
 from kls_fusion.sim.analytic_run import SyntheticSettings, head_angle

@@ -6,8 +6,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
-from rclpy_standin import FakeRclpyTypes
 from rosbags.typesys import Stores, get_typestore
+from support.rclpy_standin import FakeRclpyTypes
 
 from kls_fusion.errors import MessageError
 from kls_fusion.types import FrameAngles, GnssFixes, ImuSamples, PoseSamples

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from rclpy_standin import FakeRclpyTypes
+from support.rclpy_standin import FakeRclpyTypes
 
 from kls_fusion.errors import MessageError
 from kls_fusion.types import Scan
