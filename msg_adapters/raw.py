@@ -25,7 +25,6 @@ from kls_fusion.types import FrameAngles, ImuSamples, MessageError
 from msg_adapters.common import SkippedMessage, where
 from msg_adapters.imu import check_imu
 
-RAW_FORMATS = ("cdr", "ros1")
 _MAX_GROUPS = 16  # distinct layouts handled group-wise; beyond that, message by message
 Buffer = bytes | bytearray | memoryview
 

@@ -453,10 +453,6 @@ def _distances_to(planes: VoxelPlanes, source: PointSource, max_distance: float,
     return dist, n, n_nan
 
 
-def _bbox_overlap(a: np.ndarray, b: np.ndarray, margin: float) -> bool:
-    return bool(np.all(a[0] - margin <= b[1]) and np.all(b[0] - margin <= a[1]))
-
-
 def evaluate_accuracy(cloud: PointSource, reference: PointSource | VoxelPlanes, *, voxel: float = DEFAULT_VOXEL,
                       min_points: int = DEFAULT_MIN_POINTS, max_distance: float = DEFAULT_MAX_DISTANCE,
                       viewpoints: np.ndarray | None = None, chunk: int = EVAL_CHUNK) -> CloudEvaluation:  # fmt: skip

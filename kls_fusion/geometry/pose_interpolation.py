@@ -149,11 +149,6 @@ class PoseInterpolator:
             s = np.where(valid, s, 0.0)
         return k, s, valid
 
-    def relative_seconds(self, t_ns: np.ndarray) -> np.ndarray:
-        """float64 seconds of int64 ns times relative to the grid's first sample (the epoch)."""
-        s: np.ndarray = (np.asarray(t_ns, dtype=np.int64) - self.t0_ns).astype(float) * 1e-9
-        return s
-
     # ------------------------------------------------------------------ poses
 
     def pose_at(self, t_ns: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

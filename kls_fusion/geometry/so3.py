@@ -8,8 +8,6 @@ from __future__ import annotations
 
 import numpy as np
 
-_SMALL = 1e-8
-
 
 def hat(v: np.ndarray) -> np.ndarray:
     """Skew-symmetric matrices (..., 3, 3) of vectors (..., 3): hat(a) @ b = a x b."""

@@ -229,11 +229,6 @@ def write_text_atomic(path: str | Path, text: str) -> None:
         tmp.write_text(text)
 
 
-def write_bytes_atomic(path: str | Path, data: bytes) -> None:
-    with atomic_output(path) as tmp:
-        tmp.write_bytes(data)
-
-
 def present(folder: Path, names: Iterable[str]) -> list[str]:
     """Those of ``names`` (and their partial files) that exist in ``folder``."""
     out = []

@@ -18,7 +18,6 @@ import numpy as np
 from kls_fusion.errors import ConfigError
 from kls_fusion.geometry import so3
 from kls_fusion.geometry.pose_interpolation import PoseInterpolator
-from kls_fusion.types import Scan
 
 if TYPE_CHECKING:
     from kls_fusion.config import Config, ExtrinsicsConfig
@@ -91,11 +90,6 @@ def georeference(
 def to_scanner(t_ns: np.ndarray, xyz_map: np.ndarray, trajectory: PoseInterpolator, mount: ScannerMount) -> np.ndarray:
     """The inverse of :func:`georeference`: map-frame points at times t -> scanner frame (n, 3)."""
     return trajectory.map_to_imu(t_ns, xyz_map, mount)
-
-
-def georeference_scan(scan: Scan, trajectory: PoseInterpolator, mount: ScannerMount) -> np.ndarray:
-    """(n, 3) map-frame coordinates of a Scan's points."""
-    return georeference(scan.t_ns, scan.xyz, trajectory, mount)
 
 
 def georeference_vectors(

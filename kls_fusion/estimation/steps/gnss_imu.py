@@ -87,37 +87,6 @@ GLOBALS = (GYRO_SCALE, ACCEL_SCALE, IMU_DELAY, L_GNSS)
 # ----------------------------------------------------------------- initial fit residuals
 
 
-class _PositionSamples:
-    """r = (p(t_k) - p_k)/sigma_p (and (v(t_k) - v_k)/sigma_v when velocities are given)."""
-
-    loss: RobustLoss | None = None
-
-    def __init__(self, model: TrajectoryModel, t_s: np.ndarray, p: np.ndarray, v: np.ndarray | None,
-                 sigma_p: float, sigma_v: float) -> None:
-        self.model, self.t_s, self.p, self.v = model, t_s, p, v
-        self.sp, self.sv = sigma_p, sigma_v
-        self.dim = 3 if v is None else 6
-        self.name = "init_position"
-
-    def linearize(self, params: Mapping[str, ParameterBlock], jacobians: bool) -> Linearization:
-        spl = self.model.position(params)
-        start, ws, vals = spl.evaluate_all(self.t_s, 1)
-        parts = [(vals[0] - self.p) / self.sp]
-        if self.v is not None:
-            parts.append((vals[1] - self.v) / self.sv)
-        r = np.concatenate(parts, axis=1)
-        blocks = []
-        if jacobians:
-            cols = spline_columns(start, POSITION_ORDER)
-            eye = np.eye(3)
-            vp = np.concatenate([ws[0][:, l, None, None] * eye for l in range(POSITION_ORDER)], axis=2) / self.sp
-            blocks.append(JacobianBlock(POSITION, cols, vp))
-            if self.v is not None:
-                vv = np.concatenate([ws[1][:, l, None, None] * eye for l in range(POSITION_ORDER)], axis=2) / self.sv
-                blocks.append(JacobianBlock(POSITION, cols, vv, row_offset=3))
-        return Linearization(r, blocks)
-
-
 class _RotationSamples:
     """r = Log(R_k^T R(t_k)) / sigma (rad)."""
 
