@@ -141,8 +141,9 @@ def run_engine(
 def pose_errors(poses: PoseSamples, truth: PoseSamples) -> tuple[np.ndarray, np.ndarray]:
     """(position error norm (n,) m, heading error (n,) rad) of poses against truth at the
     same times (truth interpolated by :func:`kls_fusion.evaluation.trajectory_errors.interpolate_poses`).
-    Heading error = the rotation about map up of R_est R_true^T.  Poses outside the truth's time
-    span (or in a truth gap over 1 s) have no truth: NaN in both (never extrapolated)."""
+    Heading error = the rotation about map up of R_est R_true^T.  Truth gaps of any length are
+    interpolated across; poses outside the truth's time span have no truth: NaN in both (never
+    extrapolated)."""
     from kls_fusion.evaluation.trajectory_errors import interpolate_poses
     from kls_fusion.geometry import so3
 
@@ -150,7 +151,7 @@ def pose_errors(poses: PoseSamples, truth: PoseSamples) -> tuple[np.ndarray, np.
     heading = np.full(len(poses), np.nan)
     if len(poses) == 0:
         return err, heading
-    p_true, q_true, ok = interpolate_poses(truth, poses.t_ns)
+    p_true, q_true, ok = interpolate_poses(truth, poses.t_ns, max_gap_s=np.inf)
     R_rel = so3.quat_to_matrix(poses.q[ok]) @ np.swapaxes(so3.quat_to_matrix(q_true), -1, -2)
     heading[ok] = np.arctan2(R_rel[:, 1, 0] - R_rel[:, 0, 1], R_rel[:, 0, 0] + R_rel[:, 1, 1])
     err[ok] = np.linalg.norm(poses.p[ok] - p_true, axis=1)
