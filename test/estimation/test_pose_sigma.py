@@ -83,6 +83,7 @@ def solved():
     return setup, res
 
 
+@pytest.mark.slow  # fast loop: the two-level sampling tests above against the dense inverse
 def test_sampled_pose_sigma_matches_the_exact_marginal(solved) -> None:
     setup, res = solved
     prob, model = setup.problem, setup.model

@@ -151,7 +151,7 @@ def test_reference_cloud_plus_truth_mesh(data: Path, capsys: pytest.CaptureFixtu
     assert "already a mesh" in capsys.readouterr().err
 
 
-@pytest.mark.parametrize("reference", ["ref.laz", "scene.ply"])
+@pytest.mark.parametrize("reference", ["ref.laz", pytest.param("scene.ply", marks=pytest.mark.slow)])
 def test_a_prepared_reference_evaluates_a_second_cloud_like_a_fresh_read(data: Path, tmp_path: Path,
                                                                          reference: str) -> None:  # fmt: skip
     from kls_fusion.errors import ConfigError, DataError

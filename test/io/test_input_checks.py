@@ -120,6 +120,7 @@ def _cli(*args: str) -> tuple[int, str]:
     return res.returncode, " ".join(res.stderr.split())
 
 
+@pytest.mark.slow  # simulate -> process through the CLI; fast loop: the library-level checks above
 def test_process_refuses_a_bag_whose_imu_clock_goes_back(small_dataset: Path, tmp_path: Path) -> None:
     from support.kls_io_helpers import rewrite_bag, set_stamp, stamp_of
 
@@ -133,6 +134,7 @@ def test_process_refuses_a_bag_whose_imu_clock_goes_back(small_dataset: Path, tm
     assert "Traceback" not in err and "duplicate" not in err and "positive definite" not in err
 
 
+@pytest.mark.slow  # simulate -> process through the CLI; fast loop: the library-level checks above
 def test_process_refuses_empty_points_and_gnss_topics_naming_them(small_dataset: Path, tmp_path: Path) -> None:
     from support.kls_io_helpers import rewrite_bag
 
@@ -144,6 +146,7 @@ def test_process_refuses_empty_points_and_gnss_topics_naming_them(small_dataset:
         assert "/imu/data (sensor_msgs/msg/Imu, 1600)" in err
 
 
+@pytest.mark.slow  # simulate -> process through the CLI; fast loop: the library-level checks above
 def test_process_refuses_a_config_with_min_range_above_max_range(small_dataset: Path, tmp_path: Path) -> None:
     import yaml
 

@@ -321,6 +321,7 @@ def _outcome(path: Path, msgs: list[tuple[str, int, bytes]]) -> None:
     assert sum(extra.values()) <= 1
 
 
+@pytest.mark.slow  # fast loop: test_truncated_and_flipped_unfinished_splits
 @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(cut=st.floats(0.0, 1.0))
 def test_truncated_files(source, cut: float) -> None:  # type: ignore[no-untyped-def]
@@ -340,6 +341,7 @@ def test_truncated_files(source, cut: float) -> None:  # type: ignore[no-untyped
             assert path.read_bytes() == data[:n]  # untouched when nothing was recovered
 
 
+@pytest.mark.slow  # fast loop: test_truncated_and_flipped_unfinished_splits
 @settings(max_examples=80, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(pos=st.floats(0.0, 1.0), bit=st.integers(0, 7))
 def test_byte_flips(source, pos: float, bit: int) -> None:  # type: ignore[no-untyped-def]

@@ -366,6 +366,7 @@ def _corrupt_bytes(raw: bytes, kind: str, at: float, value: int) -> bytes:
     return raw[:k] + bytes([value] * 4) + raw[k:]  # insert
 
 
+@pytest.mark.slow  # fast loop: the message-level fuzzing of test_fuzz_messages
 @settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(st.lists(st.tuples(st.sampled_from(sorted(TYPES)), st.integers(0, 399),
                           st.sampled_from(["truncate", "flip", "insert"]), st.floats(0, 1), st.integers(0, 255)),

@@ -28,7 +28,7 @@ def _rel(run: SyntheticRun, t_ns: np.ndarray) -> np.ndarray:
     return (t_ns - run.settings.start_ns) / NS
 
 
-@pytest.mark.parametrize("yaw_deg", [-150.0, 75.0])
+@pytest.mark.parametrize("yaw_deg", [pytest.param(-150.0, marks=pytest.mark.slow), 75.0])
 def test_tracks_truth_from_any_heading(yaw_deg: float) -> None:
     run = _run(duration_s=50.0 if yaw_deg < 0 else 32.0, seed=3, initial_yaw_deg=yaw_deg)
     eng = LiveEngine(run.config, auto_update=False)
@@ -98,6 +98,7 @@ def test_late_messages_are_dropped_and_counted() -> None:
     assert np.sqrt(np.mean(err**2)) < 0.05
 
 
+@pytest.mark.slow  # fast loop: test_imu_without_gnss_keeps_memory_bounded
 def test_memory_stays_bounded_over_many_keyframes() -> None:
     """GTSAM issues #1452 #1638 #1935 #1976: fixed-lag smoothers grow on long runs.  Here:
     1050 keyframes (100 Hz IMU, 2 s lag to keep the test short), a forced restart every 300."""
@@ -157,6 +158,7 @@ def _nhc_config(run: SyntheticRun, enabled: bool) -> Config:
     return replace(run.config, extrinsics={"l_base_imu": l_base_imu}, live={"nhc_enabled": enabled})
 
 
+@pytest.mark.slow  # fast loop: test_live_factors checks the velocity-constraint factor
 def test_vehicle_motion_constraints_reduce_outage_drift() -> None:
     run = _car_in_curves_with_outage()
     end_err, sigma_end, engines = {}, {}, {}

@@ -194,7 +194,7 @@ def _integrate_run(run, t0: float, t1: float, correct: bool):
     return t_phys[::2][: len(p)] - t_phys[0], dp, dr
 
 
-@pytest.mark.parametrize("platform", ["car", "foot"])
+@pytest.mark.parametrize("platform", ["car", pytest.param("foot", marks=pytest.mark.slow)])
 def test_error_free_imu_integrates_to_the_truth(platform):
     """Strapdown integration of the noise-free IMU (stamps minus the true delay) tracks the truth
     to 0.1 mm over 10 s of motion with the head turning and reversing."""
@@ -206,6 +206,7 @@ def test_error_free_imu_integrates_to_the_truth(platform):
     assert dr.max() < 1e-7, f"max attitude error {dr.max():.2e} rad"
 
 
+@pytest.mark.slow  # fast loop: the error-free integration and the white-noise residual test
 def test_noisy_imu_integrates_within_its_noise():
     """With the true scale/bias removed, the noisy IMU drifts as its white noise predicts; the
     uncorrected IMU drifts far more (the errors are really in the data)."""
