@@ -28,7 +28,6 @@ the end, replay.json last.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from array import array
@@ -123,6 +122,7 @@ def replay_bag(bag: str | Path, cfg: Config, out_dir: str | Path, *, chunk: int 
     from kls_fusion.config import dump_config
     from kls_fusion.errors import DataError, MessageError, QualityError
     from kls_fusion.evaluation.quality import FAIL, verdict
+    from kls_fusion.io import json_safe
     from kls_fusion.io.bags import BagReader
     from kls_fusion.io.input_checks import check_bad_fraction, describe_dropped, describe_skipped, usable_imu
     from kls_fusion.io.output_folder import (
@@ -285,7 +285,7 @@ def replay_bag(bag: str | Path, cfg: Config, out_dir: str | Path, *, chunk: int 
         checks = replay_checks(engine, tum.n)
         report["checks"] = [c.to_dict() for c in checks]
         report["quality"] = verdict(checks)
-        write_text_atomic(out / "replay.json", json.dumps(report, indent=2, default=str))
+        write_text_atomic(out / "replay.json", json_safe.dumps(report, indent=2, default=str))
     for topic in names:  # the same refusal as process, after everything is written
         check_bad_fraction(topic, len(skipped[topic]) + (len(unusable_imu_t_ns) if topic == tp.imu else 0),
                            seen[topic], cfg)
