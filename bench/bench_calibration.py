@@ -6,13 +6,12 @@ For true IMU delays of 0, 1, 3, 5 and 10 ms (static base, Earth rate, 400 Hz gyr
 1e-4 rad/s/sqrt(Hz), 100 Hz encoder with 1e-5 rad noise, +-150 deg/s reversing every 15 s
 with 0.4 s cosine ramps, S_z = 500 ppm, b = (1, -2, 3) mrad/s, axis tilt (2, -1) mrad) and the
 same on a moving base (smooth yaw/roll/pitch rates up to 0.3 rad/s), prints the estimation
-errors, the reported 1-sigma and the run time.  The generator is the one of
-test/estimation/test_rotation_calibration.py (loaded by path: one generator for both).
+errors, the reported 1-sigma and the run time.  The generator is the one
+of the tests (kls_fusion/sim/rotation_synth.py).
 """
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import math
 import sys
 import time
@@ -22,15 +21,6 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 
-def _generator():  # type: ignore[no-untyped-def]
-    path = ROOT / "test" / "estimation" / "test_rotation_calibration.py"
-    spec = importlib.util.spec_from_file_location("_rotation_generator", path)
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module.make_recording
-
-
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", type=int, default=3)
@@ -38,8 +28,8 @@ def main() -> int:
     args = parser.parse_args()
 
     from kls_fusion.estimation.calibration.rotation_calibration import calibrate_rotation
+    from kls_fusion.sim.rotation_synth import make_recording
 
-    make_recording = _generator()
     deg = 180.0 / math.pi
     print(f"{'base':7s} {'delay':>6s} {'seed':>4s} | {'d_delay us':>10s} {'sig':>6s} | {'d_S ppm':>8s} {'sig':>6s} | "
           f"{'d_bz mdeg/s':>11s} {'sig':>6s} | {'d_bxy mdeg/s':>13s} | {'d_tilt urad':>12s} | {'s':>5s}")
