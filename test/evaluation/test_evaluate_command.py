@@ -6,6 +6,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from support.meshes import box_mesh
 
 from kls_fusion.cli import main
 from kls_fusion.evaluation.mesh_distance import sample_mesh_surface
@@ -18,20 +19,11 @@ ORIGIN = (48.1, 11.5, 520.0)
 E0 = np.array([0.0, 0.0, 0.0])
 
 
-def _box(lo: list[float], hi: list[float]) -> tuple[np.ndarray, np.ndarray]:
-    (x0, y0, z0), (x1, y1, z1) = lo, hi
-    P = np.array([[x0, y0, z0], [x1, y0, z0], [x1, y1, z0], [x0, y1, z0],
-                  [x0, y0, z1], [x1, y0, z1], [x1, y1, z1], [x0, y1, z1]], dtype=float)  # fmt: skip
-    T = np.array([[0, 2, 1], [0, 3, 2], [4, 5, 6], [4, 6, 7], [0, 1, 5], [0, 5, 4],
-                  [1, 2, 6], [1, 6, 5], [2, 3, 7], [2, 7, 6], [3, 0, 4], [3, 4, 7]])  # fmt: skip
-    return P, T
-
-
 def _scene() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Ground slab and a house standing on it (no bottom face); the roof (triangles 12, 13) is labelled
     non-planar clutter.  Areas: ground top 96 m^2 + roof 12 m^2 horizontal, walls 48 m^2."""
-    g, gt = _box([0, 0, -0.5], [12, 8, 0])
-    h, ht = _box([3, 5, 0], [9, 7, 3])
+    g, gt = box_mesh([0, 0, -0.5], [12, 8, 0])
+    h, ht = box_mesh([3, 5, 0], [9, 7, 3])
     V = np.concatenate([g, h])
     F = np.concatenate([gt, ht[2:] + 8])
     planar = np.ones(len(F), dtype=np.uint8)

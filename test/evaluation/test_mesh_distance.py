@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from support.meshes import box_mesh
 
 from kls_fusion.errors import DataError
 from kls_fusion.evaluation.mesh_distance import (
@@ -15,16 +16,6 @@ from kls_fusion.evaluation.mesh_distance import (
 )
 
 E0 = np.array([512_000.0, 5_401_000.0, 300.0])
-
-
-def _box(lo: list[float], hi: list[float]) -> tuple[np.ndarray, np.ndarray]:
-    """Closed box, outward normals (counter-clockwise seen from outside)."""
-    (x0, y0, z0), (x1, y1, z1) = lo, hi
-    P = np.array([[x0, y0, z0], [x1, y0, z0], [x1, y1, z0], [x0, y1, z0],
-                  [x0, y0, z1], [x1, y0, z1], [x1, y1, z1], [x0, y1, z1]], dtype=float)  # fmt: skip
-    T = np.array([[0, 2, 1], [0, 3, 2], [4, 5, 6], [4, 6, 7], [0, 1, 5], [0, 5, 4],
-                  [1, 2, 6], [1, 6, 5], [2, 3, 7], [2, 7, 6], [3, 0, 4], [3, 4, 7]])  # fmt: skip
-    return P, T
 
 
 def _join(parts: list[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray]:
@@ -104,8 +95,8 @@ def test_curb_sliver_is_exact_where_open3d_is_not() -> None:
 
 def _street() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Ground slab, curb, a house (good triangles and slivers), a thin pole; planar mask: pole = clutter."""
-    V, F = _join([_box([0, 0, -0.5], [60, 8, 0]), _box([0, 8, -0.5], [60, 8.2, 0.12]),
-                  _box([10, 9, 0], [20, 15, 8]), _box([5, 3, 0], [5.05, 3.04, 2.5])])  # fmt: skip
+    V, F = _join([box_mesh([0, 0, -0.5], [60, 8, 0]), box_mesh([0, 8, -0.5], [60, 8.2, 0.12]),
+                  box_mesh([10, 9, 0], [20, 15, 8]), box_mesh([5, 3, 0], [5.05, 3.04, 2.5])])  # fmt: skip
     planar = np.ones(len(F), dtype=bool)
     planar[36:48] = False
     return V + E0, F, planar
@@ -132,7 +123,7 @@ def test_scene_matches_brute_force_within_max_distance() -> None:
 
 
 def test_sign_outside_positive_inside_negative_on_a_closed_box() -> None:
-    V, F = _box([0, 0, 0], [4, 3, 0.1])  # a slab: the long faces are slivers
+    V, F = box_mesh([0, 0, 0], [4, 3, 0.1])  # a slab: the long faces are slivers
     V = V + E0
     rng = np.random.default_rng(4)
     q = E0 + rng.uniform([-0.2, -0.2, -0.2], [4.2, 3.2, 0.3], (20_000, 3))
@@ -167,7 +158,7 @@ def test_planar_mask_and_offset_mean() -> None:
 
 
 def test_sampling_density_and_triangle_shape() -> None:
-    V, F = _box([0, 0, 0], [2, 3, 4])
+    V, F = box_mesh([0, 0, 0], [2, 3, 4])
     area, longest, aspect = triangle_shape(V, F)
     assert area.sum() == pytest.approx(2 * (6 + 8 + 12))
     assert np.all(aspect >= 1.0) and longest.max() == pytest.approx(5.0)
@@ -181,7 +172,7 @@ def test_sampling_density_and_triangle_shape() -> None:
 
 
 def test_bad_meshes() -> None:
-    V, F = _box([0, 0, 0], [1, 1, 1])
+    V, F = box_mesh([0, 0, 0], [1, 1, 1])
     with pytest.raises(DataError, match="out of range"):
         MeshDistance(V, F + 10)
     with pytest.raises(DataError, match="planar mask"):

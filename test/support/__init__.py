@@ -3,6 +3,7 @@
 
 ``kls_io_helpers`` (tiny bags with known content), ``rclpy_standin`` (rclpy-shaped message
 classes), ``jacobian_checks`` (a residual block's Jacobians against central differences),
-``live_streams`` (feeding the live calibrators in stamp order).  The synthetic runs with
-exact truth live in :mod:`kls_fusion.sim` (the benches use them too).
+``live_streams`` (feeding the live calibrators in stamp order), ``meshes`` (boxes with known
+geometry).  The synthetic runs with exact truth live in :mod:`kls_fusion.sim` (the benches use
+them too).
 """
