@@ -128,7 +128,9 @@ SCENARIOS = {
 }
 
 
-@pytest.mark.parametrize("scenario, seed", [("moving_rotating", 0), ("static_rotating", 1), ("long_static_fixed_head", 2)])
+@pytest.mark.parametrize("scenario, seed", [("moving_rotating", 0), ("static_rotating", 1),
+                                            # slow: the fast loop has the bank's selection in test_heading_hypotheses_and_selection
+                                            pytest.param("long_static_fixed_head", 2, marks=pytest.mark.slow)])
 def test_alignment_from_random_headings(scenario, seed):
     rng = np.random.default_rng(100 + seed)
     s = SynthSettings(seed=seed, yaw0=rng.uniform(-np.pi, np.pi), head0=rng.uniform(-np.pi, np.pi),
