@@ -7,12 +7,12 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from test_kalman_synth import SynthSettings, attitude_errors, make_dataset
 
 from kls_fusion.estimation.inertial import alignment as al
 from kls_fusion.estimation.inertial.kalman import KalmanWarning, kalman_initialise
 from kls_fusion.geometry import so3
 from kls_fusion.geometry.earth import gravity_enu
+from kls_fusion.sim.kalman_synth import SynthSettings, attitude_errors, make_dataset
 
 angles = st.floats(min_value=-0.5, max_value=0.5)
 
@@ -128,7 +128,9 @@ SCENARIOS = {
 }
 
 
-@pytest.mark.parametrize("scenario, seed", [("moving_rotating", 0), ("static_rotating", 1), ("long_static_fixed_head", 2)])
+@pytest.mark.parametrize("scenario, seed", [("moving_rotating", 0), ("static_rotating", 1),
+                                            # slow: the fast loop has the bank's selection in test_heading_hypotheses_and_selection
+                                            pytest.param("long_static_fixed_head", 2, marks=pytest.mark.slow)])
 def test_alignment_from_random_headings(scenario, seed):
     rng = np.random.default_rng(100 + seed)
     s = SynthSettings(seed=seed, yaw0=rng.uniform(-np.pi, np.pi), head0=rng.uniform(-np.pi, np.pi),

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from kls_io_helpers import T0, TYPES, sensor_truth, write_ros1, write_truth
+from support.kls_io_helpers import T0, TYPES, sensor_truth, write_ros1, write_truth
 
 import kls_fusion.io.sensor_data as sensor_data
 from kls_fusion.config import Config, replace
@@ -366,6 +366,7 @@ def _corrupt_bytes(raw: bytes, kind: str, at: float, value: int) -> bytes:
     return raw[:k] + bytes([value] * 4) + raw[k:]  # insert
 
 
+@pytest.mark.slow  # fast loop: the message-level fuzzing of test_fuzz_messages
 @settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(st.lists(st.tuples(st.sampled_from(sorted(TYPES)), st.integers(0, 399),
                           st.sampled_from(["truncate", "flip", "insert"]), st.floats(0, 1), st.integers(0, 255)),

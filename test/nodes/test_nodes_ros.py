@@ -269,7 +269,7 @@ def test_qos_overrides_from_the_params_file(tmp_path: Path) -> None:
 
 
 def test_imu_decoder_refuses_other_encapsulations() -> None:
-    from kls_fusion.nodes.fusion_node import imu_from_cdr
+    from msg_adapters.raw import imu_from_cdr
 
     with pytest.raises(ValueError, match="not XCDR1"):
         imu_from_cdr(b"\x00\x07\x00\x00" + bytes(320))
