@@ -316,8 +316,10 @@ def imu_from_cdr(data: Buffer) -> tuple[int, np.ndarray, np.ndarray]:
     (or struct.error) for a message that is not such an Imu.
     """
     buf = memoryview(data)
-    if len(buf) < 16 or buf[0] != 0 or buf[1] not in (0, 1):
-        raise ValueError("not a plain CDR message (bad encapsulation header)")
+    if len(buf) < 16:
+        raise ValueError(f"{len(buf)} bytes are too short for a serialized Imu")
+    if buf[0] != 0 or buf[1] not in (0, 1):
+        raise ValueError(f"encapsulation 0x{bytes(buf[:2]).hex()} is not XCDR1 (CDR_BE / CDR_LE)")
     end = "<" if buf[1] == 1 else ">"
     sec, nsec, n = struct.unpack_from(end + "iII", buf, 4)
     pos = 4 + ((12 + n + 7) & ~7)  # payload offset of the end of frame_id, aligned to 8

@@ -225,7 +225,7 @@ def test_end_to_end_player_fusion_node_and_recorders(tmp_path: Path, dds_env: di
         Rz = so3.euler_zyx_to_matrix(np.zeros_like(theta), np.zeros_like(theta), theta)
         q_imu = so3.matrix_to_quat(so3.quat_to_matrix(q) @ Rz)
         order = np.argsort(tt, kind="stable")
-        err, _ = pose_errors(PoseSamples(t_ns=tt[order], p=p[order], q=q_imu[order]), run.truth)
+        err, _ = pose_errors(PoseSamples(t_ns=tt[order], p=p[order], q=q_imu[order]), run.truth_at(tt[order]))
         assert np.sqrt(np.mean(err**2)) < 0.06
         cov = np.array(sel[-1].pose.covariance).reshape(6, 6)
         tcov = np.array(sel[-1].twist.covariance).reshape(6, 6)

@@ -74,7 +74,7 @@ def test_fusion_node_publishes_odometry_tf_path_diagnostics() -> None:
     R_base = so3.quat_to_matrix(q)
     Rz = np.stack([so3.euler_zyx_to_matrix(np.zeros(()), np.zeros(()), np.asarray(a)) for a in theta])
     q_imu = so3.matrix_to_quat(R_base @ Rz)
-    err, _ = pose_errors(PoseSamples(t_ns=t, p=p, q=q_imu), run.truth)
+    err, _ = pose_errors(PoseSamples(t_ns=t, p=p, q=q_imu), run.truth_at(t))
     assert np.sqrt(np.mean(err[len(err) // 2:] ** 2)) < 0.05
     cov = np.array(odom[-1].pose.covariance).reshape(6, 6)
     # ROS order: position (cm^2-level) first, rotation (small) last, symmetric positive definite
