@@ -16,15 +16,15 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 import scipy.sparse as sp
 
 from kls_fusion.errors import EstimationError
 from kls_fusion.estimation.solver.covariance import Posterior
-from kls_fusion.estimation.solver.problem import Evaluation, Problem
-from kls_fusion.estimation.solver.sparse_solver import SpdFactorizer, jacobi_scale
+from kls_fusion.estimation.solver.problem import Evaluation, ParameterBlock, Problem
+from kls_fusion.estimation.solver.sparse_solver import SpdFactorizer, SpdSolver, jacobi_scale
 
 # an iteration that decreased the cost by less than this fraction is "near the minimum": the next CG
 # step is solved accurately, and two such iterations in a row extrapolate the decrease still to come
@@ -96,9 +96,9 @@ class LmResult:
     evaluation: Evaluation | None = None
     H: sp.csc_matrix | None = None
     g: np.ndarray | None = None
-    factorizer: Any = None  # the SpdFactorizer of the iterations (pattern of the scaled H)
+    factorizer: SpdFactorizer | None = None  # the factorizer of the iterations (pattern of the scaled H)
     ridge: float = 0.0  # the relative ridge the factorizations needed (0: none)
-    factor: Any = None  # SpdSolver of S H S + ridge I for this H (S = jacobi_scale(H)) when still valid
+    factor: SpdSolver | None = None  # SpdSolver of S H S + ridge I for this H (S = jacobi_scale(H)) when still valid
 
     def summary(self) -> dict[str, Any]:
         return {
@@ -205,16 +205,302 @@ def model_error_decrease(gain_ratio: float, decrease: float, cg_tolerance: float
     return (abs(1.0 - gain_ratio) + cg_tolerance) * decrease
 
 
+class Preconditioner(Protocol):
+    """What :func:`solve_pcg` needs of a preconditioner: ``solve(b)`` ~ A^-1 b."""
+
+    def solve(self, b: np.ndarray) -> np.ndarray: ...
+
+
 class _ScaledTwoLevel:
     """The two-level inverse of H (:class:`~kls_fusion.estimation.solver.covariance.Posterior`) as the CG
     preconditioner in the Jacobi-scaled variables y = x / S: (S H S)^-1 = S^-1 H^-1 S^-1."""
 
-    def __init__(self, posterior: Any, S: np.ndarray) -> None:
+    def __init__(self, posterior: Posterior, S: np.ndarray) -> None:
         self.posterior = posterior
         self.S = S
 
     def solve(self, b: np.ndarray) -> np.ndarray:
-        return self.posterior.solve(b / self.S) / self.S
+        out: np.ndarray = self.posterior.solve(b / self.S) / self.S
+        return out
+
+
+@dataclass
+class NormalSystem:
+    """One iteration's linear system: the gradient ``g = J^T W r`` (n_free,), the Jacobi scale ``S``
+    (n_free,) and either the normal matrix ``H = J^T W J`` (CSC) or, while the iteration reuses the last
+    factorization, the weighted Jacobian ``J`` (CSR) itself (``H`` None): ``H v`` is then ``J^T (J v)``."""
+
+    g: np.ndarray
+    S: np.ndarray
+    H: sp.csc_matrix | None = None
+    J: sp.csr_matrix | None = None
+
+    @classmethod
+    def assemble(cls, problem: Problem, ev: Evaluation, *, keep_jacobian: bool, S: np.ndarray) -> NormalSystem:
+        """The system at ``ev`` (its Jacobian blocks released); ``keep_jacobian``: keep J instead of
+        forming H, with the scale ``S`` of the factorization that is reused."""
+        J, r = problem.assemble(ev, release=True)
+        if keep_jacobian:
+            return cls(g=J.T @ r, S=S, J=J)
+        H, g = normal_equations(J, r)
+        del J, r
+        assert g is not None
+        return cls(g=g, S=jacobi_scale(H), H=H)
+
+    def form_normal_matrix(self) -> None:
+        """H from J (J released) and its Jacobi scale."""
+        assert self.J is not None
+        self.H = normal_equations(self.J, None)[0]
+        self.J = None
+        self.S = jacobi_scale(self.H)
+
+    @property
+    def scaled_gradient(self) -> np.ndarray:
+        out: np.ndarray = self.S * self.g
+        return out
+
+    def hess(self, v: np.ndarray) -> np.ndarray:
+        """H v."""
+        if self.H is not None:
+            out: np.ndarray = self.H @ v
+        else:
+            assert self.J is not None
+            out = self.J.T @ (self.J @ v)
+        return out
+
+    def scaled_operator(self, lam: float) -> Callable[[np.ndarray], np.ndarray]:
+        """v -> (S H S + lam I) v."""
+        S = self.S
+
+        def matvec(v: np.ndarray) -> np.ndarray:
+            out: np.ndarray = S * self.hess(S * v) + lam * v
+            return out
+
+        return matvec
+
+
+@dataclass
+class LMState:
+    """The loop-carried state of :func:`solve`.
+
+    ev, cost: the current point's evaluation (with Jacobians) and cost; lam, nu: the damping and
+    Nielsen's growth factor; rel: the previous iteration's relative cost decrease; near_decrease: the
+    previous iteration's decrease when it was already near the minimum (else inf); damped_before: an
+    undamped (Gauss-Newton) step was rejected in this solve; ridge: the relative ridge the
+    factorizations needed (kept once needed: the next matrices are alike); chol, chol_lam: the last
+    factorization, of ``S H S + (chol_lam + ridge) I``, and prec, the preconditioner built on it;
+    n_cg: the CG iterations of the last step; system: the current iteration's linear system; H_fact:
+    the normal matrix ``chol`` factorizes, kept through iterations that reuse that factor;
+    converged, reason: the stop.
+    """
+
+    ev: Evaluation
+    cost: float
+    lam: float
+    nu: float = 2.0
+    rel: float = 1.0
+    near_decrease: float = np.inf
+    damped_before: bool = False
+    ridge: float = 0.0
+    chol: SpdSolver | None = None
+    chol_lam: float = -1.0
+    prec: Preconditioner | None = None
+    n_cg: int = 0
+    system: NormalSystem | None = None
+    H_fact: sp.csc_matrix | None = None
+    converged: bool = False
+    reason: str = "max_iterations"
+
+
+@dataclass
+class _Step:
+    """The outcome of one iteration's step attempts: the last attempt's step (``dx`` and its scaled
+    ``y``), its predicted decrease, the new point (``params``, ``ev``, ``cost``; cost inf when the step left
+    the splines' range) and whether it was accepted, after ``rejections`` rejected attempts."""
+
+    accepted: bool
+    rejections: int
+    dx: np.ndarray
+    y: np.ndarray
+    pred: float
+    cost: float
+    params: dict[str, ParameterBlock]
+    ev: Evaluation | None
+    rho: float
+    solve_s: float
+    evaluate_s: float
+
+
+def _reuses_factor(opt: LmOptions, st: LMState) -> bool:
+    """Near the minimum the normal matrix hardly changes between iterations: the last factor stays a
+    near-exact preconditioner, and J^T J is applied through J (two sparse products per CG iteration
+    instead of forming and factorizing ~1e8 non-zeros)."""
+    return (opt.reuse_factor and st.chol is not None and st.chol_lam == st.lam and st.rel < opt.reuse_factor_below
+            and st.n_cg <= opt.reuse_factor_max_cg)
+
+
+def _linearize(problem: Problem, opt: LmOptions, st: LMState) -> None:
+    """The iteration's linear system at the current point into ``st.system`` (the previous one freed
+    first; its normal matrix kept as ``H_fact`` when its factor is reused)."""
+    reuse = _reuses_factor(opt, st)
+    previous = st.system
+    H_prev = previous.H if previous is not None else None
+    S_prev = previous.S if previous is not None else np.zeros(0)
+    if reuse and opt.final_normal_equations and H_prev is not None:
+        st.H_fact = H_prev  # with its factor it serves the covariances if the iterations end reusing it
+    elif not reuse:
+        st.H_fact = None
+    st.system = previous = H_prev = None  # free the previous normal matrix before building the next
+    st.system = NormalSystem.assemble(problem, st.ev, keep_jacobian=reuse, S=S_prev)
+
+
+def _factorize(st: LMState, system: NormalSystem, factorizer: SpdFactorizer, coarse: sp.csc_matrix | None) -> None:
+    """Factor ``S H S + lam I`` into ``st.chol`` and build the step's preconditioner.
+
+    A numerically indefinite factorization (rounding in the near-null, GNSS-held directions of ~1e6
+    unknowns at condition 1e10-1e12) is redone with a tiny ridge and used only as a preconditioner:
+    conjugate gradients on the undamped-by-ridge operator recover the step."""
+    assert system.H is not None
+    chol = None
+    for ridge in (r for r in (0.0, 1e-12, 1e-10, 1e-8) if r >= st.ridge):
+        try:
+            chol = factorizer.factor_scaled(system.H, system.S, st.lam + ridge)
+            break
+        except EstimationError:
+            continue
+    st.chol = chol
+    if chol is None:
+        raise EstimationError("normal matrix is not positive definite even with a ridge of 1e-8; "
+                              "a parameter is not observable")
+    st.ridge, st.chol_lam = ridge, st.lam
+    st.prec = None  # (the previous one's coarse products go before the new ones are formed)
+    st.prec = (_ScaledTwoLevel(Posterior(system.H, chol, system.S, ridge, coarse), system.S)
+               if coarse is not None and st.lam == 0.0 else chol)
+
+
+def _accept(opt: LmOptions, st: LMState, rho: float) -> None:
+    """Nielsen's update of the damping after an accepted step of gain ratio rho."""
+    factor = 0.1 if rho > 0.75 else max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
+    st.lam = st.lam * factor
+    if st.lam < opt.lambda_min:
+        # back to Gauss-Newton -- unless an undamped step was rejected before: then the next one would
+        # likely be too (a robust loss's IRLS step overshooting along a soft direction), and keeping the
+        # smallest damping saves a factorization
+        st.lam = opt.lambda_restart if st.damped_before else 0.0
+    st.nu = 2.0
+
+
+def _reject(opt: LmOptions, st: LMState) -> None:
+    """The damping after a rejected step."""
+    if st.lam == 0.0:
+        st.damped_before = True
+    st.lam = min(opt.lambda_max, max(st.lam * st.nu, opt.lambda_restart))
+    st.nu *= 2.0
+
+
+def _step(problem: Problem, opt: LmOptions, st: LMState, cg_tol: float, factorizer: SpdFactorizer,
+          coarse: sp.csc_matrix | None) -> _Step:
+    """Damped steps from the current point until one decreases the cost (or ``max_rejections``)."""
+    system = st.system
+    assert system is not None
+    rejections = 0
+    t_fact = t_eval = 0.0
+    while True:
+        tf = time.perf_counter()
+        if system.H is None and st.chol_lam != st.lam:  # a reused factor's step was rejected: form H after all
+            system.form_normal_matrix()
+        if system.H is not None:
+            _factorize(st, system, factorizer, coarse)
+        assert st.prec is not None
+        y, st.n_cg = solve_pcg(system.scaled_operator(st.lam), st.prec, -system.scaled_gradient, tol=cg_tol,
+                               abs_tol=1e-3 * opt.min_decrease, max_iter=opt.cg_max_iterations)
+        t_fact += time.perf_counter() - tf
+        dx = system.S * y
+        pred = float(-(system.g @ dx) - 0.5 * dx @ system.hess(dx))
+        te = time.perf_counter()
+        new_params = problem.retract(dx)
+        ev_new: Evaluation | None
+        try:
+            ev_new = problem.evaluate(jacobians=True, params=new_params)
+            new_cost = ev_new.cost
+        except EstimationError:
+            ev_new, new_cost = None, np.inf  # the step left the splines' range: shrink it
+        t_eval += time.perf_counter() - te
+        if new_cost < st.cost:
+            rho = (st.cost - new_cost) / pred if pred > 0 else 0.0
+            _accept(opt, st, rho)
+            return _Step(True, rejections, dx, y, pred, new_cost, new_params, ev_new, rho, t_fact, t_eval)
+        _reject(opt, st)
+        rejections += 1
+        if rejections > opt.max_rejections:
+            return _Step(False, rejections, dx, y, pred, new_cost, new_params, ev_new, 0.0, t_fact, t_eval)
+
+
+def _history_entry(it: int, st: LMState, step: _Step, cost_before: float, times: dict[str, float]) -> dict[str, Any]:
+    system = st.system
+    assert system is not None
+    return {
+        "iteration": it,
+        "cost": step.cost if step.accepted else cost_before,
+        "lambda": st.lam,
+        "step_norm": float(np.linalg.norm(step.dx)),
+        "scaled_step_norm": float(np.linalg.norm(step.y)),
+        "gain_ratio": float(step.rho) if step.accepted else None,
+        "rejected_steps": step.rejections,
+        "ridge": st.ridge,
+        "cg_iterations": st.n_cg,
+        **times,
+        "solve_s": step.solve_s,
+        "evaluate_s": step.evaluate_s,
+        "n_unknowns": int(system.g.shape[0]),
+        "nnz_H": int(system.H.nnz) if system.H is not None else None,
+        "reused_factor": system.H is None,
+    }
+
+
+def _stop_reason(opt: LmOptions, st: LMState, step: _Step, decrease: float, cg_tol: float) -> str | None:
+    """Why the iterations stop after an accepted step (``st`` at the new point), or None.
+
+    Both rules (``tolerance`` relative, ``min_decrease`` absolute) apply to the decrease made, to
+    the one predicted, to the decrease still to come extrapolated from the last two steps near the
+    minimum and to the bound after a step whose quadratic model was near exact (see :class:`LmOptions`)."""
+    if st.rel < opt.tolerance:
+        return "relative_decrease_below_tolerance"
+    if step.pred < opt.min_decrease:
+        return "decrease_below_min_decrease"
+    enough = max(opt.min_decrease, opt.tolerance * step.cost)
+    if remaining_decrease(st.near_decrease, decrease) < enough:
+        return "remaining_decrease_below_tolerance"
+    if st.n_cg < opt.cg_max_iterations and model_error_decrease(step.rho, decrease, cg_tol) < enough:
+        return "quadratic_model_exact"
+    return None
+
+
+def _final_information(problem: Problem, opt: LmOptions, st: LMState, factorizer: SpdFactorizer
+                       ) -> tuple[sp.csc_matrix | None, np.ndarray | None, SpdSolver | None]:
+    """(H, g, factor) of the result (see :class:`LmResult`).
+
+    H is None when the last iteration reused the factor: the information matrix that factor belongs to
+    serves (a few tiny steps before the final point, like the last iteration's H otherwise); without it
+    (or asked to) the information is formed at the final point."""
+    H = st.system.H if st.system is not None else None
+    g = st.system.g if st.system is not None else None
+    if not opt.final_normal_equations:
+        return None, None, None
+    if H is None and st.H_fact is not None and st.converged and st.chol_lam == 0.0 \
+            and not opt.exact_final_information:
+        return st.H_fact, None, st.chol
+    if H is None or not st.converged or opt.exact_final_information:
+        # memory: the factor goes before the new normal matrix is formed (refactored later)
+        H = g = st.system = st.chol = st.prec = None
+        factorizer.release_factor()
+        J, r = problem.assemble(st.ev, release=True)
+        H, g = normal_equations(J, r)
+        del J, r
+        return H, g, None
+    # the normal matrix of the last iteration, one converged (tiny) step before the final point, whose
+    # undamped factorization (if it was one) serves the covariances as it is
+    return H, g, st.chol if (st.chol is not None and st.chol_lam == 0.0) else None
 
 
 def solve(problem: Problem, options: LmOptions | None = None,
@@ -229,189 +515,51 @@ def solve(problem: Problem, options: LmOptions | None = None,
     undamped steps' conjugate gradients are then preconditioned with the two-level inverse
     (span(coarse) exactly, the Cholesky factor on the rest), which recovers the soft, GNSS-held
     directions a ridged or rounding-limited factor misses (see :func:`solve_pcg`).
+
+    Each iteration: the linear system at the current point (:func:`_linearize`), damped steps until
+    one decreases the cost (:func:`_step`), the history entry, then the stopping rules
+    (:func:`_stop_reason`); finally the information matrix of the result (:func:`_final_information`).
     """
     opt = options or LmOptions()
     t_start = time.perf_counter()
     ev = problem.evaluate(jacobians=True)
-    cost0 = cost = ev.cost
-    lam = opt.lambda_init
-    nu = 2.0
+    st = LMState(ev=ev, cost=ev.cost, lam=opt.lambda_init)
+    cost0 = st.cost
     history: list[dict[str, Any]] = [
-        {"iteration": 0, "cost": cost, "lambda": None, "step_norm": None, "time_s": time.perf_counter() - t_start}
+        {"iteration": 0, "cost": st.cost, "lambda": None, "step_norm": None, "time_s": time.perf_counter() - t_start}
     ]
     if on_iteration is not None:
         on_iteration(history[0])
-    converged = False
-    reason = "max_iterations"
-    it = 0
-    H = g = None
     factorizer = SpdFactorizer() if factorizer is None else factorizer
-    ridge0 = 0.0  # a ridge once needed (numerically indefinite) is kept: the next matrices are alike
-    damped_before = False  # an undamped (Gauss-Newton) step was rejected in this solve
-    rel = 1.0  # relative cost decrease of the previous iteration
-    near_decrease = np.inf  # the previous iteration's cost decrease when it was already near the minimum
-    chol = None  # the last factorization, of S H S + (chol_lam + ridge) I
-    prec = None  # the preconditioner built on it
-    chol_lam = -1.0
-    S = np.zeros(0)
-    n_cg = 0
-    H_fact = None  # the normal matrix `chol` factorizes, kept through iterations that reuse that factor
+    it = 0
     for it in range(1, opt.max_iterations + 1):
-        cg_tol = max(opt.cg_tolerance, opt.cg_tolerance_far) if rel > _NEAR_RELATIVE_DECREASE else opt.cg_tolerance
+        # an iteration that decreased the cost by less than 1e-3 is near the minimum: the step is solved
+        # accurately (far from it an inexact Newton step costs nothing)
+        cg_tol = (max(opt.cg_tolerance, opt.cg_tolerance_far) if st.rel > _NEAR_RELATIVE_DECREASE
+                  else opt.cg_tolerance)
         t0 = time.perf_counter()
-        # near the minimum the normal matrix hardly changes between iterations: the last factor
-        # stays a near-exact preconditioner, and J^T J is applied through J (two sparse products
-        # per CG iteration instead of forming and factorizing ~1e8 non-zeros)
-        reuse = (opt.reuse_factor and chol is not None and chol_lam == lam and rel < opt.reuse_factor_below
-                 and n_cg <= opt.reuse_factor_max_cg)
-        if reuse and opt.final_normal_equations and H is not None:
-            H_fact = H  # with its factor it serves the covariances if the iterations end reusing it
-        elif not reuse:
-            H_fact = None
-        H = g = None  # free the previous normal matrix before building the next
-        J, r = problem.assemble(ev, release=True)
-        if reuse:
-            g = J.T @ r
-        else:
-            H, g = normal_equations(J, r)
-            J = None
-            S = jacobi_scale(H)
-        del r
+        _linearize(problem, opt, st)
         t_asm = time.perf_counter() - t0
-        gs = S * g
-        accepted = False
-        rejections = 0
-        t_fact = 0.0
-        t_eval = 0.0
-        while rejections <= opt.max_rejections:
-            tf = time.perf_counter()
-            if H is None and chol_lam != lam:  # a reused factor's step was rejected: form H after all
-                H = normal_equations(J, None)[0]
-                J = None
-                S = jacobi_scale(H)
-                gs = S * g
-
-            def hess(v: np.ndarray, H: Any = H, J: Any = J) -> np.ndarray:  # H v
-                return H @ v if H is not None else J.T @ (J @ v)
-
-            def matvec(v: np.ndarray, lam: float = lam) -> np.ndarray:  # (S H S + lam I) v
-                return S * hess(S * v) + lam * v
-
-            if H is not None:
-                # a numerically indefinite factorization (rounding in the near-null, GNSS-held directions
-                # of ~1e6 unknowns at condition 1e10-1e12) is redone with a tiny ridge and used only as a
-                # preconditioner: conjugate gradients on the undamped-by-ridge operator recover the step
-                chol, ridge = None, 0.0
-                for ridge in (r for r in (0.0, 1e-12, 1e-10, 1e-8) if r >= ridge0):
-                    try:
-                        chol = factorizer.factor_scaled(H, S, lam + ridge)
-                        break
-                    except EstimationError:
-                        continue
-                if chol is None:
-                    raise EstimationError("normal matrix is not positive definite even with a ridge of 1e-8; "
-                                          "a parameter is not observable")
-                ridge0, chol_lam = ridge, lam
-                prec = None  # (the previous one's coarse products go before the new ones are formed)
-                prec = (_ScaledTwoLevel(Posterior(H, chol, S, ridge, coarse), S)
-                        if coarse is not None and lam == 0.0 else chol)
-            y, n_cg = solve_pcg(matvec, prec, -gs, tol=cg_tol, abs_tol=1e-3 * opt.min_decrease,
-                                max_iter=opt.cg_max_iterations)
-            t_fact += time.perf_counter() - tf
-            dx = S * y
-            pred = float(-(g @ dx) - 0.5 * dx @ hess(dx))
-            te = time.perf_counter()
-            new_params = problem.retract(dx)
-            try:
-                ev_new = problem.evaluate(jacobians=True, params=new_params)
-                new_cost = ev_new.cost
-            except EstimationError:
-                new_cost = np.inf  # the step left the splines' range: shrink it
-            t_eval += time.perf_counter() - te
-            if new_cost < cost:
-                rho = (cost - new_cost) / pred if pred > 0 else 0.0
-                factor = 0.1 if rho > 0.75 else max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
-                lam = lam * factor
-                if lam < opt.lambda_min:
-                    # back to Gauss-Newton -- unless an undamped step was rejected before: then the
-                    # next one would likely be too (a robust loss's IRLS step overshooting along a
-                    # soft direction), and keeping the smallest damping saves a factorization
-                    lam = opt.lambda_restart if damped_before else 0.0
-                nu = 2.0
-                accepted = True
-                break
-            if lam == 0.0:
-                damped_before = True
-            lam = min(opt.lambda_max, max(lam * nu, opt.lambda_restart))
-            nu *= 2.0
-            rejections += 1
-        decrease = cost - new_cost if accepted else 0.0
-        rel = decrease / max(cost, 1e-300)
-        history.append(
-            {
-                "iteration": it,
-                "cost": new_cost if accepted else cost,
-                "lambda": lam,
-                "step_norm": float(np.linalg.norm(dx)),
-                "scaled_step_norm": float(np.linalg.norm(y)),
-                "gain_ratio": float(rho) if accepted else None,
-                "rejected_steps": rejections,
-                "ridge": ridge,
-                "cg_iterations": n_cg,
-                "time_s": time.perf_counter() - t0,
-                "assemble_s": t_asm,
-                "solve_s": t_fact,
-                "evaluate_s": t_eval,
-                "n_unknowns": int(g.shape[0]),
-                "nnz_H": int(H.nnz) if H is not None else None,
-                "reused_factor": H is None,
-            }
-        )
+        step = _step(problem, opt, st, cg_tol, factorizer, coarse)
+        decrease = st.cost - step.cost if step.accepted else 0.0
+        st.rel = decrease / max(st.cost, 1e-300)
+        history.append(_history_entry(it, st, step, st.cost, {"time_s": time.perf_counter() - t0,
+                                                               "assemble_s": t_asm}))
         if on_iteration is not None:
             on_iteration(history[-1])
-        if not accepted:
-            reason = "no_decrease"
-            converged = bool(np.linalg.norm(y) < 1e-6)
+        if not step.accepted:
+            st.reason = "no_decrease"
+            st.converged = bool(np.linalg.norm(step.y) < 1e-6)
             break
-        problem.set_params(new_params)
-        ev = ev_new
-        cost = new_cost
-        if rel < opt.tolerance:
-            converged = True
-            reason = "relative_decrease_below_tolerance"
+        assert step.ev is not None
+        problem.set_params(step.params)
+        st.ev, st.cost = step.ev, step.cost
+        reason = _stop_reason(opt, st, step, decrease, cg_tol)
+        if reason is not None:
+            st.converged, st.reason = True, reason
             break
-        if pred < opt.min_decrease:
-            converged = True
-            reason = "decrease_below_min_decrease"
-            break
-        enough = max(opt.min_decrease, opt.tolerance * new_cost)
-        if remaining_decrease(near_decrease, decrease) < enough:
-            converged = True
-            reason = "remaining_decrease_below_tolerance"
-            break
-        if n_cg < opt.cg_max_iterations and model_error_decrease(rho, decrease, cg_tol) < enough:
-            converged = True
-            reason = "quadratic_model_exact"
-            break
-        near_decrease = decrease if rel < _NEAR_RELATIVE_DECREASE else np.inf
-    # H is None when the last iteration reused the factor: the information matrix that factor belongs to
-    # serves (a few tiny steps before the final point, like the last iteration's H otherwise); without it
-    # (or asked to) the information is formed at the final point
-    factor = None
-    if opt.final_normal_equations and H is None and H_fact is not None and converged and chol_lam == 0.0 \
-            and not opt.exact_final_information:
-        H, g, factor = H_fact, None, chol
-    elif opt.final_normal_equations and (H is None or not converged or opt.exact_final_information):
-        H = g = chol = prec = None  # memory: the factor goes before the new normal matrix is formed (refactored later)
-        factorizer.release_factor()
-        J, r = problem.assemble(ev, release=True)
-        H, g = normal_equations(J, r)
-        del J, r
-    elif not opt.final_normal_equations:
-        H = g = None
-    else:  # the normal matrix of the last iteration, one converged (tiny) step before the final point,
-        # whose undamped factorization (if it was one) serves the covariances as it is
-        factor = chol if (chol is not None and chol_lam == 0.0) else None
-    for _, lin, _ in ev.parts:  # residuals are kept for statistics, Jacobians are not
+        st.near_decrease = decrease if st.rel < _NEAR_RELATIVE_DECREASE else np.inf
+    H, g, factor = _final_information(problem, opt, st, factorizer)
+    for _, lin, _ in st.ev.parts:  # residuals are kept for statistics, Jacobians are not
         lin.blocks = []
-    return LmResult(converged, reason, cost, cost0, it, history, ev, H, g, factorizer, ridge0, factor)
+    return LmResult(st.converged, st.reason, st.cost, cost0, it, history, st.ev, H, g, factorizer, st.ridge, factor)
