@@ -33,14 +33,11 @@ def latitude_deg(cfg: Any, gnss: Any) -> float | None:
 
 def calibrate_from_data(imu: Any, frames: Any, cfg: Any, *, latitude: float | None, base_motion: str = "auto") -> Any:
     """Run the calibration with the settings and priors of ``cfg`` (an effective Config)."""
-    from kls_fusion.estimation.calibration.rotation_calibration import calibrate_rotation
+    from kls_fusion.estimation.calibration.rotation_calibration import RotationCalibrationOptions, calibrate_rotation
 
     ic = cfg.imu
-    return calibrate_rotation(
-        imu,
-        frames,
+    options = RotationCalibrationOptions(
         base_motion=base_motion,
-        latitude_deg=latitude,
         delay0_s=ic.delay_s,
         gyro_saturation=ic.gyro_saturation,
         gyro_noise_density=ic.gyro_noise_density,
@@ -52,6 +49,7 @@ def calibrate_from_data(imu: Any, frames: Any, cfg: Any, *, latitude: float | No
         imu_topic=cfg.topics.imu,
         frame_topic=cfg.topics.frame_angle,
     )
+    return calibrate_rotation(imu, frames, options, latitude_deg=latitude)
 
 
 def write_fragment(path: str | Path, result: Any, cfg: Any, *, source: str = "") -> dict[str, Any]:

@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 from scipy.signal import lfilter
 
-from kls_fusion.errors import DataError
+from kls_fusion.errors import ConfigError, DataError
 from kls_fusion.estimation.calibration import rotation_calibration as rc
 from kls_fusion.estimation.residuals.numdiff import numerical_jacobian
 from kls_fusion.geometry import so3
@@ -183,7 +183,7 @@ def test_constant_rotation_warns_that_scale_and_bias_are_not_separable() -> None
 
 def test_moving_base_with_constant_rotation_has_nothing_observable_on_z() -> None:
     imu, frames, _ = make_recording(constant=True, base="moving", seed=6, duration=60.0)
-    res = rc.calibrate_rotation(imu, frames, base_motion="moving")
+    res = rc.calibrate_rotation(imu, frames, rc.RotationCalibrationOptions(base_motion="moving"))
     assert not res.observable["delay_s"] and not res.observable["gyro_scale_z"]
     assert any("delay_s is not separable from the base" in w for w in res.warnings)
 
@@ -227,8 +227,8 @@ def test_unsorted_duplicated_and_saturated_samples() -> None:
     gyro = imu.gyro[dup].copy()
     gyro[5, 2] = 20.0  # a clipped/saturated sample
     shuffled = ImuSamples(imu.t_ns[dup], gyro, imu.accel[dup])
-    res = rc.calibrate_rotation(shuffled, frames.select(rng.permutation(len(frames))), latitude_deg=48.0,
-                                gyro_saturation=8.7)
+    res = rc.calibrate_rotation(shuffled, frames.select(rng.permutation(len(frames))),
+                                rc.RotationCalibrationOptions(gyro_saturation=8.7), latitude_deg=48.0)
     assert abs(res.delay_s - 0.003) < 1e-4
     assert abs(res.gyro_scale_z - truth["scale_z"]) < 100e-6
 
@@ -237,9 +237,16 @@ def test_unsorted_duplicated_and_saturated_samples() -> None:
 def test_missing_encoder_topic_names_it() -> None:
     imu, frames, _ = make_recording(duration=20.0)
     with pytest.raises(DataError, match="/my/encoder"):
-        rc.calibrate_rotation(imu, None, frame_topic="/my/encoder")
+        rc.calibrate_rotation(imu, None, rc.RotationCalibrationOptions(frame_topic="/my/encoder"))
     with pytest.raises(DataError, match="/scanner/frame_angle"):
         rc.calibrate_rotation(imu, frames.select(np.zeros(len(frames), dtype=bool)))
+
+
+def test_bad_options_name_the_setting() -> None:
+    with pytest.raises(ConfigError, match="base_motion"):
+        rc.RotationCalibrationOptions(base_motion="rolling")
+    with pytest.raises(ConfigError, match="reference_sigma.*delay"):
+        rc.RotationCalibrationOptions(reference_sigma={"delay": 1e-3})
 
 
 def test_too_short_recording() -> None:
@@ -359,7 +366,7 @@ def test_correlated_noise_widens_the_reported_sigmas() -> None:
     e = rng.normal(0.0, sd * math.sqrt(1 - phi**2), (n, 3))
     gm = lfilter([1.0], [1.0, -phi], e, axis=0)  # x_k = phi x_{k-1} + e_k
     noisy = ImuSamples(imu.t_ns, imu.gyro + gm, imu.accel)
-    res = rc.calibrate_rotation(noisy, frames, latitude_deg=48.0, base_motion="static")
+    res = rc.calibrate_rotation(noisy, frames, rc.RotationCalibrationOptions(base_motion="static"), latitude_deg=48.0)
     model_sigma = np.sqrt(np.diag(res.extra["model_covariance_z"]))
     assert res.delay_sigma_s > 3.0 * model_sigma[0]
     assert abs(res.delay_s - truth["delay"]) < 3.0 * res.delay_sigma_s

@@ -67,6 +67,7 @@ rotation about z).  The tilt components are ``a_x, a_y`` in rad (small angles).
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -75,7 +76,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 from scipy.interpolate import CubicSpline, PPoly
 
-from kls_fusion.errors import DataError, EstimationError
+from kls_fusion.errors import ConfigError, DataError, EstimationError
 from kls_fusion.estimation.spline.bspline import KnotGrid, basis_weights, fit_grid
 from kls_fusion.geometry.earth import OMEGA_EARTH
 from kls_fusion.types import FrameAngles, ImuSamples
@@ -849,64 +850,84 @@ def _correlation(cov: np.ndarray) -> np.ndarray:
 
 
 # ----------------------------------------------------------------------------- public API
+@dataclass(frozen=True)
+class RotationCalibrationOptions:
+    """Settings of :func:`calibrate_rotation` (defaults in brackets).
+
+    base_motion: "static", "moving" or "auto" ["auto"]: static fit first; the base counts as moving
+        when 1-s block means of its residual exceed ``moving_rate_threshold`` and twice the
+        white-noise expectation.
+    delay0_s, max_delay_s: the delay is searched in ``delay0_s +- max_delay_s`` [0 s, 0.05 s];
+        ``delay0_s`` is also the value an unobservable delay is pinned to.
+    window_s: gyro integration window [0.02 s]; longer than 2 sigma_theta^2 / N^2 so that encoder
+        noise stays below gyro noise.
+    base_knot_spacing_s: knot spacing of the base-rate splines on a moving base [1 s].
+    min_duration_s, min_rate: DataError below these [10 s, 0.1 rad/s nominal head rate].
+    gyro_saturation: samples with |omega| >= this on any axis are left out [inf rad/s].
+    gyro_noise_density: starting value only; the weights come from the residuals [1e-4 rad/s/sqrt(Hz)].
+    max_inflation: a parameter whose sigma exceeds this multiple of its sigma with all others known
+        counts as not separable [10].
+    moving_rate_threshold: RMS of the static fit's 1-s residual means above which the base counts as
+        moving ("auto") [2e-4 rad/s].
+    reference_sigma: what is known without this calibration (keys of REFERENCE_SIGMA, in their units;
+        the command passes the config's priors) [REFERENCE_SIGMA].  A parameter is observable when its
+        sigma is below 30 % of this; unobservable ones are pinned to a prior of this sigma (delay at
+        ``delay0_s``, scale 0, biases 0, tilt 0) and re-solved, and flagged.
+    hac_bandwidth_s: correlation time span over which residual autocorrelation enters the reported
+        (sandwich, Newey-West) covariance [4 s].
+    imu_topic, frame_topic: named in errors and warnings ["/imu/data", "/scanner/frame_angle"].
+    """
+
+    base_motion: str = "auto"
+    delay0_s: float = 0.0
+    max_delay_s: float = 0.05
+    window_s: float = 0.02
+    base_knot_spacing_s: float = 1.0
+    min_duration_s: float = 10.0
+    min_rate: float = 0.1
+    gyro_saturation: float = math.inf
+    gyro_noise_density: float = 1e-4
+    max_inflation: float = 10.0
+    moving_rate_threshold: float = 2e-4
+    reference_sigma: Mapping[str, float] = field(default_factory=dict)
+    hac_bandwidth_s: float = 4.0
+    imu_topic: str = "/imu/data"
+    frame_topic: str = "/scanner/frame_angle"
+
+    def __post_init__(self) -> None:
+        if self.base_motion not in BASE_MOTIONS:
+            raise ConfigError(f"base_motion must be one of {BASE_MOTIONS}, got {self.base_motion!r}")
+        unknown = sorted(set(self.reference_sigma) - set(REFERENCE_SIGMA))
+        if unknown:
+            raise ConfigError(f"reference_sigma: unknown keys {unknown} (known: {sorted(REFERENCE_SIGMA)})")
+
+
 def calibrate_rotation(
     imu: ImuSamples,
     frames: FrameAngles | None,
+    options: RotationCalibrationOptions | None = None,
     *,
-    base_motion: str = "auto",
     latitude_deg: float | None = None,
-    delay0_s: float = 0.0,
-    max_delay_s: float = 0.05,
-    window_s: float = 0.02,
-    base_knot_spacing_s: float = 1.0,
-    min_duration_s: float = 10.0,
-    min_rate: float = 0.1,
-    gyro_saturation: float = math.inf,
-    gyro_noise_density: float = 1e-4,
-    max_inflation: float = 10.0,
-    moving_rate_threshold: float = 2e-4,
-    reference_sigma: dict[str, float] | None = None,
-    hac_bandwidth_s: float = 4.0,
-    imu_topic: str = "/imu/data",
-    frame_topic: str = "/scanner/frame_angle",
 ) -> RotationCalibration:
     """Estimate IMU delay, gyro z scale/bias, axis tilt and x/y biases from the head rotation.
 
     Args:
         imu: gyro samples (rad/s, imu frame) with stamps; unsorted/duplicated stamps are fixed.
         frames: encoder angles (rad, may wrap at +-pi or at 2 pi) with stamps; None or empty
-            raises DataError naming ``frame_topic``.
-        base_motion: "static", "moving" or "auto" (static fit first; the base counts as moving
-            when 1-s block means of its residual exceed ``moving_rate_threshold`` rad/s RMS and
-            twice the white-noise expectation).
+            raises DataError naming ``options.frame_topic``.
+        options: the settings (:class:`RotationCalibrationOptions`; None: the defaults).
         latitude_deg: removes the Earth rate about the (vertical) axis on a static base.
-        delay0_s, max_delay_s: the delay is searched in ``delay0_s +- max_delay_s``.
-        window_s: gyro integration window (s); longer than 2 sigma_theta^2 / N^2 so that encoder
-            noise stays below gyro noise.
-        base_knot_spacing_s: knot spacing of the base-rate splines (moving base).
-        min_duration_s, min_rate: DataError below these (s, rad/s nominal head rate).
-        gyro_saturation: samples with |omega| >= this on any axis are left out (rad/s).
-        gyro_noise_density: starting value only; the weights come from the residuals.
-        max_inflation: a parameter whose sigma exceeds this multiple of its sigma with all
-            others known counts as not separable.
-        hac_bandwidth_s: correlation time span (s) over which residual autocorrelation enters the
-            reported (sandwich, Newey-West) covariance.
-        reference_sigma: what is known without this calibration (keys of REFERENCE_SIGMA; the
-            command passes the config's priors).  A parameter is observable when its sigma is
-            below 30 % of this; unobservable ones are pinned to a prior of this sigma (delay at
-            delay0_s, scale 0, biases 0, tilt 0) and re-solved, and flagged.
-        imu_topic, frame_topic: named in errors and warnings.
 
     Returns:
         :class:`RotationCalibration`.
     """
-    if base_motion not in BASE_MOTIONS:
-        raise ValueError(f"base_motion must be one of {BASE_MOTIONS}, got {base_motion!r}")
-    refs = {**REFERENCE_SIGMA, **(reference_sigma or {})}
+    opt = RotationCalibrationOptions() if options is None else options
+    base_motion, delay0_s, window_s, frame_topic = opt.base_motion, opt.delay0_s, opt.window_s, opt.frame_topic
+    refs = {**REFERENCE_SIGMA, **opt.reference_sigma}
     data = _prepare(
-        imu, frames, window_s=window_s, delay0_s=delay0_s, max_delay_s=max_delay_s,
-        min_duration_s=min_duration_s, min_rate=min_rate, gyro_saturation=gyro_saturation,
-        imu_topic=imu_topic, frame_topic=frame_topic,
+        imu, frames, window_s=window_s, delay0_s=delay0_s, max_delay_s=opt.max_delay_s,
+        min_duration_s=opt.min_duration_s, min_rate=opt.min_rate, gyro_saturation=opt.gyro_saturation,
+        imu_topic=opt.imu_topic, frame_topic=frame_topic,
     )
     notes: list[str] = []
     earth_z = 0.0
@@ -916,13 +937,13 @@ def calibrate_rotation(
     d0 = _coarse_delay(data, earth_z)
     moving = base_motion == "moving"
     ref_all = np.array([refs["delay_s"], refs["gyro_scale_z"], refs["gyro_bias"]])
-    lags = max(1, int(round(hac_bandwidth_s / window_s)))
-    zkw: dict[str, Any] = dict(knot_spacing=base_knot_spacing_s, hac_lags=lags)
+    lags = max(1, int(round(opt.hac_bandwidth_s / window_s)))
+    zkw: dict[str, Any] = dict(knot_spacing=opt.base_knot_spacing_s, hac_lags=lags)
     zfit = _fit_z(data, moving=moving, earth_z=0.0 if moving else earth_z, delay_init=d0,
-                  gain_init=float(data.sign), noise0=gyro_noise_density, ref=ref_all[: 2 if moving else 3], **zkw)
+                  gain_init=float(data.sign), noise0=opt.gyro_noise_density, ref=ref_all[: 2 if moving else 3], **zkw)
     if base_motion == "auto":
         rms, ratio = _low_frequency_test(data, zfit)
-        if rms > moving_rate_threshold and ratio > 2.0:
+        if rms > opt.moving_rate_threshold and ratio > 2.0:
             moving = True
             notes.append(
                 f"base motion detected (1-s residual means {math.degrees(rms):.4f} deg/s RMS, "
@@ -939,7 +960,7 @@ def calibrate_rotation(
     ez = 0.0 if moving else earth_z
     ref_z = ref_all[: len(zfit.names)]
 
-    assess: dict[str, Any] = dict(max_inflation=max_inflation, moving=moving)
+    assess: dict[str, Any] = dict(max_inflation=opt.max_inflation, moving=moving)
     obs_z, warn_z = _assess(zfit, ref_z, **assess)
     # Pin the delay and the scale where the data cannot determine them (the bias stays free and
     # becomes conditional on the pinned values, its covariance carrying their reference

@@ -57,17 +57,19 @@ from __future__ import annotations
 import dataclasses
 import time
 import warnings
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
 from kls_fusion.config import Config
+from kls_fusion.estimation.inertial.preprocess import GnssEpochs
 from kls_fusion.estimation.residuals.plane_block import BORESIGHT, L_SCANNER, PLANES, PlaneBlock, RotationPrior
 from kls_fusion.estimation.residuals.plane_residuals import PlaneRows, evaluate_plane_rows, object_plane
 from kls_fusion.estimation.solver import lm
 from kls_fusion.estimation.solver.problem import ParameterBlock, PriorResidual, Problem, RobustLoss, make_loss
+from kls_fusion.estimation.solver.sparse_solver import SpdFactorizer
 from kls_fusion.estimation.spline.trajectory import IMU_DELAY, L_GNSS, TrajectoryModel
 from kls_fusion.estimation.steps.gnss_imu import (
     GLOBALS,
@@ -77,6 +79,7 @@ from kls_fusion.estimation.steps.gnss_imu import (
     solve_gnss_imu,
 )
 from kls_fusion.geometry import so3
+from kls_fusion.geometry.local_frame import LocalFrame
 from kls_fusion.geometry.pose_interpolation import PoseInterpolator
 from kls_fusion.lidar.correspondences import (
     ObjectPlanes,
@@ -425,19 +428,141 @@ def _lidar_summary(model: TrajectoryModel, params: Mapping[str, ParameterBlock],
     return report, planes
 
 
+# ----------------------------------------------------------------- the outer rounds
+
+
+@dataclass
+class _RoundInputs:
+    """What every outer round of step 6 shares: the GNSS/IMU setup (its ``problem`` is the current
+    round's), the base problem (step 3's blocks plus the scanner mount, priors and holds), the
+    in-range features, the configuration and the planes' robust loss."""
+
+    setup: GnssImuSetup
+    base: Problem
+    feats: PlaneFeatures
+    cfg: Config
+    loss: RobustLoss | None
+
+
+@dataclass
+class JointRound:
+    """The current outer round of step 6: its correspondences and their weights, its problem, and the
+    re-association and outlier rejection that turn it into the next round (:meth:`advance`).
+
+    index: the round (0 first); assoc: the correspondences (``feature`` indexing the in-range features);
+    c_assoc: (m, 3) m, the georeferenced feature centres the association was made at; plane_prm: (P, 3)
+    (d m, alpha rad, beta rad) relative to ``assoc.planes``; factors: the variance factors of the offset
+    and tilt sigmas (``lidar.plane_variance_components``); problem, block: the round's problem and its
+    plane block (None before :meth:`prepare` builds them; block None without correspondences); alive:
+    (P0,) bool, the problem's planes still in the association; factorizer: the factorizer of the
+    previous round when this round continues its problem (same unknowns), else None.
+
+    A round that only rejected correspondences is followed by one on the same problem: the rows
+    dropped, the planes left without support held by a weak prior, the unknowns (and with them the
+    normal matrix's pattern and its symbolic analysis) unchanged.
+    """
+
+    assoc: PlaneAssociation
+    c_assoc: np.ndarray
+    plane_prm: np.ndarray
+    index: int = 0
+    factors: tuple[float, float] = (1.0, 1.0)
+    problem: Problem | None = None
+    block: PlaneBlock | None = None
+    alive: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
+    factorizer: SpdFactorizer | None = None
+    association_s: float = 0.0
+
+    def prepare(self, inp: _RoundInputs) -> tuple[Problem, bool]:
+        """The round's problem (built unless continued from the previous round) as the setup's problem;
+        returns it and whether it is the previous round's (same unknowns)."""
+        continued = self.problem is not None
+        if self.problem is None:
+            # the first round moves the IMU delay from step 3's estimate to the planes' one (0.5 ms, a fifth
+            # of a knot spacing, on the full car run): its plane rows hold the neighbour on their nearer side
+            # so that the pattern survives the move (each new pattern costs a symbolic analysis, ~15 s
+            # there); later rounds move it by microseconds
+            margin = _FIRST_ROUND_KNOT_MARGIN if self.index == 0 else _KNOT_MARGIN
+            self.problem, self.block = _with_planes(inp.base, inp.setup.model, inp.feats, self.assoc, self.plane_prm,
+                                                    inp.loss, knot_margin=margin, factors=self.factors)
+            self.alive = np.ones(len(self.assoc.planes), bool)
+            self.factorizer = None
+        inp.setup.problem = self.problem
+        return self.problem, continued
+
+    def entry(self, continued: bool) -> dict[str, Any]:
+        """The round's report entry before its solve."""
+        return {"round": self.index, "n_correspondences": int(len(self.assoc)), "n_planes": int(len(self.assoc.planes)),
+                "same_unknowns": continued}
+
+    def advance(self, inp: _RoundInputs, res: lm.LmResult, entry: dict[str, Any]) -> bool:
+        """From this round's solution to the next round: re-associate if the georeferenced feature centres
+        moved by more than ``lidar.plane_reassociate_shift`` (95th percentile), reject outliers in the
+        whitened residuals at the new state (:func:`reject_outliers`, planes keep their parameters through
+        the plane map), and keep the problem for the next round when only rejection changed it.  Fills
+        ``entry``; returns whether the correspondences changed."""
+        lcfg = inp.cfg.lidar
+        assert self.problem is not None
+        if len(self.assoc):
+            self.plane_prm = self.problem.params[PLANES].value[self.alive].copy()
+        c_now = _centres(inp.setup.model, inp.base.params, inp.feats)
+        shift = float(np.percentile(np.linalg.norm(c_now - self.c_assoc, axis=1), 95))
+        entry["feature_shift_m"] = shift
+        reassociated = bool(lcfg.plane_reassociate_shift > 0 and shift > lcfg.plane_reassociate_shift)
+        if reassociated:
+            t0 = time.perf_counter()
+            self.assoc = _associate(inp.setup.model, inp.base.params, inp.feats, inp.cfg)
+            self.association_s += time.perf_counter() - t0
+            self.plane_prm = np.zeros((len(self.assoc.planes), 3))
+            self.c_assoc = c_now
+        entry["reassociated"] = reassociated
+        n_before = len(self.assoc)
+        continued = bool(n_before) and self._reject(inp, entry, res, can_continue=not reassociated)
+        entry["n_rejected"] = int(n_before - len(self.assoc))
+        if not continued:
+            # what the next round does not need goes before it builds and solves its problem (with it alive
+            # the second round's peak was 1.5x the first's)
+            self.problem = self.block = None
+            inp.setup.problem = inp.base
+        self.index += 1
+        return reassociated or entry["n_rejected"] != 0
+
+    def _reject(self, inp: _RoundInputs, entry: dict[str, Any], res: lm.LmResult, *, can_continue: bool) -> bool:
+        """Outlier rejection (and, in round 0, the variance factors); returns whether the problem continues
+        with the rejected rows dropped."""
+        lcfg = inp.cfg.lidar
+        rows = PlaneRows.from_association(inp.feats, self.assoc).scaled(*self.factors)
+        rw, _ = _whitened(inp.setup.model, inp.base.params, rows, self.plane_prm)
+        self.assoc, plane_map, kept = reject_outliers(self.assoc, inp.feats, rw, k_sigma=lcfg.plane_reject_sigma,
+                                                      min_segments=lcfg.match_min_segments)
+        self.plane_prm = _carry(self.plane_prm, plane_map, len(self.assoc.planes))
+        rescale = (1.0, 1.0)  # of the continued block's rows (a new problem takes ``factors``)
+        if lcfg.plane_variance_components and self.index == 0:  # once: later changes leave the final round a linear tail
+            self.factors = rescale = _variance_factors(rw, lcfg.plane_reject_sigma)  # rw whitened with factors 1
+            entry["variance_factors"] = list(self.factors)
+        if not (can_continue and self.block is not None and len(self.assoc)):
+            return False
+        assert self.problem is not None
+        self.alive[np.flatnonzero(self.alive)[plane_map < 0]] = False
+        self.block = self.block.select(kept).scaled(*rescale)
+        self.problem = _without_rows(self.problem, self.block, self.alive)
+        self.factorizer = res.factorizer
+        return True
+
+
 # ----------------------------------------------------------------- the adjustment
 
 
 def adjust_joint(
     imu: ImuSamples,
-    epochs: Any,
+    epochs: GnssEpochs,
     features: PlaneFeatures,
     cfg: Config,
-    local_frame: Any,
+    local_frame: LocalFrame,
     init: GnssImuResult,
     *,
     frame_angles: FrameAngles | None = None,
-    on_iteration: Any = None,
+    on_iteration: Callable[[dict[str, Any]], None] | None = None,
 ) -> JointResult:
     """GNSS/IMU/LiDAR batch adjustment (step 6).
 
@@ -519,99 +644,40 @@ def adjust_joint(
                            cg_tolerance=_ROUND_CG_TOLERANCE, reuse_factor=True,
                            final_normal_equations=False)  # intermediate rounds need no information matrix
     t0 = time.perf_counter()
-    if len(feats):
-        assoc = _associate(model, params, feats, cfg)
-    else:
-        assoc = _empty_association()
+    assoc = _associate(model, params, feats, cfg) if len(feats) else _empty_association()
     t_assoc = time.perf_counter() - t0
     n_corr0, n_planes0 = len(assoc), len(assoc.planes)
     if n_corr0 == 0:
         warnings.warn("step 6: no plane correspondences; the result is a GNSS/IMU adjustment with the scanner "
                       "calibration at its prior", JointWarning, stacklevel=2)
-    c_assoc = _centres(model, params, feats) if len(feats) else np.zeros((0, 3))
-    plane_prm = np.zeros((n_planes0, 3))
+    inputs = _RoundInputs(setup, base, feats, cfg, loss)
+    rnd = JointRound(assoc, _centres(model, params, feats) if len(feats) else np.zeros((0, 3)),
+                     np.zeros((n_planes0, 3)), association_s=t_assoc)
     n_rounds = max(1, int(lcfg.plane_outer_iterations)) if n_corr0 else 1
     outer: list[dict[str, Any]] = []
     total_rejected = 0
-    gres: GnssImuResult | None = None
-    # a round that only rejected correspondences is followed by one on the same problem: the rows
-    # dropped, the planes left without support held by a weak prior, the unknowns (and with them
-    # the normal matrix's pattern and its symbolic analysis) unchanged
-    cont: tuple[Problem, PlaneBlock, Any] | None = None
-    factors = (1.0, 1.0)  # variance factors of the offset and the tilt sigmas (lidar.plane_variance_components)
-    k = 0
-    while True:
-        last = k >= n_rounds - 1
-        if cont is None:
-            # the first round moves the IMU delay from step 3's estimate to the planes' one (0.5 ms,
-            # a fifth of a knot spacing, on the full car run): its plane rows hold the neighbour on
-            # their nearer side so that the pattern survives the move (each new pattern costs a
-            # symbolic analysis, ~15 s there); later rounds move it by microseconds
-            prob, block = _with_planes(base, model, feats, assoc, plane_prm, loss,
-                                       knot_margin=_FIRST_ROUND_KNOT_MARGIN if k == 0 else _KNOT_MARGIN,
-                                       factors=factors)
-            alive = np.ones(len(assoc.planes), bool)  # the problem's planes still in the association
-            factorizer = None
-        else:
-            prob, block, factorizer = cont
-        setup.problem = prob
-        entry: dict[str, Any] = {"round": k, "n_correspondences": int(len(assoc)), "n_planes": int(len(assoc.planes)),
-                                 "same_unknowns": cont is not None}
-        if last:
-            gres = solve_gnss_imu(setup, cfg, global_names=JOINT_GLOBALS, on_iteration=on_iteration,
-                                  reuse_factor=True, factorizer=factorizer, two_level_steps=False, step="joint")
-            summary = gres.lm
-        else:
-            res_k = lm.solve(prob, lm_opts, on_iteration, factorizer)
-            summary = res_k.summary()
-        entry.update({"cost": summary["final_cost"], "initial_cost": summary["initial_cost"],
-                      "lm_iterations": summary["iterations"], "converged": summary["converged"]})
-        if last:
-            outer.append(entry)
-            break
-        plane_prm = prob.params[PLANES].value[alive].copy() if len(assoc) else plane_prm
-        c_now = _centres(model, params, feats)
-        shift = float(np.percentile(np.linalg.norm(c_now - c_assoc, axis=1), 95))
-        entry["feature_shift_m"] = shift
-        reassociated = lcfg.plane_reassociate_shift > 0 and shift > lcfg.plane_reassociate_shift
-        cont = None
-        if reassociated:
-            t0 = time.perf_counter()
-            assoc = _associate(model, params, feats, cfg)
-            t_assoc += time.perf_counter() - t0
-            plane_prm = np.zeros((len(assoc.planes), 3))
-            c_assoc = c_now
-        entry["reassociated"] = bool(reassociated)
-        n_before = len(assoc)
-        if n_before:
-            rw, _ = _whitened(model, params, PlaneRows.from_association(feats, assoc).scaled(*factors), plane_prm)
-            assoc, plane_map, kept = reject_outliers(assoc, feats, rw, k_sigma=lcfg.plane_reject_sigma,
-                                                     min_segments=lcfg.match_min_segments)
-            plane_prm = _carry(plane_prm, plane_map, len(assoc.planes))
-            rescale = (1.0, 1.0)  # of the continued block's rows (a new problem takes ``factors``)
-            if lcfg.plane_variance_components and k == 0:  # once: later changes leave the final round a linear tail
-                factors = rescale = _variance_factors(rw, lcfg.plane_reject_sigma)  # rw whitened with factors 1
-                entry["variance_factors"] = list(factors)
-            if not reassociated and block is not None and len(assoc):
-                alive[np.flatnonzero(alive)[plane_map < 0]] = False
-                block = block.select(kept).scaled(*rescale)
-                cont = (_without_rows(prob, block, alive), block, res_k.factorizer)
-        entry["n_rejected"] = int(n_before - len(assoc))
+    while rnd.index < n_rounds - 1:  # solve -> re-associate / reject; the last round only solves
+        prob, continued = rnd.prepare(inputs)
+        entry = rnd.entry(continued)
+        res_k = lm.solve(prob, lm_opts, on_iteration, rnd.factorizer)
+        entry.update(_round_summary(res_k.summary()))
+        del prob
+        changed = rnd.advance(inputs, res_k, entry)
+        del res_k  # this round's evaluation (Jacobian) goes before the next round's problem is built
         total_rejected += entry["n_rejected"]
         outer.append(entry)
-        # what the next round does not need goes before it builds and solves its problem: this
-        # round's evaluation (Jacobian), information matrix and factor and, unless continued, the
-        # problem (with them alive the second round's peak was 1.5x the first's)
-        res_k = None
-        if cont is None:
-            prob = block = setup.problem = None
-        k += 1
-        if not reassociated and entry["n_rejected"] == 0:
-            n_rounds = k + 1  # nothing changed: the next solve is the last
-    assert gres is not None
+        if not changed:
+            n_rounds = rnd.index + 1  # nothing changed: the next solve is the last
+    _, continued = rnd.prepare(inputs)
+    entry = rnd.entry(continued)
+    gres = solve_gnss_imu(setup, cfg, global_names=JOINT_GLOBALS, on_iteration=on_iteration,
+                          reuse_factor=True, factorizer=rnd.factorizer, two_level_steps=False, step="joint")
+    entry.update(_round_summary(gres.lm))
+    outer.append(entry)
+    assoc, plane_prm, factors, t_assoc = rnd.assoc, rnd.plane_prm, rnd.factors, rnd.association_s
     final = gres.params
     if len(assoc):
-        plane_prm = final[PLANES].value[alive].copy()
+        plane_prm = final[PLANES].value[rnd.alive].copy()
     summary_l, planes = _lidar_summary(model, final, feats, assoc, plane_prm, lcfg.plane_reject_sigma)
     lidar_report = {
         "variance_factors": {"offset": factors[0], "tilt": factors[1]},
@@ -637,6 +703,12 @@ def adjust_joint(
         info["quality"] = _with_step3_l_gnss_z(info.get("quality"), getattr(init, "info", {}).get("quality"))
     return JointResult(**base_fields, mount=_mount(final), planes=planes, plane_params=plane_prm,
                        association=out_assoc, lidar_report=lidar_report, outer=outer)
+
+
+def _round_summary(summary: Mapping[str, Any]) -> dict[str, Any]:
+    """A round's report fields from its solver summary."""
+    return {"cost": summary["final_cost"], "initial_cost": summary["initial_cost"],
+            "lm_iterations": summary["iterations"], "converged": summary["converged"]}
 
 
 def _held_l_gnss_sigma(sigmas: dict[str, Any], step3_sigmas: dict[str, Any]) -> dict[str, Any]:
