@@ -451,7 +451,7 @@ def _build(cls: type, data: Any, prefix: str) -> Any:
             continue
         key = prefix + f.name
         ann = hints[f.name]
-        if dataclasses.is_dataclass(ann):
+        if isinstance(ann, type) and dataclasses.is_dataclass(ann):
             kwargs[f.name] = _build(ann, data[f.name], key + ".")
         else:
             value = _convert(key, data[f.name], ann)
@@ -540,7 +540,7 @@ def config_from_dict(data: Any) -> Config:
         data = node[PARAMS_KEY]
     if data is None:
         data = {}
-    cfg = _build(Config, data, "")
+    cfg: Config = _build(Config, data, "")
     check_config(cfg)
     return cfg
 

@@ -78,7 +78,7 @@ def _row(m: Any) -> tuple[int, tuple[float, float, float], np.ndarray, int, int]
 
 def _gnss_tolerant(msgs: Sequence[Any], *, topic: str, first_index: int, skipped: list[SkippedMessage]) -> GnssFixes:
     """gnss_from_msgs leaving out (and recording) the epochs the strict rules refuse."""
-    rows = []
+    rows: list[tuple[int, tuple[float, float, float], np.ndarray, int, int] | None] = []
     for k, m in enumerate(msgs):
         try:
             rows.append(_row(m))
@@ -91,7 +91,7 @@ def _gnss_tolerant(msgs: Sequence[Any], *, topic: str, first_index: int, skipped
         if r is not None and k not in kept:
             reason = f"status {r[3]} / covariance type {r[4]} out of range"
             skipped.append(SkippedMessage(first_index + k, r[0], reason))
-    good = [rows[k] for k in keep]
+    good = [r for r in (rows[k] for k in keep) if r is not None]  # (all of them: keep has no None)
     n = len(good)
     t_ns = np.array([r[0] for r in good], dtype=np.int64).reshape(n)
     lla = np.array([r[1] for r in good], dtype=np.float64).reshape(n, 3)

@@ -368,8 +368,10 @@ def cloud_msg(
         raise MessageError(f"cloud_msg: height {height} does not divide {n} points")
     layout = []
     big = None
+    fields = dt.fields
+    assert fields is not None  # a structured dtype (names checked above)
     for nm in dt.names:
-        fdt, off = dt.fields[nm][0], dt.fields[nm][1]
+        fdt, off = fields[nm][0], fields[nm][1]
         base, count = (fdt.subdtype[0], int(np.prod(fdt.subdtype[1]))) if fdt.subdtype else (fdt, 1)
         code = base.kind + str(base.itemsize)
         if code not in _DATATYPE_OF_CODE:

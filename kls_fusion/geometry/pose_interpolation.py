@@ -28,8 +28,11 @@ class Mount(Protocol):
     """A rigid mount on the imu frame, ``x_imu = M_imu_scanner x + l_imu_scanner``
     (:class:`kls_fusion.lidar.georeference.ScannerMount`)."""
 
-    M_imu_scanner: np.ndarray
-    l_imu_scanner: np.ndarray
+    @property
+    def M_imu_scanner(self) -> np.ndarray: ...
+
+    @property
+    def l_imu_scanner(self) -> np.ndarray: ...
 
     @property
     def is_identity(self) -> bool: ...

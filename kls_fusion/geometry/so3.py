@@ -219,7 +219,7 @@ def quat_slerp(q0: np.ndarray, q1: np.ndarray, s: np.ndarray) -> np.ndarray:
     return quat_multiply(q0, rotvec_to_quat(phi * np.asarray(s, dtype=float)[..., None]))
 
 
-def euler_zyx_to_matrix(roll: np.ndarray, pitch: np.ndarray, yaw: np.ndarray) -> np.ndarray:
+def euler_zyx_to_matrix(roll: np.ndarray | float, pitch: np.ndarray | float, yaw: np.ndarray | float) -> np.ndarray:
     """R = Rz(yaw) Ry(pitch) Rx(roll) (rad), shape (..., 3, 3)."""
     cr, sr = np.cos(roll), np.sin(roll)
     cp, sp = np.cos(pitch), np.sin(pitch)

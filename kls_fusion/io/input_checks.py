@@ -206,7 +206,8 @@ def usable_imu(imu: ImuSamples, cfg: Config) -> np.ndarray:
         saturated = (np.max(np.abs(imu.gyro), axis=1) >= cfg.imu.gyro_saturation) | (
             np.max(np.abs(imu.accel), axis=1) >= cfg.imu.accel_saturation
         )
-    return finite & ~saturated
+    out: np.ndarray = finite & ~saturated
+    return out
 
 
 def clean_imu_chunk(

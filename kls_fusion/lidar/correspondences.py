@@ -123,8 +123,8 @@ def fit_planes(
     ``sum w_d (c_i - c0)(c_i - c0)^T + sum w_n (I - n_i n_i^T)``, signed like sum w_n n_i.
     """
     W = np.bincount(group, weights=w_d, minlength=n_groups)
-    c0 = np.stack([np.bincount(group, weights=w_d * c[:, j], minlength=n_groups) for j in range(3)], 1)
-    c0 /= np.maximum(W, 1e-300)[:, None]
+    c0 = (np.stack([np.bincount(group, weights=w_d * c[:, j], minlength=n_groups) for j in range(3)], 1)
+          / np.maximum(W, 1e-300)[:, None])
     dc = c - c0[group]
     S = np.zeros((n_groups, 3, 3))
     nsum = np.stack([np.bincount(group, weights=w_n * n[:, j], minlength=n_groups) for j in range(3)], 1)
@@ -145,13 +145,15 @@ def fit_planes(
 def _components(n_nodes: int, i: np.ndarray, j: np.ndarray) -> np.ndarray:
     g = coo_matrix((np.ones(i.shape[0], np.int8), (i, j)), shape=(n_nodes, n_nodes))
     _, lab = connected_components(g, directed=False)
-    return lab.astype(np.int64)
+    out: np.ndarray = lab.astype(np.int64)
+    return out
 
 
 def _misfit(c: np.ndarray, n: np.ndarray, c0: np.ndarray, n0: np.ndarray, cos_max: float, d_max: float) -> np.ndarray:
     ang_ok = np.einsum("ij,ij->i", n, n0) >= cos_max
     dist_ok = np.abs(np.einsum("ij,ij->i", c - c0, n0)) <= d_max
-    return ~(ang_ok & dist_ok)
+    out: np.ndarray = ~(ang_ok & dist_ok)
+    return out
 
 
 def group_features(

@@ -32,7 +32,8 @@ class DegeneracyReport:
 
     def weak_directions(self, g: int = 0) -> np.ndarray:
         """(k, 3) unit weak directions of group g (sign arbitrary)."""
-        return self.directions[g][:, self.weak[g]].T
+        out: np.ndarray = self.directions[g][:, self.weak[g]].T
+        return out
 
     def as_dict(self, g: int = 0) -> dict[str, object]:
         """JSON-friendly summary of group g (for the pipeline report)."""

@@ -44,7 +44,7 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from scipy.special import erf
@@ -106,7 +106,7 @@ class PlaneFeatures(Container):
     R_extraction: np.ndarray | None = None
     v_extraction: np.ndarray | None = None
 
-    def __setstate__(self, state: dict) -> None:
+    def __setstate__(self, state: dict[str, Any]) -> None:
         """Unpickling (``--resume``) a result saved before the mount fields existed: the defaults."""
         self.__dict__.update(state)
         for name in ("mount_sensitivity", "M_extraction", "l_extraction", "R_extraction", "v_extraction"):
@@ -119,11 +119,13 @@ class PlaneFeatures(Container):
                 and np.any(self.mount_sensitivity)):
             raise DataError("plane features carry a mount sensitivity but not the trajectory rotation they were "
                             "extracted with (saved by an older kls_fusion?): run the features step again")
-        for name, default in (("mount_sensitivity", lambda: np.zeros((m, 6, 9))),
-                              ("M_extraction", lambda: np.broadcast_to(np.eye(3), (m, 3, 3)).copy()),
-                              ("l_extraction", lambda: np.zeros((m, 3))),
-                              ("R_extraction", lambda: np.broadcast_to(np.eye(3), (m, 3, 3)).copy()),
-                              ("v_extraction", lambda: np.zeros((m, 3)))):
+        defaults: tuple[tuple[str, Callable[[], np.ndarray]], ...] = (
+            ("mount_sensitivity", lambda: np.zeros((m, 6, 9))),
+            ("M_extraction", lambda: np.broadcast_to(np.eye(3), (m, 3, 3)).copy()),
+            ("l_extraction", lambda: np.zeros((m, 3))),
+            ("R_extraction", lambda: np.broadcast_to(np.eye(3), (m, 3, 3)).copy()),
+            ("v_extraction", lambda: np.zeros((m, 3))))
+        for name, default in defaults:
             if getattr(self, name) is None:
                 object.__setattr__(self, name, default())
         self._check(
@@ -144,19 +146,22 @@ class PlaneFeatures(Container):
     @property
     def sigma_d(self) -> np.ndarray:
         """(m,) sigma of the offset residual r_d: sqrt(l3/N + sigma_fp^2), m."""
-        return np.sqrt(self.eigenvalues[:, 2] / self.n_points + self.sigma_fp**2)
+        out: np.ndarray = np.sqrt(self.eigenvalues[:, 2] / self.n_points + self.sigma_fp**2)
+        return out
 
     @property
     def sigma_tilt(self) -> np.ndarray:
         """(m, 2) sigma of the normal's tilt towards e1 and e2: sqrt(l3/(N l1)), sqrt(l3/(N l2)), rad."""
         l3n = self.eigenvalues[:, 2:3] / self.n_points[:, None]
-        return np.sqrt(l3n / self.eigenvalues[:, :2])
+        out: np.ndarray = np.sqrt(l3n / self.eigenvalues[:, :2])
+        return out
 
     def normal_covariance_scanner(self) -> np.ndarray:
         """(m, 3, 3) covariance of n_scanner: l3/N (e1 e1^T / l1 + e2 e2^T / l2), scanner frame."""
         v = self.sigma_tilt**2
         e1, e2 = self.e1_scanner, self.e2_scanner
-        return v[:, 0, None, None] * e1[:, :, None] * e1[:, None, :] + v[:, 1, None, None] * e2[:, :, None] * e2[:, None, :]
+        out: np.ndarray = v[:, 0, None, None] * e1[:, :, None] * e1[:, None, :] + v[:, 1, None, None] * e2[:, :, None] * e2[:, None, :]
+        return out
 
 
 @dataclass(frozen=True, eq=False)
@@ -234,7 +239,8 @@ def _dist(xl: np.ndarray, centre: np.ndarray, normal: np.ndarray, counts: np.nda
     """Signed distances of cell-local points to per-cell planes (broadcast by repeat)."""
     off = np.einsum("ij,ij->i", centre, normal)
     nr = np.repeat(normal, counts, axis=0)
-    return np.einsum("ij,ij->i", xl, nr) - np.repeat(off, counts)
+    out: np.ndarray = np.einsum("ij,ij->i", xl, nr) - np.repeat(off, counts)
+    return out
 
 
 # --------------------------------------------------------------------------- detection
@@ -274,7 +280,7 @@ def detect_planes(
         return _assemble(out, labels, perm, t_ref)
 
     origin = X.min(axis=0) - 1e-6
-    levels = []
+    levels: list[float] = []
     v = float(cfg.feature_voxel)
     while v >= cfg.feature_min_voxel * (1.0 - 1e-9) or not levels:
         levels.append(v)
@@ -507,7 +513,8 @@ def footprint_sigma(c_scanner: np.ndarray, n_scanner: np.ndarray, divergence: fl
     cos_i = np.abs(np.einsum("ij,ij->i", n_scanner, c_scanner)) / np.maximum(r, 1e-9)
     cos_i = np.clip(cos_i, 0.0, 1.0)
     tan_i = np.minimum(np.sqrt(1.0 - cos_i**2) / np.maximum(cos_i, 1e-12), _MAX_INCIDENCE_TAN)
-    return r * divergence * 0.5 * tan_i
+    out: np.ndarray = r * divergence * 0.5 * tan_i
+    return out
 
 
 def extract_features(

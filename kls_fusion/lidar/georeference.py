@@ -59,7 +59,9 @@ class ScannerMount:
     @classmethod
     def from_config(cls, cfg: Config | ExtrinsicsConfig) -> ScannerMount:
         """From ``extrinsics.boresight_rpy_deg`` (M = Rz(yaw) Ry(pitch) Rx(roll)) and ``extrinsics.l_scanner``."""
-        ext = getattr(cfg, "extrinsics", cfg)
+        from kls_fusion.config import Config
+
+        ext = cfg.extrinsics if isinstance(cfg, Config) else cfg
         roll, pitch, yaw = np.deg2rad(np.asarray(ext.boresight_rpy_deg, dtype=float))
         return cls(so3.euler_zyx_to_matrix(roll, pitch, yaw), np.asarray(ext.l_scanner, dtype=float))
 
@@ -71,11 +73,13 @@ class ScannerMount:
 
     def scanner_to_imu(self, x_scanner: np.ndarray) -> np.ndarray:
         """(n, 3) scanner-frame points -> (n, 3) imu-frame points."""
-        return np.asarray(x_scanner, dtype=float) @ self.M_imu_scanner.T + self.l_imu_scanner
+        out: np.ndarray = np.asarray(x_scanner, dtype=float) @ self.M_imu_scanner.T + self.l_imu_scanner
+        return out
 
     def imu_to_scanner(self, x_imu: np.ndarray) -> np.ndarray:
         """(n, 3) imu-frame points -> (n, 3) scanner-frame points."""
-        return (np.asarray(x_imu, dtype=float) - self.l_imu_scanner) @ self.M_imu_scanner
+        out: np.ndarray = (np.asarray(x_imu, dtype=float) - self.l_imu_scanner) @ self.M_imu_scanner
+        return out
 
 
 def georeference(

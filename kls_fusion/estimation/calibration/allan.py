@@ -77,7 +77,8 @@ class NoiseParameters:
     def model_adev(self, tau_s: np.ndarray) -> np.ndarray:
         """(m, d) Allan deviation of the fitted model at tau_s (m,)."""
         t = np.asarray(tau_s, dtype=float)[:, None]
-        return np.sqrt(self.white**2 / t + FLICKER * self.bias_instability**2 + self.random_walk**2 * t / 3.0)
+        out: np.ndarray = np.sqrt(self.white**2 / t + FLICKER * self.bias_instability**2 + self.random_walk**2 * t / 3.0)
+        return out
 
 
 def _segments(t_ns: np.ndarray) -> tuple[list[tuple[int, int]], float, int]:
@@ -97,7 +98,8 @@ def _edf_white(n: np.ndarray, m: np.ndarray) -> np.ndarray:
     """EDF of the overlapping estimator, white frequency noise, n phase points (HAB 1981)."""
     n = n.astype(float)
     m = m.astype(float)
-    return np.maximum((3.0 * (n - 1) / (2.0 * m) - 2.0 * (n - 2) / n) * 4.0 * m**2 / (4.0 * m**2 + 5.0), 1.0)
+    out: np.ndarray = np.maximum((3.0 * (n - 1) / (2.0 * m) - 2.0 * (n - 2) / n) * 4.0 * m**2 / (4.0 * m**2 + 5.0), 1.0)
+    return out
 
 
 def _edf_flicker(n: np.ndarray, m: np.ndarray) -> np.ndarray:
@@ -105,13 +107,15 @@ def _edf_flicker(n: np.ndarray, m: np.ndarray) -> np.ndarray:
     m = m.astype(float)
     one = 2.0 * (n - 2) ** 2 / (2.3 * n - 4.9)
     many = 5.0 * n**2 / (4.0 * m * (n + 3.0 * m))
-    return np.maximum(np.where(m == 1, one, many), 1.0)
+    out: np.ndarray = np.maximum(np.where(m == 1, one, many), 1.0)
+    return out
 
 
 def _edf_rw(n: np.ndarray, m: np.ndarray) -> np.ndarray:
     n = n.astype(float)
     m = m.astype(float)
-    return np.maximum((n - 2) / m * ((n - 1) ** 2 - 3.0 * m * (n - 1) + 4.0 * m**2) / (n - 3) ** 2, 1.0)
+    out: np.ndarray = np.maximum((n - 2) / m * ((n - 1) ** 2 - 3.0 * m * (n - 1) + 4.0 * m**2) / (n - 3) ** 2, 1.0)
+    return out
 
 
 def allan_deviation(
@@ -188,7 +192,7 @@ def _slope_reading(tau: np.ndarray, adev: np.ndarray, edf: np.ndarray, slope: fl
     if np.count_nonzero(sel) < 2:
         return math.nan
     c = float(np.average(la[sel] - slope * lt[sel], weights=edf[sel]))
-    return 10.0 ** (c + slope * math.log10(at_tau))
+    return float(10.0 ** (c + slope * math.log10(at_tau)))
 
 
 def fit_noise_model(curve: AllanCurve, *, min_terms: int = 2, iterations: int = 6) -> NoiseParameters:

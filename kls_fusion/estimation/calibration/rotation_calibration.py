@@ -491,7 +491,8 @@ def _solve_normal(H: Any, g: np.ndarray) -> np.ndarray:
     try:
         if H.shape[0] <= 400:
             return np.linalg.solve(H.toarray() if sp.issparse(H) else H, g)
-        return spla.spsolve(sp.csc_matrix(H), g)
+        out: np.ndarray = spla.spsolve(sp.csc_matrix(H), g)
+        return out
     except Exception as exc:  # pragma: no cover - singular system despite the priors
         raise EstimationError(f"rotation calibration: normal equations cannot be solved: {exc}") from exc
 
@@ -594,10 +595,11 @@ def _covariance(H: sp.csr_array, q: int, free: np.ndarray, ref: np.ndarray, scor
     if F.shape[0]:
         K = X[rows, len(cal_E):]
         RF = np.diag(ref[F] ** 2)
+        cal_idx = np.asarray(cal_E, dtype=np.int64)
         for cov in (model, robust):
             cov[ce] += K @ RF @ K.T
-            cov[np.ix_(cal_E, F)] = -K @ RF
-            cov[np.ix_(F, cal_E)] = (-K @ RF).T
+            cov[np.ix_(cal_idx, F)] = -K @ RF
+            cov[np.ix_(F, cal_idx)] = (-K @ RF).T
             cov[np.ix_(F, F)] = RF
     return robust, model, H.diagonal()[:q]
 
@@ -736,7 +738,7 @@ def _fit_xy(data: _Data, zfit: _Fit, *, moving: bool, earth_z: float, noise0: fl
     if moving:
         grid = zfit.extra["grid"]
         Bs = [_basis(grid, t) for t in (pa, pm, pb)]
-        base_ax = (_simpson(*Bs, L) @ zfit.x[2:]) / abs(A)
+        base_ax = (_simpson(Bs[0], Bs[1], Bs[2], L) @ zfit.x[2:]) / abs(A)
     else:
         base_ax = earth_z * L
     Psi = sg * Theta + base_ax  # rotation about the axis, imu-z sense, rad
@@ -746,13 +748,15 @@ def _fit_xy(data: _Data, zfit: _Fit, *, moving: bool, earth_z: float, noise0: fl
     cal_x = np.column_stack([Psi, L, Z, Z])
     cal_y = np.column_stack([Z, Z, Psi, L])
     if moving:
-        Ic = _simpson(*(sp.diags_array(np.cos(v)) @ B for v, B in zip(phi, Bs)), L)
-        Is = _simpson(*(sp.diags_array(np.sin(v)) @ B for v, B in zip(phi, Bs)), L)
+        c = [sp.diags_array(np.cos(v)) @ B for v, B in zip(phi, Bs)]
+        Ic = _simpson(c[0], c[1], c[2], L)
+        s = [sp.diags_array(np.sin(v)) @ B for v, B in zip(phi, Bs)]
+        Is = _simpson(s[0], s[1], s[2], L)
         base_x = sp.hstack([Ic, Is])
         base_y = sp.hstack([-Is, Ic])
     else:
-        cos_i = _simpson(*(np.cos(v) for v in phi), L)
-        sin_i = _simpson(*(np.sin(v) for v in phi), L)
+        cos_i = _simpson(np.cos(phi[0]), np.cos(phi[1]), np.cos(phi[2]), L)
+        sin_i = _simpson(np.sin(phi[0]), np.sin(phi[1]), np.sin(phi[2]), L)
         base_x = sp.csr_array(np.column_stack([cos_i, sin_i]))
         base_y = sp.csr_array(np.column_stack([-sin_i, cos_i]))
     J = sp.vstack([sp.hstack([sp.csr_array(cal_x), base_x]), sp.hstack([sp.csr_array(cal_y), base_y])],
@@ -846,7 +850,8 @@ def _assess(fit: _Fit, ref: np.ndarray, *, max_inflation: float, moving: bool
 
 def _correlation(cov: np.ndarray) -> np.ndarray:
     sig = np.sqrt(np.diag(cov))
-    return cov / np.outer(sig, sig)
+    out: np.ndarray = cov / np.outer(sig, sig)
+    return out
 
 
 # ----------------------------------------------------------------------------- public API

@@ -173,7 +173,8 @@ def detrend(tau: np.ndarray, X: np.ndarray, degree: int = 1) -> np.ndarray:
     """Residuals (k, d) of X (k, d) after a least-squares polynomial in tau (k,) of ``degree``."""
     A = np.vander(np.asarray(tau, dtype=float), degree + 1, increasing=True)
     coef, *_ = np.linalg.lstsq(A, X, rcond=None)
-    return X - A @ coef
+    out: np.ndarray = X - A @ coef
+    return out
 
 
 def _heading_sigma(Y: np.ndarray, U: np.ndarray, R: np.ndarray, dof: int) -> tuple[float, float]:
@@ -316,13 +317,15 @@ def with_yaw(R: np.ndarray, yaw: np.ndarray) -> np.ndarray:
     """
     d = np.asarray(yaw, dtype=float) - yaw_of(R)
     z = np.zeros_like(d)
-    return so3.euler_zyx_to_matrix(z, z, d) @ R
+    out: np.ndarray = so3.euler_zyx_to_matrix(z, z, d) @ R
+    return out
 
 
 def heading_hypotheses(yaw0: float, n: int) -> np.ndarray:
     """n headings (rad) evenly spaced over the circle, the first one at yaw0, wrapped to (-pi, pi]."""
     y = yaw0 + 2.0 * np.pi * np.arange(n) / max(n, 1)
-    return np.angle(np.exp(1j * y))
+    out: np.ndarray = np.angle(np.exp(1j * y))
+    return out
 
 
 def hypothesis_score(nis: np.ndarray, logdet_s: np.ndarray, cap: float = NIS_CAP) -> np.ndarray:
@@ -330,7 +333,8 @@ def hypothesis_score(nis: np.ndarray, logdet_s: np.ndarray, cap: float = NIS_CAP
 
     The cap bounds the influence of a single outlier on the score of the right hypothesis.
     """
-    return np.minimum(nis, cap) + logdet_s
+    out: np.ndarray = np.minimum(nis, cap) + logdet_s
+    return out
 
 
 def select_hypothesis(yaws: np.ndarray, scores: np.ndarray, exclusion: float) -> tuple[int, float]:

@@ -285,13 +285,14 @@ class _Model:
         if dt.shape[0] and np.ptp(dt) <= 1e-9 * dt[0]:
             d = float(dt.mean())
             return self.Q1 * d + self.Q2 * d * d + self.Q3 * d * d * d, self.Qb * d
-        d = dt[:, None, None]
-        return self.Q1 * d + self.Q2 * d * d + self.Q3 * d * d * d, self.Qb * d
+        d3 = dt[:, None, None]
+        return self.Q1 * d3 + self.Q2 * d3 * d3 + self.Q3 * d3 * d3 * d3, self.Qb * d3
 
     def qd(self, dt: np.ndarray, q: float = 1.0) -> np.ndarray:
         """Discrete process noise ((m,) N, N) of steps dt (m,), the white part scaled by ``q``."""
         Qw, Qb = self.qd_parts(dt)
-        return q * Qw + Qb
+        out: np.ndarray = q * Qw + Qb
+        return out
 
 
 def _model(cfg: Config, origin_lla: np.ndarray) -> _Model:
@@ -534,7 +535,7 @@ class _Bank:
         self.bg, self.ba, self.sg, self.sa, self.lg = bg.copy(), ba.copy(), sg.copy(), sa.copy(), lg.copy()
         self.P = P.copy()
         H = P.shape[0]
-        self.PQ = np.zeros((H, 9, 9))  # process-noise part of the (p, v, th) covariance since the last GNSS update
+        self.PQ: np.ndarray | None = np.zeros((H, 9, 9))  # process-noise part of the (p, v, th) covariance since the last GNSS update
         self.n_rej = np.zeros(H, dtype=int)  # consecutive down-weighted epochs
         self.run_t0 = np.zeros(H)  # time of the first epoch of that run
         self.w_run = np.ones(H)  # smallest weight of that run: the weight of a run does not grow
@@ -746,7 +747,8 @@ def _velocity_update(bank: _Bank, model: _Model, dv: np.ndarray, Cv: np.ndarray)
     P = IKH @ bank.P @ np.swapaxes(IKH, 1, 2) + K @ Cv @ np.swapaxes(K, 1, 2)
     bank.P = 0.5 * (P + np.swapaxes(P, 1, 2))
     bank.apply(dx, L)
-    return dx
+    out: np.ndarray = dx
+    return out
 
 
 def _reset_inflation(bank: _Bank, model: _Model, pr: _Prior, t_e: float) -> np.ndarray:

@@ -96,7 +96,8 @@ def rotation_increments(omega: np.ndarray, dt: np.ndarray) -> np.ndarray:
     w0 = omega[..., :-1, :]
     w1 = omega[..., 1:, :]
     dt = np.asarray(dt, dtype=float)[:, None]
-    return 0.5 * (w0 + w1) * dt + np.cross(w0, w1) * (dt * dt / 12.0)
+    out: np.ndarray = 0.5 * (w0 + w1) * dt + np.cross(w0, w1) * (dt * dt / 12.0)
+    return out
 
 
 def cumulative_rotation_product(R: np.ndarray) -> np.ndarray:

@@ -25,10 +25,11 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
+from kls_fusion.estimation.solver.covariance import PosteriorLike
 from kls_fusion.estimation.solver.problem import (
     JacobianBlock,
     Linearization,
@@ -75,11 +76,31 @@ class CalibrationPrior:
         """(k,) estimate minus prior mean (rotation: Log(R_prior^T R) about the right-perturbation axes)."""
         blk = params[self.param]
         if self.R_prior is not None:
-            return so3.log(self.R_prior.T @ blk.value.reshape(3, 3))[self.index]
-        return blk.value.reshape(-1)[self.index] - self.mean
+            out: np.ndarray = so3.log(self.R_prior.T @ blk.value.reshape(3, 3))[self.index]
+            return out
+        return np.asarray(blk.value.reshape(-1)[self.index] - self.mean)
 
     def label(self, j: int) -> str:
         return "" if self.index.shape[0] == 1 else _AXES[int(self.index[j]) % 3]
+
+
+@runtime_checkable
+class EuclideanPriorLike(Protocol):
+    """A prior residual on coordinates ``index`` of block ``param`` (:class:`PriorResidual`)."""
+
+    param: str
+    index: np.ndarray
+    mean: np.ndarray
+    sigma: np.ndarray
+
+
+@runtime_checkable
+class RotationPriorLike(Protocol):
+    """A prior residual on an SO(3) block ``param`` about ``R_prior`` (the boresight's)."""
+
+    param: str
+    R_prior: np.ndarray
+    sigma: np.ndarray
 
 
 def calibration_priors(prob: Problem) -> list[CalibrationPrior]:
@@ -90,20 +111,22 @@ def calibration_priors(prob: Problem) -> list[CalibrationPrior]:
         key = PRIOR_NAMES.get(getattr(r, "name", ""))
         if key is None:
             continue
+        if not isinstance(r, (RotationPriorLike, EuclideanPriorLike)):
+            continue
         blk = prob.params.get(r.param)
         if blk is None or blk.fixed:
             continue
-        if hasattr(r, "R_prior"):
+        if isinstance(r, RotationPriorLike):
             idx = np.arange(3)
-            out.append(CalibrationPrior(key, r.param, idx, None, np.asarray(r.sigma, float).copy(),
-                                        np.asarray(r.R_prior, float).copy()))
+            out.append(CalibrationPrior(key, r.param, idx, None, np.asarray(r.sigma, np.float64).copy(),
+                                        np.asarray(r.R_prior, np.float64).copy()))
             continue
         idx = np.asarray(r.index, dtype=np.int64)
         keep = np.array([(key, int(i)) not in held for i in idx], bool)
         if not keep.any():
             continue
-        out.append(CalibrationPrior(key, r.param, idx[keep], np.asarray(r.mean, float)[keep],
-                                    np.asarray(r.sigma, float)[keep]))
+        out.append(CalibrationPrior(key, r.param, idx[keep], np.asarray(r.mean, np.float64)[keep],
+                                    np.asarray(r.sigma, np.float64)[keep]))
     return out
 
 
@@ -168,6 +191,7 @@ def hold_residuals(priors: list[CalibrationPrior], held: np.ndarray) -> list[Any
         if p.R_prior is not None:
             out.append(RotationAxisHold(f"{p.key}_held_at_prior", p.param, p.R_prior, p.index[sel], sig))
         else:
+            assert p.mean is not None
             out.append(PriorResidual(f"{p.key}_held_at_prior", p.param, p.index[sel], p.mean[sel], sig))
     return out
 
@@ -180,7 +204,7 @@ class HeldPosterior:
     ``samples``, ``can_sample``, ``release``.
     """
 
-    def __init__(self, posterior: Any, cols_h: np.ndarray, sigma_h: np.ndarray) -> None:
+    def __init__(self, posterior: PosteriorLike, cols_h: np.ndarray, sigma_h: np.ndarray) -> None:
         self.posterior = posterior
         self.cols_h = np.asarray(cols_h, np.int64)
         n = posterior.n
@@ -197,26 +221,29 @@ class HeldPosterior:
 
     @property
     def n(self) -> int:
-        return self.posterior.n
+        return int(self.posterior.n)
 
     @property
     def can_sample(self) -> bool:
-        return self.posterior.can_sample
+        return bool(self.posterior.can_sample)
 
     def adjust(self, C: np.ndarray, cols: np.ndarray) -> np.ndarray:
         """The held covariance of ``cols`` from the free one ``C`` of the same columns."""
         Xc = self.X[np.asarray(cols, np.int64)]
-        return C + Xc @ self.K @ Xc.T
+        out: np.ndarray = C + Xc @ self.K @ Xc.T
+        return out
 
     def covariance(self, cols: np.ndarray) -> np.ndarray:
         return self.adjust(self.posterior.covariance(cols), cols)
 
     def samples(self, k: int, rng: np.random.Generator) -> np.ndarray:
         z = self.posterior.samples(k, rng)
-        return z + self.X @ (self.T @ z[self.cols_h])
+        out: np.ndarray = z + self.X @ (self.T @ z[self.cols_h])
+        return out
 
     def solve(self, b: np.ndarray) -> np.ndarray:
-        return self.posterior.solve(b)
+        out: np.ndarray = self.posterior.solve(b)
+        return out
 
     def release(self) -> None:
         self.posterior.release()

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from kls_fusion.estimation.solver.covariance import Posterior
+from kls_fusion.estimation.solver.covariance import PosteriorLike
 
 SAMPLE_BLOCK = 8  # samples per triangular solve (n x 8 doubles: 80 MB for a million unknowns)
 
@@ -53,16 +53,19 @@ class PoseSpread:
 
     def attitude_sigma_deg(self) -> np.ndarray:
         """(m, 3) 1-sigma of the rotation about map east, north, up (deg)."""
-        return np.degrees(_rms(self.dtheta))
+        out: np.ndarray = np.degrees(_rms(self.dtheta))
+        return out
 
     def mean_attitude_sigma_deg(self) -> np.ndarray:
         """(3,) 1-sigma of the run's mean rotation about map east, north, up (deg): what the
         adjustment claims to know about a constant attitude offset (e.g. the mean heading)."""
-        return np.degrees(_rms(self.dtheta.mean(axis=1)))
+        out: np.ndarray = np.degrees(_rms(self.dtheta.mean(axis=1)))
+        return out
 
 
 def _rms(x: np.ndarray) -> np.ndarray:
-    return np.sqrt(np.mean(np.square(x), axis=0))
+    out: np.ndarray = np.sqrt(np.mean(np.square(x), axis=0))
+    return out
 
 
 @dataclass(frozen=True, eq=False)
@@ -112,7 +115,7 @@ def sigma_times_ns(t0_ns: int, t1_ns: int, rate_hz: float) -> np.ndarray:
     return int(t0_ns) + np.linspace(0.0, span, n).round().astype(np.int64)  # offsets: ns-exact ends
 
 
-def pose_spread(pose_map: PoseMap, posterior: Posterior, n_samples: int, rng: np.random.Generator,
+def pose_spread(pose_map: PoseMap, posterior: PosteriorLike, n_samples: int, rng: np.random.Generator,
                 extra_cols: np.ndarray | None = None) -> tuple[PoseSpread, np.ndarray]:
     """``n_samples`` posterior samples of the pose perturbations at the map's times, and the
     sample 1-sigma (c,) of the unknowns ``extra_cols`` (c,) (e.g. bias knots) from the same samples."""

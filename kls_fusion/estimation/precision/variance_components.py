@@ -161,8 +161,9 @@ def apply(prob: Problem, groups: list[VarianceGroup], factors: list[float]) -> N
                 scale[slice(None) if g.mask is None else g.mask] = 1.0 / np.sqrt(f)
             blk.sqrt_info = blk.sqrt_info * scale[:, None, None]
         elif isinstance(blk, PlaneBlock):
-            f = {g.name: v for g, v in items}
-            new = blk.scaled(float(np.sqrt(f.get("plane_offset", 1.0))), float(np.sqrt(f.get("plane_tilt", 1.0))))
+            by_name = {g.name: v for g, v in items}
+            new = blk.scaled(float(np.sqrt(by_name.get("plane_offset", 1.0))),
+                             float(np.sqrt(by_name.get("plane_tilt", 1.0))))
             prob.residuals[next(i for i, b in enumerate(prob.residuals) if b is blk)] = new
             for g, _ in items:
                 g.block = new

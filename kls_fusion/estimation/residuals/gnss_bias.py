@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from kls_fusion.estimation.solver.problem import JacobianBlock, Linearization, ParameterBlock
+from kls_fusion.estimation.solver.problem import JacobianBlock, Linearization, ParameterBlock, RobustLoss
 
 GNSS_BIAS = "gnss_bias"
 
@@ -61,7 +61,8 @@ class GnssBiasModel:
 
     def evaluate(self, b: np.ndarray, t_s: np.ndarray) -> np.ndarray:
         k, u = self.interpolation(t_s)
-        return (1.0 - u)[:, None] * b[k] + u[:, None] * b[k + 1]
+        out: np.ndarray = (1.0 - u)[:, None] * b[k] + u[:, None] * b[k + 1]
+        return out
 
     def jacobian(self, sqrt_info: np.ndarray, t_s: np.ndarray) -> JacobianBlock:
         """d r / d b for residuals ``sqrt_info (b(t) + ...)``: 6 columns per epoch."""
@@ -92,7 +93,7 @@ class GaussMarkovPrior:
     model: GnssBiasModel
     name: str = "gnss_bias_process"
     dim: int = 3
-    loss: None = None
+    loss: RobustLoss | None = None
 
     def linearize(self, params: Mapping[str, ParameterBlock], jacobians: bool) -> Linearization:
         b = params[GNSS_BIAS].value

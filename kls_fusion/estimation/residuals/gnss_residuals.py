@@ -79,6 +79,7 @@ class GnssResidual:
         self.sqrt_info = np.asarray(sqrt_info, dtype=float)
         self.loss = loss
         self.name = name
+        self.fix_class: np.ndarray | None = None  # (n,) str fix class per epoch (its variance component), or None
         self._ref: dict[str, np.ndarray] = {}
 
     def _windowed(self, key: str, start: np.ndarray, order: int, vals: np.ndarray, m_ctrl: int) -> tuple[np.ndarray, np.ndarray]:
@@ -121,15 +122,16 @@ class GnssResidual:
         w = ws[0]
         lg = params[L_GNSS].value.reshape(3)
         e = p + rot.R @ lg - self.enu
-        with_bias = self.bias is not None and GNSS_BIAS in params
-        if with_bias:
-            e = e + self.bias.evaluate(params[GNSS_BIAS].value, self.t_s)
+        bias = self.bias if GNSS_BIAS in params else None
+        if bias is not None:
+            e = e + bias.evaluate(params[GNSS_BIAS].value, self.t_s)
         r = np.einsum("nij,nj->ni", self.sqrt_info, e)
         if not jacobians:
             return Linearization(r, [], e)
         n = self.t_s.shape[0]
         vp = np.concatenate([w[:, l, None, None] * self.sqrt_info for l in range(POSITION_ORDER)], axis=2)
         A = -self.sqrt_info @ rot.R @ so3.hat(lg)  # (n, 3, 3)
+        assert rot.J_R is not None
         vr = np.concatenate([A @ rot.J_R[:, l] for l in range(ROTATION_ORDER)], axis=2)
         vl = self.sqrt_info @ rot.R
         cp, vp = self._windowed(POSITION, start_p, POSITION_ORDER, vp, params[POSITION].value.shape[0])
@@ -139,9 +141,10 @@ class GnssResidual:
             JacobianBlock(ROTATION, cr, vr),
             JacobianBlock(L_GNSS, np.broadcast_to(np.arange(3), (n, 3)), vl),
         ]
-        if with_bias and not params[GNSS_BIAS].fixed:
-            blocks.append(self.bias.jacobian(self.sqrt_info, self.t_s))
+        if bias is not None and not params[GNSS_BIAS].fixed:
+            blocks.append(bias.jacobian(self.sqrt_info, self.t_s))
         if with_delay:
+            assert rot.omega is not None
             de = v + np.einsum("nij,nj->ni", rot.R, np.cross(rot.omega, lg))
             vd = np.einsum("nij,nj->ni", self.sqrt_info, de)[:, :, None]
             blocks.append(JacobianBlock(IMU_DELAY, np.zeros((n, 1), np.int64), vd))

@@ -147,6 +147,7 @@ class ImuResidual:
         Hw = so3.hat(omega_e)
         Hf = so3.hat(f)
         vr = np.empty((n, 6, 3 * ROTATION_ORDER))
+        assert rot.J_R is not None and rot.J_omega is not None
         for l in range(ROTATION_ORDER):
             JR = rot.J_R[:, l]
             vr[:, 0:3, 3 * l : 3 * l + 3] = (sg * ig)[None, :, None] * (rot.J_omega[:, l] + Hw @ JR)
@@ -164,6 +165,7 @@ class ImuResidual:
         if not delay_free:
             return Linearization(r, blocks, raw), terms
         # delay (physical time base only): d r / d delta = - d model / d tau
+        assert rot.alpha is not None and rot.omega is not None
         dgyro = sg * (rot.alpha + np.cross(omega_e, rot.omega)) + bg_dot
         dacc = sa * (-np.cross(rot.omega, f) + np.einsum("nij,nj->ni", RT, jerk + 2.0 * np.cross(self.w_ie, a))) + ba_dot
         vd = -np.concatenate([dgyro * ig, dacc * ia], axis=1)[:, :, None]

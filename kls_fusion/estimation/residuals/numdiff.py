@@ -20,18 +20,21 @@ from kls_fusion.geometry import so3
 def euclidean_retract(x: np.ndarray, dx: np.ndarray) -> np.ndarray:
     """x + dx with dx flattened to x's shape."""
     x = np.asarray(x, dtype=float)
-    return x + np.asarray(dx, dtype=float).reshape(x.shape)
+    out: np.ndarray = x + np.asarray(dx, dtype=float).reshape(x.shape)
+    return out
 
 
 def euclidean_local(y0: Any, y: Any) -> np.ndarray:
     """(y - y0) flattened."""
-    return (np.asarray(y, dtype=float) - np.asarray(y0, dtype=float)).reshape(-1)
+    out: np.ndarray = (np.asarray(y, dtype=float) - np.asarray(y0, dtype=float)).reshape(-1)
+    return out
 
 
 def so3_retract(R: np.ndarray, dx: np.ndarray) -> np.ndarray:
     """Right perturbation R_j Exp(dx_j) of rotations R (..., 3, 3); dx flattened (..., 3)."""
     R = np.asarray(R, dtype=float)
-    return R @ so3.exp(np.asarray(dx, dtype=float).reshape(R.shape[:-2] + (3,)))
+    out: np.ndarray = R @ so3.exp(np.asarray(dx, dtype=float).reshape(R.shape[:-2] + (3,)))
+    return out
 
 
 def so3_local(R0: np.ndarray, R: np.ndarray) -> np.ndarray:

@@ -32,6 +32,7 @@ import numpy as np
 from kls_fusion.errors import EstimationError
 from kls_fusion.estimation.residuals.plane_residuals import PlaneRows, object_plane, plane_residuals, plane_whitening
 from kls_fusion.estimation.solver.problem import JacobianBlock, Linearization, ParameterBlock, RobustLoss
+from kls_fusion.estimation.spline.so3_spline import So3Eval
 from kls_fusion.estimation.spline.trajectory import (
     IMU_DELAY,
     POSITION,
@@ -49,7 +50,8 @@ PLANES = "planes"  # (P, 3) (d [m], alpha [rad], beta [rad]) relative to the ini
 
 
 def _mv(A: np.ndarray, v: np.ndarray) -> np.ndarray:
-    return np.einsum("nij,nj->ni", A, v)
+    out: np.ndarray = np.einsum("nij,nj->ni", A, v)
+    return out
 
 
 class PlaneBlock:
@@ -116,7 +118,8 @@ class PlaneBlock:
     # ------------------------------------------------------------------ state helpers
 
     def trajectory(self, params: Mapping[str, ParameterBlock], *, derivatives: int = 0,
-                   jacobians: bool = False, position_derivatives: int | None = None):  # type: ignore[no-untyped-def]
+                   jacobians: bool = False, position_derivatives: int | None = None
+                   ) -> tuple[So3Eval, np.ndarray, list[np.ndarray], list[np.ndarray]]:
         """Spline evaluation at the rows' times: (rotation So3Eval, position start, weights, values);
         the position to ``position_derivatives`` (default: ``derivatives``)."""
         t = self.model.spline_time(self.t_s, params)
@@ -171,6 +174,7 @@ class PlaneBlock:
         w = ws[0]
         vp = np.concatenate([J_pos * w[:, l, None, None] + (0.0 if J_vel is None else J_vel * ws[1][:, l, None, None])
                              for l in range(POSITION_ORDER)], axis=2)
+        assert rot.J_R is not None
         vr = np.concatenate([J_rot @ rot.J_R[:, l] for l in range(ROTATION_ORDER)], axis=2)
         eye3 = np.broadcast_to(np.arange(3), (K, 3))
         _, frac = m.grid.locate(m.spline_time(self.t_s, params))  # position within the knot spacing
@@ -184,6 +188,7 @@ class PlaneBlock:
             JacobianBlock(PLANES, rows.plane[:, None] * 3 + np.arange(3)[None, :], W @ pr.J_plane),
         ]
         if with_delay:
+            assert rot.omega is not None
             vd = _mv(J_rot, rot.omega) + _mv(J_pos, vals[1]) + (0.0 if J_vel is None else _mv(J_vel, vals[2]))
             blocks.append(JacobianBlock(IMU_DELAY, np.zeros((K, 1), np.int64), vd[:, :, None]))
         return Linearization(r, blocks, raw)

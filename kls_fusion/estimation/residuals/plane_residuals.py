@@ -41,6 +41,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -87,8 +88,11 @@ class PlaneRows:
 
     def select(self, keep: np.ndarray) -> PlaneRows:
         """The rows ``keep`` (boolean mask or indices); plane and feature indices unchanged."""
-        return PlaneRows(**{f.name: None if getattr(self, f.name) is None else getattr(self, f.name)[keep]
-                            for f in dataclasses.fields(self)})
+        values: dict[str, Any] = {}  # the fields' arrays (or None)
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            values[f.name] = None if v is None else v[keep]
+        return dataclasses.replace(self, **values)
 
     def scaled(self, f_offset: float, f_tilt: float) -> PlaneRows:
         """The rows with their offset sigma times ``f_offset`` and their normal covariance times
@@ -102,7 +106,10 @@ class PlaneRows:
         """(sensitivity, M_, l_, R_, v_extraction) for :func:`plane_residuals`, or None (rigid model)."""
         if self.sensitivity is None or not np.any(self.sensitivity):
             return None
-        return self.sensitivity, self.M_extraction, self.l_extraction, self.R_extraction, self.v_extraction
+        M, lever, R, v = self.M_extraction, self.l_extraction, self.R_extraction, self.v_extraction
+        if M is None or lever is None or R is None or v is None:
+            raise EstimationError("plane rows with a mount sensitivity need the extraction mount, rotation and velocity")
+        return self.sensitivity, M, lever, R, v
 
     @classmethod
     def from_association(cls, features: PlaneFeatures, assoc: PlaneAssociation) -> PlaneRows:
@@ -396,7 +403,8 @@ def robust_sqrt_weights(r_whitened: np.ndarray, loss: str, threshold: float) -> 
         return np.ones(r.shape[0])
     c2 = float(threshold) ** 2
     if loss == "cauchy":
-        return 1.0 / np.sqrt(1.0 + s / c2)
+        out: np.ndarray = 1.0 / np.sqrt(1.0 + s / c2)
+        return out
     if loss == "huber":
         a = np.sqrt(s)
         return np.sqrt(np.where(a <= threshold, 1.0, threshold / np.maximum(a, 1e-300)))

@@ -20,6 +20,7 @@ its fake prior: position 1-sigma of 1 mm for 15 mm errors on the full car.)
 from __future__ import annotations
 
 import warnings
+from typing import Protocol
 
 import numpy as np
 import scipy.sparse as sp
@@ -40,6 +41,25 @@ def _factor_scaled(f: SpdFactorizer, A: sp.csc_matrix, S: np.ndarray, min_ridge:
             if ridge == RIDGES[-1]:
                 raise
     raise EstimationError(f"no ridge of {RIDGES} at or above {min_ridge:g} left to try")
+
+
+class PosteriorLike(Protocol):
+    """What the covariance and pose-sigma code needs of a posterior N(x^, C) over n unknowns
+    (:class:`Posterior`, :class:`~kls_fusion.estimation.precision.observability.HeldPosterior`)."""
+
+    @property
+    def n(self) -> int: ...
+
+    @property
+    def can_sample(self) -> bool: ...
+
+    def covariance(self, cols: np.ndarray) -> np.ndarray: ...
+
+    def samples(self, k: int, rng: np.random.Generator) -> np.ndarray: ...
+
+    def solve(self, b: np.ndarray) -> np.ndarray: ...
+
+    def release(self) -> None: ...
 
 
 class Posterior:
@@ -68,7 +88,7 @@ class Posterior:
 
     @property
     def n(self) -> int:
-        return self.S.shape[0]
+        return int(self.S.shape[0])
 
     @property
     def can_sample(self) -> bool:
@@ -77,15 +97,19 @@ class Posterior:
 
     def _m_solve(self, b: np.ndarray) -> np.ndarray:
         """M^-1 b = S (S H S + rho I)^-1 S b for b (n, k)."""
-        return self._live().solve(b * self.S[:, None]).reshape(b.shape) * self.S[:, None]
+        out: np.ndarray = self._live().solve(b * self.S[:, None]).reshape(b.shape) * self.S[:, None]
+        return out
 
     def _e_solve(self, b: np.ndarray) -> np.ndarray:
         """E^-1 b for b (r, k)."""
-        return self._E.solve(b * self.SE[:, None]).reshape(b.shape) * self.SE[:, None]
+        assert self._E is not None
+        out: np.ndarray = self._E.solve(b * self.SE[:, None]).reshape(b.shape) * self.SE[:, None]
+        return out
 
     def _complement(self, z: np.ndarray) -> np.ndarray:
         """(I - P) z = z - V E^-1 (HV)^T z for z (n, k)."""
-        return z - self.V @ self._e_solve(np.asarray(self.HV.T @ z))
+        out: np.ndarray = z - self.V @ self._e_solve(np.asarray(self.HV.T @ z))
+        return out
 
     def covariance(self, cols: np.ndarray) -> np.ndarray:
         """(k, k) block ``(H^-1)[cols][:, cols]`` for free-unknown columns ``cols`` (k,)."""
@@ -100,18 +124,20 @@ class Posterior:
                 E_g[sel, np.arange(sel.shape[0])] = 1.0
                 C[:, b0 : b0 + sel.shape[0]] = self._m_solve(E_g)[cols]
             return 0.5 * (C + C.T)
+        assert self.V is not None
         VG = self.V[cols, :].T.toarray()  # (r, k) = V^T E_G
         Y = self._e_solve(VG)  # E^-1 V^T E_G
         # W = (I - P)^T E_G = E_G - H V Y, X = M^-1 W (by column blocks: one n x k array alive);
         # C = V_G^T Y + W^T X = V_G^T Y + X[cols] - Y^T (HV)^T X
         X = np.empty((n, k))
         for b0 in range(0, k, COLUMN_BLOCK):
-            sel = slice(b0, min(b0 + COLUMN_BLOCK, k))
-            W = -np.asarray(self.HV @ Y[:, sel])
-            W[cols[sel], np.arange(W.shape[1])] += 1.0
-            X[:, sel] = self._m_solve(W)
+            part = slice(b0, min(b0 + COLUMN_BLOCK, k))
+            W = -np.asarray(self.HV @ Y[:, part])
+            W[cols[part], np.arange(W.shape[1])] += 1.0
+            X[:, part] = self._m_solve(W)
         C = VG.T @ Y + X[cols] - Y.T @ np.asarray(self.HV.T @ X)
-        return 0.5 * (C + C.T)
+        out: np.ndarray = 0.5 * (C + C.T)
+        return out
 
     def solve(self, b: np.ndarray) -> np.ndarray:
         """``V E^-1 V^T b + (I - P) M^-1 (I - P)^T b`` for b (n,) or (n, k): H^-1 b on span(V)
@@ -119,21 +145,26 @@ class Posterior:
         b2 = np.asarray(b, dtype=float).reshape(self.n, -1)
         if self._E is None:
             return self._m_solve(b2).reshape(b.shape)
+        assert self.V is not None
         y = self._e_solve(np.asarray(self.V.T @ b2))  # E^-1 V^T b
         u = self._m_solve(b2 - np.asarray(self.HV @ y))  # M^-1 (I - P)^T b
-        return (self.V @ y + self._complement(u)).reshape(b.shape)
+        out: np.ndarray = (self.V @ y + self._complement(u)).reshape(b.shape)
+        return out
 
     def samples(self, k: int, rng: np.random.Generator) -> np.ndarray:
         """(n, k) independent samples of N(0, H^-1)."""
         z = self.whiten(rng.standard_normal((self.n, k)))
         if self._E is None:
             return z
+        assert self.V is not None
         coarse = self._E.solve_transpose_factor(rng.standard_normal((self.V.shape[1], k))) * self.SE[:, None]
-        return self._complement(z) + self.V @ coarse
+        out: np.ndarray = self._complement(z) + self.V @ coarse
+        return out
 
     def whiten(self, y: np.ndarray) -> np.ndarray:
         """(n, k) ``S P^T L^-T y`` for y (n, k): samples of N(0, M^-1) from y ~ N(0, I)."""
-        return self._live().solve_transpose_factor(y) * self.S[:, None]
+        out: np.ndarray = self._live().solve_transpose_factor(y) * self.S[:, None]
+        return out
 
     def release(self) -> None:
         self._solver = None
@@ -180,4 +211,5 @@ def marginal_covariance(H: sp.spmatrix, cols: np.ndarray, *, coarse: sp.csc_matr
 
 def sigmas(cov: np.ndarray) -> np.ndarray:
     """1-sigma (k,) of a covariance (k, k)."""
-    return np.sqrt(np.maximum(np.diag(cov), 0.0))
+    out: np.ndarray = np.sqrt(np.maximum(np.diag(cov), 0.0))
+    return out

@@ -19,7 +19,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 import scipy.sparse as sp
@@ -65,7 +65,8 @@ class ParameterBlock:
         """Value moved by the tangent step dx (tangent_size,)."""
         if self.manifold == "so3":
             return retract_rotations(self.value, dx.reshape(-1, 3))
-        return self.value + dx.reshape(self.value.shape)
+        out: np.ndarray = self.value + dx.reshape(self.value.shape)
+        return out
 
 
 @dataclass
@@ -114,17 +115,19 @@ class RobustLoss:
     def rho(self, e: np.ndarray) -> np.ndarray:
         c = self.threshold
         if self.kind == "huber":
-            return np.where(e <= c, 0.5 * e * e, c * (e - 0.5 * c))
+            out: np.ndarray = np.where(e <= c, 0.5 * e * e, c * (e - 0.5 * c))
+            return out
         if self.kind == "cauchy":
-            return 0.5 * c * c * np.log1p((e / c) ** 2)
-        return 0.5 * e * e
+            return np.asarray(0.5 * c * c * np.log1p((e / c) ** 2))
+        return np.asarray(0.5 * e * e)
 
     def weight(self, e: np.ndarray) -> np.ndarray:
         c = self.threshold
         if self.kind == "huber":
             return np.where(e <= c, 1.0, c / np.maximum(e, 1e-300))
         if self.kind == "cauchy":
-            return 1.0 / (1.0 + (e / c) ** 2)
+            out: np.ndarray = 1.0 / (1.0 + (e / c) ** 2)
+            return out
         return np.ones_like(e)
 
 
@@ -272,9 +275,9 @@ class Problem:
             self.params[name].value = blk.value
 
     # -- statistics
-    def statistics(self, ev: Evaluation, n_params_by_block: Mapping[str, int] | None = None) -> dict[str, dict]:
+    def statistics(self, ev: Evaluation, n_params_by_block: Mapping[str, int] | None = None) -> dict[str, dict[str, Any]]:
         """Normalized residual statistics per block name (and per sub-group, see ``groups``)."""
-        out: dict[str, dict] = {}
+        out: dict[str, dict[str, Any]] = {}
         for blk, lin, w in ev.parts:
             groups = getattr(blk, "groups", None) or {blk.name: slice(0, blk.dim)}
             for gname, sl in groups.items():

@@ -23,9 +23,9 @@ import scipy.sparse.linalg as spla
 from kls_fusion.errors import EstimationError
 
 try:  # optional fast back end
-    import cvxopt  # type: ignore[import-not-found]
-    import cvxopt.amd  # type: ignore[import-not-found]
-    import cvxopt.cholmod  # type: ignore[import-not-found]
+    import cvxopt
+    import cvxopt.amd
+    import cvxopt.cholmod
 
     HAVE_CHOLMOD = True
 except ImportError:  # pragma: no cover - depends on the environment
@@ -36,7 +36,8 @@ def jacobi_scale(H: sp.csc_matrix) -> np.ndarray:
     """S = 1/sqrt(diag H) with a floor for coordinates without information."""
     dg = H.diagonal()
     floor = max(float(dg.max()) * 1e-18, 1e-300) if dg.size else 1.0
-    return 1.0 / np.sqrt(np.maximum(dg, floor))
+    out: np.ndarray = 1.0 / np.sqrt(np.maximum(dg, floor))
+    return out
 
 
 def _lower_pattern(indptr: np.ndarray, indices: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray, sp.csc_matrix]:
@@ -97,7 +98,9 @@ class SpdFactorizer:
 
     @staticmethod
     def _crc(indices: np.ndarray) -> tuple[int, int]:
-        return (indices.shape[0], zlib.crc32(np.ascontiguousarray(indices).view(np.uint8)))
+        data = np.ascontiguousarray(indices).view(np.uint8)
+        # numpy's stubs declare the buffer protocol only for Python >= 3.12
+        return (indices.shape[0], zlib.crc32(data))  # type: ignore[arg-type,unused-ignore]
 
     def _same_pattern(self, A: sp.csc_matrix) -> bool:
         return (
@@ -111,6 +114,7 @@ class SpdFactorizer:
         """cvxopt value vector of _M from the lower-entry values (in _src order)."""
         if self._dst is None:
             return cvxopt.matrix(np.ascontiguousarray(vals_lower, dtype=float))
+        assert self._P is not None
         full = np.zeros(self._P.nnz)
         full[self._dst] = vals_lower
         return cvxopt.matrix(full)
@@ -230,7 +234,8 @@ class SpdSolver:
         """A^-1 b for b (n,) or (n, k)."""
         b = np.asarray(b, dtype=float)
         if self.backend == "superlu":
-            return self._lu.solve(b)
+            out: np.ndarray = self._lu.solve(b)
+            return out
         x = cvxopt.matrix(np.array(b.reshape(self.n, -1), dtype=float, order="F"))
         cvxopt.cholmod.solve(self._F, x)
         out = np.array(x)

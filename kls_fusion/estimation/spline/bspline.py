@@ -71,7 +71,8 @@ def basis_weights(
 ) -> np.ndarray:
     """(n, k) weights of the k control points (derivative r w.r.t. time, 1/s^r)."""
     M = cumulative_basis_matrix(order) if cumulative else basis_matrix(order)
-    return power_derivatives(u, order, derivative, dt) @ M
+    out: np.ndarray = power_derivatives(u, order, derivative, dt) @ M
+    return out
 
 
 @dataclass(frozen=True)
@@ -149,7 +150,8 @@ class RdSpline:
         """(n, d) value (or time derivative r, units/s^r) at times t_s (n,)."""
         i, w = self.weights(t_s, derivative)
         idx = i[:, None] + np.arange(self.order)[None, :]
-        return np.einsum("nk,nkd->nd", w, self.ctrl[idx])
+        out: np.ndarray = np.einsum("nk,nkd->nd", w, self.ctrl[idx])
+        return out
 
     def evaluate_all(self, t_s: np.ndarray, max_derivative: int) -> tuple[np.ndarray, list[np.ndarray], list[np.ndarray]]:
         """Values and derivatives 0..max_derivative at once: ``(start, [w_r], [value_r])``."""

@@ -53,7 +53,8 @@ def _matT(a: np.ndarray) -> np.ndarray:
 
 
 def _mv(a: np.ndarray, v: np.ndarray) -> np.ndarray:
-    return np.einsum("...ij,...j->...i", a, v)
+    out: np.ndarray = np.einsum("...ij,...j->...i", a, v)
+    return out
 
 
 class So3Spline:
@@ -116,8 +117,7 @@ class So3Spline:
         if jacobians:
             eye = np.broadcast_to(np.eye(3), (n, 3, 3))
             # suffix products P_j = A_{j+1} ... A_{k-1} (index j = 0..k-1 over d_1..d_{k-1} plus P_0)
-            P = [None] * k
-            P[k - 1] = np.array(eye)
+            P: list[np.ndarray] = [np.array(eye)] * k
             for j in range(k - 2, -1, -1):
                 P[j] = A[:, j] @ P[j + 1]  # A index j is A_{j+1}
             J_R = np.zeros((n, k, 3, 3))
@@ -142,10 +142,10 @@ class So3Spline:
 
 def retract_rotations(R: np.ndarray, delta: np.ndarray) -> np.ndarray:
     """R_j Exp(delta_j) for (m, 3, 3) rotations and (m, 3) increments, re-orthonormalized."""
-    out = R @ so3.exp(delta)
+    out: np.ndarray = R @ so3.exp(delta)
     # keep the matrices orthonormal against round-off drift over many updates
     u, _, vt = np.linalg.svd(out)
-    return u @ vt
+    return np.asarray(u @ vt)
 
 
 def fit_control_rotations(grid: KnotGrid, t_s: np.ndarray, R_samples: np.ndarray, order: int = 3) -> np.ndarray:

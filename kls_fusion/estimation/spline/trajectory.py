@@ -95,7 +95,8 @@ class TrajectoryModel:
 def spline_columns(start: np.ndarray, order: int, dim: int = 3) -> np.ndarray:
     """(n, order*dim) local tangent columns of control points start..start+order-1."""
     cols = (start[:, None, None] + np.arange(order)[None, :, None]) * dim + np.arange(dim)[None, None, :]
-    return cols.reshape(start.shape[0], order * dim)
+    out: np.ndarray = cols.reshape(start.shape[0], order * dim)
+    return out
 
 
 class StickyWindows:
@@ -123,7 +124,7 @@ class StickyWindows:
     def select(self, keep: np.ndarray) -> StickyWindows:
         """The windows of the rows ``keep`` (boolean mask or indices), for a block with only those rows."""
         out = StickyWindows(self.order, self.margin)
-        if self.base is not None:
+        if self.base is not None and self.padded is not None:
             out.base, out.padded = self.base[keep], self.padded[keep]
         return out
 
@@ -139,7 +140,7 @@ class StickyWindows:
         ``start`` (n,), the times' fractions of a knot spacing ``frac`` (n,) and the Jacobian
         values ``vals`` (n, rows, order dim) of control points start..start+order-1."""
         n = start.shape[0]
-        if self.base is None or self.base.shape[0] != n:
+        if self.base is None or self.padded is None or self.base.shape[0] != n:
             self.base, self.padded = self._reference(start, frac, m_ctrl)
         off = start - self.base
         out_of_window = (off < 0) | (off > 1)

@@ -134,7 +134,9 @@ class _RotationSamples:
         blocks = []
         if jacobians:
             Ji = so3.right_jacobian_inv(e) / self.sigma
-            vals = np.concatenate([Ji @ ev.J_R[:, l] for l in range(ROTATION_ORDER)], axis=2)
+            J_R = ev.J_R
+            assert J_R is not None
+            vals = np.concatenate([Ji @ J_R[:, l] for l in range(ROTATION_ORDER)], axis=2)
             blocks.append(JacobianBlock(ROTATION, spline_columns(ev.start, ROTATION_ORDER), vals))
         return Linearization(e / self.sigma, blocks)
 
@@ -175,7 +177,8 @@ def fit_position_control(model: TrajectoryModel, t_s: np.ndarray, p: np.ndarray,
     Y = np.concatenate(rhs)
     At = A.T.tocsr()
     N = (At @ A).tocsc()
-    return spla.splu(N, permc_spec="NATURAL", diag_pivot_thresh=0.0).solve(At @ Y)
+    out: np.ndarray = spla.splu(N, permc_spec="NATURAL", diag_pivot_thresh=0.0).solve(At @ Y)
+    return out
 
 
 def fit_rotation_control(model: TrajectoryModel, t_s: np.ndarray, R: np.ndarray, alpha_density: float) -> np.ndarray:
@@ -404,6 +407,7 @@ def trajectory_pose_map(model: TrajectoryModel, params: Mapping[str, ParameterBl
     start, w = pos.weights(t, 0)
     _, wv = pos.weights(t, 1)
     ev = model.rotation(params).evaluate(t, derivatives=1, jacobians=True)
+    assert ev.J_R is not None and ev.omega is not None
     delay_free = IMU_DELAY in params and not params[IMU_DELAY].fixed
     return PoseMap(
         t_ns=np.asarray(t_ns, dtype=np.int64),
@@ -476,7 +480,9 @@ class GnssImuResult:
 
     def angular_velocity(self, t_ns: np.ndarray) -> np.ndarray:
         """(n, 3) body angular velocity w.r.t. the map frame (rad/s, imu axes)."""
-        return self.model.rotation(self.params).evaluate(self._t(t_ns)).omega
+        omega = self.model.rotation(self.params).evaluate(self._t(t_ns)).omega
+        assert omega is not None
+        return omega
 
     def gyro_bias(self, t_ns: np.ndarray) -> np.ndarray:
         """(n, 3) gyro bias (rad/s) at physical times t_ns (the bias spline runs on the IMU clock)."""
@@ -631,7 +637,7 @@ def solve_gnss_imu(setup: GnssImuSetup, cfg: Config, *, global_names: tuple[str,
     C = np.zeros((0, 0))
     spread = None
     bias_sig = np.zeros(bias_cols.shape[0])
-    post = None
+    post: cov_mod.PosteriorLike | None = None
     timing: dict[str, float] = {}
     screening: list[dict[str, Any]] = []
     residual_factors: list[dict[str, Any]] = []
@@ -705,6 +711,7 @@ def solve_gnss_imu(setup: GnssImuSetup, cfg: Config, *, global_names: tuple[str,
     if spread is not None:
         sigmas["pose_spread"] = spread
     t_cov = time.perf_counter() - t1 - timing.get("held_solve_s", 0.0)
+    assert res.evaluation is not None
     stats = prob.statistics(res.evaluation)
     # each component's estimate against its prior, and what the screening found
     calibration = []

@@ -150,7 +150,8 @@ class JointResult(GnssImuResult):
     @property
     def boresight_rpy_deg(self) -> np.ndarray:
         """(3,) roll, pitch, yaw (deg) of M = Rz(yaw) Ry(pitch) Rx(roll) (the config convention)."""
-        return np.degrees(np.array(so3.matrix_to_euler_zyx(self.mount.M_imu_scanner)))
+        out: np.ndarray = np.degrees(np.array(so3.matrix_to_euler_zyx(self.mount.M_imu_scanner)))
+        return out
 
     def to_report(self) -> dict[str, Any]:
         """The GNSS/IMU report plus l_scanner / boresight with 1-sigma, LiDAR counts and outer rounds.
@@ -616,7 +617,8 @@ def adjust_joint(
                                         base.params[L_GNSS].value[2:3].copy(), np.array([AXIS_HOLD_SIGMA])))
     ext = cfg.extrinsics
     mount0 = ScannerMount.from_config(cfg)  # the prior
-    start = init.mount if isinstance(getattr(init, "mount", None), ScannerMount) else mount0  # a previous pass
+    prev_mount = getattr(init, "mount", None)  # a previous pass's (JointResult)
+    start = prev_mount if isinstance(prev_mount, ScannerMount) else mount0
     base.add_parameter(ParameterBlock(
         L_SCANNER, (start if ext.estimate_l_scanner else mount0).l_imu_scanner.copy(), fixed=not ext.estimate_l_scanner))
     base.add_parameter(ParameterBlock(
