@@ -14,10 +14,15 @@ import argparse
 import math
 import sys
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from kls_fusion.config import Config
+    from kls_fusion.estimation.calibration.rotation_calibration import RotationCalibration
+    from kls_fusion.types import FrameAngles, GnssFixes, ImuSamples
 
 
-def latitude_deg(cfg: Any, gnss: Any) -> float | None:
+def latitude_deg(cfg: Config, gnss: GnssFixes | None) -> float | None:
     """Latitude for the Earth-rate correction: frame.origin_lla, else the median of the fixes."""
     import numpy as np
 
@@ -31,7 +36,8 @@ def latitude_deg(cfg: Any, gnss: Any) -> float | None:
     return float(np.median(gnss.lla[ok, 0]))
 
 
-def calibrate_from_data(imu: Any, frames: Any, cfg: Any, *, latitude: float | None, base_motion: str = "auto") -> Any:
+def calibrate_from_data(imu: ImuSamples, frames: FrameAngles | None, cfg: Config, *, latitude: float | None,
+                        base_motion: str = "auto") -> RotationCalibration:
     """Run the calibration with the settings and priors of ``cfg`` (an effective Config)."""
     from kls_fusion.estimation.calibration.rotation_calibration import RotationCalibrationOptions, calibrate_rotation
 
@@ -52,7 +58,7 @@ def calibrate_from_data(imu: Any, frames: Any, cfg: Any, *, latitude: float | No
     return calibrate_rotation(imu, frames, options, latitude_deg=latitude)
 
 
-def write_fragment(path: str | Path, result: Any, cfg: Any, *, source: str = "") -> dict[str, Any]:
+def write_fragment(path: str | Path, result: RotationCalibration, cfg: Config, *, source: str = "") -> dict[str, Any]:
     """Write ``result.to_config_fragment(cfg.imu)`` as YAML with the full summary as comments;
     returns the fragment."""
     import yaml

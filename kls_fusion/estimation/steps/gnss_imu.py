@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -38,7 +38,7 @@ import scipy.sparse.linalg as spla
 
 from kls_fusion.config import Config
 from kls_fusion.errors import DataError, EstimationError
-from kls_fusion.estimation.inertial.preprocess import QUALITY_FIXED, QUALITY_NAMES
+from kls_fusion.estimation.inertial.preprocess import QUALITY_FIXED, QUALITY_NAMES, GnssEpochs
 from kls_fusion.estimation.precision import observability as obs_mod
 from kls_fusion.estimation.precision import step_checks as step_checks_mod
 from kls_fusion.estimation.precision import variance_components as vc_mod
@@ -58,6 +58,7 @@ from kls_fusion.estimation.solver.problem import (
     RobustLoss,
     make_loss,
 )
+from kls_fusion.estimation.solver.sparse_solver import SpdFactorizer
 from kls_fusion.estimation.spline.bias_model import bias_grid, bias_process_density, random_walk_prior, turn_on_prior
 from kls_fusion.estimation.spline.bspline import RdSpline, basis_weights, fit_grid
 from kls_fusion.estimation.spline.motion_prior import AngularAccelerationPrior, JerkPrior
@@ -79,6 +80,7 @@ from kls_fusion.estimation.spline.trajectory import (
 )
 from kls_fusion.geometry import so3
 from kls_fusion.geometry.earth import earth_rate_enu
+from kls_fusion.geometry.local_frame import LocalFrame
 from kls_fusion.types import ImuSamples, PoseSamples
 
 GLOBALS = (GYRO_SCALE, ACCEL_SCALE, IMU_DELAY, L_GNSS)
@@ -226,7 +228,8 @@ def _as_per_sample(x: Any, n: int, what: str) -> np.ndarray | None:
     return a
 
 
-def build_gnss_imu_problem(imu: ImuSamples, epochs: Any, cfg: Config, local_frame: Any, init: Any) -> GnssImuSetup:
+def build_gnss_imu_problem(imu: ImuSamples, epochs: GnssEpochs, cfg: Config, local_frame: LocalFrame,
+                           init: Any) -> GnssImuSetup:
     """The GNSS/IMU problem, initialized from ``init`` (see :func:`adjust_gnss_imu`)."""
     poses: PoseSamples = init.poses
     if len(poses) < 2:
@@ -575,8 +578,9 @@ def _observability_report(obs: Mapping[str, Any] | None) -> dict[str, Any]:
 
 
 def solve_gnss_imu(setup: GnssImuSetup, cfg: Config, *, global_names: tuple[str, ...] = GLOBALS,
-                   on_iteration: Any = None, reuse_factor: bool = False,
-                   factorizer: Any = None, two_level_steps: bool = True, step: str = "gnss_imu") -> GnssImuResult:
+                   on_iteration: Callable[[dict[str, Any]], None] | None = None, reuse_factor: bool = False,
+                   factorizer: SpdFactorizer | None = None, two_level_steps: bool = True,
+                   step: str = "gnss_imu") -> GnssImuResult:
     """Solve a (possibly extended) GNSS/IMU problem and compute sigmas, statistics and checks.
 
     global_names: the global parameter blocks whose marginal 1-sigma and joint covariance
@@ -744,8 +748,8 @@ def solve_gnss_imu(setup: GnssImuSetup, cfg: Config, *, global_names: tuple[str,
     return GnssImuResult(setup.model, params, setup.local_frame, sigmas, C, names, stats, summary, info)
 
 
-def _variance_components(prob: Problem, res: Any, opts: lm.LmOptions, coarse_steps: Any, coarse: Any,
-                         cfg: Config) -> tuple[Any, dict[str, Any]]:
+def _variance_components(prob: Problem, res: lm.LmResult, opts: lm.LmOptions, coarse_steps: sp.csc_matrix | None,
+                         coarse: sp.csc_matrix | None, cfg: Config) -> tuple[lm.LmResult, dict[str, Any]]:
     """Re-estimate the variance factors of the observation groups and solve again until they settle
     (each factor within 5 % of 1, at most ``solver.variance_component_iterations`` re-solves)."""
     groups = vc_mod.variance_groups(prob)
@@ -776,8 +780,8 @@ def _variance_components(prob: Problem, res: Any, opts: lm.LmOptions, coarse_ste
     return res, vc_mod.report(groups, last, it, converged)
 
 
-def adjust_gnss_imu(imu: ImuSamples, epochs: Any, cfg: Config, local_frame: Any, init: Any,
-                    on_iteration: Any = None) -> GnssImuResult:
+def adjust_gnss_imu(imu: ImuSamples, epochs: GnssEpochs, cfg: Config, local_frame: LocalFrame, init: Any,
+                    on_iteration: Callable[[dict[str, Any]], None] | None = None) -> GnssImuResult:
     """Batch GNSS/IMU adjustment.
 
     Args:
