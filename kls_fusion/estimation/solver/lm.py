@@ -132,9 +132,17 @@ def scaled(H: sp.csc_matrix, S: np.ndarray, lam: float = 0.0) -> sp.csc_matrix:
 
 
 
-def solve_pcg(A: Any, M: Any, b: np.ndarray, *, tol: float = 1e-12, abs_tol: float = 0.0,
-              max_iter: int = 50) -> tuple[np.ndarray, int]:
+class Preconditioner(Protocol):
+    """What :func:`solve_pcg` needs of a preconditioner: ``solve(b)`` ~ A^-1 b."""
+
+    def solve(self, b: np.ndarray) -> np.ndarray: ...
+
+
+def solve_pcg(A: Callable[[np.ndarray], np.ndarray] | sp.spmatrix, M: Preconditioner, b: np.ndarray, *,
+              tol: float = 1e-12, abs_tol: float = 0.0, max_iter: int = 50) -> tuple[np.ndarray, int]:
     """x with A x = b by conjugate gradients preconditioned with the factorization ``M``.
+
+    A: the operator v -> A v, or a matrix; M: ``M.solve(b)`` ~ A^-1 b.
 
     The GNSS/IMU normal matrix is ill-conditioned (position from double-integrated
     accelerations: condition numbers of 1e10-1e12 after Jacobi scaling, smallest eigenvalues
@@ -203,12 +211,6 @@ def model_error_decrease(gain_ratio: float, decrease: float, cg_tolerance: float
     generously.  A robust loss's reweighting (rho 1.3-1.9 in the joint's final round) never passes;
     step 3's second iteration (rho 1.015) does, and its successor decreased the cost by 1e-3 of it."""
     return (abs(1.0 - gain_ratio) + cg_tolerance) * decrease
-
-
-class Preconditioner(Protocol):
-    """What :func:`solve_pcg` needs of a preconditioner: ``solve(b)`` ~ A^-1 b."""
-
-    def solve(self, b: np.ndarray) -> np.ndarray: ...
 
 
 class _ScaledTwoLevel:

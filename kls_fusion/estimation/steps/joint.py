@@ -45,8 +45,9 @@ gradients only to ``_ROUND_CG_TOLERANCE``: an inexact Newton step is enough for 
 feeds re-association) -> if the georeferenced feature centres moved by more than
 ``lidar.plane_reassociate_shift`` (95th percentile), re-associate with the updated trajectory
 and mount -> whitened residuals at the new state -> :func:`reject_outliers` (``lidar.plane_reject_sigma``,
-planes keep their parameters through the plane map) -> solve again.  A round that changes
-nothing ends the loop early.  The final solve reports the marginal 1-sigma of the calibration
+planes keep their parameters through the plane map) -> solve again (:class:`JointRound` carries a
+round's correspondences, weights and problem; :meth:`JointRound.advance` makes the next round).  A
+round that changes nothing ends the loop early.  The final solve reports the marginal 1-sigma of the calibration
 (incl. l_scanner and boresight) from the information matrix at the solution; components the
 data do not determine (posterior/prior sigma above ``solver.observable_max_sigma_ratio``; on the
 simulator's car runs the scanner lever arm, 0.73-1.0) are held at their priors and solved again
@@ -663,7 +664,7 @@ def adjust_joint(
         entry = rnd.entry(continued)
         res_k = lm.solve(prob, lm_opts, on_iteration, rnd.factorizer)
         entry.update(_round_summary(res_k.summary()))
-        del prob
+        del prob  # the round keeps its problem only when the next round continues it
         changed = rnd.advance(inputs, res_k, entry)
         del res_k  # this round's evaluation (Jacobian) goes before the next round's problem is built
         total_rejected += entry["n_rejected"]
