@@ -486,7 +486,7 @@ def _build(cls: type, data: Any, prefix: str) -> Any:
             continue
         key = prefix + f.name
         ann = hints[f.name]
-        if dataclasses.is_dataclass(ann):
+        if isinstance(ann, type) and dataclasses.is_dataclass(ann):
             kwargs[f.name] = _build(ann, data[f.name], key + ".")
         else:
             value = _convert(key, data[f.name], ann)
@@ -560,7 +560,7 @@ def config_from_dict(data: Any) -> Config:
         if not isinstance(node, dict) or PARAMS_KEY not in node:
             raise ConfigError(f"config key '{ROOT_KEY}': expected '{PARAMS_KEY}' under it")
     data, _ros_reserved = node_parameters(data)  # '/**', '/ns/node' keys, dotted names; use_sim_time apart
-    cfg = _build(Config, data, "")
+    cfg: Config = _build(Config, data, "")
     check_config(cfg)
     return cfg
 

@@ -13,8 +13,8 @@ import argparse
 import math
 
 from kls_fusion.errors import BagError
-from kls_fusion.evaluation.quality import FAIL, PASS
 from kls_fusion.io.baginfo import STATUS_NAMES, BagInfo, utc
+from kls_fusion.types import FAIL, PASS
 
 
 def _num(value: float, fmt: str) -> str:

@@ -69,9 +69,10 @@ class _TumWriter:
 
 
 def replay_checks(engine: Any, n_poses: int) -> list[Any]:
-    """The replay's quality findings (:class:`kls_fusion.evaluation.quality.Check`)."""
-    from kls_fusion.evaluation.quality import FAIL, PASS, WARN, Check, graded
+    """The replay's quality findings (:class:`kls_fusion.types.Check`)."""
+    from kls_fusion.evaluation.quality import graded
     from kls_fusion.live.engine import DEAD_RECKONING, TRACKING
+    from kls_fusion.types import FAIL, PASS, WARN, Check
 
     c = engine.counters
     checks = []
@@ -121,7 +122,7 @@ def replay_bag(bag: str | Path, cfg: Config, out_dir: str | Path, *, chunk: int 
     check fails; ``overwrite``: replace an earlier replay's outputs in ``out_dir``."""
     from kls_fusion.config import dump_config
     from kls_fusion.errors import DataError, MessageError, QualityError
-    from kls_fusion.evaluation.quality import FAIL, verdict
+    from kls_fusion.evaluation.quality import verdict
     from kls_fusion.io import json_safe
     from kls_fusion.io.bags import BagReader
     from kls_fusion.io.input_checks import check_bad_fraction, describe_dropped, describe_skipped, usable_imu
@@ -134,6 +135,7 @@ def replay_bag(bag: str | Path, cfg: Config, out_dir: str | Path, *, chunk: int 
         write_text_atomic,
     )
     from kls_fusion.live.engine import LiveEngine
+    from kls_fusion.types import FAIL
     from msg_adapters.common import SkippedMessage
     from msg_adapters.joint_state import frame_angles_from_msgs
     from msg_adapters.navsatfix import gnss_from_msgs

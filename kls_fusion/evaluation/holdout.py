@@ -21,7 +21,8 @@ from typing import Any
 import numpy as np
 
 from kls_fusion.errors import ConfigError
-from kls_fusion.evaluation.quality import FAIL, PASS, WARN, Check, step_words
+from kls_fusion.evaluation.quality import step_words
+from kls_fusion.types import FAIL, PASS, WARN, Check
 
 HOLDOUT_WARN_RATIO = 1.0  # the final trajectory's 3D RMSE at held-out fixes / the interpolation's: above it warns ...
 HOLDOUT_FAIL_RATIO = 3.0  # ... and above this fails

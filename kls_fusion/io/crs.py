@@ -163,7 +163,7 @@ class CrsTransform:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # pyproj warns about missing grids: the message below names them
             group = TransformerGroup(CRS.from_user_input(src), CRS.from_user_input(dst), always_xy=True,
-                                     area_of_interest=aoi)
+                                     area_of_interest=aoi)  # type: ignore[arg-type]  # pyproj.aoi vs its stub's class
         usable = [t for t in group.transformers if not _ballpark_vertical(t.description)]
         if usable and (group.best_available or not group.unavailable_operations):
             return usable[0]

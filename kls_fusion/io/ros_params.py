@@ -72,7 +72,8 @@ def unflatten(flat: dict[str, Any]) -> dict[str, Any]:
 
 def split_reserved(flat: dict[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
     """(project parameters, ROS-reserved parameters) of a flat mapping."""
-    own, ros = {}, {}
+    own: dict[str, Any] = {}
+    ros: dict[str, Any] = {}
     for k, v in flat.items():
         (ros if k.split(".", 1)[0] in RESERVED else own)[k] = v
     return own, ros

@@ -269,7 +269,8 @@ def _with_earlier_findings(run: Run, exc: EstimationError) -> EstimationError:
     """A step that could not be solved, with what the steps before it already found (their warn /
     fail checks): an estimation failure usually has its cause in the input (IMU axes, lever arm,
     time offset, noise), which step 2's statistics name first."""
-    from kls_fusion.evaluation.quality import PASS, collect_checks
+    from kls_fusion.evaluation.quality import collect_checks
+    from kls_fusion.types import PASS
 
     found = [c for c in collect_checks(run.report) if c.status != PASS]
     if not found:

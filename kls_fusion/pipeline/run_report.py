@@ -17,7 +17,7 @@ from kls_fusion.pipeline.run_state import Run
 from kls_fusion.pipeline.trajectories import AdjustedTrajectory, StepTrajectory, gnss_fit, output_times
 
 if TYPE_CHECKING:
-    from kls_fusion.evaluation.quality import Check
+    from kls_fusion.types import Check
 
 
 def _adjustment_steps(run: Run) -> list[str]:

@@ -13,8 +13,8 @@ from kls_fusion.estimation.precision import step_checks  # noqa: E402
 from kls_fusion.estimation.precision.observability import CalibrationPrior, HeldPosterior, screen  # noqa: E402
 from kls_fusion.estimation.solver import covariance as cov_mod  # noqa: E402
 from kls_fusion.estimation.steps.gnss_imu import adjust_gnss_imu  # noqa: E402
-from kls_fusion.evaluation.quality import Check  # noqa: E402
 from kls_fusion.sim.gnss_imu_truth import make_dataset, perturbed_init  # noqa: E402
+from kls_fusion.types import Check  # noqa: E402
 
 
 def _cfg(l_prior, ratio=0.7, **solver):

@@ -10,7 +10,7 @@ from hypothesis import strategies as st
 from kls_fusion.errors import ConfigError
 from kls_fusion.estimation.inertial.preprocess import GnssEpochs
 from kls_fusion.evaluation import holdout as h
-from kls_fusion.evaluation.quality import FAIL, PASS, WARN
+from kls_fusion.types import FAIL, PASS, WARN
 
 RATE_NS = 142_857_143  # 7 Hz
 

@@ -5,9 +5,10 @@ from pathlib import Path
 
 import pytest
 
-from kls_fusion.evaluation.quality import FAIL, PASS, WARN, Check, verdict
+from kls_fusion.evaluation.quality import verdict
 from kls_fusion.pipeline.report import Figures, render_html
 from kls_fusion.pipeline.run_report import print_summary
+from kls_fusion.types import FAIL, PASS, WARN, Check
 
 
 def _quality() -> dict:

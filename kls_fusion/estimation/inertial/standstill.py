@@ -83,8 +83,8 @@ def detect_standstill(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, *,
     half = max(1, int(round(0.5 * options.window_s / dt)))
     w = np.array(gyro, dtype=float)
     if encoder_rate is not None:
-        a = np.array([0.0, 0.0, 1.0]) if axis_imu is None else np.asarray(axis_imu, dtype=float)
-        w -= np.asarray(encoder_rate, dtype=float)[:, None] * (a / np.linalg.norm(a))
+        axis = np.array([0.0, 0.0, 1.0]) if axis_imu is None else np.asarray(axis_imu, dtype=float)
+        w -= np.asarray(encoder_rate, dtype=float)[:, None] * (axis / np.linalg.norm(axis))
     mean_w, ms_w = _moving(w, half)
     rate_rms = np.sqrt(np.maximum(np.sum(ms_w - mean_w**2, axis=1), 0.0))
     f = np.linalg.norm(np.asarray(accel, dtype=float), axis=1)
@@ -95,7 +95,7 @@ def detect_standstill(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, *,
     if gnss_t_ns is not None and gnss_enu is not None and len(gnss_t_ns) >= 2:
         gt = np.asarray(gnss_t_ns, dtype=np.int64)
         ge = np.asarray(gnss_enu, dtype=float)
-        kept = []
+        kept: list[tuple[int, int]] = []
         for a, b in runs:  # a few runs per drive
             i0, i1 = int(np.searchsorted(gt, a, "left")), int(np.searchsorted(gt, b, "right")) - 1
             if i1 <= i0 or (gt[i1] - gt[i0]) < 0.5 * (b - a):

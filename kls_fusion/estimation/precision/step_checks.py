@@ -1,4 +1,4 @@
-"""Quality checks of an adjustment (steps 3 and 6), as :class:`kls_fusion.evaluation.quality.Check`.
+"""Quality checks of an adjustment (steps 3 and 6), as :class:`kls_fusion.types.Check`.
 
 * ``convergence``: fail when the solver stopped at its iteration limit with the cost still
   falling by more than its tolerance (the reason gives the last relative decrease per
@@ -27,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-from kls_fusion.evaluation.quality import FAIL, PASS, WARN, Check
+from kls_fusion.types import FAIL, PASS, WARN, Check
 
 PRIOR_WARN_SIGMA = 3.0
 PRIOR_FAIL_SIGMA = 5.0
