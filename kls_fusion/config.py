@@ -212,6 +212,9 @@ class SolverConfig:
     # steps 3 and 6: a calibration component whose posterior 1-sigma exceeds this fraction of its prior
     # 1-sigma is held at the prior (not observable from the run); 0 (or >= 1) = none held
     observable_max_sigma_ratio: float = 0.7
+    # ... and whose posterior multiple correlation with the GNSS datum (the trajectory's mean position)
+    # is at least this (a near-gauge direction: the antenna height); 0 = every weak component is held
+    observable_min_datum_correlation: float = 0.9
     variance_components: bool = False  # steps 3 and 6: Helmert variance factors of gyro, accel, GNSS per fix class, plane offsets / tilts
     variance_component_iterations: int = 10  # at most this many re-solves with updated factors
     # step 1, GNSS/INS Kalman filter + RTS smoother (estimation/kalman.py)

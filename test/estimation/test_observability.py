@@ -65,6 +65,35 @@ def test_barely_observable_antenna_height_stays_at_its_correct_prior(tilt_biased
     assert obs["status"] == "warn" and "l_gnss.z" in obs["reason"]
 
 
+def test_weak_components_off_the_datum_stay_estimated(tilt_biased) -> None:
+    """The scale factors are as weak as the antenna height (posterior / prior sigma ~1) but not
+    correlated with the GNSS datum: they stay estimated; the antenna height is a near-gauge
+    direction (correlation with the trajectory's mean height ~1) and is held."""
+    _, held, _ = tilt_biased
+    rep = held.to_report()
+    z = _entry(rep, "l_gnss", "z")
+    assert z["datum_correlation"] > 0.99
+    for axis in ("x", "y", "z"):
+        g = _entry(rep, "gyro_scale", axis)
+        assert g["sigma_ratio"] > 0.7 and g["datum_correlation"] < 0.5
+        assert g["observable"] and not g["held_at_prior"]
+    assert not any(n.startswith(("gyro_scale", "accel_scale"))
+                   for n in rep["calibration"]["observability"]["not_observable"])
+
+
+def test_held_solve_starts_from_the_free_solution_moved_to_the_holds(tilt_biased) -> None:
+    """The held re-solve starts at the free solution with the held components at their priors and
+    the others moved along their regression on them: its first cost is the free optimum's plus the
+    held components' share, not the hold priors' (deviation / (1e-3 prior sigma))^2 / 2."""
+    _, held, free = tilt_biased
+    conv = held.to_report()["convergence"]
+    hist = conv["history"]
+    first_held = next(h for h in hist if h.get("held_at_prior"))
+    free_cost = conv["before_holding"]["final_cost"]
+    assert first_held["cost"] < 1.5 * free_cost + 10.0
+    assert conv["final_cost"] == pytest.approx(first_held["cost"], rel=0.05)
+
+
 def test_observed_horizontal_lever_is_still_estimated(tilt_biased) -> None:
     _, held, _ = tilt_biased
     x, y = _entry(held.to_report(), "l_gnss", "x"), _entry(held.to_report(), "l_gnss", "y")
@@ -111,6 +140,61 @@ def test_held_posterior_is_the_conditional_plus_the_prior_spread() -> None:
         Z = post.samples(40000, np.random.default_rng(2))
         emp = Z @ Z.T / Z.shape[1]
         assert np.allclose(np.sqrt(np.diag(emp)), np.sqrt(np.diag(got)), rtol=0.03)
+
+
+def test_datum_correlation_matches_the_dense_inverse() -> None:
+    import scipy.sparse as sp
+
+    from kls_fusion.estimation.precision.observability import datum_correlation, datum_functional
+
+    n = 14
+    H = _spd(n, 3)
+    pos = np.arange(12).reshape(4, 3)  # 4 "control points" of E/N/U, then two calibration unknowns
+    cols = np.array([12, 13])
+    Cfull = np.linalg.inv(H)
+    A = datum_functional(n, pos)
+    got = datum_correlation(cov_mod.factor_posterior(sp.csc_matrix(H)), cols, Cfull[np.ix_(cols, cols)], A)
+    c = Cfull[cols] @ A
+    Cdd = A.T @ Cfull @ A
+    expect = np.sqrt(np.einsum("kd,de,ke->k", c, np.linalg.inv(Cdd), c) / np.diag(Cfull)[cols])
+    assert np.allclose(got, expect, rtol=1e-8)
+    # an unknown that is the datum itself up to a little noise correlates ~1
+    J = np.zeros((n + 1, n))
+    J[:n] = np.linalg.cholesky(H).T
+    J[n, 12], J[n, :12:3] = 1e3, 1e3 / 4  # row: x12 + mean E ~ 0, precisely
+    H2 = J.T @ J
+    C2 = np.linalg.inv(H2)
+    r = datum_correlation(cov_mod.factor_posterior(sp.csc_matrix(H2)), cols, C2[np.ix_(cols, cols)], A)
+    assert r[0] > 0.99 and r[1] < r[0]
+
+
+def test_screen_holds_weak_components_only_on_the_datum() -> None:
+    p = CalibrationPrior("l_gnss", "l_gnss", np.arange(3), np.zeros(3), np.full(3, 0.05))
+    C = np.diag([0.005, 0.045, 0.049]) ** 2
+    e = screen([p], C, 0.7, np.array([0.95, 0.3, 0.99]), 0.9)
+    # x: strong (ratio 0.1) though on the datum; y: weak, off the datum; z: weak and on it
+    assert [x["observable"] for x in e] == [True, True, False]
+    assert e[2]["datum_correlation"] == pytest.approx(0.99)
+    # min correlation 0: every weak component held (the posterior / prior sigma rule alone)
+    assert [x["observable"] for x in screen([p], C, 0.7, np.array([0.95, 0.3, 0.99]), 0.0)] == [True, False, False]
+
+
+def test_warm_start_is_the_conditional_mean() -> None:
+    """For a linear Gaussian problem the warm start lands on the held optimum: the free solution
+    minus the regression on the held components' deviations."""
+    import scipy.sparse as sp
+
+    H = _spd(10, 4)
+    C = np.linalg.inv(H)
+    h = np.array([2, 6])
+    x_free = np.random.default_rng(5).normal(size=10)
+    post = HeldPosterior(cov_mod.factor_posterior(sp.csc_matrix(H)), h, np.sqrt(np.diag(C)[h]))
+    x = x_free + post.warm_start(x_free[h])  # priors at 0
+    assert np.allclose(x[h], 0.0, atol=1e-10)
+    # the minimum of (x - x_free)^T H (x - x_free) subject to x_h = 0
+    o = np.setdiff1d(np.arange(10), h)
+    x_o = x_free[o] - np.linalg.solve(H[np.ix_(o, o)], H[np.ix_(o, h)] @ (0.0 - x_free[h]))
+    assert np.allclose(x[o], x_o, rtol=1e-8, atol=1e-10)
 
 
 def test_screen_flags_components_above_the_ratio() -> None:

@@ -5,14 +5,23 @@ boresight, turn-on biases) enters the adjustment with a Gaussian prior (a
 :class:`~kls_fusion.estimation.solver.problem.PriorResidual` or
 :class:`~kls_fusion.estimation.residuals.plane_block.RotationPrior`).  After the solve, each component's
 marginal posterior 1-sigma is compared with its prior 1-sigma: the ratio is 1 when the data add
-nothing and falls towards 0 as they dominate.  A component whose ratio is above
-``max_ratio`` (``solver.observable_max_sigma_ratio``, 0.7: the data carry less than ~1x the
-prior's information) is *not observable from this run*: its estimate is mostly the prior plus
-whatever the unmodelled errors of the run push into its weak direction (the antenna height
-along the head's rotation axis moved 48 mm off a correct prior on an independent simulator
-with a posterior sigma of 41 mm).  Such components are held at the prior mean
-(:func:`hold_residuals`, a prior of ``HOLD_FRACTION`` of the prior sigma) and the problem is
-solved again.
+nothing and falls towards 0 as they dominate.  A weak component (ratio above ``max_ratio``,
+``solver.observable_max_sigma_ratio``, 0.7: the data carry less than ~1x the prior's
+information) is *not observable from this run* when its weakness is a near-gauge direction:
+its posterior multiple correlation with the GNSS datum -- the mean position of the trajectory,
+E / N / U, which only the GNSS fixes hold and whose time-varying errors no model of the run
+separates -- is at least ``min_datum_correlation`` (``solver.observable_min_datum_correlation``).
+The antenna height along the head's rotation axis is such a direction (antenna = position +
+R l: up to the roll / pitch a higher antenna is a lower trajectory; on an independent simulator
+it moved 48 mm off a correct prior with a posterior sigma of 41 mm, correlation with the datum
+height ~1).  Such components are held at the prior mean (:func:`hold_residuals`, a prior of
+``HOLD_FRACTION`` of the prior sigma) and the problem is solved again, starting from the free
+solution moved to the held values along the posterior regression (:meth:`HeldPosterior.warm_start`).
+
+A weak component with no such correlation (a scale factor the run's turns determine to 0.7-0.95
+of its prior sigma) stays estimated: with a correct prior the posterior mean is the better
+estimate (holding the bike demo's gyro / accelerometer scale factors at 0 for a truth of
+300-800 ppm worsened its cloud from 0.62 to 0.79 cm), and its sigma says how well it is known.
 
 The uncertainty of a held component is its prior's, and it reaches everything correlated with
 it: :class:`HeldPosterior` turns the posterior of the free solve (covariance ``C``, the held
@@ -40,6 +49,7 @@ from kls_fusion.estimation.solver.problem import (
 from kls_fusion.geometry import so3
 
 DEFAULT_MAX_RATIO = 0.7
+DEFAULT_MIN_DATUM_CORRELATION = 0.9
 HOLD_FRACTION = 1e-3  # a held component's hold prior, in units of its prior sigma
 _AXES = ("x", "y", "z")
 
@@ -113,10 +123,45 @@ def prior_columns(priors: list[CalibrationPrior], order: Mapping[str, np.ndarray
     return np.concatenate(cols).astype(np.int64) if cols else np.zeros(0, np.int64)
 
 
-def screen(priors: list[CalibrationPrior], C: np.ndarray, max_ratio: float) -> list[dict[str, Any]]:
-    """One entry per component: parameter, axis, prior and posterior 1-sigma, their ratio and
-    ``observable`` (ratio <= max_ratio; every component is observable when max_ratio <= 0 or >= 1).
-    ``C`` (K, K) is the posterior covariance of :func:`prior_columns`."""
+def datum_functional(n: int, position_cols: np.ndarray) -> np.ndarray:
+    """(n, 3) the mean position of the trajectory (E, N, U) as linear functionals of the free
+    unknowns: the mean of the position spline's control points (``position_cols`` (m, 3))."""
+    cols = np.asarray(position_cols, np.int64).reshape(-1, 3)
+    A = np.zeros((n, 3))
+    for a in range(3):
+        c = cols[:, a]
+        c = c[c >= 0]
+        if c.size:
+            A[c, a] = 1.0 / c.size
+    return A
+
+
+def datum_correlation(posterior: Any, cols: np.ndarray, C: np.ndarray, A: np.ndarray) -> np.ndarray:
+    """(K,) posterior multiple correlation of each unknown ``cols`` (K,) (covariance ``C`` (K, K)) with
+    the functionals ``A`` (n, d): R_i^2 = c_i^T C_dd^-1 c_i / C_ii with c_i = cov(x_i, A^T x) (d,)
+    and C_dd = A^T H^-1 A (d solves with the posterior)."""
+    cols = np.asarray(cols, np.int64)
+    if cols.size == 0 or A.shape[1] == 0:
+        return np.zeros(cols.shape[0])
+    Y = np.asarray(posterior.solve(A)).reshape(A.shape[0], -1)  # H^-1 A
+    C_dd = A.T @ Y
+    C_dd = 0.5 * (C_dd + C_dd.T)
+    c = Y[cols]  # (K, d)
+    w, U = np.linalg.eigh(C_dd)
+    keep = w > 1e-12 * max(float(w.max()), 1e-300)
+    Ck = c @ U[:, keep]
+    r2 = np.sum(Ck**2 / w[keep], axis=1) / np.maximum(np.diag(C), 1e-300)
+    return np.sqrt(np.clip(r2, 0.0, 1.0))
+
+
+def screen(priors: list[CalibrationPrior], C: np.ndarray, max_ratio: float,
+           datum: np.ndarray | None = None, min_datum_correlation: float = 0.0) -> list[dict[str, Any]]:
+    """One entry per component: parameter, axis, prior and posterior 1-sigma, their ratio, the
+    multiple correlation with the GNSS datum (``datum`` (K,), see :func:`datum_correlation`; None:
+    not computed) and ``observable``.  A component is not observable when its ratio is above
+    ``max_ratio`` and (with ``datum``) its datum correlation is at least ``min_datum_correlation``;
+    every component is observable when max_ratio <= 0 or >= 1.  ``C`` (K, K) is the posterior
+    covariance of :func:`prior_columns`."""
     post = np.sqrt(np.maximum(np.diag(C), 0.0))
     out = []
     pos = 0
@@ -124,9 +169,12 @@ def screen(priors: list[CalibrationPrior], C: np.ndarray, max_ratio: float) -> l
     for p in priors:
         for j in range(p.index.shape[0]):
             ratio = float(post[pos] / p.sigma[j])
+            rho = None if datum is None else float(datum[pos])
+            weak = active and ratio > max_ratio
+            gauge = rho is None or rho >= min_datum_correlation
             out.append({"parameter": p.key, "axis": p.label(j), "sigma_prior": float(p.sigma[j]),
-                        "sigma_posterior": float(post[pos]), "sigma_ratio": ratio,
-                        "observable": bool(not active or ratio <= max_ratio)})
+                        "sigma_posterior": float(post[pos]), "sigma_ratio": ratio, "datum_correlation": rho,
+                        "observable": bool(not (weak and gauge))})
             pos += 1
     return out
 
@@ -217,6 +265,14 @@ class HeldPosterior:
 
     def solve(self, b: np.ndarray) -> np.ndarray:
         return self.posterior.solve(b)
+
+    def warm_start(self, deviation_h: np.ndarray) -> np.ndarray:
+        """(n,) the step from the free solution to the held one, to first order: the held components
+        from their deviations ``deviation_h`` (h,) (estimate - prior mean) to 0, every other unknown
+        along its regression on them, ``dx = -C[:, h] C_hh^-1 deviation_h`` (the Gauss-Newton step of
+        the held problem with hard holds)."""
+        C_hh = 0.5 * (self.X[self.cols_h] + self.X[self.cols_h].T)
+        return -self.X @ np.linalg.solve(C_hh, np.asarray(deviation_h, float))
 
     def release(self) -> None:
         self.posterior.release()

@@ -31,7 +31,20 @@ from kls_fusion.estimation.solver.problem import Problem
 SAMPLES = 24
 SEED = 20261222
 MIN_REDUNDANCY_FRACTION = 0.02  # a group with less redundancy (of its rows) keeps its factor
+MIN_REDUNDANCY = 30.0  # ... and one with fewer redundant rows (its factor's relative error ~sqrt(2 / 30) = 26 %)
 STEP_LIMIT = 10.0  # largest change of a variance factor per iteration (far from the solution the estimates are biased)
+# bounds of the accumulated variance factor per group (lower, upper).  The plane groups' sigmas come
+# from each feature's own point scatter (the scanner's noise floor): never scaled below it -- a
+# factor below 1 there (0.14 on a 16 s car) weighs the planes over the trajectory's error they
+# do not model and worsened pitch.  GNSS and IMU sigmas within 0.1-10x / 0.01-100x of the configured ones.
+FACTOR_BOUNDS = {"plane_offset": (1.0, 100.0), "plane_tilt": (1.0, 100.0), "gyro": (1.0e-4, 1.0e4),
+                 "accel": (1.0e-4, 1.0e4)}
+DEFAULT_BOUNDS = (0.01, 100.0)  # GNSS per fix class
+
+
+def factor_bounds(group: str) -> tuple[float, float]:
+    """(lower, upper) bound of a group's accumulated variance factor (:data:`FACTOR_BOUNDS`)."""
+    return FACTOR_BOUNDS.get(group, DEFAULT_BOUNDS)
 
 
 @dataclass
@@ -103,7 +116,7 @@ def estimate(prob: Problem, posterior: Any, groups: list[VarianceGroup], *,
         omega = float(np.sum(r[idx] ** 2))
         u = float(np.sum(h[idx]))
         red = n - u
-        ok = n > 0 and red > MIN_REDUNDANCY_FRACTION * n
+        ok = n > 0 and red > max(MIN_REDUNDANCY_FRACTION * n, MIN_REDUNDANCY)
         # a share of the unknowns beyond the group's rows (by more than the estimate's noise) means the
         # posterior solve is not H^-1 (a ridged, numerically indefinite factor): no estimate then
         valid = bool(red > -4.0 * np.sqrt(2.0 * max(u, 1.0) / samples))
@@ -139,13 +152,25 @@ def imu_noise_factor(blk: ImuResidual, which: str) -> float | None:
     return float(np.mean(s2) / sigma**2)
 
 
+def bounded(groups: list[VarianceGroup], factors: list[float]) -> list[float]:
+    """The factors :func:`apply` would apply: each clipped so that the group's accumulated factor
+    stays within :func:`factor_bounds` (1 for a group held at its bound)."""
+    out = []
+    for g, f in zip(groups, factors):
+        lo, hi = factor_bounds(g.name)
+        out.append(float(np.clip(g.factor * float(f), lo, hi) / g.factor))
+    return out
+
+
 def apply(prob: Problem, groups: list[VarianceGroup], factors: list[float]) -> None:
     """Multiply each group's variances by its factor (sigmas by the square root), in place; a
     plane block is replaced in ``prob.residuals`` by its scaled copy.  A factor's change per call
-    is limited to ``STEP_LIMIT`` either way."""
+    is limited to ``STEP_LIMIT`` either way, and the accumulated factor to :func:`factor_bounds`."""
     by_block: dict[int, list[tuple[VarianceGroup, float]]] = {}
     for g, f in zip(groups, factors):
         f = float(np.clip(f, 1.0 / STEP_LIMIT, STEP_LIMIT))
+        lo, hi = factor_bounds(g.name)
+        f = float(np.clip(g.factor * f, lo, hi) / g.factor)
         by_block.setdefault(id(g.block), []).append((g, float(f)))
     for items in by_block.values():
         blk = items[0][0].block

@@ -636,6 +636,7 @@ def solve_gnss_imu(setup: GnssImuSetup, cfg: Config, *, global_names: tuple[str,
     screening: list[dict[str, Any]] = []
     residual_factors: list[dict[str, Any]] = []
     held = np.zeros(prior_cols.shape[0], bool)
+    warm_dx = None
     try:
         tc = time.perf_counter()
         post = cov_mod.factor_posterior(res.H, coarse=coarse, factorizer=res.factorizer, min_ridge=res.ridge,
@@ -650,12 +651,21 @@ def solve_gnss_imu(setup: GnssImuSetup, cfg: Config, *, global_names: tuple[str,
         C_cal = post.covariance(cal_cols) if cal_cols.size else np.zeros((0, 0))
         pos = {int(c): i for i, c in enumerate(cal_cols)}
         pi = np.array([pos[int(c)] for c in prior_cols], dtype=np.int64)
-        screening = obs_mod.screen(priors, C_cal[np.ix_(pi, pi)], max_ratio)
+        C_prior = C_cal[np.ix_(pi, pi)]
+        datum = None
+        min_rho = float(cfg.solver.observable_min_datum_correlation)
+        if 0.0 < max_ratio < 1.0 and min_rho > 0.0 and prior_cols.size:
+            # the weak components' near-gauge partner: the trajectory's mean position (the GNSS datum)
+            datum = obs_mod.datum_correlation(post, prior_cols, C_prior,
+                                              obs_mod.datum_functional(post.n, order[POSITION]))
+        screening = obs_mod.screen(priors, C_prior, max_ratio, datum, min_rho)
         held = np.array([not e["observable"] for e in screening], bool)
         if held.any():
             sig_h = np.concatenate([p.sigma for p in priors])[held]
             post = obs_mod.HeldPosterior(post, prior_cols[held], sig_h)
             C_cal = post.adjust(C_cal, cal_cols)
+            dev_h = np.concatenate([p.deviation(prob.params) for p in priors])[held]
+            warm_dx = post.warm_start(dev_h)
         timing["covariance_globals_s"] = time.perf_counter() - tc
         C = C_cal[:n_glob, :n_glob]
         lo, hi = time_range_ns(setup.model, prob.params, tuple(setup.info["imu_span_s"]))
@@ -680,6 +690,15 @@ def solve_gnss_imu(setup: GnssImuSetup, cfg: Config, *, global_names: tuple[str,
             prob.add_residual(r)
         lm_free = res.summary()
         t_held = time.perf_counter()
+        if warm_dx is not None and np.all(np.isfinite(warm_dx)):
+            # start from the free solution moved to the held values along the posterior regression
+            start = prob.retract(warm_dx)
+            try:
+                warm_ok = bool(np.isfinite(prob.evaluate(params=start).cost))
+            except EstimationError:
+                warm_ok = False  # the step left the splines' range: start from the free solution
+            if warm_ok:
+                prob.set_params(start)
         res = lm.solve(prob, dataclasses.replace(opts, final_normal_equations=False), on_iteration, res.factorizer,
                        coarse=coarse if two_level_steps else None)
         if not np.isfinite(res.cost):
@@ -752,7 +771,7 @@ def _variance_components(prob: Problem, res: Any, opts: lm.LmOptions, coarse_ste
             last = vc_mod.estimate(prob, post, groups)
         finally:
             post.release()
-        f = [e["factor"] for e in last]
+        f = vc_mod.bounded(groups, [e["factor"] for e in last])  # a group at its bound is settled
         if not all(e["valid"] for e in last):
             break  # the information matrix's inverse was not exact there: keep the factors so far
         if all(abs(x - 1.0) < 0.05 for x in f) and any(e["estimable"] for e in last):
