@@ -215,7 +215,7 @@ class SolverConfig:
     # ... and whose posterior multiple correlation with the GNSS datum (the trajectory's mean position)
     # is at least this (a near-gauge direction: the antenna height); 0 = every weak component is held
     observable_min_datum_correlation: float = 0.9
-    variance_components: bool = False  # steps 3 and 6: Helmert variance factors of gyro, accel, GNSS per fix class, plane offsets / tilts
+    variance_components: bool = True  # steps 3 and 6: Helmert variance factors of gyro, accel, GNSS per fix class, plane offsets / tilts
     variance_component_iterations: int = 10  # at most this many re-solves with updated factors
     # step 1, GNSS/INS Kalman filter + RTS smoother (estimation/kalman.py)
     kf_alignment_window_s: float = 30.0  # span over which the heading hypotheses are scored

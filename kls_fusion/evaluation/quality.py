@@ -108,6 +108,11 @@ GNSS_OUTSIDE_WARN = 0.05  # fraction of fixes whose residual lies outside their 
 GNSS_OUTSIDE_FAIL = 0.20
 AGREEMENT_WARN_SIGMA = 3.0  # RMS of the difference of two steps' trajectories in units of their combined 1-sigma
 AGREEMENT_FAIL_SIGMA = 5.0
+# the final GNSS/IMU/LiDAR trajectory's heading 1-sigma (median over the run), deg: a survey-grade
+# cloud needs a heading of a few 0.01 deg (the nominal simulator runs: 0.01-0.05 deg); at 0.1 deg a
+# point 30 m away is 5 cm off sideways
+HEADING_SIGMA_WARN_DEG = 0.05
+HEADING_SIGMA_FAIL_DEG = 0.1
 
 _STEP_WORDS = {"kalman": "step 2 (Kalman/RTS)", "gnss_imu": "step 3 (GNSS/IMU adjustment)",
                "joint": "step 6 (GNSS/IMU/LiDAR adjustment)"}
@@ -218,6 +223,23 @@ def agreement_check(name: str, first: str, second: str, what: str, difference: n
     return _grade(name, float(np.max(z)), AGREEMENT_WARN_SIGMA, AGREEMENT_FAIL_SIGMA, text,
                   "one of the two solutions is off (a GNSS outlier run, lever arm, time offset or IMU noise model "
                   "the two steps weigh differently)")
+
+
+def heading_sigma_check(step: str, heading_sigma_deg: np.ndarray) -> Check | None:
+    """The final trajectory's heading 1-sigma (deg, over the run; median) against
+    :data:`HEADING_SIGMA_WARN_DEG` / :data:`HEADING_SIGMA_FAIL_DEG`.  With honest sigmas (variance
+    components on) a run whose data do not determine the heading -- little horizontal
+    acceleration, time-correlated GNSS errors, IMU noise far above its datasheet -- says so here
+    instead of passing with a heading of tenths of a degree."""
+    s = np.asarray(heading_sigma_deg, dtype=float).ravel()
+    s = s[np.isfinite(s)]
+    if not s.size:
+        return None
+    med = float(np.median(s))
+    text = f"{step_words(step)} heading 1-sigma {med:.3g} deg (median over the run; max {float(np.max(s)):.3g})"
+    return _grade(f"{step}.heading_sigma", med, HEADING_SIGMA_WARN_DEG, HEADING_SIGMA_FAIL_DEG, text + ", judged",
+                  "the data do not determine the heading well enough for a survey-grade cloud (drive with more "
+                  "turns and speed changes, check the GNSS quality and the IMU noise estimates)")
 
 
 # ------------------------------------------------------------------------ Kalman filter

@@ -700,6 +700,10 @@ def assemble_quality(run: Run, final: Any) -> dict[str, Any]:
             rms = 100 * np.sqrt(np.mean(r * r, axis=0))
             figures["GNSS residual RMS E/N/U"] = f"{rms[0]:.1f} / {rms[1]:.1f} / {rms[2]:.1f} cm ({len(r)} fixes)"
         sig = trajectory_sigma(run, final, output_times(run, final)[::10], quiet=True)
+        if sig is not None and len(sig) and steps and steps[-1] != "gnss_imu":  # a scanner's final trajectory
+            c = q.heading_sigma_check(steps[-1], sig[:, 8])
+            if c is not None:
+                checks.append(c)
         if sig is not None and len(sig):
             med = np.median(sig, axis=0)
             figures["trajectory 1-sigma median"] = (

@@ -136,7 +136,7 @@ def run() -> dict:
                     "boresight_rpy_deg": (RPY_TRUE_DEG + RPY_ERR_DEG).tolist(), "estimate_boresight": True,
                     "boresight_sigma_deg": 0.5},
         lidar={"match_max_distance": 0.3},  # the gate must cover the initial error (0.5 deg at 15 m)
-        solver={"max_bias_sigma_knots": 4},
+        solver={"max_bias_sigma_knots": 4, "variance_components": False},  # the configured sigmas are the true ones
         gnss={"correlated_fraction": 0.0},  # the synthetic fixes have white errors
     )
     step3 = adjust_gnss_imu(ds.imu, ds.epochs, cfg, ds.frame, perturbed_init(ds, pos_err=0.05, rot_err_deg=0.3))
@@ -281,9 +281,11 @@ def test_joint_report_has_checks_and_the_observability_of_every_component(run: d
 
 def test_helmert_variance_components_find_misstated_feature_sigmas(run: dict) -> None:
     """The same misstated features with solver.variance_components: the Helmert factors account for
-    the redundancy (the fit's share of the residuals), so they come out at 0.5 and 1.6 times the
-    honest features' normalized RMS (0.80 / 0.85 in the default run: the generator's noise is a
-    little below the features' claimed sigmas), and the final normalized residuals at 1."""
+    the redundancy (the fit's share of the residuals), so the tilt factor comes out at 1.6 times the
+    honest features' normalized RMS (0.85 in the default run: the generator's noise is a little below
+    the features' claimed sigmas) and the final normalized tilt residuals at 1; the offsets, twice as
+    good as they claim, keep their sigmas (the plane factors' lower bound 1: never below the
+    features' own point noise) and their residual check says they are pessimistic."""
     ds, cfg = run["ds"], run["cfg"]
     ref = {c["check"]: c["value"] for c in run["joint"].to_report()["checks"] if "residuals.plane" in c["check"]}
     F, _ = make_features(ds, run["M_true"], L_TRUE, seed=3, noise_scale=(0.5, 1.6))
@@ -292,8 +294,9 @@ def test_helmert_variance_components_find_misstated_feature_sigmas(run: dict) ->
     rep = res.to_report()
     g = rep["variance_factors"]["groups"]
     assert rep["variance_factors"]["converged"]
-    assert g["plane_offset"]["sigma_factor"] == pytest.approx(0.5 * ref["joint.residuals.plane_offset"], rel=0.12), g
+    assert g["plane_offset"]["sigma_factor"] == pytest.approx(1.0), g
     assert g["plane_tilt"]["sigma_factor"] == pytest.approx(1.6 * ref["joint.residuals.plane_tilt"], rel=0.12), g
-    assert 0.8 < g["gnss_none"]["sigma_factor"] < 1.25, g
+    assert 1.0 <= g["gnss_none"]["sigma_factor"] < 1.25, g
     after = {c["check"]: c["value"] for c in rep["checks"] if "residuals.plane" in c["check"]}
-    assert all(0.9 < v < 1.1 for v in after.values()), after
+    assert 0.9 < after["joint.residuals.plane_tilt"] < 1.1, after
+    assert after["joint.residuals.plane_offset"] < 0.65 * ref["joint.residuals.plane_offset"], after

@@ -235,7 +235,7 @@ def test_step_checks_grade_convergence_priors_and_factors() -> None:
 
 def test_report_has_checks_for_every_estimated_component() -> None:
     ds = make_dataset(4.0, 200.0, 7.0, seed=5)
-    res = adjust_gnss_imu(ds.imu, ds.epochs, _cfg(ds.l_gnss), ds.frame, perturbed_init(ds))
+    res = adjust_gnss_imu(ds.imu, ds.epochs, _cfg(ds.l_gnss, variance_components=False), ds.frame, perturbed_init(ds))
     rep = res.to_report()
     names = {c["check"] for c in rep["checks"]}
     for comp in ("l_gnss.x", "l_gnss.y", "l_gnss.z", "imu_delay", "gyro_scale.z", "accel_bias_turn_on.z"):
@@ -276,16 +276,23 @@ def test_variance_components_recover_wrong_sigmas(vce_data) -> None:
     assert vf["converged"]
     for g in ("gyro", "accel", "gnss_none"):
         assert vf["groups"][g]["sigma_factor"] == pytest.approx(1.0, abs=0.12)
-    # IMU densities 10x too small and GNSS sigmas 10x too large: the estimated sigma factors undo it
-    wrong, rmse_wrong = _vce_run(ds, 0.1, 10.0)
+    # IMU densities 10x too small and GNSS sigmas 3x too small: the estimated sigma factors undo it
+    wrong, rmse_wrong = _vce_run(ds, 0.1, 1.0 / 3.0)
     g = wrong.to_report()["variance_factors"]["groups"]
     assert g["gyro"]["sigma_factor"] == pytest.approx(10.0, rel=0.15)
     assert g["accel"]["sigma_factor"] == pytest.approx(10.0, rel=0.15)
-    assert g["gnss_none"]["sigma_factor"] == pytest.approx(0.1, rel=0.15)
+    assert g["gnss_none"]["sigma_factor"] == pytest.approx(3.0, rel=0.15)
     assert rmse_wrong < 1.2 * rmse_right
     checks = {c["check"]: c for c in wrong.to_report()["checks"]}
     assert checks["gnss_imu.variance_factor.gyro"]["status"] == "warn"
     assert "x the configured density" in checks["gnss_imu.variance_factor.gyro"]["reason"]
+    # GNSS sigmas 10x too large stay (the GNSS factor's lower bound 1: residuals of time-correlated
+    # GNSS errors understate them), and the residual check says they are pessimistic
+    pess, _ = _vce_run(ds, 1.0, 10.0)
+    rep = pess.to_report()
+    assert rep["variance_factors"]["groups"]["gnss_none"]["sigma_factor"] == pytest.approx(1.0)
+    res_gnss = {c["check"]: c for c in rep["checks"]}["gnss_imu.residuals.gnss_none"]
+    assert res_gnss["status"] == "warn" and res_gnss["value"] < 0.5
     # without the estimation, the same configuration's residual checks flag the GNSS sigmas
     off, _ = _vce_run(ds, 0.1, 10.0, on=False)
     res_gnss = {c["check"]: c for c in off.to_report()["checks"]}["gnss_imu.residuals.gnss_none"]

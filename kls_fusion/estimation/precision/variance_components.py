@@ -36,10 +36,13 @@ STEP_LIMIT = 10.0  # largest change of a variance factor per iteration (far from
 # bounds of the accumulated variance factor per group (lower, upper).  The plane groups' sigmas come
 # from each feature's own point scatter (the scanner's noise floor): never scaled below it -- a
 # factor below 1 there (0.14 on a 16 s car) weighs the planes over the trajectory's error they
-# do not model and worsened pitch.  GNSS and IMU sigmas within 0.1-10x / 0.01-100x of the configured ones.
+# do not model and worsened pitch.  The GNSS sigmas are never scaled below the receiver's / the
+# configured ones either: the trajectory absorbs the slow part of time-correlated GNSS errors, so
+# their residuals understate them (Gauss-Markov errors of 34 s on a 30 s car: factor 0.49, the
+# positions' RMS(error / sigma) 1.35); the IMU sigmas stay within 0.01-100x of the configured ones.
 FACTOR_BOUNDS = {"plane_offset": (1.0, 100.0), "plane_tilt": (1.0, 100.0), "gyro": (1.0e-4, 1.0e4),
                  "accel": (1.0e-4, 1.0e4)}
-DEFAULT_BOUNDS = (0.01, 100.0)  # GNSS per fix class
+DEFAULT_BOUNDS = (1.0, 100.0)  # GNSS per fix class
 
 
 def factor_bounds(group: str) -> tuple[float, float]:

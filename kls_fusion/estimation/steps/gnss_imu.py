@@ -600,8 +600,11 @@ def solve_gnss_imu(setup: GnssImuSetup, cfg: Config, *, global_names: tuple[str,
     if not np.isfinite(res.cost):
         raise EstimationError("GNSS/IMU adjustment diverged (non-finite cost)")
     vce_report = None
+    res_first = res
     if cfg.solver.variance_components:
         res, vce_report = _variance_components(prob, res, opts, coarse if two_level_steps else None, coarse, cfg)
+    lm_first = res_first.summary() if res is not res_first else None
+    res_first = None
     t_solve = time.perf_counter() - t0
     t1 = time.perf_counter()
     # marginal covariances: free globals + a selection of bias knots
@@ -745,6 +748,13 @@ def solve_gnss_imu(setup: GnssImuSetup, cfg: Config, *, global_names: tuple[str,
         summary["initial_cost"] = lm_free["initial_cost"]
         summary["iterations"] = lm_free["iterations"] + summary["iterations"]
         summary["history"] = list(lm_free["history"]) + [dict(h, held_at_prior=True) for h in summary["history"]]
+    if lm_first is not None:
+        # the first solve with the configured sigmas before the re-solves with the variance factors
+        summary["before_variance_components"] = {k: lm_first[k] for k in ("converged", "reason", "iterations",
+                                                                          "final_cost")}
+        summary["initial_cost"] = lm_first["initial_cost"]
+        summary["iterations"] = lm_first["iterations"] + summary["iterations"]
+        summary["history"] = list(lm_first["history"]) + [dict(h, variance_factors=True) for h in summary["history"]]
     # convergence is judged on the solve whose solution is reported (held or free)
     checks = step_checks_mod.step_checks(step, lm_free if lm_free is not None and not lm_free["converged"] else summary,
                                          residual_factors, calibration, vce_report,
