@@ -16,7 +16,8 @@
   With variance components on, the residuals are whitened with the estimated sigmas and the
   ``variance_factor.<group>`` checks carry the finding.
 * ``observability``: warn naming the calibration components held at their priors (the data
-  did not determine them), with their sigma ratios.
+  did not determine them and they lie along the GNSS datum), with their sigma ratios and datum
+  correlations.
 * ``variance_factor.<group>``: warn when an estimated sigma factor is outside [0.5, 2]
   ("gyro noise 28x the configured density").
 """
@@ -122,10 +123,15 @@ def observability_check(step: str, entries: list[dict[str, Any]], max_ratio: flo
     if not weak:
         return Check(name, PASS, f"every estimated calibration component observable (posterior/prior sigma "
                      f"<= {max_ratio:g})", 0.0, max_ratio)
-    items = ", ".join(f"{e['parameter']}{('.' + e['axis']) if e['axis'] else ''} ({e['sigma_ratio']:.2f})"
-                      for e in weak)
-    return Check(name, WARN, f"not observable from this run, held at the configured value: {items} "
-                 f"(posterior/prior sigma above {max_ratio:g})", float(len(weak)), max_ratio)
+    def item(e: dict[str, Any]) -> str:
+        rho = e.get("datum_correlation")
+        return (f"{e['parameter']}{('.' + e['axis']) if e['axis'] else ''} ({e['sigma_ratio']:.2f}"
+                + (f", datum correlation {rho:.2f})" if rho is not None else ")"))
+
+    gauge = any(e.get("datum_correlation") is not None for e in weak)
+    return Check(name, WARN, f"not observable from this run, held at the configured value: "
+                 f"{', '.join(item(e) for e in weak)} (posterior/prior sigma above {max_ratio:g}"
+                 + (", along the GNSS datum)" if gauge else ")"), float(len(weak)), max_ratio)
 
 
 def variance_factor_checks(step: str, vf: Mapping[str, Any] | None) -> list[Check]:
