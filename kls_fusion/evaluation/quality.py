@@ -109,10 +109,11 @@ GNSS_OUTSIDE_FAIL = 0.20
 AGREEMENT_WARN_SIGMA = 3.0  # RMS of the difference of two steps' trajectories in units of their combined 1-sigma
 AGREEMENT_FAIL_SIGMA = 5.0
 # the final GNSS/IMU/LiDAR trajectory's heading 1-sigma (median over the run), deg: a survey-grade
-# cloud needs a heading of a few 0.01 deg (the nominal simulator runs: 0.01-0.05 deg); at 0.1 deg a
-# point 30 m away is 5 cm off sideways
-HEADING_SIGMA_WARN_DEG = 0.05
-HEADING_SIGMA_FAIL_DEG = 0.1
+# cloud needs a heading of a few 0.01 deg (the nominal 60 s bike demo: 0.015 deg); at 0.08 deg a
+# point 30 m away is 4 cm off sideways (randomized 30 s runs with 0.28-0.92 deg heading errors
+# report 0.097-0.40 deg)
+HEADING_SIGMA_WARN_DEG = 0.04
+HEADING_SIGMA_FAIL_DEG = 0.08
 
 _STEP_WORDS = {"kalman": "step 2 (Kalman/RTS)", "gnss_imu": "step 3 (GNSS/IMU adjustment)",
                "joint": "step 6 (GNSS/IMU/LiDAR adjustment)"}

@@ -125,14 +125,14 @@ def test_downweighted_share_only_for_a_huber_loss() -> None:
 
 
 def test_heading_sigma_of_the_final_trajectory() -> None:
-    """A heading the data determine to 0.02 deg passes; 0.07 deg warns; 0.3 deg (a 30 s run whose
+    """A heading the data determine to 0.02 deg passes; 0.06 deg warns; 0.3 deg (a 30 s run whose
     GNSS errors and IMU noise leave the heading to a few tenths of a degree) fails with the reason."""
     rng = np.random.default_rng(1)
     good = q.heading_sigma_check("joint", 0.02 * (1 + 0.1 * rng.random(60)))
     assert good is not None and good.status == q.PASS
-    assert q.heading_sigma_check("joint", np.full(60, 0.07)).status == q.WARN
+    assert q.heading_sigma_check("joint", np.full(60, 0.06)).status == q.WARN
     bad = q.heading_sigma_check("joint", np.r_[np.full(50, 0.3), np.full(10, np.nan)])
     assert bad.status == q.FAIL and bad.name == "joint.heading_sigma"
-    assert "heading 1-sigma 0.3 deg" in bad.reason and "above the limit 0.1" in bad.reason
+    assert "heading 1-sigma 0.3 deg" in bad.reason and "above the limit 0.08" in bad.reason
     assert bad.value == pytest.approx(0.3)
     assert q.heading_sigma_check("joint", np.full(5, np.nan)) is None
