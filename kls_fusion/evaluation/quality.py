@@ -237,8 +237,8 @@ def heading_sigma_check(step: str, heading_sigma_deg: np.ndarray) -> Check | Non
     if not s.size:
         return None
     med = float(np.median(s))
-    text = f"{step_words(step)} heading 1-sigma {med:.3g} deg (median over the run; max {float(np.max(s)):.3g})"
-    return _grade(f"{step}.heading_sigma", med, HEADING_SIGMA_WARN_DEG, HEADING_SIGMA_FAIL_DEG, text + ", judged",
+    text = f"{step_words(step)} heading 1-sigma (deg; median over the run, max {float(np.max(s)):.3g})"
+    return _grade(f"{step}.heading_sigma", med, HEADING_SIGMA_WARN_DEG, HEADING_SIGMA_FAIL_DEG, text,
                   "the data do not determine the heading well enough for a survey-grade cloud (drive with more "
                   "turns and speed changes, check the GNSS quality and the IMU noise estimates)")
 

@@ -133,6 +133,6 @@ def test_heading_sigma_of_the_final_trajectory() -> None:
     assert q.heading_sigma_check("joint", np.full(60, 0.06)).status == q.WARN
     bad = q.heading_sigma_check("joint", np.r_[np.full(50, 0.3), np.full(10, np.nan)])
     assert bad.status == q.FAIL and bad.name == "joint.heading_sigma"
-    assert "heading 1-sigma 0.3 deg" in bad.reason and "above the limit 0.08" in bad.reason
+    assert "heading 1-sigma (deg; median over the run, max 0.3) 0.3, above the limit 0.08" in bad.reason
     assert bad.value == pytest.approx(0.3)
     assert q.heading_sigma_check("joint", np.full(5, np.nan)) is None

@@ -122,7 +122,7 @@ def observability_check(step: str, entries: list[dict[str, Any]], max_ratio: flo
     name = f"{step}.observability"
     if not weak:
         return Check(name, PASS, f"every estimated calibration component observable (posterior/prior sigma "
-                     f"<= {max_ratio:g})", 0.0, max_ratio)
+                     f"<= {max_ratio:g}, or weak off the GNSS datum)", 0.0, max_ratio)
     def item(e: dict[str, Any]) -> str:
         rho = e.get("datum_correlation")
         return (f"{e['parameter']}{('.' + e['axis']) if e['axis'] else ''} ({e['sigma_ratio']:.2f}"
