@@ -314,3 +314,16 @@ def test_imu_factors_from_the_samples_with_knots_at_the_imu_rate(vce_data) -> No
     g = wrong.to_report()["variance_factors"]["groups"]
     assert g["gyro"]["sigma_factor"] == pytest.approx(1 / 30.0, rel=0.1)
     assert rmse_wrong < 1.2 * rmse_right
+
+
+def test_variance_factors_are_bounded_per_group() -> None:
+    """Planes never below their point-noise floor, GNSS never below the configured sigmas; the IMU
+    within 1e-4..1e4 in variance; a group at its bound gets factor 1 (settled)."""
+    from kls_fusion.estimation.precision.variance_components import VarianceGroup, bounded, factor_bounds
+
+    g = [VarianceGroup(n, None, slice(0, 1)) for n in ("plane_offset", "plane_tilt", "gnss_fixed", "gyro")]
+    assert bounded(g, [0.07, 0.8, 0.49, 16.0]) == pytest.approx([1.0, 1.0, 1.0, 16.0])
+    assert bounded(g, [3.0, 1.2, 2.5, 1e-5]) == pytest.approx([3.0, 1.2, 2.5, 1e-4])
+    g[2].factor = 4.0  # GNSS already scaled up 2x in sigma: it may come back to the configured sigma only
+    assert bounded(g[2:3], [0.1]) == pytest.approx([0.25])
+    assert factor_bounds("plane_offset")[0] == 1.0 and factor_bounds("gnss_float")[0] == 1.0
