@@ -13,8 +13,8 @@ further parameter blocks (planes, l_s, boresight) and residual blocks can be add
 :func:`solve_gnss_imu` / :func:`kls_fusion.estimation.solver.lm.solve` runs it.
 
 After the solve, calibration components the data do not determine (posterior 1-sigma above
-``solver.observable_max_sigma_ratio`` of the prior's) are held at their priors and the problem
-solved again (:mod:`kls_fusion.estimation.precision.observability`); with ``solver.variance_components``
+``solver.observable_max_sigma_ratio`` of the prior's, along the GNSS datum) are held at their priors and
+the problem solved again (:mod:`kls_fusion.estimation.precision.observability`); with ``solver.variance_components``
 the sigmas of gyro, accelerometer and GNSS per fix class (and, in step 6, plane offsets and
 tilts) are re-estimated first (:mod:`kls_fusion.estimation.precision.variance_components`).  The result's
 ``to_report()`` carries the screening (``calibration.observability``, ``<name>_observable``,
