@@ -13,8 +13,8 @@ further parameter blocks (planes, l_s, boresight) and residual blocks can be add
 :func:`solve_gnss_imu` / :func:`kls_fusion.estimation.solver.lm.solve` runs it.
 
 After the solve, calibration components the data do not determine (posterior 1-sigma above
-``solver.observable_max_sigma_ratio`` of the prior's) are held at their priors and the problem
-solved again (:mod:`kls_fusion.estimation.precision.observability`); with ``solver.variance_components``
+``solver.observable_max_sigma_ratio`` of the prior's, along the GNSS datum) are held at their priors and
+the problem solved again (:mod:`kls_fusion.estimation.precision.observability`); with ``solver.variance_components``
 the sigmas of gyro, accelerometer and GNSS per fix class (and, in step 6, plane offsets and
 tilts) are re-estimated first (:mod:`kls_fusion.estimation.precision.variance_components`).  The result's
 ``to_report()`` carries the screening (``calibration.observability``, ``<name>_observable``,
@@ -583,8 +583,11 @@ def solve_gnss_imu(setup: GnssImuSetup, cfg: Config, *, global_names: tuple[str,
     if not np.isfinite(res.cost):
         raise EstimationError("GNSS/IMU adjustment diverged (non-finite cost)")
     vce_report = None
+    res_first = res
     if cfg.solver.variance_components:
         res, vce_report = _variance_components(prob, res, opts, coarse if two_level_steps else None, coarse, cfg)
+    lm_first = res_first.summary() if res is not res_first else None
+    del res_first
     t_solve = time.perf_counter() - t0
     t1 = time.perf_counter()
     # marginal covariances: free globals + a selection of bias knots
@@ -619,6 +622,7 @@ def solve_gnss_imu(setup: GnssImuSetup, cfg: Config, *, global_names: tuple[str,
     screening: list[dict[str, Any]] = []
     residual_factors: list[dict[str, Any]] = []
     held = np.zeros(prior_cols.shape[0], bool)
+    warm_dx = None
     try:
         tc = time.perf_counter()
         post = cov_mod.factor_posterior(res.H, coarse=coarse, factorizer=res.factorizer, min_ridge=res.ridge,
@@ -633,12 +637,21 @@ def solve_gnss_imu(setup: GnssImuSetup, cfg: Config, *, global_names: tuple[str,
         C_cal = post.covariance(cal_cols) if cal_cols.size else np.zeros((0, 0))
         pos = {int(c): i for i, c in enumerate(cal_cols)}
         pi = np.array([pos[int(c)] for c in prior_cols], dtype=np.int64)
-        screening = obs_mod.screen(priors, C_cal[np.ix_(pi, pi)], max_ratio)
+        C_prior = C_cal[np.ix_(pi, pi)]
+        datum = None
+        min_rho = float(cfg.solver.observable_min_datum_correlation)
+        if 0.0 < max_ratio < 1.0 and min_rho > 0.0 and prior_cols.size:
+            # the weak components' near-gauge partner: the trajectory's mean position (the GNSS datum)
+            datum = obs_mod.datum_correlation(post, prior_cols, C_prior,
+                                              obs_mod.datum_functional(post.n, order[POSITION]))
+        screening = obs_mod.screen(priors, C_prior, max_ratio, datum, min_rho)
         held = np.array([not e["observable"] for e in screening], bool)
         if held.any():
             sig_h = np.concatenate([p.sigma for p in priors])[held]
             post = obs_mod.HeldPosterior(post, prior_cols[held], sig_h)
             C_cal = post.adjust(C_cal, cal_cols)
+            dev_h = np.concatenate([p.deviation(prob.params) for p in priors])[held]
+            warm_dx = post.warm_start(dev_h)
         timing["covariance_globals_s"] = time.perf_counter() - tc
         C = C_cal[:n_glob, :n_glob]
         lo, hi = time_range_ns(setup.model, prob.params, tuple(setup.info["imu_span_s"]))
@@ -663,6 +676,15 @@ def solve_gnss_imu(setup: GnssImuSetup, cfg: Config, *, global_names: tuple[str,
             prob.add_residual(r)
         lm_free = res.summary()
         t_held = time.perf_counter()
+        if warm_dx is not None and np.all(np.isfinite(warm_dx)):
+            # start from the free solution moved to the held values along the posterior regression
+            start = prob.retract(warm_dx)
+            try:
+                warm_ok = bool(np.isfinite(prob.evaluate(params=start).cost))
+            except EstimationError:
+                warm_ok = False  # the step left the splines' range: start from the free solution
+            if warm_ok:
+                prob.set_params(start)
         res = lm.solve(prob, dataclasses.replace(opts, final_normal_equations=False), on_iteration, res.factorizer,
                        coarse=coarse if two_level_steps else None)
         if not np.isfinite(res.cost):
@@ -710,6 +732,13 @@ def solve_gnss_imu(setup: GnssImuSetup, cfg: Config, *, global_names: tuple[str,
         summary["initial_cost"] = lm_free["initial_cost"]
         summary["iterations"] = lm_free["iterations"] + summary["iterations"]
         summary["history"] = list(lm_free["history"]) + [dict(h, held_at_prior=True) for h in summary["history"]]
+    if lm_first is not None:
+        # the first solve with the configured sigmas before the re-solves with the variance factors
+        summary["before_variance_components"] = {k: lm_first[k] for k in ("converged", "reason", "iterations",
+                                                                          "final_cost")}
+        summary["initial_cost"] = lm_first["initial_cost"]
+        summary["iterations"] = lm_first["iterations"] + summary["iterations"]
+        summary["history"] = list(lm_first["history"]) + [dict(h, variance_factors=True) for h in summary["history"]]
     # convergence is judged on the solve whose solution is reported (held or free)
     checks = step_checks_mod.step_checks(step, lm_free if lm_free is not None and not lm_free["converged"] else summary,
                                          residual_factors, calibration, vce_report,
@@ -736,7 +765,7 @@ def _variance_components(prob: Problem, res: lm.LmResult, opts: lm.LmOptions, co
             last = vc_mod.estimate(prob, post, groups)
         finally:
             post.release()
-        f = [e["factor"] for e in last]
+        f = vc_mod.bounded(groups, [e["factor"] for e in last])  # a group at its bound is settled
         if not all(e["valid"] for e in last):
             break  # the information matrix's inverse was not exact there: keep the factors so far
         if all(abs(x - 1.0) < 0.05 for x in f) and any(e["estimable"] for e in last):
