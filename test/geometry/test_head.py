@@ -88,19 +88,23 @@ def test_scanner_axes_notation() -> None:
             scanner_axes_matrix(bad)
 
 
-_PERMS = ["x,y,z", "y,-x,z", "-x,-y,z", "-y,x,z", "x,-z,y", "z,y,-x", "y,z,x", "-z,x,-y"]
+_NOMINAL_RPY = [(0, 0, 0), (0, 0, 90), (0, 0, -90), (0, 0, 180), (90, 0, 0), (-90, 0, 90), (180, 0, 90),
+                (0, 90, 0), (0, -90, 0), (90, 90, 0)]
 
 
 @settings(max_examples=60, deadline=None)
-@given(st.sampled_from(_PERMS), st.lists(st.floats(-3.0, 3.0), min_size=3, max_size=3))
-def test_split_boresight_separates_the_axes_from_the_small_angles(axes: str, small: list[float]) -> None:
-    A = scanner_axes_matrix(axes)
-    r, p, y = np.radians(small)
-    R = A @ so3.euler_zyx_to_matrix(np.array(r), np.array(p), np.array(y))
-    rr, pp, yy = (math.degrees(float(v)) for v in so3.matrix_to_euler_zyx(R))
-    A2, rpy = split_boresight([rr, pp, yy])
-    np.testing.assert_array_equal(A2, A)
-    np.testing.assert_allclose(rpy, small, atol=1e-9)
+@given(st.sampled_from(_NOMINAL_RPY), st.lists(st.floats(-3.0, 3.0), min_size=3, max_size=3))
+def test_split_boresight_separates_the_axes_from_the_small_angles(nominal: tuple[int, int, int],
+                                                                   small: list[float]) -> None:
+    """A mounting written as one rotation (nominal multiples of 90 deg plus a small boresight) splits into
+    the signed axis permutation of the nominal and small angles that rebuild the same rotation."""
+    rpy = np.array(nominal, dtype=float) + np.array(small)
+    R = so3.euler_zyx_to_matrix(*np.radians(rpy))
+    A_nom = np.round(so3.euler_zyx_to_matrix(*np.radians(np.array(nominal, dtype=float))))
+    A, rest = split_boresight(list(rpy))
+    np.testing.assert_array_equal(A, A_nom)
+    assert np.all(np.abs(rest) < 10.0)
+    np.testing.assert_allclose(A @ so3.euler_zyx_to_matrix(*np.radians(rest)), R, atol=1e-12)
 
 
 def test_head_model_refuses_a_bad_sense() -> None:
