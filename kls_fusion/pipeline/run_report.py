@@ -93,6 +93,10 @@ def assemble_quality(run: Run, final: StepTrajectory) -> dict[str, Any]:
                     f"{100 * rep['interpolation']['3d_m']:.1f} cm, ratio {r['ratio_3d']:.2f}; the fixes' reported "
                     f"1-sigma h / v {100 * floor['horizontal_m']:.1f} / {100 * floor['vertical_m']:.1f} cm)")
     if isinstance(final, AdjustedTrajectory):
+        from kls_fusion.pipeline.vehicle_frame import vehicle_frame
+
+        run.report["vehicle_frame"], vehicle_checks = vehicle_frame(run, final)
+        checks += vehicle_checks
         r = gnss_fit(run.epochs, final).residual
         if len(r):
             rms = 100 * np.sqrt(np.mean(r * r, axis=0))
