@@ -31,10 +31,10 @@ def _drawn(seed: int, duration: float, cfg):
     rng = np.random.default_rng(1000 + seed)
     delay = float(cfg.imu.delay_s + rng.normal() * cfg.imu.delay_sigma_s)
     ds = make_dataset(duration, 400.0, 7.0, seed=seed, delay_s=delay)
-    gs = rng.normal(size=3) * cfg.imu.gyro_scale_sigma_ppm * 1e-6
-    as_ = rng.normal(size=3) * cfg.imu.accel_scale_sigma_ppm * 1e-6
-    bg = rng.normal(size=3) * cfg.imu.gyro_turn_on_bias_sigma
-    ba = rng.normal(size=3) * cfg.imu.accel_turn_on_bias_sigma
+    gs = rng.normal(size=3) * cfg.imu.gyro.scale_sigma_ppm * 1e-6
+    as_ = rng.normal(size=3) * cfg.imu.accel.scale_sigma_ppm * 1e-6
+    bg = rng.normal(size=3) * cfg.imu.gyro.turn_on_bias_sigma
+    ba = rng.normal(size=3) * cfg.imu.accel.turn_on_bias_sigma
     lg = np.asarray(cfg.extrinsics.l_gnss, float) + rng.normal(size=3) * cfg.extrinsics.l_gnss_sigma
     # rewrite the measurements with the drawn calibration
     t = (ds.imu.t_ns - ds.t0_ns) * 1e-9 - delay
@@ -63,8 +63,8 @@ def run(seed: int, duration: float, ratio: float) -> dict[str, np.ndarray]:
     from kls_fusion.estimation.steps.gnss_imu import adjust_gnss_imu
     from kls_fusion.geometry import so3
 
-    cfg = replace(Config(), gnss={"correlated_fraction": 0.0}, imu={"delay_sigma_s": 0.005},
-                  solver={"observable_max_sigma_ratio": ratio, "pose_sigma_samples": 32})
+    cfg = replace(Config(), gnss={"correlated.fraction": 0.0}, imu={"delay_sigma_s": 0.005},
+                  solver={"observable_max_sigma_ratio": ratio, "pose_sigma.samples": 32})
     ds = _drawn(seed, duration, cfg)
     res = adjust_gnss_imu(ds.imu, ds.epochs, cfg, ds.frame, perturbed_init(ds))
     s = res.sigmas

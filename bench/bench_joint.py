@@ -73,7 +73,7 @@ def _features(bag, cfg, res, mount, frame_angles):  # type: ignore[no-untyped-de
         inside = (scan.t_ns >= traj.t0_ns) & (scan.t_ns <= traj.t_end_ns)
         if not inside.all():
             scan = scan.select(inside)
-        if len(scan) < cfg.lidar.feature_min_points:
+        if len(scan) < cfg.lidar.features.min_points:
             continue
         n_points += len(scan)
         f, _ = extract_features(scan, traj, mount, cfg.lidar, segment=sid)
@@ -154,7 +154,7 @@ def main() -> int:
             "boresight_sigma_deg": max(ext.boresight_sigma_deg, 2.0 * args.mount_error_deg),
         })
         if args.mount_error_cm or args.mount_error_deg:  # the gate must cover the initial error
-            cfg = replace(cfg, lidar={"match_max_distance": max(cfg.lidar.match_max_distance, 0.3)})
+            cfg = replace(cfg, lidar={"matching.max_distance": max(cfg.lidar.matching.max_distance, 0.3)})
     truth = read_tum(data_dir / "truth" / "trajectory.tum")
     true_cal = yaml.safe_load((data_dir / "truth" / "calibration.yaml").read_text())["extrinsics"]
 

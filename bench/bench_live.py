@@ -7,8 +7,8 @@
 
 Vehicle motion constraints (``live.nhc_*``): ``--nhc both`` (default) replays twice, without
 and with them, and prints the two columns; ``config`` keeps the dataset's config as it is.
-The simulator's config.yaml has no ``live`` section, so "on" sets ``live.nhc_enabled`` and
-the no-side-slip point ``live.nhc_point_base`` = -``l_ref_axis_base`` of
+The simulator's config.yaml has no ``live`` section, so "on" sets ``live.nhc.enabled`` and
+the no-side-slip point ``live.nhc.point_base`` = -``l_ref_axis_base`` of
 truth/calibration.yaml (the car's reference point, 0.6 m ahead of and 1.75 m below the
 head's axis: what one would measure with a tape), or ``--nhc-point``.
 
@@ -133,9 +133,9 @@ def main() -> int:
     ap.add_argument("--nhc", choices=("both", "on", "off", "config"), default="both",
                     help="vehicle motion constraints: replay without and with (default), only on/off, or as configured")
     ap.add_argument("--nhc-point", type=float, nargs=3, metavar=("X", "Y", "Z"),
-                    help="live.nhc_point_base (m, base_link axes; default: from the truth calibration)")
+                    help="live.nhc.point_base (m, base_link axes; default: from the truth calibration)")
     ap.add_argument("--nhc-sigma", type=float, nargs=2, metavar=("LAT", "VERT"),
-                    help="live.nhc_sigma_lateral_mps / nhc_sigma_vertical_mps (default: the config's)")
+                    help="live.nhc.sigma_lateral_mps / sigma_vertical_mps (default: the config's)")
     args = ap.parse_args()
 
     from kls_fusion.config import load_config, replace
@@ -158,16 +158,16 @@ def main() -> int:
     for name in variants:
         c = cfg
         if name != "config":
-            live: dict[str, object] = {"nhc_enabled": name == "on"}
+            live: dict[str, object] = {"nhc.enabled": name == "on"}
             if name == "on" and point is not None:
-                live["nhc_point_base"] = [float(x) for x in point]
+                live["nhc.point_base"] = [float(x) for x in point]
             if args.nhc_sigma is not None:
-                live["nhc_sigma_lateral_mps"], live["nhc_sigma_vertical_mps"] = map(float, args.nhc_sigma)
+                live["nhc.sigma_lateral_mps"], live["nhc.sigma_vertical_mps"] = map(float, args.nhc_sigma)
             c = replace(cfg, live=live)
         label = {"on": "NHC on", "off": "NHC off"}.get(name, "as configured")
-        if c.live.nhc_enabled:
-            label += f" (point {c.live.nhc_point_base}, sigma {c.live.nhc_sigma_lateral_mps:g}/" \
-                     f"{c.live.nhc_sigma_vertical_mps:g} m/s)"
+        if c.live.nhc.enabled:
+            label += f" (point {c.live.nhc.point_base}, sigma {c.live.nhc.sigma_lateral_mps:g}/" \
+                     f"{c.live.nhc.sigma_vertical_mps:g} m/s)"
         columns.append((label, evaluate(data, c, work / f"replay_{name}")))
     print(f"\nlive engine on {data} (load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores)")
     for i, (label, _) in enumerate(columns):

@@ -40,7 +40,7 @@ def main() -> int:
             res = pickle.load(fh)
         spread = res.pose_spread
         if spread is None:
-            print(f"{step}: no posterior samples (solver.pose_sigma_samples 0, or an older result)")
+            print(f"{step}: no posterior samples (solver.pose_sigma.samples 0, or an older result)")
             continue
         c = sigma_consistency(res.poses(spread.t_ns), spread.position_sigma(), spread.attitude_sigma_deg(),
                               spread.mean_attitude_sigma_deg(), truth)

@@ -33,8 +33,8 @@ def run(k_imu: float, k_gnss: float, on: bool, knots: float) -> tuple[np.ndarray
     ds = make_dataset(8.0, 400.0, 7.0, seed=0)
     ds.epochs.cov[:] *= k_gnss**2
     cfg = replace(Config(), extrinsics={"l_gnss": (ds.l_gnss + [0.02, -0.01, 0.03]).tolist()},
-                  imu={"gyro_noise_density": 1e-4 * k_imu, "accel_noise_density": 1e-3 * k_imu},
-                  solver={"variance_components": on, "knot_spacing_s": knots}, gnss={"correlated_fraction": 0.0})
+                  imu={"gyro.noise_density": 1e-4 * k_imu, "accel.noise_density": 1e-3 * k_imu},
+                  solver={"variance_components": on, "knot_spacing_s": knots}, gnss={"correlated.fraction": 0.0})
     res = adjust_gnss_imu(ds.imu, ds.epochs, cfg, ds.frame, perturbed_init(ds))
     tt = ds.imu.t_ns[40:-40] - int(ds.delay_s * 1e9)
     est, tru = res.poses(tt), ds.true_poses(tt)

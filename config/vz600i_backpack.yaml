@@ -23,32 +23,39 @@ kls_fusion:
       estimate_boresight: true
     imu:
       # Allan-variance parameters of a low-cost MEMS IMU (IEEE 952):
-      gyro_noise_density: 5.8e-5      # N, rad/s/sqrt(Hz)   (0.2 deg/sqrt(h))
-      accel_noise_density: 8.3e-4     # N, m/s^2/sqrt(Hz)   (0.05 m/s/sqrt(h))
-      gyro_bias_random_walk: 1.0e-6   # K, rad/s^2/sqrt(Hz)
-      accel_bias_random_walk: 2.0e-5  # K, m/s^3/sqrt(Hz)
-      gyro_bias_instability: 2.0e-5   # B, rad/s
-      accel_bias_instability: 2.0e-4  # B, m/s^2
-      gyro_turn_on_bias_sigma: 5.0e-3
-      accel_turn_on_bias_sigma: 5.0e-2
-      gyro_scale_sigma_ppm: 1000.0
-      accel_scale_sigma_ppm: 1000.0
+      gyro:
+        noise_density: 5.8e-5      # N, rad/s/sqrt(Hz)   (0.2 deg/sqrt(h))
+        bias_random_walk: 1.0e-6   # K, rad/s^2/sqrt(Hz)
+        bias_instability: 2.0e-5   # B, rad/s
+        turn_on_bias_sigma: 5.0e-3
+        scale_sigma_ppm: 1000.0
+      accel:
+        noise_density: 8.3e-4     # N, m/s^2/sqrt(Hz)   (0.05 m/s/sqrt(h))
+        bias_random_walk: 2.0e-5  # K, m/s^3/sqrt(Hz)
+        bias_instability: 2.0e-4  # B, m/s^2
+        turn_on_bias_sigma: 5.0e-2
+        scale_sigma_ppm: 1000.0
       delay_s: 0.0
       delay_sigma_s: 0.01
     gnss:
-      fixed_max_sigma_h: 0.15
-      float_max_sigma_h: 0.5
-      float_weight: 0.1
-      robust_loss: huber
-      # RTK errors are mostly slowly varying (multipath, residual atmosphere): this part of each
-      # fix's variance is a Gauss-Markov bias with this correlation time, the rest white
-      correlated_fraction: 0.7
-      correlation_time_s: 120.0
+      fixed:
+        max_sigma_h: 0.15
+      floating:
+        max_sigma_h: 0.5
+        weight: 0.1
+      robust:
+        loss: huber
+      correlated:
+        # RTK errors are mostly slowly varying (multipath, residual atmosphere): this part of each
+        # fix's variance is a Gauss-Markov bias with this correlation time, the rest white
+        fraction: 0.7
+        time_s: 120.0
     solver:
       knot_spacing_s: 0.0      # 0 = IMU period
       bias_knot_spacing_s: 1.0
       max_iterations: 20
     live:
-      # no vehicle motion constraints on foot: a walker's base sways sideways and bobs up
-      # and down (0.1-0.2 m/s, simulated walker), and may step sideways
-      nhc_enabled: false
+      nhc:
+        # no vehicle motion constraints on foot: a walker's base sways sideways and bobs up
+        # and down (0.1-0.2 m/s, simulated walker), and may step sideways
+        enabled: false

@@ -23,39 +23,46 @@ kls_fusion:
       estimate_boresight: true
     imu:
       # Allan-variance parameters of a low-cost MEMS IMU (IEEE 952):
-      gyro_noise_density: 5.8e-5      # N, rad/s/sqrt(Hz)   (0.2 deg/sqrt(h))
-      accel_noise_density: 8.3e-4     # N, m/s^2/sqrt(Hz)   (0.05 m/s/sqrt(h))
-      gyro_bias_random_walk: 1.0e-6   # K, rad/s^2/sqrt(Hz)
-      accel_bias_random_walk: 2.0e-5  # K, m/s^3/sqrt(Hz)
-      gyro_bias_instability: 2.0e-5   # B, rad/s
-      accel_bias_instability: 2.0e-4  # B, m/s^2
-      gyro_turn_on_bias_sigma: 5.0e-3
-      accel_turn_on_bias_sigma: 5.0e-2
-      gyro_scale_sigma_ppm: 1000.0
-      accel_scale_sigma_ppm: 1000.0
+      gyro:
+        noise_density: 5.8e-5      # N, rad/s/sqrt(Hz)   (0.2 deg/sqrt(h))
+        bias_random_walk: 1.0e-6   # K, rad/s^2/sqrt(Hz)
+        bias_instability: 2.0e-5   # B, rad/s
+        turn_on_bias_sigma: 5.0e-3
+        scale_sigma_ppm: 1000.0
+      accel:
+        noise_density: 8.3e-4     # N, m/s^2/sqrt(Hz)   (0.05 m/s/sqrt(h))
+        bias_random_walk: 2.0e-5  # K, m/s^3/sqrt(Hz)
+        bias_instability: 2.0e-4  # B, m/s^2
+        turn_on_bias_sigma: 5.0e-2
+        scale_sigma_ppm: 1000.0
       delay_s: 0.0
       delay_sigma_s: 0.01
     gnss:
-      fixed_max_sigma_h: 0.15
-      float_max_sigma_h: 0.5
-      float_weight: 0.1
-      robust_loss: huber
-      # RTK errors are mostly slowly varying (multipath, residual atmosphere): this part of each
-      # fix's variance is a Gauss-Markov bias with this correlation time, the rest white
-      correlated_fraction: 0.7
-      correlation_time_s: 120.0
+      fixed:
+        max_sigma_h: 0.15
+      floating:
+        max_sigma_h: 0.5
+        weight: 0.1
+      robust:
+        loss: huber
+      correlated:
+        # RTK errors are mostly slowly varying (multipath, residual atmosphere): this part of each
+        # fix's variance is a Gauss-Markov bias with this correlation time, the rest white
+        fraction: 0.7
+        time_s: 120.0
     solver:
       knot_spacing_s: 0.0      # 0 = IMU period
       bias_knot_spacing_s: 1.0
       max_iterations: 20
     live:
-      # vehicle motion constraints (non-holonomic): the point nhc_point_base moves along
-      # base_link x; its lateral / vertical velocity in base_link axes is ~0 (1-sigma m/s)
-      nhc_enabled: true
-      nhc_sigma_lateral_mps: 0.1    # side slip, mount yaw misalignment
-      nhc_sigma_vertical_mps: 0.1   # suspension pitch (dive, bounce) times speed
-      nhc_min_speed_mps: 0.5        # below this (estimated speed) no constraint
-      # the rear-axle centre from the head's axis (base_link origin), base_link axes, m:
-      # measure it on the car (here: the axle 0.6 m ahead of and 1.75 m below the head,
-      # the simulated car); at 0.9 rad/s of yaw every 0.1 m of error is 0.09 m/s sideways
-      nhc_point_base: [0.6, 0.0, -1.75]
+      nhc:
+        # vehicle motion constraints (non-holonomic): the point point_base moves along
+        # base_link x; its lateral / vertical velocity in base_link axes is ~0 (1-sigma m/s)
+        enabled: true
+        sigma_lateral_mps: 0.1    # side slip, mount yaw misalignment
+        sigma_vertical_mps: 0.1   # suspension pitch (dive, bounce) times speed
+        min_speed_mps: 0.5        # below this (estimated speed) no constraint
+        # the rear-axle centre from the head's axis (base_link origin), base_link axes, m:
+        # measure it on the car (here: the axle 0.6 m ahead of and 1.75 m below the head,
+        # the simulated car); at 0.9 rad/s of yaw every 0.1 m of error is 0.09 m/s sideways
+        point_base: [0.6, 0.0, -1.75]

@@ -263,7 +263,7 @@ def decode_cloud(
     if time_field:
         if time_field not in fields:
             raise MessageError(
-                f"{_context(msg, topic, index)}: time field {time_field!r} (lidar.time_field) not in the cloud "
+                f"{_context(msg, topic, index)}: time field {time_field!r} (lidar.point_time.field_name) not in the cloud "
                 f"(fields: {', '.join(fields)})"
             )
         tname = time_field
@@ -272,7 +272,7 @@ def decode_cloud(
         if not tname and time_convention != "auto":
             raise MessageError(
                 f"{_context(msg, topic, index)}: time convention {time_convention!r} needs a time field "
-                f"({', '.join(TIME_FIELDS)}) but the cloud has {', '.join(fields)}; set lidar.time_field"
+                f"({', '.join(TIME_FIELDS)}) but the cloud has {', '.join(fields)}; set lidar.point_time.field_name"
             )
     if time_convention == "header":
         tname = ""

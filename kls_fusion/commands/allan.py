@@ -3,7 +3,7 @@
 Prints N (white noise), B (bias instability) and K (rate random walk) per axis for gyro and
 accelerometer; with ``--out`` writes DIR/allan.png (log-log curves with the fitted model),
 DIR/allan.csv (tau and adev per axis) and DIR/allan.yaml, a config fragment with
-imu.gyro_noise_density, imu.gyro_bias_random_walk, imu.gyro_bias_instability and the accel
+imu.gyro.noise_density, imu.gyro.bias_random_walk, imu.gyro.bias_instability and the accel
 ditto (largest axis; parameters the recording does not resolve are left out).
 """
 from __future__ import annotations

@@ -3,8 +3,8 @@
 IMU delay, gyro z scale and bias, rotation-axis tilt and x/y biases from the rotating head
 (:mod:`kls_fusion.estimation.calibration.rotation_calibration`).  Prints the estimates with 1-sigma and,
 with ``--out``, writes a config fragment ``kls_fusion: ros__parameters: imu: {...}`` whose
-keys (imu.delay_s, imu.delay_sigma_s, imu.gyro_scale_prior_ppm, imu.gyro_scale_prior_sigma_ppm,
-imu.gyro_bias_prior, imu.gyro_bias_prior_sigma) are priors for ``process``: merge it into the
+keys (imu.delay_s, imu.delay_sigma_s, imu.gyro.scale_prior_ppm, imu.gyro.scale_prior_sigma_ppm,
+imu.gyro.bias_prior, imu.gyro.bias_prior_sigma) are priors for ``process``: merge it into the
 platform config (or load it with ``load_config`` and ``config.replace(cfg, imu=...)``).
 Parameters the recording cannot determine keep the config's values.
 """
@@ -42,12 +42,12 @@ def calibrate_from_data(imu: Any, frames: Any, cfg: Any, *, latitude: float | No
         base_motion=base_motion,
         latitude_deg=latitude,
         delay0_s=ic.delay_s,
-        gyro_saturation=ic.gyro_saturation,
-        gyro_noise_density=ic.gyro_noise_density,
+        gyro_saturation=ic.gyro.saturation,
+        gyro_noise_density=ic.gyro.noise_density,
         reference_sigma={
             "delay_s": ic.delay_sigma_s,
-            "gyro_scale_z": 1e-6 * ic.gyro_scale_sigma_ppm,
-            "gyro_bias": ic.gyro_turn_on_bias_sigma,
+            "gyro_scale_z": 1e-6 * ic.gyro.scale_sigma_ppm,
+            "gyro_bias": ic.gyro.turn_on_bias_sigma,
         },
         imu_topic=cfg.topics.imu,
         frame_topic=cfg.topics.frame_angle,

@@ -9,7 +9,7 @@ A stream is the header stamps of one topic in the bag's (log-time) order.  Fault
 ``clock_jump``  a stamp step exceeds the step of the bag's log time by more than
                 ``inputs.clock_jump_s`` (the sensor clock jumped ahead; data were not lost;
                 0 = off, for bags whose log times are not receive times);
-``gap``         consecutive stamps more than the topic's ``*_max_gap_s`` apart (0 = no limit):
+``gap``         consecutive stamps more than the topic's ``inputs.max_gap.*_s`` apart (0 = no limit):
                 a stretch without data that the estimators cannot bridge.
 
 ``process`` ends with :func:`time_fault_error` (a DataError naming the topic, the time from
@@ -82,8 +82,9 @@ class TimeFault:
 
 def gap_limit(cfg: Config, kind: str) -> tuple[float, str]:
     """(max gap s, config key) for a stream ``kind`` in imu | gnss | encoder | points."""
-    key = f"{kind}_max_gap_s"
-    return float(getattr(cfg.inputs, key)), f"inputs.{key}"
+    gaps = cfg.inputs.max_gap
+    limits = {"imu": gaps.imu_s, "gnss": gaps.gnss_s, "encoder": gaps.encoder_s, "points": gaps.points_s}
+    return float(limits[kind]), f"inputs.max_gap.{kind}_s"
 
 
 def find_time_faults(
@@ -199,12 +200,12 @@ def time_fault_error(faults: Sequence[TimeFault], t0_ns: int | None = None) -> D
 
 
 def usable_imu(imu: ImuSamples, cfg: Config) -> np.ndarray:
-    """(n,) bool: samples that pass the per-sample rules: finite, and below ``imu.gyro_saturation``
-    / ``imu.accel_saturation`` on every axis (the rule ``prepare_imu`` and the live path share)."""
+    """(n,) bool: samples that pass the per-sample rules: finite, and below ``imu.gyro.saturation``
+    / ``imu.accel.saturation`` on every axis (the rule ``prepare_imu`` and the live path share)."""
     finite = np.all(np.isfinite(imu.gyro), axis=1) & np.all(np.isfinite(imu.accel), axis=1)
     with np.errstate(invalid="ignore"):
-        saturated = (np.max(np.abs(imu.gyro), axis=1) >= cfg.imu.gyro_saturation) | (
-            np.max(np.abs(imu.accel), axis=1) >= cfg.imu.accel_saturation
+        saturated = (np.max(np.abs(imu.gyro), axis=1) >= cfg.imu.gyro.saturation) | (
+            np.max(np.abs(imu.accel), axis=1) >= cfg.imu.accel.saturation
         )
     return finite & ~saturated
 

@@ -461,8 +461,8 @@ class ScanIterator:
         from msg_adapters.pointcloud2 import decode_cloud
 
         topic = self.cfg.topics.points
-        convention = self.cfg.lidar.time_convention
-        time_field = self.cfg.lidar.time_field
+        convention = self.cfg.lidar.point_time.convention
+        time_field = self.cfg.lidar.point_time.field_name
         with _Opened(self.bag) as reader:
             reader.require(topic, POINTCLOUD2_TYPE)
             for index, (_, t_log, raw, msgtype) in enumerate(reader.raw_messages(topic, self.start_ns, self.end_ns)):
@@ -528,5 +528,5 @@ def iter_scans(
     end_ns: int | None = None,
 ) -> ScanIterator:
     """Stream one Scan per PointCloud2 message of ``cfg.topics.points`` (log-time filter
-    ``[start_ns, end_ns)``), with ``cfg.lidar.time_convention`` / ``time_field``."""
+    ``[start_ns, end_ns)``), with ``cfg.lidar.point_time`` (convention, field_name)."""
     return ScanIterator(bag, cfg, start_ns=start_ns, end_ns=end_ns)

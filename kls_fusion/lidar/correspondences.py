@@ -1,24 +1,24 @@
 """Correspondences: feature planes of different segments and passes grouped into object planes.
 
 1. Features are georeferenced with the current trajectory (eq. 2.6 at each feature's time).
-2. Candidate pairs: centres within ``lidar.match_radius`` (kd-tree, scipy cKDTree) whose
-   normals agree within ``lidar.match_max_angle_deg`` (normals point towards the scanner, so
+2. Candidate pairs: centres within ``lidar.matching.radius`` (kd-tree, scipy cKDTree) whose
+   normals agree within ``lidar.matching.max_angle_deg`` (normals point towards the scanner, so
    the two sides of a thin wall stay apart).  Pairs of one segment share the trajectory
-   error and must agree within ``lidar.match_local_distance`` (+3 sigma); pairs of different
-   segments within ``lidar.match_max_distance`` (the trajectory error between passes).
+   error and must agree within ``lidar.matching.local_distance`` (+3 sigma); pairs of different
+   segments within ``lidar.matching.max_distance`` (the trajectory error between passes).
    A same-segment pair that is parallel but offset beyond the local gate is a *conflict*
    (two layers, e.g. road and the 12 cm higher sidewalk).
 3. Local groups = connected components of the same-segment pairs.  Across segments, local
    groups are agglomerated closest first (rounds of mutual nearest neighbours by mean plane
    offset), never merging two clusters that hold a conflict: with a trajectory error below
    half the layer spacing, road and sidewalk never share an object plane although they are
-   closer than ``match_max_distance``.
+   closer than ``lidar.matching.max_distance``.
 4. Each group gets a weighted plane fit (centres weighted by 1/sigma_d^2, normals by
    1/sigma_tilt^2); groups whose members do not all fit their plane are repaired, all at
    once per pass: a few misfits are detached, otherwise the group is cut into spatial tiles
    (16 m, 8 m, ... down to twice the search radius) and the components recomputed inside
    each tile -- a slightly curved road becomes several object planes instead of one bent one.
-5. Object planes seen from fewer than ``lidar.match_min_segments`` segments are dropped.
+5. Object planes seen from fewer than ``lidar.matching.min_segments`` segments are dropped.
 
 Each object plane carries its initial centre and normal ``(c0, n0)`` and orthonormal in-plane
 axes ``(k1_0, k2_0)``; the adjustment estimates ``(d, alpha, beta)`` relative to them (MATH.md
@@ -164,16 +164,16 @@ def group_features(
 ) -> np.ndarray:
     """(m,) int64 group label per feature (labels 0..G-1; singletons get their own label).
 
-    Pairs inside one segment must agree within ``lidar.match_local_distance`` (+3 sigma),
-    pairs across segments within ``lidar.match_max_distance`` (the trajectory error between
+    Pairs inside one segment must agree within ``lidar.matching.local_distance`` (+3 sigma),
+    pairs across segments within ``lidar.matching.max_distance`` (the trajectory error between
     passes); see the module docstring.
     """
     m = c_map.shape[0]
     if m == 0:
         return np.zeros(0, np.int64)
-    radius = cfg.match_radius if cfg.match_radius > 0 else 1.5 * cfg.feature_voxel
-    cos_max = float(np.cos(np.deg2rad(cfg.match_max_angle_deg)))
-    d_max = float(cfg.match_max_distance)
+    radius = cfg.matching.radius if cfg.matching.radius > 0 else 1.5 * cfg.features.voxel
+    cos_max = float(np.cos(np.deg2rad(cfg.matching.max_angle_deg)))
+    d_max = float(cfg.matching.max_distance)
     pairs = cKDTree(c_map).query_pairs(radius, output_type="ndarray")
     i, j = pairs[:, 0], pairs[:, 1]
     dc = c_map[j] - c_map[i]
@@ -182,7 +182,7 @@ def group_features(
     same_seg = segment[i] == segment[j]
     sig = np.sqrt(1.0 / w_d[i] + 1.0 / w_d[j])
     ok = (np.einsum("ij,ij->i", n_map[i], n_map[j]) >= cos_max) & (gap <= d_max)
-    tight = gap <= cfg.match_local_distance + 3.0 * sig
+    tight = gap <= cfg.matching.local_distance + 3.0 * sig
     conflict = ok & same_seg & ~tight  # one segment, parallel, but offset: two layers
     ok &= ~same_seg | tight
     ci_conf, cj_conf = i[conflict], j[conflict]
@@ -293,7 +293,7 @@ def associate(
     c_map, n_map = georeference_features(features, trajectory, mount)
     w_d, w_n = feature_weights(features)
     lab = group_features(c_map, n_map, w_d, w_n, features.segment, cfg)
-    return _build(features, c_map, n_map, w_d, w_n, lab, int(cfg.match_min_segments))
+    return _build(features, c_map, n_map, w_d, w_n, lab, int(cfg.matching.min_segments))
 
 
 def _build(
@@ -344,7 +344,7 @@ def reject_outliers(
         features: the features it indexes.
         residuals_whitened: (K, 3) whitened residuals (r_d, r_1, r_2) of its rows.
         k_sigma: threshold on |r| (a 3-vector of unit-variance components; e.g.
-            ``lidar.plane_reject_sigma``).
+            ``lidar.adjustment.reject_sigma``).
 
     Returns:
         (association, plane_map, kept): the reduced association, its planes keeping their initial

@@ -3,31 +3,31 @@
 Method (in the spirit of Nurunnabi et al. 2015, robust PCA with adaptive neighbourhoods),
 run on the segment's points georeferenced with the current trajectory:
 
-1. Cells of ``lidar.feature_voxel`` (1 m) are formed by sorting point keys; cells with fewer
-   than ``feature_min_points`` points are dropped.
+1. Cells of ``lidar.features.voxel`` (1 m) are formed by sorting point keys; cells with fewer
+   than ``lidar.features.min_points`` points are dropped.
 2. Hypotheses per cell, deterministic: the PCA plane of the whole cell and the PCA planes of
    its eight octants (octants that are a sheet: >= 5 points, l2 >= 4 l3, l2/l1 not
    degenerate).  Each is scored with a truncated quadratic (MSAC) over the cell's points,
-   with a band of 3x the median octant thickness (capped at 3 x feature_max_thickness); the
+   with a band of 3x the median octant thickness (capped at 3 x lidar.features.max_thickness); the
    best seeds the fit.  Octant hypotheses make the start independent of the cell's mixture:
    in a cell with road, curb face and sidewalk a pure road or sidewalk octant wins, and a
    tilted compromise through two parallel strips loses against either strip.
 3. Robust refit (all cells at once), three times: distances to the current plane -> robust
    scale ``sigma = 1.4826 median|d|`` over the points within twice the current band ->
-   inliers ``|d| <= feature_inlier_sigma * sigma`` -> PCA of the inliers.  l3 is then
+   inliers ``|d| <= lidar.features.inlier_sigma * sigma`` -> PCA of the inliers.  l3 is then
    corrected for the truncation of the inlier band (variance of a truncated normal) so that
    it estimates the noise normal to the plane.
-4. Acceptance: enough inliers, robust thickness ``sigma <= feature_max_thickness``, a 2-D
-   extent (``l2/l1 >= feature_min_ratio`` and ``sqrt(12 l2) >= feature_min_extent * cell``),
-   a *contrast* ``inliers / points within 3x the band >= feature_min_contrast`` (a noisy
+4. Acceptance: enough inliers, robust thickness ``sigma <= lidar.features.max_thickness``, a 2-D
+   extent (``l2/l1 >= lidar.features.min_ratio`` and ``sqrt(12 l2) >= lidar.features.min_extent * cell``),
+   a *contrast* ``inliers / points within 3x the band >= lidar.features.min_contrast`` (a noisy
    volume such as a tree has about 1/3), an incidence angle below
-   ``feature_max_incidence_deg`` (also removes the pseudo-plane of a single scan line, which
+   ``lidar.features.max_incidence_deg`` (also removes the pseudo-plane of a single scan line, which
    contains its rays) and a *solidity* ``fraction of inliers whose acquisition-order
-   neighbour is an inlier of the same plane >= feature_min_solidity`` (a see-through fence
+   neighbour is an inlier of the same plane >= lidar.features.min_solidity`` (a see-through fence
    or foliage breaks every scan line into isolated hits; a solid surface gives runs).
 5. The inliers of accepted planes are removed; the other points of an accepted cell get a
    second round at the same size (a second surface in the cell), and the points of rejected
-   cells go down to cells of half the size, to ``feature_min_voxel`` (0.25 m).  Large planes
+   cells go down to cells of half the size, to ``lidar.features.min_voxel`` (0.25 m).  Large planes
    are found as 1 m patches, small ones (a 12 cm curb face, a 0.6 m chimney side) in the
    finer cells once the larger surfaces around them are explained.
 
@@ -252,7 +252,7 @@ def detect_planes(
     See the module docstring for the method.  Points are processed in acquisition order
     (sorted by time here) so that the solidity test sees scan-line neighbours.
     ``viewpoint(t_ns) -> (m, 3)`` gives the scanner origin in map at times; with it,
-    candidate planes seen at an incidence above ``lidar.feature_max_incidence_deg`` are
+    candidate planes seen at an incidence above ``lidar.features.max_incidence_deg`` are
     rejected -- this also removes the pseudo-planes a single scan line forms (its points lie
     in the scanning plane, which contains the rays).
     """
@@ -270,13 +270,13 @@ def detect_planes(
     tf = (t - t_ref).astype(float)
     labels = np.full(n, -1, np.int64)
     out: dict[str, list[np.ndarray]] = {k: [] for k in ("c", "n", "e1", "e2", "ev", "np", "t", "cell", "thick")}
-    if n < cfg.feature_min_points:
+    if n < cfg.features.min_points:
         return _assemble(out, labels, perm, t_ref)
 
     origin = X.min(axis=0) - 1e-6
     levels = []
-    v = float(cfg.feature_voxel)
-    while v >= cfg.feature_min_voxel * (1.0 - 1e-9) or not levels:
+    v = float(cfg.features.voxel)
+    while v >= cfg.features.min_voxel * (1.0 - 1e-9) or not levels:
         levels.append(v)
         v *= 0.5
     span = (X.max(axis=0) - origin).max()
@@ -288,7 +288,7 @@ def detect_planes(
     for v in levels:
         carry = []  # points that go down to the next level
         for _rnd in range(_ROUNDS_PER_LEVEL):
-            if active.shape[0] < cfg.feature_min_points:
+            if active.shape[0] < cfg.features.min_points:
                 break
             res = _round(X, tf, active, v, origin, cfg, labels, n_found, t_ref, viewpoint)
             n_acc = res["centre"].shape[0]
@@ -344,7 +344,7 @@ def _round(
     viewpoint: Callable[[np.ndarray], np.ndarray] | None,
 ) -> dict[str, np.ndarray]:
     """One round at cell size v over the points ``active`` (indices into X, time order)."""
-    min_pts = int(cfg.feature_min_points)
+    min_pts = int(cfg.features.min_points)
     x = X[active]
     q = np.floor((x - origin) * (2.0 / v)).astype(np.int64)  # octant-resolution integer coords
     ijk = q >> 1
@@ -395,7 +395,7 @@ def _round(
     ch_ok = (
         (chcount >= 5)
         & (chev[:, 1] >= 4.0 * np.maximum(chev[:, 0], 0.0))
-        & (chev[:, 1] >= cfg.feature_min_ratio * chev[:, 2])
+        & (chev[:, 1] >= cfg.features.min_ratio * chev[:, 2])
         & (chev[:, 1] > 0.0)
     )
     ch_cell = cid[chstart]
@@ -406,7 +406,7 @@ def _round(
 
     # scoring band per cell from the thickness of its sheet-like octants (a mixture of two
     # parallel strips then loses against either pure strip), capped by 3 x max thickness
-    tau = 3.0 * float(cfg.feature_max_thickness)
+    tau = 3.0 * float(cfg.features.max_thickness)
     oct_thick = np.full((nc, 8), np.nan)
     oct_thick[ch_cell[ch_ok], ch_slot[ch_ok] - 1] = np.sqrt(np.maximum(chev[ch_ok, 0], 0.0))
     has = np.isfinite(oct_thick).any(axis=1)
@@ -425,7 +425,7 @@ def _round(
     best = np.argmin(score, axis=1)
     ar = np.arange(nc)
     c_cur, n_cur = H_c[ar, best], H_n[ar, best]
-    k_sig = float(cfg.feature_inlier_sigma)
+    k_sig = float(cfg.features.inlier_sigma)
     band = tau_cell
     # robust refit: scale from the current plane's inliers first, then PCA of the new inliers
     for _ in range(_REFIT_ITERATIONS):
@@ -452,17 +452,17 @@ def _round(
     l1, l2, l3 = ev[:, 2], ev[:, 1], ev[:, 0]
     ok = (
         (n_in >= min_pts)
-        & (sigma <= cfg.feature_max_thickness)
-        & (l2 >= cfg.feature_min_ratio * l1)
-        & (np.sqrt(12.0 * l2) >= cfg.feature_min_extent * v)
-        & (n_in >= cfg.feature_min_contrast * n_wide)
+        & (sigma <= cfg.features.max_thickness)
+        & (l2 >= cfg.features.min_ratio * l1)
+        & (np.sqrt(12.0 * l2) >= cfg.features.min_extent * v)
+        & (n_in >= cfg.features.min_contrast * n_wide)
     )
     if viewpoint is not None and ok.any():
         t_off = np.bincount(cid[inl], weights=tf[gidx[inl]], minlength=nc)[ok] / n_in[ok]
         ray = (ccentre + mean)[ok] - viewpoint(t_ref + np.round(t_off).astype(np.int64))
         cos_i = np.abs(np.einsum("ij,ij->i", ray, n_cur[ok])) / np.maximum(np.linalg.norm(ray, axis=1), 1e-9)
-        ok[np.flatnonzero(ok)[cos_i < np.cos(np.deg2rad(cfg.feature_max_incidence_deg))]] = False
-    if cfg.feature_min_solidity > 0.0 and ok.any():
+        ok[np.flatnonzero(ok)[cos_i < np.cos(np.deg2rad(cfg.features.max_incidence_deg))]] = False
+    if cfg.features.min_solidity > 0.0 and ok.any():
         cand = inl & np.repeat(ok, ccount)
         tag = np.full(X.shape[0] + 2, -1, np.int64)  # padded: tag[i + 1] for point i
         tag[gidx[cand] + 1] = cid[cand]
@@ -470,7 +470,7 @@ def _round(
         c_of = cid[cand]
         neighbour = (tag[gi - 1] == c_of) | (tag[gi + 1] == c_of)
         solid = np.bincount(c_of, weights=neighbour, minlength=nc) / np.maximum(n_in, 1)
-        ok &= solid >= cfg.feature_min_solidity
+        ok &= solid >= cfg.features.min_solidity
 
     acc_pt = np.repeat(ok, ccount)
     taken = acc_pt & inl

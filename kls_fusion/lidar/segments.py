@@ -2,15 +2,15 @@
 
 The head angle comes from the encoder (:class:`~kls_fusion.types.FrameAngles`).  The
 angle is unwrapped and its path length ``sum |d angle|`` accumulated: a segment ends when it
-reaches pi (``lidar.segment = "half"``) or 2 pi (``"full"``).  A reversal of the rotation
+reaches pi (``lidar.segments.sweep = "half"``) or 2 pi (``"full"``).  A reversal of the rotation
 direction also ends a segment (the next one starts a fresh sweep, so a segment never sees
-the same directions twice); a trailing piece shorter than ``lidar.segment_min_fraction`` of
+the same directions twice); a trailing piece shorter than ``lidar.segments.min_fraction`` of
 a sweep is merged into the segment before it.  While the head stands still (rate below
-``lidar.segment_min_rate_deg_s``), or where no encoder data exist, segments are fixed time
-windows of ``lidar.segment_static_window_s``.  The two rules mix: progress per encoder
+``lidar.segments.min_rate_deg_s``), or where no encoder data exist, segments are fixed time
+windows of ``lidar.segments.static_window_s``.  The two rules mix: progress per encoder
 interval is ``|d angle| / sweep`` when rotating and ``dt / window`` when not, and a segment
 closes when its progress reaches 1.  Gaps in the encoder stream longer than
-``lidar.segment_max_gap_s`` close a segment too.
+``lidar.segments.max_gap_s`` close a segment too.
 """
 from __future__ import annotations
 
@@ -73,17 +73,17 @@ def make_segments(
     Args:
         frame_angles: head angle (rad, may wrap) at int64 ns times, or None (no encoder:
             static windows only).
-        cfg: the ``lidar`` config section (segment, segment_static_window_s,
-            segment_min_rate_deg_s, segment_min_fraction, segment_max_gap_s).
+        cfg: the ``lidar`` config section (``cfg.segments``: sweep, static_window_s,
+            min_rate_deg_s, min_fraction, max_gap_s).
         t_start_ns, t_end_ns: time span to cover (e.g. the first/last point time); parts
             outside the encoder data become static windows.  Default: the encoder span.
     """
-    sweep_target = np.pi if cfg.segment == "half" else 2.0 * np.pi
-    window_ns = int(round(cfg.segment_static_window_s * 1e9))
+    sweep_target = np.pi if cfg.segments.sweep == "half" else 2.0 * np.pi
+    window_ns = int(round(cfg.segments.static_window_s * 1e9))
     if window_ns <= 0:
-        raise DataError("lidar.segment_static_window_s must be positive")
-    min_rate = np.deg2rad(cfg.segment_min_rate_deg_s)
-    max_gap_ns = int(round(cfg.segment_max_gap_s * 1e9))
+        raise DataError("lidar.segments.static_window_s must be positive")
+    min_rate = np.deg2rad(cfg.segments.min_rate_deg_s)
+    max_gap_ns = int(round(cfg.segments.max_gap_s * 1e9))
     starts: list[np.ndarray] = []
     ends: list[np.ndarray] = []
     dirs: list[np.ndarray] = []
@@ -136,7 +136,7 @@ def make_segments(
         total = prog[-1]
         n_full = int(np.floor(total + 1e-12))
         levels = np.arange(1, n_full + 1, dtype=float)
-        if n_full >= 1 and total - n_full < cfg.segment_min_fraction:
+        if n_full >= 1 and total - n_full < cfg.segments.min_fraction:
             levels = levels[:-1]  # the short tail joins the last full segment
         j = np.clip(np.searchsorted(prog, levels, side="left"), 1, prog.shape[0] - 1)  # prog[j-1] < L <= prog[j]
         frac = (levels - prog[j - 1]) / np.maximum(prog[j] - prog[j - 1], 1e-300)

@@ -27,12 +27,12 @@ relinearized about them when they turn the window by more than 2 mrad): an
 automotive-grade gyro's 0.5 deg/s turn-on bias tilts gravity by metres within the window,
 and neither an attitude-only fit nor a fixed drift allowance (bias + scale x 200 deg/s)
 copes with that at 1 Hz GNSS.  The window is accepted when it holds >= 4 epochs over
->= live.init_min_s, its variance factor is <= 25 and the heading sigma, at its start and
-propagated to its end with the IMU-error covariance, is <= live.init_max_heading_sigma_deg;
+>= live.alignment.min_s, its variance factor is <= 25 and the heading sigma, at its start and
+propagated to its end with the IMU-error covariance, is <= live.alignment.max_heading_sigma_deg;
 :meth:`LiveEngine.not_aligned_reason` says which of these fails, with the numbers.  The
 smoother then starts at the first epoch of that window from the fit's joint covariance
 (attitude, position, velocity, biases, scale) and catches up over the buffered data.
-Dead reckoning begins after live.outage_s without an accepted fix, and never before 2.5
+Dead reckoning begins after live.gnss.outage_s without an accepted fix, and never before 2.5
 GNSS periods (the median interval of the recent epochs).
 
 Time jumps (like robot_localization's reset_on_time_jump): IMU stamps that go back beyond
@@ -50,7 +50,7 @@ Gyro z scale: the head turns at +-150 deg/s, so a scale error of a few hundred p
 gyro-z "bias" that flips at every reversal; it is a smoother state ``S`` (one Vector1 for
 the run, kept out of marginalization by refreshing its timestamp) entering every IMU
 factor (:func:`kls_fusion.live.factors.scaled_imu_factor`), with the prior
-``imu.gyro_scale_prior_ppm`` / ``imu.gyro_scale_sigma_ppm``.  The fixed per-axis prior
+``imu.gyro.scale_prior_ppm`` / ``imu.gyro.scale_sigma_ppm``.  The fixed per-axis prior
 scale is removed from the gyro before preintegration.
 
 GNSS lever arm: with ``extrinsics.estimate_l_gnss`` it is a state ``L`` (Point3, imu axes,
@@ -77,12 +77,12 @@ newest state (a ``LinearContainerFactor``) when the graph exceeds
 ``live.max_factor_slots``, every ``live.restart_keyframes`` keyframes if set, after a
 timing change, and when an update throws (indeterminant system).
 
-Vehicle motion constraints (``live.nhc_enabled``, wheeled platforms): at every keyframe
-with an encoder angle and an estimated speed above ``live.nhc_min_speed_mps``, a
+Vehicle motion constraints (``live.nhc.enabled``, wheeled platforms): at every keyframe
+with an encoder angle and an estimated speed above ``live.nhc.min_speed_mps``, a
 :func:`~kls_fusion.live.factors.velocity_constraint_factor` on (X, V) says that the point
-P = ``live.nhc_point_base`` of the vehicle (base_link axes; the rear-axle centre of a car)
+P = ``live.nhc.point_base`` of the vehicle (base_link axes; the rear-axle centre of a car)
 moves along base x: the y and z components of its velocity in base_link axes are
-N(0, ``nhc_sigma_lateral_mps``^2) and N(0, ``nhc_sigma_vertical_mps``^2).  With
+N(0, ``live.nhc.sigma_lateral_mps``^2) and N(0, ``live.nhc.sigma_vertical_mps``^2).  With
 R_base_imu = Rz(encoder angle + extrinsics.encoder_offset_deg), the imu origin at
 l = ``extrinsics.l_base_imu`` (imu axes) from the base origin on the head's axis, omega the
 imu's rate w.r.t. map (imu axes: gyro at the keyframe, scale- and bias-corrected, minus the
@@ -137,7 +137,7 @@ NS = 1_000_000_000
 WAITING = "waiting"  # no usable GNSS yet
 ALIGNING = "aligning"
 TRACKING = "tracking"
-DEAD_RECKONING = "dead_reckoning"  # tracking without accepted GNSS for > live.outage_s (>= 2.5 GNSS periods)
+DEAD_RECKONING = "dead_reckoning"  # tracking without accepted GNSS for > live.gnss.outage_s (>= 2.5 GNSS periods)
 STATE_CODES = {WAITING: 0, ALIGNING: 1, TRACKING: 2, DEAD_RECKONING: 3}
 
 
@@ -369,18 +369,18 @@ class LiveEngine:
         self._dim = 19 if self._est_lever else 16  # X(6) V(3) B(6) S(1) [L(3)]
         self._l_base_imu = np.asarray(cfg.extrinsics.l_base_imu, dtype=float)  # imu origin, imu axes
         self._encoder_offset = math.radians(cfg.extrinsics.encoder_offset_deg)
-        self._nhc = bool(live.nhc_enabled)  # its keys are validated on config load (config._POSITIVE)
-        self._nhc_sigmas = np.array([live.nhc_sigma_lateral_mps, live.nhc_sigma_vertical_mps], dtype=float)
-        self._nhc_min_speed2 = float(live.nhc_min_speed_mps) ** 2
-        self._nhc_point = np.asarray(live.nhc_point_base, dtype=float)
+        self._nhc = bool(live.nhc.enabled)  # its keys are validated on config load (config._POSITIVE)
+        self._nhc_sigmas = np.array([live.nhc.sigma_lateral_mps, live.nhc.sigma_vertical_mps], dtype=float)
+        self._nhc_min_speed2 = float(live.nhc.min_speed_mps) ** 2
+        self._nhc_point = np.asarray(live.nhc.point_base, dtype=float)
         imu = cfg.imu
         k = live.noise_inflation
-        self._acc_cov = (k * imu.accel_noise_density) ** 2 * np.eye(3)
-        self._gyr_cov = (k * imu.gyro_noise_density) ** 2 * np.eye(3)
+        self._acc_cov = (k * imu.accel.noise_density) ** 2 * np.eye(3)
+        self._gyr_cov = (k * imu.gyro.noise_density) ** 2 * np.eye(3)
         f = live.bias_random_walk_factor
-        self._bacc_cov = (f * imu.accel_bias_random_walk) ** 2 * np.eye(3)
-        self._bgyr_cov = (f * imu.gyro_bias_random_walk) ** 2 * np.eye(3)
-        self._bias_prior_sigma = np.array([imu.accel_turn_on_bias_sigma] * 3 + [imu.gyro_turn_on_bias_sigma] * 3)
+        self._bacc_cov = (f * imu.accel.bias_random_walk) ** 2 * np.eye(3)
+        self._bgyr_cov = (f * imu.gyro.bias_random_walk) ** 2 * np.eye(3)
+        self._bias_prior_sigma = np.array([imu.accel.turn_on_bias_sigma] * 3 + [imu.gyro.turn_on_bias_sigma] * 3)
 
         origin = origin_lla if origin_lla is not None else (cfg.frame.origin_lla or None)
         self.frame: LocalFrame | None = LocalFrame(origin) if origin is not None else None
@@ -389,11 +389,11 @@ class LiveEngine:
         # timing model: physical = stamp - delay; gyro corrected = gyro / (1 + prior scale)
         self._delay_ns = int(round(imu.delay_s * NS))
         prior_ppm = np.zeros(3)
-        given = list(getattr(imu, "gyro_scale_prior_ppm", []) or [])
+        given = list(imu.gyro.scale_prior_ppm or [])
         if len(given) == 3:
             prior_ppm = np.asarray(given, dtype=float)
         self._gyro_inv_scale = 1.0 / (1.0 + prior_ppm * 1e-6)
-        self._scale_sigma = max(imu.gyro_scale_sigma_ppm, 1.0) * 1e-6
+        self._scale_sigma = max(imu.gyro.scale_sigma_ppm, 1.0) * 1e-6
         self._s_hat = 0.0  # residual gyro-z scale error (smoother state S)
         self._s_var = self._scale_sigma**2
         self._fast_inv_scale = self._gyro_inv_scale.copy()
@@ -834,8 +834,8 @@ class LiveEngine:
                            f"live.reorder_buffer_s {self.cfg.live.reorder_buffer_s:g} s); "
                            f"{c.gnss_clock_mismatch + c.gnss_late} fixes dropped")
         if self.frame is None:
-            return head + (f"none of {c.gnss} GNSS fixes is fixed (status >= gnss.fixed_min_status and sigma "
-                           "<= gnss.fixed_max_sigma_h) to place the map origin; set frame.origin_lla")
+            return head + (f"none of {c.gnss} GNSS fixes is fixed (status >= gnss.fixed.min_status and sigma "
+                           "<= gnss.fixed.max_sigma_h) to place the map origin; set frame.origin_lla")
         if c.gnss_low_quality >= c.gnss and self.state == WAITING:
             return head + f"none of {c.gnss} GNSS fixes is usable (single or no fix)"
         n = len(self._align_epochs)
@@ -843,7 +843,7 @@ class LiveEngine:
             span = (self._align_epochs[-1][0] - self._align_epochs[0][0]) / NS if n else 0.0
             extra = f"; {self._align_no_imu} fixes older than the first IMU sample" if self._align_no_imu else ""
             return head + (f"the alignment window holds {n} usable GNSS epochs over {span:.1f} s{rate} "
-                           f"(needs 4 and live.init_min_s {self.cfg.live.init_min_s:g} s{extra})")
+                           f"(needs 4 and live.alignment.min_s {self.cfg.live.alignment.min_s:g} s{extra})")
         return head + self.align_status
 
     def gnss_period_s(self) -> float:
@@ -853,10 +853,10 @@ class LiveEngine:
         return float(np.median(np.fromiter(self._gnss_intervals, dtype=float))) / NS
 
     def outage_ns(self) -> int:
-        """Time without accepted GNSS after which the state is dead reckoning: live.outage_s,
+        """Time without accepted GNSS after which the state is dead reckoning: live.gnss.outage_s,
         and at least 2.5 GNSS periods (a 1 Hz receiver is not in an outage between epochs)."""
         period = self.gnss_period_s()
-        base = self.cfg.live.outage_s
+        base = self.cfg.live.gnss.outage_s
         return int(max(base, 2.5 * period if math.isfinite(period) else 0.0) * NS)
 
     def smoother_size(self) -> tuple[int, int]:
@@ -900,8 +900,8 @@ class LiveEngine:
 
     def _bound_store_before_tracking(self, newest_raw: int) -> None:
         """Without GNSS (waiting) or with an alignment window that stopped growing, keep
-        only the last init_max_s of IMU: memory stays bounded whatever the input."""
-        keep_ns = int((self.cfg.live.init_max_s + 1.0) * NS)
+        only the last live.alignment.max_s of IMU: memory stays bounded whatever the input."""
+        keep_ns = int((self.cfg.live.alignment.max_s + 1.0) * NS)
         cut = newest_raw - keep_ns
         if self._align_pim is not None and self._align_epochs and self._align_epochs[0][0] + self._delay_ns < cut:
             self._reset_alignment(None)  # the window would lose its start: begin a new one
@@ -1115,11 +1115,11 @@ class LiveEngine:
             self._align_step(t_g)
             self._align_epochs.append((t_g, enu, sigma, cov))  # type: ignore[arg-type]
             span = t_g - self._align_epochs[0][0]
-            if span >= live.init_min_s * NS and len(self._align_epochs) >= 4 and t_g - self._align_last_try >= NS // 2:
+            if span >= live.alignment.min_s * NS and len(self._align_epochs) >= 4 and t_g - self._align_last_try >= NS // 2:
                 self._align_last_try = t_g
                 if self._try_align():
                     return
-            if span > live.init_max_s * NS:
+            if span > live.alignment.max_s * NS:
                 self._slide_alignment()
 
     def _slide_alignment(self) -> None:
@@ -1228,7 +1228,7 @@ class LiveEngine:
         res, dR, At = fit()
         self.counters.alignment_attempts += 1
         self._align_tried = True
-        limit = live.init_max_heading_sigma_deg
+        limit = live.alignment.max_heading_sigma_deg
         # relinearize about the estimated IMU errors when they turn the window noticeably away
         # from the linearization point (a gyro bias of 0.5 deg/s over 18 s: 9 deg, and the
         # composed Jacobians are first order); the new point is kept for the epochs to come
@@ -1255,7 +1255,7 @@ class LiveEngine:
             return False
         if heading > limit:
             self.align_status = (f"heading sigma {heading:.1f} deg above the {limit:g} deg limit "
-                                 f"(live.init_max_heading_sigma_deg) over a {window}")
+                                 f"(live.alignment.max_heading_sigma_deg) over a {window}")
             return False
         self.alignment = res
         self.align_status = f"aligned: heading sigma {heading:.2f} deg over a {window}"
@@ -1459,14 +1459,14 @@ class LiveEngine:
         if gnss is not None:
             t_g, _, enu, cov_g, _q = gnss
             nis = self._gnss_gate(kf, pim, pred, enu, cov_g)
-            gate = self.cfg.live.gnss_gate_chi2
+            gate = self.cfg.live.gnss.gate_chi2
             if nis <= gate:
                 used = True
                 self._reject_since_ns = None
             else:
                 if self._reject_since_ns is None:
                     self._reject_since_ns = t_g
-                if t_g - self._reject_since_ns >= self.cfg.live.gnss_reset_s * NS:
+                if t_g - self._reject_since_ns >= self.cfg.live.gnss.reset_s * NS:
                     # a long run of rejections: the state is wrong, not the receiver; accept,
                     # inflated so that this epoch sits on the gate
                     cov_g = cov_g * (nis / gate)
@@ -1552,7 +1552,7 @@ class LiveEngine:
 
     def _motion_constraint(self, kx: int, kv: int, t_ns: int, pred: Any, bias: Any) -> Any:
         """The NHC factor of the keyframe at physical t_ns (see the module doc), or None when
-        the encoder angle is unknown or the predicted speed is below live.nhc_min_speed_mps."""
+        the encoder angle is unknown or the predicted speed is below live.nhc.min_speed_mps."""
         v = pred.velocity()
         if float(v @ v) < self._nhc_min_speed2:
             return None

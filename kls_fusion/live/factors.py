@@ -18,7 +18,7 @@ three keys).  Error ``L^T [Log(X0^-1 X); V - V0; B - B0; S - S0; ...]`` with
 ``Pose3.localCoordinates``.
 
 ``velocity_constraint_factor``: vehicle motion constraints on a keyframe's (X, V).  The
-velocity of a point P of the vehicle (the no-side-slip point of ``live.nhc_point_base``),
+velocity of a point P of the vehicle (the no-side-slip point of ``live.nhc.point_base``),
 expressed in ``base_link`` axes, is ``w_P = R_base_imu R_map_imu^T v_map + u`` where ``u``
 (base axes, m/s) is the lever-arm velocity of P relative to the imu origin, computed by the
 engine from the measured body rate and held constant in the factor.  The error is the

@@ -2,7 +2,7 @@
 
 The rule is the batch estimators' one, :func:`kls_fusion.estimation.inertial.preprocess.classify_gnss`
 (NavSatStatus and covariance; see that module's docstring); here the covariance to use is
-returned with the float down-weighting applied (divided by ``gnss.float_weight``).
+returned with the float down-weighting applied (divided by ``gnss.floating.weight``).
 """
 from __future__ import annotations
 
@@ -36,8 +36,8 @@ def classify_fixes(fixes: GnssFixes, cfg: GnssConfig) -> tuple[np.ndarray, np.nd
     cov = c.cov.copy()
     flt = c.quality == FLOAT
     quality = c.quality.copy()
-    if cfg.float_weight > 0:
-        cov[flt] /= cfg.float_weight
+    if cfg.floating.weight > 0:
+        cov[flt] /= cfg.floating.weight
     else:
         quality[flt] = SINGLE
     return quality, cov

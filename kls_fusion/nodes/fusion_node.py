@@ -9,7 +9,7 @@ edge (msg_adapters), calls :class:`~kls_fusion.live.engine.LiveEngine`, publishe
 * publishes per IMU sample ``nav_msgs/Odometry`` (frame ``map``, child ``imu``, pose
   covariance in ROS order, twist in the imu frame); ``/tf`` map->imu and map->base_link
   (from the encoder angle) at ``live.publish_rate_hz`` (0 = per sample); ``/kls/path``
-  every ``path_decimation``-th tf pose (at most ``live.path_max_poses``) once a second;
+  every ``live.path.decimation``-th tf pose (at most ``live.path.max_poses``) once a second;
   ``/diagnostics`` at ``live.diagnostics_rate_hz`` (input rates, fix status, smoother health,
   why it is not aligned; levels by meaning, see :meth:`FusionNode.diagnostics`); the
   engine's warnings (time jumps, clock disagreement) are logged as they happen.
@@ -87,7 +87,7 @@ class FusionNode:
         self._tf_period_ns = int(1e9 / live.publish_rate_hz) if live.publish_rate_hz > 0 else 0
         self._last_tf = -(2**62)
         self._tf_count = 0
-        self._path: deque[tuple[int, np.ndarray, np.ndarray]] = deque(maxlen=max(live.path_max_poses, 1))
+        self._path: deque[tuple[int, np.ndarray, np.ndarray]] = deque(maxlen=max(live.path.max_poses, 1))
         self._counts = {tp.imu: 0, tp.gnss: 0, tp.frame_angle: 0, tp.points: 0}
         self._count_t0 = transport.now_ns()
         self._last_fix: tuple[int, int] | None = None  # (status, stamp)
@@ -173,7 +173,7 @@ class FusionNode:
                 transforms.append((pose.t_ns, "map", "base_link", base[0], matrix_to_quat(base[1])))
             self.pub_tf.publish(tf_message(transforms, types=self._types))
             self._tf_count += 1
-            if self._tf_count % max(self.cfg.live.path_decimation, 1) == 0:
+            if self._tf_count % max(self.cfg.live.path.decimation, 1) == 0:
                 self._path.append((pose.t_ns, pose.p.copy(), pose.q.copy()))
 
     def publish_path(self) -> None:
@@ -190,7 +190,7 @@ class FusionNode:
         """The DiagnosticStatus entries (as builders.Diagnostic), levels by meaning (REP-107):
 
         smoother: OK tracking, and while waiting for the first fix or aligning for up to
-        2 x live.init_max_s; WARN dead reckoning, aligning longer (the reason in words), no
+        2 x live.alignment.max_s; WARN dead reckoning, aligning longer (the reason in words), no
         usable fix, a time jump that reset the engine since it last tracked, a bad message;
         ERROR GNSS stamps that disagree with the IMU's (the output cannot recover by itself).
         inputs: OK, STALE before the first IMU message, ERROR when the IMU stops.
@@ -218,7 +218,7 @@ class FusionNode:
             level, text = 0, f"waiting for the first GNSS fix on {gnss_topic}"
         else:
             elapsed = h.get("aligning_s", 0.0)
-            long = elapsed > 2.0 * self.cfg.live.init_max_s
+            long = elapsed > 2.0 * self.cfg.live.alignment.max_s
             level = 1 if (long or state == WAITING) else 0
             text = f"{'aligning' if state == ALIGNING else state}: {reason}"
         if eng.gnss_clock_disagrees:

@@ -3,8 +3,8 @@
 Raw subscriptions (no deserialization) -> :meth:`kls_fusion.io.bags.BagWriter.write_raw`
 at the receive time of the node clock.  A session folder ``recorder.output_dir/kls_<UTC>/``
 holds one complete rosbag2 per split (``split_0000`` ...); a split is closed (metadata.yaml
-written) and the next one opened when it exceeds ``recorder.split_size_mb`` or
-``recorder.split_duration_s``.  Every ``recorder.flush_interval_s`` the open split's
+written) and the next one opened when it exceeds ``recorder.split.size_mb`` or
+``recorder.split.duration_s``.  Every ``recorder.flush_interval_s`` the open split's
 pending MCAP chunk is written out and fsync'ed, so a hard kill loses at most that much
 and leaves every earlier split readable; ``kls-fusion repair SPLIT`` makes the unfinished
 one readable.  While a split is open the node holds an ``fcntl.flock`` on
@@ -169,7 +169,7 @@ class RecorderNode:
             self._split_bytes += size
             self.bytes_total += size
             rc = self.cfg.recorder
-            if self._split_bytes > rc.split_size_mb * 1e6 or now - self._split_t0 > rc.split_duration_s * 1e9:
+            if self._split_bytes > rc.split.size_mb * 1e6 or now - self._split_t0 > rc.split.duration_s * 1e9:
                 self._close_split()
                 self._open_split()
 

@@ -49,7 +49,7 @@ STEP_SECTIONS: dict[str, tuple[str, ...]] = {
 # result formats beyond the first (features 2: with the extraction trajectory rotation)
 STEP_FORMATS: dict[str, int] = {"features": 2}
 # keys of a step's sections that only later steps read (association, plane rounds)
-STEP_UNUSED: dict[str, tuple[str, ...]] = {"features": ("lidar.match_", "lidar.plane_")}
+STEP_UNUSED: dict[str, tuple[str, ...]] = {"features": ("lidar.matching", "lidar.adjustment")}
 
 
 @dataclass
@@ -294,10 +294,10 @@ def step_features(run: Run, traj_res: Any, name: str = "features") -> Any:
                     bar.update(scans.n_messages - last)
                     last = scans.n_messages
                     inside = (scan.t_ns >= t0) & (scan.t_ns <= t1)
-                    stride = -(-int(np.count_nonzero(inside)) // max(cfg.lidar.feature_max_points, 1))
+                    stride = -(-int(np.count_nonzero(inside)) // max(cfg.lidar.features.max_points, 1))
                     if stride > 1:
                         inside[np.arange(len(scan)) % stride != 0] = False
-                    if np.count_nonzero(inside) >= cfg.lidar.feature_min_points:
+                    if np.count_nonzero(inside) >= cfg.lidar.features.min_points:
                         yield sid, scan.select(inside)
 
             with closing(ordered_map(_segment_features, segment_scans(), (traj, mount, cfg.lidar),
@@ -490,7 +490,7 @@ def trajectory_sigma(run: Run, res: Any, t_ns: np.ndarray, *, quiet: bool = Fals
     if spread is None:
         if quiet:
             return None
-        run.warn("no trajectory 1-sigma (solver.pose_sigma_samples is 0, or the result predates it): "
+        run.warn("no trajectory 1-sigma (solver.pose_sigma.samples is 0, or the result predates it): "
                  "trajectory.csv is written without sigma columns and no trajectory_smrmsg.out")
         return None
     sig = navigation_sigma(res.poses(spread.t_ns), spread.dp, spread.dv, spread.dtheta, run.frame)
@@ -667,7 +667,7 @@ def assemble_quality(run: Run, final: Any) -> dict[str, Any]:
 
     checks: list[Any] = []
     steps = _adjustment_steps(run)
-    huber = [g for g, loss in (("gnss", run.cfg.gnss.robust_loss), ("plane", run.cfg.lidar.plane_robust_loss))
+    huber = [g for g, loss in (("gnss", run.cfg.gnss.robust.loss), ("plane", run.cfg.lidar.adjustment.robust_loss))
              if loss == "huber"]
     for step in steps:
         checks += q.robust_loss_checks(step, run.report.get(step, {}).get("residuals"), huber=huber)

@@ -72,7 +72,7 @@ class SyntheticSettings:
     gyro_scale_ppm: tuple[float, float, float] = (400.0, -300.0, 600.0)
     accel_scale_ppm: tuple[float, float, float] = (300.0, 500.0, -400.0)
     imu_delay_s: float = 0.003
-    gyro_scale_sigma_ppm: float = 1000.0  # the config's prior (imu.gyro_scale_sigma_ppm)
+    gyro_scale_sigma_ppm: float = 1000.0  # the config's prior (imu.gyro.scale_sigma_ppm)
     noise: bool = True
     # GNSS
     gnss_sigma_h: float = 0.012
@@ -334,14 +334,14 @@ def synthesize(settings: SyntheticSettings | None = None) -> SyntheticRun:
             "frame": {"origin_lla": list(map(float, origin))},
             "extrinsics": {"l_gnss": list(map(float, s.l_gnss))},
             "imu": {
-                "gyro_noise_density": float(s.gyro_noise_density),
-                "accel_noise_density": float(s.accel_noise_density),
-                "gyro_bias_random_walk": float(s.gyro_bias_random_walk),
-                "accel_bias_random_walk": float(s.accel_bias_random_walk),
-                "gyro_turn_on_bias_sigma": float(max(s.gyro_turn_on_bias, 1e-4)),
-                "accel_turn_on_bias_sigma": float(max(s.accel_turn_on_bias, 1e-3)),
+                "gyro.noise_density": float(s.gyro_noise_density),
+                "accel.noise_density": float(s.accel_noise_density),
+                "gyro.bias_random_walk": float(s.gyro_bias_random_walk),
+                "accel.bias_random_walk": float(s.accel_bias_random_walk),
+                "gyro.turn_on_bias_sigma": float(max(s.gyro_turn_on_bias, 1e-4)),
+                "accel.turn_on_bias_sigma": float(max(s.accel_turn_on_bias, 1e-3)),
                 "delay_s": 0.0,
-                "gyro_scale_sigma_ppm": float(s.gyro_scale_sigma_ppm),
+                "gyro.scale_sigma_ppm": float(s.gyro_scale_sigma_ppm),
             },
         }
     )

@@ -708,31 +708,31 @@ def nominal_config_dict(run: SimRun) -> dict[str, Any]:
         },
         "imu": {
             "rate_hz": float(st.imu_rate_hz),
-            "gyro_noise_density": float(spec.gyro_noise_density),
-            "accel_noise_density": float(spec.accel_noise_density),
-            "gyro_bias_random_walk": float(spec.gyro_bias_random_walk),
-            "accel_bias_random_walk": float(spec.accel_bias_random_walk),
-            "gyro_bias_instability": float(spec.gyro_bias_instability),
-            "accel_bias_instability": float(spec.accel_bias_instability),
-            "gyro_turn_on_bias_sigma": float(spec.gyro_turn_on_sigma),
-            "accel_turn_on_bias_sigma": float(spec.accel_turn_on_sigma),
-            "gyro_scale_sigma_ppm": SCALE_PRIOR_SIGMA_PPM,
-            "accel_scale_sigma_ppm": SCALE_PRIOR_SIGMA_PPM,
+            "gyro.noise_density": float(spec.gyro_noise_density),
+            "accel.noise_density": float(spec.accel_noise_density),
+            "gyro.bias_random_walk": float(spec.gyro_bias_random_walk),
+            "accel.bias_random_walk": float(spec.accel_bias_random_walk),
+            "gyro.bias_instability": float(spec.gyro_bias_instability),
+            "accel.bias_instability": float(spec.accel_bias_instability),
+            "gyro.turn_on_bias_sigma": float(spec.gyro_turn_on_sigma),
+            "accel.turn_on_bias_sigma": float(spec.accel_turn_on_sigma),
+            "gyro.scale_sigma_ppm": SCALE_PRIOR_SIGMA_PPM,
+            "accel.scale_sigma_ppm": SCALE_PRIOR_SIGMA_PPM,
             "delay_s": 0.0,
             "delay_sigma_s": DELAY_PRIOR_SIGMA_S,
         },
-        "lidar": {"time_convention": st.time_convention},
+        "lidar": {"point_time.convention": st.time_convention},
         # wheeled platforms: the live smoother's motion constraint at the no-slip point p_ref
         # (p_base = p_ref + R_map_base l_ref_axis, so p_ref sits at -l_ref_axis in base axes)
         "live": {
-            "nhc_enabled": st.platform != "foot",
-            "nhc_point_base": (-np.asarray(run.truth.base.l_ref_axis, dtype=float)).tolist(),
+            "nhc.enabled": st.platform != "foot",
+            "nhc.point_base": (-np.asarray(run.truth.base.l_ref_axis, dtype=float)).tolist(),
         },
     }
     if not run.lidar:
         out["topics"] = {"points": "", "frame_angle": "" if not run.encoder else TOPICS["frame_angle"][0]}
         out["extrinsics"].update(estimate_l_scanner=False, estimate_boresight=False)
-        out["gnss"] = {"fixed_max_sigma_h": AUTOMOTIVE_FIXED_MAX_SIGMA_H}
+        out["gnss"] = {"fixed": {"max_sigma_h": AUTOMOTIVE_FIXED_MAX_SIGMA_H}}
     return out
 
 
@@ -901,7 +901,7 @@ def truth_calibration_dict(run: SimRun) -> dict[str, Any]:
             "rate_hz": float(run.gnss_spec.rate_hz),
             "sigma_h": run.gnss_spec.sigma_h,
             "sigma_v": run.gnss_spec.sigma_v,
-            "correlated_fraction": run.gnss_spec.correlated_fraction,
+            "correlated.fraction": run.gnss_spec.correlated_fraction,
             "tau_s": run.gnss_spec.tau_s,
             "float_sigma_h": run.gnss_spec.float_sigma_h,
             "float_sigma_v": run.gnss_spec.float_sigma_v,

@@ -9,12 +9,11 @@ the dataclasses), so the same YAML works with ``--ros-args --params-file``.
 """
 from __future__ import annotations
 
-import dataclasses
 import typing
 from collections.abc import Callable
 from typing import Any
 
-from kls_fusion.config import Config, config_from_dict
+from kls_fusion.config import LEGACY_KEYS, Config, config_from_dict, get_key, leaf_fields
 from kls_fusion.transport.base import DEFAULT_QOS, SENSOR_QOS, Publisher, QosProfile, Subscription, Timer, Transport
 
 
@@ -63,38 +62,39 @@ class _Timer(Timer):
 
 
 def declare_config(node: Any, cfg: Config) -> Config:
-    """Declare every config field as a typed parameter ``section.field`` and read them back."""
+    """Declare every config field as a typed parameter ``section.field`` (``lidar.features.voxel``)
+    and read them back.  Overrides under the flat names of earlier versions (``lidar.feature_voxel``)
+    are taken, with a warning, where the new name is not given."""
     from rcl_interfaces.msg import ParameterDescriptor
     from rclpy.exceptions import ParameterUninitializedException
     from rclpy.parameter import Parameter
 
-    data: dict[str, dict[str, Any]] = {}
-    for sec in dataclasses.fields(cfg):
-        section = getattr(cfg, sec.name)
-        hints = typing.get_type_hints(type(section))
-        data[sec.name] = {}
-        for f in dataclasses.fields(section):
-            name = f"{sec.name}.{f.name}"
-            value = getattr(section, f.name)
-            ann = hints[f.name]
-            if isinstance(value, list) and not value:
-                # an empty default has no type: declare it typed (and uninitialized)
-                item = typing.get_args(ann)[0]
-                ptype = {float: Parameter.Type.DOUBLE_ARRAY, int: Parameter.Type.INTEGER_ARRAY,
-                         str: Parameter.Type.STRING_ARRAY, bool: Parameter.Type.BOOL_ARRAY}[item]
-                node.declare_parameter(name, ptype, ParameterDescriptor(description=f"kls_fusion config {name}"))
-            else:
-                # dynamic typing: a YAML '5' for a float field must not be a type error here;
-                # config_from_dict below checks the types and names the key
-                desc = ParameterDescriptor(description=f"kls_fusion config {name}", dynamic_typing=True)
-                node.declare_parameter(name, value, desc)
-            try:
-                got = node.get_parameter(name).value
-            except ParameterUninitializedException:
-                got = value
-            if isinstance(got, (list, tuple)) or type(got).__name__ == "array":
-                got = list(got)
-            data[sec.name][f.name] = got
+    data: dict[str, Any] = {}
+    overrides = getattr(node, "_parameter_overrides", {})  # --params-file / -p values, declared or not
+    for name, ann in leaf_fields(type(cfg)):
+        value = get_key(cfg, name)
+        if isinstance(value, list) and not value:
+            # an empty default has no type: declare it typed (and uninitialized)
+            item = typing.get_args(ann)[0]
+            ptype = {float: Parameter.Type.DOUBLE_ARRAY, int: Parameter.Type.INTEGER_ARRAY,
+                     str: Parameter.Type.STRING_ARRAY, bool: Parameter.Type.BOOL_ARRAY}[item]
+            node.declare_parameter(name, ptype, ParameterDescriptor(description=f"kls_fusion config {name}"))
+        else:
+            # dynamic typing: a YAML '5' for a float field must not be a type error here;
+            # config_from_dict below checks the types and names the key
+            desc = ParameterDescriptor(description=f"kls_fusion config {name}", dynamic_typing=True)
+            node.declare_parameter(name, value, desc)
+        try:
+            got = node.get_parameter(name).value
+        except ParameterUninitializedException:
+            got = value
+        if isinstance(got, (list, tuple)) or type(got).__name__ == "array":
+            got = list(got)
+        data[name] = got
+    for old, new in LEGACY_KEYS.items():
+        if old in overrides and new not in overrides:
+            data.pop(new, None)
+            data[old] = overrides[old].value
     return config_from_dict(data)
 
 

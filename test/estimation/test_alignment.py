@@ -138,8 +138,8 @@ def test_alignment_from_random_headings(scenario, seed):
         warnings.simplefilter("error", KalmanWarning)  # no ambiguity warning expected
         res = kalman_initialise(d.imu, d.epochs, None, d.cfg, d.frame)
     a = res.alignment
-    window = d.cfg.solver.kf_alignment_window_s
-    assert a["window_s"] == window and len(a["scores"]) == d.cfg.solver.kf_heading_hypotheses
+    window = d.cfg.solver.kalman.alignment_window_s
+    assert a["window_s"] == window and len(a["scores"]) == d.cfg.solver.kalman.heading_hypotheses
     idx = res.imu_index
     yaw_true = np.degrees(so3.matrix_to_euler_zyx(d.R[idx[0]])[2])
     d_chosen = abs((a["yaw_deg"] - yaw_true + 180) % 360 - 180)

@@ -115,13 +115,13 @@ def test_report_fragment_and_warnings() -> None:
     text = "\n".join(report.warnings)
     assert "not static" in text and "unreliable" in text
     imu = report.to_config_fragment()["kls_fusion"]["ros__parameters"]["imu"]
-    assert imu["gyro_noise_density"] == pytest.approx(3e-4, rel=0.05)  # the largest axis
-    assert imu["accel_noise_density"] == pytest.approx(1e-3, rel=0.05)
-    assert all(v > 0 for v in imu.values())  # unresolved (zero) parameters are left out
+    assert imu["gyro"]["noise_density"] == pytest.approx(3e-4, rel=0.05)  # the largest axis
+    assert imu["accel"]["noise_density"] == pytest.approx(1e-3, rel=0.05)
+    assert all(v > 0 for part in imu.values() for v in part.values())  # unresolved (zero) parameters are left out
     from kls_fusion.config import config_from_dict
 
     cfg = config_from_dict(report.to_config_fragment())
-    assert cfg.imu.gyro_noise_density == pytest.approx(imu["gyro_noise_density"])
+    assert cfg.imu.gyro.noise_density == pytest.approx(imu["gyro"]["noise_density"])
 
 
 def test_too_short_recording_names_the_topic() -> None:
@@ -150,8 +150,8 @@ def test_allan_command_writes_plot_table_and_fragment(tmp_path: Path, capsys: py
     table = np.loadtxt(out / "allan.csv", delimiter=",", skiprows=1)
     assert table.shape[1] == 8 and np.all(np.diff(table[:, 0]) > 0)
     cfg = load_config(out / "allan.yaml")
-    assert cfg.imu.gyro_noise_density == pytest.approx(2e-4, rel=0.1)
-    assert cfg.imu.accel_noise_density == pytest.approx(2e-3, rel=0.1)
+    assert cfg.imu.gyro.noise_density == pytest.approx(2e-4, rel=0.1)
+    assert cfg.imu.accel.noise_density == pytest.approx(2e-3, rel=0.1)
     # a topic that is not in the bag: exit 1, the error names it
     assert main(["allan", str(bag), "--topic", "/imu/data"]) == 1
     assert "/imu/data" in capsys.readouterr().err

@@ -84,7 +84,7 @@ def test_problem_splits_only_the_fixed_epochs_and_adds_the_process() -> None:
     epochs = dataclasses.replace(ds.epochs, quality=quality)
     out = {}
     for frac in (0.0, 0.7):
-        cfg = replace(Config(), imu={"rate_hz": 200.0}, gnss={"correlated_fraction": frac})
+        cfg = replace(Config(), imu={"rate_hz": 200.0}, gnss={"correlated.fraction": frac})
         setup = build_gnss_imu_problem(ds.imu, epochs, cfg, ds.frame, perturbed_init(ds))
         gnss = next(r for r in setup.problem.residuals if isinstance(r, GnssResidual))
         out[frac] = (gnss.sqrt_info, gnss.bias, GNSS_BIAS in setup.problem.params,

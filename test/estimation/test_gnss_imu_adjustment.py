@@ -24,7 +24,7 @@ def _cfg(ds, sigma_knots: int = 24):
     # prior lever arm a few cm off the truth, as a tape measurement would be
     # the synthetic fixes have white errors: the error model says so (no correlated part)
     return replace(Config(), extrinsics={"l_gnss": (ds.l_gnss + [0.02, -0.01, 0.03]).tolist()},
-                   solver={"max_bias_sigma_knots": sigma_knots}, gnss={"correlated_fraction": 0.0})
+                   solver={"max_bias_sigma_knots": sigma_knots}, gnss={"correlated.fraction": 0.0})
 
 
 def _errors(ds, res, margin: int = 40):

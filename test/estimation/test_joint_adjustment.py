@@ -135,9 +135,9 @@ def run() -> dict:
                     "l_scanner": (L_TRUE + L_ERR).tolist(), "estimate_l_scanner": True, "l_scanner_sigma": 0.05,
                     "boresight_rpy_deg": (RPY_TRUE_DEG + RPY_ERR_DEG).tolist(), "estimate_boresight": True,
                     "boresight_sigma_deg": 0.5},
-        lidar={"match_max_distance": 0.3},  # the gate must cover the initial error (0.5 deg at 15 m)
+        lidar={"matching.max_distance": 0.3},  # the gate must cover the initial error (0.5 deg at 15 m)
         solver={"max_bias_sigma_knots": 4},
-        gnss={"correlated_fraction": 0.0},  # the synthetic fixes have white errors
+        gnss={"correlated.fraction": 0.0},  # the synthetic fixes have white errors
     )
     step3 = adjust_gnss_imu(ds.imu, ds.epochs, cfg, ds.frame, perturbed_init(ds, pos_err=0.05, rot_err_deg=0.3))
     with warnings.catch_warnings():
@@ -197,15 +197,15 @@ def test_outliers_rejected_and_lidar_report(run: dict) -> None:
     assert lr["offset_rms_mm"] < 5.0 and lr["tilt_rms_mrad"] < 2.0
     assert lr["degeneracy"]["weak_directions"] == []  # ground, walls, facade: 3-D
     # the final object planes are the true ones: every plane's normal is one of the scene's
-    # (pieces of <= lidar.plane_max_extent, a few features each: ~1 mrad normal noise)
+    # (pieces of <= lidar.adjustment.max_extent, a few features each: ~1 mrad normal noise)
     true_normals = np.array([s[1] for s in _scene()])
     ang = np.degrees(np.arccos(np.clip(np.abs(j.planes.n0 @ true_normals.T).max(axis=1), 0.0, 1.0)))
     assert ang.max() < 0.25 and np.sqrt(np.mean(ang**2)) < 0.05, (ang.max(), np.sqrt(np.mean(ang**2)))
-    # every object plane fits in one cube of lidar.plane_max_extent (the scene's walls are 105 m long)
+    # every object plane fits in one cube of lidar.adjustment.max_extent (the scene's walls are 105 m long)
     f = j.association.feature
     ps = j.poses(F.t_ns[f])
     c_map = np.einsum("nij,nj->ni", so3.quat_to_matrix(ps.q), F.c_scanner[f] @ j.boresight.T + j.l_scanner) + ps.p
-    extent = run["cfg"].lidar.plane_max_extent
+    extent = run["cfg"].lidar.adjustment.max_extent
     for k in range(len(j.planes)):
         assert np.all(np.ptp(c_map[j.association.plane == k], axis=0) < extent), k
     # the report: calibration, residual statistics per sensor, outer rounds
@@ -249,11 +249,11 @@ def test_without_correspondences_the_calibration_stays_at_its_prior() -> None:
 
 def test_variance_components_find_misstated_feature_sigmas(run: dict) -> None:
     """Features whose offsets are twice as good and whose tilts 1.6x worse than they claim: with
-    lidar.plane_variance_components the rounds estimate both factors, the fit's whitened residuals
+    lidar.adjustment.variance_components the rounds estimate both factors, the fit's whitened residuals
     come out near 1 and the default run reports the factors as 1."""
     ds, cfg = run["ds"], run["cfg"]
     F, _ = make_features(ds, run["M_true"], L_TRUE, seed=3, noise_scale=(0.5, 1.6))
-    vcfg = replace(cfg, lidar={"plane_variance_components": True, "plane_reassociate_shift": 0.0})
+    vcfg = replace(cfg, lidar={"adjustment.variance_components": True, "adjustment.reassociate_shift": 0.0})
     res = adjust_joint(ds.imu, ds.epochs, F, vcfg, ds.frame, run["step3"])
     f = res.lidar_report["variance_factors"]
     assert 0.35 < f["offset"] < 0.6 and 1.3 < f["tilt"] < 1.75, f  # below 0.5 and 1.6: the fit absorbs a part
@@ -287,7 +287,7 @@ def test_helmert_variance_components_find_misstated_feature_sigmas(run: dict) ->
     ds, cfg = run["ds"], run["cfg"]
     ref = {c["check"]: c["value"] for c in run["joint"].to_report()["checks"] if "residuals.plane" in c["check"]}
     F, _ = make_features(ds, run["M_true"], L_TRUE, seed=3, noise_scale=(0.5, 1.6))
-    vcfg = replace(cfg, lidar={"plane_reassociate_shift": 0.0}, solver={"variance_components": True})
+    vcfg = replace(cfg, lidar={"adjustment.reassociate_shift": 0.0}, solver={"variance_components": True})
     res = adjust_joint(ds.imu, ds.epochs, F, vcfg, ds.frame, run["step3"])
     rep = res.to_report()
     g = rep["variance_factors"]["groups"]

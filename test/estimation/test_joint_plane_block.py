@@ -231,7 +231,7 @@ def test_rotation_prior_jacobian() -> None:
 
 def test_tile_planes_cuts_a_curved_surface_into_planar_pieces() -> None:
     """A 60 m 'road' bent like the simulator's terrain (sag 5 cm) grouped into one object
-    plane is cut into cubes of lidar.plane_max_extent; each piece is planar to < 1 mm."""
+    plane is cut into cubes of lidar.adjustment.max_extent; each piece is planar to < 1 mm."""
     from kls_fusion.estimation.steps.joint import tile_planes
     from kls_fusion.lidar.correspondences import ObjectPlanes, PlaneAssociation
     from kls_fusion.lidar.features import PlaneFeatures
@@ -267,7 +267,7 @@ def test_tile_planes_cuts_a_curved_surface_into_planar_pieces() -> None:
 
 
 def test_plane_block_scaled_divides_offset_and_tilt_rows_by_their_factors() -> None:
-    """Variance factors (lidar.plane_variance_components): the offset row over f_offset, the tilt rows
+    """Variance factors (lidar.adjustment.variance_components): the offset row over f_offset, the tilt rows
     over f_tilt, in residuals and Jacobian values alike, in the same columns; factors 1 give the block."""
     model, params = _model_params(3, "imu")
     rows = _rows(model, 12, 4)

@@ -133,7 +133,7 @@ def test_fixed_head_no_rotation():
 
 def _short(seed=21, **kw):
     s = SynthSettings(duration=30.0, seed=seed, yaw0=0.7, **kw)
-    return make_dataset(s, solver={"kf_heading_hypotheses": 1})  # coarse heading only: fast
+    return make_dataset(s, solver={"kalman.heading_hypotheses": 1})  # coarse heading only: fast
 
 
 def test_outlier_epoch_is_rejected():
@@ -156,13 +156,13 @@ def test_position_jump_does_not_lock_the_filter_out():
     down-weighted while the filter coasts on the IMU, then taken up (at the latest as an accepted
     offset after kalman.OFFSET_ACCEPT_S = 15 s); the checks report the disagreement."""
     s = SynthSettings(duration=45.0, seed=22, yaw0=0.7)
-    d = make_dataset(s, solver={"kf_heading_hypotheses": 1})
+    d = make_dataset(s, solver={"kalman.heading_hypotheses": 1})
     t_g = (d.epochs.t_ns - d.imu.t_ns[0]) * 1e-9
     enu = d.epochs.enu.copy()
     enu[t_g > 15.0] += [0.4, 0.0, 0.0]
     ep = GnssEpochs(d.epochs.t_ns, enu, d.epochs.cov, d.epochs.quality, d.epochs.weight, d.epochs.keep)
     res = kalman_initialise(d.imu, ep, None, d.cfg, d.frame)
-    assert res.stats["epochs_rejected"] >= d.cfg.solver.kf_max_rejections
+    assert res.stats["epochs_rejected"] >= d.cfg.solver.kalman.max_rejections
     t = d.t[res.imu_index]
     truth = d.p[res.imu_index]
     # measured: the forward filter on the shifted fixes from 35 s (0.402 m mean offset), coasting

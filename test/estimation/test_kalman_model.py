@@ -117,7 +117,7 @@ def test_discrete_noise_matches_white_noise_integrals(data):
     """Qd(dt) of a random-walk velocity: var(v) = q dt, cov(p, v) = q dt^2/2, var(p) = q dt^3/3."""
     d, model = data
     L = model.layout
-    q_a = d.cfg.imu.accel_noise_density ** 2
+    q_a = d.cfg.imu.accel.noise_density ** 2
     dt = np.array([0.0025, 0.1])
     Q = model.qd(dt)
     assert model.qd(np.full(5, 0.0025)).shape == (L.n, L.n)  # equal steps: one matrix
@@ -126,4 +126,4 @@ def test_discrete_noise_matches_white_noise_integrals(data):
         np.testing.assert_allclose(Q[k][L.v, L.v], q_a * h * np.eye(3))
         np.testing.assert_allclose(Q[k][L.p, L.v], q_a * h**2 / 2 * np.eye(3))
         np.testing.assert_allclose(Q[k][L.p, L.p], q_a * h**3 / 3 * np.eye(3))
-        np.testing.assert_allclose(Q[k][L.th, L.th], d.cfg.imu.gyro_noise_density**2 * h * np.eye(3))
+        np.testing.assert_allclose(Q[k][L.th, L.th], d.cfg.imu.gyro.noise_density**2 * h * np.eye(3))

@@ -32,7 +32,7 @@ def _car(seed: int, *, noise: float = 30.0, cfg_noise: float = 1.0, shock: bool 
                       gnss_sigma_h=GNSS_SIGMA, gnss_sigma_v=GNSS_SIGMA,
                       gyro_density=1e-4 * noise, accel_density=1e-3 * noise)
     d = make_dataset(s)
-    cfg = replace(d.cfg, imu={"gyro_noise_density": 1e-4 * cfg_noise, "accel_noise_density": 1e-3 * cfg_noise})
+    cfg = replace(d.cfg, imu={"gyro.noise_density": 1e-4 * cfg_noise, "accel.noise_density": 1e-3 * cfg_noise})
     accel = d.imu.accel.copy()
     if shock:
         x = (d.t - T_SHOCK) / 0.15

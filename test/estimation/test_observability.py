@@ -24,7 +24,7 @@ from kls_fusion.evaluation.quality import Check  # noqa: E402
 
 def _cfg(l_prior, ratio=0.7, **solver):
     return replace(Config(), extrinsics={"l_gnss": list(map(float, l_prior))},
-                   solver={"observable_max_sigma_ratio": ratio, **solver}, gnss={"correlated_fraction": 0.0})
+                   solver={"observable_max_sigma_ratio": ratio, **solver}, gnss={"correlated.fraction": 0.0})
 
 
 def _entry(rep, name, axis):
@@ -171,8 +171,8 @@ def _vce_run(ds, k_imu: float, k_gnss: float, on: bool = True, knots: float = 0.
 
     e = ds.epochs
     epochs = GnssEpochs(e.t_ns, e.enu, e.cov * k_gnss**2, e.quality, e.weight, e.keep)
-    cfg = replace(Config(), extrinsics={"l_gnss": ds.l_gnss.tolist()}, gnss={"correlated_fraction": 0.0},
-                  imu={"gyro_noise_density": 1e-4 * k_imu, "accel_noise_density": 1e-3 * k_imu},
+    cfg = replace(Config(), extrinsics={"l_gnss": ds.l_gnss.tolist()}, gnss={"correlated.fraction": 0.0},
+                  imu={"gyro.noise_density": 1e-4 * k_imu, "accel.noise_density": 1e-3 * k_imu},
                   solver={"variance_components": on, "knot_spacing_s": knots, "variance_component_iterations": 10})
     res = adjust_gnss_imu(ds.imu, epochs, cfg, ds.frame, perturbed_init(ds))
     tt = ds.imu.t_ns[40:-40] - int(ds.delay_s * 1e9)

@@ -78,8 +78,8 @@ def test_two_level_solve_is_exact_on_the_coarse_span_with_a_ridged_factor() -> N
 def solved():
     ds = make_dataset(3.0, 100.0, 7.0, seed=2)
     cfg = replace(Config(), extrinsics={"l_gnss": (ds.l_gnss + [0.02, -0.01, 0.03]).tolist()},
-                  gnss={"correlated_fraction": 0.0, "robust_loss": "none"},
-                  solver={"pose_sigma_samples": 600, "pose_sigma_rate_hz": 2.0,
+                  gnss={"correlated.fraction": 0.0, "robust.loss": "none"},
+                  solver={"pose_sigma.samples": 600, "pose_sigma.rate_hz": 2.0,
                           # compared with H^-1 of the solved problem: no component held at its prior
                           # (the held estimate's covariance is not that; test_observability checks it)
                           "observable_max_sigma_ratio": 0.0})
@@ -129,7 +129,7 @@ def test_pose_sigma_in_report_and_off_switch(solved) -> None:
     assert np.all(np.asarray(rep["mean_attitude_sigma_deg_about_map_enu"])
                   <= np.asarray(rep["attitude_sigma_deg_about_map_enu"]).max(axis=0))
     assert np.asarray(rep["position_sigma_m"]).shape == (res.pose_spread.t_ns.shape[0], 3)
-    cfg = replace(Config(), gnss={"correlated_fraction": 0.0}, solver={"pose_sigma_samples": 0})
+    cfg = replace(Config(), gnss={"correlated.fraction": 0.0}, solver={"pose_sigma.samples": 0})
     ds = make_dataset(3.0, 100.0, 7.0, seed=2)
     quiet = solve_gnss_imu(build_gnss_imu_problem(ds.imu, ds.epochs, cfg, ds.frame, perturbed_init(ds)), cfg)
     assert quiet.pose_spread is None and "position_sigma_m" not in quiet.to_report()["calibration"]
@@ -153,7 +153,7 @@ def test_coarse_basis_keeps_the_soft_directions_a_ridge_would_pin() -> None:
     from kls_fusion.estimation.solver.coarse_space import coarse_space
 
     ds = make_dataset(12.0, 200.0, 7.0, seed=2)
-    cfg = replace(Config(), gnss={"correlated_fraction": 0.7}, solver={"pose_sigma_samples": 0})
+    cfg = replace(Config(), gnss={"correlated.fraction": 0.7}, solver={"pose_sigma.samples": 0})
     prob = build_gnss_imu_problem(ds.imu, ds.epochs, cfg, ds.frame, perturbed_init(ds)).problem
     res = lm.solve(prob, lm.LmOptions(max_iterations=10))
     assert res.ridge == 0.0  # this size still factors without a ridge: the reference

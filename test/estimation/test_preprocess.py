@@ -61,9 +61,9 @@ def test_gnss_classification_and_covariance_rules() -> None:
     # 5 no fix
     assert names == ["fixed", "float", "fixed", "single", "single", "none"]
     assert ep.report["cov_replaced"] == 2
-    assert np.allclose(ep.weight, [1, cfg.gnss.float_weight, 1, 0, 0, 0])
+    assert np.allclose(ep.weight, [1, cfg.gnss.floating.weight, 1, 0, 0, 0])
     assert np.allclose(ep.enu[0], 0.0, atol=1e-6)
-    assert np.all(np.linalg.eigvalsh(ep.cov)[:, 0] >= cfg.gnss.cov_floor_sigma**2 * (1 - 1e-9))
+    assert np.all(np.linalg.eigvalsh(ep.cov)[:, 0] >= cfg.gnss.covariance.floor_sigma**2 * (1 - 1e-9))
 
 
 def test_gnss_nothing_usable_names_topic() -> None:
@@ -80,7 +80,7 @@ def _sigma_cov(sigma_h: float) -> np.ndarray:
 
 def test_batch_and_live_classify_alike() -> None:
     """One rule: the live engine's classes and covariances are the batch ones (float
-    covariances divided by gnss.float_weight), for every status / covariance kind."""
+    covariances divided by gnss.floating.weight), for every status / covariance kind."""
     from kls_fusion.live.gnss import classify_fixes as live_classify
 
     sig = [0.01, 0.07, 0.12, 0.2, 0.4, 0.8, 0.02, 0.02, 0.01, 0.3]
@@ -99,15 +99,15 @@ def test_batch_and_live_classify_alike() -> None:
     # status 1 at 40 cm: float; 80 cm: single; unknown covariance: fixed by status 2, single by 0
     assert names == ["fixed", "fixed", "fixed", "float", "float", "single", "fixed", "single", "none", "float"]
     flt = batch.quality == pp.QUALITY_FLOAT
-    assert np.allclose(cov_live[flt], batch.cov[flt] / cfg.gnss.float_weight)
+    assert np.allclose(cov_live[flt], batch.cov[flt] / cfg.gnss.floating.weight)
     assert np.allclose(cov_live[~flt], batch.cov[~flt])
-    d = cfg.gnss.default_sigma_h**2
-    assert np.allclose(batch.cov[6], np.diag([d, d, cfg.gnss.default_sigma_v**2]))
+    d = cfg.gnss.covariance.default_sigma_h**2
+    assert np.allclose(batch.cov[6], np.diag([d, d, cfg.gnss.covariance.default_sigma_v**2]))
 
 
 def test_an_explicit_sigma_limit_demotes_fixes() -> None:
     fixes = _gnss([2, 2], [_sigma_cov(0.01), _sigma_cov(0.07)])
-    cfg = replace(Config(), gnss={"fixed_max_sigma_h": 0.05})
+    cfg = replace(Config(), gnss={"fixed.max_sigma_h": 0.05})
     names = [pp.QUALITY_NAMES[q] for q in pp.classify_gnss(fixes, cfg.gnss).quality]
     assert names == ["fixed", "float"]
 
@@ -161,7 +161,7 @@ def test_a_bad_imu_stretch_longer_than_the_limit_is_refused_with_its_span() -> N
                                         r" \(stamps 1000000000\.997500000 to 1000000002\.250000000, 1\.25\d s\): 500 "
                                         r"samples in it were dropped.*inputs\.imu_max_gap_s = 1 s"):
         pp.prepare_imu(imu, cfg)
-    out, rep = pp.prepare_imu(imu, replace(cfg, inputs={"imu_max_gap_s": 2.0}))  # bridged when allowed
+    out, rep = pp.prepare_imu(imu, replace(cfg, inputs={"max_gap.imu_s": 2.0}))  # bridged when allowed
     assert rep["n_gaps"] == 1 and rep["gaps"][0]["t_start_s"] == pytest.approx(0.9975)
     with pytest.raises(DataError, match=r"500 of 1600 IMU samples \(non-finite or saturated\) \(31\.2 %\)"):
         pp.prepare_imu(imu, Config())

@@ -178,7 +178,7 @@ def test_constant_rotation_warns_that_scale_and_bias_are_not_separable() -> None
     # nothing unobservable goes into the config fragment
     imu_part = res.to_config_fragment()["kls_fusion"]["ros__parameters"]["imu"]
     assert "delay_s" not in imu_part
-    assert imu_part["gyro_scale_prior_ppm"] == [0.0, 0.0, 0.0]
+    assert imu_part["gyro"]["scale_prior_ppm"] == [0.0, 0.0, 0.0]
 
 
 def test_moving_base_with_constant_rotation_has_nothing_observable_on_z() -> None:
@@ -300,10 +300,10 @@ def test_config_fragment_round_trips_through_the_config_loader() -> None:
     cfg = config_from_dict(res.to_config_fragment())
     assert cfg.imu.delay_s == pytest.approx(res.delay_s)
     assert cfg.imu.delay_sigma_s == pytest.approx(res.delay_sigma_s)
-    assert cfg.imu.gyro_scale_prior_ppm[2] == pytest.approx(res.gyro_scale_z_ppm)
-    assert cfg.imu.gyro_scale_prior_sigma_ppm[:2] == [cfg.imu.gyro_scale_sigma_ppm] * 2  # x, y untouched
-    np.testing.assert_allclose(cfg.imu.gyro_bias_prior, res.gyro_bias)
-    np.testing.assert_allclose(cfg.imu.gyro_bias_prior_sigma, res.gyro_bias_sigma)
+    assert cfg.imu.gyro.scale_prior_ppm[2] == pytest.approx(res.gyro_scale_z_ppm)
+    assert cfg.imu.gyro.scale_prior_sigma_ppm[:2] == [cfg.imu.gyro.scale_sigma_ppm] * 2  # x, y untouched
+    np.testing.assert_allclose(cfg.imu.gyro.bias_prior, res.gyro_bias)
+    np.testing.assert_allclose(cfg.imu.gyro.bias_prior_sigma, res.gyro_bias_sigma)
 
 
 def _write_bag(path: Path, imu: ImuSamples, frames: FrameAngles) -> None:
@@ -331,15 +331,15 @@ def test_calibrate_command_on_a_bag(tmp_path: Path, capsys: pytest.CaptureFixtur
     bag = tmp_path / "bag"
     _write_bag(bag, imu, frames)
     cfg_path = tmp_path / "cfg.yaml"
-    cfg_path.write_text("kls_fusion:\n  ros__parameters:\n    imu:\n      gyro_noise_density: 1.0e-4\n")
+    cfg_path.write_text("kls_fusion:\n  ros__parameters:\n    imu:\n      gyro:\n        noise_density: 1.0e-4\n")
     frag = tmp_path / "calib.yaml"
     assert main(["calibrate", str(bag), "--config", str(cfg_path), "--out", str(frag)]) == 0
     printed = capsys.readouterr().out
     assert "IMU delay" in printed and "latitude 48.0000" in printed
     cfg = load_config(frag)
     assert abs(cfg.imu.delay_s - 0.006) < 1e-4
-    assert abs(cfg.imu.gyro_scale_prior_ppm[2] - 1e6 * truth["scale_z"]) < 100.0
-    assert abs(cfg.imu.gyro_bias_prior[2] - truth["bias"][2]) < 0.01 * DEG
+    assert abs(cfg.imu.gyro.scale_prior_ppm[2] - 1e6 * truth["scale_z"]) < 100.0
+    assert abs(cfg.imu.gyro.bias_prior[2] - truth["bias"][2]) < 0.01 * DEG
     assert "# kls-fusion calibrate" in frag.read_text()
 
     # the same bag without the encoder topic: one-paragraph error naming the topic, exit 1

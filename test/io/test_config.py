@@ -1,7 +1,6 @@
 """The configuration loader: load/dump round trips, errors naming the key, shipped files."""
 from __future__ import annotations
 
-import dataclasses
 import typing
 from pathlib import Path
 from typing import Any
@@ -49,36 +48,43 @@ def _value(key: str, ann: Any, default: Any) -> st.SearchStrategy[Any]:
 
 
 @st.composite
-def config_dicts(draw: st.DrawFn) -> dict[str, Any]:
-    """A random partial parameter dict over every section (each field drawn with p = 1/2)."""
+def config_dicts(draw: st.DrawFn) -> tuple[dict[str, Any], dict[str, Any]]:
+    """(a random partial parameter dict over every leaf, each drawn with p = 1/2; {dotted key: value}).
+
+    Each drawn key is written nested (``lidar: {features: {voxel: 1}}``) or dotted inside its
+    section (``lidar: {features.voxel: 1}``), as ROS 2 parameter files allow both."""
     out: dict[str, Any] = {}
-    hints = typing.get_type_hints(Config)
-    for section in dataclasses.fields(Config):
-        cls = hints[section.name]
-        sub_hints = typing.get_type_hints(cls)
-        defaults = cls()
-        values = {}
-        for f in dataclasses.fields(cls):
-            if draw(st.booleans()):
-                key = f"{section.name}.{f.name}"
-                values[f.name] = draw(_value(key, sub_hints[f.name], getattr(defaults, f.name)))
-        if values:
-            out[section.name] = values
-    return out
+    drawn: dict[str, Any] = {}
+    defaults = Config()
+    for key, ann in config_module.leaf_fields(Config):
+        if not draw(st.booleans()):
+            continue
+        value = draw(_value(key, ann, config_module.get_key(defaults, key)))
+        drawn[key] = value
+        section, *inner, leaf = key.split(".")
+        node = out.setdefault(section, {})
+        if inner and draw(st.booleans()):
+            node[".".join([*inner, leaf])] = value
+            continue
+        for part in inner:
+            node = node.setdefault(part, {})
+        node[leaf] = value
+    return out, drawn
 
 
 @settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(config_dicts())
-def test_load_dump_roundtrip(tmp_path: Path, data: dict[str, Any]) -> None:
+def test_load_dump_roundtrip(tmp_path: Path, drawn: tuple[dict[str, Any], dict[str, Any]]) -> None:
+    data, values = drawn
     cfg = config_from_dict(data)
-    for section, values in data.items():
-        for name, value in values.items():
-            assert getattr(getattr(cfg, section), name) == value
+    for key, value in values.items():
+        assert config_module.get_key(cfg, key) == value
     path = tmp_path / "cfg.yaml"
     dump_config(cfg, path)
     assert load_config(path) == cfg
     assert config_from_dict(config_to_dict(cfg)) == cfg
     assert config_from_dict({"kls_fusion": {"ros__parameters": data}}) == cfg
+    assert config_from_dict(config_module.flat_parameters(cfg)) == cfg  # the ROS 2 parameter names
 
 
 @pytest.mark.parametrize(
@@ -92,13 +98,13 @@ def test_load_dump_roundtrip(tmp_path: Path, data: dict[str, Any]) -> None:
         ({"imu": {"estimate_delay": 1}}, "imu.estimate_delay"),
         ({"topics": {"imu": 5}}, "topics.imu"),
         ({"extrinsics": {"l_scanner": [0.0, "a", 0.0]}}, "extrinsics.l_scanner[1]"),
-        ({"gnss": {"robust_loss": "l1"}}, "gnss.robust_loss"),
-        ({"imu": {"gyro_noise_density": -1.0}}, "imu.gyro_noise_density"),
-        ({"imu": {"gyro_noise_density": float("nan")}}, "imu.gyro_noise_density"),
+        ({"gnss": {"robust.loss": "l1"}}, "gnss.robust.loss"),
+        ({"imu": {"gyro.noise_density": -1.0}}, "imu.gyro.noise_density"),
+        ({"imu": {"gyro.noise_density": float("nan")}}, "imu.gyro.noise_density"),
         ({"frame": {"origin_lla": [95.0, 0.0, 0.0]}}, "frame.origin_lla"),
         ({"lidar": 3}, "lidar"),
-        ({"gnss": {"correlated_fraction": 1.0}}, "gnss.correlated_fraction"),  # all-bias: no white part
-        ({"gnss": {"correlation_time_s": 0.0}}, "gnss.correlation_time_s"),
+        ({"gnss": {"correlated.fraction": 1.0}}, "gnss.correlated.fraction"),  # all-bias: no white part
+        ({"gnss": {"correlated.time_s": 0.0}}, "gnss.correlated.time_s"),
         ({"lidar": {"workers": 0}}, "lidar.workers"),
     ],
 )
@@ -124,9 +130,9 @@ def test_file_errors(tmp_path: Path) -> None:
 
 def test_replace_validates() -> None:
     cfg = replace(Config(), imu={"delay_s": -0.003})  # a negative delay is allowed
-    assert cfg.imu.delay_s == -0.003 and cfg.imu.gyro_noise_density == Config().imu.gyro_noise_density
-    with pytest.raises(ConfigError, match="'imu.gyro_noise_density'"):
-        replace(Config(), imu={"gyro_noise_density": "x"})
+    assert cfg.imu.delay_s == -0.003 and cfg.imu.gyro.noise_density == Config().imu.gyro.noise_density
+    with pytest.raises(ConfigError, match="'imu.gyro.noise_density'"):
+        replace(Config(), imu={"gyro.noise_density": "x"})
 
 
 @pytest.mark.parametrize("name", ["vz600i_car.yaml", "vz600i_bike.yaml", "vz600i_backpack.yaml"])
@@ -141,8 +147,8 @@ def test_shipped_config_files_load(name: str) -> None:
 
 def test_a_retired_key_loads_with_a_warning_naming_it() -> None:
     with pytest.warns(UserWarning, match=r"'lidar.range_noise' is not used"):
-        cfg = config_from_dict({"lidar": {"range_noise": 0.005, "feature_voxel": 0.5}})
-    assert cfg.lidar.feature_voxel == 0.5 and not hasattr(cfg.lidar, "range_noise")
+        cfg = config_from_dict({"lidar": {"range_noise": 0.005, "features.voxel": 0.5}})
+    assert cfg.lidar.features.voxel == 0.5 and not hasattr(cfg.lidar, "range_noise")
     with pytest.warns(UserWarning, match=r"'lidar.output_voxel' is not used.*keeps every point"):
         config_from_dict({"lidar": {"output_voxel": 0.05}})
     with pytest.raises(ConfigError, match="'lidar.range_nois'"):  # a typo is still an error
@@ -185,7 +191,7 @@ def test_a_binary_config_file_is_a_clear_config_error(tmp_path: Path, data: byte
 
 def test_missing_sections_with_extrinsics_origin_or_noise_warn_naming_the_assumed_values(tmp_path: Path) -> None:
     path = tmp_path / "partial.yaml"
-    path.write_text("kls_fusion:\n  ros__parameters:\n    imu:\n      gyro_noise_density: 2.0e-4\n")
+    path.write_text("kls_fusion:\n  ros__parameters:\n    imu:\n      gyro:\n        noise_density: 2.0e-4\n")
     with pytest.warns(UserWarning) as caught:
         cfg = load_config(path)
     texts = [str(w.message) for w in caught]
@@ -193,7 +199,7 @@ def test_missing_sections_with_extrinsics_origin_or_noise_warn_naming_the_assume
                "boresight_rpy_deg [0.0, 0.0, 0.0]" in t for t in texts), texts
     assert any("no frame section" in t and "first RTK-fixed fix" in t for t in texts)
     assert not any("no imu section" in t for t in texts)
-    assert cfg.imu.gyro_noise_density == 2.0e-4 and cfg.extrinsics.l_gnss == [0.0, 0.0, 0.3]
+    assert cfg.imu.gyro.noise_density == 2.0e-4 and cfg.extrinsics.l_gnss == [0.0, 0.0, 0.3]
 
 
 @pytest.mark.parametrize("name", ["vz600i_car.yaml", "vz600i_bike.yaml", "vz600i_backpack.yaml"])
@@ -210,17 +216,17 @@ def test_shipped_config_files_load_without_warnings(name: str) -> None:
     [
         ("lidar", {"min_range": 90.0}, r"'lidar.min_range' \(90.0\) must be below 'lidar.max_range' \(80.0\)"),
         ("lidar", {"min_range": 5.0, "max_range": 5.0}, "'lidar.min_range'.*below 'lidar.max_range'"),
-        ("lidar", {"feature_min_voxel": 2.0}, "'lidar.feature_min_voxel'.*at most 'lidar.feature_voxel'"),
-        ("live", {"init_min_s": 40.0}, "'live.init_min_s'.*at most 'live.init_max_s'"),
-        ("gnss", {"fixed_max_sigma_h": 1.0}, "'gnss.fixed_max_sigma_h'.*at most 'gnss.float_max_sigma_h'"),
+        ("lidar", {"features.min_voxel": 2.0}, "'lidar.features.min_voxel'.*at most 'lidar.features.voxel'"),
+        ("live", {"alignment.min_s": 40.0}, "'live.alignment.min_s'.*at most 'live.alignment.max_s'"),
+        ("gnss", {"fixed.max_sigma_h": 1.0}, "'gnss.fixed.max_sigma_h'.*at most 'gnss.floating.max_sigma_h'"),
         ("solver", {"output_rate_hz": 0.0}, "'solver.output_rate_hz': must be positive"),
         ("solver", {"bias_knot_spacing_s": 0.0}, "'solver.bias_knot_spacing_s': must be positive"),
         ("lidar", {"trajectory_sample_hz": 0.0}, "'lidar.trajectory_sample_hz': must be positive"),
         ("solver", {"max_iterations": 0}, "'solver.max_iterations': must be positive"),
         ("live", {"keyframe_rate_hz": 0.0}, "'live.keyframe_rate_hz': must be positive"),
-        ("imu", {"gyro_saturation": 0.0}, "'imu.gyro_saturation': must be positive"),
+        ("imu", {"gyro.saturation": 0.0}, "'imu.gyro.saturation': must be positive"),
         ("inputs", {"max_bad_fraction": 1.0}, r"'inputs.max_bad_fraction': must be in \[0, 1\)"),
-        ("inputs", {"imu_max_gap_s": -1.0}, "'inputs.imu_max_gap_s': must not be negative"),
+        ("inputs", {"max_gap.imu_s": -1.0}, "'inputs.max_gap.imu_s': must not be negative"),
         ("frame", {"output_crs": 99999}, "'frame.output_crs': EPSG:99999 is not a coordinate reference system"),
         ("frame", {"output_crs": -25832}, "'frame.output_crs': EPSG code must be positive"),
         ("frame", {"output_crs": 4326}, r"'frame.output_crs': EPSG:4326 \(WGS 84\) is not a projected CRS"),
@@ -240,16 +246,16 @@ def test_cross_field_and_range_checks_name_the_keys(tmp_path: Path, section: str
 
 
 def test_documented_zero_values_still_load() -> None:
-    cfg = config_from_dict({"solver": {"knot_spacing_s": 0.0, "jerk_prior_density": 0.0, "pose_sigma_samples": 0},
-                            "imu": {"rate_hz": 0.0}, "frame": {"output_crs": 0}, "lidar": {"match_radius": 0.0},
-                            "inputs": {"gnss_max_gap_s": 0.0, "points_max_gap_s": 0.0},
+    cfg = config_from_dict({"solver": {"knot_spacing_s": 0.0, "jerk_prior_density": 0.0, "pose_sigma.samples": 0},
+                            "imu": {"rate_hz": 0.0}, "frame": {"output_crs": 0}, "lidar": {"matching.radius": 0.0},
+                            "inputs": {"max_gap.gnss_s": 0.0, "max_gap.points_s": 0.0},
                             "live": {"publish_rate_hz": 0.0}})
-    assert cfg.solver.knot_spacing_s == 0.0 and cfg.inputs.gnss_max_gap_s == 0.0
+    assert cfg.solver.knot_spacing_s == 0.0 and cfg.inputs.max_gap.gnss_s == 0.0
     assert config_from_dict({"frame": {"output_crs": 25832}}).frame.output_crs == 25832
 
 
 _FULL = {"extrinsics": {"l_gnss": [0.0, 0.0, 0.3]}, "frame": {"origin_lla": []},
-         "imu": {"gyro_noise_density": 1.0e-4}}
+         "imu": {"gyro.noise_density": 1.0e-4}}
 
 
 def test_the_cli_refuses_a_bad_crs_before_reading_the_bag(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

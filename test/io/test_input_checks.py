@@ -52,12 +52,12 @@ def streams(draw: st.DrawFn) -> tuple[np.ndarray, np.ndarray, dict[int, str]]:
 @given(streams(), st.data())
 def test_faults_are_found_exactly_where_they_were_put_and_the_same_in_pieces(stream, data) -> None:  # type: ignore[no-untyped-def]
     t, log, truth = stream
-    faults = find_time_faults(t, topic="/x", max_gap_s=2.0, gap_key="inputs.imu_max_gap_s", log_ns=log)
+    faults = find_time_faults(t, topic="/x", max_gap_s=2.0, gap_key="inputs.max_gap.imu_s", log_ns=log)
     assert {f.index: f.kind for f in faults} == truth
     for f in faults:
         assert f.t_before_ns == t[f.index - 1] and f.t_after_ns == t[f.index]
         assert f.jump_s == pytest.approx((t[f.index] - t[f.index - 1]) * 1e-9)
-    cfg = replace(Config(), inputs={"imu_max_gap_s": 2.0})
+    cfg = replace(Config(), inputs={"max_gap.imu_s": 2.0})
     monitor = StampMonitor("/x", cfg, "imu")
     cuts = sorted(data.draw(st.lists(st.integers(0, len(t)), max_size=5)))
     pieces = []
@@ -69,8 +69,8 @@ def test_faults_are_found_exactly_where_they_were_put_and_the_same_in_pieces(str
 def test_without_log_times_a_forward_jump_is_a_gap_and_limits_come_from_the_config() -> None:
     t = T0 + np.array([0, 10, 20, 5_020, 5_030]) * MS
     assert find_time_faults(t, topic="/g") == []  # no gap limit, no log times: nothing to hold it against
-    (f,) = find_time_faults(t, topic="/g", max_gap_s=4.0, gap_key="inputs.gnss_max_gap_s")
-    assert (f.kind, f.index, f.key) == ("gap", 3, "inputs.gnss_max_gap_s")
+    (f,) = find_time_faults(t, topic="/g", max_gap_s=4.0, gap_key="inputs.max_gap.gnss_s")
+    assert (f.kind, f.index, f.key) == ("gap", 3, "inputs.max_gap.gnss_s")
     lax = InputsConfig(max_backward_s=1.0)
     assert find_time_faults(T0 + np.array([0, 500, 10]) * MS, topic="/g", inputs=lax) == []
     (b,) = find_time_faults(T0 + np.array([0, 500, 10]) * MS, topic="/g")
@@ -79,14 +79,14 @@ def test_without_log_times_a_forward_jump_is_a_gap_and_limits_come_from_the_conf
 
 def test_the_error_names_topic_time_stamp_jump_and_what_to_do() -> None:
     t = T0 + np.array([0, 10, 20, 30, 20_030]) * MS
-    faults = find_time_faults(t, topic="/scanner/points", max_gap_s=10.0, gap_key="inputs.points_max_gap_s",
+    faults = find_time_faults(t, topic="/scanner/points", max_gap_s=10.0, gap_key="inputs.max_gap.points_s",
                               log_ns=t + 3 * MS)
     err = time_fault_error(faults, T0 - 1_000 * MS)
     assert isinstance(err, DataError)
     assert str(err).startswith("topic /scanner/points: no data for 20.000 s after 1.030 s from the start "
                                "(stamp 1700000000.030000000, message 3) until stamp 1700000020.030000000 while the "
-                               "bag's log time advanced 20.000 s (more than inputs.points_max_gap_s = 10 s)")
-    assert "raise inputs.points_max_gap_s" in str(err)
+                               "bag's log time advanced 20.000 s (more than inputs.max_gap.points_s = 10 s)")
+    assert "raise inputs.max_gap.points_s" in str(err)
     assert faults[0].to_dict(T0)["t_s"] == pytest.approx(0.03)
 
 

@@ -127,7 +127,7 @@ def test_iter_scans_streams_clouds(bag: Path, truth) -> None:  # type: ignore[no
     np.testing.assert_array_equal(rest[-1].xyz, truth.scans[-1].xyz.astype(np.float32))
     assert it.n_messages == len(truth.scans) and it.n_points == 50 * len(truth.scans)
     assert it.time_source == "relative_s" and it.warnings == [] and it.n_dropped == 0
-    header = iter_scans(bag, replace(Config(), lidar={"time_convention": "header"}))
+    header = iter_scans(bag, replace(Config(), lidar={"point_time.convention": "header"}))
     assert all(np.all(s.t_ns == s.stamp_ns) for s in header) and header.time_source == "header"
     window = list(iter_scans(bag, Config(), start_ns=T0 + 400_000_000, end_ns=T0 + 700_000_000))
     assert [s.stamp_ns for s in window] == [T0 + k * 100_000_000 for k in (3, 4, 5)]
@@ -234,8 +234,8 @@ def test_encoder_and_points_faults_name_their_topic(tmp_path: Path) -> None:
     _, m = _messages()
     del m["/scanner/points"][5:11]  # 0.7 s without clouds (log time too)
     bag = _write(tmp_path / "b", m)
-    assert len(load_sensor_data(bag, Config()).imu) == 800  # within inputs.points_max_gap_s = 10 s
-    cfg = replace(Config(), inputs={"points_max_gap_s": 0.5})
+    assert len(load_sensor_data(bag, Config()).imu) == 800  # within inputs.max_gap.points_s = 10 s
+    cfg = replace(Config(), inputs={"max_gap.points_s": 0.5})
     with pytest.raises(DataError, match=r"topic /scanner/points: no data for 0\.700 s after 0\.400 s from the start"
                                         r".*inputs\.points_max_gap_s = 0\.5 s.*or raise inputs\.points_max_gap_s"):
         load_sensor_data(bag, cfg)
@@ -344,7 +344,7 @@ def test_a_cloud_the_decoder_refuses_is_left_out_while_streaming_and_reported_th
     t, m = _messages()
     m["/scanner/points"][7] = (m["/scanner/points"][7][0], scan_to_msg(t.scans[7], time_convention="header"))
     bag = _write(tmp_path / "b", m)
-    cfg = replace(Config(), lidar={"time_convention": "relative_s"})
+    cfg = replace(Config(), lidar={"point_time.convention": "relative_s"})
     assert load_sensor_data(bag, cfg).report["topics"]["/scanner/points"]["skipped"] == 0  # layout is fine
     it = iter_scans(bag, cfg)
     assert len(list(it)) == 19 and [s.index for s in it.skipped] == [7]

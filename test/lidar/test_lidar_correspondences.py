@@ -151,7 +151,7 @@ def test_chain_segments_features_association_residuals() -> None:
     # with the true trajectory the whitened residuals are of unit size (object planes fitted, not true)
     rms = np.sqrt(np.mean(res.r**2, axis=0))
     assert np.all(rms < 2.0) and np.all(rms[1:] > 0.7), rms
-    kept, pmap, _ = reject_outliers(assoc, F, res.r, k_sigma=cfg.plane_reject_sigma, min_segments=cfg.match_min_segments)
+    kept, pmap, _ = reject_outliers(assoc, F, res.r, k_sigma=cfg.adjustment.reject_sigma, min_segments=cfg.matching.min_segments)
     assert len(kept) > 0.97 * len(assoc)
 
 
@@ -175,7 +175,7 @@ def test_curved_road_is_split_into_planes_that_fit() -> None:
     c0, n0 = fit_planes(c, n, w, w, lab, G)
     dist = np.abs(np.einsum("ij,ij->i", c - c0[lab], n0[lab]))
     ang = np.degrees(np.arccos(np.clip(np.einsum("ij,ij->i", n, n0[lab]), -1, 1)))
-    assert dist.max() <= cfg.match_max_distance and ang.max() <= cfg.match_max_angle_deg
+    assert dist.max() <= cfg.matching.max_distance and ang.max() <= cfg.matching.max_angle_deg
     # every group holds both passes
     both = np.bincount(lab, weights=seg, minlength=G) > 0
     assert both[np.bincount(lab, minlength=G) > 2].all()

@@ -73,7 +73,7 @@ def test_tree_and_fence_yield_no_features() -> None:
     maj, _ = ls.majority(hit, planes.labels, len(feats), len(names))
     assert not np.isin(maj, [names.index("tree"), names.index("fence")]).any()
     # without the solidity test the see-through fence would give features: the test matters
-    loose = replace(Config(), lidar={"feature_min_solidity": 0.0}).lidar
+    loose = replace(Config(), lidar={"features.min_solidity": 0.0}).lidar
     xm = ls.MOUNT
     from kls_fusion.lidar.features import extract_features
 
@@ -91,7 +91,7 @@ def test_features_are_consistent_in_the_scanner_frame() -> None:
     np.testing.assert_allclose(np.linalg.norm(feats.n_scanner, axis=1), 1.0, atol=1e-12)
     ev = feats.eigenvalues
     assert np.all(ev[:, 0] >= ev[:, 1]) and np.all(ev[:, 1] >= 0.05 * ev[:, 0])
-    assert np.all(feats.n_points >= Config().lidar.feature_min_points)
+    assert np.all(feats.n_points >= Config().lidar.features.min_points)
     assert np.all((feats.t_ns >= sc.t_ns.min()) & (feats.t_ns <= sc.t_ns.max()))
     assert np.all(feats.segment == 0)
     # the feature time is the mean time of its points, to the nanosecond (epoch 1.7e18 ns)

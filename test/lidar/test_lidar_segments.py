@@ -19,8 +19,8 @@ def _angles(theta_fn, duration: float, rate: float = 100.0, noise: float = 0.0, 
     return FrameAngles(t_ns=T0 + np.round(t * 1e9).astype(np.int64), angle=np.angle(np.exp(1j * th)))
 
 
-def _lidar(**kw: object):  # type: ignore[no-untyped-def]
-    return replace(Config(), lidar=kw).lidar
+def _lidar(**segments: object):  # type: ignore[no-untyped-def]
+    return replace(Config(), lidar={"segments": segments}).lidar
 
 
 def test_half_rotations_at_constant_rate_with_wrapped_encoder() -> None:
@@ -31,7 +31,7 @@ def test_half_rotations_at_constant_rate_with_wrapped_encoder() -> None:
     np.testing.assert_allclose(inner.sweep, np.pi, atol=0.01)
     assert len(seg) == 10 and np.all(seg.direction == 1)
     np.testing.assert_array_equal(seg.t_ns[1:], seg.t_end_ns[:-1])  # contiguous
-    full = make_segments(_angles(lambda t: W * t, 12.0), _lidar(segment="full"))
+    full = make_segments(_angles(lambda t: W * t, 12.0), _lidar(sweep="full"))
     np.testing.assert_allclose(full.sweep[:-1], 2 * np.pi, atol=0.01)
 
 
@@ -55,7 +55,7 @@ def test_reversal_closes_a_segment_and_each_segment_turns_one_way() -> None:
 
 
 def test_static_head_and_missing_encoder_give_time_windows() -> None:
-    cfg = _lidar(segment_static_window_s=1.2)
+    cfg = _lidar(static_window_s=1.2)
     seg = make_segments(_angles(lambda t: 0.5 + 0 * t, 6.0, noise=2e-4), cfg)
     np.testing.assert_allclose(seg.duration_s, 1.2, atol=1e-6)
     assert len(seg) == 5 and np.all(seg.direction == 0)

@@ -140,7 +140,7 @@ def test_imu_without_gnss_keeps_memory_bounded() -> None:
     for t, g, a in zip(run.imu.t_ns.tolist(), run.imu.gyro, run.imu.accel):
         assert eng.add_imu(t, g, a) is None
     assert eng.state == "waiting"
-    assert len(eng._store) <= (run.config.live.init_max_s + 2.0) * 100 + 1024
+    assert len(eng._store) <= (run.config.live.alignment.max_s + 2.0) * 100 + 1024
 
 
 def _car_in_curves_with_outage() -> SyntheticRun:
@@ -154,7 +154,7 @@ def _nhc_config(run: SyntheticRun, enabled: bool) -> Config:
     s = run.settings
     # the imu origin from the base origin (on the head's axis, l_base_axis below it), imu axes
     l_base_imu = (np.asarray(s.r_axis_imu) + np.asarray(s.l_base_axis)).tolist()
-    return replace(run.config, extrinsics={"l_base_imu": l_base_imu}, live={"nhc_enabled": enabled})
+    return replace(run.config, extrinsics={"l_base_imu": l_base_imu}, live={"nhc.enabled": enabled})
 
 
 def test_vehicle_motion_constraints_reduce_outage_drift() -> None:
@@ -199,12 +199,12 @@ def test_vehicle_motion_constraints_reduce_outage_drift() -> None:
 
 
 @pytest.mark.parametrize(("key", "value", "match"), [
-    ("nhc_sigma_lateral_mps", 0.0, "must be positive"),
-    ("nhc_sigma_vertical_mps", -0.1, "must be positive"),
-    ("nhc_min_speed_mps", -1.0, "must not be negative"),
-    ("nhc_point_base", [0.1, 0.2], "expected 3 numbers"),
-    ("nhc_enabled", "yes", "expected true/false"),
+    ("sigma_lateral_mps", 0.0, "must be positive"),
+    ("sigma_vertical_mps", -0.1, "must be positive"),
+    ("min_speed_mps", -1.0, "must not be negative"),
+    ("point_base", [0.1, 0.2], "expected 3 numbers"),
+    ("enabled", "yes", "expected true/false"),
 ])
 def test_bad_nhc_config_names_the_key(key: str, value: object, match: str) -> None:
-    with pytest.raises(ConfigError, match=rf"'live\.{key}'.*{match}"):
-        config_from_dict({"live": {key: value}})
+    with pytest.raises(ConfigError, match=rf"'live\.nhc\.{key}'.*{match}"):
+        config_from_dict({"live": {"nhc": {key: value}}})

@@ -93,7 +93,7 @@ def test_fusion_node_publishes_odometry_tf_path_diagnostics() -> None:
     assert abs(np.arctan2(np.sin(d[2] - theta), np.cos(d[2] - theta))) < 1e-3 and np.linalg.norm(d[:2]) < 1e-6
 
     paths = [ts.deserialize_cdr(d, "nav_msgs/msg/Path") for _, d in tr.published["/kls/path"]]
-    assert paths and 0 < len(paths[-1].poses) <= run.config.live.path_max_poses
+    assert paths and 0 < len(paths[-1].poses) <= run.config.live.path.max_poses
     diags = [ts.deserialize_cdr(d, "diagnostic_msgs/msg/DiagnosticArray") for _, d in tr.published["/diagnostics"]]
     assert len(diags) >= 10
     status = {s.name: s for s in diags[-1].status}

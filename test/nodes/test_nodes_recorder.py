@@ -65,7 +65,7 @@ def _read(bag: Path) -> list[tuple[str, int, bytes]]:
 
 
 def test_recorder_writes_identical_messages_in_size_splits(tmp_path: Path, source_bag: Path) -> None:
-    cfg = _config(split_size_mb=0.3)
+    cfg = _config(split={"size_mb": 0.3})
     tr = MemoryTransport()
     node = RecorderNode(tr, cfg, out_dir=tmp_path)
     sent = _play(tr, source_bag)
@@ -142,7 +142,7 @@ def test_process_on_stop_starts_kls_fusion_process_per_split(tmp_path: Path, sou
             started.append((args, kw))
 
     monkeypatch.setattr(subprocess, "Popen", FakePopen)
-    cfg = _config(process_on_stop=True, split_size_mb=1.0)
+    cfg = _config(process_on_stop=True, split={"size_mb": 1.0})
     tr = MemoryTransport()
     tr.set_time_ns(_read(source_bag)[0][1])
     node = RecorderNode(tr, cfg, out_dir=tmp_path)
@@ -160,7 +160,7 @@ def test_only_the_open_split_is_locked_and_repair_refuses_it(tmp_path: Path, sou
 
     from kls_fusion.io.splits import LOCK_NAME, SplitInUseError, lock_holder
 
-    cfg = _config(split_size_mb=0.3)
+    cfg = _config(split={"size_mb": 0.3})
     tr = MemoryTransport()
     node = RecorderNode(tr, cfg, out_dir=tmp_path)
     _play(tr, source_bag, upto_s=3.0)

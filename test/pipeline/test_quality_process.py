@@ -157,8 +157,8 @@ def test_wrong_lever_arm_fails_with_exit_3_and_is_accepted_on_request(dataset: P
 
 def test_imu_noise_100x_too_small_fails(dataset: Path, tmp_path: Path) -> None:
     imu = load_config(dataset / "config.yaml").imu
-    path = _variant(dataset, tmp_path, "noise", imu={"gyro_noise_density": imu.gyro_noise_density / 100,
-                                                     "accel_noise_density": imu.accel_noise_density / 100})
+    path = _variant(dataset, tmp_path, "noise", imu={"gyro.noise_density": imu.gyro.noise_density / 100,
+                                                     "accel.noise_density": imu.accel.noise_density / 100})
     rc, report = _process(dataset / "bag", path, tmp_path / "noise")
     assert rc == EXIT_QUALITY
     checks = _statuses(report)

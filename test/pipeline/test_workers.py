@@ -46,7 +46,7 @@ def test_a_worker_error_reaches_the_parent_as_it_is() -> None:
 def test_worker_count_is_not_part_of_the_step_fingerprints(tmp_path) -> None:
     cfg = Config()
     one = dataclasses.replace(cfg, lidar=dataclasses.replace(cfg.lidar, workers=1))
-    other = dataclasses.replace(cfg, lidar=dataclasses.replace(cfg.lidar, plane_reject_sigma=4.0))
+    other = dataclasses.replace(cfg, lidar=dataclasses.replace(cfg.lidar, adjustment=dataclasses.replace(cfg.lidar.adjustment, reject_sigma=4.0)))
     bag = tmp_path / "bag"
     bag.mkdir()
     (bag / "metadata.yaml").write_text("rosbag2_bagfile_information: {}\n")
@@ -70,9 +70,8 @@ def test_a_later_steps_setting_in_the_same_section_leaves_the_fingerprint(tmp_pa
     bag.mkdir()
     (bag / "metadata.yaml").write_text("rosbag2_bagfile_information: {}\n")
     cfg = Config()
-    later = dataclasses.replace(cfg, lidar=dataclasses.replace(cfg.lidar, plane_round_max_iterations=2,
-                                                               match_max_distance=0.3))
-    mine = dataclasses.replace(cfg, lidar=dataclasses.replace(cfg.lidar, feature_voxel=0.5))
+    later = dataclasses.replace(cfg, lidar=dataclasses.replace(cfg.lidar, adjustment=dataclasses.replace(cfg.lidar.adjustment, round_max_iterations=2), matching=dataclasses.replace(cfg.lidar.matching, max_distance=0.3)))
+    mine = dataclasses.replace(cfg, lidar=dataclasses.replace(cfg.lidar, features=dataclasses.replace(cfg.lidar.features, voxel=0.5)))
     unused = ("lidar.match_", "lidar.plane_")
     fp = {name: Workspace(tmp_path / name, bag, c, resume=True).fingerprint("features", ("lidar",), 2, unused)
           for name, c in (("default", cfg), ("later", later), ("mine", mine))}

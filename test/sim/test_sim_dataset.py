@@ -203,10 +203,10 @@ def test_config_is_nominal_and_loads(car):
     assert cfg.extrinsics.boresight_rpy_deg == [0.0, 0.0, 0.0]
     assert np.all((np.abs(car.calibration.boresight_rpy_deg) >= 0.01) & (np.abs(car.calibration.boresight_rpy_deg) <= 0.05))
     assert cfg.imu.delay_s == 0.0 and cfg.imu.rate_hz == 400.0
-    assert cfg.imu.gyro_noise_density == pytest.approx(np.radians(0.2) / 60)  # 0.2 deg/sqrt(h)
-    assert cfg.imu.accel_noise_density == pytest.approx(0.05 / 60)  # 0.05 m/s/sqrt(h)
+    assert cfg.imu.gyro.noise_density == pytest.approx(np.radians(0.2) / 60)  # 0.2 deg/sqrt(h)
+    assert cfg.imu.accel.noise_density == pytest.approx(0.05 / 60)  # 0.05 m/s/sqrt(h)
     assert cfg.frame.origin_lla == [48.1, 11.6, 520.0]
-    assert cfg.lidar.time_convention == "relative_s"
+    assert cfg.lidar.point_time.convention == "relative_s"
 
 
 @pytest.mark.parametrize("convention", ["relative_ns", "absolute_s"])
@@ -305,7 +305,7 @@ def test_cli_simulate(tmp_path):
     assert cal["imu"]["delay_s"] == pytest.approx(0.005)
     assert cal["gnss"]["outages"] == [[0.5, 0.5]]
     assert (out / "truth" / "reference.laz").is_file() and (out / "truth" / "scene.ply").is_file()
-    assert load_config(out / "config.yaml").lidar.time_convention == "relative_ns"
+    assert load_config(out / "config.yaml").lidar.point_time.convention == "relative_ns"
     assert main(["simulate", "--platform", "foot", "--duration", "1", "--out", str(out)]) == 1  # bag exists
 
 

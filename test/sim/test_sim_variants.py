@@ -188,7 +188,7 @@ def test_imu_at_rest_reads_the_drawn_bias_scale_and_noise_level():
     assert np.allclose(accel_bias, ie.turn_on_accel, atol=4 * ra.std() / np.sqrt(len(ra)) + 2e-3)
     # the config still says datasheet noise, zero delay
     cfg = nominal_config_dict(run)["imu"]
-    assert cfg["gyro_noise_density"] == sheet.gyro_noise_density and cfg["delay_s"] == 0.0
+    assert cfg["gyro.noise_density"] == sheet.gyro_noise_density and cfg["delay_s"] == 0.0
 
 
 def test_axis_tilt_only_when_asked_and_kinematically_exact():
@@ -284,7 +284,7 @@ def test_float_periods_in_the_bag_and_truth_readable(tmp_path):
     t_rel = (data.gnss.t_ns - st.start_time_ns) * 1e-9
     fl = (t_rel >= 20.0) & (t_rel < 30.0)
     sig_h = np.sqrt(data.gnss.cov[:, 0, 0])
-    assert np.all(sig_h[fl] > cfg.gnss.fixed_max_sigma_h) and np.all(sig_h[~fl] < cfg.gnss.fixed_max_sigma_h)
+    assert np.all(sig_h[fl] > cfg.gnss.fixed.max_sigma_h) and np.all(sig_h[~fl] < cfg.gnss.fixed.max_sigma_h)
     status = res.variation.gnss.float_status
     assert np.all(data.gnss.status[fl] == status) and np.all(data.gnss.status[~fl] == 2)
     g = np.load(res.truth_dir / "gnss.npz")
@@ -309,7 +309,7 @@ def test_automotive_platform(tmp_path):
     assert cfg.imu.rate_hz == 100.0 and not cfg.extrinsics.estimate_boresight
     data = load_sensor_data(res.bag_path, cfg)
     sig = np.sqrt(data.gnss.cov[:, 0, 0])
-    assert np.all((sig >= 0.05) & (sig <= 0.10)) and np.all(sig < cfg.gnss.fixed_max_sigma_h)
+    assert np.all((sig >= 0.05) & (sig <= 0.10)) and np.all(sig < cfg.gnss.fixed.max_sigma_h)
     files = {p.name for p in res.truth_dir.iterdir()}
     assert {"trajectory.tum", "gnss.npz", "calibration.yaml", "biases.npz"} <= files
     assert not files & {"frame_angle.npz", "scene.ply", "reference.laz"}
@@ -340,8 +340,8 @@ def test_cli_variant_flags(tmp_path):
     assert cal["variant"]["variant"] == "random" and cal["imu"]["noise_factor"] == 3.0
     assert cal["gnss"]["model"] == "multipath" and cal["gnss"]["tau_s"] == 45.0
     cfg = load_config(out / "config.yaml")
-    assert cfg.imu.accel_noise_density == pytest.approx(cal["imu"]["datasheet_accel_noise_density"])
-    assert cal["imu"]["allan"]["accel_noise_density"] == pytest.approx(3 * cfg.imu.accel_noise_density)
+    assert cfg.imu.accel.noise_density == pytest.approx(cal["imu"]["datasheet_accel_noise_density"])
+    assert cal["imu"]["allan"]["accel_noise_density"] == pytest.approx(3 * cfg.imu.accel.noise_density)
     rc = main(["simulate", "--platform", "car", "--duration", "1", "--variant", "random", "--noise-factor", "-1",
                "--out", str(tmp_path / "bad")])
     assert rc == 1

@@ -259,7 +259,7 @@ class ImuNoiseReport:
         axes of each parameter (a conservative prior for all axes).  Parameters the recording
         did not resolve (fitted as 0, e.g. K in a short recording) are left out, so the
         config keeps its value."""
-        imu: dict[str, float] = {}
+        imu: dict[str, dict[str, float]] = {}
         for prefix, p in (("gyro", self.gyro), ("accel", self.accel)):
             for key, values in (
                 ("noise_density", p.white),
@@ -268,7 +268,7 @@ class ImuNoiseReport:
             ):
                 v = float(np.max(values))
                 if v > 0.0 and math.isfinite(v):
-                    imu[f"{prefix}_{key}"] = v
+                    imu.setdefault(prefix, {})[key] = v
         return {"kls_fusion": {"ros__parameters": {"imu": imu}}}
 
     def summary_lines(self) -> list[str]:

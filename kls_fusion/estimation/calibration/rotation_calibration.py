@@ -210,10 +210,10 @@ class RotationCalibration:
 
             imu_cfg = ImuConfig()
         ok = self.observable
-        scale_prior = [float(v) for v in imu_cfg.gyro_scale_prior_ppm]
-        scale_sigma = [float(v) for v in imu_cfg.gyro_scale_prior_sigma_ppm or [imu_cfg.gyro_scale_sigma_ppm] * 3]
-        bias_prior = [float(v) for v in imu_cfg.gyro_bias_prior]
-        bias_sigma = [float(v) for v in imu_cfg.gyro_bias_prior_sigma or [imu_cfg.gyro_turn_on_bias_sigma] * 3]
+        scale_prior = [float(v) for v in imu_cfg.gyro.scale_prior_ppm]
+        scale_sigma = [float(v) for v in imu_cfg.gyro.scale_prior_sigma_ppm or [imu_cfg.gyro.scale_sigma_ppm] * 3]
+        bias_prior = [float(v) for v in imu_cfg.gyro.bias_prior]
+        bias_sigma = [float(v) for v in imu_cfg.gyro.bias_prior_sigma or [imu_cfg.gyro.turn_on_bias_sigma] * 3]
         imu: dict[str, Any] = {}
         if ok.get("delay_s", False):
             imu["delay_s"] = float(self.delay_s)
@@ -225,10 +225,8 @@ class RotationCalibration:
             if ok.get(f"gyro_bias_{ax}", False) and np.isfinite(self.gyro_bias[i]):
                 bias_prior[i] = float(self.gyro_bias[i])
                 bias_sigma[i] = float(self.gyro_bias_sigma[i])
-        imu["gyro_scale_prior_ppm"] = scale_prior
-        imu["gyro_scale_prior_sigma_ppm"] = scale_sigma
-        imu["gyro_bias_prior"] = bias_prior
-        imu["gyro_bias_prior_sigma"] = bias_sigma
+        imu["gyro"] = {"scale_prior_ppm": scale_prior, "scale_prior_sigma_ppm": scale_sigma,
+                       "bias_prior": bias_prior, "bias_prior_sigma": bias_sigma}
         return {"kls_fusion": {"ros__parameters": {"imu": imu}}}
 
 

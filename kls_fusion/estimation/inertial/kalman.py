@@ -40,7 +40,7 @@ GNSS update at the IMU sample nearest to the epoch (``tau`` = epoch time - sampl
     H = [I, tau I, -[R Exp(w tau) l_g]x, 0 ..., R Exp(w tau)]
 
 Robust update (no lock-out).  NIS = nu^T S^-1 nu with S = H P H^T + lam R.  A fix with NIS
-up to ``solver.kf_gate_chi2`` (default 16.27 = chi-square 3 dof, 99.9 %) gets weight 1, beyond
+up to ``solver.kalman.gate_chi2`` (default 16.27 = chi-square 3 dof, 99.9 %) gets weight 1, beyond
 it ``w = (gate / NIS)^2`` (:func:`robust_weight`; the update uses R / w): large innovations are
 down-weighted, never discarded, and their pull on the filter falls with their size.  A run of
 down-weighted fixes that began with a jump of the fixes (velocity test below failed) is an
@@ -72,7 +72,7 @@ smoother does not carry the inconsistent past across): position nu nu^T + lam R,
 dv dv^T + Cv, tilt sigma |dv| / (g T) (T: time since the run began) clipped to 0.5..5 deg, heading
 at least 1 deg, biases 0.3 x their turn-on sigmas; then the fix at full weight and a velocity
 pseudo-measurement dv with covariance Cv.  Position offset of the fixes (velocity consistent)
-for ``solver.kf_max_rejections`` epochs and at least OFFSET_ACCEPT_S = 15 s: the position
+for ``solver.kalman.max_rejections`` epochs and at least OFFSET_ACCEPT_S = 15 s: the position
 covariance is inflated by nu nu^T and the fix used (an accepted offset, e.g. a wrong ambiguity
 fix that persists); shorter stretches (multipath) are bridged by the IMU.  The inflation and the
 re-initialisation belong to the main filter; the heading bank down-weights, accepts offsets and
@@ -105,7 +105,7 @@ Quality checks (``stats["checks"]``, :class:`~kls_fusion.evaluation.quality.Chec
   is far from the data's).
 
 Prediction runs between "nodes": the IMU samples nearest to GNSS epochs, plus extra nodes so
-that no interval exceeds ``solver.kf_max_interval_s`` (GNSS outages are bridged by prediction).
+that no interval exceeds ``solver.kalman.max_interval_s`` (GNSS outages are bridged by prediction).
 The nominal trajectory of an interval is integrated vectorized (biases are constant between
 updates); only the covariance recursion loops over IMU samples.
 
@@ -122,8 +122,8 @@ covariance) + 2 N^2 per node: about 130 MB for 7 min at 400 Hz with 7 Hz GNSS an
 Initial alignment (no heading needed): :mod:`kls_fusion.estimation.inertial.alignment` gives roll/pitch
 (static start: averaged gyro-compensated accelerometer; otherwise the closed-form in-motion
 match of the double-integrated IMU to the GNSS track) and a coarse heading.  A bank of
-``solver.kf_heading_hypotheses`` filters with headings spread evenly over the circle (the
-first at the coarse heading) runs, vectorized, over the first ``solver.kf_alignment_window_s``
+``solver.kalman.heading_hypotheses`` filters with headings spread evenly over the circle (the
+first at the coarse heading) runs, vectorized, over the first ``solver.kalman.alignment_window_s``
 (longer, up to 4 windows, while the likelihood margin is not decisive, e.g. during a
 standstill with a fixed head) and is scored by the GNSS innovation likelihood; hopeless
 hypotheses are pruned on the way; the main filter restarts from the best hypothesis'
@@ -298,9 +298,9 @@ def _model(cfg: Config, origin_lla: np.ndarray) -> _Model:
     layout = StateLayout.build(estimate_scale=cfg.imu.estimate_scale, estimate_lever_arm=cfg.extrinsics.estimate_l_gnss)
     w_ie = earth_rate_enu(np.radians(origin_lla[0]))
     imu = cfg.imu
-    q_a, q_g = imu.accel_noise_density**2, imu.gyro_noise_density**2
-    q_bg = bias_process_density(imu.gyro_bias_random_walk, imu.gyro_bias_instability) ** 2
-    q_ba = bias_process_density(imu.accel_bias_random_walk, imu.accel_bias_instability) ** 2
+    q_a, q_g = imu.accel.noise_density**2, imu.gyro.noise_density**2
+    q_bg = bias_process_density(imu.gyro.bias_random_walk, imu.gyro.bias_instability) ** 2
+    q_ba = bias_process_density(imu.accel.bias_random_walk, imu.accel.bias_instability) ** 2
     N = layout.n
     I3 = np.eye(3)
     Q1, Q2, Q3, Qb = np.zeros((N, N)), np.zeros((N, N)), np.zeros((N, N)), np.zeros((N, N))
@@ -322,11 +322,11 @@ def _model(cfg: Config, origin_lla: np.ndarray) -> _Model:
         Q2=Q2,
         Q3=Q3,
         Qb=Qb,
-        gate=float(cfg.solver.kf_gate_chi2),
-        max_rejections=int(cfg.solver.kf_max_rejections),
+        gate=float(cfg.solver.kalman.gate_chi2),
+        max_rejections=int(cfg.solver.kalman.max_rejections),
         g=float(np.linalg.norm(gravity_enu(np.zeros((1, 3)), np.asarray(origin_lla, dtype=float))[0])),
-        gyro_on=float(imu.gyro_turn_on_bias_sigma),
-        accel_on=float(imu.accel_turn_on_bias_sigma),
+        gyro_on=float(imu.gyro.turn_on_bias_sigma),
+        accel_on=float(imu.accel.turn_on_bias_sigma),
     )
 
 
@@ -498,7 +498,7 @@ def _prepare_inputs(imu: ImuSamples, epochs: GnssEpochs, cfg: Config) -> tuple[_
     z = np.asarray(epochs.enu, dtype=float)[ids]
 
     nodes = np.unique(np.concatenate([[j0, n - 1], j]))
-    max_int = max(float(cfg.solver.kf_max_interval_s), 2.0 * dt_nom)
+    max_int = max(float(cfg.solver.kalman.max_interval_s), 2.0 * dt_nom)
     span = t[nodes[1:]] - t[nodes[:-1]]
     extra = []
     for a in np.flatnonzero(span > max_int):
@@ -1120,10 +1120,10 @@ def _initial_covariance(
     d[L.v] = sig_v**2
     d[L.th] = [sig_tilt**2, sig_tilt**2, sig_yaw**2]
     d[L.bg] = np.asarray(sig_bg) ** 2
-    d[L.ba] = cfg.imu.accel_turn_on_bias_sigma**2
+    d[L.ba] = cfg.imu.accel.turn_on_bias_sigma**2
     if L.sg is not None and L.sa is not None:
-        d[L.sg] = (cfg.imu.gyro_scale_sigma_ppm * 1e-6) ** 2
-        d[L.sa] = (cfg.imu.accel_scale_sigma_ppm * 1e-6) ** 2
+        d[L.sg] = (cfg.imu.gyro.scale_sigma_ppm * 1e-6) ** 2
+        d[L.sa] = (cfg.imu.accel.scale_sigma_ppm * 1e-6) ** 2
     if L.lg is not None:
         d[L.lg] = cfg.extrinsics.l_gnss_sigma**2
     return np.diag(d)
@@ -1135,8 +1135,8 @@ def _align(inp: _Inputs, model: _Model, cfg: Config) -> tuple[_Bank, np.ndarray,
     j0 = int(inp.nodes[0])
     t0 = float(t[j0])
     l_g = np.asarray(cfg.extrinsics.l_gnss, dtype=float)
-    H = max(int(cfg.solver.kf_heading_hypotheses), 1)
-    window = float(cfg.solver.kf_alignment_window_s)
+    H = max(int(cfg.solver.kalman.heading_hypotheses), 1)
+    window = float(cfg.solver.kalman.alignment_window_s)
     j_end = int(np.searchsorted(t, t0 + max(COARSE_WINDOW_S, INIT_FIT_S), side="right"))
     js = slice(j0, max(j_end, j0 + 2))
     tau = t[js] - t0
@@ -1149,10 +1149,10 @@ def _align(inp: _Inputs, model: _Model, cfg: Config) -> tuple[_Bank, np.ndarray,
     g_norm = float(np.linalg.norm(g_map))
     lever_h = float(np.hypot(l_g[0], l_g[1]))
     n_static = al.detect_static(
-        tau, c, g_norm, accel_std=cfg.solver.kf_static_accel_std, min_duration_s=1.0,
+        tau, c, g_norm, accel_std=cfg.solver.kalman.static_accel_std, min_duration_s=1.0,
         antenna_t=tau_g, antenna_enu=enu, lever_h=lever_h,
     )
-    sig_bg = np.full(3, cfg.imu.gyro_turn_on_bias_sigma)
+    sig_bg = np.full(3, cfg.imu.gyro.turn_on_bias_sigma)
     bg0 = np.zeros(3)
     near = np.clip(np.searchsorted(tau, tau_g), 1, tau.shape[0] - 1)
     near = np.where(np.abs(tau_g - tau[near - 1]) <= np.abs(tau[near] - tau_g), near - 1, near)  # nearest sample
@@ -1166,8 +1166,8 @@ def _align(inp: _Inputs, model: _Model, cfg: Config) -> tuple[_Bank, np.ndarray,
             w_up = R_tilt.T @ np.array([0.0, 0.0, model.w_ie[2]])
             bg0 = g_rate.mean(axis=0) - w_up
             sig_bg = np.sqrt(np.std(g_rate, axis=0) ** 2 / n_static + model.w_ie[1] ** 2 + (1e-6) ** 2)
-            sig_bg = np.minimum(sig_bg, cfg.imu.gyro_turn_on_bias_sigma)
-        sig_tilt = max(cfg.imu.accel_turn_on_bias_sigma / g_norm, np.radians(0.1))
+            sig_bg = np.minimum(sig_bg, cfg.imu.gyro.turn_on_bias_sigma)
+        sig_tilt = max(cfg.imu.accel.turn_on_bias_sigma / g_norm, np.radians(0.1))
         st = tau_g <= dur
         coarse = al.static_match(c_mean, R_rel[near[st]], enu[st], l_g, dur, sig_tilt)
         sig_p, sig_v = 0.1, 0.05
@@ -1264,7 +1264,7 @@ def kalman_initialise(
                 KalmanWarning(
                     f"heading alignment is ambiguous (likelihood margin {margin:.1f} over "
                     f"{n_scored} epochs, {used:.0f} s); the data may lack motion: consider a longer "
-                    "solver.kf_alignment_window_s"
+                    "solver.kalman.alignment_window_s"
                 ),
                 stacklevel=2,
             )

@@ -2,11 +2,11 @@
 
 IMU (``prepare_imu``): samples are sorted by stamp; repeated stamps keep the first sample;
 samples with a non-finite value are dropped; samples whose magnitude on any axis reaches
-``imu.gyro_saturation`` / ``imu.accel_saturation`` are dropped (a clipped sample is a wrong
+``imu.gyro.saturation`` / ``imu.accel.saturation`` are dropped (a clipped sample is a wrong
 sample; :func:`kls_fusion.io.input_checks.usable_imu` is this per-sample rule); each rule's count and the first times
 it applied are reported.  Gaps longer than 3 nominal periods are reported with their start
 and length (the estimators bridge them through the trajectory model, the report says
-where); a stretch without usable samples longer than ``inputs.imu_max_gap_s``, or more
+where); a stretch without usable samples longer than ``inputs.max_gap.imu_s``, or more
 dropped samples than ``inputs.max_bad_fraction``, is a DataError naming its time span.
 
 GNSS (``prepare_gnss``): epochs are sorted, repeated stamps keep the first; each epoch is
@@ -14,18 +14,18 @@ classified from NavSatStatus and covariance by :func:`classify_gnss` (NavSatStat
 RTK fixed/float flag), the one rule of the batch estimators and the live engine:
 
 - ``none``   status < 0 or a non-finite position;
-- ``fixed``  status >= gnss.fixed_min_status and horizontal sigma <= gnss.fixed_max_sigma_h
+- ``fixed``  status >= gnss.fixed.min_status and horizontal sigma <= gnss.fixed.max_sigma_h
   (a generous limit, 0.15 m by default: the status decides for a fixed receiver reporting
   5-10 cm; a float solution under the same status reports 0.17 m and more);
-- ``float``  a reported covariance with horizontal sigma <= gnss.float_max_sigma_h;
+- ``float``  a reported covariance with horizontal sigma <= gnss.floating.max_sigma_h;
 - ``single`` otherwise.
 
 Horizontal sigma = sqrt of the largest eigenvalue of the EN block.  A covariance that is
 unknown (type 0), non-finite, or not positive semi-definite is replaced by
-diag(default_sigma_h^2, default_sigma_h^2, default_sigma_v^2) and the epoch is counted as
+diag(h^2, h^2, v^2) of gnss.covariance.default_sigma_h / default_sigma_v and the epoch is counted as
 ``cov_replaced``; such an epoch is ``fixed`` when its status says so and ``single``
 otherwise (without a covariance nothing says how good a non-RTK fix is).  Eigenvalues below
-gnss.cov_floor_sigma^2 are raised to it.  Weights: fixed 1, float gnss.float_weight, single
+gnss.covariance.floor_sigma^2 are raised to it.  Weights: fixed 1, float gnss.floating.weight, single
 and none 0; ``keep`` = weight > 0.
 """
 from __future__ import annotations
@@ -91,7 +91,7 @@ def prepare_imu(imu: ImuSamples, cfg: Config) -> tuple[ImuSamples, dict[str, Any
 
     The report counts each rule and lists the first times (s from the first stamp) of the
     samples it dropped.  DataError when the dropped samples exceed ``inputs.max_bad_fraction``
-    or leave a stretch without usable samples longer than ``inputs.imu_max_gap_s`` (named by
+    or leave a stretch without usable samples longer than ``inputs.max_gap.imu_s`` (named by
     its time span).
     """
     from kls_fusion.io.input_checks import check_bad_fraction
@@ -116,7 +116,7 @@ def prepare_imu(imu: ImuSamples, cfg: Config) -> tuple[ImuSamples, dict[str, Any
         raise DataError(f"topic {topic}: no usable IMU samples after cleaning ({int(np.count_nonzero(~finite))} "
                         f"non-finite, {int(np.count_nonzero(saturated))} saturated of {n_in})")
     dt = np.diff(kept.t_ns)
-    max_gap = cfg.inputs.imu_max_gap_s
+    max_gap = cfg.inputs.max_gap.imu_s
     long = np.flatnonzero(dt > max_gap * 1e9) if max_gap > 0 else np.zeros(0, np.int64)
     if long.size:
         i = int(long[0])
@@ -128,8 +128,8 @@ def prepare_imu(imu: ImuSamples, cfg: Config) -> tuple[ImuSamples, dict[str, Any
         raise DataError(
             f"topic {topic}: no usable IMU sample from {(a - t0) * 1e-9:.3f} s to {(b - t0) * 1e-9:.3f} s from the "
             f"start (stamps {format_stamp(a)} to {format_stamp(b)}, {(b - a) * 1e-9:.3f} s): {what}{more}; the "
-            f"estimators bridge at most inputs.imu_max_gap_s = {max_gap:g} s; process the parts before and after "
-            "it as separate bags, or raise inputs.imu_max_gap_s"
+            f"estimators bridge at most inputs.max_gap.imu_s = {max_gap:g} s; process the parts before and after "
+            "it as separate bags, or raise inputs.max_gap.imu_s"
         )
     nominal = float(np.median(dt))
     rate = cfg.imu.rate_hz if cfg.imu.rate_hz > 0 else 1e9 / nominal
@@ -164,10 +164,10 @@ def _clean_covariances(gnss: GnssFixes, g: GnssConfig) -> tuple[np.ndarray, np.n
     psd = w[:, 0] >= -1e-9 * scale
     positive = w[:, 2] > 0.0
     replaced = (np.asarray(gnss.cov_type).astype(int) == 0) | ~finite | ~psd | ~positive
-    floor = g.cov_floor_sigma**2
+    floor = g.covariance.floor_sigma**2
     w = np.maximum(w, floor)
     cov = np.einsum("nij,nj,nkj->nik", v, w, v)
-    default = np.diag([g.default_sigma_h**2, g.default_sigma_h**2, g.default_sigma_v**2])
+    default = np.diag([g.covariance.default_sigma_h**2, g.covariance.default_sigma_h**2, g.covariance.default_sigma_v**2])
     cov[replaced] = np.maximum(default, floor * np.eye(3))
     return cov, replaced
 
@@ -176,7 +176,7 @@ def _clean_covariances(gnss: GnssFixes, g: GnssConfig) -> tuple[np.ndarray, np.n
 class GnssClasses:
     """Classification of n fixes: quality (n,) int8 QUALITY_*; cov (n, 3, 3) cleaned ENU m^2
     (not yet scaled by the weight); replaced (n,) bool (covariance unknown or unusable);
-    sigma_h (n,) m; weight (n,) information scale (fixed 1, float gnss.float_weight, else 0)."""
+    sigma_h (n,) m; weight (n,) information scale (fixed 1, float gnss.floating.weight, else 0)."""
 
     quality: np.ndarray
     cov: np.ndarray
@@ -193,12 +193,12 @@ def classify_gnss(gnss: GnssFixes, g: GnssConfig) -> GnssClasses:
     finite = np.all(np.isfinite(np.asarray(gnss.lla, dtype=float)), axis=1)
     status = np.asarray(gnss.status).astype(int)
     quality = np.full(n, QUALITY_SINGLE, dtype=np.int8)
-    quality[~replaced & (sigma_h <= g.float_max_sigma_h)] = QUALITY_FLOAT
-    quality[(status >= g.fixed_min_status) & (sigma_h <= g.fixed_max_sigma_h)] = QUALITY_FIXED
+    quality[~replaced & (sigma_h <= g.floating.max_sigma_h)] = QUALITY_FLOAT
+    quality[(status >= g.fixed.min_status) & (sigma_h <= g.fixed.max_sigma_h)] = QUALITY_FIXED
     quality[(status < 0) | ~finite] = QUALITY_NONE
     weight = np.zeros(n)
     weight[quality == QUALITY_FIXED] = 1.0
-    weight[quality == QUALITY_FLOAT] = max(float(g.float_weight), 0.0)
+    weight[quality == QUALITY_FLOAT] = max(float(g.floating.weight), 0.0)
     return GnssClasses(quality, cov, replaced, sigma_h, weight)
 
 
@@ -248,14 +248,14 @@ def prepare_gnss(gnss: GnssFixes, cfg: Config, frame: LocalFrame) -> GnssEpochs:
         "duplicate_stamps": duplicates,
         "cov_replaced": int(np.count_nonzero(replaced)),
         "rules": {
-            "fixed": f"status >= {cfg.gnss.fixed_min_status} and sigma_h <= {cfg.gnss.fixed_max_sigma_h} m",
-            "float": f"reported covariance, sigma_h <= {cfg.gnss.float_max_sigma_h} m (weight {cfg.gnss.float_weight})",
-            "unknown covariance": f"default sigma {cfg.gnss.default_sigma_h} m; fixed by status, else single",
+            "fixed": f"status >= {cfg.gnss.fixed.min_status} and sigma_h <= {cfg.gnss.fixed.max_sigma_h} m",
+            "float": f"reported covariance, sigma_h <= {cfg.gnss.floating.max_sigma_h} m (weight {cfg.gnss.floating.weight})",
+            "unknown covariance": f"default sigma {cfg.gnss.covariance.default_sigma_h} m; fixed by status, else single",
         },
     }
     if not np.any(keep):
         raise DataError(
             f"topic {cfg.topics.gnss}: none of {len(gnss)} fixes is usable ({counts}); "
-            "check gnss.fixed_max_sigma_h / gnss.float_max_sigma_h / gnss.float_weight"
+            "check gnss.fixed.max_sigma_h / gnss.floating.max_sigma_h / gnss.floating.weight"
         )
     return GnssEpochs(gnss.t_ns, enu, cov, quality, weight, keep, report)

@@ -41,10 +41,10 @@ FACTOR_REFERENCE = {"gyro": "the configured density", "accel": "the configured d
 # the config keys that set each calibration component's prior (named in a failed prior check)
 PRIOR_KEYS = {"l_gnss": "extrinsics.l_gnss / l_gnss_sigma", "l_scanner": "extrinsics.l_scanner / l_scanner_sigma",
               "boresight": "extrinsics.boresight_rpy_deg / boresight_sigma_deg", "imu_delay": "imu.delay_s / delay_sigma_s",
-              "gyro_scale": "imu.gyro_scale_prior_ppm / gyro_scale_prior_sigma_ppm",
-              "accel_scale": "imu.accel_scale_sigma_ppm",
-              "gyro_bias_turn_on": "imu.gyro_bias_prior / gyro_bias_prior_sigma (gyro_turn_on_bias_sigma)",
-              "accel_bias_turn_on": "imu.accel_turn_on_bias_sigma"}
+              "gyro_scale": "imu.gyro.scale_prior_ppm / scale_prior_sigma_ppm",
+              "accel_scale": "imu.accel.scale_sigma_ppm",
+              "gyro_bias_turn_on": "imu.gyro.bias_prior / bias_prior_sigma (turn_on_bias_sigma)",
+              "accel_bias_turn_on": "imu.accel.turn_on_bias_sigma"}
 
 
 def convergence_check(step: str, lm: Mapping[str, Any], max_iterations: int, tolerance: float) -> Check:

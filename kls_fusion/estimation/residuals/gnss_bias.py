@@ -1,14 +1,14 @@
 """Time-correlated GNSS errors: a first-order Gauss-Markov bias of the antenna position.
 
 RTK positions are not white: multipath and residual atmospheric errors hold for minutes.  With
-``gnss.correlated_fraction = f > 0`` (a fraction of the variance) the receiver's covariance Sigma of
+``gnss.correlated.fraction = f > 0`` (a fraction of the variance) the receiver's covariance Sigma of
 each RTK-fixed epoch is split into a white part ``(1 - f) Sigma`` and a bias ``b(t)`` (per map axis,
 standard deviation ``sqrt(f) sigma_axis`` with sigma_axis the median 1-sigma of the fixed epochs; float
 epochs keep their whole covariance as white noise) that follows
 
     b_k = phi b_{k-1} + w_k,  phi = exp(-dt / tau),  w_k ~ N(0, sigma_b^2 (1 - phi^2)),
 
-with knots every ``gnss.bias_knot_spacing_s`` (dt) and ``tau = gnss.correlation_time_s``, linear
+with knots every ``gnss.correlated.knot_spacing_s`` (dt) and ``tau = gnss.correlated.time_s``, linear
 between knots; the GNSS residual becomes ``p(t) + R(t) l_g + b(t) - p~`` (the GNSS model of
 MATH.md with a bias term).  In
 the GNSS/IMU adjustment nothing separates b from the trajectory, so b stays at zero there and
@@ -77,12 +77,12 @@ class GnssBiasModel:
 
 def gnss_bias_model(gcfg: Any, t_s: np.ndarray, cov: np.ndarray, fixed: np.ndarray) -> GnssBiasModel:
     """The bias process of the epochs at t_s (n,) with covariances (n, 3, 3) from the ``gnss``
-    config section: sigma per axis = sqrt(correlated_fraction) x the median 1-sigma of the fixed
+    config section: sigma per axis = sqrt(correlated.fraction) x the median 1-sigma of the fixed
     epochs (of all epochs when none is fixed)."""
     sel = fixed if np.any(fixed) else np.ones(len(t_s), bool)
-    sigma = np.sqrt(gcfg.correlated_fraction) * np.median(np.sqrt(np.diagonal(cov[sel], axis1=1, axis2=2)), axis=0)
-    return GnssBiasModel.covering(float(np.min(t_s)), float(np.max(t_s)), gcfg.bias_knot_spacing_s, sigma,
-                                  gcfg.correlation_time_s)
+    sigma = np.sqrt(gcfg.correlated.fraction) * np.median(np.sqrt(np.diagonal(cov[sel], axis1=1, axis2=2)), axis=0)
+    return GnssBiasModel.covering(float(np.min(t_s)), float(np.max(t_s)), gcfg.correlated.knot_spacing_s, sigma,
+                                  gcfg.correlated.time_s)
 
 
 @dataclass

@@ -20,7 +20,7 @@ them with the spline Jacobians at the feature times, vectorized over all rows:
 Whitening ``W`` (:func:`~kls_fusion.estimation.residuals.plane_residuals.plane_whitening`) is computed
 once per outer round at the state of that round and held constant while LM runs, so the
 cost LM sees is one fixed function (Gauss-Newton weights, MATH.md "Planes").  The robust
-loss (``lidar.plane_robust_loss``) acts on the norm of the whitened 3-vector (the problem's
+loss (``lidar.adjustment.robust_loss``) acts on the norm of the whitened 3-vector (the problem's
 IRLS weights).
 """
 from __future__ import annotations

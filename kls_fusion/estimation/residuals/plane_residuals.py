@@ -92,7 +92,7 @@ class PlaneRows:
 
     def scaled(self, f_offset: float, f_tilt: float) -> PlaneRows:
         """The rows with their offset sigma times ``f_offset`` and their normal covariance times
-        ``f_tilt``^2 (variance factors of the two components, see ``lidar.plane_variance_components``)."""
+        ``f_tilt``^2 (variance factors of the two components, see ``lidar.adjustment.variance_components``)."""
         if f_offset == 1.0 and f_tilt == 1.0:
             return self
         return dataclasses.replace(self, sigma_d=self.sigma_d * f_offset, cov_n_scanner=self.cov_n_scanner * f_tilt**2)
@@ -387,7 +387,7 @@ def robust_sqrt_weights(r_whitened: np.ndarray, loss: str, threshold: float) -> 
     """(m,) square-root IRLS weights of correspondences from their whitened residual norms.
 
     loss: "cauchy" (rho = c^2 log(1 + s/c^2), weight 1/(1 + s/c^2)), "huber" (weight
-    min(1, c/|r|)) or "none"; s = |r|^2, c = threshold (``lidar.plane_robust_threshold``).
+    min(1, c/|r|)) or "none"; s = |r|^2, c = threshold (``lidar.adjustment.robust_threshold``).
     Multiply the rows' residuals and Jacobians by these.
     """
     r = np.asarray(r_whitened, dtype=float)
@@ -400,4 +400,4 @@ def robust_sqrt_weights(r_whitened: np.ndarray, loss: str, threshold: float) -> 
     if loss == "huber":
         a = np.sqrt(s)
         return np.sqrt(np.where(a <= threshold, 1.0, threshold / np.maximum(a, 1e-300)))
-    raise ConfigError(f"lidar.plane_robust_loss: unknown loss {loss!r} (huber, cauchy, none)")
+    raise ConfigError(f"lidar.adjustment.robust_loss: unknown loss {loss!r} (huber, cauchy, none)")

@@ -262,7 +262,7 @@ def build_gnss_imu_problem(imu: ImuSamples, epochs: Any, cfg: Config, local_fram
     if np.count_nonzero(use) < 3:
         raise DataError(f"topic {cfg.topics.gnss}: {int(np.count_nonzero(use))} usable GNSS epochs within the IMU "
                         "time range; at least 3 are needed")
-    frac = float(cfg.gnss.correlated_fraction)
+    frac = float(cfg.gnss.correlated.fraction)
     fixed = np.asarray(epochs.quality)[use] == QUALITY_FIXED
     # with a correlated part (variance fraction f), the white part of a fixed epoch's covariance is
     # (1 - f) Sigma; float epochs keep theirs whole (their own, larger errors are not the fixed
@@ -315,8 +315,8 @@ def build_gnss_imu_problem(imu: ImuSamples, epochs: Any, cfg: Config, local_fram
     prob.add_parameter(ParameterBlock(L_GNSS, start_value("lever_arm", l_g0, cfg.extrinsics.estimate_l_gnss),
                                       fixed=not cfg.extrinsics.estimate_l_gnss))
 
-    sigma_g = cfg.imu.gyro_noise_density * np.sqrt(rate)
-    sigma_a = cfg.imu.accel_noise_density * np.sqrt(rate)
+    sigma_g = cfg.imu.gyro.noise_density * np.sqrt(rate)
+    sigma_a = cfg.imu.accel.noise_density * np.sqrt(rate)
     lat0 = np.radians(local_frame.origin_lla[0])
     prob.add_residual(ImuResidual(model, t_imu, imu.gyro, imu.accel, sigma_g, sigma_a, earth_rate_enu(lat0),
                                   local_frame.origin_lla))
@@ -325,21 +325,21 @@ def build_gnss_imu_problem(imu: ImuSamples, epochs: Any, cfg: Config, local_fram
         prob.add_parameter(bias.parameter())
         prob.add_residual(GaussMarkovPrior(bias))
     gnss_res = GnssResidual(model, t_g[use], epochs.enu[use], sqrt_info,
-                            make_loss(cfg.gnss.robust_loss, cfg.gnss.robust_threshold), bias=bias)
+                            make_loss(cfg.gnss.robust.loss, cfg.gnss.robust.threshold), bias=bias)
     # the fix class of each epoch: its own variance component (solver.variance_components)
     gnss_res.fix_class = np.array([QUALITY_NAMES.get(int(q), "single") for q in np.asarray(epochs.quality)[use]])
     prob.add_residual(gnss_res)
     prob.add_residual(random_walk_prior("gyro_bias_random_walk", GYRO_BIAS, bgrid, bias_process_density(
-        cfg.imu.gyro_bias_random_walk, cfg.imu.gyro_bias_instability)))
+        cfg.imu.gyro.bias_random_walk, cfg.imu.gyro.bias_instability)))
     prob.add_residual(random_walk_prior("accel_bias_random_walk", ACCEL_BIAS, bgrid, bias_process_density(
-        cfg.imu.accel_bias_random_walk, cfg.imu.accel_bias_instability)))
-    prob.add_residual(turn_on_prior("gyro_bias_turn_on", GYRO_BIAS, cfg.imu.gyro_turn_on_bias_sigma))
-    prob.add_residual(turn_on_prior("accel_bias_turn_on", ACCEL_BIAS, cfg.imu.accel_turn_on_bias_sigma))
+        cfg.imu.accel.bias_random_walk, cfg.imu.accel.bias_instability)))
+    prob.add_residual(turn_on_prior("gyro_bias_turn_on", GYRO_BIAS, cfg.imu.gyro.turn_on_bias_sigma))
+    prob.add_residual(turn_on_prior("accel_bias_turn_on", ACCEL_BIAS, cfg.imu.accel.turn_on_bias_sigma))
     if est_scale:
         prob.add_residual(PriorResidual("gyro_scale_prior", GYRO_SCALE, np.arange(3), np.zeros(3),
-                                        np.full(3, max(cfg.imu.gyro_scale_sigma_ppm, 1e-3) * 1e-6)))
+                                        np.full(3, max(cfg.imu.gyro.scale_sigma_ppm, 1e-3) * 1e-6)))
         prob.add_residual(PriorResidual("accel_scale_prior", ACCEL_SCALE, np.arange(3), np.zeros(3),
-                                        np.full(3, max(cfg.imu.accel_scale_sigma_ppm, 1e-3) * 1e-6)))
+                                        np.full(3, max(cfg.imu.accel.scale_sigma_ppm, 1e-3) * 1e-6)))
     if cfg.imu.estimate_delay:
         prob.add_residual(PriorResidual("imu_delay_prior", IMU_DELAY, np.arange(1), np.array([delay0]),
                                         np.array([max(cfg.imu.delay_sigma_s, 1e-9)])))
@@ -625,7 +625,7 @@ def solve_gnss_imu(setup: GnssImuSetup, cfg: Config, *, global_names: tuple[str,
     cal_cols = np.unique(np.concatenate([glob_cols, prior_cols]))
     extra = np.setdiff1d(cal_cols, glob_cols)
     cal_cols = np.concatenate([glob_cols, extra]).astype(np.int64)
-    n_pose = int(cfg.solver.pose_sigma_samples)
+    n_pose = int(cfg.solver.pose_sigma.samples)
     # globals: exact marginals; trajectory and bias knots: from posterior samples (the bias knots
     # exactly when no samples are drawn)
     C = np.zeros((0, 0))
@@ -660,7 +660,7 @@ def solve_gnss_imu(setup: GnssImuSetup, cfg: Config, *, global_names: tuple[str,
         C = C_cal[:n_glob, :n_glob]
         lo, hi = time_range_ns(setup.model, prob.params, tuple(setup.info["imu_span_s"]))
         pmap = (trajectory_pose_map(setup.model, prob.params, order,
-                                    sigma_times_ns(lo, hi, cfg.solver.pose_sigma_rate_hz)) if n_pose else None)
+                                    sigma_times_ns(lo, hi, cfg.solver.pose_sigma.rate_hz)) if n_pose else None)
         tc = time.perf_counter()
         if pmap is not None and post.can_sample:
             spread, bias_sig = pose_spread(pmap, post, n_pose, np.random.default_rng(POSE_SIGMA_SEED), bias_cols)

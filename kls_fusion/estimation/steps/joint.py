@@ -9,12 +9,12 @@ extended by
   ``estimate_boresight`` say so, with priors ``l_scanner +- l_scanner_sigma`` and
   ``boresight_rpy_deg +- boresight_sigma_deg`` (fixed otherwise);
 * one parameter triple ``(d, alpha, beta)`` per object plane relative to its initial plane,
-  free (every plane is observed by >= 2 features of >= ``lidar.match_min_segments`` segments);
+  free (every plane is observed by >= 2 features of >= ``lidar.matching.min_segments`` segments);
 * the plane constraints of eq. 2.5 (:class:`~kls_fusion.estimation.residuals.plane_block.PlaneBlock`)
-  with the robust loss ``lidar.plane_robust_loss`` / ``plane_robust_threshold``.
+  with the robust loss ``lidar.adjustment.robust_loss`` / ``robust_threshold``.
 
 Object planes come from :func:`~kls_fusion.lidar.correspondences.associate` at the current
-state, cut into cubes of ``lidar.plane_max_extent`` (:func:`tile_planes`): the association's
+state, cut into cubes of ``lidar.adjustment.max_extent`` (:func:`tile_planes`): the association's
 cross-segment gate is the trajectory error (cm), so without the cut a gently curved road
 becomes one "plane" off by centimetres at its ends, which the adjustment flattens by bending
 the trajectory (measured on the simulator's car run: ground-plane chi^2 per dof 650 at the
@@ -39,12 +39,12 @@ rotation (each point turned about its own imu position) both shear the sweep -- 
 fit responds to every unknown as the points do, and a turn of the whole scene changes nothing
 (:mod:`kls_fusion.estimation.residuals.plane_residuals`).
 
-Outer loop (``lidar.plane_outer_iterations`` rounds; the last one only solves):
-solve (sparse LM, at most ``lidar.plane_round_max_iterations`` iterations, each step's conjugate
+Outer loop (``lidar.adjustment.outer_iterations`` rounds; the last one only solves):
+solve (sparse LM, at most ``lidar.adjustment.round_max_iterations`` iterations, each step's conjugate
 gradients only to ``_ROUND_CG_TOLERANCE``: an inexact Newton step is enough for a state that only
 feeds re-association) -> if the georeferenced feature centres moved by more than
-``lidar.plane_reassociate_shift`` (95th percentile), re-associate with the updated trajectory
-and mount -> whitened residuals at the new state -> :func:`reject_outliers` (``lidar.plane_reject_sigma``,
+``lidar.adjustment.reassociate_shift`` (95th percentile), re-associate with the updated trajectory
+and mount -> whitened residuals at the new state -> :func:`reject_outliers` (``lidar.adjustment.reject_sigma``,
 planes keep their parameters through the plane map) -> solve again.  A round that changes
 nothing ends the loop early.  The final solve reports the marginal 1-sigma of the calibration
 (incl. l_scanner and boresight) from the information matrix at the solution; components the
@@ -259,12 +259,12 @@ def tile_planes(assoc: PlaneAssociation, features: PlaneFeatures, c_map: np.ndar
     features' centres fall in; keep the pieces seen from >= ``min_segments`` segments with
     >= 2 features and refit their (c0, n0, k1, k2) (weighted, like the association).
 
-    The association groups features across segments within ``lidar.match_max_distance``
+    The association groups features across segments within ``lidar.matching.max_distance``
     (the trajectory error, several cm), so a gently curved road joins into one plane that is
     off by centimetres at its ends -- far above the millimetre sigma of the features; the
     adjustment would bend the trajectory to flatten it.  Terrain is planar only locally
     (< 1 mm over 5 m in the simulator), walls are planar at any size; cutting everything at
-    ``lidar.plane_max_extent`` keeps every object plane a plane.
+    ``lidar.adjustment.max_extent`` keeps every object plane a plane.
 
     Args:
         assoc: the association (K rows); features: the features it indexes;
@@ -301,11 +301,11 @@ def tile_planes(assoc: PlaneAssociation, features: PlaneFeatures, c_map: np.ndar
 def _associate(model: TrajectoryModel, params: Mapping[str, ParameterBlock], feats: PlaneFeatures,
                cfg: Config) -> PlaneAssociation:
     """Association at the current state (exact spline poses at the feature times), planes cut
-    at ``lidar.plane_max_extent``."""
+    at ``lidar.adjustment.max_extent``."""
     lcfg = cfg.lidar
     assoc = associate(feats, _interpolator(model, params, feats.t_ns), _mount(params), lcfg)
     c_map, n_map = _georeferenced(model, params, feats)
-    return tile_planes(assoc, feats, c_map, n_map, lcfg.plane_max_extent, lcfg.match_min_segments)
+    return tile_planes(assoc, feats, c_map, n_map, lcfg.adjustment.max_extent, lcfg.matching.min_segments)
 
 
 def _features_in_range(features: PlaneFeatures, model: TrajectoryModel, params: Mapping[str, ParameterBlock],
@@ -513,8 +513,8 @@ def adjust_joint(
         warnings.warn(f"step 6: {n_outside} of {len(features)} plane features lie outside the adjusted time range "
                       "and are ignored", JointWarning, stacklevel=2)
 
-    loss = make_loss(lcfg.plane_robust_loss, lcfg.plane_robust_threshold)
-    lm_opts = lm.LmOptions(max_iterations=min(cfg.solver.max_iterations, max(1, lcfg.plane_round_max_iterations)),
+    loss = make_loss(lcfg.adjustment.robust_loss, lcfg.adjustment.robust_threshold)
+    lm_opts = lm.LmOptions(max_iterations=min(cfg.solver.max_iterations, max(1, lcfg.adjustment.round_max_iterations)),
                            tolerance=cfg.solver.tolerance, min_decrease=cfg.solver.min_cost_decrease,
                            cg_tolerance=_ROUND_CG_TOLERANCE, reuse_factor=True,
                            final_normal_equations=False)  # intermediate rounds need no information matrix
@@ -530,7 +530,7 @@ def adjust_joint(
                       "calibration at its prior", JointWarning, stacklevel=2)
     c_assoc = _centres(model, params, feats) if len(feats) else np.zeros((0, 3))
     plane_prm = np.zeros((n_planes0, 3))
-    n_rounds = max(1, int(lcfg.plane_outer_iterations)) if n_corr0 else 1
+    n_rounds = max(1, int(lcfg.adjustment.outer_iterations)) if n_corr0 else 1
     outer: list[dict[str, Any]] = []
     total_rejected = 0
     gres: GnssImuResult | None = None
@@ -538,7 +538,7 @@ def adjust_joint(
     # dropped, the planes left without support held by a weak prior, the unknowns (and with them
     # the normal matrix's pattern and its symbolic analysis) unchanged
     cont: tuple[Problem, PlaneBlock, Any] | None = None
-    factors = (1.0, 1.0)  # variance factors of the offset and the tilt sigmas (lidar.plane_variance_components)
+    factors = (1.0, 1.0)  # variance factors of the offset and the tilt sigmas (lidar.adjustment.variance_components)
     k = 0
     while True:
         last = k >= n_rounds - 1
@@ -573,7 +573,7 @@ def adjust_joint(
         c_now = _centres(model, params, feats)
         shift = float(np.percentile(np.linalg.norm(c_now - c_assoc, axis=1), 95))
         entry["feature_shift_m"] = shift
-        reassociated = lcfg.plane_reassociate_shift > 0 and shift > lcfg.plane_reassociate_shift
+        reassociated = lcfg.adjustment.reassociate_shift > 0 and shift > lcfg.adjustment.reassociate_shift
         cont = None
         if reassociated:
             t0 = time.perf_counter()
@@ -585,12 +585,12 @@ def adjust_joint(
         n_before = len(assoc)
         if n_before:
             rw, _ = _whitened(model, params, PlaneRows.from_association(feats, assoc).scaled(*factors), plane_prm)
-            assoc, plane_map, kept = reject_outliers(assoc, feats, rw, k_sigma=lcfg.plane_reject_sigma,
-                                                     min_segments=lcfg.match_min_segments)
+            assoc, plane_map, kept = reject_outliers(assoc, feats, rw, k_sigma=lcfg.adjustment.reject_sigma,
+                                                     min_segments=lcfg.matching.min_segments)
             plane_prm = _carry(plane_prm, plane_map, len(assoc.planes))
             rescale = (1.0, 1.0)  # of the continued block's rows (a new problem takes ``factors``)
-            if lcfg.plane_variance_components and k == 0:  # once: later changes leave the final round a linear tail
-                factors = rescale = _variance_factors(rw, lcfg.plane_reject_sigma)  # rw whitened with factors 1
+            if lcfg.adjustment.variance_components and k == 0:  # once: later changes leave the final round a linear tail
+                factors = rescale = _variance_factors(rw, lcfg.adjustment.reject_sigma)  # rw whitened with factors 1
                 entry["variance_factors"] = list(factors)
             if not reassociated and block is not None and len(assoc):
                 alive[np.flatnonzero(alive)[plane_map < 0]] = False
@@ -612,7 +612,7 @@ def adjust_joint(
     final = gres.params
     if len(assoc):
         plane_prm = final[PLANES].value[alive].copy()
-    summary_l, planes = _lidar_summary(model, final, feats, assoc, plane_prm, lcfg.plane_reject_sigma)
+    summary_l, planes = _lidar_summary(model, final, feats, assoc, plane_prm, lcfg.adjustment.reject_sigma)
     lidar_report = {
         "variance_factors": {"offset": factors[0], "tilt": factors[1]},
         "n_features": int(len(features)),
@@ -620,7 +620,7 @@ def adjust_joint(
         "n_features_associated": int(np.unique(assoc.feature).shape[0]),
         "n_correspondences_initial": int(n_corr0),
         "n_planes_initial": int(n_planes0),
-        "plane_max_extent_m": float(lcfg.plane_max_extent),
+        "plane_max_extent_m": float(lcfg.adjustment.max_extent),
         "n_rejected": int(total_rejected),
         "association_s": t_assoc,
         **summary_l,

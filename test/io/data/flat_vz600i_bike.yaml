@@ -1,0 +1,61 @@
+# kls_fusion parameters: VZ-600i on a cargo bike.
+# One file for the nodes (--ros-args --params-file) and the CLI (--config).
+# Units: SI (m, s, rad/s, m/s^2); names ending _deg / _ppm say otherwise.
+# Mounting: x_imu = M_s x_scanner + l_s (l_s in IMU axes); GNSS antenna at l_gnss in IMU axes.
+kls_fusion:
+  ros__parameters:
+    topics:
+      imu: /imu/data
+      gnss: /gnss/fix
+      frame_angle: /scanner/frame_angle
+      points: /scanner/points
+    frame:
+      output_crs: 0            # EPSG code of the output cloud, 0 = map ENU at the origin
+    extrinsics:
+      l_gnss: [0.12, -0.08, 0.42]
+      l_gnss_sigma: 0.05
+      estimate_l_gnss: true
+      l_scanner: [0.0, 0.0, 0.12]
+      l_scanner_sigma: 0.005
+      estimate_l_scanner: true
+      boresight_rpy_deg: [0.0, 0.0, 0.0]
+      boresight_sigma_deg: 0.5
+      estimate_boresight: true
+    imu:
+      # Allan-variance parameters of a low-cost MEMS IMU (IEEE 952):
+      gyro_noise_density: 5.8e-5      # N, rad/s/sqrt(Hz)   (0.2 deg/sqrt(h))
+      accel_noise_density: 8.3e-4     # N, m/s^2/sqrt(Hz)   (0.05 m/s/sqrt(h))
+      gyro_bias_random_walk: 1.0e-6   # K, rad/s^2/sqrt(Hz)
+      accel_bias_random_walk: 2.0e-5  # K, m/s^3/sqrt(Hz)
+      gyro_bias_instability: 2.0e-5   # B, rad/s
+      accel_bias_instability: 2.0e-4  # B, m/s^2
+      gyro_turn_on_bias_sigma: 5.0e-3
+      accel_turn_on_bias_sigma: 5.0e-2
+      gyro_scale_sigma_ppm: 1000.0
+      accel_scale_sigma_ppm: 1000.0
+      delay_s: 0.0
+      delay_sigma_s: 0.01
+    gnss:
+      fixed_max_sigma_h: 0.15
+      float_max_sigma_h: 0.5
+      float_weight: 0.1
+      robust_loss: huber
+      # RTK errors are mostly slowly varying (multipath, residual atmosphere): this part of each
+      # fix's variance is a Gauss-Markov bias with this correlation time, the rest white
+      correlated_fraction: 0.7
+      correlation_time_s: 120.0
+    solver:
+      knot_spacing_s: 0.0      # 0 = IMU period
+      bias_knot_spacing_s: 1.0
+      max_iterations: 20
+    live:
+      # vehicle motion constraints (non-holonomic): the point nhc_point_base moves along
+      # base_link x; its lateral / vertical velocity in base_link axes is ~0 (1-sigma m/s)
+      nhc_enabled: true
+      nhc_sigma_lateral_mps: 0.1    # side slip, steering sway, mount yaw misalignment
+      nhc_sigma_vertical_mps: 0.1   # frame pitch (braking, bumps) times speed
+      nhc_min_speed_mps: 0.5        # below this (estimated speed) no constraint
+      # the rear wheel's ground contact from the head's axis (base_link origin), base_link
+      # axes, m: measure it on the bike (here: 0.35 m behind and 1.55 m below the head, the
+      # simulated cargo bike); the ground point keeps the lean's roll rate out of the constraint
+      nhc_point_base: [-0.35, 0.0, -1.55]
