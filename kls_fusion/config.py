@@ -57,7 +57,7 @@ class ExtrinsicsConfig:
     l_gnss_sigma: float = 0.05  # m
     estimate_l_gnss: bool = True
     l_scanner: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.1])  # m, imu axes
-    l_scanner_sigma: float = 0.005  # m
+    l_scanner_sigma: float = 0.005  # m, prior of the mount's lever arm (a surveyed or manufacturer's value)
     estimate_l_scanner: bool = True
     boresight_rpy_deg: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
     boresight_sigma_deg: float = 0.5
