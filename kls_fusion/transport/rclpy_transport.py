@@ -63,7 +63,7 @@ class _Timer(Timer):
 
 def declare_config(node: Any, cfg: Config) -> Config:
     """Declare every config field as a typed parameter ``section.field`` (``lidar.features.voxel``)
-    and read them back.  Overrides under the flat names of earlier versions (``lidar.feature_voxel``)
+    and read them back.  Overrides under the flat names of earlier versions (:data:`kls_fusion.config.LEGACY_KEYS`)
     are taken, with a warning, where the new name is not given."""
     from rcl_interfaces.msg import ParameterDescriptor
     from rclpy.exceptions import ParameterUninitializedException

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 from test_imu_gnss_residual_jacobians import _check_block, _params, _times  # noqa: E402  (same folder)
 
+from kls_fusion.config import GnssConfig, GnssCorrelatedConfig
 from kls_fusion.estimation.residuals.gnss_bias import GNSS_BIAS, GaussMarkovPrior, GnssBiasModel, gnss_bias_model
 from kls_fusion.estimation.residuals.gnss_residuals import GnssResidual, whitening
 from kls_fusion.estimation.solver.problem import ParameterBlock
@@ -56,8 +57,7 @@ def test_gauss_markov_prior_jacobian_and_whitening_of_a_simulated_process() -> N
 
 
 def test_bias_sigma_from_the_fixed_epochs() -> None:
-    class G:
-        correlated_fraction, correlation_time_s, bias_knot_spacing_s = 0.7, 120.0, 5.0
+    G = GnssConfig(correlated=GnssCorrelatedConfig(fraction=0.7, time_s=120.0, knot_spacing_s=5.0))
 
     t = np.linspace(0.0, 60.0, 421)
     cov = np.array([np.diag([0.015**2, 0.015**2, 0.03**2])] * 421)

@@ -159,7 +159,7 @@ def test_a_bad_imu_stretch_longer_than_the_limit_is_refused_with_its_span() -> N
     with pytest.raises(DataError, match=r"topic /imu/data: no usable IMU sample from 0\.998 s to 2\.250 s from the "
                                         r"start"
                                         r" \(stamps 1000000000\.997500000 to 1000000002\.250000000, 1\.25\d s\): 500 "
-                                        r"samples in it were dropped.*inputs\.imu_max_gap_s = 1 s"):
+                                        r"samples in it were dropped.*inputs\.max_gap\.imu_s = 1 s"):
         pp.prepare_imu(imu, cfg)
     out, rep = pp.prepare_imu(imu, replace(cfg, inputs={"max_gap.imu_s": 2.0}))  # bridged when allowed
     assert rep["n_gaps"] == 1 and rep["gaps"][0]["t_start_s"] == pytest.approx(0.9975)

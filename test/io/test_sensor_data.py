@@ -237,7 +237,7 @@ def test_encoder_and_points_faults_name_their_topic(tmp_path: Path) -> None:
     assert len(load_sensor_data(bag, Config()).imu) == 800  # within inputs.max_gap.points_s = 10 s
     cfg = replace(Config(), inputs={"max_gap.points_s": 0.5})
     with pytest.raises(DataError, match=r"topic /scanner/points: no data for 0\.700 s after 0\.400 s from the start"
-                                        r".*inputs\.points_max_gap_s = 0\.5 s.*or raise inputs\.points_max_gap_s"):
+                                        r".*inputs\.max_gap\.points_s = 0\.5 s.*or raise inputs\.max_gap\.points_s"):
         load_sensor_data(bag, cfg)
 
 
@@ -247,7 +247,7 @@ def test_an_imu_recording_gap_beyond_the_limit_is_refused_and_small_reordering_i
     _, m = _messages(seconds=3.0)
     del m["/imu/data"][200:720]  # 1.3 s without IMU messages
     with pytest.raises(DataError, match=r"topic /imu/data: no data for 1\.302 s after 0\.498 s.*"
-                                        r"inputs\.imu_max_gap_s = 1 s"):
+                                        r"inputs\.max_gap\.imu_s = 1 s"):
         load_sensor_data(_write(tmp_path / "a", m), Config())
     _, m = _messages()
     imu = m["/imu/data"]
