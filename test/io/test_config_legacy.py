@@ -103,3 +103,66 @@ def test_the_legacy_map_points_at_leaves() -> None:
     assert set(LEGACY_KEYS.values()) <= leaves
     assert not set(LEGACY_KEYS) & leaves  # an old name is never a new one (the rename script is idempotent)
     assert not set(config_module.RETIRED_KEYS) & (leaves | set(LEGACY_KEYS))
+
+
+def test_launch_parameters_of_a_flat_file_carry_the_nested_names() -> None:
+    from kls_fusion.nodes.params import ros_parameters
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        flat = ros_parameters(DATA / "flat_vz600i_car.yaml")
+    nested = ros_parameters(CONFIG_DIR / "vz600i_car.yaml")
+    assert flat == nested
+    assert flat["live.nhc.point_base"] == [0.6, 0.0, -1.75] and "live.nhc_point_base" not in flat
+    assert set(flat) <= {key for key, _ in leaf_fields(Config)}
+
+
+class _Param:
+    def __init__(self, value: Any) -> None:
+        self.value = value
+
+
+class _Type:
+    """An rclpy parameter type: declared without a value (uninitialized)."""
+
+
+class _FakeNode:
+    """The part of rclpy.node.Node that declare_config uses; overrides as from --params-file."""
+
+    def __init__(self, overrides: dict[str, Any]) -> None:
+        self._parameter_overrides = {k: _Param(v) for k, v in overrides.items()}
+        self.declared: dict[str, Any] = {}
+
+    def declare_parameter(self, name: str, value: Any, descriptor: Any = None) -> None:
+        assert name not in self.declared
+        self.declared[name] = self._parameter_overrides[name].value if name in self._parameter_overrides else value
+
+    def get_parameter(self, name: str) -> _Param:
+        if isinstance(self.declared[name], _Type):
+            raise KeyError(name)  # rclpy: ParameterUninitializedException
+        return _Param(self.declared[name])
+
+
+def test_node_parameters_take_nested_names_and_flat_overrides(monkeypatch: pytest.MonkeyPatch) -> None:
+    import sys
+    import types
+
+    fake = {"rcl_interfaces": types.ModuleType("rcl_interfaces"), "rcl_interfaces.msg": types.ModuleType("m"),
+            "rclpy": types.ModuleType("rclpy"), "rclpy.exceptions": types.ModuleType("e"),
+            "rclpy.parameter": types.ModuleType("p")}
+    fake["rcl_interfaces.msg"].ParameterDescriptor = lambda **kw: kw  # type: ignore[attr-defined]
+    fake["rclpy.exceptions"].ParameterUninitializedException = KeyError  # type: ignore[attr-defined]
+    fake["rclpy.parameter"].Parameter = types.SimpleNamespace(Type=types.SimpleNamespace(  # type: ignore[attr-defined]
+        DOUBLE_ARRAY=_Type(), INTEGER_ARRAY=_Type(), STRING_ARRAY=_Type(), BOOL_ARRAY=_Type()))
+    for name, module in fake.items():
+        monkeypatch.setitem(sys.modules, name, module)
+    from kls_fusion.transport.rclpy_transport import declare_config
+
+    node = _FakeNode({"lidar.features.voxel": 0.5, "lidar.match_max_distance": 0.2, "solver.kf_gate_chi2": 20.0,
+                      "solver.kalman.gate_chi2": 25.0})
+    with pytest.warns(UserWarning, match=r"'lidar.match_max_distance' is now 'lidar.matching.max_distance'"):
+        cfg = declare_config(node, Config())
+    assert "lidar.features.voxel" in node.declared and "lidar.feature_voxel" not in node.declared
+    assert set(node.declared) == {key for key, _ in leaf_fields(Config)}
+    assert cfg.lidar.features.voxel == 0.5 and cfg.lidar.matching.max_distance == 0.2
+    assert cfg.solver.kalman.gate_chi2 == 25.0  # the new name wins over the flat one
