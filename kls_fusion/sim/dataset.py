@@ -901,7 +901,7 @@ def truth_calibration_dict(run: SimRun) -> dict[str, Any]:
             "rate_hz": float(run.gnss_spec.rate_hz),
             "sigma_h": run.gnss_spec.sigma_h,
             "sigma_v": run.gnss_spec.sigma_v,
-            "correlated.fraction": run.gnss_spec.correlated_fraction,
+            "correlated_fraction": run.gnss_spec.correlated_fraction,
             "tau_s": run.gnss_spec.tau_s,
             "float_sigma_h": run.gnss_spec.float_sigma_h,
             "float_sigma_v": run.gnss_spec.float_sigma_v,
