@@ -72,7 +72,7 @@ def test_a_later_steps_setting_in_the_same_section_leaves_the_fingerprint(tmp_pa
     cfg = Config()
     later = dataclasses.replace(cfg, lidar=dataclasses.replace(cfg.lidar, adjustment=dataclasses.replace(cfg.lidar.adjustment, round_max_iterations=2), matching=dataclasses.replace(cfg.lidar.matching, max_distance=0.3)))
     mine = dataclasses.replace(cfg, lidar=dataclasses.replace(cfg.lidar, features=dataclasses.replace(cfg.lidar.features, voxel=0.5)))
-    unused = ("lidar.match_", "lidar.plane_")
+    unused = ("lidar.matching", "lidar.adjustment")
     fp = {name: Workspace(tmp_path / name, bag, c, resume=True).fingerprint("features", ("lidar",), 2, unused)
           for name, c in (("default", cfg), ("later", later), ("mine", mine))}
     assert fp["default"] == fp["later"] != fp["mine"]
