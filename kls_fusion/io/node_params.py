@@ -13,20 +13,15 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from kls_fusion.config import PARAMS_KEY, ROOT_KEY, Config, config_to_dict, load_config
+from kls_fusion.config import Config, flat_parameters, load_config
 
 
 def ros_parameters(config_path: str | Path | None) -> dict[str, Any]:
     """{'section.field': value} of the validated config (defaults where the file is silent), plus the
     ROS-reserved parameters the file sets (``use_sim_time``, ``qos_overrides.*``) unchanged."""
     cfg = load_config(config_path if config_path else None)
-    nested = config_to_dict(cfg)[ROOT_KEY][PARAMS_KEY]
-    flat: dict[str, Any] = {}
-    for section, fields in nested.items():
-        for name, value in fields.items():
-            if isinstance(value, list) and not value:
-                continue
-            flat[f"{section}.{name}"] = value
+    # nested sections flattened to dotted names (lidar.features.voxel); empty lists carry no type
+    flat = {name: value for name, value in flat_parameters(cfg).items() if not (isinstance(value, list) and not value)}
     if config_path:
         import yaml
 
@@ -50,7 +45,7 @@ def qos_overrides_of(config_path: str | Path | None, node_fqn: str | None = None
 
 # parameters the running fusion node takes without a restart (its own output pacing); every
 # other key configures the engine or a subscription when the node starts: read-only
-RUNTIME_KEYS = frozenset({"live.publish_rate_hz", "live.path_decimation", "live.diagnostics_rate_hz",
+RUNTIME_KEYS = frozenset({"live.publish_rate_hz", "live.path.decimation", "live.diagnostics_rate_hz",
                           "ros.publish_tf"})
 
 _UNITS = (("_mps", "m/s"), ("_hz", "Hz"), ("_deg", "deg"), ("_ppm", "ppm"), ("_mb", "MB"), ("_ms", "ms"),
@@ -104,13 +99,17 @@ def parameter_docs(cfg: Config | None = None) -> dict[str, ParamDoc]:
 
     cfg = cfg or Config()
     out: dict[str, ParamDoc] = {}
-    for sec in dataclasses.fields(cfg):
-        section = getattr(cfg, sec.name)
+
+    def walk(section: object, prefix: str) -> None:
         cls = type(section)
         comments = _field_comments(cls)
-        head = (cls.__doc__ or "").strip().splitlines()[0] if cls.__doc__ else sec.name
-        for f in dataclasses.fields(section):
-            key = f"{sec.name}.{f.name}"
+        head = (cls.__doc__ or "").strip().splitlines()[0] if cls.__doc__ else prefix
+        for f in dataclasses.fields(section):  # type: ignore[arg-type]
+            key = f"{prefix}.{f.name}"
+            value = getattr(section, f.name)
+            if dataclasses.is_dataclass(value):  # a subsection: lidar.features.*
+                walk(value, key)
+                continue
             unit = next((u for suffix, u in _UNITS if f.name.endswith(suffix)), "")
             low = high = None
             if key in C._POSITIVE or key.endswith(C._NON_NEGATIVE_SUFFIXES) or key in C._NON_NEGATIVE:
@@ -124,4 +123,7 @@ def parameter_docs(cfg: Config | None = None) -> dict[str, ParamDoc]:
             if key in C._POSITIVE:
                 desc += " (> 0)"
             out[key] = ParamDoc(key, desc, unit, low, high, key not in RUNTIME_KEYS, tuple(C._CHOICES.get(key, ())))
+
+    for sec in dataclasses.fields(cfg):
+        walk(getattr(cfg, sec.name), sec.name)
     return out

@@ -140,7 +140,7 @@ def gyro_rate_variance(cfg: Config, imu_rate_hz: float) -> float:
     """Variance (rad/s)^2 of one bias-corrected gyro sample: white noise at the sample rate plus
     the bias instability (the residual of the smoother's bias estimate)."""
     rate = imu_rate_hz if imu_rate_hz > 0 else (cfg.imu.rate_hz or 400.0)
-    return float(cfg.imu.gyro_noise_density**2 * rate + cfg.imu.gyro_bias_instability**2)
+    return float(cfg.imu.gyro.noise_density**2 * rate + cfg.imu.gyro.bias_instability**2)
 
 
 def velocity_cov_map(pose: Any) -> np.ndarray | None:

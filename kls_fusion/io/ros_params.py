@@ -46,10 +46,11 @@ def flatten(params: Any, prefix: str = "") -> dict[str, Any]:
     out: dict[str, Any] = {}
     for k, v in params.items():
         name = f"{prefix}{k}"
-        if isinstance(v, dict) and v:
-            out.update(flatten(v, name + "."))
-        else:
-            out[name] = v
+        items = flatten(v, name + ".") if isinstance(v, dict) and v else {name: v}
+        for key, value in items.items():
+            if key in out:  # nested and dotted forms of one key in one mapping
+                raise ConfigError(f"config key '{key}' is given twice")
+            out[key] = value
     return out
 
 

@@ -4,12 +4,12 @@ Model (docs/live_engine.md, "Initialisation from any heading"): every accepted G
 extends the window; the IMU between epochs is preintegrated interval by interval without
 gravity and composed (:meth:`AlignmentWindow._compose`), with first-order Jacobians of the
 deltas w.r.t. theta = (accelerometer bias, gyro bias, gyro-z scale error).  From 4 epochs
-over ``live.init_min_s`` the window is fitted every 0.5 s by
+over ``live.alignment.min_s`` the window is fitted every 0.5 s by
 :func:`~kls_fusion.live.alignment.align_with_imu_errors` (the antenna track against the IMU,
 theta with the configured turn-on and scale sigmas as priors, relinearized while theta
 turns the window by more than 2 mrad).  Accepted when the variance factor is <= 25 and the
 heading sigma, at the window's start and propagated to its end, is <= the limit
-``live.init_max_heading_sigma_deg``; beyond ``live.init_max_s`` the older half is dropped.
+``live.alignment.max_heading_sigma_deg``; beyond ``live.alignment.max_s`` the older half is dropped.
 """
 from __future__ import annotations
 
@@ -111,7 +111,7 @@ class AlignmentWindow:
         span = (self.epochs[-1][0] - self.epochs[0][0]) / NS if n else 0.0
         extra = f"; {self.no_imu} fixes older than the first IMU sample" if self.no_imu else ""
         return (f"the alignment window holds {n} usable GNSS epochs over {span:.1f} s{rate} "
-                f"(needs 4 and live.init_min_s {self._live.init_min_s:g} s{extra})")
+                f"(needs 4 and live.alignment.min_s {self._live.alignment.min_s:g} s{extra})")
 
     def _start(self, first: WindowEpoch) -> None:
         gtsam = self._gtsam
@@ -141,12 +141,12 @@ class AlignmentWindow:
             self._step(t_g)
             self.epochs.append((t_g, enu, sigma, cov))
             span = t_g - self.epochs[0][0]
-            if span >= live.init_min_s * NS and len(self.epochs) >= 4 and t_g - self.last_try >= NS // 2:
+            if span >= live.alignment.min_s * NS and len(self.epochs) >= 4 and t_g - self.last_try >= NS // 2:
                 self.last_try = t_g
                 init = self._try(origin_lla, l_imu_gnss)
                 if init is not None:
                     return init
-            if span > live.init_max_s * NS:
+            if span > live.alignment.max_s * NS:
                 self._slide()
         return None
 
@@ -249,7 +249,7 @@ class AlignmentWindow:
         res, dR, At = fit()
         self._counters.alignment_attempts += 1
         self.tried = True
-        limit = live.init_max_heading_sigma_deg
+        limit = live.alignment.max_heading_sigma_deg
         # relinearize about the estimated IMU errors when they turn the window noticeably away
         # from the linearization point (a gyro bias of 0.5 deg/s over 18 s: 9 deg, and the
         # composed Jacobians are first order); the new point is kept for the epochs to come
@@ -278,7 +278,7 @@ class AlignmentWindow:
             return None
         if heading > limit:
             self.status = (f"heading sigma {heading:.1f} deg above the {limit:g} deg limit "
-                           f"(live.init_max_heading_sigma_deg) over a {window}")
+                           f"(live.alignment.max_heading_sigma_deg) over a {window}")
             return None
         self.result = res
         self.status = f"aligned: heading sigma {heading:.2f} deg over a {window}"

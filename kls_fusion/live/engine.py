@@ -62,7 +62,7 @@ __all__ = ["LiveEngine", "LivePose", "EngineCounters", "KeyframeRecord", "STATE_
 WAITING = "waiting"  # no usable GNSS yet
 ALIGNING = "aligning"
 TRACKING = "tracking"
-DEAD_RECKONING = "dead_reckoning"  # tracking without accepted GNSS for > live.outage_s (>= 2.5 GNSS periods)
+DEAD_RECKONING = "dead_reckoning"  # tracking without accepted GNSS for > live.gnss.outage_s (>= 2.5 GNSS periods)
 STATE_CODES = {WAITING: 0, ALIGNING: 1, TRACKING: 2, DEAD_RECKONING: 3}
 
 
@@ -92,7 +92,7 @@ class LiveEngine:
                 raise ConfigError(f"config key 'live.{key}' must be positive, got {getattr(live, key)}")
         self._kf_period_ns = int(NS / live.keyframe_rate_hz)
         # timing model: physical = stamp - delay; gyro corrected = gyro / (1 + prior scale)
-        given = list(getattr(imu, "gyro_scale_prior_ppm", []) or [])
+        given = list(imu.gyro.scale_prior_ppm or [])
         prior_ppm = np.asarray(given, dtype=float) if len(given) == 3 else np.zeros(3)
         self._buffer = ImuBuffer(int(round(imu.delay_s * NS)), 1.0 / (1.0 + prior_ppm * 1e-6))
         self.counters = EngineCounters()
@@ -104,8 +104,8 @@ class LiveEngine:
         self._head = HeadAngleTrack(math.radians(cfg.extrinsics.encoder_offset_deg),
                                     np.asarray(cfg.extrinsics.l_base_imu, dtype=float))
         self._gnss = GnssQueue(int(live.reorder_buffer_s * NS))
-        self._gate = GnssGate(live.gnss_gate_chi2, live.gnss_reset_s)
-        self._vehicle = VehicleConstraint(cfg, self._head, self._buffer) if live.nhc_enabled else None
+        self._gate = GnssGate(live.gnss.gate_chi2, live.gnss.reset_s)
+        self._vehicle = VehicleConstraint(cfg, self._head, self._buffer) if live.nhc.enabled else None
         self._watch = StampWatch(live.reorder_buffer_s, live.max_time_jump_s)
         origin = origin_lla if origin_lla is not None else (cfg.frame.origin_lla or None)
         self.frame: LocalFrame | None = None
@@ -324,8 +324,8 @@ class LiveEngine:
                            f"(limit live.reorder_buffer_s {self.cfg.live.reorder_buffer_s:g} s); "
                            f"{c.gnss_clock_mismatch + c.gnss_late} fixes dropped")
         if self.frame is None:
-            return head + (f"none of {c.gnss} GNSS fixes is fixed (status >= gnss.fixed_min_status and sigma "
-                           "<= gnss.fixed_max_sigma_h) to place the map origin; set frame.origin_lla")
+            return head + (f"none of {c.gnss} GNSS fixes is fixed (status >= gnss.fixed.min_status and sigma "
+                           "<= gnss.fixed.max_sigma_h) to place the map origin; set frame.origin_lla")
         if c.gnss_low_quality >= c.gnss and self.state == WAITING:
             return head + f"none of {c.gnss} GNSS fixes is usable (single or no fix)"
         return head + self._window.reason(rate)
@@ -335,10 +335,10 @@ class LiveEngine:
         return self._gnss.period_s()
 
     def outage_ns(self) -> int:
-        """Time without accepted GNSS after which the state is dead reckoning: live.outage_s,
+        """Time without accepted GNSS after which the state is dead reckoning: live.gnss.outage_s,
         and at least 2.5 GNSS periods (a 1 Hz receiver is not in an outage between epochs)."""
         period = self.gnss_period_s()
-        return int(max(self.cfg.live.outage_s, 2.5 * period if math.isfinite(period) else 0.0) * NS)
+        return int(max(self.cfg.live.gnss.outage_s, 2.5 * period if math.isfinite(period) else 0.0) * NS)
 
     def smoother_size(self) -> tuple[int, int]:
         """(factor slots, values) held by the smoother now (0, 0) before it starts."""
@@ -434,7 +434,7 @@ class LiveEngine:
     def _bound_buffer_before_tracking(self, newest_raw: int) -> None:
         """Without GNSS (waiting) or with an alignment window that stopped growing, keep
         only the last init_max_s of IMU: memory stays bounded whatever the input."""
-        cut = newest_raw - int((self.cfg.live.init_max_s + 1.0) * NS)
+        cut = newest_raw - int((self.cfg.live.alignment.max_s + 1.0) * NS)
         win = self._window
         if win.active and win.epochs and win.epochs[0][0] + self._buffer.delay_ns < cut:
             win.clear()  # the window would lose its start: begin a new one

@@ -2,7 +2,7 @@
 
 Classification: the batch estimators' rule, :func:`kls_fusion.estimation.inertial.preprocess.classify_gnss`
 (NavSatStatus and covariance; see that module's docstring); here the covariance to use is
-returned with the float down-weighting applied (divided by ``gnss.float_weight``).
+returned with the float down-weighting applied (divided by ``gnss.floating.weight``).
 
 :class:`GnssQueue`: usable epochs wait, ordered by stamp, until the newest IMU sample is
 ``live.reorder_buffer_s`` later; stamps further than that from the newest IMU stamp are
@@ -11,7 +11,7 @@ interval of the recent epochs is the GNSS period.
 
 :class:`GnssGate`: an epoch is used when its innovation chi^2 (:func:`antenna_nis`, 3 dof:
 the antenna position p + R l_gnss against the predicted state's covariance plus the fix
-covariance) is at most ``live.gnss_gate_chi2``; after rejections for ``live.gnss_reset_s``
+covariance) is at most ``live.gnss.gate_chi2``; after rejections for ``live.gnss.reset_s``
 the state is taken to be wrong, not the receiver, and the epoch is accepted with its
 covariance inflated to sit on the gate (docs/live_engine.md, "Model").
 """
@@ -62,8 +62,8 @@ def classify_fixes(fixes: GnssFixes, cfg: GnssConfig) -> tuple[np.ndarray, np.nd
     cov = c.cov.copy()
     flt = c.quality == FLOAT
     quality = c.quality.copy()
-    if cfg.float_weight > 0:
-        cov[flt] /= cfg.float_weight
+    if cfg.floating.weight > 0:
+        cov[flt] /= cfg.floating.weight
     else:
         quality[flt] = SINGLE
     return quality, cov
@@ -219,8 +219,8 @@ USED, FORCED, REJECTED = "used", "forced", "rejected"
 
 
 class GnssGate:
-    """The chi^2 gate with its reset: ``gate_chi2`` (live.gnss_gate_chi2), ``reset_s``
-    (live.gnss_reset_s) of rejections after which an epoch is forced in."""
+    """The chi^2 gate with its reset: ``gate_chi2`` (live.gnss.gate_chi2), ``reset_s``
+    (live.gnss.reset_s) of rejections after which an epoch is forced in."""
 
     def __init__(self, gate_chi2: float, reset_s: float) -> None:
         self.gate = gate_chi2

@@ -61,9 +61,9 @@ class ImuNoise:
     def from_config(cls, cfg: Config) -> ImuNoise:
         imu, live = cfg.imu, cfg.live
         k, f = live.noise_inflation, live.bias_random_walk_factor
-        return cls(acc=(k * imu.accel_noise_density) ** 2 * np.eye(3), gyr=(k * imu.gyro_noise_density) ** 2 * np.eye(3),
-                   bias_acc=(f * imu.accel_bias_random_walk) ** 2 * np.eye(3),
-                   bias_gyr=(f * imu.gyro_bias_random_walk) ** 2 * np.eye(3))
+        return cls(acc=(k * imu.accel.noise_density) ** 2 * np.eye(3), gyr=(k * imu.gyro.noise_density) ** 2 * np.eye(3),
+                   bias_acc=(f * imu.accel.bias_random_walk) ** 2 * np.eye(3),
+                   bias_gyr=(f * imu.gyro.bias_random_walk) ** 2 * np.eye(3))
 
 
 def combined_params(gtsam: Any, gravity: np.ndarray, noise: ImuNoise, omega_coriolis: np.ndarray | None = None) -> Any:

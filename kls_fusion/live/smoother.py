@@ -84,8 +84,8 @@ class SmootherSession:
         self.restart_keyframes = cfg.live.restart_keyframes
         self.max_factor_slots = cfg.live.max_factor_slots
         imu = cfg.imu
-        self.bias_prior_sigma = np.array([imu.accel_turn_on_bias_sigma] * 3 + [imu.gyro_turn_on_bias_sigma] * 3)
-        self.scale_sigma = max(imu.gyro_scale_sigma_ppm, 1.0) * 1e-6
+        self.bias_prior_sigma = np.array([imu.accel.turn_on_bias_sigma] * 3 + [imu.gyro.turn_on_bias_sigma] * 3)
+        self.scale_sigma = max(imu.gyro.scale_sigma_ppm, 1.0) * 1e-6
         self.l_gnss_sigma = cfg.extrinsics.l_gnss_sigma
         self.est_lever = bool(cfg.extrinsics.estimate_l_gnss)
         self.dim = 19 if self.est_lever else 16  # X(6) V(3) B(6) S(1) [L(3)]

@@ -1,6 +1,6 @@
 """Vehicle motion constraint (``live.nhc_*``): a wheeled platform's point P does not slide.
 
-Model (docs/live_engine.md, "Vehicle motion constraints"): the point P = ``live.nhc_point_base``
+Model (docs/live_engine.md, "Vehicle motion constraints"): the point P = ``live.nhc.point_base``
 (base_link axes; the rear-axle centre of a car) moves along base x, so the y and z
 components of its velocity in base axes are N(0, ``nhc_sigma_lateral_mps``^2) and
 N(0, ``nhc_sigma_vertical_mps``^2).  With R_base_imu = Rz(encoder angle + offset), the imu
@@ -11,7 +11,7 @@ w.r.t. map (imu axes) and omega_b = R_base_imu omega - theta_dot e_z the base's:
 
 (:func:`lever_velocity` is u); the factor is
 :func:`~kls_fusion.live.factors.velocity_constraint_factor` on (X, V).  Applied at keyframes
-with an encoder angle and a predicted speed of at least ``live.nhc_min_speed_mps``.
+with an encoder angle and a predicted speed of at least ``live.nhc.min_speed_mps``.
 """
 from __future__ import annotations
 
@@ -52,9 +52,9 @@ class VehicleConstraint:
         self._head = head
         self._buffer = buffer
         live = cfg.live  # its keys are validated on config load (config._POSITIVE)
-        self.sigmas = np.array([live.nhc_sigma_lateral_mps, live.nhc_sigma_vertical_mps], dtype=float)
-        self.min_speed2 = float(live.nhc_min_speed_mps) ** 2
-        self.point = np.asarray(live.nhc_point_base, dtype=float)
+        self.sigmas = np.array([live.nhc.sigma_lateral_mps, live.nhc.sigma_vertical_mps], dtype=float)
+        self.min_speed2 = float(live.nhc.min_speed_mps) ** 2
+        self.point = np.asarray(live.nhc.point_base, dtype=float)
         self.l_base_imu = np.asarray(cfg.extrinsics.l_base_imu, dtype=float)
 
     def factor(self, kx: int, kv: int, t_ns: int, nav: Any, bias: Any, inv_scale: np.ndarray, w_ie: np.ndarray) -> Any:

@@ -16,7 +16,7 @@ edge (msg_adapters), calls :class:`~kls_fusion.live.engine.LiveEngine`, publishe
   ``ros.fix_topic``; ``/tf_static`` (transient local) imu -> scanner and imu -> gnss,
   published again when the engine's lever-arm estimate moves by more than 1 mm; the datum
   (map origin) latched on ``ros.datum_topic``; the path every ``path_decimation``-th tf pose
-  (at most ``live.path_max_poses``) once a second; ``/diagnostics`` at
+  (at most ``live.path.max_poses``) once a second; ``/diagnostics`` at
   ``live.diagnostics_rate_hz`` (see :meth:`FusionNode.diagnostics`).  Output names without a
   leading '/' are relative to the node's namespace.
 * services ``~/reset`` (std_srvs/Trigger: forget inputs and smoother, align again) and
@@ -63,7 +63,7 @@ WARN_COUNTERS = {
     "imu_late": "IMU samples too late for the smoother window, dropped",
     "imu_out_of_order": "IMU samples out of order (reordered)",
     "imu_gaps": "IMU gaps over 0.5 s",
-    "gnss_rejected": "GNSS fixes rejected by the innovation gate (live.gnss_gate_chi2)",
+    "gnss_rejected": "GNSS fixes rejected by the innovation gate (live.gnss.gate_chi2)",
     "gnss_late": "GNSS fixes too late or behind the IMU stamps, dropped",
     "gnss_clock_mismatch": "GNSS fixes ahead of the IMU stamps, dropped",
     "update_failures": "smoother updates that failed (restarted from the marginal)",
@@ -104,10 +104,10 @@ class FusionNode:
             transport.log("warn", f"kls_fusion: no ~/set_datum service ({exc})")
         self._publish_tf = bool(ros.publish_tf)
         self._tf_period_ns = int(1e9 / cfg.live.publish_rate_hz) if cfg.live.publish_rate_hz > 0 else 0
-        self._decimation = max(cfg.live.path_decimation, 1)
+        self._decimation = max(cfg.live.path.decimation, 1)
         self._last_tf = -(2**62)
         self._tf_count = 0
-        self._path: deque[tuple[int, np.ndarray, np.ndarray]] = deque(maxlen=max(cfg.live.path_max_poses, 1))
+        self._path: deque[tuple[int, np.ndarray, np.ndarray]] = deque(maxlen=max(cfg.live.path.max_poses, 1))
         self._counts = {tp.imu: 0, tp.gnss: 0, tp.frame_angle: 0, tp.points: 0}
         self._count_t0 = transport.now_ns()
         self._last_fix: tuple[int, int] | None = None  # (status, stamp)
@@ -285,9 +285,9 @@ class FusionNode:
             if not value >= 0:
                 return "live.publish_rate_hz must not be negative"
             self._tf_period_ns = int(1e9 / value) if value > 0 else 0
-        elif name == "live.path_decimation":
+        elif name == "live.path.decimation":
             if not value > 0:
-                return "live.path_decimation must be positive"
+                return "live.path.decimation must be positive"
             self._decimation = int(value)
         elif name == "live.diagnostics_rate_hz":
             return None  # takes effect at the next start (the timer keeps its period)
@@ -427,7 +427,7 @@ class FusionNode:
         """The DiagnosticStatus entries (as builders.Diagnostic), levels by meaning (REP-107):
 
         smoother: OK tracking, and while waiting for the first fix or aligning for up to
-        2 x live.init_max_s; WARN dead reckoning, aligning longer (the reason in words), no
+        2 x live.alignment.max_s; WARN dead reckoning, aligning longer (the reason in words), no
         usable fix, a time jump that reset the engine since it last tracked, a bad message;
         ERROR GNSS stamps that disagree with the IMU's (the output cannot recover by itself).
         inputs: OK, STALE before the first IMU message, ERROR when the IMU stops.
@@ -455,7 +455,7 @@ class FusionNode:
             level, text = 0, f"waiting for the first GNSS fix on {gnss_topic}"
         else:
             elapsed = h.get("aligning_s", 0.0)
-            long = elapsed > 2.0 * self.cfg.live.init_max_s
+            long = elapsed > 2.0 * self.cfg.live.alignment.max_s
             level = 1 if (long or state == WAITING) else 0
             text = f"{'aligning' if state == ALIGNING else state}: {reason}"
         if eng.gnss_clock_disagrees:

@@ -4,7 +4,7 @@ Raw subscriptions (no deserialization) -> :class:`kls_fusion.io.bags.SplitBagWri
 receive time of the node clock.  The session folder ``recorder.output_dir/kls_<UTC>/`` is
 one rosbag2 (the ``ros2 bag record --max-bag-size`` layout): storage files
 ``kls_<UTC>_0.mcap``, ``_1.mcap`` ..., the next one opened when the open one exceeds
-``recorder.split_size_mb`` or ``recorder.split_duration_s``; ``metadata.yaml`` is rewritten
+``recorder.split.size_mb`` or ``recorder.split.duration_s``; ``metadata.yaml`` is rewritten
 after each file is closed and lists the closed ones, with the QoS each topic's publishers
 offered (as matched, where the transport tells; else the subscription's) -- ``/tf_static``
 is subscribed transient local (reliable) and recorded as latched.  ``config.yaml`` beside
@@ -141,7 +141,7 @@ class RecorderNode:
             transport.create_timer(1.0, self.publish_diagnostics),
         ]
         transport.log("info", f"kls_recorder: recording {', '.join(self.topics)} to {self.session} (files of "
-                              f"{rc.split_size_mb:g} MB / {rc.split_duration_s:g} s)")
+                              f"{rc.split.size_mb:g} MB / {rc.split.duration_s:g} s)")
 
     @property
     def files(self) -> list[Path]:
@@ -192,7 +192,7 @@ class RecorderNode:
             self._file_bytes += size
             self.bytes_total += size
             rc = self.cfg.recorder
-            if self._file_bytes > rc.split_size_mb * 1e6 or now - self._file_t0 > rc.split_duration_s * 1e9:
+            if self._file_bytes > rc.split.size_mb * 1e6 or now - self._file_t0 > rc.split.duration_s * 1e9:
                 self._close_file()
 
         return on_message

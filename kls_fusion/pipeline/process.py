@@ -212,7 +212,7 @@ def _process_steps(run: Run, gnss_imu_cloud: bool, evaluate: Callable[[Path, Pat
         t = output_times(cfg, adjusted)
         sigma = adjusted.navigation_sigma(t, run.frame)
         if sigma is None:
-            run.warn("no trajectory 1-sigma (solver.pose_sigma_samples is 0, or the result predates it): "
+            run.warn("no trajectory 1-sigma (solver.pose_sigma.samples is 0, or the result predates it): "
                      "trajectory.csv is written without sigma columns and no trajectory_smrmsg.out")
         write_trajectory_outputs(out, adjusted, t, run.frame, sigma, run.cfg, run.data.frame_angles)
         if run.wants("cloud"):

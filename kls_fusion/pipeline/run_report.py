@@ -65,7 +65,7 @@ def assemble_quality(run: Run, final: StepTrajectory) -> dict[str, Any]:
 
     checks: list[Check] = []
     steps = _adjustment_steps(run)
-    huber = [g for g, loss in (("gnss", run.cfg.gnss.robust_loss), ("plane", run.cfg.lidar.plane_robust_loss))
+    huber = [g for g, loss in (("gnss", run.cfg.gnss.robust.loss), ("plane", run.cfg.lidar.adjustment.robust_loss))
              if loss == "huber"]
     for step in steps:
         checks += q.robust_loss_checks(step, run.report.get(step, {}).get("residuals"), huber=huber)

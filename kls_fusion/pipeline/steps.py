@@ -264,10 +264,10 @@ def step_features(run: Run, execute: StepRunner, traj: AdjustedTrajectory, name:
                     bar.update(scans.n_messages - last)
                     last = scans.n_messages
                     inside = (scan.t_ns >= t0) & (scan.t_ns <= t1)
-                    stride = -(-int(np.count_nonzero(inside)) // max(cfg.lidar.feature_max_points, 1))
+                    stride = -(-int(np.count_nonzero(inside)) // max(cfg.lidar.features.max_points, 1))
                     if stride > 1:
                         inside[np.arange(len(scan)) % stride != 0] = False
-                    if np.count_nonzero(inside) >= cfg.lidar.feature_min_points:
+                    if np.count_nonzero(inside) >= cfg.lidar.features.min_points:
                         yield sid, scan.select(inside)
 
             with closing(ordered_map(_segment_features, segment_scans(), context,

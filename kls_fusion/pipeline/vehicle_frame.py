@@ -3,9 +3,9 @@
 The adjusted imu trajectory and the encoder give the base frame's motion
 (:class:`kls_fusion.geometry.head.HeadModel`, with the configured encoder offset and ``l_base_imu``);
 :func:`kls_fusion.estimation.calibration.vehicle_point.fit_vehicle_point` finds where on the vehicle
-the non-holonomic constraint holds (``live.nhc_point_base``) and how far the base frame is turned
+the non-holonomic constraint holds (``live.nhc.point_base``) and how far the base frame is turned
 (yaw: the correction of ``extrinsics.encoder_offset_deg``) and pitched against the direction of
-travel.  Reported under ``vehicle_frame`` in report.json; with ``live.nhc_enabled`` a configured
+travel.  Reported under ``vehicle_frame`` in report.json; with ``live.nhc.enabled`` a configured
 point the drive contradicts is a warning naming the better value.
 """
 from __future__ import annotations
@@ -60,7 +60,7 @@ def vehicle_frame(run: Run, final: AdjustedTrajectory) -> tuple[dict[str, Any], 
     R_map_base, _ = head.base_from_imu(R, p, enc)
     v_base = v - np.einsum("nij,nj->ni", R, np.cross(w_imu, head.l_base_imu))
     w_base = head.base_rate(w_imu, enc_rate, enc)
-    min_speed = max(float(cfg.live.nhc_min_speed_mps), 2.0)
+    min_speed = max(float(cfg.live.nhc.min_speed_mps), 2.0)
     fast = np.linalg.norm(v, axis=1) >= min_speed
     if fast.sum() < MIN_FAST_S * SAMPLE_HZ:
         return {"fitted": False, "reason": f"less than {MIN_FAST_S:.0f} s above {min_speed:.1f} m/s"}, []
@@ -80,6 +80,6 @@ def vehicle_frame(run: Run, final: AdjustedTrajectory) -> tuple[dict[str, Any], 
         "lateral_vertical_velocity_rms_mps": fit.rms,
     }
     checks: list[Check] = []
-    if cfg.live.nhc_enabled:
-        checks.append(check_vehicle_point(np.asarray(cfg.live.nhc_point_base, dtype=float), fit, rows))
+    if cfg.live.nhc.enabled:
+        checks.append(check_vehicle_point(np.asarray(cfg.live.nhc.point_base, dtype=float), fit, rows))
     return rep, checks

@@ -13,7 +13,6 @@ namespace (rclpy), services are rclpy services.
 """
 from __future__ import annotations
 
-import dataclasses
 import typing
 from collections.abc import Callable
 from typing import Any
@@ -122,39 +121,39 @@ def declare_config(node: Any, cfg: Config) -> Config:
     from rclpy.exceptions import InvalidParameterTypeException, ParameterUninitializedException
     from rclpy.parameter import Parameter
 
+    from kls_fusion.config import LEGACY_KEYS, get_key, leaf_fields
     from kls_fusion.errors import ConfigError
     from kls_fusion.io.node_params import parameter_docs
 
     docs = parameter_docs(cfg)
-    data: dict[str, dict[str, Any]] = {}
-    for sec in dataclasses.fields(cfg):
-        section = getattr(cfg, sec.name)
-        hints = typing.get_type_hints(type(section))
-        data[sec.name] = {}
-        for f in dataclasses.fields(section):
-            name = f"{sec.name}.{f.name}"
-            value = getattr(section, f.name)
-            ann = hints[f.name]
-            doc = docs.get(name)
-            try:
-                if isinstance(value, list) and not value:
-                    # an empty default has no type: declare it typed (and uninitialized)
-                    item = typing.get_args(ann)[0]
-                    ptype = {float: Parameter.Type.DOUBLE_ARRAY, int: Parameter.Type.INTEGER_ARRAY,
-                             str: Parameter.Type.STRING_ARRAY, bool: Parameter.Type.BOOL_ARRAY}[item]
-                    node.declare_parameter(name, ptype, _descriptor(node, name, doc))
-                else:
-                    node.declare_parameter(name, value, _with_range(_descriptor(node, name, doc), doc, value))
-            except InvalidParameterTypeException as exc:
-                raise ConfigError(f"parameter '{name}' of node {node.get_fully_qualified_name()}: {exc}; "
-                                  f"the default is {value!r} ({type(value).__name__})") from None
-            try:
-                got = node.get_parameter(name).value
-            except ParameterUninitializedException:
-                got = value
-            if isinstance(got, (list, tuple)) or type(got).__name__ == "array":
-                got = list(got)
-            data[sec.name][f.name] = got
+    data: dict[str, Any] = {}
+    overrides = getattr(node, "_parameter_overrides", {})  # --params-file / -p values, declared or not
+    for name, ann in leaf_fields(type(cfg)):
+        value = get_key(cfg, name)
+        doc = docs.get(name)
+        try:
+            if isinstance(value, list) and not value:
+                # an empty default has no type: declare it typed (and uninitialized)
+                item = typing.get_args(ann)[0]
+                ptype = {float: Parameter.Type.DOUBLE_ARRAY, int: Parameter.Type.INTEGER_ARRAY,
+                         str: Parameter.Type.STRING_ARRAY, bool: Parameter.Type.BOOL_ARRAY}[item]
+                node.declare_parameter(name, ptype, _descriptor(node, name, doc))
+            else:
+                node.declare_parameter(name, value, _with_range(_descriptor(node, name, doc), doc, value))
+        except InvalidParameterTypeException as exc:
+            raise ConfigError(f"parameter '{name}' of node {node.get_fully_qualified_name()}: {exc}; "
+                              f"the default is {value!r} ({type(value).__name__})") from None
+        try:
+            got = node.get_parameter(name).value
+        except ParameterUninitializedException:
+            got = value
+        if isinstance(got, (list, tuple)) or type(got).__name__ == "array":
+            got = list(got)
+        data[name] = got
+    for old, new in LEGACY_KEYS.items():  # overrides under the flat names of earlier versions, with a warning
+        if old in overrides and new not in overrides:
+            data.pop(new, None)
+            data[old] = overrides[old].value
     return config_from_dict(data)
 
 

@@ -29,7 +29,7 @@ def _window() -> tuple[AlignmentWindow, float, float]:
     prior = np.r_[[0.02] * 3, [1e-3] * 3, [1e-3]]
     win = AlignmentWindow(gtsam, cfg, buf, ImuNoise(*(np.eye(3) * 1e-6,) * 4), prior, EngineCounters())
     q = GnssQueue(reorder_ns=0)
-    stamps = np.arange(0.1, 2.65, 1.0 / 7.0)  # 2.43 s: shorter than live.init_min_s, no fit yet
+    stamps = np.arange(0.1, 2.65, 1.0 / 7.0)  # 2.43 s: shorter than live.alignment.min_s, no fit yet
     for t in stamps:
         q.push(int(round(t * NS)), np.zeros(3), np.eye(3) * 1e-4, FIXED)
     assert win.advance(q, 3 * NS, np.array([48.1, 11.6, 520.0]), np.zeros(3)) is None

@@ -55,7 +55,7 @@ def test_factor_error_is_the_side_slip_of_the_base_point() -> None:
     import gtsam
     from gtsam.symbol_shorthand import V, X
 
-    cfg = config_from_dict({"live": {"nhc_enabled": True, "nhc_point_base": P_BASE.tolist(), "nhc_min_speed_mps": 1.0},
+    cfg = config_from_dict({"live": {"nhc.enabled": True, "nhc.point_base": P_BASE.tolist(), "nhc.min_speed_mps": 1.0},
                             "extrinsics": {"l_base_imu": L_BASE_IMU.tolist()}})
     w_ie = np.array([0.0, 4.9e-5, 5.4e-5])
     buf, head = ImuBuffer(), HeadAngleTrack()

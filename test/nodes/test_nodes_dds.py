@@ -137,7 +137,7 @@ def test_end_to_end_player_fusion_node_and_recorders(tmp_path: Path, dds_env: di
     bag = tmp_path / "bag"
     write_bag(run, str(bag), points_hz=5.0, points_per_message=2000)
     cfg = replace(run.config, recorder={"reliable": True, "flush_interval_s": 0.25, "min_free_space_mb": 1.0,
-                                        "split_size_mb": 2.0})
+                                        "split.size_mb": 2.0})
     cfg_path = tmp_path / "config.yaml"
     dump_config(cfg, cfg_path)
     # the sensor subscriptions of the fusion node reliable through the params file's qos_overrides (a

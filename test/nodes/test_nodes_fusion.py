@@ -126,7 +126,7 @@ def test_fusion_node_publishes_odometry_tf_path_diagnostics() -> None:
     assert np.allclose(enu, p[-1] if fixes[-1].header.stamp == odom[-1].header.stamp else enu, atol=1e-3)
 
     paths = [ts.deserialize_cdr(d, "nav_msgs/msg/Path") for _, d in tr.published["/kls/path"]]
-    assert paths and 0 < len(paths[-1].poses) <= run.config.live.path_max_poses
+    assert paths and 0 < len(paths[-1].poses) <= run.config.live.path.max_poses
     diags = [ts.deserialize_cdr(d, "diagnostic_msgs/msg/DiagnosticArray") for _, d in tr.published["/diagnostics"]]
     assert len(diags) >= 10
     status = {s.name: s for s in diags[-1].status}

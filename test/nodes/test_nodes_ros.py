@@ -29,7 +29,7 @@ PARAMS = """
       lag_s: 4.0
 /field/kls_fusion:
   ros__parameters:
-    live.outage_s: 2.0
+    live.gnss.outage_s: 2.0
     ros:
       odom_frame: ""
 ekf_node:
@@ -43,12 +43,12 @@ def test_params_file_wildcards_node_names_and_reserved_keys(tmp_path: Path) -> N
     path = tmp_path / "p.yaml"
     path.write_text(PARAMS)
     cfg = load_config(path)  # the CLI: every entry for kls_fusion / kls_recorder / wildcards
-    assert cfg.live.lag_s == 4.0 and cfg.live.outage_s == 2.0 and cfg.ros.odom_frame == ""
+    assert cfg.live.lag_s == 4.0 and cfg.live.gnss.outage_s == 2.0 and cfg.ros.odom_frame == ""
     import yaml
 
     data = yaml.safe_load(PARAMS)
     own, ros = node_parameters(data, "/field/kls_fusion")
-    assert own == {"live": {"lag_s": 4.0, "outage_s": 2.0}, "ros": {"odom_frame": ""}}
+    assert own == {"live": {"lag_s": 4.0, "gnss": {"outage_s": 2.0}}, "ros": {"odom_frame": ""}}
     assert ros == {"use_sim_time": True, "qos_overrides./imu/data.subscription.depth": 2000}
     own, _ = node_parameters(data, "/other/kls_fusion")  # only /** applies
     assert own == {"live": {"lag_s": 4.0}}
