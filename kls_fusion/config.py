@@ -25,6 +25,7 @@ ROOT_KEY = "kls_fusion"
 PARAMS_KEY = "ros__parameters"
 
 
+
 @dataclass(frozen=True)
 class TopicsConfig:
     """Input topic names."""
@@ -50,9 +51,13 @@ class FrameConfig:
 class ExtrinsicsConfig:
     """Mounting: x_imu = M_s x_scanner + l_s (l_s in imu axes); antenna at l_g in imu axes.
 
-    ``boresight_rpy_deg`` gives M_s = Rz(yaw) Ry(pitch) Rx(roll).  The head angle from the
-    encoder relates base_link to imu: R_base_imu = Rz(angle + encoder_offset_deg).
-    ``*_sigma`` are the prior 1-sigma of the nominal values when estimated.
+    The scanner's mounting has two parts: ``scanner_axes``, the nominal axes from the drawing (entry i
+    names the imu axis, with sign, along which the scanner's i-th axis points: ``"y,-x,z"`` is a
+    scanner turned 90 deg about z), and the small estimated ``boresight_rpy_deg``:
+    M_s = A(scanner_axes) Rz(yaw) Ry(pitch) Rx(roll).  The head model
+    (:class:`kls_fusion.geometry.head.HeadModel`): R_base_imu = Rz(encoder_sense * angle +
+    encoder_offset_deg) Exp([axis_tilt_deg, 0]), the imu tilted by ``axis_tilt_deg`` (x, y) against
+    the rotation axis.  ``*_sigma`` are the prior 1-sigma of the nominal values when estimated.
     """
 
     l_gnss: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.3])  # m, imu axes
@@ -61,10 +66,13 @@ class ExtrinsicsConfig:
     l_scanner: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.1])  # m, imu axes
     l_scanner_sigma: float = 0.005  # m, prior of the mount's lever arm (a surveyed or manufacturer's value)
     estimate_l_scanner: bool = True
-    boresight_rpy_deg: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
+    scanner_axes: str = "x,y,z"  # nominal scanner axes in imu axes, signed permutation (see the class doc)
+    boresight_rpy_deg: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])  # deg, after scanner_axes
     boresight_sigma_deg: float = 0.5
     estimate_boresight: bool = True
-    encoder_offset_deg: float = 0.0
+    encoder_offset_deg: float = 0.0  # deg, head angle at an encoder reading of 0
+    encoder_sense: int = 1  # +1: the encoder counts about +z of the head frame, -1: the other way
+    axis_tilt_deg: list[float] = field(default_factory=lambda: [0.0, 0.0])  # deg, imu tilt against the rotation axis (x, y)
     l_base_imu: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])  # m, imu origin from the base origin on the head's axis, imu axes
 
 
@@ -528,6 +536,7 @@ _LIST_LENGTHS = {
     "extrinsics.l_scanner": (3,),
     "extrinsics.boresight_rpy_deg": (3,),
     "extrinsics.l_base_imu": (3,),
+    "extrinsics.axis_tilt_deg": (2,),
     "imu.gyro.scale_prior_ppm": (3,),
     "imu.gyro.scale_prior_sigma_ppm": (0, 3),
     "imu.gyro.bias_prior": (3,),
@@ -836,11 +845,36 @@ def missing_section_warnings(data: Any) -> list[str]:
             for name in _ASSUMED_SECTIONS if name not in data]
 
 
+def _check_head(ext: ExtrinsicsConfig) -> None:
+    """The head and mounting keys: the encoder sense, the scanner axes, and a boresight holding a 90 deg
+    axis permutation (loaded as before, with a warning saying how to write it as axes + small angles)."""
+    import numpy as np
+
+    from kls_fusion.geometry.head import scanner_axes_matrix, split_boresight
+
+    if ext.encoder_sense not in (1, -1):
+        raise ConfigError(f"config key 'extrinsics.encoder_sense': must be 1 or -1, got {ext.encoder_sense!r}")
+    try:
+        scanner_axes_matrix(ext.scanner_axes)
+    except ValueError as exc:
+        raise ConfigError(f"config key 'extrinsics.scanner_axes': {exc}") from None
+    if any(abs(float(a)) > 45.0 for a in ext.boresight_rpy_deg):
+        A_b, small = split_boresight(list(ext.boresight_rpy_deg))
+        A = scanner_axes_matrix(ext.scanner_axes) @ A_b
+        axes = ",".join(("-" if A[int(np.argmax(np.abs(A[:, c]))), c] < 0 else "") + "xyz"[int(np.argmax(np.abs(A[:, c])))]
+                        for c in range(3))
+        warnings.warn(f"config key 'extrinsics.boresight_rpy_deg' {list(ext.boresight_rpy_deg)} holds a nominal "
+                      f"axis rotation: write it as 'extrinsics.scanner_axes: \"{axes}\"' and 'boresight_rpy_deg: "
+                      f"{[round(float(v), 6) for v in small]}' (the same mounting; the estimated boresight stays small)",
+                      UserWarning, stacklevel=4)
+
+
 def check_config(cfg: Config) -> None:
     """Checks across keys (ConfigError naming the keys): range limits, time windows, thresholds, CRS."""
     lat = cfg.frame.origin_lla
     if lat and not (-90.0 <= lat[0] <= 90.0 and -180.0 <= lat[1] <= 180.0):
         raise ConfigError(f"config key 'frame.origin_lla': latitude/longitude out of range: {lat!r}")
+    _check_head(cfg.extrinsics)
     pairs = [(key_lo, get_key(cfg, key_lo), key_hi, get_key(cfg, key_hi)) for key_lo, key_hi in (
         ("lidar.min_range", "lidar.max_range"),
         ("lidar.features.min_voxel", "lidar.features.voxel"),

@@ -21,7 +21,9 @@ are estimated: ``M_imu_scanner = A_nominal Rz(yaw) Ry(pitch) Rx(roll)``.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import Protocol
 
 import numpy as np
 
@@ -187,3 +189,21 @@ class HeadModel:
         d_off = np.stack([-bw[:, 1], bw[:, 0], np.zeros(len(bw))], axis=1)
         out: np.ndarray = np.concatenate([d_tilt, d_off[:, :, None]], axis=2)
         return out
+
+
+class HeadKeys(Protocol):
+    """The head keys of the config's ``extrinsics`` section (:class:`kls_fusion.config.ExtrinsicsConfig`)."""
+
+    axis_tilt_deg: Sequence[float]
+    encoder_offset_deg: float
+    encoder_sense: int
+    l_base_imu: Sequence[float]
+
+
+def head_model(extrinsics: HeadKeys) -> HeadModel:
+    """The head model of the config's ``extrinsics``: axis tilt, encoder zero offset and sense, and the
+    imu origin from the base origin (base_link = base)."""
+    return HeadModel(tilt=np.radians(np.asarray(extrinsics.axis_tilt_deg, dtype=float)),
+                     encoder_offset=math.radians(extrinsics.encoder_offset_deg),
+                     encoder_sense=int(extrinsics.encoder_sense),
+                     l_base_imu=np.asarray(extrinsics.l_base_imu, dtype=float))

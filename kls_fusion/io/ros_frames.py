@@ -94,8 +94,11 @@ def rot_z(a: float) -> np.ndarray:
 
 
 def base_imu_transform(angle_rad: float, cfg: Config) -> tuple[np.ndarray, np.ndarray]:
-    """(p_base_imu (3,), R_base_imu (3, 3)) of the head at encoder angle ``angle_rad``."""
-    R = rot_z(angle_rad + math.radians(cfg.extrinsics.encoder_offset_deg))
+    """(p_base_imu (3,), R_base_imu (3, 3)) of the head at encoder angle ``angle_rad`` (the head model of
+    :func:`kls_fusion.geometry.head.head_model`: axis tilt, encoder zero offset and sense)."""
+    from kls_fusion.geometry.head import head_model
+
+    R = head_model(cfg.extrinsics).R_base_imu(np.array([angle_rad]))[0]
     return R @ np.asarray(cfg.extrinsics.l_base_imu, dtype=float), R
 
 
@@ -111,7 +114,10 @@ def static_transforms(cfg: Config, *, l_gnss: Any = None, l_scanner: Any = None,
     ex, ros = cfg.extrinsics, cfg.ros
     ls = np.asarray(ex.l_scanner if l_scanner is None else l_scanner, dtype=float).reshape(3)
     lg = np.asarray(ex.l_gnss if l_gnss is None else l_gnss, dtype=float).reshape(3)
-    M = boresight_matrix(ex.boresight_rpy_deg if boresight_rpy_deg is None else boresight_rpy_deg)
+    from kls_fusion.geometry.head import scanner_axes_matrix
+
+    M = scanner_axes_matrix(ex.scanner_axes) @ boresight_matrix(
+        ex.boresight_rpy_deg if boresight_rpy_deg is None else boresight_rpy_deg)
     return [(ros.imu_frame, ros.scanner_frame, ls, quat_of(M)),
             (ros.imu_frame, ros.gnss_frame, lg, np.array([0.0, 0.0, 0.0, 1.0]))]
 

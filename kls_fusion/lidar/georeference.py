@@ -57,12 +57,15 @@ class ScannerMount:
 
     @classmethod
     def from_config(cls, cfg: Config | ExtrinsicsConfig) -> ScannerMount:
-        """From ``extrinsics.boresight_rpy_deg`` (M = Rz(yaw) Ry(pitch) Rx(roll)) and ``extrinsics.l_scanner``."""
+        """From ``extrinsics.scanner_axes`` A, ``boresight_rpy_deg`` (M = A Rz(yaw) Ry(pitch) Rx(roll)) and
+        ``extrinsics.l_scanner``."""
         from kls_fusion.config import Config
+        from kls_fusion.geometry.head import scanner_axes_matrix
 
         ext = cfg.extrinsics if isinstance(cfg, Config) else cfg
         roll, pitch, yaw = np.deg2rad(np.asarray(ext.boresight_rpy_deg, dtype=float))
-        return cls(so3.euler_zyx_to_matrix(roll, pitch, yaw), np.asarray(ext.l_scanner, dtype=float))
+        A = scanner_axes_matrix(ext.scanner_axes)
+        return cls(A @ so3.euler_zyx_to_matrix(roll, pitch, yaw), np.asarray(ext.l_scanner, dtype=float))
 
     def perturbed(self, d_lever: np.ndarray | None = None, d_boresight: np.ndarray | None = None) -> ScannerMount:
         """``(M Exp(d_boresight), l + d_lever)``: the retraction the plane Jacobians use."""

@@ -33,6 +33,7 @@ import numpy as np
 from kls_fusion.config import Config
 from kls_fusion.errors import ConfigError
 from kls_fusion.geometry.earth import earth_rate_enu
+from kls_fusion.geometry.head import head_model
 from kls_fusion.geometry.local_frame import LocalFrame
 from kls_fusion.live.alignment import AlignmentResult
 from kls_fusion.live.alignment_window import AlignmentWindow
@@ -101,8 +102,9 @@ class LiveEngine:
         prior = np.concatenate([s.bias_prior_sigma, [s.scale_sigma]])
         self._window = AlignmentWindow(gtsam, cfg, self._buffer, noise, prior, self.counters)
         self._output = OutputPropagator(gtsam, self._buffer)
-        self._head = HeadAngleTrack(math.radians(cfg.extrinsics.encoder_offset_deg),
-                                    np.asarray(cfg.extrinsics.l_base_imu, dtype=float))
+        head = head_model(cfg.extrinsics)
+        self._head = HeadAngleTrack(head.encoder_offset, head.l_base_imu, sense=head.encoder_sense,
+                                    R_head_imu=head.R_head_imu)
         self._gnss = GnssQueue(int(live.reorder_buffer_s * NS))
         self._gate = GnssGate(live.gnss.gate_chi2, live.gnss.reset_s)
         self._vehicle = VehicleConstraint(cfg, self._head, self._buffer) if live.nhc.enabled else None

@@ -3,9 +3,11 @@
 Model: the angle is piecewise linear between encoder samples (physical time, int64 ns) and
 extrapolated linearly for at most 0.1 s past the newest one; the rate is the central
 difference of that line over +-10 ms.  Samples that wrap at +-pi are unwrapped by the
-shortest step; stamps that do not increase are ignored.  The rotation of the head,
-R_base_imu = Rz(angle + extrinsics.encoder_offset_deg), is :func:`base_from_imu`
-(DESIGN.md, "Frames and conventions"; docs/live_engine.md, "Vehicle motion constraints").
+shortest step; stamps that do not increase are ignored.  The track holds head angles
+(``encoder_sense`` times the reading); the rotation of the head is the head model's
+(:class:`kls_fusion.geometry.head.HeadModel`): R_base_imu = Rz(angle + encoder_offset) R_head_imu,
+the imu tilted against the rotation axis by ``extrinsics.axis_tilt_deg`` (DESIGN.md, "Frames and
+conventions"; docs/live_engine.md, "Vehicle motion constraints").
 """
 from __future__ import annotations
 
@@ -26,12 +28,15 @@ def base_from_imu(angle: float) -> np.ndarray:
 
 
 class HeadAngleTrack:
-    """Unwrapped encoder angles (rad) at physical stamps (int64 ns), the newest ``maxlen``;
-    ``offset`` rad (extrinsics.encoder_offset_deg) and ``l_base_imu`` (3,) m (the imu origin
-    from the base origin on the head's axis, imu axes) relate the imu to base_link."""
+    """Unwrapped head angles (rad; encoder readings times the sense) at physical stamps (int64 ns),
+    the newest ``maxlen``; the head model (offset, tilt, ``l_base_imu``: the imu origin from the base
+    origin on the head's axis, imu axes) relates the imu to base_link."""
 
-    def __init__(self, offset: float = 0.0, l_base_imu: np.ndarray | None = None, maxlen: int = 4096) -> None:
+    def __init__(self, offset: float = 0.0, l_base_imu: np.ndarray | None = None, maxlen: int = 4096, *,
+                 sense: int = 1, R_head_imu: np.ndarray | None = None) -> None:
         self.offset = offset
+        self.sense = 1 if sense >= 0 else -1
+        self.R_head_imu = np.eye(3) if R_head_imu is None else np.asarray(R_head_imu, dtype=float)
         self.l_base_imu = np.zeros(3) if l_base_imu is None else np.asarray(l_base_imu, dtype=float)
         self._t: deque[int] = deque(maxlen=maxlen)
         self._a: deque[float] = deque(maxlen=maxlen)
@@ -50,6 +55,7 @@ class HeadAngleTrack:
         """One encoder sample (rad, may wrap at +-pi); False (ignored) unless newer than the last."""
         if self._t and t_ns <= self._t[-1]:
             return False
+        angle = self.sense * angle
         if self._last is not None:
             self._unwrapped += (angle - self._last + math.pi) % (2.0 * math.pi) - math.pi
         else:
@@ -75,8 +81,9 @@ class HeadAngleTrack:
         return float(np.interp(t_ns, ts, angles))
 
     def R_base_imu(self, angle: float) -> np.ndarray:
-        """R_base_imu (3, 3) at the encoder angle (rad): Rz(angle + offset)."""
-        return base_from_imu(angle + self.offset)
+        """R_base_imu (3, 3) at the head angle (rad): Rz(angle + offset) R_head_imu."""
+        out: np.ndarray = base_from_imu(angle + self.offset) @ self.R_head_imu
+        return out
 
     def base_pose(self, t_ns: int, p_map_imu: np.ndarray, R_map_imu: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
         """(p_map_base (3,), R_map_base (3, 3)) of the imu pose at physical t_ns, or None without

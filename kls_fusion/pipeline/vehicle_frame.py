@@ -10,7 +10,6 @@ point the drive contradicts is a warning naming the better value.
 """
 from __future__ import annotations
 
-import math
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -39,7 +38,7 @@ def vehicle_frame(run: Run, final: AdjustedTrajectory) -> tuple[dict[str, Any], 
     """(report section, checks) of the vehicle frame fitted to ``final`` (module docstring)."""
     from kls_fusion.estimation.calibration.vehicle_point import check_vehicle_point, constraint_rows, fit_vehicle_point
     from kls_fusion.geometry import so3
-    from kls_fusion.geometry.head import HeadModel
+    from kls_fusion.geometry.head import HeadModel, head_model
 
     cfg = run.cfg
     t0, t1 = final.time_range_ns()
@@ -49,14 +48,13 @@ def vehicle_frame(run: Run, final: AdjustedTrajectory) -> tuple[dict[str, Any], 
     p, R = final.trajectory_at(t)
     v = final.velocity(t)
     w_imu = final.angular_velocity(t)
-    head = HeadModel(encoder_offset=math.radians(cfg.extrinsics.encoder_offset_deg),
-                     l_base_imu=np.asarray(cfg.extrinsics.l_base_imu, dtype=float))
+    head = head_model(cfg.extrinsics)
     frames = run.data.frame_angles
     if frames is not None and len(frames) > 1:
         enc, enc_rate = encoder_at(frames, t)
     else:
         enc, enc_rate = np.zeros(len(t)), np.zeros(len(t))
-        head = HeadModel(encoder_offset=0.0, l_base_imu=head.l_base_imu)  # no head: base = imu axes
+        head = HeadModel(tilt=head.tilt, encoder_offset=0.0, l_base_imu=head.l_base_imu)  # no head: base = imu axes
     R_map_base, _ = head.base_from_imu(R, p, enc)
     v_base = v - np.einsum("nij,nj->ni", R, np.cross(w_imu, head.l_base_imu))
     w_base = head.base_rate(w_imu, enc_rate, enc)

@@ -301,3 +301,21 @@ def test_correlated_noise_widens_the_reported_sigmas() -> None:
     assert abs(res.delay_s - truth["delay"]) < 3.0 * res.delay_sigma_s
     assert abs(res.gyro_scale_z - truth["scale_z"]) < 3.0 * res.gyro_scale_z_sigma
     assert abs(res.gyro_bias[2] - truth["bias"][2]) < 3.0 * res.gyro_bias_sigma[2]
+
+
+def test_the_axis_tilt_reaches_the_head_model_through_the_config_fragment() -> None:
+    """calibrate -> process / live handoff: the fragment's extrinsics.axis_tilt_deg and encoder_sense,
+    loaded as a config, give a head model whose rotation axis is the simulated one (within 0.01 deg)."""
+    from kls_fusion.config import config_from_dict
+    from kls_fusion.geometry.head import head_model
+
+    imu, frames, truth = make_recording(delay=0.002, seed=3)
+    res = rc.calibrate_rotation(imu, frames, latitude_deg=48.0)
+    frag = res.to_config_fragment()
+    ext = frag["kls_fusion"]["ros__parameters"]["extrinsics"]
+    assert ext["encoder_sense"] == res.encoder_sign
+    cfg = config_from_dict(frag)
+    axis = head_model(cfg.extrinsics).axis_imu
+    err_deg = np.degrees(np.abs(axis[:2] - np.asarray(truth["tilt"])))
+    assert np.all(err_deg < 0.01), err_deg
+    assert cfg.extrinsics.axis_tilt_deg != [0.0, 0.0]

@@ -83,3 +83,28 @@ def test_base_pose_undoes_the_head() -> None:
     p, R = tr.base_pose(5 * MS, p_map_imu, R_map_imu)  # type: ignore[misc]
     assert np.allclose(p, p_map_base, atol=1e-12) and np.allclose(R, R_map_base, atol=1e-12)
     assert tr.base_pose(200 * MS, p_map_imu, R_map_imu) is None
+
+
+def test_base_pose_with_a_tilted_imu_and_a_reversed_encoder() -> None:
+    """The live track uses the head model: a tilted imu (extrinsics.axis_tilt_deg) and an encoder
+    counting the other way (encoder_sense -1) give the true base pose back."""
+    from kls_fusion.config import config_from_dict
+    from kls_fusion.geometry.head import head_model
+
+    cfg = config_from_dict({"extrinsics": {"axis_tilt_deg": [0.3, -0.4], "encoder_sense": -1,
+                                           "encoder_offset_deg": 0.6, "l_base_imu": [0.02, 0.0, 0.3]}})
+    head = head_model(cfg.extrinsics)
+    track = HeadAngleTrack(head.encoder_offset, head.l_base_imu, sense=head.encoder_sense, R_head_imu=head.R_head_imu)
+    rng = np.random.default_rng(2)
+    t = np.arange(0, 2_000_000_000, 10_000_000)
+    theta = 0.3 + 2.6 * t * 1e-9  # head angle about the head's z
+    for ti, th in zip(t, theta):
+        reading = -(th - math.radians(0.6))  # encoder = (theta - offset) / sense
+        track.add(int(ti), float((reading + math.pi) % (2 * math.pi) - math.pi))
+    R_map_base = so3.exp(rng.normal(size=3) * 0.3)
+    k = 120
+    R_map_imu = R_map_base @ so3.exp(np.array([0.0, 0.0, theta[k]])) @ head.R_head_imu
+    p_map_imu = np.array([1.0, 2.0, 3.0])
+    p_base, R_base = track.base_pose(int(t[k]), p_map_imu, R_map_imu)
+    assert np.degrees(np.linalg.norm(so3.log(R_base.T @ R_map_base))) < 1e-6
+    np.testing.assert_allclose(p_base, p_map_imu - R_map_imu @ head.l_base_imu, atol=1e-12)

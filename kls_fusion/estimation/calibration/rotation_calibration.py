@@ -200,7 +200,10 @@ class RotationCalibration:
         return lines
 
     def to_config_fragment(self, imu_cfg: Any = None) -> dict[str, Any]:
-        """``{kls_fusion: {ros__parameters: {imu: {...}}}}`` with the observable estimates as priors.
+        """``{kls_fusion: {ros__parameters: {imu: {...}, extrinsics: {...}}}}`` with the observable
+        estimates as priors, and the head geometry: the encoder's sense and, where observable, the imu's
+        tilt against the rotation axis (``extrinsics.axis_tilt_deg`` x, y: the axis in imu axes is
+        (-tilt_y, tilt_x, 1) to first order, :class:`kls_fusion.geometry.head.HeadModel`).
 
         Parameters that are not observable keep the values of ``imu_cfg`` (an ImuConfig;
         default: the package defaults), so loading the fragment over a config never
@@ -228,7 +231,11 @@ class RotationCalibration:
                 bias_sigma[i] = float(self.gyro_bias_sigma[i])
         imu["gyro"] = {"scale_prior_ppm": scale_prior, "scale_prior_sigma_ppm": scale_sigma,
                        "bias_prior": bias_prior, "bias_prior_sigma": bias_sigma}
-        return {"kls_fusion": {"ros__parameters": {"imu": imu}}}
+        params: dict[str, Any] = {"imu": imu, "extrinsics": {"encoder_sense": int(self.encoder_sign)}}
+        if ok.get("axis_tilt_x", False) and ok.get("axis_tilt_y", False) and np.all(np.isfinite(self.axis_tilt)):
+            a_x, a_y = (float(v) for v in self.axis_tilt)
+            params["extrinsics"]["axis_tilt_deg"] = [float(np.degrees(a_y)), float(np.degrees(-a_x))]
+        return {"kls_fusion": {"ros__parameters": params}}
 
 
 # ----------------------------------------------------------------------------- preparation

@@ -137,6 +137,7 @@ class JointResult(GnssImuResult):
     association: PlaneAssociation
     lidar_report: dict[str, Any]
     outer: list[dict[str, Any]] = field(default_factory=list)
+    scanner_axes: str = "x,y,z"  # the configured nominal axes (extrinsics.scanner_axes)
 
     @property
     def l_scanner(self) -> np.ndarray:
@@ -150,8 +151,12 @@ class JointResult(GnssImuResult):
 
     @property
     def boresight_rpy_deg(self) -> np.ndarray:
-        """(3,) roll, pitch, yaw (deg) of M = Rz(yaw) Ry(pitch) Rx(roll) (the config convention)."""
-        out: np.ndarray = np.degrees(np.array(so3.matrix_to_euler_zyx(self.mount.M_imu_scanner)))
+        """(3,) roll, pitch, yaw (deg) after the nominal axes A: M = A Rz(yaw) Ry(pitch) Rx(roll) (the config
+        convention, ``extrinsics.scanner_axes`` and ``boresight_rpy_deg``)."""
+        from kls_fusion.geometry.head import scanner_axes_matrix
+
+        A = scanner_axes_matrix(self.scanner_axes)
+        out: np.ndarray = np.degrees(np.array(so3.matrix_to_euler_zyx(A.T @ self.mount.M_imu_scanner)))
         return out
 
     def to_report(self) -> dict[str, Any]:
@@ -166,6 +171,7 @@ class JointResult(GnssImuResult):
         s_b = self.sigmas.get(BORESIGHT)
         cal["l_scanner_m"] = self.l_scanner.tolist()
         cal["l_scanner_sigma_m"] = None if s_l is None else np.asarray(s_l, float).tolist()
+        cal["scanner_axes"] = self.scanner_axes
         cal["boresight_rpy_deg"] = self.boresight_rpy_deg.tolist()
         cal["boresight_sigma_deg"] = None if s_b is None else np.degrees(np.asarray(s_b, float)).tolist()
         if self.info.get("l_gnss_vertical_held_at_step3"):
@@ -705,7 +711,8 @@ def adjust_joint(
         info["l_gnss_vertical_held_at_step3"] = True
         info["quality"] = _with_step3_l_gnss_z(info.get("quality"), getattr(init, "info", {}).get("quality"))
     return JointResult(**base_fields, mount=_mount(final), planes=planes, plane_params=plane_prm,
-                       association=out_assoc, lidar_report=lidar_report, outer=outer)
+                       association=out_assoc, lidar_report=lidar_report, outer=outer,
+                       scanner_axes=cfg.extrinsics.scanner_axes)
 
 
 def _round_summary(summary: Mapping[str, Any]) -> dict[str, Any]:
