@@ -738,6 +738,68 @@ def _as_rgb16(rgb: np.ndarray) -> np.ndarray:
     return np.clip(rgb, 0, 65535).astype(np.uint16)
 
 
+@dataclass(frozen=True)
+class LasPacker:
+    """Points -> LAS point records (a structured (n,) array of the file's point format) with the
+    conventions of the module doc: 0.1 mm integers about ``offset``, Adjusted Standard GPS time,
+    intensity rounded and clipped to uint16, ``rotation_id`` exact and modulo 65536 as the point
+    source id.  Made by :meth:`CloudWriter.packer`; picklable, so worker processes can pack the
+    points they produce and the writer only compresses and writes them."""
+
+    path: str
+    dtype: np.dtype
+    offset: np.ndarray
+    rotation_id: bool
+    rgb: bool
+    extra: dict[str, np.dtype]
+
+    def pack(self, xyz: np.ndarray, *, gps_time: np.ndarray | None = None, t_ns: np.ndarray | None = None,
+             intensity: np.ndarray | None = None, rotation_id: np.ndarray | None = None,
+             rgb: np.ndarray | None = None, extra: Mapping[str, np.ndarray] | None = None) -> np.ndarray:
+        """Records of (n, 3) m points (any memory order: column-major input is read column by
+        column); the other arrays as in :meth:`CloudWriter.write`.  Non-finite coordinates or
+        points beyond the int32 range about the offset are a DataError."""
+        xyz = np.asarray(xyz, dtype=np.float64).reshape(-1, 3)
+        n = xyz.shape[0]
+        rec = np.zeros(n, dtype=self.dtype)
+        if n == 0:
+            return rec
+        for i, name in enumerate("XYZ"):
+            v = np.subtract(xyz[:, i], self.offset[i])
+            np.divide(v, LAS_SCALE, out=v)
+            np.round(v, out=v)
+            lo, hi = float(v.min()), float(v.max())
+            if not (np.isfinite(lo) and np.isfinite(hi)):
+                bad = int(np.sum(~np.all(np.isfinite(xyz), axis=1)))
+                raise DataError(f"{self.path}: {bad} points with NaN/inf coordinates cannot be stored in LAS")
+            if max(hi, -lo) > _INT32_LIMIT:
+                far = np.max(np.abs(xyz - self.offset))
+                raise DataError(
+                    f"{self.path}: points up to {far:.0f} m from the LAS offset {self.offset.tolist()} exceed the "
+                    f"+-{_INT32_LIMIT * LAS_SCALE:.0f} m range of 0.1 mm integers; pass offset= nearer the data"
+                )
+            rec[name] = v
+        if t_ns is not None:
+            gps_time = unix_ns_to_adjusted_gps(t_ns)
+        if gps_time is not None:
+            rec["gps_time"] = np.asarray(gps_time, dtype=np.float64)
+        if intensity is not None:
+            v = np.array(intensity, dtype=np.float64)
+            np.round(v, out=v)
+            np.clip(v, 0, 65535, out=v)
+            rec["intensity"] = v.astype(np.uint16)
+        if self.rotation_id and rotation_id is not None:
+            rid = np.asarray(rotation_id).astype(np.uint32, copy=False)
+            rec["rotation_id"] = rid
+            rec["point_source_id"] = (rid % 65536).astype(np.uint16)
+        if self.rgb and rgb is not None:
+            c = _as_rgb16(rgb)
+            rec["red"], rec["green"], rec["blue"] = c[:, 0], c[:, 1], c[:, 2]
+        for k, v in (extra or {}).items():
+            rec[k] = np.asarray(v).astype(self.extra[k])
+        return rec
+
+
 class CloudWriter:
     """Append chunks to a LAS 1.4 / LAZ (format 6, or 7 with ``rgb=True``) or binary PLY file.
 
@@ -891,9 +953,7 @@ class CloudWriter:
         n = len(xyz)
         if n == 0:
             return
-        if self._suffix != ".ply" and not np.all(np.isfinite(xyz)):
-            bad = int(np.sum(~np.all(np.isfinite(xyz), axis=1)))
-            raise DataError(f"{self.path}: {bad} points with NaN/inf coordinates cannot be stored in LAS")
+        # non-finite coordinates in LAS/LAZ: refused by LasPacker.pack
         if gps_time is not None and t_ns is not None:
             raise ConfigError("CloudWriter.write: give gps_time or t_ns, not both")
         if t_ns is not None:
@@ -929,35 +989,44 @@ class CloudWriter:
 
     def _write_las(self, xyz: np.ndarray, gps_time: Any, intensity: Any, rotation_id: Any, rgb: Any,
                    extra: dict[str, np.ndarray]) -> None:  # fmt: skip
-        import laspy
-
         if self._las is None:
             self._open_las(xyz)
+        self._write_records(self.packer().pack(xyz, gps_time=gps_time, intensity=intensity, rotation_id=rotation_id,
+                                               rgb=rgb, extra=extra))
+
+    def packer(self) -> LasPacker:
+        """The :class:`LasPacker` of this LAS/LAZ file: points -> its point records, e.g. in worker
+        processes, for :meth:`write_packed`.  Opens the file: the offset must be known (given as
+        ``offset=`` or set by a first :meth:`write`)."""
+        if self._suffix == ".ply":
+            raise DataError(f"{self.path}: a PLY file has no LAS point records")
+        if self._las is None:
+            if self._offset is None:
+                raise DataError(f"{self.path}: a packer needs the LAS offset (pass offset= or write a first chunk)")
+            self._open_las(np.zeros((0, 3)))
         assert self._offset is not None
-        ints = np.round((xyz - self._offset) / LAS_SCALE)
-        if np.any(np.abs(ints) > _INT32_LIMIT):
-            far = np.max(np.abs(xyz - self._offset))
-            raise DataError(
-                f"{self.path}: points up to {far:.0f} m from the LAS offset {self._offset.tolist()} exceed the "
-                f"+-{_INT32_LIMIT * LAS_SCALE:.0f} m range of 0.1 mm integers; pass offset= nearer the data"
-            )
-        rec = laspy.ScaleAwarePointRecord.zeros(len(xyz), header=self._header)
-        rec.X, rec.Y, rec.Z = (ints[:, i].astype(np.int32) for i in range(3))
-        if gps_time is not None:
-            rec.gps_time = np.asarray(gps_time, dtype=np.float64)
-        if intensity is not None:
-            rec.intensity = np.clip(np.round(np.asarray(intensity, dtype=np.float64)), 0, 65535).astype(np.uint16)
-        if rotation_id is not None:
-            rid = np.asarray(rotation_id).astype(np.uint32)
-            rec["rotation_id"] = rid
-            rec.point_source_id = (rid % 65536).astype(np.uint16)
-        if rgb is not None:
-            c = _as_rgb16(rgb)
-            rec.red, rec.green, rec.blue = c[:, 0], c[:, 1], c[:, 2]
-        for k, v in extra.items():
-            rec[k] = np.asarray(v).astype(self._extra[k])
+        return LasPacker(str(self.path), self._header.point_format.dtype(), self._offset.copy(), self._rotation_id,
+                         self._rgb, dict(self._extra))
+
+    def write_packed(self, records: np.ndarray) -> None:
+        """Append point records made by this writer's :meth:`packer` (a structured (n,) array)."""
+        if self._closed:
+            raise DataError(f"{self.path}: write after close")
+        if self._las is None or records.dtype != self._header.point_format.dtype():
+            raise DataError(f"{self.path}: point records of another layout than this file's")
+        if len(records) == 0:
+            return
         try:
-            self._las.write_points(rec)
+            self._write_records(records)
+        except OSError as exc:
+            raise output_error(exc, self.path) from exc
+        self.count += len(records)
+
+    def _write_records(self, records: np.ndarray) -> None:
+        import laspy
+
+        try:
+            self._las.write_points(laspy.PackedPointRecord(records, self._header.point_format))
         except laspy.errors.LaspyException as exc:
             raise DataError(f"{self.path}: write failed ({exc})") from exc
 
@@ -1072,6 +1141,7 @@ __all__ = [
     "CloudCRS",
     "CloudInfo",
     "CloudWriter",
+    "LasPacker",
     "Mesh",
     "adjusted_gps_to_unix_ns",
     "enu_wkt",
