@@ -10,7 +10,7 @@ Each step imports its estimator when it runs.
 """
 from __future__ import annotations
 
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from contextlib import closing
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -28,6 +28,7 @@ if TYPE_CHECKING:
     from kls_fusion.estimation.steps.joint import JointResult
     from kls_fusion.geometry.local_frame import LocalFrame
     from kls_fusion.geometry.pose_interpolation import PoseInterpolator
+    from kls_fusion.io.clouds import LasPacker
     from kls_fusion.lidar.features import PlaneFeatures
     from kls_fusion.lidar.georeference import ScannerMount
     from kls_fusion.lidar.segments import Segments
@@ -327,14 +328,14 @@ def step_joint(run: Run, execute: StepRunner, traj: AdjustedTrajectory, features
 # ------------------------------------------------------------------------ step 7: the cloud
 
 
-CLOUD_BATCH_POINTS = 500_000  # points per worker task of step 7 (and per LAZ write: chunks compress in parallel)
+CLOUD_BATCH_POINTS = 500_000  # points per worker task of step 7 (messages are split so that no batch is larger)
 CLOUD_SAMPLE_EVERY = 997  # a prime stride: about 0.1 % of the points for the report's top view
 
 
 class CloudContext(NamedTuple):
     """What a worker of step 7 needs besides its messages: the trajectory and mount, the range
-    limits (m), the trajectory's time range (ns), the segments (rotation ids) and, for an output
-    CRS (EPSG code ``epsg``), the map frame."""
+    limits (m), the trajectory's time range (ns), the segments (rotation ids), for an output
+    CRS (EPSG code ``epsg``) the map frame, and the output file's LAS point packer."""
 
     traj: PoseInterpolator
     mount: ScannerMount
@@ -345,11 +346,45 @@ class CloudContext(NamedTuple):
     segments: Segments
     frame: LocalFrame | None
     epsg: int | None
+    packer: LasPacker | None = None
+
+
+def cloud_offset(traj: PoseInterpolator, frame: LocalFrame | None = None, epsg: int | None = None) -> np.ndarray:
+    """The LAS offset of a cloud along ``traj``: the centre of the trajectory's bounding box in the
+    output frame (map ENU, or EPSG ``epsg`` through ``frame``), rounded to 1 m.  Known before any
+    point is georeferenced, so that the workers of step 7 can pack the LAS records themselves."""
+    p = np.asarray(traj.poses.p, dtype=float)
+    p = np.concatenate([p[::100], p[-1:]])
+    if frame is not None and epsg:
+        p = frame.enu_to_crs(p, epsg)
+    offset: np.ndarray = np.round(0.5 * (p.min(axis=0) + p.max(axis=0)))
+    return offset
+
+
+def cloud_batches(scans: Iterable[Scan], batch_points: int) -> Iterator[list[Scan]]:
+    """Consecutive messages grouped into batches of ``batch_points`` points (the last one smaller);
+    a message that does not fit is split, so no batch is larger: the memory of a worker task of
+    step 7 is bounded by the batch size, not by the message or the cloud."""
+    group: list[Scan] = []
+    size = 0
+    for scan in scans:
+        n, start = len(scan), 0
+        while start < n:
+            take = min(n - start, batch_points - size)
+            group.append(scan if take == n else scan.select(slice(start, start + take)))
+            size += take
+            start += take
+            if size >= batch_points:
+                yield group
+                group, size = [], 0
+    if group:
+        yield group
 
 
 def write_cloud(run: Run, traj: AdjustedTrajectory, name: str = "cloud.laz") -> Path:
     """Step 7 (and, as ``cloud_gnss_imu.laz``, step 4 alone): every point through ``traj`` into a
-    LAS 1.4 / LAZ file OUT/``name`` with time, intensity, rotation id."""
+    LAS 1.4 / LAZ file OUT/``name`` with time, intensity, rotation id.  The workers georeference
+    and pack the LAS records of a batch each; the parent reads the bag and compresses."""
     import time
 
     from kls_fusion.io.clouds import CloudCRS, CloudWriter
@@ -363,8 +398,8 @@ def write_cloud(run: Run, traj: AdjustedTrajectory, name: str = "cloud.laz") -> 
     segments = make_segments(run.data.frame_angles, cfg.lidar, t_start_ns=t0, t_end_ns=t1)
     epsg = cfg.frame.output_crs
     crs = CloudCRS(epsg=epsg) if epsg else CloudCRS(origin_lla=tuple(run.frame.origin_lla))
-    context = CloudContext(pose_grid(run, traj), traj.scanner_mount(cfg), cfg.lidar.min_range, cfg.lidar.max_range,
-                           t0, t1, segments, run.frame if epsg else None, epsg)
+    grid = pose_grid(run, traj)
+    frame = run.frame if epsg else None
     path = run.ws.out / name
     run.ws.step = "cloud" if name == "cloud.laz" else "georeference"
     run.log(f"[cloud] writing {path}")
@@ -373,31 +408,23 @@ def write_cloud(run: Run, traj: AdjustedTrajectory, name: str = "cloud.laz") -> 
     scans = iter_scans(run.bag, cfg)
     sample_xyz: list[np.ndarray] = []
     sample_t: list[np.ndarray] = []
-    every = CLOUD_SAMPLE_EVERY
-    with CloudWriter(path, crs=crs, rotation_id=True) as writer, \
+    with CloudWriter(path, crs=crs, rotation_id=True, offset=cloud_offset(grid, frame, epsg)) as writer, \
             Progress("cloud", total=max(_bag_point_count(run), 1), unit="msg") as bar:
-        def batches() -> Iterator[list[Scan]]:  # consecutive messages, about CLOUD_BATCH_POINTS points each
-            group: list[Scan] = []
-            size = 0
+        context = CloudContext(grid, traj.scanner_mount(cfg), cfg.lidar.min_range, cfg.lidar.max_range,
+                               t0, t1, segments, frame, epsg, writer.packer())
+
+        def counted() -> Iterator[Scan]:
             for scan in scans:
                 bar.update(1)
-                group.append(scan)
-                size += len(scan)
-                if size >= CLOUD_BATCH_POINTS:
-                    yield group
-                    group, size = [], 0
-            if group:
-                yield group
+                yield scan
 
-        with closing(ordered_map(_georeference_batch, batches(), context, cfg.lidar.workers)) as results:
-            for xyz, t_ns, intensity, rotation_id in results:
-                if len(xyz) == 0:
-                    continue
-                writer.write(xyz, t_ns=t_ns, intensity=intensity, rotation_id=rotation_id)
-                pick = slice((-n) % every, None, every)
-                sample_xyz.append(xyz[pick])
-                sample_t.append(t_ns[pick])
-                n += len(xyz)
+        with closing(ordered_map(_georeference_batch, cloud_batches(counted(), CLOUD_BATCH_POINTS), context,
+                                 cfg.lidar.workers)) as results:
+            for records, xyz_sample, t_sample in results:
+                writer.write_packed(records)
+                sample_xyz.append(xyz_sample)
+                sample_t.append(t_sample)
+                n += len(records)
     if sample_xyz:
         run.cloud_sample = (np.concatenate(sample_xyz), np.concatenate(sample_t))
     run.report.setdefault("cloud", {})[name] = {"points": n, "crs": crs.describe(),
@@ -406,19 +433,36 @@ def write_cloud(run: Run, traj: AdjustedTrajectory, name: str = "cloud.laz") -> 
     return path
 
 
-def _georeference_batch(context: CloudContext, scans: list[Scan]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """(xyz, t_ns, intensity, rotation id) of a batch of messages in the output frame (a worker task of
-    step 7): points outside the trajectory's time range or the range limits are dropped."""
+def georeference_points(context: CloudContext, scans: list[Scan]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(xyz, t_ns, intensity, rotation id) of a batch of messages in the output frame: points
+    outside the trajectory's time range or the range limits are dropped.  xyz is (n, 3) float64
+    column-major (see :meth:`PoseInterpolator.imu_to_map`)."""
     from kls_fusion.lidar.georeference import georeference
     from kls_fusion.lidar.segments import assign_segments
     from kls_fusion.types import Scan
 
     c = context
     scan = scans[0] if len(scans) == 1 else Scan.concat(scans)
-    rng = np.linalg.norm(scan.xyz, axis=1)
-    keep = (scan.t_ns >= c.t0) & (scan.t_ns <= c.t1) & (rng >= c.min_range) & (rng <= c.max_range)
-    scan = scan.select(keep)
-    xyz = np.ascontiguousarray(georeference(scan.t_ns, scan.xyz, c.traj, c.mount))
+    x = scan.xyz
+    rng = (x[:, 0] * x[:, 0] + x[:, 1] * x[:, 1]) + x[:, 2] * x[:, 2]  # bit-identical to np.linalg.norm
+    np.sqrt(rng, out=rng)
+    keep = (rng >= c.min_range) & (rng <= c.max_range)
+    keep &= scan.t_ns >= c.t0
+    keep &= scan.t_ns <= c.t1
+    if not keep.all():
+        scan = scan.select(keep)
+    xyz = georeference(scan.t_ns, scan.xyz, c.traj, c.mount)
     if c.frame is not None and c.epsg:
         xyz = c.frame.enu_to_crs(xyz, c.epsg)
     return xyz, scan.t_ns, scan.intensity, assign_segments(scan.t_ns, c.segments).astype(np.uint32)
+
+
+def _georeference_batch(context: CloudContext, scans: list[Scan]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(LAS point records, sample xyz, sample t_ns) of a batch of messages (a worker task of step 7):
+    :func:`georeference_points` packed by ``context.packer``; the sample is every
+    CLOUD_SAMPLE_EVERY-th point of the batch."""
+    assert context.packer is not None
+    xyz, t_ns, intensity, rotation_id = georeference_points(context, scans)
+    records = context.packer.pack(xyz, t_ns=t_ns, intensity=intensity, rotation_id=rotation_id)
+    every = CLOUD_SAMPLE_EVERY
+    return records, np.ascontiguousarray(xyz[::every]), t_ns[::every].copy()
