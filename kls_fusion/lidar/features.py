@@ -263,9 +263,13 @@ def detect_planes(
         raise DataError(f"detect_planes: expected (n, 3) points and (n,) times, got {X_in.shape}, {t_in.shape}")
     if n and not np.all(np.isfinite(X_in)):
         raise DataError("detect_planes: non-finite point coordinates")
-    perm = np.argsort(t_in, kind="stable")
-    X = X_in[perm]
-    t = t_in[perm]
+    if n and bool(np.all(t_in[1:] >= t_in[:-1])):  # already in time order (a segment): no gather
+        perm = np.arange(n)
+        X, t = np.ascontiguousarray(X_in), t_in
+    else:
+        perm = np.argsort(t_in, kind="stable")
+        X = X_in[perm]
+        t = t_in[perm]
     t_ref = int(t[0]) if n else 0
     tf = (t - t_ref).astype(float)
     labels = np.full(n, -1, np.int64)
@@ -529,9 +533,11 @@ def extract_features(
         (features, map_planes): the features, and the map-frame detection (its ``labels``
         index the scan's points; -1 for unused or range-filtered points).
     """
-    rng = np.linalg.norm(scan.xyz, axis=1)
+    x = scan.xyz
+    rng = (x[:, 0] * x[:, 0] + x[:, 1] * x[:, 1]) + x[:, 2] * x[:, 2]  # = np.linalg.norm(axis=1), bit for bit
+    np.sqrt(rng, out=rng)
     use = (rng >= cfg.min_range) & (rng <= cfg.max_range)
-    idx = np.flatnonzero(use)
+    idx: slice | np.ndarray = slice(None) if use.all() else np.flatnonzero(use)  # a view when all are used
     X = georeference(scan.t_ns[idx], scan.xyz[idx], trajectory, mount)
     origin_imu = mount.l_imu_scanner[None, :]
 
