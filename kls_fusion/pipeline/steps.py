@@ -442,19 +442,38 @@ def georeference_points(context: CloudContext, scans: list[Scan]) -> tuple[np.nd
     from kls_fusion.types import Scan
 
     c = context
-    scan = scans[0] if len(scans) == 1 else Scan.concat(scans)
+    masks = [_kept(c, s) for s in scans]
+    counts = [len(s) if k is None else int(np.count_nonzero(k)) for s, k in zip(scans, masks)]
+    if len(scans) == 1 and masks[0] is None:
+        scan = scans[0]
+    else:  # the kept rows of every message copied once into the batch's arrays
+        total = sum(counts)
+        t_ns, x, intensity = np.empty(total, np.int64), np.empty((total, 3)), np.empty(total, np.float32)
+        o = 0
+        for s, k, m in zip(scans, masks, counts):
+            for src, dst in ((s.t_ns, t_ns), (s.xyz, x), (s.intensity, intensity)):
+                if k is None:
+                    dst[o:o + m] = src
+                else:
+                    np.compress(k, src, axis=0, out=dst[o:o + m])
+            o += m
+        scan = Scan(t_ns, x, intensity, stamp_ns=scans[0].stamp_ns, time_source=scans[0].time_source,
+                    frame_id=scans[0].frame_id)
+    xyz = georeference(scan.t_ns, scan.xyz, c.traj, c.mount)
+    if c.frame is not None and c.epsg:
+        xyz = c.frame.enu_to_crs(xyz, c.epsg)
+    return xyz, scan.t_ns, scan.intensity, assign_segments(scan.t_ns, c.segments).astype(np.uint32)
+
+
+def _kept(c: CloudContext, scan: Scan) -> np.ndarray | None:
+    """Mask of the points of ``scan`` inside the time range and the range limits; None if all are."""
     x = scan.xyz
     rng = (x[:, 0] * x[:, 0] + x[:, 1] * x[:, 1]) + x[:, 2] * x[:, 2]  # bit-identical to np.linalg.norm
     np.sqrt(rng, out=rng)
     keep = (rng >= c.min_range) & (rng <= c.max_range)
     keep &= scan.t_ns >= c.t0
     keep &= scan.t_ns <= c.t1
-    if not keep.all():
-        scan = scan.select(keep)
-    xyz = georeference(scan.t_ns, scan.xyz, c.traj, c.mount)
-    if c.frame is not None and c.epsg:
-        xyz = c.frame.enu_to_crs(xyz, c.epsg)
-    return xyz, scan.t_ns, scan.intensity, assign_segments(scan.t_ns, c.segments).astype(np.uint32)
+    return None if keep.all() else keep
 
 
 def _georeference_batch(context: CloudContext, scans: list[Scan]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
