@@ -191,9 +191,9 @@ def split_by_segment(scans: Iterable[Scan], segments: Segments) -> Iterator[tupl
         for sid in sorted(k for k in pending if k < upto):
             parts = pending.pop(sid)
             scan = parts[0] if len(parts) == 1 else Scan.concat(parts)
-            order = np.argsort(scan.t_ns, kind="stable")
-            if np.any(order != np.arange(order.shape[0])):
-                scan = scan.select(order)
+            t = scan.t_ns
+            if t.shape[0] > 1 and not np.all(t[1:] >= t[:-1]):  # sort only what is out of time order
+                scan = scan.select(np.argsort(t, kind="stable"))
             yield sid, scan
 
     for scan in scans:
