@@ -41,15 +41,15 @@ import kls_fusion.pipeline.steps as steps
 from kls_fusion.cli import main
 
 steps.CLOUD_BATCH_POINTS = 20_000  # several chunks
-original = clouds.CloudWriter.write
+original = clouds.CloudWriter.write_packed  # step 7 writes the records its workers packed
 
-def write(self, *args, **kwargs):
+def write_packed(self, *args, **kwargs):
     original(self, *args, **kwargs)
     if self.path.name == "cloud.laz":
         print("HOLD: first chunk written", file=sys.stderr, flush=True)
         time.sleep(600)
 
-clouds.CloudWriter.write = write
+clouds.CloudWriter.write_packed = write_packed
 sys.exit(main(sys.argv[1:]))
 """
 
