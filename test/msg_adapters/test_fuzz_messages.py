@@ -234,9 +234,9 @@ def reference_xyz(msg: Any) -> tuple[np.ndarray, int] | None:
     short_rows = msg.row_step < msg.width * msg.point_step
     if n and (msg.point_step <= 0 or short_rows or len(data) != msg.row_step * msg.height):
         return None
-    for f in fields.values():
+    for f in msg.fields:  # every field must be valid, a repeated name too (the first definition is used)
         code = POINTFIELD_DTYPES.get(f.datatype)
-        if code is None or f.offset + np.dtype(code).itemsize * max(f.count, 1) > msg.point_step:
+        if code is None or f.offset < 0 or f.offset + np.dtype(code).itemsize * max(f.count, 1) > msg.point_step:
             return None
     if n == 0:  # no point whatever the rows say (a height of 2**31 with a width of 0 holds nothing)
         return np.zeros((0, 3)), 0

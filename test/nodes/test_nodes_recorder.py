@@ -68,7 +68,7 @@ def _read(bag: Path) -> list[tuple[str, int, bytes]]:
 def test_recorder_writes_one_bag_of_several_files_with_identical_messages(tmp_path: Path, source_bag: Path) -> None:
     import yaml
 
-    cfg = _config(split_size_mb=0.3)
+    cfg = _config(**{"split.size_mb": 0.3})
     tr = MemoryTransport()
     node = RecorderNode(tr, cfg, out_dir=tmp_path)
     sent = _play(tr, source_bag)
@@ -111,7 +111,7 @@ def test_several_bags_of_one_drive_read_as_one_in_time_order(tmp_path: Path, sou
     drive = tmp_path / "drive"
     for name, part in (("b_second", msgs[half:]), ("a_first", msgs[:half])):
         tr = MemoryTransport()
-        node = RecorderNode(tr, _config(split_size_mb=0.5), out_dir=drive / name)
+        node = RecorderNode(tr, _config(**{"split.size_mb": 0.5}), out_dir=drive / name)
         _play(tr, source_bag, messages=part)
         node.stop()
     bags = sorted(drive.glob("*/kls_*"))
@@ -135,7 +135,7 @@ def test_disk_space_guard_stops_recording(tmp_path: Path, source_bag: Path) -> N
 
 
 def test_a_recording_killed_mid_file_is_repaired_up_to_the_last_flush(tmp_path: Path, source_bag: Path) -> None:
-    cfg = _config(split_size_mb=1.0)
+    cfg = _config(**{"split.size_mb": 1.0})
     tr = MemoryTransport()
     tr.set_time_ns(_read(source_bag)[0][1])  # the node starts when the data does
     node = RecorderNode(tr, cfg, out_dir=tmp_path / "rec")
@@ -190,7 +190,7 @@ def test_process_on_stop_starts_kls_fusion_process_on_the_bag(tmp_path: Path, so
             started.append((args, kw))
 
     monkeypatch.setattr(subprocess, "Popen", FakePopen)
-    cfg = _config(process_on_stop=True, split_size_mb=1.0)
+    cfg = _config(process_on_stop=True, **{"split.size_mb": 1.0})
     tr = MemoryTransport()
     tr.set_time_ns(_read(source_bag)[0][1])
     node = RecorderNode(tr, cfg, out_dir=tmp_path)
@@ -207,7 +207,7 @@ def test_the_recording_is_locked_until_it_stops_and_repair_refuses_it(tmp_path: 
 
     from kls_fusion.io.splits import LOCK_NAME, SplitInUseError, lock_holder
 
-    cfg = _config(split_size_mb=0.3)
+    cfg = _config(**{"split.size_mb": 0.3})
     tr = MemoryTransport()
     node = RecorderNode(tr, cfg, out_dir=tmp_path)
     _play(tr, source_bag, upto_s=3.0)
