@@ -29,6 +29,10 @@ def _value(key: str, ann: Any, default: Any) -> st.SearchStrategy[Any]:
         return st.floats(0.0, 0.99)
     if key == "frame.output_crs":
         return st.sampled_from([0, 25832, 32633, 3857, 2056])
+    if key == "extrinsics.scanner_axes":
+        return st.sampled_from(["x,y,z", "y,-x,z", "-y,x,z", "-x,-y,z", "x,-z,y"])
+    if key == "extrinsics.encoder_sense":
+        return st.sampled_from([1, -1])
     if ann is bool:
         return st.booleans()
     if ann is int:

@@ -162,8 +162,10 @@ def test_imu_noise_100x_too_small_fails(dataset: Path, tmp_path: Path) -> None:
     rc, report = _process(dataset / "bag", path, tmp_path / "noise")
     assert rc == EXIT_QUALITY
     checks = _statuses(report)
-    # the IMU's own sample-to-sample scatter is 100x the configured noise, whatever the trajectory absorbs
-    assert checks["gnss_imu.residuals.gyro"] == checks["gnss_imu.residuals.accel"] == "fail"
+    # the IMU's own sample-to-sample scatter is 100x the configured noise, whatever the trajectory absorbs:
+    # the residuals fail against the configured sigmas, or (variance components on) the estimated factors do
+    for g in ("gyro", "accel"):
+        assert "fail" in (checks.get(f"gnss_imu.residuals.{g}"), checks.get(f"gnss_imu.variance_factor.{g}")), checks
 
 
 def test_gnss_stamps_half_a_second_late_fail(dataset: Path, tmp_path: Path) -> None:

@@ -19,7 +19,8 @@
   did not determine them and they lie along the GNSS datum), with their sigma ratios and datum
   correlations.
 * ``variance_factor.<group>``: warn when an estimated sigma factor is outside [0.5, 2]
-  ("gyro noise 28x the configured density").
+  ("gyro noise 28x the configured density"), fail outside [0.02, 50] (a configured noise that far off
+  is a wrong configuration: 100x too small, a unit mix-up).
 """
 from __future__ import annotations
 
@@ -34,6 +35,7 @@ PRIOR_WARN_SIGMA = 3.0
 PRIOR_FAIL_SIGMA = 5.0
 RESIDUAL_WARN_LOW, RESIDUAL_WARN_HIGH, RESIDUAL_FAIL_HIGH = 0.5, 2.0, 5.0
 FACTOR_WARN_LOW, FACTOR_WARN_HIGH = 0.5, 2.0
+FACTOR_FAIL_LOW, FACTOR_FAIL_HIGH = 0.02, 50.0  # a configured sigma this far off is a wrong config, not vibration
 FACTOR_WORDS = {"gyro": "gyro noise", "accel": "accelerometer noise", "gnss": "GNSS sigma",
                 "gnss_fixed": "GNSS sigma (fixed epochs)", "gnss_float": "GNSS sigma (float epochs)",
                 "gnss_single": "GNSS sigma (single epochs)", "gnss_none": "GNSS sigma (epochs of no fix class)", "plane_offset": "plane offset sigma",
@@ -144,7 +146,11 @@ def variance_factor_checks(step: str, vf: Mapping[str, Any] | None) -> list[Chec
         ref = FACTOR_REFERENCE.get(g, "the configured one")
         name = f"{step}.variance_factor.{g}"
         txt = f"{words} {s:.2g}x {ref}"
-        if s > FACTOR_WARN_HIGH or s < FACTOR_WARN_LOW:
+        if s >= FACTOR_FAIL_HIGH or s <= FACTOR_FAIL_LOW:
+            out.append(Check(name, FAIL, txt + f" (estimated from the residuals; outside [{FACTOR_FAIL_LOW:g}, "
+                             f"{FACTOR_FAIL_HIGH:g}]): the configured noise is wrong, correct the configuration",
+                             s, FACTOR_FAIL_HIGH))
+        elif s > FACTOR_WARN_HIGH or s < FACTOR_WARN_LOW:
             out.append(Check(name, WARN, txt + f" (estimated from the residuals; outside [{FACTOR_WARN_LOW:g}, "
                              f"{FACTOR_WARN_HIGH:g}]): correct the configuration", s, FACTOR_WARN_HIGH))
         else:
