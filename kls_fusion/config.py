@@ -869,18 +869,22 @@ def _check_head(ext: ExtrinsicsConfig) -> None:
                       UserWarning, stacklevel=4)
 
 
+# (lower, upper): the first key's value is at most the second's (lidar.min_range strictly below)
+ORDERED_KEYS = (
+    ("lidar.min_range", "lidar.max_range"),
+    ("lidar.features.min_voxel", "lidar.features.voxel"),
+    ("live.alignment.min_s", "live.alignment.max_s"),
+    ("gnss.fixed.max_sigma_h", "gnss.floating.max_sigma_h"),
+)
+
+
 def check_config(cfg: Config) -> None:
     """Checks across keys (ConfigError naming the keys): range limits, time windows, thresholds, CRS."""
     lat = cfg.frame.origin_lla
     if lat and not (-90.0 <= lat[0] <= 90.0 and -180.0 <= lat[1] <= 180.0):
         raise ConfigError(f"config key 'frame.origin_lla': latitude/longitude out of range: {lat!r}")
     _check_head(cfg.extrinsics)
-    pairs = [(key_lo, get_key(cfg, key_lo), key_hi, get_key(cfg, key_hi)) for key_lo, key_hi in (
-        ("lidar.min_range", "lidar.max_range"),
-        ("lidar.features.min_voxel", "lidar.features.voxel"),
-        ("live.alignment.min_s", "live.alignment.max_s"),
-        ("gnss.fixed.max_sigma_h", "gnss.floating.max_sigma_h"),
-    )]
+    pairs = [(key_lo, get_key(cfg, key_lo), key_hi, get_key(cfg, key_hi)) for key_lo, key_hi in ORDERED_KEYS]
     for key_lo, lo, key_hi, hi in pairs:
         strict = key_lo == "lidar.min_range"
         if lo > hi or (strict and lo == hi):

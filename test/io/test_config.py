@@ -37,8 +37,11 @@ def _value(key: str, ann: Any, default: Any) -> st.SearchStrategy[Any]:
         return st.booleans()
     if ann is int:
         return st.integers(max(default, 0), max(default, 0) + 50)
-    if ann is float:
-        return st.floats(0.5, 2.0).map(lambda f: default * f)
+    if ann is float:  # keys ordered against each other: the lower one below its default, the upper above
+        lower = {lo for lo, _ in config_module.ORDERED_KEYS}
+        upper = {hi for _, hi in config_module.ORDERED_KEYS}
+        lo_f, hi_f = (0.5, 0.99) if key in lower else (1.0, 2.0) if key in upper else (0.5, 2.0)
+        return st.floats(lo_f, hi_f).map(lambda f: default * f)
     if ann is str:
         return TEXT
     if typing.get_origin(ann) is list:

@@ -119,7 +119,8 @@ def test_several_bags_of_one_drive_read_as_one_in_time_order(tmp_path: Path, sou
     assert _by_topic(merged) == _by_topic(msgs)
     assert [m[1] for m in merged] == sorted(m[1] for m in merged)
     for p in bags:  # the folder of the bags (no metadata.yaml of its own) stands for them
-        shutil.move(str(p), str(drive / p.parent.name / ".." / p.name))
+        # (two recorders started in one second give sessions of one name: keep them apart by their folder)
+        shutil.move(str(p), str(drive / f"{p.name}_{p.parent.name}"))
     assert _by_topic(_read(drive)) == _by_topic(msgs)
 
 
