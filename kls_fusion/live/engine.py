@@ -7,24 +7,16 @@ the IMU delay); the maths uses float64 seconds relative to the first IMU stamp. 
 the initialisation, time jumps, timing, bounded memory and the vehicle constraint are
 described in docs/live_engine.md.
 
-:class:`LiveEngine` coordinates the parts, each in its own module: the raw IMU samples
-(:class:`~kls_fusion.live.imu_buffer.ImuBuffer`), the head angle track
-(:class:`~kls_fusion.live.head_angle.HeadAngleTrack`), the GNSS reorder buffer and gate
-(:mod:`kls_fusion.live.gnss`), the initial alignment
-(:class:`~kls_fusion.live.alignment_window.AlignmentWindow`), the smoother session
-(:class:`~kls_fusion.live.smoother.SmootherSession`), the IMU-rate output
-(:class:`~kls_fusion.live.propagation.OutputPropagator`), the vehicle motion constraint
-(:class:`~kls_fusion.live.vehicle_constraint.VehicleConstraint`), the IMU delay
-(:class:`~kls_fusion.live.imu_timing.DelayTracker`) and the input clocks
-(:class:`~kls_fusion.live.stamp_watch.StampWatch`).  It owns the state machine (waiting,
-aligning, tracking, dead reckoning), the event loop that turns buffered input into
-keyframes, the resets, and the reports (:meth:`LiveEngine.health`,
-:meth:`LiveEngine.not_aligned_reason`).
+:class:`LiveEngine` coordinates the parts of kls_fusion.live, each in its own module (the
+table in docs/live_engine.md): it owns the state machine (:mod:`~kls_fusion.live.states`), the
+event loop that turns buffered input into keyframes, and the resets; the keyframe step, the
+checks of input out of line and the reports are parts of their own
+(:mod:`~kls_fusion.live.keyframe_step`, :mod:`~kls_fusion.live.input_checks`,
+:mod:`~kls_fusion.live.reports`).
 """
 from __future__ import annotations
 
 import math
-import time
 from collections import deque
 from typing import Any
 
@@ -35,36 +27,25 @@ from kls_fusion.errors import ConfigError
 from kls_fusion.geometry.earth import earth_rate_enu
 from kls_fusion.geometry.head import head_model
 from kls_fusion.geometry.local_frame import LocalFrame
+from kls_fusion.live import reports
 from kls_fusion.live.alignment import AlignmentResult
 from kls_fusion.live.alignment_window import AlignmentWindow
 from kls_fusion.live.counters import EngineCounters, KeyframeRecord
-from kls_fusion.live.gnss import (
-    FIXED,
-    FLOAT,
-    FORCED,
-    REJECTED,
-    GnssEpoch,
-    GnssGate,
-    GnssQueue,
-    classify_fixes,
-)
+from kls_fusion.live.gnss import FIXED, FLOAT, GnssGate, GnssQueue, classify_fixes
 from kls_fusion.live.head_angle import HeadAngleTrack
 from kls_fusion.live.imu_buffer import NS, ImuBuffer, ImuNoise
 from kls_fusion.live.imu_timing import DelayTracker, TimingEstimate
+from kls_fusion.live.input_checks import InputChecks
+from kls_fusion.live.keyframe_step import KeyframeStep
 from kls_fusion.live.propagation import LivePose, OutputPropagator
 from kls_fusion.live.smoother import SmootherSession
 from kls_fusion.live.stamp_watch import StampWatch
+from kls_fusion.live.states import ALIGNING, DEAD_RECKONING, PUBLISHING, STATE_CODES, TRACKING, WAITING
 from kls_fusion.live.vehicle_constraint import VehicleConstraint
-from kls_fusion.types import FrameAngles, GnssFixes, ImuSamples, PoseSamples
+from kls_fusion.types import FrameAngles, GnssFixes
 
 __all__ = ["LiveEngine", "LivePose", "EngineCounters", "KeyframeRecord", "STATE_CODES", "WAITING", "ALIGNING",
            "TRACKING", "DEAD_RECKONING"]
-
-WAITING = "waiting"  # no usable GNSS yet
-ALIGNING = "aligning"
-TRACKING = "tracking"
-DEAD_RECKONING = "dead_reckoning"  # tracking without accepted GNSS for > live.gnss.outage_s (>= 2.5 GNSS periods)
-STATE_CODES = {WAITING: 0, ALIGNING: 1, TRACKING: 2, DEAD_RECKONING: 3}
 
 
 def _gtsam() -> Any:
@@ -87,15 +68,12 @@ class LiveEngine:
                  auto_update: bool = True) -> None:
         gtsam = _gtsam()
         self.cfg, self.auto_update = cfg, auto_update
-        live, imu = cfg.live, cfg.imu
+        live = cfg.live
         for key in ("keyframe_rate_hz", "lag_s", "max_time_jump_s"):
             if getattr(live, key) <= 0:
                 raise ConfigError(f"config key 'live.{key}' must be positive, got {getattr(live, key)}")
         self._kf_period_ns = int(NS / live.keyframe_rate_hz)
-        # timing model: physical = stamp - delay; gyro corrected = gyro / (1 + prior scale)
-        given = list(imu.gyro.scale_prior_ppm or [])
-        prior_ppm = np.asarray(given, dtype=float) if len(given) == 3 else np.zeros(3)
-        self._buffer = ImuBuffer(int(round(imu.delay_s * NS)), 1.0 / (1.0 + prior_ppm * 1e-6))
+        self._buffer = ImuBuffer.from_config(cfg.imu)
         self.counters = EngineCounters()
         noise = ImuNoise.from_config(cfg)
         self._session = s = SmootherSession(gtsam, cfg, self._buffer, noise, self.counters)
@@ -106,17 +84,18 @@ class LiveEngine:
         self._head = HeadAngleTrack(head.encoder_offset, head.l_base_imu, sense=head.encoder_sense,
                                     R_head_imu=head.R_head_imu)
         self._gnss = GnssQueue(int(live.reorder_buffer_s * NS))
-        self._gate = GnssGate(live.gnss.gate_chi2, live.gnss.reset_s)
-        self._vehicle = VehicleConstraint(cfg, self._head, self._buffer) if live.nhc.enabled else None
         self._watch = StampWatch(live.reorder_buffer_s, live.max_time_jump_s)
+        self._checks = InputChecks(self._buffer, self._watch, self._gnss, self._window, self.counters)
         origin = origin_lla if origin_lla is not None else (cfg.frame.origin_lla or None)
         self.frame: LocalFrame | None = None
         if origin is not None:
             self._set_frame(LocalFrame(origin))
         self._delay = DelayTracker(live.estimate_imu_timing, 3.0 * s.scale_sigma)
+        vehicle = VehicleConstraint(cfg, self._head, self._buffer) if live.nhc.enabled else None
+        self._step = KeyframeStep(s, self._output, self._buffer, self._delay,
+                                  GnssGate(live.gnss.gate_chi2, live.gnss.reset_s), vehicle, self.counters)
+        self.keyframe_log: deque[KeyframeRecord] = self._step.log
         self.state = WAITING
-        self.keyframe_log: deque[KeyframeRecord] = deque(maxlen=200_000)
-        self._last_gnss_ns: int | None = None
 
     def _set_frame(self, frame: LocalFrame) -> None:
         self.frame = frame
@@ -168,7 +147,7 @@ class LiveEngine:
     @property
     def tracking(self) -> bool:
         """Tracking or dead reckoning: poses are published."""
-        return self.state in (TRACKING, DEAD_RECKONING)
+        return self.state in PUBLISHING
 
     @property
     def gnss_clock_disagrees(self) -> bool:
@@ -188,7 +167,9 @@ class LiveEngine:
         if w.newest is not None and t_ns <= w.newest:
             run = w.backward(t_ns, g, a, self.counters) if w.is_behind(t_ns) else None
             if run is None:
-                self._late_imu(t_ns, g, a)
+                kf = self._session.kf
+                if self._checks.late_imu(t_ns, g, a, None if kf is None else kf.t_ns, self.state) and self.tracking:
+                    self._step.rebuild_output(self.state)
             else:  # a clock that jumped back: reset, the run is the new start
                 self._reset_for_jump("IMU", w.newest, run[0][0])
                 for t, gg, aa in run:
@@ -200,13 +181,14 @@ class LiveEngine:
         if w.newest is not None and t_ns - w.newest > NS // 2:
             self.counters.imu_gaps += 1
         if w.newest is not None and t_ns - w.newest > w.reorder_ns:
-            self._imu_gap(w.newest, t_ns, g)
+            if self._checks.imu_gap(w.newest, t_ns, g, self.state):
+                self._count_reset()
         if w.newest is None:  # the first sample since the (re)start
             self._session.epoch_ns = w.first = t_ns
         self._buffer.append(t_ns, g, a)
         w.newest = t_ns
         if self._session.kf is None and len(self._buffer) % 1024 == 0:
-            self._bound_buffer_before_tracking(t_ns)
+            self._checks.bound_before_tracking(t_ns, self.cfg.live.alignment.max_s)
         if self.auto_update:
             self._advance()
         if not self.tracking:
@@ -223,21 +205,6 @@ class LiveEngine:
         before = self.counters.keyframes
         self._advance()
         return self.counters.keyframes - before
-
-    def add_imu_batch(self, imu: ImuSamples) -> PoseSamples:
-        """Feed many samples; the poses produced (one per accepted in-order sample)."""
-        t_out: list[int] = []
-        p_out: list[np.ndarray] = []
-        q_out: list[np.ndarray] = []
-        for t, g, a in zip(imu.t_ns.tolist(), imu.gyro, imu.accel):
-            pose = self.add_imu(t, g, a)
-            if pose is not None and (not t_out or pose.t_ns > t_out[-1]):
-                t_out.append(pose.t_ns)
-                p_out.append(pose.p)
-                q_out.append(pose.q)
-        n = len(t_out)
-        return PoseSamples(t_ns=np.asarray(t_out, dtype=np.int64), p=np.asarray(p_out, dtype=float).reshape(n, 3),
-                           q=np.asarray(q_out, dtype=float).reshape(n, 4))
 
     def add_gnss(self, fixes: GnssFixes) -> None:
         """GNSS fixes (one or more); they wait in the reorder buffer until the IMU passes them."""
@@ -256,7 +223,11 @@ class LiveEngine:
                 return
             self._set_frame(LocalFrame(fixes.lla[int(np.flatnonzero(quality == FIXED)[0])]))
         if self._watch.newest is not None:
-            usable = usable & self._clock_check(fixes.t_ns)
+            ok, stop_s = self._checks.gnss_clock(fixes.t_ns, self.state)
+            if stop_s is not None:  # the clocks disagree while tracking
+                self._count_reset()
+                self._gnss.mismatch_run, self._gnss.mismatch_s = 3, stop_s
+            usable = usable & ok
             if not usable.any():
                 return
         assert self.frame is not None
@@ -273,13 +244,8 @@ class LiveEngine:
             self._delay.add_encoder(t, ang)
             self._head.add(t, ang)
         est = self._delay.poll()
-        if est is not None and self._session.kf is not None:
-            self._delay.pending = est  # applied after the next keyframe
-        elif est is not None:
-            if self._delay.differs(est, self.delay_s):
-                self._apply_timing(est)
-                self._window.clear()  # restart the alignment window with the new timing
-            self._delay.timing = est
+        if est is not None and self._step.new_timing(est, self.state):
+            self._window.clear()  # restart the alignment window with the new timing
 
     def frame_angle_at(self, t_ns: int) -> float | None:
         """Unwrapped encoder angle (rad) at physical time t (linear, extrapolated <= 0.1 s)."""
@@ -299,38 +265,17 @@ class LiveEngine:
         """Forget the inputs and the smoother (a time jump): waiting for GNSS and aligning
         again.  Kept: the map frame, the IMU delay, the lever arm estimate, counters and events."""
         self.state = WAITING
-        for part in (self._buffer, self._watch, self._gnss, self._gate, self._head, self._session, self._output,
+        for part in (self._buffer, self._watch, self._gnss, self._step, self._head, self._session, self._output,
                      self._delay):
             part.clear()
-        self._last_gnss_ns = None
         self._window.reset("reset after a time jump; no GNSS fix since")
 
     # ------------------------------------------------------------------ reports
 
     def not_aligned_reason(self) -> str | None:
         """Why the engine is not tracking, in words with numbers (None while tracking)."""
-        if self.tracking:
-            return None
-        c, jumps = self.counters, self.time_jumps
-        since = f" since the reset at stamp {jumps[-1]['to_s']:.3f} s" if jumps else ""
-        head = f"not aligned after {self._watch.elapsed_s():.1f} s of IMU{since}: "
-        period = self.gnss_period_s()
-        rate = f" at {1.0 / period:.1f} Hz GNSS" if math.isfinite(period) and period > 0 else ""
-        if self._watch.newest is None:
-            return head + "no IMU sample" + (f" ({c.gnss} GNSS fixes received)" if c.gnss else "")
-        if c.gnss == 0:
-            return head + "no GNSS fix received"
-        if self._gnss.mismatch_run > 0:
-            off = self._gnss.mismatch_s
-            return head + (f"the GNSS stamps are {abs(off):.3f} s {'ahead of' if off > 0 else 'behind'} the IMU's "
-                           f"(limit live.reorder_buffer_s {self.cfg.live.reorder_buffer_s:g} s); "
-                           f"{c.gnss_clock_mismatch + c.gnss_late} fixes dropped")
-        if self.frame is None:
-            return head + (f"none of {c.gnss} GNSS fixes is fixed (status >= gnss.fixed.min_status and sigma "
-                           "<= gnss.fixed.max_sigma_h) to place the map origin; set frame.origin_lla")
-        if c.gnss_low_quality >= c.gnss and self.state == WAITING:
-            return head + f"none of {c.gnss} GNSS fixes is usable (single or no fix)"
-        return head + self._window.reason(rate)
+        return reports.not_aligned_reason(self.state, self.counters, self._watch, self._gnss, self._window,
+                                          has_frame=self.frame is not None, reorder_s=self.cfg.live.reorder_buffer_s)
 
     def gnss_period_s(self) -> float:
         """Median interval of the recent usable GNSS epochs (s; nan before two)."""
@@ -347,81 +292,16 @@ class LiveEngine:
         return self._session.size()
 
     def health(self) -> dict[str, Any]:
-        """A flat summary for /diagnostics and replay reports."""
-        slots, values = self.smoother_size()
-        h: dict[str, Any] = {"state": self.state, "factor_slots": slots, "values": values, **self.counters.__dict__}
-        last, newest = self._output.last_pose, self._watch.newest
-        if last is not None and newest is not None:
-            cov = last.cov
-            h["sigma_position_m"] = float(math.sqrt(max(cov[0, 0] + cov[1, 1] + cov[2, 2], 0.0)))
-            h["sigma_heading_deg"] = math.degrees(math.sqrt(max(cov[5, 5], 0.0)))
-            age_ns = newest - self._buffer.delay_ns - (self._last_gnss_ns or 0)
-            h["gnss_age_s"] = age_ns / NS if self._last_gnss_ns else float("inf")
-        h["imu_delay_s"] = self.delay_s
-        h.update(self._session.calibration_health(float(self._buffer.inv_scale[2])))
-        h["timing_reversals"] = self.timing.n_reversals if self.timing else 0
-        h["alignment"] = self.not_aligned_reason() or self.align_status
-        h["aligning_s"] = 0.0 if self.tracking else self._watch.elapsed_s()
-        h["gnss_period_s"] = self.gnss_period_s()
-        recent = list(self.keyframe_log)[-200:]
-        if recent:
-            h["update_ms_p99"] = float(np.percentile([r.duration_s for r in recent], 99) * 1e3)
-        return h
+        """A flat summary for /diagnostics and replay reports (:func:`kls_fusion.live.reports.health`)."""
+        return reports.health(self.state, self.counters, self._session, self._output, self._watch, self._buffer,
+                              self._gnss, self._step, self.timing, self.not_aligned_reason(), self.align_status)
 
     def drain_keyframe_log(self) -> list[KeyframeRecord]:
         out = list(self.keyframe_log)
         self.keyframe_log.clear()
         return out
 
-    # ------------------------------------------------------------------ input out of line
-
-    def _late_imu(self, t_ns: int, g: np.ndarray, a: np.ndarray) -> None:
-        """A sample not newer than the newest: inserted when newer than the last keyframe (or
-        the alignment window's end), else dropped; counted either way."""
-        c, kf = self.counters, self._session.kf
-        if t_ns == self._watch.newest:
-            c.imu_duplicate += 1
-            return
-        floor = kf.t_ns if kf is not None else (
-            self._window.t if self.state == ALIGNING and self._window.active else -(2**62))
-        if t_ns - self._buffer.delay_ns <= floor or t_ns <= self._buffer.floor:
-            c.imu_late += 1
-        elif not self._buffer.insert(t_ns, g, a):
-            c.imu_duplicate += 1
-        else:
-            c.imu_out_of_order += 1
-            if self.tracking:
-                self._rebuild_output()
-
-    def _imu_gap(self, newest: int, t_ns: int, g: np.ndarray) -> None:
-        """An IMU gap longer than the reorder buffer (shorter than live.max_time_jump_s):
-        tracking, bridged with the output held until GNSS agrees, or a reset when the body
-        turns too far across it; aligning, the window restarts after it."""
-        if self.tracking:
-            if self._watch.unbridgeable_gap(newest, t_ns, g, self._buffer.last_gyro(), self.state):
-                self._count_reset()
-            else:
-                self._watch.hold_since = t_ns - self._buffer.delay_ns
-        elif self.state == ALIGNING and self._window.active:
-            self._window.clear()
-
-    def _clock_check(self, t_ns: np.ndarray) -> np.ndarray:
-        """Mask of GNSS stamps within live.reorder_buffer_s of the newest IMU stamp (physical
-        time); the others are dropped (ahead: gnss_clock_mismatch; behind: gnss_late).  Three
-        in a row make a warning, and a reset when tracking: the clocks disagree."""
-        w = self._watch
-        assert w.newest is not None
-        chk = self._gnss.check_clock(t_ns, w.newest - self._buffer.delay_ns, stop_on_alarm=self.tracking)
-        self.counters.gnss_clock_mismatch += chk.ahead
-        self.counters.gnss_late += chk.behind
-        if w.hold_since is not None and chk.newest_good_ns is not None and chk.newest_good_ns >= w.hold_since:
-            w.hold_since = None
-        for offset in chk.alarms_ns:
-            w.clock_alarm(offset, self.state, chk.stopped)
-        if chk.stopped:
-            self._count_reset()
-            self._gnss.mismatch_run, self._gnss.mismatch_s = 3, chk.alarms_ns[-1] / NS
-        return chk.ok
+    # ------------------------------------------------------------------ resets and the event loop
 
     def _reset_for_jump(self, topic: str, old_ns: int, new_ns: int) -> None:
         self._watch.jump(topic, old_ns, new_ns, self.state, self.tracking)
@@ -430,22 +310,6 @@ class LiveEngine:
     def _count_reset(self) -> None:
         self.counters.time_jump_resets += 1
         self.reset()
-
-    # ------------------------------------------------------------------ the event loop
-
-    def _bound_buffer_before_tracking(self, newest_raw: int) -> None:
-        """Without GNSS (waiting) or with an alignment window that stopped growing, keep
-        only the last init_max_s of IMU: memory stays bounded whatever the input."""
-        cut = newest_raw - int((self.cfg.live.alignment.max_s + 1.0) * NS)
-        win = self._window
-        if win.active and win.epochs and win.epochs[0][0] + self._buffer.delay_ns < cut:
-            win.clear()  # the window would lose its start: begin a new one
-        self._buffer.prune_before(cut)
-
-    def _rebuild_output(self) -> None:
-        s = self._session
-        assert s.kf is not None
-        self._output.rebuild(s.kf, s.params(s.kf.pose.translation()), s.s_hat, self.state)
 
     def _advance(self) -> None:
         """Release buffered GNSS epochs and create keyframes up to the watermark."""
@@ -461,9 +325,9 @@ class LiveEngine:
         if s.kf is None:
             return
         while (nxt := self._gnss.next_keyframe(s.kf.t_ns, wm, self._kf_period_ns, self.counters)) is not None:
-            self._keyframe(*nxt)
+            self._step.add(*nxt, self.state)
         if self.tracking:
-            last = self._last_gnss_ns if self._last_gnss_ns is not None else s.kf.t_ns
+            last = self._step.last_gnss_ns if self._step.last_gnss_ns is not None else s.kf.t_ns
             self.state = DEAD_RECKONING if newest - self._buffer.delay_ns - last > self.outage_ns() else TRACKING
 
     def _align(self, wm: int) -> None:
@@ -474,67 +338,9 @@ class LiveEngine:
         init = self._window.advance(self._gnss, wm, self.frame.origin_lla, s.l_imu_gnss)
         if init is None:
             return
-        cov = np.zeros((s.dim, s.dim))
-        cov[0:16, 0:16] = init.cov
-        if s.est_lever:
-            cov[16:19, 16:19] = s.l_var
-        s.start(init.t_ns, init.pose, init.v_map, init.bias, init.scale, cov)
-        self._rebuild_output()
+        self._step.start(init, self.state)
         for e in init.epochs:
             self._gnss.push(e[0], e[1], e[3], FIXED)
-        self._last_gnss_ns = init.t_ns
         self._window.clear()
         self.state = TRACKING
         self._advance()
-
-    def _keyframe(self, t_new: int, epoch: GnssEpoch | None) -> None:
-        """Add the keyframe at physical t_new (with the GNSS epoch if given) and update."""
-        from gtsam.symbol_shorthand import V, X
-
-        wall0, cpu0 = time.perf_counter(), time.thread_time()
-        s, c = self._session, self.counters
-        pred = s.predict(t_new)
-        factors = []
-        if self._vehicle is not None:
-            k1 = pred.kf.index + 1
-            f = self._vehicle.factor(X(k1), V(k1), t_new, pred.nav, pred.kf.bias, self._output.inv_scale, s.w_ie)
-            if f is not None:
-                factors.append(f)
-                c.nhc_factors += 1
-        nis, used = float("nan"), None
-        if epoch is not None:
-            enu = epoch[2]
-            verdict, nis, cov_g = self._gate.check(t_new, pred, s.l_imu_gnss, enu, epoch[3])
-            c.gnss_rejected += verdict == REJECTED
-            c.gnss_forced += verdict == FORCED
-            if verdict != REJECTED:
-                c.gnss_used += 1
-                self._last_gnss_ns = t_new
-                used = (enu, cov_g)
-        ok = s.update(pred, factors, used)
-        c.keyframes += 1
-        est = self._delay.take_pending() if ok else None
-        if est is not None:
-            if self._delay.differs(est, self.delay_s):
-                self._apply_timing(est)
-            else:
-                self._delay.timing = est
-        elif ok and s.restart_due():
-            s.restart()
-            self._rebuild_output()
-        self._rebuild_output()
-        self.keyframe_log.append(KeyframeRecord(t_new, time.perf_counter() - wall0, used is not None, nis,
-                                                time.thread_time() - cpu0))
-
-    def _apply_timing(self, est: TimingEstimate) -> None:
-        """Switch to a new IMU delay; restart with the attitude advanced by omega * (new - old delay)."""
-        old_delay = self._buffer.delay_ns
-        self._buffer.delay_ns = int(round(est.delay_s * NS))
-        self._delay.timing = est
-        self.counters.timing_updates += 1
-        kf = self._session.kf
-        if kf is None or self._session.smoother is None:
-            return
-        omega = np.asarray(self._output.gyr, dtype=float) - kf.bias.gyroscope()
-        self._session.retime((self._buffer.delay_ns - old_delay) / NS, omega, est.delay_sigma_s)
-        self._rebuild_output()

@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from kls_fusion.config import Config
+from kls_fusion.config import Config, ImuConfig
 
 NS = 1_000_000_000
 
@@ -94,6 +94,14 @@ class ImuBuffer:
         self.inv_scale = np.ones(3) if inv_scale is None else np.asarray(inv_scale, dtype=float)
         self._capacity = capacity
         self.clear()
+
+    @classmethod
+    def from_config(cls, imu: ImuConfig) -> ImuBuffer:
+        """The buffer of the timing model physical = stamp - ``imu.delay_s``, gyro corrected =
+        gyro / (1 + ``imu.gyro.scale_prior_ppm`` (3 axes, else none))."""
+        given = list(imu.gyro.scale_prior_ppm or [])
+        prior_ppm = np.asarray(given, dtype=float) if len(given) == 3 else np.zeros(3)
+        return cls(int(round(imu.delay_s * NS)), 1.0 / (1.0 + prior_ppm * 1e-6))
 
     def clear(self) -> None:
         """Forget every sample (the arrays are new: views handed out stay valid)."""
