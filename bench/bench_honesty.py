@@ -21,7 +21,6 @@ import argparse
 import json
 import pickle
 import shutil
-import subprocess
 import sys
 from pathlib import Path
 from typing import Any
@@ -33,42 +32,9 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
-from bench_seeds import evaluate_run, simulate_run  # noqa: E402
+from seed_runs import calibration_z, evaluate_run, process_run, simulate_run  # noqa: E402
 
 GROUPS = ("imu_delay", "gyro_scale", "accel_scale", "l_gnss", "gyro_bias", "accel_bias", "l_scanner", "boresight")
-
-
-def _z(est: Any, sig: Any, true: Any) -> np.ndarray | None:
-    if est is None or sig is None:
-        return None
-    e, s, t = (np.atleast_1d(np.asarray(x, dtype=float)) for x in (est, sig, true))
-    return ((e - t) / np.where(s > 0, s, np.nan)).ravel()
-
-
-def calibration_z(cal: dict[str, Any], truth_dir: Path) -> dict[str, np.ndarray]:
-    from kls_fusion.geometry.so3 import euler_zyx_to_matrix, log
-
-    tru = yaml.safe_load((truth_dir / "calibration.yaml").read_text())
-    ti, te = tru["imu"], tru["extrinsics"]
-    z = {"imu_delay": _z(cal.get("imu_delay_s"), cal.get("imu_delay_sigma_s"), ti["delay_s"]),
-         "gyro_scale": _z(cal.get("gyro_scale_ppm"), cal.get("gyro_scale_sigma_ppm"), ti["gyro_scale_ppm"]),
-         "accel_scale": _z(cal.get("accel_scale_ppm"), cal.get("accel_scale_sigma_ppm"), ti["accel_scale_ppm"]),
-         "l_gnss": _z(cal.get("l_gnss_m"), cal.get("l_gnss_sigma_m"), te["l_gnss"])}
-    kt = cal.get("bias_knot_times_s")
-    if kt is not None and (truth_dir / "biases.npz").exists():
-        b = np.load(truth_dir / "biases.npz")
-        t = (b["t_ns"] - int(tru["start_time_ns"])) * 1e-9
-        for name in ("gyro_bias", "accel_bias"):
-            if cal.get(name) is not None and cal.get(f"{name}_sigma") is not None:
-                true_b = np.stack([np.interp(kt, t, b[name][:, i]) for i in range(3)], axis=1)
-                z[name] = _z(cal[name], cal[f"{name}_sigma"], true_b)
-    if cal.get("l_scanner_m") is not None:
-        z["l_scanner"] = _z(cal["l_scanner_m"], cal.get("l_scanner_sigma_m"), te["l_scanner"])
-    if cal.get("boresight_rpy_deg") is not None and cal.get("boresight_sigma_deg") is not None:
-        M_est = euler_zyx_to_matrix(*np.radians(cal["boresight_rpy_deg"]))
-        err = np.degrees(log(np.asarray(te["M_scanner"]).T @ M_est))
-        z["boresight"] = err / np.asarray(cal["boresight_sigma_deg"], dtype=float)
-    return {k: v for k, v in z.items() if v is not None}
 
 
 def trajectory_z(out: Path, step: str, truth_dir: Path) -> dict[str, np.ndarray]:
@@ -129,11 +95,8 @@ def main() -> int:
                 shutil.rmtree(out, ignore_errors=True)
                 out.parent.mkdir(parents=True, exist_ok=True)
                 cfg = _override(ds / "config.yaml", out.parent / f"{platform}_s{seed}.yaml", args.set)
-                proc = subprocess.run([sys.executable, "-m", "kls_fusion", "process", str(ds / "bag"), "--config",
-                                       str(cfg), "--out", str(out), "--until", args.until],
-                                      cwd=ROOT, capture_output=True, text=True, check=False)
-                (out.parent / f"{platform}_s{seed}.log").write_text(proc.stdout + proc.stderr)
-                (out.parent / f"{platform}_s{seed}.rc").write_text(str(proc.returncode))
+                rc, _, _ = process_run(ds, out, args.until, config=cfg)
+                (out.parent / f"{platform}_s{seed}.rc").write_text(str(rc))
             rc = int((out.parent / f"{platform}_s{seed}.rc").read_text())
             row: dict[str, Any] = {"platform": platform, "seed": seed, "exit": rc}
             row.update(evaluate_run(out, ds / "truth"))

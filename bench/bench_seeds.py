@@ -26,9 +26,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import subprocess
 import sys
-import time
 from pathlib import Path
 from typing import Any
 
@@ -36,6 +34,9 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "bench"))
+
+from seed_runs import calibration_z, evaluate_run, process_run, simulate_run  # noqa: E402
 
 DEFAULT_DURATION = {"car": 30.0, "bike": 30.0, "foot": 30.0, "automotive": 60.0}
 DEFAULT_UNTIL = {"car": "joint", "bike": "joint", "foot": "joint", "automotive": "gnss_imu"}
@@ -53,99 +54,22 @@ def _per_platform(text: str | None, default: dict[str, Any], cast: Any) -> dict[
     return out
 
 
-def simulate_run(platform: str, seed: int, variant: str, duration: float, pps: float, out: Path,
-                 overrides: dict[str, Any] | None = None) -> dict[str, Any]:
-    """Simulate (no reference cloud, no scene files: the sweep evaluates trajectories) -> the variant's draws."""
-    from kls_fusion.sim.dataset import SimSettings, simulate
-
-    st = SimSettings(platform=platform, duration=duration, seed=seed, variant=variant, points_per_second=pps,
-                     reference_cloud=False, write_scene=False, **(overrides or {}))
-    res = simulate(st, out)
-    v = res.variation
-    return {"noise_factor": v.noise_factor, "gnss_model": v.gnss.kind, "gnss_tau_s": v.gnss.tau_s,
-            "boresight_nominal_deg": [float(a) for a in v.boresight_nominal_deg], "imu_delay_s": v.imu_delay_s,
-            "sim_wall_s": res.wall_time_s}
-
-
-def process_run(ds: Path, out: Path, until: str) -> tuple[int, str, float]:
-    """``kls-fusion process`` as a user runs it: (exit status, last stderr line, wall s)."""
-    t0 = time.perf_counter()
-    cmd = [sys.executable, "-m", "kls_fusion", "process", str(ds / "bag"), "--config", str(ds / "config.yaml"),
-           "--out", str(out), "--until", until]
-    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, check=False)
-    (out.parent / f"{out.name}.log").write_text(proc.stdout + proc.stderr)
-    lines = [ln for ln in proc.stderr.splitlines() if ln.strip() and not ln.startswith("[")]
-    return proc.returncode, (lines[-1] if lines else ""), time.perf_counter() - t0
-
-
-def _z(est: Any, sig: Any, true: Any, scale: float = 1.0) -> list[float] | None:
-    if est is None or sig is None:
-        return None
-    e, s, t = (np.atleast_1d(np.asarray(x, dtype=float)) for x in (est, sig, true))
-    return ((e * scale - t) / np.where(s > 0, s * scale, np.nan)).ravel().tolist()
-
-
-def calibration_z(out: Path, truth_dir: Path) -> dict[str, list[float] | None]:
-    """Each estimated calibration parameter's (estimate - truth) / reported sigma."""
+def load_calibration_z(out: Path, truth_dir: Path) -> dict[str, list[float]]:
+    """:func:`seed_runs.calibration_z` of the final step's full calibration (report.json; calibration.yaml
+    leaves the bias knots out), or of calibration.yaml."""
     import yaml
-
-    from kls_fusion.geometry.so3 import euler_zyx_to_matrix, log
 
     path, rep = out / "calibration.yaml", out / "report.json"
     if not path.exists():
         return {}
     est = yaml.safe_load(path.read_text())
-    if rep.exists():  # the final step's full calibration (calibration.yaml leaves the bias knots out)
+    if rep.exists():
         report = json.loads(rep.read_text())
         steps = [k for k in report if k.startswith("joint") and isinstance(report[k], dict)
                  and "calibration" in report[k]] or [k for k in ("gnss_imu",) if k in report]
         if steps:
             est = report[steps[-1]]["calibration"]
-    tru = yaml.safe_load((truth_dir / "calibration.yaml").read_text())
-    ti, te = tru["imu"], tru["extrinsics"]
-    z = {
-        "imu_delay": _z(est.get("imu_delay_s"), est.get("imu_delay_sigma_s"), ti["delay_s"]),
-        "gyro_scale": _z(est.get("gyro_scale_ppm"), est.get("gyro_scale_sigma_ppm"), ti["gyro_scale_ppm"]),
-        "accel_scale": _z(est.get("accel_scale_ppm"), est.get("accel_scale_sigma_ppm"), ti["accel_scale_ppm"]),
-        "l_gnss": _z(est.get("l_gnss_m"), est.get("l_gnss_sigma_m"), te["l_gnss"]),
-    }
-    kt = est.get("bias_knot_times_s")
-    if kt is not None and (truth_dir / "biases.npz").exists():
-        # bias control points (Greville times, s after the run's start) against the true bias there
-        b = np.load(truth_dir / "biases.npz")
-        t = (b["t_ns"] - int(tru["start_time_ns"])) * 1e-9
-        for name in ("gyro_bias", "accel_bias"):
-            if est.get(name) is not None and est.get(f"{name}_sigma") is not None:
-                true_b = np.stack([np.interp(kt, t, b[name][:, i]) for i in range(3)], axis=1)
-                z[name] = _z(est[name], est[f"{name}_sigma"], true_b)
-    if est.get("l_scanner_m") is not None:
-        z["l_scanner"] = _z(est["l_scanner_m"], est.get("l_scanner_sigma_m"), te["l_scanner"])
-    if est.get("boresight_rpy_deg") is not None and est.get("boresight_sigma_deg") is not None:
-        M_est = euler_zyx_to_matrix(*np.radians(est["boresight_rpy_deg"]))
-        err = np.degrees(log(np.asarray(te["M_scanner"]).T @ M_est))
-        z["boresight"] = (err / np.asarray(est["boresight_sigma_deg"], dtype=float)).tolist()
-    return z
-
-
-def evaluate_run(out: Path, truth_dir: Path) -> dict[str, Any]:
-    from kls_fusion.evaluation.evaluate import evaluate_trajectory
-
-    traj = out / "trajectory.tum"
-    if not traj.exists():
-        return {}
-    s = evaluate_trajectory(traj, truth_dir).summary
-    res = {"position_3d_rmse_m": s["position_3d"]["rmse"], "heading_rmse_deg": s["heading_deg"]["rmse"],
-           "roll_rmse_deg": s["roll_deg"]["rmse"], "pitch_rmse_deg": s["pitch_deg"]["rmse"]}
-    if "about_gnss_datum" in s:
-        res["about_datum_3d_rmse_m"] = s["about_gnss_datum"]["position_3d_rmse_m"]
-        res["datum_offset_3d_m"] = s["about_gnss_datum"]["offset_3d_m"]
-    rep = out / "report.json"
-    if rep.exists():
-        q = json.loads(rep.read_text()).get("quality")
-        if isinstance(q, dict):  # the quality section: its status and the failed checks
-            failed = [c["check"] for c in q.get("checks", []) if c.get("status") == "fail"]
-            res["verdict"] = str(q.get("status", "-")) + (f" ({', '.join(failed[:3])})" if failed else "")
-    return res
+    return {k: v.tolist() for k, v in calibration_z(est, truth_dir).items()}
 
 
 def _fmt_z(z: list[float] | None) -> str:
@@ -221,7 +145,7 @@ def main() -> int:
                     row.update(exit_status=rc, reason=reason if rc else "", process_wall_s=wall)
                     saved.write_text(json.dumps(row, default=float))
                 row.update(evaluate_run(out, ds / "truth"))
-                row["z"] = calibration_z(out, ds / "truth")
+                row["z"] = load_calibration_z(out, ds / "truth")
                 rows.append(row)
                 z = row["z"]
                 bore = ",".join(f"{a:g}" for a in row["boresight_nominal_deg"])

@@ -28,10 +28,8 @@ from __future__ import annotations
 
 import argparse
 import os
-import random
 import re
 import shutil
-import signal
 import subprocess
 import sys
 import time
@@ -43,15 +41,9 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from kls_fusion.transport.processes import loopback_env, spawn_cli, stop  # noqa: E402
+
 NS = 1_000_000_000
-LOOPBACK = (
-    "<CycloneDDS><Domain id='any'><General><Interfaces><NetworkInterface address='127.0.0.1'/></Interfaces>"
-    "<AllowMulticast>false</AllowMulticast></General><Discovery><ParticipantIndex>auto</ParticipantIndex>"
-    "<MaxAutoParticipantIndex>60</MaxAutoParticipantIndex><Peers><Peer address='127.0.0.1'/></Peers>"
-    "</Discovery></Domain></CycloneDDS>"
-)
-
-
 def make_bag(path: Path, minutes: float, points_per_second: float, points_hz: float, seed: int) -> tuple[Any, dict]:
     """Simulate and write the bag; returns (config, messages per topic)."""
     from kls_fusion.sim.analytic_run import SyntheticSettings, synthesize, write_bag
@@ -59,30 +51,6 @@ def make_bag(path: Path, minutes: float, points_per_second: float, points_hz: fl
     run = synthesize(SyntheticSettings(duration_s=minutes * 60.0, seed=seed))
     counts = write_bag(run, str(path), points_hz=points_hz, points_per_message=int(points_per_second / points_hz))
     return run.config, counts
-
-
-def _env() -> dict[str, str]:
-    env = dict(os.environ)
-    env["CYCLONEDDS_URI"] = LOOPBACK
-    env["ROS_DOMAIN_ID"] = str(random.randint(100, 230))
-    env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
-    return env
-
-
-def _spawn(args: list[str], env: dict[str, str], log: Path) -> subprocess.Popen[bytes]:
-    return subprocess.Popen([sys.executable, "-m", "kls_fusion", *args], env=env, cwd=str(ROOT),
-                            stdout=open(log, "wb"), stderr=subprocess.STDOUT)
-
-
-def _stop(proc: subprocess.Popen[bytes], timeout: float = 30.0) -> int:
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGINT)
-    try:
-        return proc.wait(timeout=timeout)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        proc.wait()
-        return -999
 
 
 class Sampler:
@@ -191,7 +159,7 @@ def _trend(samples: list[tuple[float, float]]) -> float:
 def soak(bag: Path, cfg_path: Path, duration_s: float, rate: float, work: Path, sample_s: float,
          slack_s: float) -> dict[str, Any]:
     """One run at ``rate``; returns its figures."""
-    env = _env()
+    env = loopback_env(pythonpath=ROOT)
     os.environ.update({k: env[k] for k in ("CYCLONEDDS_URI", "ROS_DOMAIN_ID")})
     work.mkdir(parents=True, exist_ok=True)
     rec_dir = work / "rec"
@@ -199,18 +167,18 @@ def soak(bag: Path, cfg_path: Path, duration_s: float, rate: float, work: Path, 
     res: dict[str, Any] = {"rate": rate, "complete": False}
     monitor = DiagMonitor()
     try:
-        procs["fusion"] = _spawn(["node", "fusion", "--transport", "dds", "--config", str(cfg_path)], env,
-                                 work / "fusion.log")
-        procs["recorder"] = _spawn(["node", "recorder", "--transport", "dds", "--config", str(cfg_path), "--out",
-                                    str(rec_dir)], env, work / "recorder.log")
+        procs["fusion"] = spawn_cli(["node", "fusion", "--transport", "dds", "--config", str(cfg_path)], env,
+                                    work / "fusion.log", cwd=ROOT)
+        procs["recorder"] = spawn_cli(["node", "recorder", "--transport", "dds", "--config", str(cfg_path), "--out",
+                                       str(rec_dir)], env, work / "recorder.log", cwd=ROOT)
         end = time.monotonic() + 90.0
         while time.monotonic() < end and not {"kls_fusion: smoother", "kls_fusion: recorder"} <= monitor.names:
             monitor.spin(0.2)
         if not {"kls_fusion: smoother", "kls_fusion: recorder"} <= monitor.names:
             res["error"] = "the nodes did not come up within 90 s"
             return res
-        procs["player"] = _spawn(["play", str(bag), "--transport", "dds", "--rate", str(rate), "--start-delay",
-                                  "2.0"], env, work / "play.log")
+        procs["player"] = spawn_cli(["play", str(bag), "--transport", "dds", "--rate", str(rate), "--start-delay",
+                                     "2.0"], env, work / "play.log", cwd=ROOT)
         sampler = Sampler(procs)
         monitor.spin(2.0)  # the player's discovery delay
         t_start = time.time()
@@ -225,10 +193,10 @@ def soak(bag: Path, cfg_path: Path, duration_s: float, rate: float, work: Path, 
         sampler.sample()
         if procs["player"].poll() is None:
             res["error"] = f"playback did not finish within {limit - t_start:.0f} s"
-            _stop(procs["player"], 5.0)
+            stop(procs["player"], timeout=5.0)
         monitor.spin(3.0)  # let the last messages and diagnostics arrive
-        res["rc_fusion"] = _stop(procs["fusion"])
-        res["rc_recorder"] = _stop(procs["recorder"], 120.0)
+        res["rc_fusion"] = stop(procs["fusion"], timeout=30.0)
+        res["rc_recorder"] = stop(procs["recorder"], timeout=120.0)
         res["published"] = _published(work / "play.log")
         res["recorded"], t_start, t_end = _recorded(rec_dir)  # playback = the span of the receive times
         if not t_end > t_start:

@@ -2,9 +2,12 @@
 
 Conventions: rotation vectors ``phi`` (..., 3) in rad; rotation matrices (..., 3, 3);
 quaternions Hamilton (..., 4) in (x, y, z, w) order; right perturbation
-``R Exp(delta)`` unless a function says otherwise.
+``R Exp(delta)`` unless a function says otherwise.  :func:`exp` and :func:`matrix_to_quat` take
+one rotation in scalar arithmetic (the same formulas; a per-message cost of microseconds).
 """
 from __future__ import annotations
+
+import math
 
 import numpy as np
 
@@ -46,11 +49,27 @@ def _coeffs(theta: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 def exp(phi: np.ndarray) -> np.ndarray:
     """Rotation matrices (..., 3, 3) of rotation vectors (..., 3) (Rodrigues)."""
     phi = np.asarray(phi, dtype=float)
+    if phi.shape == (3,):
+        return _exp_one(phi)
     theta = np.linalg.norm(phi, axis=-1)
     a, b, _ = _coeffs(theta)
     K = hat(phi)
     eye = np.broadcast_to(np.eye(3), K.shape)
     out: np.ndarray = eye + a[..., None, None] * K + b[..., None, None] * (K @ K)
+    return out
+
+
+def _exp_one(phi: np.ndarray) -> np.ndarray:
+    """:func:`exp` of one rotation vector (3,) with the coefficients of :func:`_coeffs` in scalars."""
+    x, y, z = phi.tolist()
+    t = math.sqrt(x * x + y * y + z * z)
+    t2 = t * t
+    if t < 1e-4:
+        a, b = 1.0 - t2 / 6.0 + t2 * t2 / 120.0, 0.5 - t2 / 24.0 + t2 * t2 / 720.0
+    else:
+        a, b = math.sin(t) / t, (1.0 - math.cos(t)) / t2
+    K = np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+    out: np.ndarray = np.eye(3) + a * K + b * (K @ K)
     return out
 
 
@@ -171,6 +190,8 @@ def quat_to_matrix(q: np.ndarray) -> np.ndarray:
 def matrix_to_quat(R: np.ndarray) -> np.ndarray:
     """Quaternions (..., 4), w >= 0, of rotation matrices (..., 3, 3) (Shepperd's method)."""
     R = np.asarray(R, dtype=float)
+    if R.shape == (3, 3):
+        return _matrix_to_quat_one(R)
     shape = R.shape[:-2]
     m = R.reshape(-1, 3, 3)
     n = m.shape[0]
@@ -204,6 +225,30 @@ def matrix_to_quat(R: np.ndarray) -> np.ndarray:
     q[i, 1] = (m[i, 1, 2] + m[i, 2, 1]) / s
     q[i, 2] = 0.25 * s
     return quat_normalize(q).reshape(shape + (4,))
+
+
+def _matrix_to_quat_one(R: np.ndarray) -> np.ndarray:
+    """:func:`matrix_to_quat` of one rotation matrix (3, 3): the same case (the largest of the
+    diagonal and the trace) and formulas in scalars."""
+    (m00, m01, m02), (m10, m11, m12), (m20, m21, m22) = R.tolist()
+    tr = m00 + m11 + m22
+    diag = [m00, m11, m22, tr]
+    k = diag.index(max(diag))
+    if k == 3:
+        s = math.sqrt(1.0 + tr) * 2.0
+        q = [(m21 - m12) / s, (m02 - m20) / s, (m10 - m01) / s, 0.25 * s]
+    elif k == 0:
+        s = math.sqrt(1.0 + m00 - m11 - m22) * 2.0
+        q = [0.25 * s, (m01 + m10) / s, (m02 + m20) / s, (m21 - m12) / s]
+    elif k == 1:
+        s = math.sqrt(1.0 + m11 - m00 - m22) * 2.0
+        q = [(m01 + m10) / s, 0.25 * s, (m12 + m21) / s, (m02 - m20) / s]
+    else:
+        s = math.sqrt(1.0 + m22 - m00 - m11) * 2.0
+        q = [(m02 + m20) / s, (m12 + m21) / s, 0.25 * s, (m10 - m01) / s]
+    norm = math.sqrt(sum(v * v for v in q))
+    sign = -1.0 if q[3] < 0.0 else 1.0
+    return np.array([sign * v / norm for v in q])
 
 
 def quat_slerp(q0: np.ndarray, q1: np.ndarray, s: np.ndarray) -> np.ndarray:

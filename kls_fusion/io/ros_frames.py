@@ -29,6 +29,7 @@ import numpy as np
 from kls_fusion.config import Config
 from kls_fusion.errors import ConfigError
 from kls_fusion.geometry import so3
+from kls_fusion.geometry.head import rz
 
 Transform = tuple[str, str, np.ndarray, np.ndarray]
 
@@ -48,49 +49,6 @@ def check_frames(cfg: Config) -> None:
         if name in seen:
             raise ConfigError(f"config key 'ros.{key}': frame {name!r} is also ros.{seen[name]}")
         seen[name] = key
-
-
-def quat_of(R: np.ndarray) -> np.ndarray:
-    """Quaternion (4,) xyzw, w >= 0, of one rotation matrix (Shepperd's method; scalar fast path)."""
-    m = R.tolist()
-    tr = m[0][0] + m[1][1] + m[2][2]
-    if tr > 0.0:
-        s = math.sqrt(tr + 1.0) * 2.0
-        q = [(m[2][1] - m[1][2]) / s, (m[0][2] - m[2][0]) / s, (m[1][0] - m[0][1]) / s, 0.25 * s]
-    elif m[0][0] > m[1][1] and m[0][0] > m[2][2]:
-        s = math.sqrt(1.0 + m[0][0] - m[1][1] - m[2][2]) * 2.0
-        q = [0.25 * s, (m[0][1] + m[1][0]) / s, (m[0][2] + m[2][0]) / s, (m[2][1] - m[1][2]) / s]
-    elif m[1][1] > m[2][2]:
-        s = math.sqrt(1.0 + m[1][1] - m[0][0] - m[2][2]) * 2.0
-        q = [(m[0][1] + m[1][0]) / s, 0.25 * s, (m[1][2] + m[2][1]) / s, (m[0][2] - m[2][0]) / s]
-    else:
-        s = math.sqrt(1.0 + m[2][2] - m[0][0] - m[1][1]) * 2.0
-        q = [(m[0][2] + m[2][0]) / s, (m[1][2] + m[2][1]) / s, 0.25 * s, (m[1][0] - m[0][1]) / s]
-    out = np.array(q)
-    out /= math.sqrt(float(out @ out))
-    return -out if out[3] < 0 else out
-
-
-def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
-
-
-def _exp(phi: np.ndarray) -> np.ndarray:
-    """Rodrigues' formula for one rotation vector (scalar fast path of so3.exp)."""
-    x, y, z = phi.tolist()
-    th2 = x * x + y * y + z * z
-    if th2 < 1e-16:
-        a, b = 1.0, 0.5
-    else:
-        th = math.sqrt(th2)
-        a, b = math.sin(th) / th, (1.0 - math.cos(th)) / th2
-    K = np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
-    return np.eye(3) + a * K + b * (K @ K)
-
-
-def rot_z(a: float) -> np.ndarray:
-    c, s = math.cos(a), math.sin(a)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
 def base_imu_transform(angle_rad: float, cfg: Config) -> tuple[np.ndarray, np.ndarray]:
@@ -118,7 +76,7 @@ def static_transforms(cfg: Config, *, l_gnss: Any = None, l_scanner: Any = None,
 
     M = scanner_axes_matrix(ex.scanner_axes) @ boresight_matrix(
         ex.boresight_rpy_deg if boresight_rpy_deg is None else boresight_rpy_deg)
-    return [(ros.imu_frame, ros.scanner_frame, ls, quat_of(M)),
+    return [(ros.imu_frame, ros.scanner_frame, ls, so3.matrix_to_quat(M)),
             (ros.imu_frame, ros.gnss_frame, lg, np.array([0.0, 0.0, 0.0, 1.0]))]
 
 
@@ -214,7 +172,7 @@ def base_state(pose: Any, R_base_imu: np.ndarray, l_base_imu: np.ndarray, theta_
     lever_map = R_mi @ l_base_imu
     R_mb = R_mi @ R_base_imu.T
     omega = np.asarray(pose.omega, dtype=float)
-    v_map = np.asarray(pose.v, dtype=float) - R_mi @ _cross(omega, l_base_imu)
+    v_map = np.asarray(pose.v, dtype=float) - R_mi @ (so3.hat(omega) @ l_base_imu)
     w_b = R_base_imu @ omega - np.array([0.0, 0.0, theta_dot])
     lever_b = R_base_imu @ l_base_imu
     return ChildState(
@@ -262,7 +220,7 @@ class OdomIntegrator:
             self.p, self.R = s.p.copy(), s.R.copy()  # (re)anchored: odom = map here
         elif s.t_ns > self.t_ns:
             dt = (s.t_ns - self.t_ns) / 1e9
-            dR = self._R_bi @ _exp(0.5 * (self._omega + omega) * dt) @ R_base_imu.T
+            dR = self._R_bi @ so3.exp(0.5 * (self._omega + omega) * dt) @ R_base_imu.T
             R_new = self.R @ dR
             self.p = self.p + 0.5 * (self._v_odom + R_new @ s.v) * dt
             self.R = R_new
@@ -335,9 +293,7 @@ def trajectory_bag_messages(cfg: Config, poses: Any, velocity_map: np.ndarray, o
         ang = np.interp(poses.t_ns.astype(float), frame_angles.t_ns.astype(float), np.unwrap(frame_angles.angle))
         ang = ang + math.radians(cfg.extrinsics.encoder_offset_deg)
         rate = np.gradient(ang, poses.t_ns.astype(float) * 1e-9) if n > 1 else np.zeros(n)
-        c, s = np.cos(ang), np.sin(ang)
-        R_bi = np.zeros((n, 3, 3))
-        R_bi[:, 0, 0], R_bi[:, 0, 1], R_bi[:, 1, 0], R_bi[:, 1, 1], R_bi[:, 2, 2] = c, -s, s, c, 1.0
+        R_bi = rz(ang)
         l = np.asarray(cfg.extrinsics.l_base_imu, dtype=float)
         lever_map = np.einsum("nij,j->ni", R, l)
         R_mb = R @ np.transpose(R_bi, (0, 2, 1))
@@ -346,18 +302,19 @@ def trajectory_bag_messages(cfg: Config, poses: Any, velocity_map: np.ndarray, o
         v_b = np.einsum("nji,nj->ni", R_mb, v_b_map)
         w_b = np.einsum("nij,nj->ni", R_bi, w) - rate[:, None] * np.array([0.0, 0.0, 1.0])
         p_bi = np.einsum("nij,j->ni", R_bi, l)
+        q_mb_all, q_bi_all = so3.matrix_to_quat(R_mb), so3.matrix_to_quat(R_bi)
     identity = np.array([0.0, 0.0, 0.0, 1.0])
     zero = np.zeros(3)
     for i in range(n):
         t = int(poses.t_ns[i])
         if have_angles:
-            q_mb = quat_of(R_mb[i])
+            q_mb = q_mb_all[i]
             if ros.odom_frame:
                 tfs = [(t, ros.map_frame, ros.odom_frame, zero, identity),
                        (t, ros.odom_frame, ros.base_link_frame, p_mb[i], q_mb)]
             else:
                 tfs = [(t, ros.map_frame, ros.base_link_frame, p_mb[i], q_mb)]
-            tfs.append((t, ros.base_link_frame, ros.imu_frame, p_bi[i], quat_of(R_bi[i])))
+            tfs.append((t, ros.base_link_frame, ros.imu_frame, p_bi[i], q_bi_all[i]))
         else:
             tfs = [(t, ros.map_frame, ros.imu_frame, poses.p[i], poses.q[i])]
         yield "/tf", t, tf_message(tfs, types=types)

@@ -40,6 +40,7 @@ from typing import Any
 import numpy as np
 
 from kls_fusion.config import Config
+from kls_fusion.geometry.so3 import matrix_to_quat
 from kls_fusion.io import ros_frames as F
 from kls_fusion.transport.base import DEFAULT_QOS, LATCHED_QOS, QosProfile, Transport
 from kls_fusion.transport.services import SET_DATUM, TRIGGER
@@ -347,8 +348,6 @@ class FusionNode:
 
     def publish_pose(self, pose: Any) -> None:
         from msg_adapters.builders import odometry_msg, tf_message
-
-        matrix_to_quat = F.quat_of
 
         ros = self.cfg.ros
         base, child, R_bi = self._child_state(pose)

@@ -112,3 +112,20 @@ def test_euler_zyx_round_trip_and_axis_order() -> None:
     ex, ey, ez = np.eye(3)
     expected = so3.exp(ez * yaw[0]) @ so3.exp(ey * pitch[0]) @ so3.exp(ex * roll[0])
     np.testing.assert_allclose(R[0], expected, atol=1e-12)
+
+
+def test_one_rotation_gives_the_batched_result() -> None:
+    """exp and matrix_to_quat of a single rotation (scalar arithmetic) equal the batched maps, also
+    near 0 and pi and at each of the four cases of the quaternion extraction."""
+    rng = np.random.default_rng(3)
+    unit = rng.normal(size=(400, 3))
+    unit /= np.linalg.norm(unit, axis=1, keepdims=True)
+    angles = np.concatenate([rng.uniform(0.0, np.pi, 360), [0.0, 1e-9, 1e-5, 1e-4, np.pi - 1e-9, np.pi] * 6, [2.0] * 4])
+    phi = unit * angles[:, None]
+    phi[-3:] = np.diag([np.pi, np.pi, np.pi])  # x, y, z largest on the diagonal
+    R = so3.exp(phi)
+    q = so3.matrix_to_quat(R)
+    for i in range(len(phi)):
+        np.testing.assert_allclose(so3.exp(phi[i]), R[i], rtol=0, atol=1e-15)
+        np.testing.assert_allclose(so3.matrix_to_quat(R[i]), q[i], rtol=0, atol=1e-15)
+    assert so3.matrix_to_quat(R[0]).shape == (4,) and so3.exp(phi[0]).shape == (3, 3)

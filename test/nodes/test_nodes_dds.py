@@ -4,8 +4,6 @@ recorder -> message-by-message comparison; a recorder killed hard -> `kls-fusion
 Loopback only, bounded by timeouts."""
 from __future__ import annotations
 
-import os
-import random
 import signal
 import subprocess
 import sys
@@ -21,26 +19,19 @@ from kls_fusion.config import dump_config, replace  # noqa: E402
 from kls_fusion.live.feed import pose_errors  # noqa: E402
 from kls_fusion.sim.analytic_run import SyntheticSettings, synthesize, write_bag  # noqa: E402
 from kls_fusion.transport.dds_transport import DdsTransport, _TypeBuilder, dds_topic_name, dds_type_name  # noqa: E402
+from kls_fusion.transport.processes import loopback_env, spawn_cli, stop  # noqa: E402
 from kls_fusion.types import PoseSamples  # noqa: E402
 from msg_adapters.typesys import jazzy_typestore  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[2]
-LOOPBACK = (
-    "<CycloneDDS><Domain id='any'><General><Interfaces><NetworkInterface address='127.0.0.1'/></Interfaces>"
-    "<AllowMulticast>false</AllowMulticast></General><Discovery><ParticipantIndex>auto</ParticipantIndex>"
-    "<MaxAutoParticipantIndex>60</MaxAutoParticipantIndex><Peers><Peer address='127.0.0.1'/></Peers>"
-    "</Discovery></Domain></CycloneDDS>"
-)
 
 
 @pytest.fixture()
 def dds_env(monkeypatch: pytest.MonkeyPatch) -> dict[str, str]:
     """A fresh domain on loopback for this test (other tests may run DDS at the same time)."""
-    domain = str(random.randint(100, 230))
-    monkeypatch.setenv("CYCLONEDDS_URI", LOOPBACK)
-    monkeypatch.setenv("ROS_DOMAIN_ID", domain)
-    env = dict(os.environ)
-    env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
+    env = loopback_env(pythonpath=ROOT)
+    for key in ("CYCLONEDDS_URI", "ROS_DOMAIN_ID"):
+        monkeypatch.setenv(key, env[key])
     return env
 
 
@@ -110,19 +101,7 @@ def test_typed_and_raw_round_trip_between_participants(dds_env: dict[str, str]) 
 
 
 def _spawn(args: list[str], env: dict[str, str], log: Path) -> subprocess.Popen[bytes]:
-    return subprocess.Popen([sys.executable, "-m", "kls_fusion", *args], env=env, cwd=str(ROOT),
-                            stdout=open(log, "wb"), stderr=subprocess.STDOUT)
-
-
-def _stop(proc: subprocess.Popen[bytes], sig: int = signal.SIGINT, timeout: float = 20.0) -> int:
-    if proc.poll() is None:
-        proc.send_signal(sig)
-    try:
-        return proc.wait(timeout=timeout)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        proc.wait()
-        return -999
+    return spawn_cli(args, env, log, cwd=ROOT)
 
 
 def _stamp(m) -> int:  # noqa: ANN001
@@ -195,8 +174,8 @@ def test_end_to_end_player_fusion_node_and_recorders(tmp_path: Path, dds_env: di
             if len(odom) != n_seen:
                 quiet, n_seen = time.monotonic(), len(odom)
         scorer.shutdown()
-        assert _stop(fusion) == 0
-        assert _stop(rec) == 0
+        assert stop(fusion) == 0
+        assert stop(rec) == 0
         log = (tmp_path / "fusion.log").read_text()
 
         # fusion node: odometry in both passes (the clock and stamps go back 10 s between them: reset, WARN)
@@ -265,7 +244,7 @@ def test_end_to_end_player_fusion_node_and_recorders(tmp_path: Path, dds_env: di
             assert [m[: len(r)] for m, r in zip(msgs, source[topic])] == source[topic][: len(msgs)]
     finally:
         for p_ in procs:
-            _stop(p_, signal.SIGKILL, 5.0)
+            stop(p_, signal.SIGKILL, 5.0)
 
 
 def test_discovery_environment_becomes_cyclone_configuration() -> None:

@@ -9,6 +9,7 @@ import pytest
 
 from kls_fusion.config import Config, load_config, replace
 from kls_fusion.errors import ConfigError
+from kls_fusion.geometry.head import rz
 from kls_fusion.io import ros_frames as F
 from kls_fusion.io.node_params import parameter_docs
 from kls_fusion.io.ros_params import matches, node_parameters
@@ -101,9 +102,9 @@ def test_lever_covariance_and_odom_integrator_against_known_motion() -> None:
     for k in range(0, 4001):
         t = k * 0.0025
         yaw = w_yaw * t
-        R_mb = F.rot_z(yaw)
+        R_mb = rz(yaw)
         p = np.array([r * np.sin(yaw), r * (1 - np.cos(yaw)), 0.0])
-        R_bi = F.rot_z(head * t)
+        R_bi = rz(head * t)
         s = F.ChildState(int(round(t * 1e9)), p, R_mb, np.array([r * w_yaw, 0.0, 0.0]), np.array([0, 0, w_yaw]),
                          np.eye(6), np.eye(6))
         omega_imu = np.array([0.0, 0.0, w_yaw + head])  # imu rate in imu axes (about the common z axis)
