@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 
 from kls_fusion.config import Config
+from kls_fusion.estimation.calibration.priors import gyro_bias_prior, gyro_scale_prior
 from kls_fusion.geometry.earth import gravity_enu
 from kls_fusion.geometry.local_frame import LocalFrame
 from kls_fusion.live.counters import EngineCounters
@@ -84,8 +85,10 @@ class SmootherSession:
         self.restart_keyframes = cfg.live.restart_keyframes
         self.max_factor_slots = cfg.live.max_factor_slots
         imu = cfg.imu
-        self.bias_prior_sigma = np.array([imu.accel.turn_on_bias_sigma] * 3 + [imu.gyro.turn_on_bias_sigma] * 3)
-        self.scale_sigma = max(imu.gyro.scale_sigma_ppm, 1.0) * 1e-6
+        # the configured gyro priors (kls-fusion calibrate's per-axis 1-sigma; estimation.calibration.priors)
+        gyro_bias_sigma = gyro_bias_prior(imu.gyro)[1]
+        self.bias_prior_sigma = np.concatenate([np.full(3, imu.accel.turn_on_bias_sigma), gyro_bias_sigma])
+        self.scale_sigma = max(float(gyro_scale_prior(imu.gyro)[1][2]), 1e-6)  # the gyro-z scale
         self.l_gnss_sigma = cfg.extrinsics.l_gnss_sigma
         self.est_lever = bool(cfg.extrinsics.estimate_l_gnss)
         self.dim = 19 if self.est_lever else 16  # X(6) V(3) B(6) S(1) [L(3)]

@@ -156,7 +156,10 @@ _AXIS_INDEX = {"": 0, "x": 0, "y": 1, "z": 2}
 def calibration_priors(cfg: Any) -> dict[str, list[float]]:
     """Prior means of the calibration parameters in the units of :data:`CALIBRATION_UNITS`, from a Config."""
     ext, imu = cfg.extrinsics, cfg.imu
-    return {"gyro_scale": [0.0, 0.0, 0.0], "accel_scale": [0.0, 0.0, 0.0], "imu_delay": [1e3 * float(imu.delay_s)],
+    from kls_fusion.estimation.calibration.priors import gyro_scale_prior
+
+    gyro_scale = [1e6 * float(v) for v in gyro_scale_prior(imu.gyro)[0]]
+    return {"gyro_scale": gyro_scale, "accel_scale": [0.0, 0.0, 0.0], "imu_delay": [1e3 * float(imu.delay_s)],
             "l_gnss": [1e3 * float(v) for v in ext.l_gnss], "l_scanner": [1e3 * float(v) for v in ext.l_scanner],
             "boresight": [float(v) for v in ext.boresight_rpy_deg]}
 

@@ -144,6 +144,7 @@ import numpy as np
 
 from kls_fusion.config import Config
 from kls_fusion.errors import DataError
+from kls_fusion.estimation.calibration.priors import gyro_bias_prior, gyro_scale_prior
 from kls_fusion.estimation.inertial import alignment as al
 from kls_fusion.estimation.inertial.strapdown import correct_imu, gravity_gradient, propagate
 from kls_fusion.estimation.spline.bias_model import bias_process_density
@@ -1124,7 +1125,7 @@ def _initial_covariance(
     d[L.bg] = np.asarray(sig_bg) ** 2
     d[L.ba] = cfg.imu.accel.turn_on_bias_sigma**2
     if L.sg is not None and L.sa is not None:
-        d[L.sg] = (cfg.imu.gyro.scale_sigma_ppm * 1e-6) ** 2
+        d[L.sg] = gyro_scale_prior(cfg.imu.gyro)[1] ** 2
         d[L.sa] = (cfg.imu.accel.scale_sigma_ppm * 1e-6) ** 2
     if L.lg is not None:
         d[L.lg] = cfg.extrinsics.l_gnss_sigma**2
@@ -1154,8 +1155,8 @@ def _align(inp: _Inputs, model: _Model, cfg: Config) -> tuple[_Bank, np.ndarray,
         tau, c, g_norm, accel_std=cfg.solver.kalman.static_accel_std, min_duration_s=1.0,
         antenna_t=tau_g, antenna_enu=enu, lever_h=lever_h,
     )
-    sig_bg = np.full(3, cfg.imu.gyro.turn_on_bias_sigma)
-    bg0 = np.zeros(3)
+    bg0, sig_bg = gyro_bias_prior(cfg.imu.gyro)  # the configured prior (kls-fusion calibrate's)
+    bias_sigma = sig_bg.copy()
     near = np.clip(np.searchsorted(tau, tau_g), 1, tau.shape[0] - 1)
     near = np.where(np.abs(tau_g - tau[near - 1]) <= np.abs(tau[near] - tau_g), near - 1, near)  # nearest sample
     if n_static:
@@ -1166,9 +1167,12 @@ def _align(inp: _Inputs, model: _Model, cfg: Config) -> tuple[_Bank, np.ndarray,
         if np.linalg.norm(g_rate.mean(axis=0)) < 0.02 and np.max(np.std(g_rate, axis=0)) < 0.05:
             # static and not turning: the mean rate is bias + Earth rate; only its vertical part is known
             w_up = R_tilt.T @ np.array([0.0, 0.0, model.w_ie[2]])
-            bg0 = g_rate.mean(axis=0) - w_up
-            sig_bg = np.sqrt(np.std(g_rate, axis=0) ** 2 / n_static + model.w_ie[1] ** 2 + (1e-6) ** 2)
-            sig_bg = np.minimum(sig_bg, cfg.imu.gyro.turn_on_bias_sigma)
+            static_bg = g_rate.mean(axis=0) - w_up
+            static_sig = np.sqrt(np.std(g_rate, axis=0) ** 2 / n_static + model.w_ie[1] ** 2 + (1e-6) ** 2)
+            # the static mean combined with the prior, inverse-variance weighted per axis
+            w_p, w_s = 1.0 / bias_sigma**2, 1.0 / static_sig**2
+            bg0 = (w_p * bg0 + w_s * static_bg) / (w_p + w_s)
+            sig_bg = np.minimum(1.0 / np.sqrt(w_p + w_s), bias_sigma)
         sig_tilt = max(cfg.imu.accel.turn_on_bias_sigma / g_norm, np.radians(0.1))
         st = tau_g <= dur
         coarse = al.static_match(c_mean, R_rel[near[st]], enu[st], l_g, dur, sig_tilt)
@@ -1198,7 +1202,8 @@ def _align(inp: _Inputs, model: _Model, cfg: Config) -> tuple[_Bank, np.ndarray,
     sig_yaw = np.pi / H if H > 1 else float(np.clip(3.0 * coarse.heading_sigma, np.radians(5.0), np.radians(60.0)))
     P0 = _initial_covariance(model, cfg, sig_p, sig_v, sig_tilt, sig_yaw, sig_bg)
     z3 = np.zeros((H, 3))
-    bank = _Bank(R_h, v_h, p_h, np.broadcast_to(bg0, (H, 3)), z3, z3, z3,
+    sg0 = np.broadcast_to(gyro_scale_prior(cfg.imu.gyro)[0], (H, 3))  # the configured prior (fixed or estimated)
+    bank = _Bank(R_h, v_h, p_h, np.broadcast_to(bg0, (H, 3)), z3, sg0, z3,
                  np.broadcast_to(l_g, (H, 3)), np.broadcast_to(P0, (H,) + P0.shape))
     roll, pitch, _ = so3.matrix_to_euler_zyx(coarse.R_map_imu)
     info = {
@@ -1210,7 +1215,7 @@ def _align(inp: _Inputs, model: _Model, cfg: Config) -> tuple[_Bank, np.ndarray,
         "coarse_yaw_deg": float(np.degrees(yaw0)),
         "coarse_heading_sigma_deg": float(np.degrees(coarse.heading_sigma)),
         "coarse_tilt_sigma_deg": float(np.degrees(sig_tilt)),
-        "gyro_bias_from_static": bool(np.any(bg0 != 0.0)),
+        "gyro_bias_from_static": bool(np.any(sig_bg < bias_sigma)),
         "window_s": window,
         "hypotheses_deg": [float(np.degrees(y)) for y in yaws],
         "initial_sigma_yaw_deg": float(np.degrees(sig_yaw)),

@@ -38,6 +38,7 @@ import scipy.sparse.linalg as spla
 
 from kls_fusion.config import Config
 from kls_fusion.errors import DataError, EstimationError
+from kls_fusion.estimation.calibration.priors import gyro_bias_prior, gyro_scale_prior
 from kls_fusion.estimation.inertial.preprocess import QUALITY_FIXED, QUALITY_NAMES, GnssEpochs
 from kls_fusion.estimation.precision import observability as obs_mod
 from kls_fusion.estimation.precision import step_checks as step_checks_mod
@@ -259,10 +260,10 @@ def build_gnss_imu_problem(imu: ImuSamples, epochs: GnssEpochs, cfg: Config, loc
     t_fit = time.perf_counter() - t0
     tb = bgrid.control_times(BIAS_ORDER)
 
-    def bias_init(attr: str) -> np.ndarray:
+    def bias_init(attr: str, default: np.ndarray | None = None) -> np.ndarray:
         b = _as_per_sample(getattr(init, attr, None), len(poses), attr)
         if b is None:
-            return np.zeros((tb.shape[0], 3))
+            return np.tile(np.zeros(3) if default is None else default, (tb.shape[0], 1))
         b = np.asarray(b)[order]
         return np.column_stack([np.interp(tb, t_init, b[:, k]) for k in range(3)])
 
@@ -270,7 +271,8 @@ def build_gnss_imu_problem(imu: ImuSamples, epochs: GnssEpochs, cfg: Config, loc
     prob = Problem()
     prob.add_parameter(ParameterBlock(POSITION, ctrl_p, time_key=keys[POSITION]))
     prob.add_parameter(ParameterBlock(ROTATION, ctrl_R, manifold="so3", time_key=keys[ROTATION]))
-    prob.add_parameter(ParameterBlock(GYRO_BIAS, bias_init("gyro_bias"), time_key=keys[GYRO_BIAS]))
+    prob.add_parameter(ParameterBlock(GYRO_BIAS, bias_init("gyro_bias", gyro_bias_prior(cfg.imu.gyro)[0]),
+                                      time_key=keys[GYRO_BIAS]))
     prob.add_parameter(ParameterBlock(ACCEL_BIAS, bias_init("accel_bias"), time_key=keys[ACCEL_BIAS]))
     est_scale = bool(cfg.imu.estimate_scale)
 
@@ -283,7 +285,10 @@ def build_gnss_imu_problem(imu: ImuSamples, epochs: GnssEpochs, cfg: Config, loc
         x = np.asarray(x, dtype=float).reshape(default.shape)
         return x if np.all(np.isfinite(x)) else default
 
-    prob.add_parameter(ParameterBlock(GYRO_SCALE, start_value("gyro_scale", np.zeros(3), est_scale), fixed=not est_scale))
+    # the configured gyro priors (kls-fusion calibrate's per-axis values; estimation.calibration.priors)
+    gs_mean, gs_sigma = gyro_scale_prior(cfg.imu.gyro)
+    gb_mean, gb_sigma = gyro_bias_prior(cfg.imu.gyro)
+    prob.add_parameter(ParameterBlock(GYRO_SCALE, start_value("gyro_scale", gs_mean, est_scale), fixed=not est_scale))
     prob.add_parameter(ParameterBlock(ACCEL_SCALE, start_value("accel_scale", np.zeros(3), est_scale), fixed=not est_scale))
     prob.add_parameter(ParameterBlock(IMU_DELAY, np.array([delay0]), fixed=not cfg.imu.estimate_delay))
     l_g0 = np.array(cfg.extrinsics.l_gnss, float)
@@ -308,11 +313,11 @@ def build_gnss_imu_problem(imu: ImuSamples, epochs: GnssEpochs, cfg: Config, loc
         cfg.imu.gyro.bias_random_walk, cfg.imu.gyro.bias_instability)))
     prob.add_residual(random_walk_prior("accel_bias_random_walk", ACCEL_BIAS, bgrid, bias_process_density(
         cfg.imu.accel.bias_random_walk, cfg.imu.accel.bias_instability)))
-    prob.add_residual(turn_on_prior("gyro_bias_turn_on", GYRO_BIAS, cfg.imu.gyro.turn_on_bias_sigma))
+    prob.add_residual(PriorResidual("gyro_bias_turn_on", GYRO_BIAS, np.arange(3), gb_mean, np.maximum(gb_sigma, 1e-30)))
     prob.add_residual(turn_on_prior("accel_bias_turn_on", ACCEL_BIAS, cfg.imu.accel.turn_on_bias_sigma))
     if est_scale:
-        prob.add_residual(PriorResidual("gyro_scale_prior", GYRO_SCALE, np.arange(3), np.zeros(3),
-                                        np.full(3, max(cfg.imu.gyro.scale_sigma_ppm, 1e-3) * 1e-6)))
+        prob.add_residual(PriorResidual("gyro_scale_prior", GYRO_SCALE, np.arange(3), gs_mean,
+                                        np.maximum(gs_sigma, 1e-9)))
         prob.add_residual(PriorResidual("accel_scale_prior", ACCEL_SCALE, np.arange(3), np.zeros(3),
                                         np.full(3, max(cfg.imu.accel.scale_sigma_ppm, 1e-3) * 1e-6)))
     if cfg.imu.estimate_delay:
