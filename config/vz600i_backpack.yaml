@@ -11,6 +11,7 @@ kls_fusion:
       points: /scanner/points
     frame:
       output_crs: 0            # CRS of the output cloud: 0 = map ENU at the origin, an EPSG code or "EPSG:25832+7837"
+      trajectory_frame: imu    # trajectory files of the imu (rotating head) or base_link (the platform)
     extrinsics:
       l_gnss: [0.12, -0.08, 0.42]
       l_gnss_sigma: 0.05

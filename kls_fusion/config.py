@@ -45,6 +45,9 @@ class FrameConfig:
     # CRS of the output cloud: 0 = map ENU at the origin; an EPSG code (25832) or a CRS string PROJ reads
     # ("EPSG:25832+7837" with gravity-related heights, WKT, PROJ JSON); see kls_fusion.io.crs
     output_crs: int | str = 0
+    # frame of trajectory.tum / .csv / .sbet / _smrmsg.out: "imu" (the rotating head) or "base_link" (the
+    # non-rotating platform through the head model, kls_fusion.pipeline.platform_frame)
+    trajectory_frame: str = "imu"
 
 
 @dataclass(frozen=True)
@@ -549,6 +552,7 @@ _CHOICES = {
     "lidar.point_time.convention": ("auto", "relative_s", "relative_ns", "absolute_s", "header"),
     "lidar.segments.sweep": ("half", "full"),
     "ros.odometry_child": ("base_link", "imu"),
+    "frame.trajectory_frame": ("imu", "base_link"),
 }
 _POSITIVE = {"live.nhc.sigma_lateral_mps", "live.nhc.sigma_vertical_mps", "lidar.workers",
              "gnss.correlated.time_s", "gnss.correlated.knot_spacing_s", "solver.pose_sigma.rate_hz",

@@ -58,10 +58,13 @@ def run(args: argparse.Namespace) -> int:
         def evaluate(cloud: Path, trajectory: Path) -> dict[str, Any]:
             out = Path(args.out)
             traj_truth = truth / "trajectory.tum" if truth is not None else None
+            # trajectory.tum of base_link (frame.trajectory_frame) against the platform's truth
+            final_truth = (truth / "base_trajectory.tum" if truth is not None and cfg.frame.trajectory_frame == "base_link"
+                           else traj_truth)
             # read once for the final cloud and (with --gnss-imu-cloud) the step-3 one
             ref = prepare_reference(reference, cloud, mesh=mesh, viewpoints=viewpoints_of(read_tum(trajectory)))
             with atomic_output(out / "evaluation") as folder:  # the folder appears when complete
-                rep = evaluate_files(cloud, ref, trajectory=trajectory if traj_truth else None, truth=traj_truth,
+                rep = evaluate_files(cloud, ref, trajectory=trajectory if final_truth else None, truth=final_truth,
                                      out=folder)
             print(rep["text"])
             result = {k: v for k, v in rep.items() if k != "text"}

@@ -191,6 +191,45 @@ class HeadModel:
         return out
 
 
+def encoder_readings(t_enc_ns: np.ndarray, readings: np.ndarray, t_ns: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(reading rad, rate rad/s) of an encoder at ``t_ns`` from its readings (>= 2, may wrap at +-pi) at
+    ``t_enc_ns``: unwrapped, linear between the readings, the rate their central difference."""
+    t = np.asarray(t_enc_ns, dtype=np.int64)
+    a = np.unwrap(np.asarray(readings, dtype=float))
+    ts = (t - t[0]) * 1e-9
+    rate = np.gradient(a, ts)
+    q = (np.asarray(t_ns, dtype=np.int64) - t[0]) * 1e-9
+    return np.interp(q, ts, a), np.interp(q, ts, rate)
+
+
+@dataclass(frozen=True)
+class PlatformSamples:
+    """base_link at times t_ns (n,): R_map_base (n, 3, 3), p_map_base (n, 3) m, v_map (n, 3) m/s of the
+    base_link origin, omega_base (n, 3) rad/s in base_link axes; R_base_imu (n, 3, 3) the head there."""
+
+    t_ns: np.ndarray
+    R_map_base: np.ndarray
+    p_map_base: np.ndarray
+    v_map: np.ndarray
+    omega_base: np.ndarray
+    R_base_imu: np.ndarray
+
+
+def platform_samples(head: HeadModel, t_ns: np.ndarray, p_map_imu: np.ndarray, R_map_imu: np.ndarray,
+                     v_map_imu: np.ndarray, omega_imu: np.ndarray, encoder: np.ndarray,
+                     encoder_rate: np.ndarray) -> PlatformSamples:
+    """base_link from imu samples (positions, rotations imu -> map, velocity map, rate imu axes) and the
+    encoder (reading, rate) at the same times: ``v = v_imu - R_map_imu (omega_imu x l_base_imu)`` (and
+    the base_link lever), ``omega = R_base_link_base (R_base_imu omega_imu - sense * rate e_z)``."""
+    R = np.asarray(R_map_imu, dtype=float)
+    w = np.asarray(omega_imu, dtype=float)
+    R_bl, p_bl = head.base_link_from_imu(R, p_map_imu, encoder)
+    w_bl = head.base_rate(w, encoder_rate, encoder) @ head.R_base_link_base.T
+    v = (np.asarray(v_map_imu, dtype=float) - np.einsum("nij,nj->ni", R, np.cross(w, head.l_base_imu))
+         - np.einsum("nij,nj->ni", R_bl, np.cross(w_bl, head.t_base_link_base)))
+    return PlatformSamples(np.asarray(t_ns, dtype=np.int64), R_bl, p_bl, v, w_bl, head.R_base_imu(encoder))
+
+
 class HeadKeys(Protocol):
     """The head keys of the config's ``extrinsics`` section (:class:`kls_fusion.config.ExtrinsicsConfig`)."""
 

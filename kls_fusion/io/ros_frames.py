@@ -8,8 +8,9 @@ Frames (names from the ``ros`` config section):
   GNSS epoch corrects the smoother; ``map -> odom`` carries the corrections.  With
   ``ros.odom_frame: ""`` the tree is ``map -> base_link``;
 * ``base_link``: the vehicle; ``base_link -> imu`` is the rotating head:
-  ``R_base_imu = Rz(encoder angle + extrinsics.encoder_offset_deg)``, the imu origin at
-  ``R_base_imu l_base_imu`` (``extrinsics.l_base_imu``, imu axes);
+  ``R_base_imu = Rz(encoder_sense * encoder angle + encoder_offset_deg) R_head_imu(axis_tilt_deg)``
+  (:class:`kls_fusion.geometry.head.HeadModel`), the imu origin at ``R_base_imu l_base_imu``
+  (``extrinsics.l_base_imu``, imu axes);
 * ``imu -> scanner`` and ``imu -> gnss`` are fixed on the head (``/tf_static``): the
   scanner at ``l_scanner`` with ``R_imu_scanner = Rz(yaw) Ry(pitch) Rx(roll)`` of
   ``boresight_rpy_deg``, the antenna at ``l_gnss`` (imu axes).
@@ -331,21 +332,16 @@ def trajectory_bag_messages(cfg: Config, poses: Any, velocity_map: np.ndarray, o
     static = static_transforms(cfg, l_gnss=l_gnss, l_scanner=l_scanner, boresight_rpy_deg=boresight_rpy_deg)
     yield "/tf_static", t0, tf_message([(t0, a, b, p, q) for a, b, p, q in static], types=types)
     have_angles = frame_angles is not None and len(frame_angles) >= 2
-    if have_angles:
-        ang = np.interp(poses.t_ns.astype(float), frame_angles.t_ns.astype(float), np.unwrap(frame_angles.angle))
-        ang = ang + math.radians(cfg.extrinsics.encoder_offset_deg)
-        rate = np.gradient(ang, poses.t_ns.astype(float) * 1e-9) if n > 1 else np.zeros(n)
-        c, s = np.cos(ang), np.sin(ang)
-        R_bi = np.zeros((n, 3, 3))
-        R_bi[:, 0, 0], R_bi[:, 0, 1], R_bi[:, 1, 0], R_bi[:, 1, 1], R_bi[:, 2, 2] = c, -s, s, c, 1.0
-        l = np.asarray(cfg.extrinsics.l_base_imu, dtype=float)
-        lever_map = np.einsum("nij,j->ni", R, l)
-        R_mb = R @ np.transpose(R_bi, (0, 2, 1))
-        p_mb = poses.p - lever_map
-        v_b_map = v_map - np.einsum("nij,nj->ni", R, np.cross(w, l))
-        v_b = np.einsum("nji,nj->ni", R_mb, v_b_map)
-        w_b = np.einsum("nij,nj->ni", R_bi, w) - rate[:, None] * np.array([0.0, 0.0, 1.0])
-        p_bi = np.einsum("nij,j->ni", R_bi, l)
+    if have_angles:  # the head model (geometry.head: axis tilt, encoder zero offset and sense, l_base_imu)
+        from kls_fusion.geometry.head import encoder_readings, head_model, platform_samples
+
+        head = head_model(cfg.extrinsics)
+        enc, enc_rate = encoder_readings(frame_angles.t_ns, frame_angles.angle, poses.t_ns)
+        base = platform_samples(head, poses.t_ns, poses.p, R, v_map, w, enc, enc_rate)
+        R_bi, R_mb, p_mb, w_b = base.R_base_imu, base.R_map_base, base.p_map_base, base.omega_base
+        lever_map = np.einsum("nij,j->ni", R, head.l_base_imu)
+        v_b = np.einsum("nji,nj->ni", R_mb, base.v_map)
+        p_bi = np.einsum("nij,j->ni", R_bi, head.l_base_imu)
     identity = np.array([0.0, 0.0, 0.0, 1.0])
     zero = np.zeros(3)
     for i in range(n):

@@ -24,21 +24,12 @@ SAMPLE_HZ = 50.0
 MIN_FAST_S = 20.0  # seconds above the minimum speed needed for a fit
 
 
-def encoder_at(frame_angles: Any, t_ns: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(angle rad, rate rad/s) of the encoder at ``t_ns``, from the unwrapped readings."""
-    t = np.asarray(frame_angles.t_ns, dtype=np.int64)
-    a = np.unwrap(np.asarray(frame_angles.angle, dtype=float))
-    ts = (t - t[0]) * 1e-9
-    rate = np.gradient(a, ts) if len(ts) > 1 else np.zeros_like(a)
-    q = (np.asarray(t_ns, dtype=np.int64) - t[0]) * 1e-9
-    return np.interp(q, ts, a), np.interp(q, ts, rate)
-
-
 def vehicle_frame(run: Run, final: AdjustedTrajectory) -> tuple[dict[str, Any], list[Check]]:
     """(report section, checks) of the vehicle frame fitted to ``final`` (module docstring)."""
     from kls_fusion.estimation.calibration.vehicle_point import check_vehicle_point, constraint_rows, fit_vehicle_point
     from kls_fusion.geometry import so3
     from kls_fusion.geometry.head import HeadModel, head_model
+    from kls_fusion.pipeline.platform_frame import encoder_at
 
     cfg = run.cfg
     t0, t1 = final.time_range_ns()

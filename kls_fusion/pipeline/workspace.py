@@ -72,8 +72,9 @@ def bag_fingerprint(bag: Path) -> str:
 
 
 # config keys left out of the step fingerprints: how a step runs (workers) or how its results are
-# written (the output CRS: the cloud is written anew by every run, `kls-fusion export` re-writes it)
-NOT_IN_RESULTS = ("lidar.workers", "frame.output_crs")
+# written (the output CRS and trajectory frame: the cloud and the trajectory files are written anew by every
+# run, `kls-fusion export` re-writes the cloud)
+NOT_IN_RESULTS = ("lidar.workers", "frame.output_crs", "frame.trajectory_frame")
 
 
 def config_digests(cfg: Config) -> dict[str, str]:

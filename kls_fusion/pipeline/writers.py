@@ -46,16 +46,29 @@ def write_trajectory_outputs(folder: Path, traj: AdjustedTrajectory, t_ns: np.nd
                              sigma: np.ndarray | None, cfg: Config, frame_angles: FrameAngles | None) -> None:
     """The final trajectory files in ``folder``: trajectory.tum, calibration.yaml, trajectory.csv,
     trajectory.sbet, trajectory_bag/ and, with ``sigma`` ((n, 9) at t_ns,
-    :meth:`AdjustedTrajectory.navigation_sigma`), the CSV's sigma columns and trajectory_smrmsg.out."""
-    from kls_fusion.io.trajectory_formats import write_geodetic_csv, write_sbet, write_smrmsg
+    :meth:`AdjustedTrajectory.navigation_sigma`), the CSV's sigma columns and trajectory_smrmsg.out.
 
-    poses = write_step_trajectory(folder, traj, t_ns)
-    write_geodetic_csv(folder / "trajectory.csv", poses, frame, None if sigma is None else sigma[:, [0, 1, 2, 6, 7, 8]])
+    TUM, CSV, SBET and SMRMSG are of ``frame.trajectory_frame``: the imu, or base_link
+    (:mod:`kls_fusion.pipeline.platform_frame`); the bag holds both frames (its Odometry child is
+    ``ros.odometry_child``)."""
+    from kls_fusion.io.trajectory_formats import write_geodetic_csv, write_sbet, write_smrmsg
+    from kls_fusion.io.tum import write_tum
+    from kls_fusion.pipeline.platform_frame import TrajectoryFiles, platform_outputs
+
+    poses = traj.poses(t_ns)
     velocity, omega = traj.velocity(t_ns), traj.angular_velocity(t_ns)
     accel = np.einsum("nji,nj->ni", traj.rotation_matrices(t_ns), traj.acceleration(t_ns))  # imu axes
-    write_sbet(folder / "trajectory.sbet", poses, frame, velocity_map=velocity, accel_body=accel, rate_body=omega)
-    if sigma is not None:
-        write_smrmsg(folder / "trajectory_smrmsg.out", t_ns, sigma)
+    files = TrajectoryFiles(poses, velocity, omega, accel, sigma)
+    if cfg.frame.trajectory_frame == "base_link":
+        files = platform_outputs(traj, t_ns, frame, cfg, frame_angles)
+    write_tum(folder / "trajectory.tum", files.poses)
+    write_text_atomic(folder / "calibration.yaml", calibration_yaml(traj))
+    write_geodetic_csv(folder / "trajectory.csv", files.poses, frame,
+                       None if files.sigma is None else files.sigma[:, [0, 1, 2, 6, 7, 8]])
+    write_sbet(folder / "trajectory.sbet", files.poses, frame, velocity_map=files.velocity_map,
+               accel_body=files.accel_body, rate_body=files.rate_body)
+    if files.sigma is not None:
+        write_smrmsg(folder / "trajectory_smrmsg.out", t_ns, files.sigma)
     write_trajectory_bag(folder / "trajectory_bag", poses, velocity, omega, cfg, traj, frame_angles, sigma)
 
 
