@@ -137,7 +137,12 @@ class HeadModel:
 
     def R_base_imu(self, encoder: np.ndarray) -> np.ndarray:
         """(n, 3, 3) imu -> base rotations at encoder readings (n,) rad."""
-        out: np.ndarray = rz(self.head_angle(encoder)) @ self.R_head_imu
+        return self.R_base_imu_at_angle(self.head_angle(encoder))
+
+    def R_base_imu_at_angle(self, theta: np.ndarray) -> np.ndarray:
+        """(n, 3, 3) imu -> base rotations ``Rz(theta) R_head_imu`` at head angles theta (n,) rad (the
+        encoder reading times the sense plus the offset)."""
+        out: np.ndarray = rz(theta) @ self.R_head_imu
         return out
 
     def base_from_imu(self, R_map_imu: np.ndarray, p_map_imu: np.ndarray,

@@ -17,14 +17,11 @@ from collections import deque
 
 import numpy as np
 
+from kls_fusion.geometry import so3
+from kls_fusion.geometry.head import HeadModel
+
 NS = 1_000_000_000
 MAX_EXTRAPOLATION_NS = NS // 10
-
-
-def base_from_imu(angle: float) -> np.ndarray:
-    """R_base_imu (3, 3) = Rz(angle) for the head angle plus the encoder offset (rad)."""
-    c, s = math.cos(angle), math.sin(angle)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
 class HeadAngleTrack:
@@ -38,6 +35,10 @@ class HeadAngleTrack:
         self.sense = 1 if sense >= 0 else -1
         self.R_head_imu = np.eye(3) if R_head_imu is None else np.asarray(R_head_imu, dtype=float)
         self.l_base_imu = np.zeros(3) if l_base_imu is None else np.asarray(l_base_imu, dtype=float)
+        tilt = so3.log(self.R_head_imu)
+        if abs(float(tilt[2])) > 1e-9:
+            raise ValueError("R_head_imu must be a tilt (a rotation about a horizontal axis of the head)")
+        self.head = HeadModel(tilt=tilt[:2], encoder_offset=offset, encoder_sense=self.sense, l_base_imu=self.l_base_imu)
         self._t: deque[int] = deque(maxlen=maxlen)
         self._a: deque[float] = deque(maxlen=maxlen)
         self._unwrapped = 0.0
@@ -81,8 +82,8 @@ class HeadAngleTrack:
         return float(np.interp(t_ns, ts, angles))
 
     def R_base_imu(self, angle: float) -> np.ndarray:
-        """R_base_imu (3, 3) at the head angle (rad): Rz(angle + offset) R_head_imu."""
-        out: np.ndarray = base_from_imu(angle + self.offset) @ self.R_head_imu
+        """R_base_imu (3, 3) at the head angle (rad): Rz(angle + offset) R_head_imu (the head model's)."""
+        out: np.ndarray = self.head.R_base_imu_at_angle(np.array([angle + self.offset]))[0]
         return out
 
     def base_pose(self, t_ns: int, p_map_imu: np.ndarray, R_map_imu: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:

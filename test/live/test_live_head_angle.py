@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from kls_fusion.geometry import so3
-from kls_fusion.live.head_angle import HeadAngleTrack, base_from_imu
+from kls_fusion.geometry.head import rz
+from kls_fusion.live.head_angle import HeadAngleTrack
 
 MS = 1_000_000
 NS = 1_000_000_000
@@ -78,7 +79,7 @@ def test_base_pose_undoes_the_head() -> None:
     tr.add(10 * MS, 0.35)
     R_map_base = so3.exp(np.array([0.02, -0.03, 1.2]))
     p_map_base = np.array([5.0, 6.0, 7.0])
-    R_map_imu = R_map_base @ base_from_imu(0.325 + offset)  # R_base_imu = Rz(angle + offset)
+    R_map_imu = R_map_base @ rz(np.array(0.325 + offset))  # R_base_imu = Rz(angle + offset)
     p_map_imu = p_map_base + R_map_imu @ l_base_imu
     p, R = tr.base_pose(5 * MS, p_map_imu, R_map_imu)  # type: ignore[misc]
     assert np.allclose(p, p_map_base, atol=1e-12) and np.allclose(R, R_map_base, atol=1e-12)
@@ -108,3 +109,18 @@ def test_base_pose_with_a_tilted_imu_and_a_reversed_encoder() -> None:
     p_base, R_base = track.base_pose(int(t[k]), p_map_imu, R_map_imu)
     assert np.degrees(np.linalg.norm(so3.log(R_base.T @ R_map_base))) < 1e-6
     np.testing.assert_allclose(p_base, p_map_imu - R_map_imu @ head.l_base_imu, atol=1e-12)
+
+
+def test_track_rotation_is_the_head_model_s() -> None:
+    from kls_fusion.geometry.head import HeadModel
+
+    head = HeadModel(tilt=np.radians([0.3, -0.2]), encoder_offset=0.4, encoder_sense=-1, l_base_imu=np.array([0.01, 0, 0]))
+    track = HeadAngleTrack(head.encoder_offset, head.l_base_imu, sense=head.encoder_sense, R_head_imu=head.R_head_imu)
+    readings = np.array([0.1, 0.2, 0.35])
+    for k, r in enumerate(readings):
+        track.add(k * 10_000_000, float(r))
+    ang = track.angle_at(20_000_000)
+    assert ang is not None
+    np.testing.assert_allclose(track.R_base_imu(ang), head.R_base_imu(readings[2:])[0], atol=1e-12)
+    with pytest.raises(ValueError, match="tilt"):
+        HeadAngleTrack(0.0, R_head_imu=rz(np.array(0.1)))

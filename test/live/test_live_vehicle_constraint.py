@@ -7,7 +7,8 @@ import pytest
 
 from kls_fusion.config import config_from_dict
 from kls_fusion.geometry import so3
-from kls_fusion.live.head_angle import HeadAngleTrack, base_from_imu
+from kls_fusion.geometry.head import rz
+from kls_fusion.live.head_angle import HeadAngleTrack
 from kls_fusion.live.imu_buffer import ImuBuffer
 from kls_fusion.live.vehicle_constraint import VehicleConstraint, lever_velocity
 
@@ -22,7 +23,7 @@ def _motion(t: float) -> tuple[np.ndarray, np.ndarray, float, np.ndarray, np.nda
     R_mb = so3.exp(np.array([0.05 * np.sin(1.1 * t), 0.03 * np.cos(2.0 * t), 0.9 * t]))
     p_b = np.array([8.0 * t, 2.0 * np.sin(t), 0.1 * t])
     theta = 2.6 * t + 0.3 * np.sin(3.0 * t)
-    R_mi = R_mb @ base_from_imu(theta)
+    R_mi = R_mb @ rz(np.array(theta))
     return p_b, R_mb, theta, R_mi, p_b + R_mi @ L_BASE_IMU
 
 
@@ -40,7 +41,7 @@ def test_lever_terms_are_rigid_body_kinematics(t: float) -> None:
     """R_map_base^T v_P = R_base_imu R_map_imu^T v_imu + u on a known motion."""
     _, R_mb, theta, R_mi, _ = _motion(t)
     v_imu, v_P, theta_dot, omega = _rates(t)
-    R_bi = base_from_imu(theta)
+    R_bi = rz(np.array(theta))
     u = lever_velocity(R_bi, omega, theta_dot, P_BASE, L_BASE_IMU)
     assert np.allclose(R_mb.T @ v_P, R_bi @ R_mi.T @ v_imu + u, atol=1e-6)
     assert np.linalg.norm(u) > 0.5  # the lever terms matter on this motion
