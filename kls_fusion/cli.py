@@ -81,6 +81,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--boresight-nominal", type=float, nargs=3, default=None, metavar=("ROLL", "PITCH", "YAW"),
                    help="the scanner's design boresight in deg (e.g. a 90 deg axis permutation), written to "
                         "the config; the truth adds the variant's error")
+    p.add_argument("--stops", type=int, default=None, metavar="N",
+                   help="N stops spread evenly over the run (default: the platform's random traffic stops)")
+    p.add_argument("--stop-s", type=float, default=None, metavar="S",
+                   help="length of each --stops stop, s (default 20); the head keeps rotating")
     p.add_argument("--float-period", type=float, nargs=2, action="append", metavar=("START", "LENGTH"),
                    help="GNSS float period START s after the beginning, LENGTH s long (repeatable)")
     p.add_argument("--out", required=True)

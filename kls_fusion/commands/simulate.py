@@ -33,6 +33,10 @@ def run(args: argparse.Namespace) -> int:
             kwargs[key] = getattr(args, attr)
     if getattr(args, "boresight_nominal", None) is not None:
         kwargs["boresight_nominal_deg"] = tuple(float(v) for v in args.boresight_nominal)
+    if getattr(args, "stops", None) is not None:
+        kwargs["stops"] = int(args.stops)
+    if getattr(args, "stop_s", None) is not None:
+        kwargs["stop_s"] = float(args.stop_s)
     settings = SimSettings(**kwargs)  # type: ignore[arg-type]
     last = [-1]
 

@@ -68,6 +68,7 @@ from kls_fusion.geometry.so3 import (
 from kls_fusion.geometry.so3 import log as so3_log
 from kls_fusion.sim.platforms import (
     BaseTrajectory,
+    PlatformSpec,
     build_base_trajectory,
     platform_spec,
 )
@@ -142,6 +143,10 @@ class SimSettings:
     the rotation axis), ``boresight_nominal_deg`` (the design's scanner boresight, e.g. a 90 deg
     axis permutation) and ``imu_delay_s`` override the variant's choice (None: the variant's;
     the nominal delay is 3 ms).
+
+    Stops: ``stops`` N (None: the platform's random traffic stops) scheduled evenly over the run's
+    driving time, each ``stop_s`` s long (None: 20 s); the platform stands still (no vibration)
+    while the head keeps rotating.  ``truth/calibration.yaml`` lists their start times (``trajectory.stops_s``).
     """
 
     platform: str = "car"
@@ -188,6 +193,8 @@ class SimSettings:
     axis_tilt_deg: float | None = None
     encoder_offset_deg: float | None = None
     boresight_nominal_deg: tuple[float, float, float] | None = None
+    stops: int | None = None
+    stop_s: float | None = None
 
     def __post_init__(self) -> None:
         spec = platform_spec(self.platform)
@@ -204,6 +211,8 @@ class SimSettings:
                      "scan_rate_hz", "chunk_s", "tum_rate_hz"):
             if not getattr(self, name) > 0:
                 raise ConfigError(f"simulate: {name} must be positive, got {getattr(self, name)!r}")
+        if self.stops is not None and (self.stops < 0 or (self.stop_s is not None and not self.stop_s > 0)):
+            raise ConfigError(f"simulate: stops must be >= 0 and stop_s positive, got {self.stops!r}, {self.stop_s!r}")
         if self.duration is not None and not self.duration > 0:
             raise ConfigError(f"simulate: duration must be positive, got {self.duration!r}")
         if self.float_status not in (0, 1, 2):
@@ -395,6 +404,26 @@ class SimRun:
         return platform_spec(self.settings.platform).rotating_head and self.settings.include_encoder_topic
 
 
+def scheduled_stops(spec: PlatformSpec, layout: SceneLayout, settings: SimSettings) -> PlatformSpec:
+    """``spec`` with ``settings.stops`` stops of ``settings.stop_s`` s (default 20 s) spread evenly over the
+    run's driving time (the duration less the static start and the holds; the whole route when the
+    duration is None)."""
+    n = int(settings.stops or 0)
+    hold = 20.0 if settings.stop_s is None else float(settings.stop_s)
+    if n == 0:
+        return dataclasses.replace(spec, stops=0)
+    if settings.duration is None:
+        end = build_base_trajectory(dataclasses.replace(spec, stops=0), layout, settings.seed).t_end - spec.static_end_s
+    else:
+        end = float(settings.duration)
+    drive = end - spec.static_start_s - n * hold
+    if drive < 10.0 * (n + 1):
+        raise ConfigError(f"simulate: {n} stops of {hold:g} s leave {drive:.0f} s of driving in the run; "
+                          f"at least {10 * (n + 1)} s are needed (a longer --duration or fewer --stops)")
+    at = tuple(spec.static_start_s + drive * (k + 1) / (n + 1) for k in range(n))
+    return dataclasses.replace(spec, stops=n, stop_s=(hold, hold), stop_at_s=at)
+
+
 def prepare_run(settings: SimSettings, scene: Scene | None = None, *, build_mesh: bool = True) -> SimRun:
     """Build the scene, trajectory, calibration and error realizations of a run (no I/O).
 
@@ -410,6 +439,8 @@ def prepare_run(settings: SimSettings, scene: Scene | None = None, *, build_mesh
     if scene is None and build_mesh and spec.lidar:
         scene = cached_scene(scene_seed)
     layout = scene.layout if scene is not None else scene_layout(scene_seed)
+    if settings.stops is not None:
+        spec = scheduled_stops(spec, layout, settings)
     base: BaseTrajectory = build_base_trajectory(spec, layout, settings.seed)
     if settings.duration is not None:
         duration = float(settings.duration)

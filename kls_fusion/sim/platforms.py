@@ -87,6 +87,7 @@ class PlatformSpec:
     default_duration_s: float | None = None  # s, the run's default length (None: the whole route)
     imu_rate_hz: float = 400.0
     gnss_rate_hz: float = 7.0
+    stop_at_s: tuple[float, ...] = ()  # s of driving (static start included, holds excluded): scheduled stops instead of random ones
 
 
 PLATFORMS: dict[str, PlatformSpec] = {
@@ -230,11 +231,24 @@ def _smooth_noise(rng: np.random.Generator, n: int, corr: float) -> np.ndarray:
     return x / max(float(np.std(x)), 1e-12)
 
 
+def _limited_speed(spec: PlatformSpec, s: np.ndarray, v_t: np.ndarray) -> np.ndarray:
+    """Speed (m/s) at arc lengths s under the targets v_t and the braking / acceleration limits."""
+    # v^2 <= v_t[j]^2 + 2 b (s_j - s_i) for all j > i (braking) and <= v_t[j]^2 + 2 a (s_i - s_j), j < i
+    w_b = v_t**2 + 2.0 * spec.brake_max * s
+    v2 = np.minimum.accumulate(w_b[::-1])[::-1] - 2.0 * spec.brake_max * s
+    w_a = np.minimum(v2, v_t**2) - 2.0 * spec.accel_max * s
+    v2 = np.minimum(v2, np.minimum.accumulate(w_a) + 2.0 * spec.accel_max * s)
+    out: np.ndarray = np.sqrt(np.maximum(v2, 0.0))
+    return out
+
+
 def speed_profile(spec: PlatformSpec, path: SmoothPath, rng: np.random.Generator, ds: float = 0.25
                   ) -> tuple[np.ndarray, np.ndarray]:
     """(t_fine (m,), s_fine (m,)): arc length over time on the 100 Hz grid, t from 0.
 
-    Starts with ``static_start_s`` at rest, ends with ``static_end_s`` at rest.
+    Starts with ``static_start_s`` at rest, ends with ``static_end_s`` at rest.  Stops in between:
+    at the driving times ``stop_at_s`` when given (scheduled), else ``stops`` on random straight
+    stretches; each holds for a duration drawn from ``stop_s``.
     """
     s = np.arange(0.0, path.length, ds)
     s = np.append(s, path.length)
@@ -246,18 +260,19 @@ def speed_profile(spec: PlatformSpec, path: SmoothPath, rng: np.random.Generator
     # stops on straight stretches
     stop_idx: list[int] = []
     straight = np.flatnonzero((kappa < 0.005) & (s > 0.1 * path.length) & (s < 0.9 * path.length))
-    if spec.stops and straight.size:
+    if spec.stop_at_s:
+        # scheduled stops: at the arc lengths reached after stop_at_s of driving without stops
+        v0 = _limited_speed(spec, s, v_t)
+        t0 = np.concatenate([[0.0], np.cumsum(2.0 * ds / np.maximum(v0[:-1] + v0[1:], 1e-6))]) + spec.static_start_s
+        stop_idx = sorted({int(i) for i in np.clip(np.searchsorted(t0, spec.stop_at_s), 1, s.size - 2)})
+        v_t[stop_idx] = 0.0
+    elif spec.stops and straight.size:
         picks = np.sort(rng.choice(straight, size=min(spec.stops, straight.size), replace=False))
         for i in picks:
             if all(abs(s[i] - s[j]) > 60.0 for j in stop_idx):
                 stop_idx.append(int(i))
         v_t[stop_idx] = 0.0
-    # v^2 <= v_t[j]^2 + 2 b (s_j - s_i) for all j > i (braking) and <= v_t[j]^2 + 2 a (s_i - s_j), j < i
-    w_b = v_t**2 + 2.0 * spec.brake_max * s
-    v2 = np.minimum.accumulate(w_b[::-1])[::-1] - 2.0 * spec.brake_max * s
-    w_a = np.minimum(v2, v_t**2) - 2.0 * spec.accel_max * s
-    v2 = np.minimum(v2, np.minimum.accumulate(w_a) + 2.0 * spec.accel_max * s)
-    v = np.sqrt(np.maximum(v2, 0.0))
+    v = _limited_speed(spec, s, v_t)
     dt = 2.0 * ds / np.maximum(v[:-1] + v[1:], 1e-6)
     t = np.concatenate([[0.0], np.cumsum(dt)]) + spec.static_start_s
     holds = np.array([rng.uniform(*spec.stop_s) for _ in stop_idx])
