@@ -10,7 +10,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 # top to bottom; the entry points (cli, commands) may import everything; the simulator and the synthetic
 # runs with exact truth (sim) build test data from any layer and only the commands import them
-ORDER = ["cli", "commands", "sim", "nodes", "transport", "pipeline", "live", "estimation", "lidar", "evaluation",
+ORDER = ["cli", "commands", "sim", "nodes", "transport", "campaign", "pipeline", "live", "estimation", "lidar", "evaluation",
          "io", "msg_adapters", "geometry", "types", "errors", "version"]
 SAME_LAYER = {"config": "io"}  # loading and checking the config file (CRS, ...) is I/O
 

@@ -8,6 +8,13 @@ dense pose grid -- reaches the workers by ``fork`` (copy-on-write, not pickled);
 and the results cross the process boundary.  Warnings raised in a worker are re-issued in the
 parent (they name times and topics the user must see); an exception in a worker is raised in
 the parent as it is.  ``workers <= 1``, or a platform without ``fork``, runs in-process.
+
+When a Dask client is active (the process runs inside a task of ``kls-fusion campaign``, or a
+``distributed.Client`` is the default client), the items become Dask tasks instead: the
+context is scattered once to the cluster, at most ``2 * workers`` tasks (workers = the
+cluster's worker count) are in flight, and a task on a lost worker is rescheduled by Dask.
+Dask is never imported here: the Dask path is taken only where ``distributed`` is already
+loaded, so ``process`` runs unchanged without the optional extra.
 """
 from __future__ import annotations
 
@@ -16,9 +23,31 @@ import signal
 import sys
 import warnings
 from collections import deque
-from collections.abc import Callable, Generator, Iterable
+from collections.abc import Callable, Generator, Iterable, Iterator
 from concurrent.futures import Future, ProcessPoolExecutor
-from typing import Any
+from contextlib import contextmanager
+from typing import Any, Protocol, TypeVar, cast
+
+C = TypeVar("C")
+I = TypeVar("I")
+O = TypeVar("O")
+Caught = list[tuple[str, type[Warning]]]
+
+
+class DaskFuture(Protocol):
+    def result(self) -> tuple[object, Caught]: ...
+
+    def cancel(self) -> object: ...
+
+
+class DaskClient(Protocol):
+    """The part of ``distributed.Client`` the map uses."""
+
+    def scheduler_info(self) -> dict[str, dict[str, object]]: ...
+
+    def scatter(self, data: object, broadcast: bool = ..., hash: bool = ...) -> object: ...
+
+    def submit(self, fn: Callable[..., object], *args: object, pure: bool = ...) -> DaskFuture: ...
 
 _CONTEXT: Any = None  # set in the parent before the pool forks; read by the workers
 
@@ -37,17 +66,68 @@ def _worker_init() -> None:
 
 
 def _call(fn: Callable[[Any, Any], Any], item: Any) -> tuple[Any, list[tuple[str, type]]]:
+    return call_recording_warnings(fn, _CONTEXT, item)
+
+
+def call_recording_warnings(fn: Callable[[C, I], O], context: C, item: I) -> tuple[O, Caught]:
+    """(fn(context, item), [(warning message, category), ...]) -- a task's result and its warnings."""
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        out = fn(_CONTEXT, item)
+        out = fn(context, item)
     return out, [(str(w.message), w.category) for w in caught]
 
 
-def _result(fut: Future) -> Any:
-    out, caught = fut.result()
+def _reissue(result: tuple[O, Caught]) -> O:
+    out, caught = result
     for message, category in caught:
         warnings.warn(message, category, stacklevel=3)
     return out
+
+
+def _result(fut: Future) -> Any:
+    return _reissue(fut.result())
+
+
+@contextmanager
+def active_dask_client() -> Iterator[DaskClient | None]:
+    """The Dask client to submit to, or None: inside a Dask task the worker's client (seceded
+    from the worker's thread pool while the block runs), else the default client, if any.
+    Returns None without importing anything when ``distributed`` is not loaded."""
+    if "distributed" not in sys.modules:
+        yield None
+        return
+    import distributed
+
+    try:
+        distributed.get_worker()
+    except ValueError:
+        try:
+            client = distributed.get_client()
+        except ValueError:
+            yield None
+            return
+        yield cast(DaskClient, client)
+        return
+    with distributed.worker_client() as inner:
+        yield cast(DaskClient, inner)
+
+
+def _dask_map(client: DaskClient, fn: Callable[[C, I], object], items: Iterable[I],
+              context: C) -> Generator[object, None, None]:
+    """:func:`ordered_map` as Dask tasks on ``client`` (the context scattered once)."""
+    n_workers = max(1, len(client.scheduler_info().get("workers", {})))
+    shared = client.scatter(context, broadcast=True, hash=False)
+    pending: deque[DaskFuture] = deque()
+    try:
+        for item in items:
+            pending.append(client.submit(call_recording_warnings, fn, shared, item, pure=False))
+            while len(pending) >= 2 * n_workers:
+                yield _reissue(pending.popleft().result())
+        while pending:
+            yield _reissue(pending.popleft().result())
+    finally:
+        for fut in pending:
+            fut.cancel()
 
 
 def can_fork() -> bool:
@@ -58,6 +138,10 @@ def ordered_map(fn: Callable[[Any, Any], Any], items: Iterable[Any], context: An
                 workers: int) -> Generator[Any, None, None]:
     """fn(context, item) for each item, in order; fn must be a module-level function."""
     global _CONTEXT
+    with active_dask_client() as client:
+        if client is not None:
+            yield from _dask_map(client, fn, items, context)
+            return
     if workers <= 1 or not can_fork():
         for item in items:
             yield fn(context, item)
