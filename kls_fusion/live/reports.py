@@ -3,7 +3,6 @@ summary for /diagnostics and replay reports (docs/live_engine.md, "Initialisatio
 from __future__ import annotations
 
 import math
-from typing import Any
 
 import numpy as np
 
@@ -49,12 +48,12 @@ def not_aligned_reason(state: str, counters: EngineCounters, watch: StampWatch, 
 
 def health(state: str, counters: EngineCounters, session: SmootherSession, output: OutputPropagator,
            watch: StampWatch, buffer: ImuBuffer, gnss: GnssQueue, step: KeyframeStep, timing: TimingEstimate | None,
-           reason: str | None, align_status: str) -> dict[str, Any]:
+           reason: str | None, align_status: str) -> dict[str, float | str]:
     """A flat summary: state, smoother size, the counters, the output's sigmas and GNSS age, the
     IMU delay and calibration, the alignment (``reason`` or ``align_status``), the GNSS period
     and the 99th percentile of the last 200 update times."""
     slots, values = session.size()
-    h: dict[str, Any] = {"state": state, "factor_slots": slots, "values": values, **counters.__dict__}
+    h: dict[str, float | str] = {"state": state, "factor_slots": slots, "values": values, **counters.__dict__}
     last, newest, last_gnss = output.last_pose, watch.newest, step.last_gnss_ns
     if last is not None and newest is not None:
         cov = last.cov
