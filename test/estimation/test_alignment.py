@@ -128,9 +128,10 @@ SCENARIOS = {
 }
 
 
-@pytest.mark.parametrize("scenario, seed", [("moving_rotating", 0), ("static_rotating", 1),
-                                            # slow: the fast loop has the bank's selection in test_heading_hypotheses_and_selection
-                                            pytest.param("long_static_fixed_head", 2, marks=pytest.mark.slow)])
+# fast loop: the bank's selection in test_heading_hypotheses_and_selection, the static match in
+# test_static_match_heading_from_the_antenna_circle, a whole alignment in test_kalman_filter's main_run
+@pytest.mark.slow
+@pytest.mark.parametrize("scenario, seed", [("moving_rotating", 0), ("static_rotating", 1), ("long_static_fixed_head", 2)])
 def test_alignment_from_random_headings(scenario, seed):
     rng = np.random.default_rng(100 + seed)
     s = SynthSettings(seed=seed, yaw0=rng.uniform(-np.pi, np.pi), head0=rng.uniform(-np.pi, np.pi),

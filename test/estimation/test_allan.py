@@ -131,6 +131,7 @@ def test_too_short_recording_names_the_topic() -> None:
         analyze_imu_noise(_imu(t, z, z), topic="/imu/short")
 
 
+@pytest.mark.slow  # fast loop: the estimator tests above and test_report_fragment_and_warnings
 def test_allan_command_writes_plot_table_and_fragment(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     from kls_fusion.cli import main
     from kls_fusion.config import load_config

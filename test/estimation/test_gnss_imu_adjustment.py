@@ -89,6 +89,7 @@ def test_result_api_and_report(run400) -> None:
     assert hist[-1]["cost"] < 1e-3 * hist[0]["cost"]
 
 
+@pytest.mark.slow  # fast loop: test_adjustment_400hz_recovers_truth
 def test_adjustment_100hz_imu_1hz_gnss_fixed_calibration() -> None:
     ds = make_dataset(20.0, 100.0, 1.0, seed=3)
     cfg = _cfg(ds, sigma_knots=3)

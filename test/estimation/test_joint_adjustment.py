@@ -279,6 +279,7 @@ def test_joint_report_has_checks_and_the_observability_of_every_component(run: d
     assert 0.7 < names["joint.residuals.plane_tilt"]["value"] < 1.3
 
 
+@pytest.mark.slow  # fast loop: test_variance_components_find_misstated_feature_sigmas
 def test_helmert_variance_components_find_misstated_feature_sigmas(run: dict) -> None:
     """The same misstated features with solver.variance_components: the Helmert factors account for
     the redundancy (the fit's share of the residuals), so the tilt factor comes out at 1.6 times the

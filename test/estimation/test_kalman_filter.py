@@ -102,6 +102,7 @@ def _head0(d, j):
     return float(head_profile(np.array([d.t[j]]), s)[0][0])
 
 
+@pytest.mark.slow  # fast loop: test_imu_gap_is_bridged_with_a_warning bridges a gap on the same filter
 def test_gnss_outage_is_bridged():
     s = SynthSettings(duration=80.0, seed=12, yaw0=2.5, head0=0.5, outages=[(35.0, 20.0)])
     d = make_dataset(s)
@@ -119,6 +120,7 @@ def test_gnss_outage_is_bridged():
     assert outage["length_s"] == pytest.approx(20.14, abs=0.2)
 
 
+@pytest.mark.slow  # fast loop: the rotating-head run of main_run
 def test_fixed_head_no_rotation():
     d = make_dataset(SynthSettings(duration=60.0, seed=13, yaw0=-1.2, rotate=False))
     res = kalman_initialise(d.imu, d.epochs, None, d.cfg, d.frame)
@@ -151,6 +153,7 @@ def test_outlier_epoch_is_rejected():
     assert np.abs(e_p[near]).max() < 0.03
 
 
+@pytest.mark.slow  # fast loop: test_outlier_epoch_is_rejected
 def test_position_jump_does_not_lock_the_filter_out():
     """A 0.4 m jump of every later fix (e.g. a wrong ambiguity fix): the fixes after it are
     down-weighted while the filter coasts on the IMU, then taken up (at the latest as an accepted
@@ -193,6 +196,7 @@ def test_imu_gap_is_bridged_with_a_warning():
     assert np.abs(e_p).max() < 0.05
 
 
+@pytest.mark.slow  # fast loop: test_imu_gap_is_bridged_with_a_warning runs without frame angles
 def test_frame_angles_are_optional_and_scale_states_can_be_off():
     d = _short(seed=24)
     from kls_fusion.config import replace

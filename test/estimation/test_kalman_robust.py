@@ -61,7 +61,7 @@ def _status(res):
     return {c["check"]: c["status"] for c in res.stats["checks"]}
 
 
-@pytest.mark.parametrize("seed", [0, 1, 2])
+@pytest.mark.parametrize("seed", [0, pytest.param(1, marks=pytest.mark.slow), pytest.param(2, marks=pytest.mark.slow)])
 def test_vibration_and_shock_with_datasheet_noise_do_not_lock_out(seed):
     """Before: 286 of 352 fixes rejected on such data, errors of 12-450 m; now at the GNSS level."""
     d, _, res = _car(seed)
@@ -80,6 +80,7 @@ def test_vibration_and_shock_with_datasheet_noise_do_not_lock_out(seed):
     assert np.abs(res.poses.p[near] - d.p[res.imu_index][near]).max() < 0.35
 
 
+@pytest.mark.slow  # fast loop: test_vibration_and_shock_with_datasheet_noise_do_not_lock_out[0]
 def test_shock_with_right_noise_is_bridged():
     """With the right noise configured, the shock alone: old filter 1.4/0.8/1.1 m RMSE."""
     d, _, res = _car(0, cfg_noise=30.0)
@@ -113,7 +114,7 @@ def test_multipath_stretch_is_downweighted_and_the_filter_recovers():
     assert _status(res)["kalman.gnss_disagreement"] == "pass"
 
 
-@pytest.mark.parametrize("seed", [0, 1])
+@pytest.mark.parametrize("seed", [0, pytest.param(1, marks=pytest.mark.slow)])
 def test_checks_fire_when_the_imu_noise_is_configured_far_too_small(seed):
     """IMU noise configured 100 x too small (3000 x below the data): beyond the adaptive bound."""
     d, _, res = _car(seed, cfg_noise=0.01)
@@ -128,7 +129,7 @@ def test_checks_fire_when_the_imu_noise_is_configured_far_too_small(seed):
     assert np.max(_rmse(d, res)) > GNSS_SIGMA
 
 
-@pytest.mark.parametrize("seed", [0, 1])
+@pytest.mark.parametrize("seed", [0, pytest.param(1, marks=pytest.mark.slow)])
 def test_vibration_and_multipath_together_are_never_silently_wrong(seed):
     """Datasheet noise on 30 x noisier data and a multipath stretch: either the trajectory stays
     near the GNSS level or a check fails (measured: seed 0 3.8 m RMSE with 30 % of the fixes beyond

@@ -95,6 +95,7 @@ def test_observed_horizontal_lever_is_still_estimated(tilt_biased) -> None:
     assert x["observable"] and y["observable"] and x["sigma_ratio"] < 0.3
 
 
+@pytest.mark.slow  # fast loop: test_observed_horizontal_lever_is_still_estimated
 def test_wrong_horizontal_prior_is_corrected_and_height_kept() -> None:
     ds = make_dataset(8.0, 400.0, 7.0, seed=0)
     prior = ds.l_gnss + np.array([0.03, -0.02, 0.0])  # a tape measurement 3 / 2 cm off horizontally
@@ -264,6 +265,7 @@ def vce_data():
     return make_dataset(6.0, 400.0, 7.0, seed=4)
 
 
+@pytest.mark.slow  # fast loop: test_joint_adjustment's test_variance_components_find_misstated_feature_sigmas
 def test_variance_components_recover_wrong_sigmas(vce_data) -> None:
     ds = vce_data
     right, rmse_right = _vce_run(ds, 1.0, 1.0)
@@ -294,6 +296,7 @@ def test_variance_components_recover_wrong_sigmas(vce_data) -> None:
     assert res_gnss["status"] == "warn" and res_gnss["value"] < 0.5
 
 
+@pytest.mark.slow  # fast loop: test_joint_adjustment's test_variance_components_find_misstated_feature_sigmas
 def test_imu_factors_from_the_samples_with_knots_at_the_imu_rate(vce_data) -> None:
     """Knots at the IMU rate (the default): the splines follow the IMU rows, which keep no redundancy;
     the gyro and accelerometer factors come from the samples' second differences instead, and a

@@ -139,6 +139,7 @@ def test_sigma_grid_ends_exactly_on_the_range() -> None:
     assert t[0] == lo and t[-1] == hi and np.all(np.diff(t) > 0) and t.shape[0] == 818
 
 
+@pytest.mark.slow  # fast loop: test_two_level_solve_is_exact_on_the_coarse_span_with_a_ridged_factor
 def test_coarse_basis_keeps_the_soft_directions_a_ridge_would_pin() -> None:
     # 12 s at 200 Hz with the correlated GNSS model: the common translation and the lever-arm /
     # delay directions are held by the GNSS bias prior only.  A factor with a relative ridge

@@ -41,7 +41,11 @@ def _expected(obj):
 def test_any_nesting_of_numpy_values_gives_strict_json_with_the_same_numbers(obj) -> None:
     text = dumps(obj)  # allow_nan=False: raises on any NaN / inf left behind
     assert json.loads(text) == _expected(obj)
-    assert "NaN" not in text and "Infinity" not in text
+    json.loads(text, parse_constant=_refuse)  # no bare NaN / Infinity token (a string "NaN" is valid JSON)
+
+
+def _refuse(token: str) -> None:
+    raise AssertionError(f"non-standard JSON constant {token}")
 
 
 def test_leaves_become_plain_python_types() -> None:

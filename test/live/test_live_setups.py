@@ -32,7 +32,7 @@ def _rel(run: SyntheticRun, t_ns: np.ndarray) -> np.ndarray:
     return (np.asarray(t_ns) - run.settings.start_ns) / NS
 
 
-@pytest.mark.parametrize("seed", [1, 2])
+@pytest.mark.parametrize("seed", [1, pytest.param(2, marks=pytest.mark.slow)])
 def test_aligns_at_1hz_gnss_100hz_automotive_imu_without_encoder(seed: int) -> None:
     """Measured (seeds 1, 2): aligned after 21.2 s, then 4.3 / 4.0 cm RMS, heading 0.80 / 0.71 deg
     RMS.  The gyro's turn-on bias (0.5 deg/s) is estimated by the alignment itself."""
@@ -132,7 +132,7 @@ def test_imu_clock_jump_resets_and_publishes_no_wrong_pose(jump_s: float, head_r
         assert any("behind the newest IMU stamp for 3 fixes" in e and "engine reset" in e for e in eng.events)
 
 
-@pytest.mark.parametrize("gap_s", [2.0, 0.5, 0.15])
+@pytest.mark.parametrize("gap_s", [2.0, pytest.param(0.5, marks=pytest.mark.slow), 0.15])
 def test_imu_dropout(gap_s: float) -> None:
     """An IMU dropout (clocks right) on the head turning at 150 deg/s.  2 s: reset (the GNSS
     stamps run ahead of the silent IMU's); 0.5 s: reset (75 deg of rotation across the gap

@@ -215,6 +215,7 @@ def test_axis_tilt_only_when_asked_and_kinematically_exact():
     assert 0.1 <= tilted.variation.axis_tilt_deg <= 0.5
 
 
+@pytest.mark.slow  # fast loop: test_head.py checks the encoder offset of the head model
 def test_encoder_zero_offset_in_the_bag_and_the_head_model_recovers_the_base(tmp_path):
     from kls_fusion.geometry.head import HeadModel
 
