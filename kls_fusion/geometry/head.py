@@ -238,10 +238,14 @@ def platform_samples(head: HeadModel, t_ns: np.ndarray, p_map_imu: np.ndarray, R
 class HeadKeys(Protocol):
     """The head keys of the config's ``extrinsics`` section (:class:`kls_fusion.config.ExtrinsicsConfig`)."""
 
-    axis_tilt_deg: Sequence[float]
-    encoder_offset_deg: float
-    encoder_sense: int
-    l_base_imu: Sequence[float]
+    @property
+    def axis_tilt_deg(self) -> Sequence[float]: ...
+    @property
+    def encoder_offset_deg(self) -> float: ...
+    @property
+    def encoder_sense(self) -> int: ...
+    @property
+    def l_base_imu(self) -> Sequence[float]: ...
 
 
 def head_model(extrinsics: HeadKeys) -> HeadModel:

@@ -2,13 +2,14 @@
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from kls_fusion.cli import main
-from kls_fusion.config import load_config
+from kls_fusion.config import load_config, replace
 from kls_fusion.evaluation.trajectory_errors import trajectory_errors
 from kls_fusion.io.clouds import read_cloud
 from kls_fusion.io.tum import read_tum
@@ -71,6 +72,23 @@ def test_trajectory_accuracy_against_truth(processed: tuple[Path, dict], dataset
     assert final["roll_deg"]["rmse"] < 0.03 and final["pitch_deg"]["rmse"] < 0.03
     assert final["heading_deg"]["rmse"] < 0.1
     assert final["heading_deg"]["rmse"] < 0.5 * kalman["heading_deg"]["rmse"]
+
+
+def test_base_link_trajectory_matches_the_platform_truth(processed: tuple[Path, dict], dataset: Path,
+                                                          tmp_path: Path) -> None:
+    out, _ = processed
+    run = tmp_path / "run"
+    shutil.copytree(out, run)
+    cfg = replace(load_config(dataset / "config.yaml"), frame={"trajectory_frame": "base_link"})
+    again = process(dataset / "bag", cfg, run, resume=True, until="joint", log=lambda s: None)
+    assert again["reused_steps"] == ["kalman", "gnss_imu", "features", "joint"]  # an output setting
+    base = trajectory_errors(read_tum(run / "trajectory.tum"), read_tum(dataset / "truth" / "base_trajectory.tum"))
+    imu = trajectory_errors(read_tum(out / "trajectory.tum"), read_tum(dataset / "truth" / "trajectory.tum"))
+    b, i = base.summary(), imu.summary()
+    # the platform's errors are the imu's (the head model adds the encoder's, far below them)
+    assert b["position_3d"]["rmse"] < 0.10 and abs(b["position_3d"]["rmse"] - i["position_3d"]["rmse"]) < 0.005
+    for angle in ("roll_deg", "pitch_deg", "heading_deg"):
+        assert b[angle]["rmse"] < i[angle]["rmse"] + 0.02, angle
 
 
 def test_resume_reuses_every_step(processed: tuple[Path, dict], dataset: Path) -> None:

@@ -151,6 +151,7 @@ from kls_fusion.estimation.spline.bias_model import bias_process_density
 from kls_fusion.evaluation.quality import graded
 from kls_fusion.geometry import so3
 from kls_fusion.geometry.earth import earth_rate_enu, gravity_enu
+from kls_fusion.geometry.head import head_model
 from kls_fusion.types import FAIL, PASS, WARN, Check, FrameAngles, ImuSamples, PoseSamples
 
 if TYPE_CHECKING:
@@ -1396,7 +1397,7 @@ def _result(
     if frame_angles is not None and len(frame_angles) > 1:
         ta = (frame_angles.t_ns - inp.t_ref_ns).astype(np.float64) * 1e-9
         ang = np.interp(inp.t[j0], ta, np.unwrap(frame_angles.angle))
-        R_base_imu = so3.euler_zyx_to_matrix(0.0, 0.0, ang + np.radians(cfg.extrinsics.encoder_offset_deg))
+        R_base_imu = head_model(cfg.extrinsics).R_base_imu(np.array([ang]))[0]  # tilt, encoder zero and sense
         info["base_yaw_smoothed_deg"] = float(np.degrees(al.yaw_of(R_s[0] @ R_base_imu.T)))
     return KalmanResult(
         poses=poses,
