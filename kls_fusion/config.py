@@ -76,6 +76,8 @@ class ExtrinsicsConfig:
     encoder_offset_deg: float = 0.0  # deg, head angle at an encoder reading of 0
     encoder_sense: int = 1  # +1: the encoder counts about +z of the head frame, -1: the other way
     axis_tilt_deg: list[float] = field(default_factory=lambda: [0.0, 0.0])  # deg, imu tilt against the rotation axis (x, y)
+    axis_tilt_sigma_deg: float = 0.5  # deg, prior 1-sigma of axis_tilt_deg for its fit to the final trajectory
+    estimate_axis_tilt: bool = True  # base_link outputs use the tilt fitted to the final trajectory where observable
     l_base_imu: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])  # m, imu origin from the base origin on the head's axis, imu axes
 
 
@@ -554,7 +556,7 @@ _CHOICES = {
     "ros.odometry_child": ("base_link", "imu"),
     "frame.trajectory_frame": ("imu", "base_link"),
 }
-_POSITIVE = {"live.nhc.sigma_lateral_mps", "live.nhc.sigma_vertical_mps", "lidar.workers",
+_POSITIVE = {"extrinsics.axis_tilt_sigma_deg", "live.nhc.sigma_lateral_mps", "live.nhc.sigma_vertical_mps", "lidar.workers",
              "gnss.correlated.time_s", "gnss.correlated.knot_spacing_s", "solver.pose_sigma.rate_hz",
              "solver.covariance_coarse_spacing_s",
              # rates, intervals and limits without a documented meaning of 0

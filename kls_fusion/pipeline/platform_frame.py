@@ -59,6 +59,50 @@ def base_link_poses(s: PlatformSamples) -> PoseSamples:
     return PoseSamples(s.t_ns, s.p_map_base, so3.matrix_to_quat(s.R_map_base), child="base_link")
 
 
+TILT_SAMPLE_NS = 20_000_000  # 50 Hz samples of the trajectory for the tilt fit
+
+
+def tilt_estimate(traj: AdjustedTrajectory, cfg: Config,
+                  frame_angles: FrameAngles | None) -> tuple[HeadModel, dict[str, object]]:
+    """(head model for the outputs, report) of the axis tilt fitted to the trajectory
+    (:func:`~kls_fusion.estimation.calibration.head_fit.fit_axis_tilt`): the fit combined with the prior
+    ``extrinsics.axis_tilt_deg`` +- ``axis_tilt_sigma_deg``; observable by the rule of
+    :func:`~kls_fusion.estimation.precision.observability.screen` (``solver.observable_max_sigma_ratio``).
+    The head model takes the combined tilt when ``extrinsics.estimate_axis_tilt`` and observable."""
+    from kls_fusion.estimation.calibration.head_fit import fit_axis_tilt
+    from kls_fusion.estimation.precision.observability import CalibrationPrior, screen
+
+    head = head_model(cfg.extrinsics)
+    if frame_angles is None or len(frame_angles) < 2:
+        return head, {"fitted": False, "reason": "no encoder"}
+    t0, t1 = traj.time_range_ns()
+    t = np.arange(t0, t1, TILT_SAMPLE_NS, dtype=np.int64)
+    enc, rate = encoder_at(frame_angles, t)
+    fit = fit_axis_tilt(head, (t - t0) * 1e-9, traj.angular_velocity(t), enc, rate)
+    if not fit.fitted:
+        return head, {"fitted": False, "reason": fit.reason}
+    prior = np.full(2, np.radians(cfg.extrinsics.axis_tilt_sigma_deg))
+    info = 1.0 / prior**2 + 1.0 / fit.sigma**2
+    post_sigma = 1.0 / np.sqrt(info)
+    correction = fit.correction / fit.sigma**2 / info
+    rows = screen([CalibrationPrior("axis_tilt", "axis_tilt", np.arange(2), np.zeros(2), prior)],
+                  np.diag(post_sigma**2), float(cfg.solver.observable_max_sigma_ratio))
+    observable = all(bool(r["observable"]) for r in rows)
+    tilt = head.tilt + correction
+    rep: dict[str, object] = {
+        "fitted": True, "samples": fit.n, "observable": observable,
+        "axis_tilt_deg": np.degrees(tilt).tolist(), "axis_tilt_sigma_deg": np.degrees(post_sigma).tolist(),
+        "fit_correction_deg": np.degrees(fit.correction).tolist(), "fit_sigma_deg": np.degrees(fit.sigma).tolist(),
+        "used_by_outputs": bool(cfg.extrinsics.estimate_axis_tilt and observable),
+    }
+    if not observable:
+        rep["reason"] = "not observable from this run"
+    if rep["used_by_outputs"]:
+        head = HeadModel(tilt=tilt, encoder_offset=head.encoder_offset, encoder_sense=head.encoder_sense,
+                         l_base_imu=head.l_base_imu)
+    return head, rep
+
+
 def trajectory_platform(traj: AdjustedTrajectory, t_ns: np.ndarray, head: HeadModel,
                         frame_angles: FrameAngles | None) -> PlatformSamples:
     """base_link of an adjusted trajectory at t_ns (inside its time range)."""
@@ -109,7 +153,7 @@ def platform_sigma(traj: AdjustedTrajectory, t_ns: np.ndarray, frame: LocalFrame
 def platform_outputs(traj: AdjustedTrajectory, t_ns: np.ndarray, frame: LocalFrame, cfg: Config,
                      frame_angles: FrameAngles | None) -> TrajectoryFiles:
     """The trajectory files' samples of base_link at t_ns."""
-    head = head_model(cfg.extrinsics)
+    head, _ = tilt_estimate(traj, cfg, frame_angles)
     s = trajectory_platform(traj, t_ns, head, frame_angles)
     accel_map = platform_acceleration(traj, s, head, frame_angles)
     return TrajectoryFiles(base_link_poses(s), s.v_map, s.omega_base, np.einsum("nji,nj->ni", s.R_map_base, accel_map),

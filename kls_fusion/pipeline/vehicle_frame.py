@@ -1,7 +1,9 @@
 """The vehicle's frame from the final trajectory: constraint point, encoder zero and mount pitch.
 
 The adjusted imu trajectory and the encoder give the base frame's motion
-(:class:`kls_fusion.geometry.head.HeadModel`, with the configured encoder offset and ``l_base_imu``);
+(:class:`kls_fusion.geometry.head.HeadModel`, with the configured encoder offset and ``l_base_imu`` and the
+axis tilt fitted to the trajectory where observable, :func:`~kls_fusion.pipeline.platform_frame.tilt_estimate`,
+reported under ``axis_tilt``);
 :func:`kls_fusion.estimation.calibration.vehicle_point.fit_vehicle_point` finds where on the vehicle
 the non-holonomic constraint holds (``live.nhc.point_base``) and how far the base frame is turned
 (yaw: the correction of ``extrinsics.encoder_offset_deg``) and pitched against the direction of
@@ -29,7 +31,7 @@ def vehicle_frame(run: Run, final: AdjustedTrajectory) -> tuple[dict[str, Any], 
     from kls_fusion.estimation.calibration.vehicle_point import check_vehicle_point, constraint_rows, fit_vehicle_point
     from kls_fusion.geometry import so3
     from kls_fusion.geometry.head import HeadModel, head_model
-    from kls_fusion.pipeline.platform_frame import encoder_at
+    from kls_fusion.pipeline.platform_frame import encoder_at, tilt_estimate
 
     cfg = run.cfg
     t0, t1 = final.time_range_ns()
@@ -41,7 +43,9 @@ def vehicle_frame(run: Run, final: AdjustedTrajectory) -> tuple[dict[str, Any], 
     w_imu = final.angular_velocity(t)
     head = head_model(cfg.extrinsics)
     frames = run.data.frame_angles
+    tilt_rep: dict[str, Any] = {"fitted": False, "reason": "no encoder"}
     if frames is not None and len(frames) > 1:
+        head, tilt_rep = tilt_estimate(final, cfg, frames)  # the fitted tilt where observable
         enc, enc_rate = encoder_at(frames, t)
     else:
         enc, enc_rate = np.zeros(len(t)), np.zeros(len(t))
@@ -67,6 +71,7 @@ def vehicle_frame(run: Run, final: AdjustedTrajectory) -> tuple[dict[str, Any], 
         "mount_pitch_deg": float(np.degrees(fit.pitch)) if np.isfinite(fit.pitch_sigma) else None,
         "mount_pitch_sigma_deg": float(np.degrees(fit.pitch_sigma)) if np.isfinite(fit.pitch_sigma) else None,
         "lateral_vertical_velocity_rms_mps": fit.rms,
+        "axis_tilt": tilt_rep,
     }
     checks: list[Check] = []
     if cfg.live.nhc.enabled:

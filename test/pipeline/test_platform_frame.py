@@ -141,7 +141,7 @@ def test_trajectory_files_of_base_link(tilted_run, tmp_path: Path, monkeypatch: 
 
     run = tilted_run
     monkeypatch.setattr(writers, "write_trajectory_bag", lambda *a, **k: None)  # the bag: test_nodes_ros
-    cfg = replace(_head_config(run), frame={"trajectory_frame": "base_link"})
+    cfg = replace(_head_config(run), frame={"trajectory_frame": "base_link"}, extrinsics={"estimate_axis_tilt": False})
     traj = _TruthTrajectory(run, int(0.2e9), int(29.8e9))
     t_ns = np.arange(int(1e9), int(29e9), int(0.02e9), dtype=np.int64)
     frames = _encoder(run, np.arange(0.0, 30.0, 0.01))
@@ -162,3 +162,36 @@ def test_trajectory_files_of_base_link(tilted_run, tmp_path: Path, monkeypatch: 
     # the imu files are the imu truth
     tum_imu = read_tum(tmp_path / "imu" / "trajectory.tum")
     assert np.max(np.linalg.norm(tum_imu.p - run.truth.pose(t_ns * 1e-9)[0], axis=1)) < 1e-4
+
+
+def test_outputs_take_the_tilt_fitted_to_the_trajectory(tilted_run) -> None:
+    from kls_fusion.pipeline.platform_frame import platform_outputs, tilt_estimate
+
+    run = tilted_run
+    true_tilt = np.degrees(so3.log(np.asarray(run.truth.R_head_imu))[:2])
+    untilted = replace(_head_config(run), frame={"trajectory_frame": "base_link"}, extrinsics={"axis_tilt_deg": [0.0, 0.0]})
+    traj = _TruthTrajectory(run, int(0.2e9), int(29.8e9))
+    frames = _encoder(run, np.arange(0.0, 30.0, 0.01))
+    head, rep = tilt_estimate(traj, untilted, frames)  # type: ignore[arg-type]
+    assert rep["fitted"] and rep["observable"] and rep["used_by_outputs"]
+    err = np.abs(np.asarray(rep["axis_tilt_deg"]) - true_tilt)
+    assert np.all(err < 3 * np.asarray(rep["axis_tilt_sigma_deg"]) + 1e-3) and np.all(err < 0.05)
+    assert np.all(np.asarray(rep["axis_tilt_sigma_deg"]) < 0.05)
+    t_ns = np.arange(int(1e9), int(29e9), int(0.05e9), dtype=np.int64)
+    frame = LocalFrame(np.array([48.0, 11.0, 500.0]))
+    _, R_true = run.truth.base_pose(t_ns * 1e-9)
+
+    def attitude_error_deg(cfg: Config) -> float:
+        poses = platform_outputs(traj, t_ns, frame, cfg, frames).poses  # type: ignore[arg-type]
+        dR = so3.log(np.swapaxes(R_true, 1, 2) @ so3.quat_to_matrix(poses.q))
+        return float(np.degrees(np.sqrt(np.mean(np.sum(dR**2, axis=1)))))
+
+    fitted = attitude_error_deg(untilted)
+    held = attitude_error_deg(replace(untilted, extrinsics={"estimate_axis_tilt": False}))
+    assert held > 0.5 * float(np.hypot(*true_tilt)) and fitted < 0.25 * held
+    # a prior far tighter than the fit: the tilt is not observable from this run, the prior stays
+    tight = replace(untilted, extrinsics={"axis_tilt_sigma_deg": 1e-4})
+    _, rep_t = tilt_estimate(traj, tight, frames)  # type: ignore[arg-type]
+    assert not rep_t["observable"] and rep_t["reason"] == "not observable from this run" and not rep_t["used_by_outputs"]
+    # no encoder: nothing to fit
+    assert tilt_estimate(traj, untilted, None)[1] == {"fitted": False, "reason": "no encoder"}  # type: ignore[arg-type]
