@@ -7,7 +7,8 @@ reported under ``axis_tilt``);
 :func:`kls_fusion.estimation.calibration.vehicle_point.fit_vehicle_point` finds where on the vehicle
 the non-holonomic constraint holds (``live.nhc.point_base``) and how far the base frame is turned
 (yaw: the correction of ``extrinsics.encoder_offset_deg``) and pitched against the direction of
-travel.  Reported under ``vehicle_frame`` in report.json; with ``live.nhc.enabled`` a configured
+travel.  The encoder offset's 1-sigma includes the trajectory's heading 1-sigma (median over the run: the
+base turns with the trajectory's heading error).  Reported under ``vehicle_frame`` in report.json; with ``live.nhc.enabled`` a configured
 point the drive contradicts is a warning naming the better value.
 """
 from __future__ import annotations
@@ -60,12 +61,18 @@ def vehicle_frame(run: Run, final: AdjustedTrajectory) -> tuple[dict[str, Any], 
     fit = fit_vehicle_point(R_map_base, v_base, w_base, min_speed=min_speed, misalignment=True)
     C = so3.exp(np.array([0.0, 0.0, -fit.yaw])) @ so3.exp(np.array([0.0, fit.pitch, 0.0]))  # the fitted frame
     rows = constraint_rows(R_map_base @ C, v_base, w_base @ C, min_speed=min_speed)
+    # the trajectory's own heading error turns the base with it: its median 1-sigma (about map up) adds
+    sig = final.sigma_at(t[::10])
+    heading_sigma = float(np.median(sig[1][:, 2])) if sig is not None and len(sig[1]) else 0.0
+    offset_sigma = float(np.hypot(fit.yaw_sigma, heading_sigma))
     rep: dict[str, Any] = {
         "fitted": True, "samples": fit.n, "min_speed_mps": min_speed,
         "constraint_point_base_m": [float(x) if np.isfinite(s) else None for x, s in zip(fit.point, fit.sigma)],
         "constraint_point_sigma_m": [float(s) if np.isfinite(s) else None for s in fit.sigma],
         "encoder_offset_correction_deg": float(np.degrees(fit.yaw)) if np.isfinite(fit.yaw_sigma) else None,
-        "encoder_offset_correction_sigma_deg": float(np.degrees(fit.yaw_sigma)) if np.isfinite(fit.yaw_sigma) else None,
+        "encoder_offset_correction_sigma_deg": float(np.degrees(offset_sigma)) if np.isfinite(fit.yaw_sigma) else None,
+        "encoder_offset_fit_sigma_deg": float(np.degrees(fit.yaw_sigma)) if np.isfinite(fit.yaw_sigma) else None,
+        "trajectory_heading_sigma_deg": float(np.degrees(heading_sigma)),
         "encoder_offset_deg_estimate": (float(cfg.extrinsics.encoder_offset_deg + np.degrees(fit.yaw))
                                         if np.isfinite(fit.yaw_sigma) else None),
         "mount_pitch_deg": float(np.degrees(fit.pitch)) if np.isfinite(fit.pitch_sigma) else None,
