@@ -425,6 +425,30 @@ class LiveConfig:
 
 
 @dataclass(frozen=True)
+class StandstillConfig:
+    """Standstill detection and zero-velocity updates (kls_fusion.estimation.inertial.standstill).
+
+    enabled: detect the intervals the vehicle stood still (IMU with the head's rotation removed by the
+    encoder, GNSS speed) and constrain them in steps 2, 3 and 6 and in the live smoother.  Detection
+    per window_s (s): RMS of the base rate below rate_threshold (rad/s), SD of |specific force| below
+    accel_threshold (m/s^2), GNSS horizontal speed across the run below speed_threshold (m/s); runs
+    shorter than min_duration_s (s) are dropped and margin_s (s) is trimmed off each end.  Inside an
+    interval: the base's velocity is N(0, zupt_sigma^2) (m/s, per axis), at sample_hz (Hz) in steps 3
+    and 6 and at every filter node in step 2.
+    """
+
+    enabled: bool = False
+    window_s: float = 1.0
+    rate_threshold: float = 0.01
+    accel_threshold: float = 0.08
+    speed_threshold: float = 0.05
+    min_duration_s: float = 2.0
+    margin_s: float = 0.5
+    zupt_sigma: float = 0.003
+    sample_hz: float = 20.0
+
+
+@dataclass(frozen=True)
 class SplitConfig:
     """Recorder splits: a new rosbag2 after size_mb (MB) or duration_s (s)."""
 
@@ -527,6 +551,7 @@ class Config:
     recorder: RecorderConfig = field(default_factory=RecorderConfig)
     inputs: InputsConfig = field(default_factory=InputsConfig)
     ros: RosConfig = field(default_factory=RosConfig)
+    standstill: StandstillConfig = field(default_factory=StandstillConfig)
 
 
 # fixed list lengths; every other list is free length
@@ -564,7 +589,10 @@ _POSITIVE = {"live.nhc.sigma_lateral_mps", "live.nhc.sigma_vertical_mps", "lidar
              "gnss.fixed.max_sigma_h", "gnss.floating.max_sigma_h", "gnss.covariance.default_sigma_h",
              "gnss.covariance.default_sigma_v", "live.keyframe_rate_hz", "live.lag_s", "live.alignment.max_s",
              "live.max_factor_slots", "live.path.decimation", "recorder.split.size_mb",
-             "recorder.split.duration_s", "ros.imu_queue_depth"}  # > 0
+             "recorder.split.duration_s", "ros.imu_queue_depth",
+             "standstill.window_s", "standstill.rate_threshold", "standstill.accel_threshold",
+             "standstill.speed_threshold", "standstill.min_duration_s", "standstill.zupt_sigma",
+             "standstill.sample_hz"}  # > 0
 _UNIT_INTERVAL = {"gnss.correlated.fraction", "inputs.max_bad_fraction"}  # in [0, 1)
 # sections whose defaults describe no real system: a file without them is loaded with a warning
 # naming what is assumed (lever arms and mounting angles, the map origin, the IMU error model)

@@ -13,6 +13,7 @@ if TYPE_CHECKING:
 
     from kls_fusion.config import Config
     from kls_fusion.estimation.inertial.preprocess import GnssEpochs
+    from kls_fusion.estimation.inertial.standstill import Standstill
     from kls_fusion.evaluation.holdout import HeldOut
     from kls_fusion.geometry.local_frame import LocalFrame
     from kls_fusion.io.sensor_data import SensorData
@@ -56,6 +57,7 @@ class Run:
     holdout: HeldOut | None = None
     cloud_sample: tuple[np.ndarray, np.ndarray] | None = None
     peak_mb: dict[str, float] = field(default_factory=dict)
+    standstill: Standstill | None = None  # the standstill intervals (pipeline.standstill.run_standstill), once detected
 
     def wants(self, step: str) -> bool:
         return STEPS.index(step) <= STEPS.index(self.until)

@@ -19,6 +19,7 @@ from typing import TYPE_CHECKING, Any, Generic, NamedTuple, Protocol, TypedDict,
 import numpy as np
 
 from kls_fusion.pipeline.run_state import Inputs, Run
+from kls_fusion.pipeline.standstill import run_standstill
 from kls_fusion.pipeline.trajectories import AdjustedTrajectory, KalmanTrajectory, output_times, sample_rate
 
 if TYPE_CHECKING:
@@ -160,7 +161,8 @@ def step_kalman(run: Run, execute: StepRunner) -> KalmanTrajectory:
     from kls_fusion.io.tum import write_tum
 
     def compute() -> KalmanResult:
-        return kalman_initialise(run.imu, run.epochs, run.data.frame_angles, run.cfg, run.frame)
+        return kalman_initialise(run.imu, run.epochs, run.data.frame_angles, run.cfg, run.frame,
+                                 standstill=run_standstill(run))
 
     def save(res: KalmanResult, folder: Path) -> dict[str, Any]:
         write_tum(folder / "trajectory.tum", res.poses)
@@ -179,7 +181,8 @@ def step_gnss_imu(run: Run, execute: StepRunner, kf: KalmanTrajectory) -> Adjust
     from kls_fusion.pipeline.writers import write_step_trajectory
 
     def compute() -> GnssImuResult:
-        return adjust_gnss_imu(run.imu, run.epochs, run.cfg, run.frame, kf.result, lm_printer(run, "gnss_imu"))
+        return adjust_gnss_imu(run.imu, run.epochs, run.cfg, run.frame, kf.result, lm_printer(run, "gnss_imu"),
+                               standstill=run_standstill(run))
 
     def save(res: GnssImuResult, folder: Path) -> dict[str, Any]:
         traj = AdjustedTrajectory(res)
@@ -309,7 +312,8 @@ def step_joint(run: Run, execute: StepRunner, traj: AdjustedTrajectory, features
 
     def compute() -> JointResult:
         return adjust_joint(run.imu, run.epochs, features, run.cfg, run.frame, traj.result,
-                            frame_angles=run.data.frame_angles, on_iteration=lm_printer(run, name))
+                            frame_angles=run.data.frame_angles, on_iteration=lm_printer(run, name),
+                            standstill=run_standstill(run))
 
     def save(res: JointResult, folder: Path) -> dict[str, Any]:
         adjusted = AdjustedTrajectory(res, res.mount)

@@ -135,6 +135,7 @@ exact.  Inside, float64 seconds relative to the first IMU sample's physical time
 """
 from __future__ import annotations
 
+import dataclasses
 import time
 import warnings
 from dataclasses import dataclass, field
@@ -154,6 +155,7 @@ from kls_fusion.types import FAIL, PASS, WARN, Check, FrameAngles, ImuSamples, P
 
 if TYPE_CHECKING:
     from kls_fusion.estimation.inertial.preprocess import GnssEpochs
+    from kls_fusion.estimation.inertial.standstill import Standstill
     from kls_fusion.geometry.local_frame import LocalFrame
 
 __all__ = ["KalmanResult", "KalmanWarning", "StateLayout", "kalman_initialise"]
@@ -430,6 +432,9 @@ class _Inputs:
     epoch_id: np.ndarray  # (E,) index into the input GnssEpochs
     nodes: np.ndarray  # (K,) sample indices
     node_first: np.ndarray  # (K+1,) epochs of node k: node_first[k]:node_first[k+1]
+    zupt: np.ndarray | None = None  # (K,) bool: node at standstill (zero-velocity update), or None
+    l_base_imu: np.ndarray | None = None  # (3,) m imu origin from the base origin on the axis (imu axes)
+    zupt_var: float = 0.0  # (m/s)^2 per axis
 
 
 def _prepare_inputs(imu: ImuSamples, epochs: GnssEpochs, cfg: Config) -> tuple[_Inputs, dict[str, Any]]:
@@ -751,6 +756,18 @@ def _velocity_update(bank: _Bank, model: _Model, dv: np.ndarray, Cv: np.ndarray)
     return out
 
 
+def _zupt_update(bank: _Bank, inp: _Inputs, model: _Model, j: int) -> np.ndarray:
+    """Zero-velocity update at IMU sample j (standstill): the base does not move, so the imu origin,
+    ``l_base_imu`` off the rotation axis, moves at ``R (omega x l)`` (omega the corrected gyro less the
+    Earth rate); returns the correction dx (H, N)."""
+    omega, _ = correct_imu(inp.gyro[j][None, None], inp.accel[j][None, None], bank.bg, bank.ba, bank.sg, bank.sa)
+    w = omega[:, 0] - np.einsum("hji,j->hi", bank.R, model.w_ie)
+    lever = np.zeros(3) if inp.l_base_imu is None else inp.l_base_imu
+    v_imu = np.einsum("hij,hj->hi", bank.R, np.cross(w, lever))
+    Cv = np.broadcast_to(np.eye(3) * inp.zupt_var, (bank.size, 3, 3))
+    return _velocity_update(bank, model, v_imu - bank.v, Cv)
+
+
 def _reset_inflation(bank: _Bank, model: _Model, pr: _Prior, t_e: float) -> np.ndarray:
     """Covariance (H, N, N) added at a re-initialisation at time t_e (module docstring)."""
     L = model.layout
@@ -1005,6 +1022,8 @@ def _forward(
                 rec["S_diag"][e] = np.diagonal(pr_used.S[0])
         if rolled:
             continue
+        if inp.zupt is not None and inp.zupt[k]:
+            delta += _zupt_update(bank, inp, model, j)
         if store is not None:
             store.R[j], store.v[j], store.p[j] = bank.R[0], bank.v[0], bank.p[0]
             store.node_bias[k] = np.concatenate([bank.bg[0], bank.ba[0], bank.sg[0], bank.sa[0], bank.lg[0]])
@@ -1227,6 +1246,8 @@ def kalman_initialise(
     frame_angles: FrameAngles | None,
     cfg: Config,
     local_frame: LocalFrame,
+    *,
+    standstill: Standstill | None = None,
 ) -> KalmanResult:
     """GNSS/INS filter + RTS smoother with automatic alignment (module docstring).
 
@@ -1238,6 +1259,8 @@ def kalman_initialise(
         frame_angles: encoder angles of the head, or None (only used for the reported base heading).
         cfg: configuration (imu.*, extrinsics.l_gnss*, solver.kf_*).
         local_frame: the map :class:`~kls_fusion.geometry.local_frame.LocalFrame` (its ``origin_lla``).
+        standstill: the run's standstill intervals: with ``standstill.enabled`` every filter node inside
+            one gets a zero-velocity update of the base (1-sigma ``standstill.zupt_sigma``).
 
     Raises:
         DataError: no usable GNSS epoch within the IMU span, too few IMU samples, bad stamps.
@@ -1246,6 +1269,11 @@ def kalman_initialise(
     origin = np.asarray(local_frame.origin_lla, dtype=float)
     model = _model(cfg, origin)
     inp, stats = _prepare_inputs(imu, epochs, cfg)
+    if standstill is not None and cfg.standstill.enabled and standstill.intervals:
+        zupt = standstill.covering(imu.t_ns[inp.nodes])
+        inp = dataclasses.replace(inp, zupt=zupt, l_base_imu=np.asarray(cfg.extrinsics.l_base_imu, dtype=float),
+                                  zupt_var=float(cfg.standstill.zupt_sigma) ** 2)
+        stats["zupt_nodes"] = int(np.count_nonzero(zupt))
     K = inp.nodes.shape[0]
 
     bank, yaws, info, t_align_end = _align(inp, model, cfg)

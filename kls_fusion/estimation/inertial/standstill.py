@@ -2,13 +2,15 @@
 
 While the vehicle stands the head may keep turning, so the IMU alone does not rest: the rate test
 uses the gyro with the head's rotation removed, ``omega - encoder_rate * a`` with ``a`` the rotation
-axis in imu axes (:attr:`kls_fusion.geometry.head.HeadModel.axis_imu`; default imu z), whose norm is
-the base's rate.  An axis tilt left in ``a`` is a constant offset in imu axes, which the window mean
-removes except around the head's reversals.  Per window of ``window_s`` (moving, on the IMU's grid):
+axis in imu axes (fitted to the gyro with the encoder's lag over the run, so an uncalibrated axis
+tilt or IMU delay does not show up at the head's reversals), whose norm is the base's rate; the specific force has the
+head's tangential and centripetal accelerations of the off-axis imu removed.  Per window of ``window_s`` (moving, on the IMU's grid):
 
 * rate: RMS of that rate about its window mean below ``rate_threshold`` (rad/s) -- a standing
   vehicle's engine vibration is small and zero-mean, a moving one's turns and bumps are not;
-* specific force: the window's standard deviation of |f| below ``accel_threshold`` (m/s^2).
+* specific force: the window's standard deviation of f in the base's axes (turned back by the
+  encoder angle; of |f| without the encoder) below ``accel_threshold`` (m/s^2): a standing
+  vehicle's is constant, a braking one's is not.
 
 A sample is at standstill when both tests pass; runs shorter than ``min_duration_s`` are dropped.  A
 smooth creep passes both, so each run is then checked against the GNSS where fixes cover it: the
@@ -23,6 +25,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+
+from kls_fusion.config import Config
+from kls_fusion.estimation.inertial.preprocess import GnssEpochs
+from kls_fusion.lidar.scan_angle import head_angle_at
+from kls_fusion.types import FrameAngles, ImuSamples
 
 NS = 1_000_000_000
 
@@ -63,17 +70,77 @@ def intervals(mask: np.ndarray, t_ns: np.ndarray, min_duration_s: float) -> list
     return out
 
 
+def fit_head_rate(gyro: np.ndarray, encoder_rate: np.ndarray, encoder_accel: np.ndarray,
+                  rows: np.ndarray) -> np.ndarray | None:
+    """(n, 3) the head's rate in imu axes, ``encoder_rate a + encoder_accel c``, fitted by least squares
+    to gyro (n, 3) rad/s over the samples ``rows`` (n,) bool (about the standstills, where the gyro sees
+    the head alone): ``a`` the rotation axis in imu axes (an uncalibrated axis tilt), ``c`` the encoder's
+    lag behind the gyro times the axis (a few ms of IMU delay leave ``delay * encoder_accel`` at every
+    reversal).  None with fewer than 100 rows or no head rate in them."""
+    A = np.column_stack([encoder_rate, encoder_accel])
+    if np.count_nonzero(rows) < 100 or float(np.mean(A[rows, 0] ** 2)) < 1e-6:
+        return None
+    cols = [0, 1] if float(np.ptp(A[rows, 1])) > 0.1 else [0]  # the lag only with reversals in the rows
+    coef, *_ = np.linalg.lstsq(A[rows][:, cols], np.asarray(gyro, dtype=float)[rows], rcond=None)
+    out: np.ndarray = A[:, cols] @ coef
+    return out
+
+
+def _still(t: np.ndarray, gyro: np.ndarray, accel: np.ndarray, encoder_rate: np.ndarray | None,
+           head_rate: np.ndarray | None, l_base_imu: np.ndarray | None, encoder_angle: np.ndarray | None,
+           half: int, options: StandstillOptions) -> tuple[np.ndarray, np.ndarray]:
+    """(still (n,) bool per sample, the axis (3,)): the rate and specific-force tests of
+    :func:`detect_standstill`; head_rate (3,) the axis or (n, 3) the head's rate in imu axes."""
+    w = np.array(gyro, dtype=float)
+    f3 = np.array(accel, dtype=float)
+    axis = np.array([0.0, 0.0, 1.0])
+    if encoder_rate is not None:
+        rate = np.asarray(encoder_rate, dtype=float)
+        head = rate[:, None] * axis if head_rate is None else np.asarray(head_rate, dtype=float)
+        if head.ndim == 1:
+            axis, head = head / np.linalg.norm(head), rate[:, None] * head
+        else:
+            big = int(np.argmax(np.abs(rate)))
+            axis = head[big] / np.linalg.norm(head[big])
+        w -= head
+        if l_base_imu is not None:
+            acc = np.gradient(rate, (t - t[0]) * 1e-9)
+            axl = np.cross(axis, np.asarray(l_base_imu, dtype=float))
+            f3 -= acc[:, None] * axl + (rate**2)[:, None] * np.cross(axis, axl)
+    mean_w, ms_w = _moving(w, half)
+    rate_rms = np.sqrt(np.maximum(np.sum(ms_w - mean_w**2, axis=1), 0.0))
+    if encoder_rate is not None and encoder_angle is not None:
+        th = np.asarray(encoder_angle, dtype=float)[:, None]
+        kf = f3 @ axis
+        f3 = f3 * np.cos(th) + np.cross(axis, f3) * np.sin(th) + np.outer(kf, axis) * (1.0 - np.cos(th))
+        mean_f, ms_f = _moving(f3, half)
+        f_sd = np.sqrt(np.maximum(np.sum(ms_f - mean_f**2, axis=1), 0.0))
+    else:
+        f = np.linalg.norm(f3, axis=1)
+        mean_f, ms_f = _moving(f, half)
+        f_sd = np.sqrt(np.maximum(ms_f - mean_f**2, 0.0))
+    still: np.ndarray = (rate_rms < options.rate_threshold) & (f_sd < options.accel_threshold)
+    return still, axis
+
+
 def detect_standstill(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, *,
                       encoder_rate: np.ndarray | None = None, axis_imu: np.ndarray | None = None,
+                      l_base_imu: np.ndarray | None = None, encoder_angle: np.ndarray | None = None,
                       gnss_t_ns: np.ndarray | None = None,
-                      gnss_enu: np.ndarray | None = None,
+                      gnss_enu: np.ndarray | None = None, gnss_radius_m: float = 0.0,
                       options: StandstillOptions = StandstillOptions()) -> tuple[np.ndarray, list[tuple[int, int]]]:
     """(mask (n,) per IMU sample, intervals [(start_ns, end_ns)]) of standstill (module docstring).
 
     t_ns (n,) int64 IMU stamps; gyro (n, 3) rad/s and accel (n, 3) m/s^2 in imu axes; encoder_rate (n,)
     rad/s the head's rate at the IMU stamps (None: no rotating head); axis_imu (3,) the rotation axis in
-    imu axes (default z); gnss_t_ns (m,) / gnss_enu (m, 3) m:
-    antenna positions in the local frame (None: no GNSS test).
+    imu axes (None: imu z, then fitted with the encoder's lag to the gyro about the standstills found,
+    :func:`fit_head_rate`, and the tests repeated); l_base_imu (3,) m the imu origin from the axis (imu axes): the head's
+    tangential and centripetal accelerations of the imu, ``(theta_ddot a + theta_dot^2 a x) (a x l)``,
+    are removed from the specific force (None: none); encoder_angle (n,) rad the head's angle
+    (``sense * encoder``, unwrapped): the specific force is turned into the base's axes (about the
+    axis), where a standing vehicle's is constant and a braking one's is not (None: |f| only); gnss_t_ns (m,) / gnss_enu (m, 3) m:
+    antenna positions in the local frame (None: no GNSS test); gnss_radius_m: the antenna's distance
+    from the rotation axis (m): a standing antenna on the turning head moves by up to twice that.
     """
     t = np.asarray(t_ns, dtype=np.int64)
     n = len(t)
@@ -81,16 +148,14 @@ def detect_standstill(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, *,
         return np.zeros(n, dtype=bool), []
     dt = float(np.median(np.diff(t))) / NS
     half = max(1, int(round(0.5 * options.window_s / dt)))
-    w = np.array(gyro, dtype=float)
-    if encoder_rate is not None:
-        axis = np.array([0.0, 0.0, 1.0]) if axis_imu is None else np.asarray(axis_imu, dtype=float)
-        w -= np.asarray(encoder_rate, dtype=float)[:, None] * (axis / np.linalg.norm(axis))
-    mean_w, ms_w = _moving(w, half)
-    rate_rms = np.sqrt(np.maximum(np.sum(ms_w - mean_w**2, axis=1), 0.0))
-    f = np.linalg.norm(np.asarray(accel, dtype=float), axis=1)
-    mean_f, ms_f = _moving(f, half)
-    f_sd = np.sqrt(np.maximum(ms_f - mean_f**2, 0.0))
-    still = (rate_rms < options.rate_threshold) & (f_sd < options.accel_threshold)
+    still, axis = _still(t, gyro, accel, encoder_rate, axis_imu, l_base_imu, encoder_angle, half, options)
+    if encoder_rate is not None and axis_imu is None:
+        # the axis and the encoder's lag from the gyro about the first pass's standstills, then again
+        near = _moving(still.astype(float), 4 * half)[0] > 0.0
+        rate = np.asarray(encoder_rate, dtype=float)
+        head = fit_head_rate(gyro, rate, np.gradient(rate, (t - t[0]) * 1e-9), near)
+        if head is not None:
+            still, axis = _still(t, gyro, accel, encoder_rate, head, l_base_imu, encoder_angle, half, options)
     runs = intervals(still, t, options.min_duration_s)
     if gnss_t_ns is not None and gnss_enu is not None and len(gnss_t_ns) >= 2:
         gt = np.asarray(gnss_t_ns, dtype=np.int64)
@@ -101,7 +166,8 @@ def detect_standstill(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, *,
             if i1 <= i0 or (gt[i1] - gt[i0]) < 0.5 * (b - a):
                 kept.append((a, b))  # the GNSS does not cover the run: the IMU decides
                 continue
-            speed = float(np.linalg.norm(ge[i1, :2] - ge[i0, :2])) / ((gt[i1] - gt[i0]) / NS)
+            moved = max(float(np.linalg.norm(ge[i1, :2] - ge[i0, :2])) - 2.0 * gnss_radius_m, 0.0)
+            speed = moved / ((gt[i1] - gt[i0]) / NS)
             if speed < options.speed_threshold:
                 kept.append((a, b))
         runs = kept
@@ -109,3 +175,66 @@ def detect_standstill(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, *,
     for a, b in runs:
         mask[(t >= a) & (t <= b)] = True
     return mask, runs
+
+
+def encoder_rate_at(frame_angles: FrameAngles, t_ns: np.ndarray) -> np.ndarray:
+    """(n,) rad/s: the encoder's rate (central differences of the unwrapped readings, linearly
+    interpolated) at t_ns (n,) int64; zeros with fewer than two readings."""
+    t = np.asarray(frame_angles.t_ns, dtype=np.int64)
+    if len(t) < 2:
+        return np.zeros(len(t_ns))
+    ts = (t - t[0]) * 1e-9
+    rate = np.gradient(np.unwrap(np.asarray(frame_angles.angle, dtype=float)), ts)
+    out: np.ndarray = np.interp((np.asarray(t_ns, dtype=np.int64) - t[0]) * 1e-9, ts, rate)
+    return out
+
+
+@dataclass(frozen=True)
+class Standstill:
+    """Standstill intervals of a run: ``intervals`` [(start_ns, end_ns)] on the IMU clock (stamps),
+    trimmed by ``standstill.margin_s`` at each end; ``encoder`` whether the head's rate was removed."""
+
+    intervals: tuple[tuple[int, int], ...]
+    encoder: bool
+
+    def report(self) -> dict[str, object]:
+        """The report section: intervals (start ns, length s) and the total time at standstill."""
+        return {"intervals": [{"t_start_ns": a, "length_s": (b - a) / NS} for a, b in self.intervals],
+                "total_s": sum(b - a for a, b in self.intervals) / NS, "encoder_rate_removed": self.encoder}
+
+    def covering(self, t_ns: np.ndarray) -> np.ndarray:
+        """(n,) bool: which of t_ns (n,) int64 lie inside an interval."""
+        t = np.asarray(t_ns, dtype=np.int64)
+        out = np.zeros(t.shape, dtype=bool)
+        for a, b in self.intervals:  # a few intervals per run
+            out |= (t >= a) & (t <= b)
+        return out
+
+
+def standstill_intervals(imu: ImuSamples, frame_angles: FrameAngles | None, epochs: GnssEpochs | None,
+                         cfg: Config) -> Standstill:
+    """The run's standstill intervals (module docstring) under the ``standstill.*`` keys: IMU samples
+    (imu axes), the encoder (None: no rotating head), the GNSS epochs (antenna in map; None or empty:
+    no GNSS test)."""
+    sc = cfg.standstill
+    opts = StandstillOptions(window_s=sc.window_s, rate_threshold=sc.rate_threshold,
+                             accel_threshold=sc.accel_threshold, speed_threshold=sc.speed_threshold,
+                             min_duration_s=sc.min_duration_s)
+    ext = cfg.extrinsics
+    sense = -1.0 if int(ext.encoder_sense) < 0 else 1.0
+    rate = angle = None
+    if frame_angles is not None and len(frame_angles) > 1:
+        t_phys = np.asarray(imu.t_ns, dtype=np.int64) - np.int64(round(cfg.imu.delay_s * NS))
+        rate = sense * encoder_rate_at(frame_angles, t_phys)
+        angle = sense * head_angle_at(frame_angles, t_phys)
+    gt = ge = None
+    if epochs is not None and len(epochs):
+        use = np.asarray(epochs.keep, dtype=bool) & (np.asarray(epochs.weight, dtype=float) > 0)
+        order = np.argsort(epochs.t_ns[use], kind="stable")
+        gt, ge = epochs.t_ns[use][order], epochs.enu[use][order]
+    _, runs = detect_standstill(imu.t_ns, imu.gyro, imu.accel, encoder_rate=rate, axis_imu=None,
+                                l_base_imu=np.asarray(ext.l_base_imu, dtype=float), encoder_angle=angle, gnss_t_ns=gt, gnss_enu=ge, options=opts,
+                                gnss_radius_m=float(np.hypot(ext.l_gnss[0], ext.l_gnss[1])) if rate is not None else 0.0)
+    margin = int(round(sc.margin_s * NS))
+    trimmed = tuple((a + margin, b - margin) for a, b in runs if b - a > 2 * margin)
+    return Standstill(trimmed, rate is not None)

@@ -39,6 +39,7 @@ import scipy.sparse.linalg as spla
 from kls_fusion.config import Config
 from kls_fusion.errors import DataError, EstimationError
 from kls_fusion.estimation.inertial.preprocess import QUALITY_FIXED, QUALITY_NAMES, GnssEpochs
+from kls_fusion.estimation.inertial.standstill import Standstill
 from kls_fusion.estimation.precision import observability as obs_mod
 from kls_fusion.estimation.precision import step_checks as step_checks_mod
 from kls_fusion.estimation.precision import variance_components as vc_mod
@@ -46,6 +47,7 @@ from kls_fusion.estimation.precision.pose_sigma import PoseMap, PoseSpread, pose
 from kls_fusion.estimation.residuals.gnss_bias import GaussMarkovPrior, gnss_bias_model
 from kls_fusion.estimation.residuals.gnss_residuals import GnssResidual, whitening
 from kls_fusion.estimation.residuals.imu_residuals import ImuResidual
+from kls_fusion.estimation.residuals.zero_velocity import standstill_residual
 from kls_fusion.estimation.solver import covariance as cov_mod
 from kls_fusion.estimation.solver import lm
 from kls_fusion.estimation.solver.coarse_space import coarse_space
@@ -198,8 +200,9 @@ def _as_per_sample(x: Any, n: int, what: str) -> np.ndarray | None:
 
 
 def build_gnss_imu_problem(imu: ImuSamples, epochs: GnssEpochs, cfg: Config, local_frame: LocalFrame,
-                           init: Any) -> GnssImuSetup:
-    """The GNSS/IMU problem, initialized from ``init`` (see :func:`adjust_gnss_imu`)."""
+                           init: Any, standstill: Standstill | None = None) -> GnssImuSetup:
+    """The GNSS/IMU problem, initialized from ``init`` (see :func:`adjust_gnss_imu`); with the
+    zero-velocity block of ``standstill`` when ``standstill.enabled``."""
     poses: PoseSamples = init.poses
     if len(poses) < 2:
         raise DataError("initial trajectory: fewer than 2 poses")
@@ -295,6 +298,9 @@ def build_gnss_imu_problem(imu: ImuSamples, epochs: GnssEpochs, cfg: Config, loc
     lat0 = np.radians(local_frame.origin_lla[0])
     prob.add_residual(ImuResidual(model, t_imu, imu.gyro, imu.accel, sigma_g, sigma_a, earth_rate_enu(lat0),
                                   local_frame.origin_lla))
+    zupt = standstill_residual(model, standstill, cfg)
+    if zupt is not None:
+        prob.add_residual(zupt)
     bias = gnss_bias_model(cfg.gnss, t_g[use], epochs.cov[use], fixed) if frac > 0 else None
     if bias is not None:
         prob.add_parameter(bias.parameter())
@@ -783,7 +789,8 @@ def _variance_components(prob: Problem, res: lm.LmResult, opts: lm.LmOptions, co
 
 
 def adjust_gnss_imu(imu: ImuSamples, epochs: GnssEpochs, cfg: Config, local_frame: LocalFrame, init: Any,
-                    on_iteration: Callable[[dict[str, Any]], None] | None = None) -> GnssImuResult:
+                    on_iteration: Callable[[dict[str, Any]], None] | None = None,
+                    standstill: Standstill | None = None) -> GnssImuResult:
     """Batch GNSS/IMU adjustment.
 
     Args:
@@ -798,9 +805,10 @@ def adjust_gnss_imu(imu: ImuSamples, epochs: GnssEpochs, cfg: Config, local_fram
             starting values -- e.g. a KalmanResult.  The adjustment covers the poses' time
             span; the control points are fitted to them by least squares.
         on_iteration: called with each LM iteration's history entry (progress display).
+        standstill: the run's standstill intervals (zero-velocity residuals when ``standstill.enabled``).
 
     Returns:
         GnssImuResult.
     """
-    setup = build_gnss_imu_problem(imu, epochs, cfg, local_frame, init)
+    setup = build_gnss_imu_problem(imu, epochs, cfg, local_frame, init, standstill)
     return solve_gnss_imu(setup, cfg, on_iteration=on_iteration)

@@ -66,6 +66,7 @@ import numpy as np
 
 from kls_fusion.config import Config
 from kls_fusion.estimation.inertial.preprocess import GnssEpochs
+from kls_fusion.estimation.inertial.standstill import Standstill
 from kls_fusion.estimation.residuals.plane_block import BORESIGHT, L_SCANNER, PLANES, PlaneBlock, RotationPrior
 from kls_fusion.estimation.residuals.plane_residuals import PlaneRows, evaluate_plane_rows, object_plane
 from kls_fusion.estimation.solver import lm
@@ -571,6 +572,7 @@ def adjust_joint(
     *,
     frame_angles: FrameAngles | None = None,
     on_iteration: Callable[[dict[str, Any]], None] | None = None,
+    standstill: Standstill | None = None,
 ) -> JointResult:
     """GNSS/IMU/LiDAR batch adjustment (step 6).
 
@@ -597,6 +599,7 @@ def adjust_joint(
     re-extracting with the previous pass's ``poses`` and ``mount`` and passing it as ``init``.
         frame_angles: the encoder angles; not needed by the adjustment (features carry
             their segment index), accepted so that callers can pass what they have.
+        standstill: the run's standstill intervals (zero-velocity residuals when ``standstill.enabled``).
 
     Returns:
         JointResult.  Features outside the adjusted time range are ignored (counted in
@@ -606,7 +609,7 @@ def adjust_joint(
     del frame_angles  # see the docstring
     t_start = time.perf_counter()
     lcfg = cfg.lidar
-    setup = build_gnss_imu_problem(imu, epochs, cfg, local_frame, _init_samples(init, imu, cfg))
+    setup = build_gnss_imu_problem(imu, epochs, cfg, local_frame, _init_samples(init, imu, cfg), standstill)
     copied = _start_from(setup, init)
     model = setup.model
     base = setup.problem
