@@ -54,6 +54,7 @@ from kls_fusion.live.imu_timing import DelayTracker, TimingEstimate
 from kls_fusion.live.propagation import LivePose, OutputPropagator
 from kls_fusion.live.smoother import SmootherSession
 from kls_fusion.live.stamp_watch import StampWatch
+from kls_fusion.live.standstill import StandstillFactor
 from kls_fusion.live.vehicle_constraint import VehicleConstraint
 from kls_fusion.types import FrameAngles, GnssFixes, ImuSamples, PoseSamples
 
@@ -108,6 +109,7 @@ class LiveEngine:
         self._gnss = GnssQueue(int(live.reorder_buffer_s * NS))
         self._gate = GnssGate(live.gnss.gate_chi2, live.gnss.reset_s)
         self._vehicle = VehicleConstraint(cfg, self._head, self._buffer) if live.nhc.enabled else None
+        self._standstill = StandstillFactor(cfg, self._head, self._buffer) if cfg.standstill.enabled else None
         self._watch = StampWatch(live.reorder_buffer_s, live.max_time_jump_s)
         origin = origin_lla if origin_lla is not None else (cfg.frame.origin_lla or None)
         self.frame: LocalFrame | None = None
@@ -358,6 +360,7 @@ class LiveEngine:
             age_ns = newest - self._buffer.delay_ns - (self._last_gnss_ns or 0)
             h["gnss_age_s"] = age_ns / NS if self._last_gnss_ns else float("inf")
         h["imu_delay_s"] = self.delay_s
+        h["zupt_factors"] = self._standstill.n_factors if self._standstill is not None else 0
         h.update(self._session.calibration_health(float(self._buffer.inv_scale[2])))
         h["timing_reversals"] = self.timing.n_reversals if self.timing else 0
         h["alignment"] = self.not_aligned_reason() or self.align_status
@@ -501,6 +504,11 @@ class LiveEngine:
             if f is not None:
                 factors.append(f)
                 c.nhc_factors += 1
+        if self._standstill is not None:
+            f = self._standstill.factor(X(pred.kf.index + 1), V(pred.kf.index + 1), t_new, pred.nav, pred.kf.bias,
+                                        self._output.inv_scale, s.w_ie)
+            if f is not None:
+                factors.append(f)
         nis, used = float("nan"), None
         if epoch is not None:
             enu = epoch[2]
