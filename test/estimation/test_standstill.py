@@ -83,3 +83,25 @@ def test_short_runs_dropped_and_interval_helper():
     assert intervals(np.zeros(100, dtype=bool), t, 1.0) == []
     mask, runs = detect_standstill(t[:2], np.zeros((2, 3)), np.zeros((2, 3)), options=StandstillOptions())
     assert runs == [] and not mask.any()
+
+
+@pytest.mark.parametrize("sense", [1.0, -1.0])
+def test_lever_accelerations_of_an_off_axis_imu_through_reversals(sense):
+    """A standing base, the imu 4.5 cm off the axis: the head's tangential (reversals) and centripetal
+    accelerations are removed whichever way the head turns fastest."""
+    rng = np.random.default_rng(5)
+    t = np.arange(int(30 * 400)) / 400.0
+    theta = sense * 2.6 * np.log(np.cosh(3.0 * (t - 10.0))) / 3.0  # reversal at 10 s, ~10 rad/s^2 peak
+    rate = np.gradient(theta, t)
+    rate[t > 20.0] *= 1.02  # the fastest sample on the side of sense
+    acc = np.gradient(rate, t)
+    lever = np.array([0.037, -0.026, 0.0])
+    axl = np.cross([0.0, 0.0, 1.0], lever)
+    # a 2 deg slope: specific force (0, 0.3, 9.8) in base axes, Rz(theta)^T of it in imu axes
+    g_imu = np.column_stack([0.3 * np.sin(theta), 0.3 * np.cos(theta), np.full(t.size, 9.8)])
+    accel = g_imu + acc[:, None] * axl + (rate**2)[:, None] * np.cross([0.0, 0.0, 1.0], axl)
+    accel += rng.normal(0, 0.01, accel.shape)
+    gyro = rate[:, None] * np.array([0.0, 0.0, 1.0]) + rng.normal(0, 1.5e-3, (t.size, 3))
+    t_ns = (t * NS).astype(np.int64)
+    mask, runs = detect_standstill(t_ns, gyro, accel, encoder_rate=rate, l_base_imu=lever, encoder_angle=theta)
+    assert len(runs) == 1 and mask.mean() > 0.97

@@ -15,9 +15,11 @@ from kls_fusion.types import FrameAngles
 NS = 1_000_000_000
 
 
-@pytest.fixture(scope="module")
-def stop_run():
-    run = prepare_run(SimSettings(platform="car", duration=150.0, stops=2, stop_s=20.0, seed=3), build_mesh=False)
+@pytest.fixture(scope="module", params=[1, 3])
+def stop_run(request):
+    # seed 1: a head reversal inside the first stop, turning the head from +150 to -150 deg/s
+    run = prepare_run(SimSettings(platform="car", duration=150.0, stops=2, stop_s=20.0, seed=request.param),
+                      build_mesh=False)
     imu = imu_samples(run, 0.0, run.duration_s)
     start = int(run.settings.start_time_ns)
     te = np.arange(0, int(run.duration_s * NS), NS // 100)

@@ -86,13 +86,45 @@ def fit_head_rate(gyro: np.ndarray, encoder_rate: np.ndarray, encoder_accel: np.
     return out
 
 
+def _about(axis: np.ndarray, angle: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """v (n, 3) turned about the unit axis (3,) by angle (n,) rad (Rodrigues)."""
+    th = np.asarray(angle, dtype=float)[:, None]
+    out: np.ndarray = v * np.cos(th) + np.cross(axis, v) * np.sin(th) + np.outer(v @ axis, axis) * (1.0 - np.cos(th))
+    return out
+
+
+def _imu_fixed_accel(f_imu: np.ndarray, angle: np.ndarray, axis: np.ndarray, runs: list[np.ndarray]) -> np.ndarray:
+    """(3,) m/s^2: the part of the specific force fixed in imu axes (the accelerometer's bias) over the
+    standstill samples ``runs`` (index arrays): turned into the base's axes it circles with the head
+    about each run's constant gravity, ``f_base = g_run + Rot(angle) b``; least squares with each
+    run's mean removed."""
+    rows, rhs = [], []
+    eye = np.eye(3)
+    for idx in runs:
+        if len(idx) < 10:
+            continue
+        Mi = np.stack([_about(axis, angle[idx], np.broadcast_to(eye[c], (len(idx), 3))) for c in range(3)], axis=2)
+        fb = _about(axis, angle[idx], f_imu[idx])
+        rows.append((Mi - Mi.mean(axis=0)).reshape(-1, 3))
+        rhs.append((fb - fb.mean(axis=0)).reshape(-1))
+    if not rows:
+        return np.zeros(3)
+    b, *_ = np.linalg.lstsq(np.concatenate(rows), np.concatenate(rhs), rcond=None)
+    out: np.ndarray = b
+    return out
+
+
 def _still(t: np.ndarray, gyro: np.ndarray, accel: np.ndarray, encoder_rate: np.ndarray | None,
            head_rate: np.ndarray | None, l_base_imu: np.ndarray | None, encoder_angle: np.ndarray | None,
-           half: int, options: StandstillOptions) -> tuple[np.ndarray, np.ndarray]:
-    """(still (n,) bool per sample, the axis (3,)): the rate and specific-force tests of
+           half: int, options: StandstillOptions,
+           accel_bias: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(still (n,) bool per sample, the axis (3,), the specific force (n, 3) less the head's lever
+    accelerations and ``accel_bias``, imu axes): the rate and specific-force tests of
     :func:`detect_standstill`; head_rate (3,) the axis or (n, 3) the head's rate in imu axes."""
     w = np.array(gyro, dtype=float)
     f3 = np.array(accel, dtype=float)
+    if accel_bias is not None:
+        f3 -= accel_bias
     axis = np.array([0.0, 0.0, 1.0])
     if encoder_rate is not None:
         rate = np.asarray(encoder_rate, dtype=float)
@@ -101,7 +133,7 @@ def _still(t: np.ndarray, gyro: np.ndarray, accel: np.ndarray, encoder_rate: np.
             axis, head = head / np.linalg.norm(head), rate[:, None] * head
         else:
             big = int(np.argmax(np.abs(rate)))
-            axis = head[big] / np.linalg.norm(head[big])
+            axis = np.sign(rate[big]) * head[big] / np.linalg.norm(head[big])  # along +rate
         w -= head
         if l_base_imu is not None:
             acc = np.gradient(rate, (t - t[0]) * 1e-9)
@@ -110,17 +142,14 @@ def _still(t: np.ndarray, gyro: np.ndarray, accel: np.ndarray, encoder_rate: np.
     mean_w, ms_w = _moving(w, half)
     rate_rms = np.sqrt(np.maximum(np.sum(ms_w - mean_w**2, axis=1), 0.0))
     if encoder_rate is not None and encoder_angle is not None:
-        th = np.asarray(encoder_angle, dtype=float)[:, None]
-        kf = f3 @ axis
-        f3 = f3 * np.cos(th) + np.cross(axis, f3) * np.sin(th) + np.outer(kf, axis) * (1.0 - np.cos(th))
-        mean_f, ms_f = _moving(f3, half)
+        mean_f, ms_f = _moving(_about(axis, encoder_angle, f3), half)
         f_sd = np.sqrt(np.maximum(np.sum(ms_f - mean_f**2, axis=1), 0.0))
     else:
         f = np.linalg.norm(f3, axis=1)
         mean_f, ms_f = _moving(f, half)
         f_sd = np.sqrt(np.maximum(ms_f - mean_f**2, 0.0))
     still: np.ndarray = (rate_rms < options.rate_threshold) & (f_sd < options.accel_threshold)
-    return still, axis
+    return still, axis, f3
 
 
 def detect_standstill(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, *,
@@ -148,14 +177,22 @@ def detect_standstill(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, *,
         return np.zeros(n, dtype=bool), []
     dt = float(np.median(np.diff(t))) / NS
     half = max(1, int(round(0.5 * options.window_s / dt)))
-    still, axis = _still(t, gyro, accel, encoder_rate, axis_imu, l_base_imu, encoder_angle, half, options)
+    # first pass on |f| (blind to braking, but not to the accelerometer's bias turning with the head)
+    still, axis, f3 = _still(t, gyro, accel, encoder_rate, axis_imu, l_base_imu, None, half, options)
+    head: np.ndarray | None = axis_imu
     if encoder_rate is not None and axis_imu is None:
-        # the axis and the encoder's lag from the gyro about the first pass's standstills, then again
+        # the axis and the encoder's lag from the gyro about the first pass's standstills
         near = _moving(still.astype(float), 4 * half)[0] > 0.0
         rate = np.asarray(encoder_rate, dtype=float)
         head = fit_head_rate(gyro, rate, np.gradient(rate, (t - t[0]) * 1e-9), near)
         if head is not None:
-            still, axis = _still(t, gyro, accel, encoder_rate, head, l_base_imu, encoder_angle, half, options)
+            still, axis, f3 = _still(t, gyro, accel, encoder_rate, head, l_base_imu, None, half, options)
+    if encoder_rate is not None and encoder_angle is not None:
+        # then in the base's axes, the accelerometer's bias (fixed in imu axes) estimated at the standstills
+        d = np.diff(np.concatenate([[0], still.astype(np.int8), [0]]))
+        runs_idx = [np.arange(a, b) for a, b in zip(np.flatnonzero(d == 1), np.flatnonzero(d == -1))]
+        bias = _imu_fixed_accel(f3, np.asarray(encoder_angle, dtype=float), axis, runs_idx)
+        still, axis, _ = _still(t, gyro, accel, encoder_rate, head, l_base_imu, encoder_angle, half, options, bias)
     runs = intervals(still, t, options.min_duration_s)
     if gnss_t_ns is not None and gnss_enu is not None and len(gnss_t_ns) >= 2:
         gt = np.asarray(gnss_t_ns, dtype=np.int64)
