@@ -6,7 +6,8 @@ removed while the vehicle stands, without and with the zero-velocity factor (``s
 
 Per stop: the GNSS fixes from 1 s after the stop's start to its end are dropped (an outage at a
 traffic light); the figure is the drift of the live imu position against the truth over the
-outage (|error(end) - error(start)|, in cm per minute) and the largest error during it.
+outage (|error(end) - error(start)|, in cm per minute) and the largest error during it, and the
+drift from 3 s after the outage's start (once the live test has seen min_duration_s at rest).
 """
 from __future__ import annotations
 
@@ -52,19 +53,24 @@ def main() -> int:
         windows.append((a, b))
     gnss = gnss.select(keep)
     print(f"{args.dir}: {len(stops)} stops at {stops} s, GNSS out over each ({len(keep) - keep.sum()} fixes dropped)")
-    print(f"{'standstill':>10} {'stop':>5} {'drift cm/min':>13} {'max err cm':>11} {'zupt factors':>13}")
+    print(f"{'standstill':>10} {'stop':>5} {'drift cm/min':>13} {'max err cm':>11} {'from +3 s cm/min':>17} "
+          f"{'zupt factors':>13}")
     for enabled in (False, True):
         eng = LiveEngine(replace(cfg, standstill={"enabled": enabled}), auto_update=False)
         res = run_engine(eng, data.imu, gnss, data.frame_angles, gnss_latency_ns=50_000_000)
         t = res.poses.t_ns
         p_true = np.column_stack([np.interp((t - start) / NS, (truth.t_ns - start) / NS, truth.p[:, k]) for k in range(3)])
         err = res.poses.p - p_true
-        for k, (a, b) in enumerate(windows):
+        def drift(a: int, b: int) -> tuple[float, float]:
             i0, i1 = np.searchsorted(t, [a, b])
-            i1 = min(i1, len(t) - 1)
-            drift = np.linalg.norm(err[i1] - err[i0]) / ((t[i1] - t[i0]) / NS / 60.0)
-            worst = np.linalg.norm(err[i0:i1 + 1] - err[i0], axis=1).max()
-            print(f"{'on' if enabled else 'off':>10} {k + 1:>5} {100 * drift:13.2f} {100 * worst:11.2f} "
+            i1 = min(int(i1), len(t) - 1)
+            worst = float(np.linalg.norm(err[i0:i1 + 1] - err[i0], axis=1).max())
+            return float(np.linalg.norm(err[i1] - err[i0]) / ((t[i1] - t[i0]) / NS / 60.0)), worst
+
+        for k, (a, b) in enumerate(windows):
+            whole, worst = drift(a, b)
+            late, _ = drift(a + 3 * NS, b)
+            print(f"{'on' if enabled else 'off':>10} {k + 1:>5} {100 * whole:13.2f} {100 * worst:11.2f} {100 * late:17.2f} "
                   f"{res.health.get('zupt_factors', 0):13d}")
     return 0
 

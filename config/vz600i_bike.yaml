@@ -66,3 +66,12 @@ kls_fusion:
         # axes, m: measure it on the bike (here: 0.35 m behind and 1.55 m below the head, the
         # simulated cargo bike); the ground point keeps the lean's roll rate out of the constraint
         point_base: [-0.35, 0.0, -1.55]
+    standstill:
+      # zero-velocity updates of the base at standstill (steps 2, 3, 6 and live); detected from the
+      # gyro less the encoder's head rate and the base-axes specific force, confirmed by the GNSS
+      enabled: false
+      zupt_sigma: 0.003           # m/s, the base's velocity at rest (1-sigma per axis)
+      rate_threshold: 0.01        # rad/s, RMS of the base's rate over window_s
+      accel_threshold: 0.08       # m/s^2, SD of the base-axes specific force over window_s
+      window_s: 1.0
+      min_duration_s: 2.0

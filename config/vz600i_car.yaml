@@ -66,3 +66,12 @@ kls_fusion:
         # measure it on the car (here: the axle 0.6 m ahead of and 1.75 m below the head,
         # the simulated car); at 0.9 rad/s of yaw every 0.1 m of error is 0.09 m/s sideways
         point_base: [0.6, 0.0, -1.75]
+    standstill:
+      # zero-velocity updates of the base at standstill (steps 2, 3, 6 and live); detected from the
+      # gyro less the encoder's head rate and the base-axes specific force, confirmed by the GNSS
+      enabled: false
+      zupt_sigma: 0.003           # m/s, the base's velocity at rest (1-sigma per axis)
+      rate_threshold: 0.01        # rad/s, RMS of the base's rate over window_s
+      accel_threshold: 0.08       # m/s^2, SD of the base-axes specific force over window_s
+      window_s: 1.0
+      min_duration_s: 2.0
