@@ -146,6 +146,7 @@ import numpy as np
 from kls_fusion.config import Config
 from kls_fusion.errors import DataError
 from kls_fusion.estimation.inertial import alignment as al
+from kls_fusion.estimation.inertial.standstill import base_rate_at_nodes
 from kls_fusion.estimation.inertial.strapdown import correct_imu, gravity_gradient, propagate
 from kls_fusion.estimation.spline.bias_model import bias_process_density
 from kls_fusion.evaluation.quality import graded
@@ -435,6 +436,8 @@ class _Inputs:
     zupt: np.ndarray | None = None  # (K,) bool: node at standstill (zero-velocity update), or None
     l_base_imu: np.ndarray | None = None  # (3,) m imu origin from the base origin on the axis (imu axes)
     zupt_var: float = 0.0  # (m/s)^2 per axis
+    zaru: np.ndarray | None = None  # (K, 3) rad/s: the gyro less the head's rate, mean about each node, or None
+    zaru_var: np.ndarray | None = None  # (K, 3) (rad/s)^2: its variance
 
 
 def _prepare_inputs(imu: ImuSamples, epochs: GnssEpochs, cfg: Config) -> tuple[_Inputs, dict[str, Any]]:
@@ -740,10 +743,16 @@ def _apply_update(bank: _Bank, model: _Model, pr: _Prior, w: np.ndarray,
 
 def _velocity_update(bank: _Bank, model: _Model, dv: np.ndarray, Cv: np.ndarray) -> np.ndarray:
     """Pseudo-measurement of the velocity error dv (H, 3) with covariance Cv (a re-initialisation)."""
+    return _pseudo_update(bank, model, model.layout.v, dv, Cv)
+
+
+def _pseudo_update(bank: _Bank, model: _Model, block: slice, dv: np.ndarray, Cv: np.ndarray) -> np.ndarray:
+    """Pseudo-measurement of the error of the state block ``block`` (3 states): dv (H, 3), covariance
+    Cv (H, 3, 3); returns the correction dx (H, N), applied."""
     L = model.layout
     N = L.n
     Hv = np.zeros((bank.size, 3, N))
-    Hv[:, :, L.v] = np.eye(3)
+    Hv[:, :, block] = np.eye(3)
     PHt = bank.P @ np.swapaxes(Hv, 1, 2)
     S = Hv @ PHt + Cv
     K = np.swapaxes(np.linalg.solve(S, np.swapaxes(PHt, 1, 2)), 1, 2)
@@ -765,7 +774,15 @@ def _zupt_update(bank: _Bank, inp: _Inputs, model: _Model, j: int) -> np.ndarray
     lever = np.zeros(3) if inp.l_base_imu is None else inp.l_base_imu
     v_imu = np.einsum("hij,hj->hi", bank.R, np.cross(w, lever))
     Cv = np.broadcast_to(np.eye(3) * inp.zupt_var, (bank.size, 3, 3))
-    return _velocity_update(bank, model, v_imu - bank.v, Cv)
+    dx = _velocity_update(bank, model, v_imu - bank.v, Cv)
+    if inp.zaru is not None and inp.zaru_var is not None:
+        # zero angular rate of the base: the gyro less the head's rate (averaged about the node) and
+        # less the Earth's rate is the bias
+        k = int(np.searchsorted(inp.nodes, j))
+        Cb = np.broadcast_to(np.diag(inp.zaru_var[k]), (bank.size, 3, 3))
+        earth = np.einsum("hji,j->hi", bank.R, model.w_ie)
+        dx = dx + _pseudo_update(bank, model, model.layout.bg, inp.zaru[k] - earth - bank.bg, Cb)
+    return dx
 
 
 def _reset_inflation(bank: _Bank, model: _Model, pr: _Prior, t_e: float) -> np.ndarray:
@@ -1260,7 +1277,9 @@ def kalman_initialise(
         cfg: configuration (imu.*, extrinsics.l_gnss*, solver.kf_*).
         local_frame: the map :class:`~kls_fusion.geometry.local_frame.LocalFrame` (its ``origin_lla``).
         standstill: the run's standstill intervals: with ``standstill.enabled`` every filter node inside
-            one gets a zero-velocity update of the base (1-sigma ``standstill.zupt_sigma``).
+            one gets a zero-velocity update of the base (1-sigma ``standstill.zupt_sigma``) and, with the
+            encoder, a zero-rate update: the gyro less the head's rate (fitted to the gyro at the
+            standstills, :func:`~kls_fusion.estimation.inertial.standstill.base_rate_at_nodes`) is the bias.
 
     Raises:
         DataError: no usable GNSS epoch within the IMU span, too few IMU samples, bad stamps.
@@ -1271,9 +1290,12 @@ def kalman_initialise(
     inp, stats = _prepare_inputs(imu, epochs, cfg)
     if standstill is not None and cfg.standstill.enabled and standstill.intervals:
         zupt = standstill.covering(imu.t_ns[inp.nodes])
+        zaru = None if frame_angles is None else base_rate_at_nodes(imu, frame_angles, standstill, inp.nodes, cfg)
         inp = dataclasses.replace(inp, zupt=zupt, l_base_imu=np.asarray(cfg.extrinsics.l_base_imu, dtype=float),
-                                  zupt_var=float(cfg.standstill.zupt_sigma) ** 2)
+                                  zupt_var=float(cfg.standstill.zupt_sigma) ** 2,
+                                  zaru=None if zaru is None else zaru[0], zaru_var=None if zaru is None else zaru[1])
         stats["zupt_nodes"] = int(np.count_nonzero(zupt))
+        stats["zaru"] = zaru is not None
     K = inp.nodes.shape[0]
 
     bank, yaws, info, t_align_end = _align(inp, model, cfg)

@@ -275,3 +275,26 @@ def standstill_intervals(imu: ImuSamples, frame_angles: FrameAngles | None, epoc
     margin = int(round(sc.margin_s * NS))
     trimmed = tuple((a + margin, b - margin) for a, b in runs if b - a > 2 * margin)
     return Standstill(trimmed, rate is not None)
+
+
+def base_rate_at_nodes(imu: ImuSamples, frame_angles: FrameAngles, standstill: Standstill, nodes: np.ndarray,
+                       cfg: Config) -> tuple[np.ndarray, np.ndarray] | None:
+    """(mean (K, 3) rad/s, its variance (K, 3)) of the gyro less the head's rate over
+    ``standstill.window_s`` about each IMU sample index in ``nodes`` (K,): at standstill the base does
+    not turn, so this is the gyro's bias.  The head's rate ``encoder_rate a + encoder_accel c``
+    (:func:`fit_head_rate`) is fitted to the gyro inside the standstill intervals, which absorbs the
+    axis tilt, the gyro's scale about the axis and the encoder's lag; the variance is the window's
+    white noise (``imu.gyro.noise_density``) over its samples.  None without a usable fit."""
+    t = np.asarray(imu.t_ns, dtype=np.int64)
+    t_phys = t - np.int64(round(cfg.imu.delay_s * NS))
+    sense = -1.0 if int(cfg.extrinsics.encoder_sense) < 0 else 1.0
+    rate = sense * encoder_rate_at(frame_angles, t_phys)
+    head = fit_head_rate(imu.gyro, rate, np.gradient(rate, (t - t[0]) * 1e-9), standstill.covering(t))
+    if head is None:
+        return None
+    dt = float(np.median(np.diff(t))) / NS
+    half = max(1, int(round(0.5 * cfg.standstill.window_s / dt)))
+    mean, _ = _moving(np.asarray(imu.gyro, dtype=float) - head, half)
+    lo, hi = np.maximum(nodes - half, 0), np.minimum(nodes + half + 1, len(t))
+    var = (cfg.imu.gyro.noise_density**2 / dt) / (hi - lo)
+    return mean[nodes], np.repeat(var[:, None], 3, axis=1)
