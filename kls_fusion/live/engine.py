@@ -40,6 +40,7 @@ from kls_fusion.live.keyframe_step import KeyframeStep
 from kls_fusion.live.propagation import LivePose, OutputPropagator
 from kls_fusion.live.smoother import SmootherSession
 from kls_fusion.live.stamp_watch import StampWatch
+from kls_fusion.live.standstill import StandstillFactor
 from kls_fusion.live.states import ALIGNING, DEAD_RECKONING, PUBLISHING, STATE_CODES, TRACKING, WAITING
 from kls_fusion.live.vehicle_constraint import VehicleConstraint
 from kls_fusion.types import FrameAngles, GnssFixes
@@ -92,8 +93,10 @@ class LiveEngine:
             self._set_frame(LocalFrame(origin))
         self._delay = DelayTracker(live.estimate_imu_timing, 3.0 * s.scale_sigma)
         vehicle = VehicleConstraint(cfg, self._head, self._buffer) if live.nhc.enabled else None
+        standstill = StandstillFactor(cfg, self._head, self._buffer) if cfg.standstill.enabled else None
         self._step = KeyframeStep(s, self._output, self._buffer, self._delay,
-                                  GnssGate(live.gnss.gate_chi2, live.gnss.reset_s), vehicle, self.counters)
+                                  GnssGate(live.gnss.gate_chi2, live.gnss.reset_s), vehicle, self.counters,
+                                  standstill)
         self.keyframe_log: deque[KeyframeRecord] = self._step.log
         self.state = WAITING
 

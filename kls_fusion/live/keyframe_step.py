@@ -3,7 +3,8 @@ the IMU delay: the smoother session, the GNSS gate, the vehicle constraint and t
 output brought together (docs/live_engine.md, "Model", "Timing").
 
 A keyframe at physical time ``t_new``: the IMU prediction from the newest keyframe, the
-vehicle constraint's factor (``live.nhc.enabled``), the GNSS epoch through the innovation
+vehicle constraint's factor (``live.nhc.enabled``), the zero-velocity factor at standstill
+(``standstill.enabled``), the GNSS epoch through the innovation
 gate, the smoother update, then a pending IMU delay estimate applied or a due restart, and
 the output propagation rebuilt from the new keyframe.  ``log`` keeps one record per update.
 """
@@ -21,6 +22,7 @@ from kls_fusion.live.imu_buffer import NS, ImuBuffer
 from kls_fusion.live.imu_timing import DelayTracker, TimingEstimate
 from kls_fusion.live.propagation import OutputPropagator
 from kls_fusion.live.smoother import SmootherSession
+from kls_fusion.live.standstill import StandstillFactor
 from kls_fusion.live.vehicle_constraint import VehicleConstraint
 
 
@@ -29,9 +31,10 @@ class KeyframeStep:
     after a reset); ``log``: the newest 200 000 :class:`KeyframeRecord` (kept across resets)."""
 
     def __init__(self, session: SmootherSession, output: OutputPropagator, buffer: ImuBuffer, delay: DelayTracker,
-                 gate: GnssGate, vehicle: VehicleConstraint | None, counters: EngineCounters) -> None:
+                 gate: GnssGate, vehicle: VehicleConstraint | None, counters: EngineCounters,
+                 standstill: StandstillFactor | None = None) -> None:
         self.session, self.output, self.buffer, self.delay = session, output, buffer, delay
-        self.gate, self.vehicle, self.counters = gate, vehicle, counters
+        self.gate, self.vehicle, self.counters, self.standstill = gate, vehicle, counters, standstill
         self.log: deque[KeyframeRecord] = deque(maxlen=200_000)
         self.last_gnss_ns: int | None = None
 
@@ -71,6 +74,12 @@ class KeyframeStep:
             if f is not None:
                 factors.append(f)
                 c.nhc_factors += 1
+        if self.standstill is not None:
+            k1 = pred.kf.index + 1
+            f = self.standstill.factor(X(k1), V(k1), t_new, pred.nav, pred.kf.bias, self.output.inv_scale, s.w_ie)
+            if f is not None:
+                factors.append(f)
+                c.zupt_factors += 1
         nis, used = float("nan"), None
         if epoch is not None:
             enu = epoch[2]

@@ -135,6 +135,7 @@ exact.  Inside, float64 seconds relative to the first IMU sample's physical time
 """
 from __future__ import annotations
 
+import dataclasses
 import time
 import warnings
 from dataclasses import dataclass, field
@@ -146,6 +147,7 @@ from kls_fusion.config import Config
 from kls_fusion.errors import DataError
 from kls_fusion.estimation.calibration.priors import gyro_bias_prior, gyro_scale_prior
 from kls_fusion.estimation.inertial import alignment as al
+from kls_fusion.estimation.inertial.standstill import base_rate_at_nodes
 from kls_fusion.estimation.inertial.strapdown import correct_imu, gravity_gradient, propagate
 from kls_fusion.estimation.spline.bias_model import bias_process_density
 from kls_fusion.evaluation.quality import graded
@@ -156,6 +158,7 @@ from kls_fusion.types import FAIL, PASS, WARN, Check, FrameAngles, ImuSamples, P
 
 if TYPE_CHECKING:
     from kls_fusion.estimation.inertial.preprocess import GnssEpochs
+    from kls_fusion.estimation.inertial.standstill import Standstill
     from kls_fusion.geometry.local_frame import LocalFrame
 
 __all__ = ["KalmanResult", "KalmanWarning", "StateLayout", "kalman_initialise"]
@@ -432,6 +435,11 @@ class _Inputs:
     epoch_id: np.ndarray  # (E,) index into the input GnssEpochs
     nodes: np.ndarray  # (K,) sample indices
     node_first: np.ndarray  # (K+1,) epochs of node k: node_first[k]:node_first[k+1]
+    zupt: np.ndarray | None = None  # (K,) bool: node at standstill (zero-velocity update), or None
+    l_base_imu: np.ndarray | None = None  # (3,) m imu origin from the base origin on the axis (imu axes)
+    zupt_var: float = 0.0  # (m/s)^2 per axis
+    zaru: np.ndarray | None = None  # (K, 3) rad/s: the gyro less the head's rate, mean about each node, or None
+    zaru_var: np.ndarray | None = None  # (K, 3) (rad/s)^2: its variance
 
 
 def _prepare_inputs(imu: ImuSamples, epochs: GnssEpochs, cfg: Config) -> tuple[_Inputs, dict[str, Any]]:
@@ -737,10 +745,16 @@ def _apply_update(bank: _Bank, model: _Model, pr: _Prior, w: np.ndarray,
 
 def _velocity_update(bank: _Bank, model: _Model, dv: np.ndarray, Cv: np.ndarray) -> np.ndarray:
     """Pseudo-measurement of the velocity error dv (H, 3) with covariance Cv (a re-initialisation)."""
+    return _pseudo_update(bank, model, model.layout.v, dv, Cv)
+
+
+def _pseudo_update(bank: _Bank, model: _Model, block: slice, dv: np.ndarray, Cv: np.ndarray) -> np.ndarray:
+    """Pseudo-measurement of the error of the state block ``block`` (3 states): dv (H, 3), covariance
+    Cv (H, 3, 3); returns the correction dx (H, N), applied."""
     L = model.layout
     N = L.n
     Hv = np.zeros((bank.size, 3, N))
-    Hv[:, :, L.v] = np.eye(3)
+    Hv[:, :, block] = np.eye(3)
     PHt = bank.P @ np.swapaxes(Hv, 1, 2)
     S = Hv @ PHt + Cv
     K = np.swapaxes(np.linalg.solve(S, np.swapaxes(PHt, 1, 2)), 1, 2)
@@ -751,6 +765,26 @@ def _velocity_update(bank: _Bank, model: _Model, dv: np.ndarray, Cv: np.ndarray)
     bank.apply(dx, L)
     out: np.ndarray = dx
     return out
+
+
+def _zupt_update(bank: _Bank, inp: _Inputs, model: _Model, j: int) -> np.ndarray:
+    """Zero-velocity update at IMU sample j (standstill): the base does not move, so the imu origin,
+    ``l_base_imu`` off the rotation axis, moves at ``R (omega x l)`` (omega the corrected gyro less the
+    Earth rate); returns the correction dx (H, N)."""
+    omega, _ = correct_imu(inp.gyro[j][None, None], inp.accel[j][None, None], bank.bg, bank.ba, bank.sg, bank.sa)
+    w = omega[:, 0] - np.einsum("hji,j->hi", bank.R, model.w_ie)
+    lever = np.zeros(3) if inp.l_base_imu is None else inp.l_base_imu
+    v_imu = np.einsum("hij,hj->hi", bank.R, np.cross(w, lever))
+    Cv = np.broadcast_to(np.eye(3) * inp.zupt_var, (bank.size, 3, 3))
+    dx = _velocity_update(bank, model, v_imu - bank.v, Cv)
+    if inp.zaru is not None and inp.zaru_var is not None:
+        # zero angular rate of the base: the gyro less the head's rate (averaged about the node) and
+        # less the Earth's rate is the bias
+        k = int(np.searchsorted(inp.nodes, j))
+        Cb = np.broadcast_to(np.diag(inp.zaru_var[k]), (bank.size, 3, 3))
+        earth = np.einsum("hji,j->hi", bank.R, model.w_ie)
+        dx = dx + _pseudo_update(bank, model, model.layout.bg, inp.zaru[k] - earth - bank.bg, Cb)
+    return dx
 
 
 def _reset_inflation(bank: _Bank, model: _Model, pr: _Prior, t_e: float) -> np.ndarray:
@@ -1007,6 +1041,8 @@ def _forward(
                 rec["S_diag"][e] = np.diagonal(pr_used.S[0])
         if rolled:
             continue
+        if inp.zupt is not None and inp.zupt[k]:
+            delta += _zupt_update(bank, inp, model, j)
         if store is not None:
             store.R[j], store.v[j], store.p[j] = bank.R[0], bank.v[0], bank.p[0]
             store.node_bias[k] = np.concatenate([bank.bg[0], bank.ba[0], bank.sg[0], bank.sa[0], bank.lg[0]])
@@ -1233,6 +1269,8 @@ def kalman_initialise(
     frame_angles: FrameAngles | None,
     cfg: Config,
     local_frame: LocalFrame,
+    *,
+    standstill: Standstill | None = None,
 ) -> KalmanResult:
     """GNSS/INS filter + RTS smoother with automatic alignment (module docstring).
 
@@ -1244,6 +1282,10 @@ def kalman_initialise(
         frame_angles: encoder angles of the head, or None (only used for the reported base heading).
         cfg: configuration (imu.*, extrinsics.l_gnss*, solver.kf_*).
         local_frame: the map :class:`~kls_fusion.geometry.local_frame.LocalFrame` (its ``origin_lla``).
+        standstill: the run's standstill intervals: with ``standstill.enabled`` every filter node inside
+            one gets a zero-velocity update of the base (1-sigma ``standstill.zupt_sigma``) and, with the
+            encoder, a zero-rate update: the gyro less the head's rate (fitted to the gyro at the
+            standstills, :func:`~kls_fusion.estimation.inertial.standstill.base_rate_at_nodes`) is the bias.
 
     Raises:
         DataError: no usable GNSS epoch within the IMU span, too few IMU samples, bad stamps.
@@ -1252,6 +1294,14 @@ def kalman_initialise(
     origin = np.asarray(local_frame.origin_lla, dtype=float)
     model = _model(cfg, origin)
     inp, stats = _prepare_inputs(imu, epochs, cfg)
+    if standstill is not None and cfg.standstill.enabled and standstill.intervals:
+        zupt = standstill.covering(imu.t_ns[inp.nodes])
+        zaru = None if frame_angles is None else base_rate_at_nodes(imu, frame_angles, standstill, inp.nodes, cfg)
+        inp = dataclasses.replace(inp, zupt=zupt, l_base_imu=np.asarray(cfg.extrinsics.l_base_imu, dtype=float),
+                                  zupt_var=float(cfg.standstill.zupt_sigma) ** 2,
+                                  zaru=None if zaru is None else zaru[0], zaru_var=None if zaru is None else zaru[1])
+        stats["zupt_nodes"] = int(np.count_nonzero(zupt))
+        stats["zaru"] = zaru is not None
     K = inp.nodes.shape[0]
 
     bank, yaws, info, t_align_end = _align(inp, model, cfg)
