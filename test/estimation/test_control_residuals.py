@@ -8,6 +8,9 @@ import dataclasses
 
 import numpy as np
 import pytest
+from support.step6_rows import check_jacobians as _check
+from support.step6_rows import model_params as _model_params
+from support.step6_rows import plane_rows as _rows
 
 from kls_fusion.estimation.residuals.control_residuals import (
     CONTROL_PLANE_OFFSETS,
@@ -20,9 +23,6 @@ from kls_fusion.estimation.residuals.plane_block import BORESIGHT, L_SCANNER, Pl
 from kls_fusion.estimation.solver.problem import ParameterBlock
 from kls_fusion.estimation.spline.trajectory import IMU_DELAY, POSITION, ROTATION
 from kls_fusion.geometry import so3
-from support.step6_rows import check_jacobians as _check
-from support.step6_rows import model_params as _model_params
-from support.step6_rows import plane_rows as _rows
 
 
 def _with_offsets(params, q: int, seed: int, name: str, shape):  # type: ignore[no-untyped-def]
