@@ -105,6 +105,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "the trajectory's error at those fixes beside a cubic interpolation of the kept ones")
     p.add_argument("--accept-quality", action="store_true",
                    help="end with exit code 0 even when quality control fails (the report still says fail)")
+    p.add_argument("--control", metavar="FILE",
+                   help="ground control for step 6 (config control.file): control points / surfaces (.csv, "
+                        ".geojson) or a static reference scan (.las, .laz, .ply)")
 
     p = sub.add_parser("export", help="a finished output folder's cloud and trajectory in another CRS or format")
     p.add_argument("out", help="output folder of a complete kls-fusion process run")
@@ -151,6 +154,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=float, default=60.0)
     p.add_argument("--out", default="kls_demo")
     p.add_argument("--overwrite", action="store_true", help="replace an earlier demo in --out")
+    p.add_argument("--control", action="store_true",
+                   help="also process with control surfaces of the simulated scene (some held out as check "
+                        "surfaces) and print the results without and with control side by side")
+    p.add_argument("--seed", type=int, default=1, help="the simulation's seed")
 
     p = sub.add_parser("node", help="run a node without ROS, over a direct DDS transport")
     p.add_argument("which", choices=("fusion", "recorder"))

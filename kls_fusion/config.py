@@ -513,6 +513,35 @@ class RosConfig:
 
 
 @dataclass(frozen=True)
+class ControlConfig:
+    """Ground control in step 6 (docs/control.md; pipeline/control_input.py, estimation/steps/joint_control.py).
+
+    file: control items (.csv / .geojson: io/control.py) or a static reference scan (.las / .laz / .ply,
+    segmented into control surfaces); "" = no control.  crs: the file's CRS ("" = the GeoJSON's own or the
+    map frame).  check_ids: items held out as check items (only evaluated); check_every: in addition every
+    k-th item (file order, 0 = none).  Matching of plane features to control surfaces: max_angle_deg,
+    max_distance (m, along the normal), margin (m, beyond the outline); a surface with fewer than
+    min_features matched features is reported unmatched and not used.  sigma_floor: least 1-sigma (m) of a
+    surface along its normal.  scan_pose: the static scan's pose in the control CRS (x, y, z m, roll, pitch,
+    yaw deg; empty = points already in that CRS); scan_min_points / scan_max_rms (m): a segmented scan
+    plane's least point count and largest RMS off the plane.
+    """
+
+    file: str = ""
+    crs: str = ""
+    check_ids: list[str] = field(default_factory=list)
+    check_every: int = 0
+    max_angle_deg: float = 3.0
+    max_distance: float = 0.15
+    margin: float = 0.1
+    min_features: int = 3
+    sigma_floor: float = 0.001
+    scan_pose: list[float] = field(default_factory=list)
+    scan_min_points: int = 200
+    scan_max_rms: float = 0.01
+
+
+@dataclass(frozen=True)
 class Config:
     """The whole configuration."""
 
@@ -527,6 +556,7 @@ class Config:
     recorder: RecorderConfig = field(default_factory=RecorderConfig)
     inputs: InputsConfig = field(default_factory=InputsConfig)
     ros: RosConfig = field(default_factory=RosConfig)
+    control: ControlConfig = field(default_factory=ControlConfig)
 
 
 # fixed list lengths; every other list is free length
@@ -542,6 +572,7 @@ _LIST_LENGTHS = {
     "imu.gyro.bias_prior": (3,),
     "imu.gyro.bias_prior_sigma": (0, 3),
     "live.nhc.point_base": (3,),
+    "control.scan_pose": (0, 6),
 }
 _CHOICES = {
     "gnss.robust.loss": ("huber", "cauchy", "none"),
@@ -564,7 +595,8 @@ _POSITIVE = {"live.nhc.sigma_lateral_mps", "live.nhc.sigma_vertical_mps", "lidar
              "gnss.fixed.max_sigma_h", "gnss.floating.max_sigma_h", "gnss.covariance.default_sigma_h",
              "gnss.covariance.default_sigma_v", "live.keyframe_rate_hz", "live.lag_s", "live.alignment.max_s",
              "live.max_factor_slots", "live.path.decimation", "recorder.split.size_mb",
-             "recorder.split.duration_s", "ros.imu_queue_depth"}  # > 0
+             "recorder.split.duration_s", "ros.imu_queue_depth", "control.max_angle_deg", "control.max_distance",
+             "control.min_features", "control.sigma_floor", "control.scan_min_points", "control.scan_max_rms"}  # > 0
 _UNIT_INTERVAL = {"gnss.correlated.fraction", "inputs.max_bad_fraction"}  # in [0, 1)
 # sections whose defaults describe no real system: a file without them is loaded with a warning
 # naming what is assumed (lever arms and mounting angles, the map origin, the IMU error model)
@@ -573,7 +605,7 @@ _ASSUMED_SECTIONS = {
     "frame": ("origin_lla", "output_crs"),
     "imu": ("gyro.noise_density", "accel.noise_density", "gyro.bias_instability", "accel.bias_instability"),
 }
-_NON_NEGATIVE = {"live.nhc.min_speed_mps", "solver.pose_sigma.samples"}  # >= 0, beside the suffixes below
+_NON_NEGATIVE = {"live.nhc.min_speed_mps", "solver.pose_sigma.samples", "control.check_every", "control.margin"}  # >= 0, beside the suffixes below
 _NON_NEGATIVE_SUFFIXES = ("_sigma", "_density", "_random_walk", "_instability", "_ppm", "_hz", "_s", "_mb")
 
 

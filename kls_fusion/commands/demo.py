@@ -5,6 +5,12 @@ Prints the evaluation of the GNSS/IMU-only cloud (step 3) and of the final holis
 ``sim/`` (the dataset), ``run/`` (the processing outputs and report.html),
 ``eval_gnss_imu/`` and ``eval_final/`` (tables, coloured clouds, plots), ``demo.json``.
 A folder holding an earlier demo is refused unless ``--overwrite``.
+
+``--control``: the simulator's control surfaces of the scene (:mod:`kls_fusion.sim.control`:
+``CONTROL_SURFACES`` patches with a 3 mm survey error, ``CHECK_SURFACES`` of them held out as check
+surfaces) go to ``sim/control.geojson``; the run is repeated with them into ``run_control/`` (steps
+2-5 reused from ``run/``), evaluated into ``eval_control/``, and the table gains the row with control
+and the control and check surfaces' residuals (:mod:`kls_fusion.commands.demo_control`).
 """
 from __future__ import annotations
 
@@ -71,7 +77,7 @@ def run(args: argparse.Namespace) -> int:
         return _demo(args, out, write_text_atomic)
 
 
-DEMO_OUTPUTS = ("sim", "run", "eval_gnss_imu", "eval_final", "demo.json")
+DEMO_OUTPUTS = ("sim", "run", "eval_gnss_imu", "eval_final", "demo.json", "run_control", "eval_control")
 
 
 def _demo(args: argparse.Namespace, out: Path, write_text_atomic: Any) -> int:
@@ -85,8 +91,9 @@ def _demo(args: argparse.Namespace, out: Path, write_text_atomic: Any) -> int:
     t0 = time.perf_counter()
     sim_dir = out / "sim"
     print(f"[demo] simulating {args.platform} for {args.duration:.0f} s -> {sim_dir}", file=sys.stderr)
-    simulate(SimSettings(platform=args.platform, duration=args.duration, seed=1,
-                         points_per_second=DEMO_POINTS_PER_SECOND), sim_dir)
+    settings = SimSettings(platform=args.platform, duration=args.duration, seed=getattr(args, "seed", 1),
+                           points_per_second=DEMO_POINTS_PER_SECOND)
+    sim = simulate(settings, sim_dir)
     t_sim = time.perf_counter() - t0
     cfg = load_config(sim_dir / "config.yaml")
     run_dir = out / "run"
@@ -105,12 +112,23 @@ def _demo(args: argparse.Namespace, out: Path, write_text_atomic: Any) -> int:
         evals[key] = {k: v for k, v in ev.items() if k != "text"}
         rows.append(_row(name, ev, ev.get("trajectory")))
     t_eval = time.perf_counter() - t0 - t_sim - t_proc
+    control_text = ""
+    control_summary: dict[str, object] = {}
+    if getattr(args, "control", False):
+        from kls_fusion.commands.demo_control import run_with_control
+
+        ev, control_summary, control_text = run_with_control(sim, sim_dir, cfg, out, ref)
+        evals["eval_control"] = ev
+        rows.append(_row("GNSS/IMU/LiDAR + control", ev, ev.get("trajectory")))
     table = format_rows(args.platform, rows)
     comparison = compare_steps(evals["eval_final"], evals["eval_gnss_imu"])
-    summary = {"platform": args.platform, "duration_s": args.duration, "rows": rows, "step_comparison": comparison,
+    summary = {"platform": args.platform, "duration_s": args.duration, "seed": settings.seed, "rows": rows,
+               "step_comparison": comparison, "control": control_summary,
                "seconds": {"simulate": t_sim, "process": t_proc, "evaluate": t_eval}}
     write_text_atomic(out / "demo.json", json.dumps(summary, indent=2))
     print(table)
+    if control_text:
+        print("\n" + control_text)
     print("\n" + format_comparison(comparison))
     print(f"\nsimulate {t_sim:.0f} s, process {t_proc:.0f} s, evaluate {t_eval:.0f} s")
     print(f"report: {run_dir / 'report.html'}")

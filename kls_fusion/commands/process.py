@@ -1,5 +1,5 @@
 """``kls-fusion process BAG --config FILE --out DIR [--until STEP] [--resume | --overwrite] [--reference F]
-[--truth DIR] [--holdout-gnss K] [--accept-quality]``.
+[--truth DIR] [--holdout-gnss K] [--control FILE] [--accept-quality]``.
 
 Every run ends with its quality verdict (report.json / report.html ``quality``; the terminal
 summary): pass / warn / fail checks with reasons.  A failed verdict ends the command with
@@ -37,6 +37,8 @@ def run(args: argparse.Namespace) -> int:
         if holdout != 0 and holdout < 2:
             raise ConfigError(f"--holdout-gnss must be 0 (off) or at least 2, got {holdout}")
         cfg = replace(cfg, gnss={"holdout_every": int(holdout)})
+    if getattr(args, "control", None):
+        cfg = replace(cfg, control={"file": str(args.control)})
     truth = Path(args.truth) if args.truth else None
     reference = Path(args.reference) if args.reference else None
     if truth is not None and not truth.is_dir():

@@ -20,7 +20,7 @@ feature's index), ``sigma`` (m, required), and for points an optional ``kind``.
 
 Coordinates are in ``crs`` (any CRS pyproj reads, with a height: geographic 3-D such as EPSG:4979, a
 projected CRS with ellipsoidal height, or a compound CRS whose geoid grid PROJ has) and are transformed
-to the map's local ENU frame.  Every error names the file, the row or feature and the field.
+to the map's local ENU frame.  Every error names the file, the line or feature and the field.
 """
 from __future__ import annotations
 
@@ -113,6 +113,11 @@ def _to_map(xyz: np.ndarray, crs: str | int | None, frame: LocalFrame, where: st
     return out
 
 
+def to_map(xyz: np.ndarray, crs: str | int | None, frame: LocalFrame, where: str) -> np.ndarray:
+    """(n, 3) coordinates in ``crs`` (None / "map": the map frame already) to map ENU; errors name ``where``."""
+    return _to_map(np.asarray(xyz, dtype=float).reshape(-1, 3), crs, frame, where)
+
+
 def _geographic(crs: str | int) -> bool:
     if str(crs).lower() in ("map", "enu", "local"):
         return False
@@ -147,14 +152,15 @@ def _num(row: dict[str, str], key: str, where: str) -> float:
 def _read_csv(path: Path) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
     points, planes = [], []
     with path.open(newline="") as f:
-        lines = [ln for ln in f if ln.strip() and not ln.lstrip().startswith("#")]
-    reader = csv.DictReader(lines)
+        numbered = [(k, ln) for k, ln in enumerate(f, start=1) if ln.strip() and not ln.lstrip().startswith("#")]
+    line_no = [k for k, _ in numbered]  # the file's line of each kept line (comments and blank lines skipped)
+    reader = csv.DictReader([ln for _, ln in numbered])
     need = {"id", "kind", "x", "y", "z", "sigma"}
     if reader.fieldnames is None or not need <= {h.strip() for h in reader.fieldnames}:
         raise DataError(f"{path}: the header must name {', '.join(sorted(need))} (got {reader.fieldnames})")
-    for i, raw in enumerate(reader, start=2):
+    for i, raw in enumerate(reader, start=1):
         row = {k.strip(): (v or "").strip() for k, v in raw.items() if k is not None}
-        where = f"{path} row {i}"
+        where = f"{path} line {line_no[min(i, len(line_no) - 1)]}"
         kind = row["kind"].lower()
         xyz = np.array([_num(row, k, where) for k in ("x", "y", "z")])
         sigma = _num(row, "sigma", where)

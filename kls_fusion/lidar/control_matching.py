@@ -102,7 +102,7 @@ def control_residual_report(matches: ControlMatches, planes: ControlPlanes,
         per[pid] = {"features": int(r.size), "mean_m": float(r.mean()), "rms_m": float(np.sqrt(np.mean(r**2))),
                     "normalized_rms": float(np.sqrt(np.mean(r**2 / s2)))}
     r = matches.residual
-    total = {"features": int(r.size), "planes_matched": int(sum(1 for v in per.values() if v["features"])),
+    total: dict[str, float] = {"features": int(r.size), "planes_matched": int(sum(1 for v in per.values() if v["features"])),
              "planes": len(planes.ids)}
     if r.size:
         total.update({"mean_m": float(r.mean()), "rms_m": float(np.sqrt(np.mean(r**2)))})

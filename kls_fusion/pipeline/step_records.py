@@ -50,7 +50,7 @@ STEP_RECORDS: tuple[StepRecord, ...] = (
     # format 2: with the extraction trajectory rotation
     StepRecord("features", "4-5", "georeferenced segments and their plane features", ("lidar",), result_format=2,
                unused=("lidar.matching", "lidar.adjustment"), repeated=True),
-    StepRecord("joint", "6", "GNSS/IMU/LiDAR adjustment", ("lidar", "solver", "extrinsics"),
+    StepRecord("joint", "6", "GNSS/IMU/LiDAR adjustment", ("lidar", "solver", "extrinsics", "control"),
                step_files=("trajectory.tum", "calibration.yaml"), out_files=TRAJECTORY_OUTPUTS, repeated=True),
     StepRecord("cloud", "7", "the final cloud", ("lidar", "frame", "solver"), saved=False, out_files=("cloud.laz",)),
 )

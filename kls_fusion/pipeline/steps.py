@@ -305,11 +305,13 @@ def step_joint(run: Run, execute: StepRunner, traj: AdjustedTrajectory, features
                name: str = "joint") -> AdjustedTrajectory:
     """Step 6: GNSS, IMU and plane constraints in one adjustment (from step 3 or a previous step 6)."""
     from kls_fusion.estimation.steps.joint import JointResult, adjust_joint
+    from kls_fusion.pipeline.control_input import control_input
     from kls_fusion.pipeline.writers import write_step_trajectory
 
     def compute() -> JointResult:
         return adjust_joint(run.imu, run.epochs, features, run.cfg, run.frame, traj.result,
-                            frame_angles=run.data.frame_angles, on_iteration=lm_printer(run, name))
+                            frame_angles=run.data.frame_angles, on_iteration=lm_printer(run, name),
+                            control=control_input(run.cfg, run.frame))
 
     def save(res: JointResult, folder: Path) -> dict[str, Any]:
         adjusted = AdjustedTrajectory(res, res.mount)
@@ -320,6 +322,8 @@ def step_joint(run: Run, execute: StepRunner, traj: AdjustedTrajectory, features
     adjusted = AdjustedTrajectory(res, res.mount)
     run.report[name] = _jsonable(adjusted.report())
     run.report["lidar"] = _jsonable(res.lidar_report)
+    if res.control:  # ground control (joint_control.control_report): the last step 6's
+        run.report["control"] = _jsonable(res.control)
     run.trajectories[name] = adjusted
     return adjusted
 

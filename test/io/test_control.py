@@ -61,8 +61,8 @@ def test_geojson_polygon_in_wgs84(tmp_path):
 
 @pytest.mark.parametrize("body, what", [
     ("id,kind,x,y\nA,point,1,2\n", "header"),
-    ("id,kind,x,y,z,sigma\nA,point,1,2,3,0\n", "row 2: sigma"),
-    ("id,kind,x,y,z,sigma\nA,point,1,2,x,0.1\n", "row 2: field 'z'"),
+    ("id,kind,x,y,z,sigma\nA,point,1,2,3,0\n", "line 2: sigma"),
+    ("id,kind,x,y,z,sigma\nA,point,1,2,x,0.1\n", "line 2: field 'z'"),
     ("id,kind,x,y,z,sigma\nA,pole,1,2,3,0.1\n", "kind"),
     ("id,kind,x,y,z,sigma\nA,point,1,2,3,0.1\nA,point,1,2,3,0.1\n", "repeated: A"),
     ("id,kind,x,y,z,sigma,nx,ny,nz,radius\nP,plane,1,2,3,0.1,0,0,0,1\n", "normal"),

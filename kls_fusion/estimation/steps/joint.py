@@ -79,6 +79,7 @@ from kls_fusion.estimation.steps.gnss_imu import (
     build_gnss_imu_problem,
     solve_gnss_imu,
 )
+from kls_fusion.estimation.steps.joint_control import ControlInput, attach_control, control_report
 from kls_fusion.geometry import so3
 from kls_fusion.geometry.local_frame import LocalFrame
 from kls_fusion.geometry.pose_interpolation import PoseInterpolator
@@ -138,6 +139,7 @@ class JointResult(GnssImuResult):
     lidar_report: dict[str, Any]
     outer: list[dict[str, Any]] = field(default_factory=list)
     scanner_axes: str = "x,y,z"  # the configured nominal axes (extrinsics.scanner_axes)
+    control: dict[str, object] = field(default_factory=dict)  # joint_control.control_report; {} without control
 
     @property
     def l_scanner(self) -> np.ndarray:
@@ -177,6 +179,8 @@ class JointResult(GnssImuResult):
         if self.info.get("l_gnss_vertical_held_at_step3"):
             cal["l_gnss_note"] = "vertical component held at its step-3 value; its sigma is step 3's"
         rep["lidar"] = self.lidar_report
+        if self.control:
+            rep["control"] = self.control
         rep["convergence"] = dict(rep["convergence"], outer_rounds=self.outer)
         return rep
 
@@ -571,6 +575,7 @@ def adjust_joint(
     *,
     frame_angles: FrameAngles | None = None,
     on_iteration: Callable[[dict[str, Any]], None] | None = None,
+    control: ControlInput | None = None,
 ) -> JointResult:
     """GNSS/IMU/LiDAR batch adjustment (step 6).
 
@@ -597,6 +602,8 @@ def adjust_joint(
     re-extracting with the previous pass's ``poses`` and ``mount`` and passing it as ``init``.
         frame_angles: the encoder angles; not needed by the adjustment (features carry
             their segment index), accepted so that callers can pass what they have.
+        control: control surfaces (and check surfaces) as observations
+            (:mod:`~kls_fusion.estimation.steps.joint_control`); their residuals in ``control``.
 
     Returns:
         JointResult.  Features outside the adjusted time range are ignored (counted in
@@ -648,6 +655,8 @@ def adjust_joint(
                       "and are ignored", JointWarning, stacklevel=2)
 
     loss = make_loss(lcfg.adjustment.robust_loss, lcfg.adjustment.robust_threshold)
+    ctrl_state = (attach_control(base, model, feats, *_georeferenced(model, params, feats), control, loss)
+                  if control is not None else None)
     lm_opts = lm.LmOptions(max_iterations=min(cfg.solver.max_iterations, max(1, lcfg.adjustment.round_max_iterations)),
                            tolerance=cfg.solver.tolerance, min_decrease=cfg.solver.min_cost_decrease,
                            cg_tolerance=_ROUND_CG_TOLERANCE, reuse_factor=True,
@@ -710,9 +719,10 @@ def adjust_joint(
         base_fields["sigmas"] = _held_l_gnss_sigma(gres.sigmas, getattr(init, "sigmas", {}))
         info["l_gnss_vertical_held_at_step3"] = True
         info["quality"] = _with_step3_l_gnss_z(info.get("quality"), getattr(init, "info", {}).get("quality"))
+    ctrl_rep = control_report(ctrl_state, final, *_georeferenced(model, final, feats)) if ctrl_state else {}
     return JointResult(**base_fields, mount=_mount(final), planes=planes, plane_params=plane_prm,
                        association=out_assoc, lidar_report=lidar_report, outer=outer,
-                       scanner_axes=cfg.extrinsics.scanner_axes)
+                       scanner_axes=cfg.extrinsics.scanner_axes, control=ctrl_rep)
 
 
 def _round_summary(summary: Mapping[str, Any]) -> dict[str, Any]:
