@@ -266,3 +266,50 @@ def require_acceptable(quality: Mapping[str, Any], *, accept: bool, out: Any = N
     raise QualityError(f"quality control failed: {len(failed)} checks failed ({', '.join(failed)}); their reasons "
                        f"are in the summary above and in report.html. Every output was written{where}; pass "
                        "--accept-quality to accept these results anyway (exit code 0)")
+
+
+# ------------------------------------------------------------------------ ground control
+
+CHECK_AGREEMENT_WARN = 1.5  # check surfaces' mean offsets (RMS) over the level the control and the survey allow
+CHECK_AGREEMENT_FAIL = 3.0
+SURVEY_OFFSET_WARN = 3.0  # a control surface's estimated survey offset, in its survey sigmas
+
+
+def control_checks(per_control: Mapping[str, Mapping[str, float | int | str]],
+                   per_check: Mapping[str, Mapping[str, float | int | str]]) -> list[Check]:
+    """Checks of the ground control (:mod:`kls_fusion.estimation.steps.joint_control`):
+
+    * ``control.unmatched``: control or check surfaces no plane feature matched (warn, named);
+    * ``control.survey_offsets``: used surfaces whose estimated survey offset exceeds
+      :data:`SURVEY_OFFSET_WARN` of their sigma (warn: the surface disagrees with the rest of the control);
+    * ``control.check_agreement``: the RMS over the check surfaces of their mean offset, over the larger
+      of the control surfaces' (RMS of their mean residuals) and the check surfaces' survey sigma (RMS),
+      against :data:`CHECK_AGREEMENT_WARN` / :data:`CHECK_AGREEMENT_FAIL`.
+    """
+    out: list[Check] = []
+    unmatched = [k for k, v in list(per_control.items()) + list(per_check.items()) if not v.get("features")]
+    n_items = len(per_control) + len(per_check)
+    out.append(Check("control.unmatched", WARN if unmatched else PASS,
+                     (f"{len(unmatched)} of {n_items} control items matched no plane feature and were not used: "
+                      + ", ".join(unmatched[:8]) + ": check their coordinates, CRS and that the run saw them")
+                     if unmatched else f"all {n_items} control surfaces matched plane features",
+                     float(len(unmatched)), 0.0))
+    used = {k: v for k, v in per_control.items() if v.get("features")}
+    big = [k for k, v in used.items() if abs(float(v.get("survey_offset_normalized", 0.0))) > SURVEY_OFFSET_WARN]
+    if used:
+        out.append(Check("control.survey_offsets", WARN if big else PASS,
+                         (f"control surfaces {', '.join(big)} moved by more than {SURVEY_OFFSET_WARN:g} survey sigma "
+                          "against the adjustment: a survey error or a wrong surface") if big else
+                         f"the survey offsets of {len(used)} control surfaces are within {SURVEY_OFFSET_WARN:g} sigma"))
+    checked = [v for v in per_check.values() if v.get("features")]
+    if used and checked:
+        level_control = float(np.sqrt(np.mean([float(v["mean_m"]) ** 2 for v in used.values()])))
+        level_survey = float(np.sqrt(np.mean([float(v.get("sigma_m", 0.0)) ** 2 for v in checked])))
+        check_rms = float(np.sqrt(np.mean([float(v["mean_m"]) ** 2 for v in checked])))
+        ratio = check_rms / max(level_control, level_survey, 1e-6)
+        out.append(_grade("control.check_agreement", ratio, CHECK_AGREEMENT_WARN, CHECK_AGREEMENT_FAIL,
+                          f"check surfaces' mean offset {1e3 * check_rms:.1f} mm RMS over the control's "
+                          f"{1e3 * max(level_control, level_survey):.1f} mm:",
+                          "the control does not hold where it is not observed (too few control surfaces, one "
+                          "direction unconstrained, or a survey error)"))
+    return out

@@ -14,6 +14,7 @@ from __future__ import annotations
 import base64
 import html
 import io
+from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
@@ -239,6 +240,31 @@ def _dict_rows(d: dict[str, Any], prefix: str = "") -> list[list[Any]]:
     return rows
 
 
+def _entries(section: object) -> list[tuple[str, Mapping[str, object]]]:
+    if not isinstance(section, Mapping):
+        return []
+    return [(str(k), v) for k, v in section.items() if isinstance(v, Mapping)]
+
+
+def _mm(v: Mapping[str, object], key: str) -> float | str:
+    x = v.get(key)
+    return round(1e3 * float(x), 2) if isinstance(x, (int, float)) and v.get("features") else ""
+
+
+def _control_html(control: Mapping[str, object]) -> str:
+    """Ground control: one row per control / check surface (features, mean and RMS distance, survey offset,
+    status) and the totals (estimation/steps/joint_control.py)."""
+    rows: list[list[object]] = []
+    for role, key in (("control", "control_surfaces"), ("check", "check_surfaces"), ("point", "control_points")):
+        for pid, v in _entries(control.get(key)):
+            rows.append([pid, role, v.get("status", ""), v.get("features", 0), _mm(v, "mean_m"), _mm(v, "rms_m"),
+                         _mm(v, "survey_offset_m"), v.get("reason", "")])
+    total = control.get("total")
+    out = "<h2>Ground control</h2>" + _table(rows, ["item", "role", "status", "features", "mean [mm]", "RMS [mm]",
+                                                    "survey offset [mm]", "note"])
+    return out + (_table(_dict_rows(dict(total)), ["total", "value"]) if isinstance(total, Mapping) else "")
+
+
 QUALITY_WORDS = {"pass": "PASS: every quality check passed", "warn": "WARN: usable, with the warnings below",
                  "fail": "FAIL: quality control failed; the results are not trustworthy"}
 
@@ -297,6 +323,8 @@ def render_html(report: dict[str, Any], figures: Figures) -> str:
         parts.append(_coordinates_html(report["cloud"]))
     if report.get("calibration_vs_prior"):
         parts.append(_calibration_html(report["calibration_vs_prior"]))
+    if isinstance(report.get("control"), dict):
+        parts.append(_control_html(report["control"]))
     if figures.items:
         parts.append("<h2>Figures</h2>")
     for title, png in figures.items:
@@ -307,7 +335,8 @@ def render_html(report: dict[str, Any], figures: Figures) -> str:
         rows = [[k, "reused (--resume)" if k in reused else v] for k, v in report["timings_s"].items()]
         parts.append("<h2>Step timings</h2>" + _table(rows, ["step", "seconds"]))
     for key, value in report.items():
-        if key in ("summary", "warnings", "timings_s", "quality", "notes", "software", "calibration_vs_prior"):
+        if key in ("summary", "warnings", "timings_s", "quality", "notes", "software", "calibration_vs_prior",
+                   "control"):
             continue
         parts.append(f"<h2>{html.escape(key)}</h2>")
         if isinstance(value, dict):

@@ -110,3 +110,7 @@ def test_control_report_lists_every_item(runs: dict) -> None:  # type: ignore[ty
     tot = rep["total"]
     assert tot["control_surfaces_used"] == 3 and tot["check_surfaces_matched"] == 1
     assert "control" in runs["ctrl"].to_report()
+    checks = {c["check"]: c for c in rep["checks"]}
+    assert checks["control.unmatched"]["status"] == "warn" and "far" in checks["control.unmatched"]["reason"]
+    # the facade sees the along-street error the control leaves: the check surface disagrees
+    assert checks["control.check_agreement"]["status"] in ("warn", "fail")

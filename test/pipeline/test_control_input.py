@@ -71,3 +71,19 @@ def test_the_control_option_and_the_config_file(tmp_path: Path) -> None:
     f.write_text("kls_fusion:\n  ros__parameters:\n    control:\n      file: gcp.csv\n      check_ids: [a, b]\n")
     cfg = load_config(f)
     assert cfg.control.file == "gcp.csv" and cfg.control.check_ids == ["a", "b"]
+
+
+def test_the_report_page_lists_every_control_item() -> None:
+    from kls_fusion.pipeline.report import Figures, render_html
+
+    control = {"control_surfaces": {"g1": {"features": 12, "status": "used", "mean_m": 0.0012, "rms_m": 0.002,
+                                           "survey_offset_m": -0.001},
+                                    "far": {"features": 0, "status": "unmatched", "reason": "0 plane features matched"}},
+               "check_surfaces": {"f2": {"features": 5, "status": "evaluated", "mean_m": -0.004, "rms_m": 0.005}},
+               "control_points": {"t1": {"status": "not used", "reason": "target centres are not extracted"}},
+               "total": {"control_surfaces_used": 1}}
+    page = render_html({"control": control}, Figures())
+    assert "<h2>Ground control</h2>" in page and page.count("<h2>control</h2>") == 0
+    for text in ("<td>g1</td><td>control</td><td>used</td><td>12</td><td>1.2</td>", "<td>far</td>",
+                 "0 plane features matched", "<td>f2</td><td>check</td>", "<td>-4</td>", "<td>t1</td><td>point</td>"):
+        assert text in page, text

@@ -14,8 +14,9 @@ fixed epochs is a bias the planes and the GNSS cannot separate, the control surf
 RMS of the feature centres' signed distances (m) and the estimated survey offset; per check surface
 (held out, never in the adjustment) the same distances of the features matched to it at the solution;
 and the totals: the RMS over surfaces of the per-surface mean distance, control and check, and their
-ratio.  Control points (targets) are listed as not used: target centres are not extracted from the
-kinematic scan.
+ratio; and the checks of :func:`~kls_fusion.evaluation.quality.control_checks` (unmatched items, survey
+offsets, check surfaces against the control).  Control points (targets) are listed as not used: target
+centres are not extracted from the kinematic scan.
 """
 from __future__ import annotations
 
@@ -31,6 +32,7 @@ from kls_fusion.estimation.residuals.control_residuals import (
 )
 from kls_fusion.estimation.solver.problem import ParameterBlock, PriorResidual, Problem, RobustLoss
 from kls_fusion.estimation.spline.trajectory import TrajectoryModel
+from kls_fusion.evaluation.quality import control_checks
 from kls_fusion.io.control import ControlPlanes, ControlSet
 from kls_fusion.lidar.control_matching import ControlMatches, control_residual_report, match_control_planes
 from kls_fusion.lidar.features import PlaneFeatures
@@ -131,8 +133,9 @@ def control_report(state: ControlState, params: Mapping[str, ParameterBlock], c_
     if len(check_planes.ids):
         cm = ctrl.match(c_map, n_map, check_planes)
         rep = control_residual_report(cm, check_planes)
-        for pid, v in rep["per_plane"].items():
-            check[pid] = dict(v, status="evaluated" if v["features"] else "unmatched")
+        for j, (pid, v) in enumerate(rep["per_plane"].items()):
+            check[pid] = dict(v, status="evaluated" if v["features"] else "unmatched",
+                              sigma_m=float(check_planes.sigma[j]))
     points = {pid: {"status": "not used", "reason": "target centres are not extracted from the kinematic scan"}
               for pid in list(ctrl.control.points.ids) + list(ctrl.check.points.ids)}
     c_rms, k_rms = _rms_of_means(per), _rms_of_means(check)
@@ -142,4 +145,6 @@ def control_report(state: ControlState, params: Mapping[str, ParameterBlock], c_
              "control_rows": int(len(state.matches.feature)),
              "control_mean_rms_m": c_rms, "check_mean_rms_m": k_rms,
              "check_over_control": (k_rms / c_rms if c_rms and k_rms is not None else None)}
-    return {"control_surfaces": per, "check_surfaces": check, "control_points": points, "total": total}
+    checks = [c.to_dict() for c in control_checks(per, check)]
+    return {"control_surfaces": per, "check_surfaces": check, "control_points": points, "total": total,
+            "checks": checks}
