@@ -59,3 +59,10 @@ kls_fusion:
         # no vehicle motion constraints on foot: a walker's base sways sideways and bobs up
         # and down (0.1-0.2 m/s, simulated walker), and may step sideways
         enabled: false
+    control:
+      # ground control in step 6: control surfaces (.csv / .geojson) or a static reference scan
+      # (.las / .laz / .ply, with scan_pose); "" = none.  process --control FILE sets it.
+      file: ""
+      crs: ""                  # the file's CRS; "" = the GeoJSON's own, else the map frame
+      check_ids: []            # items held out as check items: only evaluated, never adjusted
+      max_distance: 0.15       # m, feature-to-surface gate along the normal (covers the GNSS datum error)

@@ -66,3 +66,10 @@ kls_fusion:
         # axes, m: measure it on the bike (here: 0.35 m behind and 1.55 m below the head, the
         # simulated cargo bike); the ground point keeps the lean's roll rate out of the constraint
         point_base: [-0.35, 0.0, -1.55]
+    control:
+      # ground control in step 6: control surfaces (.csv / .geojson) or a static reference scan
+      # (.las / .laz / .ply, with scan_pose); "" = none.  process --control FILE sets it.
+      file: ""
+      crs: ""                  # the file's CRS; "" = the GeoJSON's own, else the map frame
+      check_ids: []            # items held out as check items: only evaluated, never adjusted
+      max_distance: 0.15       # m, feature-to-surface gate along the normal (covers the GNSS datum error)

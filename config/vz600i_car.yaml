@@ -66,3 +66,10 @@ kls_fusion:
         # measure it on the car (here: the axle 0.6 m ahead of and 1.75 m below the head,
         # the simulated car); at 0.9 rad/s of yaw every 0.1 m of error is 0.09 m/s sideways
         point_base: [0.6, 0.0, -1.75]
+    control:
+      # ground control in step 6: control surfaces (.csv / .geojson) or a static reference scan
+      # (.las / .laz / .ply, with scan_pose); "" = none.  process --control FILE sets it.
+      file: ""
+      crs: ""                  # the file's CRS; "" = the GeoJSON's own, else the map frame
+      check_ids: []            # items held out as check items: only evaluated, never adjusted
+      max_distance: 0.15       # m, feature-to-surface gate along the normal (covers the GNSS datum error)
