@@ -11,11 +11,12 @@ They are transformed to the map frame and segmented in two stages:
    head's);
 2. patches joined into surfaces: neighbours (centres within 1.5 cell sizes) whose normals agree within
    :data:`JOIN_ANGLE_DEG` and whose centres lie within :data:`JOIN_DISTANCE_M` of each other's plane are one
-   surface (connected components); each surface's inliers are refitted (SVD).
+   surface (connected components); each surface's inliers are refitted (principal axes).
 
 A surface with at least ``control.scan_min_points`` points and at most ``control.scan_max_rms`` (m) RMS off its
 plane becomes a control surface: the plane, the convex hull of its points as outline, the normal towards
-the scanner and the 1-sigma ``max(rms / sqrt(n), control.sigma_floor)`` along the normal.
+the scanner (the pose's origin; without a pose the points' centroid) and the 1-sigma
+``max(rms / sqrt(n), control.sigma_floor)`` along the normal.
 """
 from __future__ import annotations
 
