@@ -534,7 +534,7 @@ class ControlConfig:
     max_angle_deg: float = 3.0
     max_distance: float = 0.15
     margin: float = 0.1
-    min_features: int = 3
+    min_features: int = 2
     sigma_floor: float = 0.001
     scan_pose: list[float] = field(default_factory=list)
     scan_min_points: int = 200

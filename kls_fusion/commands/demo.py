@@ -7,7 +7,7 @@ Prints the evaluation of the GNSS/IMU-only cloud (step 3) and of the final holis
 A folder holding an earlier demo is refused unless ``--overwrite``.
 
 ``--control``: the simulator's control surfaces of the scene (:mod:`kls_fusion.sim.control`:
-``CONTROL_SURFACES`` patches with a 3 mm survey error, ``CHECK_SURFACES`` of them held out as check
+``CONTROL_SURFACES`` patches with a 3 mm survey error, up to ``CHECK_SURFACES`` of them held out as check
 surfaces) go to ``sim/control.geojson``; the run is repeated with them into ``run_control/`` (steps
 2-5 reused from ``run/``), evaluated into ``eval_control/``, and the table gains the row with control
 and the control and check surfaces' residuals (:mod:`kls_fusion.commands.demo_control`).

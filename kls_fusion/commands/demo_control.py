@@ -1,8 +1,9 @@
 """``kls-fusion demo --control``: the demo's run repeated with control surfaces of the simulated scene.
 
-:data:`CONTROL_SURFACES` patches (:func:`kls_fusion.sim.control.control_surfaces`, survey 1-sigma
-:data:`SURVEY_SIGMA_M` along the normal) are written to ``sim/control.geojson`` (EPSG:4979); those at
-:data:`CHECK_INDICES` are held out as check surfaces (``control.check_ids``).  The run folder ``run/`` is
+:data:`CONTROL_SURFACES` patches within :data:`PATCH_MAX_DISTANCE_M` of the route
+(:func:`kls_fusion.sim.control.control_surfaces`, survey 1-sigma :data:`SURVEY_SIGMA_M` along the normal)
+are written to ``sim/control.geojson`` (EPSG:4979); up to :data:`CHECK_SURFACES` of them are held out as
+check surfaces (``control.check_ids``, :func:`check_ids`).  The run folder ``run/`` is
 copied to ``run_control/`` without its clouds and resumed there with the control (steps 2-5 are reused:
 they do not read the ``control`` section), then evaluated into ``eval_control/``.
 """
@@ -23,9 +24,27 @@ if TYPE_CHECKING:
     from kls_fusion.evaluation.evaluate import PreparedReference
     from kls_fusion.sim.dataset import SimResult
 
-CONTROL_SURFACES = 6
-CHECK_INDICES = (3, 4)  # one facade of each orientation held out (the patches cycle facade E/W, N/S, ground)
+CONTROL_SURFACES = 8
+CHECK_SURFACES = 3
 SURVEY_SIGMA_M = 0.003
+PATCH_MAX_DISTANCE_M = 20.0  # from the route
+
+
+def check_ids(normals: list[np.ndarray], ids: list[str], n_check: int = CHECK_SURFACES) -> list[str]:
+    """The patches held out: the first patch facing each map axis stays control; of the others every
+    second one (from the first) is a check patch, at most ``n_check``."""
+    seen: set[int] = set()
+    check: list[str] = []
+    alternate = True
+    for n, pid in zip(normals, ids):
+        axis = int(np.argmax(np.abs(n)))
+        if axis not in seen:
+            seen.add(axis)
+            continue
+        if alternate and len(check) < n_check:
+            check.append(pid)
+        alternate = not alternate
+    return check
 
 
 def _section(rep: Mapping[str, object], key: str) -> Mapping[str, object]:
@@ -65,9 +84,10 @@ def run_with_control(sim: SimResult, sim_dir: Path, cfg: Config, out: Path, ref:
 
     t = np.linspace(0.5, max(sim.duration_s - 0.5, 1.0), 600)
     path, _ = sim.truth.pose(t)
-    patches = control_surfaces(sim.scene, path, count=CONTROL_SURFACES, sigma=SURVEY_SIGMA_M, seed=sim.settings.seed)
+    patches = control_surfaces(sim.scene, path, count=CONTROL_SURFACES, sigma=SURVEY_SIGMA_M, seed=sim.settings.seed,
+                               max_distance=PATCH_MAX_DISTANCE_M)
     f = write_control_geojson(sim_dir / "control.geojson", patches, LocalFrame(sim.settings.site_origin_lla))
-    check = [patches[i].id for i in CHECK_INDICES if i < len(patches)]
+    check = check_ids([q.normal for q in patches], [q.id for q in patches])
     run_dir = out / "run_control"
     shutil.copytree(out / "run", run_dir, ignore=shutil.ignore_patterns("*.laz", ".kls_fusion.lock"))
     print(f"[demo] processing with {len(patches) - len(check)} control and {len(check)} check surfaces "

@@ -87,3 +87,14 @@ def test_the_report_page_lists_every_control_item() -> None:
     for text in ("<td>g1</td><td>control</td><td>used</td><td>12</td><td>1.2</td>", "<td>far</td>",
                  "0 plane features matched", "<td>f2</td><td>check</td>", "<td>-4</td>", "<td>t1</td><td>point</td>"):
         assert text in page, text
+
+
+def test_the_demo_keeps_one_control_surface_per_direction() -> None:
+    from kls_fusion.commands.demo_control import check_ids
+
+    up, north, east = np.array([0, 0, 1.0]), np.array([0, -1.0, 0]), np.array([-1.0, 0, 0])
+    normals = [up, north, up, north, north, up, east, north]
+    ids = [f"p{i}" for i in range(8)]
+    check = check_ids(normals, ids, 3)
+    assert check == ["p2", "p4", "p7"]  # p0 (up), p1 (north), p6 (east) stay control
+    assert check_ids([up, north], ["a", "b"], 3) == []

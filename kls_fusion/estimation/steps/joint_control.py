@@ -51,7 +51,7 @@ class ControlInput:
     max_angle_deg: float = 3.0
     max_distance: float = 0.15
     margin: float = 0.1
-    min_features: int = 3
+    min_features: int = 2
     sigma_floor: float = 0.001
 
     def match(self, c_map: np.ndarray, n_map: np.ndarray, planes: ControlPlanes) -> ControlMatches:
