@@ -76,3 +76,10 @@ kls_fusion:
       accel_threshold: 0.08       # m/s^2, SD of the base-axes specific force over window_s
       window_s: 1.0
       min_duration_s: 2.0
+    control:
+      # ground control in step 6: control surfaces (.csv / .geojson) or a static reference scan
+      # (.las / .laz / .ply, with scan_pose); "" = none.  process --control FILE sets it.
+      file: ""
+      crs: ""                  # the file's CRS; "" = the GeoJSON's own, else the map frame
+      check_ids: []            # items held out as check items: only evaluated, never adjusted
+      max_distance: 0.15       # m, feature-to-surface gate along the normal (covers the GNSS datum error)
