@@ -35,7 +35,7 @@ def _load_recording(path: Path) -> tuple[Config, list[str]]:
 _NEWER = {"solver.observable_min_datum_correlation", "extrinsics.scanner_axes", "extrinsics.axis_tilt_deg",
           "extrinsics.encoder_sense", "frame.trajectory_frame", "extrinsics.axis_tilt_sigma_deg",
           "extrinsics.estimate_axis_tilt"}
-_NEWER_SECTIONS = ("ros.", "control.")
+_NEWER_SECTIONS = ("ros.", "control.", "standstill.")
 
 
 def _layout_leaves() -> set[str]:
