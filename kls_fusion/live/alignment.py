@@ -24,7 +24,7 @@ turn-on bias (0.5 deg/s) tilts the preintegrated gravity by g b t^3 / 6, metres 
 linear in k error parameters theta (accelerometer bias, gyro bias, gyro-z scale error),
 ``dP_j(theta) = dP_j + P_j theta`` and ``dR_j(theta) = dR_j Exp(A_j theta)`` (Jacobians
 composed over the window), so ``u_j(theta) = u_j + (P_j - dR_j [l]x A_j) theta``;
-theta has the prior N(0, diag(prior_sigma^2)).  The joint least squares over (R0, c, v0,
+theta has the prior N(prior_mean, diag(prior_sigma^2)) (mean zero unless given).  The joint least squares over (R0, c, v0,
 theta) is solved by Gauss-Newton from the closed form, each iteration re-solving Wahba's
 problem for the current theta; the covariance of the attitude then includes what the
 IMU errors leave unknown (no separate drift allowance), and theta with its covariance is
@@ -147,6 +147,7 @@ def align_with_imu_errors(
     g_map: np.ndarray,
     *,
     theta_hat: np.ndarray | None = None,
+    prior_mean: np.ndarray | None = None,
     iterations: int = 12,
 ) -> AlignmentResult:
     """Alignment with k IMU error parameters (see the module docstring).
@@ -154,7 +155,8 @@ def align_with_imu_errors(
     As :func:`align_in_motion`, plus P_theta (m, 3, k) m per unit of theta and A_theta
     (m, 3, k) rad per unit of theta (right perturbation of dR_j, imu axes at t_j), and
     prior_sigma (k,) > 0.  ``theta_hat`` (k,): the IMU errors already removed from dP, dR
-    (a relinearization; the prior stays on the total).  Returns the attitude, position and
+    (a relinearization; the prior stays on the total).  ``prior_mean`` (k,): the prior's mean (None:
+    zero; e.g. the gyro bias ``kls-fusion calibrate`` wrote, imu.gyro.bias_prior).  Returns the attitude, position and
     velocity at t0 with the estimated total theta and the joint covariance ``cov_full``
     (rot map, c, v0, theta).
     """
@@ -178,6 +180,7 @@ def align_with_imu_errors(
     XtW = X.T * w
     proj = X @ (np.linalg.inv(XtW @ X) @ XtW)
     th0 = np.zeros(k) if theta_hat is None else np.asarray(theta_hat, dtype=float)
+    pm = np.zeros(k) if prior_mean is None else np.asarray(prior_mean, dtype=float)
     theta = np.zeros(k)  # the increment over th0
     n_par = 9 + k
     prior_info = np.zeros((n_par, n_par))
@@ -205,13 +208,13 @@ def align_with_imu_errors(
         _, _, _, resid, Jm = linearize(theta)
         H = Jm.T @ Jm + prior_info
         gvec = Jm.T @ (resid * sw[:, None]).reshape(-1)
-        gvec[9:] += (th0 + theta) / ps**2
+        gvec[9:] += (th0 + theta - pm) / ps**2
         dx = -np.linalg.solve(regularized(H), gvec)
         theta = theta + dx[9:]
         if np.all(np.abs(dx[9:]) < 1e-6 * ps) and np.linalg.norm(dx[0:3]) < 1e-9:
             break
     R0, c, v0, resid, Jm = linearize(theta)
-    rss = float(np.sum(w[:, None] * resid * resid) + np.sum(((th0 + theta) / ps) ** 2))
+    rss = float(np.sum(w[:, None] * resid * resid) + np.sum(((th0 + theta - pm) / ps) ** 2))
     dof = max(3 * m - 9, 1)
     s2 = max(rss / dof, 1.0)
     cov = s2 * np.linalg.inv(regularized(Jm.T @ Jm + prior_info))

@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 
 from kls_fusion.config import Config
+from kls_fusion.estimation.calibration.priors import gyro_bias_prior
 from kls_fusion.geometry.earth import gravity_enu
 from kls_fusion.geometry.so3 import hat
 from kls_fusion.live.alignment import AlignmentResult, align_with_imu_errors
@@ -65,6 +66,8 @@ class AlignmentWindow:
         self._buffer = buffer
         self._counters = counters
         self.prior = prior_sigmas  # theta's 1-sigma: turn-on biases (6), gyro-z scale
+        # theta's prior mean: the configured gyro bias (kls-fusion calibrate's imu.gyro.bias_prior)
+        self.prior_mean = np.concatenate([np.zeros(3), gyro_bias_prior(cfg.imu.gyro)[0], [0.0]])
         # gravity-free, no Coriolis: predictions from the identity are the bias-corrected deltas
         self._prm = combined_params(gtsam, np.zeros(3), noise)
         self.pim: Any = None
@@ -244,7 +247,7 @@ class AlignmentWindow:
             dP, dR = np.array([x[0] for x in sn]), np.array([x[1] for x in sn])
             Pt, At = np.array([x[2] for x in sn]), np.array([x[3] for x in sn])
             return (align_with_imu_errors(t, ant, sig, dP, dR, Pt, At, self.prior, l_imu_gnss, g,
-                                          theta_hat=self.theta), dR, At)
+                                          theta_hat=self.theta, prior_mean=self.prior_mean), dR, At)
 
         res, dR, At = fit()
         self._counters.alignment_attempts += 1

@@ -71,3 +71,21 @@ def test_rotating_head_alone_reveals_heading() -> None:
     res = align_in_motion(t, ant + rng.normal(0, 0.01, ant.shape), np.full(t.size, 0.01), dP, dR, l_g, G)
     assert res.heading_sigma_rad < np.radians(3.0)
     assert abs(so3.log(res.R_map_imu @ R0.T)[2]) < 4 * res.heading_sigma_rad
+
+
+def test_imu_error_prior_mean_is_where_uninformed_errors_stay() -> None:
+    from kls_fusion.live.alignment import align_with_imu_errors
+
+    s = SyntheticSettings(duration_s=4.0, noise=False, initial_yaw_deg=30.0)
+    t, ant, dP, dR, l_g, R0, p0, _ = _window(s)
+    k = 7
+    P_th, A_th = np.zeros((t.size, 3, k)), np.zeros((t.size, 3, k))
+    P_th[:, :, 6] = np.outer(t * t, [0.0, 0.0, 1.0])  # only the last error enters the data (its truth: 0)
+    mean = np.array([0.0, 0.0, 0.0, 1e-3, -2e-3, 5e-4, 0.0])
+    sigma = np.array([0.1, 0.1, 0.1, 5e-3, 5e-3, 5e-3, 1e-3])
+    res = align_with_imu_errors(t, ant, np.full(t.size, 0.01), dP, dR, P_th, A_th, sigma, l_g, G, prior_mean=mean)
+    np.testing.assert_allclose(res.theta[:6], mean[:6], atol=1e-9)  # the data say nothing about them
+    assert abs(res.theta[6]) < 1e-6  # the data's error is the data's
+    assert np.degrees(np.linalg.norm(so3.log(res.R_map_imu @ R0.T))) < 1e-4
+    zero = align_with_imu_errors(t, ant, np.full(t.size, 0.01), dP, dR, P_th, A_th, sigma, l_g, G)
+    np.testing.assert_allclose(zero.theta[:6], 0.0, atol=1e-9)
