@@ -103,6 +103,20 @@ def _override(cfg_path: Path, dst: Path, sets: list[str]) -> Path:
     return dst
 
 
+def process_once(ds: Path, out: Path, sets: list[str], until: str) -> int:
+    """``kls-fusion process`` of the dataset ``ds`` with its config plus the ``sets`` overrides into
+    ``out`` (skipped when its report.json exists; config, log and exit status next to it); the exit status."""
+    if not (out / "report.json").exists():
+        shutil.rmtree(out, ignore_errors=True)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        cfg = _override(ds / "config.yaml", out.parent / f"{out.name}.yaml", sets)
+        proc = subprocess.run([sys.executable, "-m", "kls_fusion", "process", str(ds / "bag"), "--config", str(cfg),
+                               "--out", str(out), "--until", until], cwd=ROOT, capture_output=True, text=True, check=False)
+        (out.parent / f"{out.name}.log").write_text(proc.stdout + proc.stderr)
+        (out.parent / f"{out.name}.rc").write_text(str(proc.returncode))
+    return int((out.parent / f"{out.name}.rc").read_text())
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--work", required=True)
@@ -125,16 +139,7 @@ def main() -> int:
                 shutil.rmtree(ds, ignore_errors=True)
                 simulate_run(platform, seed, "random", args.duration, args.points_per_second, ds)
             out = work / args.tag / f"{platform}_s{seed}"
-            if not (out / "report.json").exists():
-                shutil.rmtree(out, ignore_errors=True)
-                out.parent.mkdir(parents=True, exist_ok=True)
-                cfg = _override(ds / "config.yaml", out.parent / f"{platform}_s{seed}.yaml", args.set)
-                proc = subprocess.run([sys.executable, "-m", "kls_fusion", "process", str(ds / "bag"), "--config",
-                                       str(cfg), "--out", str(out), "--until", args.until],
-                                      cwd=ROOT, capture_output=True, text=True, check=False)
-                (out.parent / f"{platform}_s{seed}.log").write_text(proc.stdout + proc.stderr)
-                (out.parent / f"{platform}_s{seed}.rc").write_text(str(proc.returncode))
-            rc = int((out.parent / f"{platform}_s{seed}.rc").read_text())
+            rc = process_once(ds, out, args.set, args.until)
             row: dict[str, Any] = {"platform": platform, "seed": seed, "exit": rc}
             row.update(evaluate_run(out, ds / "truth"))
             report = json.loads((out / "report.json").read_text()) if (out / "report.json").exists() else {}

@@ -66,6 +66,7 @@ import numpy as np
 
 from kls_fusion.config import Config
 from kls_fusion.estimation.inertial.preprocess import GnssEpochs
+from kls_fusion.estimation.precision import plane_correlation
 from kls_fusion.estimation.residuals.plane_block import BORESIGHT, L_SCANNER, PLANES, PlaneBlock, RotationPrior
 from kls_fusion.estimation.residuals.plane_residuals import PlaneRows, evaluate_plane_rows, object_plane
 from kls_fusion.estimation.solver import lm
@@ -460,7 +461,9 @@ class JointRound:
     index: the round (0 first); assoc: the correspondences (``feature`` indexing the in-range features);
     c_assoc: (m, 3) m, the georeferenced feature centres the association was made at; plane_prm: (P, 3)
     (d m, alpha rad, beta rad) relative to ``assoc.planes``; factors: the variance factors of the offset
-    and tilt sigmas (``lidar.adjustment.variance_components``); problem, block: the round's problem and its
+    and tilt sigmas (``lidar.adjustment.variance_components``); inflation: their variances' inflation for the
+    rows' correlation along each plane, measured after round 0 (``lidar.adjustment.correlation_inflation``,
+    :mod:`~kls_fusion.estimation.precision.plane_correlation`); problem, block: the round's problem and its
     plane block (None before :meth:`prepare` builds them; block None without correspondences); alive:
     (P0,) bool, the problem's planes still in the association; factorizer: the factorizer of the
     previous round when this round continues its problem (same unknowns), else None.
@@ -475,6 +478,7 @@ class JointRound:
     plane_prm: np.ndarray
     index: int = 0
     factors: tuple[float, float] = (1.0, 1.0)
+    inflation: tuple[float, float] = (1.0, 1.0)  # (offset, tilt) variance inflation of correlated rows
     problem: Problem | None = None
     block: PlaneBlock | None = None
     alive: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
@@ -492,11 +496,17 @@ class JointRound:
             # there); later rounds move it by microseconds
             margin = _FIRST_ROUND_KNOT_MARGIN if self.index == 0 else _KNOT_MARGIN
             self.problem, self.block = _with_planes(inp.base, inp.setup.model, inp.feats, self.assoc, self.plane_prm,
-                                                    inp.loss, knot_margin=margin, factors=self.factors)
+                                                    inp.loss, knot_margin=margin, factors=self.row_factors)
             self.alive = np.ones(len(self.assoc.planes), bool)
             self.factorizer = None
         inp.setup.problem = self.problem
         return self.problem, continued
+
+    @property
+    def row_factors(self) -> tuple[float, float]:
+        """(offset, tilt) sigma factors of the plane rows: the variance factors' times the square root of
+        the correlation inflation."""
+        return (self.factors[0] * float(np.sqrt(self.inflation[0])), self.factors[1] * float(np.sqrt(self.inflation[1])))
 
     def entry(self, continued: bool) -> dict[str, Any]:
         """The round's report entry before its solve."""
@@ -539,8 +549,9 @@ class JointRound:
         """Outlier rejection (and, in round 0, the variance factors); returns whether the problem continues
         with the rejected rows dropped."""
         lcfg = inp.cfg.lidar
-        rows = PlaneRows.from_association(inp.feats, self.assoc).scaled(*self.factors)
+        rows = PlaneRows.from_association(inp.feats, self.assoc).scaled(*self.row_factors)
         rw, _ = _whitened(inp.setup.model, inp.base.params, rows, self.plane_prm)
+        row_plane, row_t = self.assoc.plane, rows.t_ns
         self.assoc, plane_map, kept = reject_outliers(self.assoc, inp.feats, rw, k_sigma=lcfg.adjustment.reject_sigma,
                                                       min_segments=lcfg.matching.min_segments)
         self.plane_prm = _carry(self.plane_prm, plane_map, len(self.assoc.planes))
@@ -548,6 +559,11 @@ class JointRound:
         if lcfg.adjustment.variance_components and self.index == 0:  # once: later changes leave the final round a linear tail
             self.factors = rescale = _variance_factors(rw, lcfg.adjustment.reject_sigma)  # rw whitened with factors 1
             entry["variance_factors"] = list(self.factors)
+        if lcfg.adjustment.correlation_inflation and self.index == 0:
+            infl = plane_correlation.plane_inflation(rw, row_plane, row_t, lcfg.adjustment.reject_sigma)
+            rescale = (rescale[0] * float(np.sqrt(infl[0])), rescale[1] * float(np.sqrt(infl[1])))
+            self.inflation = infl
+            entry["correlation_inflation"] = list(infl)
         if not (can_continue and self.block is not None and len(self.assoc)):
             return False
         assert self.problem is not None
@@ -690,6 +706,7 @@ def adjust_joint(
     summary_l, planes = _lidar_summary(model, final, feats, assoc, plane_prm, lcfg.adjustment.reject_sigma)
     lidar_report = {
         "variance_factors": {"offset": factors[0], "tilt": factors[1]},
+        "correlation_inflation": {"offset": rnd.inflation[0], "tilt": rnd.inflation[1]},
         "n_features": int(len(features)),
         "n_features_outside_range": n_outside,
         "n_features_associated": int(np.unique(assoc.feature).shape[0]),
