@@ -235,6 +235,18 @@ def _grouped_median(values: np.ndarray, mask: np.ndarray, group: np.ndarray, n_g
     return np.where(cnt > 0, 0.5 * (vs[lo] + vs[hi]), np.nan)
 
 
+def _row_nanmedian(a: np.ndarray, empty: float) -> np.ndarray:
+    """Median of the finite entries of each row of (g, k) ``a`` (``np.nanmedian(axis=1)`` by one sort:
+    NaN sorts last); ``empty`` for rows without any."""
+    s = np.sort(a, axis=1)
+    k = np.isfinite(a).sum(axis=1)
+    r = np.arange(a.shape[0])
+    lo = np.maximum((k - 1) // 2, 0)
+    hi = np.maximum(k // 2, 0)
+    out: np.ndarray = np.where(k > 0, 0.5 * (s[r, lo] + s[r, np.minimum(hi, a.shape[1] - 1)]), empty)
+    return out
+
+
 def _dist(xl: np.ndarray, centre: np.ndarray, normal: np.ndarray, counts: np.ndarray) -> np.ndarray:
     """Signed distances of cell-local points to per-cell planes (broadcast by repeat)."""
     off = np.einsum("ij,ij->i", centre, normal)
@@ -419,19 +431,15 @@ def _round(
     tau = 3.0 * float(cfg.features.max_thickness)
     oct_thick = np.full((nc, 8), np.nan)
     oct_thick[ch_cell[ch_ok], ch_slot[ch_ok] - 1] = np.sqrt(np.maximum(chev[ch_ok, 0], 0.0))
-    has = np.isfinite(oct_thick).any(axis=1)
-    med_thick = np.full(nc, tau / 3.0)
-    if has.any():
-        med_thick[has] = np.nanmedian(oct_thick[has], axis=1)
+    med_thick = _row_nanmedian(oct_thick, tau / 3.0)
     tau_cell = np.clip(3.0 * med_thick, 3.0 * _SIGMA_FLOOR, tau)
     tau_pt = np.repeat(tau_cell, ccount)
-    score = np.full((nc, 9), np.inf)
-    for h in range(9):
-        if not H_ok[:, h].any():
-            continue
-        d = _dist(xl, H_c[:, h], H_n[:, h], ccount)
-        s = np.add.reduceat(np.minimum(d * d, tau_pt * tau_pt), cstart)
-        score[:, h] = np.where(H_ok[:, h], s, np.inf)
+    # the nine hypotheses' truncated squared distances at once: (npts, 9)
+    d9 = np.einsum("ij,ihj->ih", xl, H_n[cid]) - np.einsum("chj,chj->ch", H_c, H_n)[cid]
+    np.multiply(d9, d9, out=d9)
+    np.minimum(d9, (tau_pt * tau_pt)[:, None], out=d9)
+    score = np.where(H_ok, np.add.reduceat(d9, cstart, axis=0), np.inf)
+    del d9
     best = np.argmin(score, axis=1)
     ar = np.arange(nc)
     c_cur, n_cur = H_c[ar, best], H_n[ar, best]
