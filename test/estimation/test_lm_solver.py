@@ -236,7 +236,7 @@ def test_remaining_decrease_extrapolates_only_a_clearly_contracting_sequence() -
 
 
 def test_lm_reusing_the_factor_near_the_minimum_reaches_the_same_solution() -> None:
-    # a Cauchy loss converges linearly (IRLS): many iterations near the minimum
+    # a Cauchy loss converges linearly under IRLS steps (no radial curvature): many iterations near the minimum
     rng = np.random.default_rng(4)
     x = np.linspace(0, 10, 200)
     y = 1.0 + 0.5 * x + 0.01 * rng.normal(size=200)
@@ -247,6 +247,7 @@ def test_lm_reusing_the_factor_near_the_minimum_reaches_the_same_solution() -> N
         prob.add_parameter(ParameterBlock("ab", np.zeros(2)))
         prob.add_residual(_LineFit(x, y, RobustLoss("cauchy", 1.0)))
         res = lm.solve(prob, lm.LmOptions(max_iterations=50, tolerance=1e-14, min_decrease=0.0, reuse_factor=reuse,
+                                          robust_curvature=False,
                                           reuse_factor_below=0.5))
         out[reuse] = (prob.params["ab"].value.copy(), res)
     (ab0, res0), (ab1, res1) = out[False], out[True]
@@ -263,6 +264,7 @@ def test_lm_reusing_the_factor_near_the_minimum_reaches_the_same_solution() -> N
     b = np.array([1.0, -2.0])
     assert np.allclose(res1.factor.solve(S * (res1.H @ (S * b))), b, rtol=1e-9)
     exact = lm.solve(prob, lm.LmOptions(max_iterations=50, tolerance=1e-14, min_decrease=0.0, reuse_factor=True,
+                                        robust_curvature=False,
                                         reuse_factor_below=0.5, exact_final_information=True))
     assert exact.H is not None and np.allclose(exact.H.toarray(), res0.H.toarray(), rtol=1e-6)
 

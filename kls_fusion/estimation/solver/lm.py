@@ -23,7 +23,7 @@ import scipy.sparse as sp
 
 from kls_fusion.errors import EstimationError
 from kls_fusion.estimation.solver.covariance import Posterior
-from kls_fusion.estimation.solver.problem import Evaluation, ParameterBlock, Problem
+from kls_fusion.estimation.solver.problem import Evaluation, ParameterBlock, Problem, RadialCurvature
 from kls_fusion.estimation.solver.sparse_solver import SpdFactorizer, SpdSolver, jacobi_scale
 
 # an iteration that decreased the cost by less than this fraction is "near the minimum": the next CG
@@ -76,6 +76,9 @@ class LmOptions:
     reuse_factor: bool = False
     reuse_factor_below: float = 1e-2
     reuse_factor_max_cg: int = 10  # after a step that needed more CG iterations the factor is renewed
+    # while the factor is reused, the CG operator includes the robust losses' radial curvature
+    # (Problem.radial_curvature: Newton steps instead of the IRLS ones, whose tail converges linearly)
+    robust_curvature: bool = True
 
 
 @dataclass
@@ -230,20 +233,25 @@ class _ScaledTwoLevel:
 class NormalSystem:
     """One iteration's linear system: the gradient ``g = J^T W r`` (n_free,), the Jacobi scale ``S``
     (n_free,) and either the normal matrix ``H = J^T W J`` (CSC) or, while the iteration reuses the last
-    factorization, the weighted Jacobian ``J`` (CSR) itself (``H`` None): ``H v`` is then ``J^T (J v)``."""
+    factorization, the weighted Jacobian ``J`` (CSR) itself (``H`` None): ``H v`` is then ``J^T (J v)``, or
+    with the robust losses' radial ``curvature`` ``J^T C (J v)`` (the Newton Hessian; H stays the IRLS one)."""
 
     g: np.ndarray
     S: np.ndarray
     H: sp.csc_matrix | None = None
     J: sp.csr_matrix | None = None
+    curvature: RadialCurvature | None = None
 
     @classmethod
-    def assemble(cls, problem: Problem, ev: Evaluation, *, keep_jacobian: bool, S: np.ndarray) -> NormalSystem:
+    def assemble(cls, problem: Problem, ev: Evaluation, *, keep_jacobian: bool, S: np.ndarray,
+                 robust_curvature: bool = False) -> NormalSystem:
         """The system at ``ev`` (its Jacobian blocks released); ``keep_jacobian``: keep J instead of
-        forming H, with the scale ``S`` of the factorization that is reused."""
+        forming H, with the scale ``S`` of the factorization that is reused; ``robust_curvature``: with
+        J kept, the operator includes the losses' radial curvature."""
         J, r = problem.assemble(ev, release=True)
         if keep_jacobian:
-            return cls(g=J.T @ r, S=S, J=J)
+            curv = problem.radial_curvature(ev) if robust_curvature else None
+            return cls(g=J.T @ r, S=S, J=J, curvature=curv)
         H, g = normal_equations(J, r)
         del J, r
         assert g is not None
@@ -254,6 +262,7 @@ class NormalSystem:
         assert self.J is not None
         self.H = normal_equations(self.J, None)[0]
         self.J = None
+        self.curvature = None
         self.S = jacobi_scale(self.H)
 
     @property
@@ -267,7 +276,10 @@ class NormalSystem:
             out: np.ndarray = self.H @ v
         else:
             assert self.J is not None
-            out = self.J.T @ (self.J @ v)
+            u = self.J @ v
+            if self.curvature is not None:
+                u = self.curvature.apply(u)
+            out = self.J.T @ u
         return out
 
     def scaled_operator(self, lam: float) -> Callable[[np.ndarray], np.ndarray]:
@@ -353,7 +365,8 @@ def _linearize(problem: Problem, opt: LmOptions, st: LMState) -> None:
     elif not reuse:
         st.H_fact = None
     st.system = previous = H_prev = None  # free the previous normal matrix before building the next
-    st.system = NormalSystem.assemble(problem, st.ev, keep_jacobian=reuse, S=S_prev)
+    st.system = NormalSystem.assemble(problem, st.ev, keep_jacobian=reuse, S=S_prev,
+                                      robust_curvature=opt.robust_curvature)
 
 
 def _factorize(st: LMState, system: NormalSystem, factorizer: SpdFactorizer, coarse: sp.csc_matrix | None) -> None:

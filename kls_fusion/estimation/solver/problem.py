@@ -131,6 +131,46 @@ class RobustLoss:
         return np.ones_like(e)
 
 
+    def radial_factor(self, e: np.ndarray, floor: float) -> np.ndarray:
+        """rho''(e) / w(e), clipped to [floor, 1]: the curvature of the loss along the residual direction
+        relative to the IRLS weight (huber: 1 inside the threshold, 0 beyond; cauchy: (1 - u) / (1 + u),
+        u = e^2 / c^2, negative beyond the threshold).  ``w (I - (1 - f) r^ r^T)`` is then the loss's
+        Hessian with respect to the whitened residual with the negative radial curvature clipped."""
+        c = self.threshold
+        if self.kind == "huber":
+            f = np.where(e <= c, 1.0, 0.0)
+        elif self.kind == "cauchy":
+            u = (e / c) ** 2
+            f = (1.0 - u) / (1.0 + u)
+        else:
+            f = np.ones_like(e)
+        out: np.ndarray = np.clip(f, floor, 1.0)
+        return out
+
+
+@dataclass
+class RadialCurvature:
+    """The second-order term of the robust losses at one evaluation, for the rows of
+    :meth:`Problem.assemble`: per robust residual block the first row, the unit residual directions
+    ``rhat`` (n, dim) and ``1 - f`` (n,) of :meth:`RobustLoss.radial_factor`.
+
+    With the IRLS-weighted Jacobian J, ``J^T (u - (1 - f) rhat rhat^T u)`` with ``u = J v`` is the
+    Newton (Triggs) Hessian of the robust cost times v (the gradient ``J^T r`` is unchanged): IRLS steps
+    converge linearly as the weights follow the residuals, Newton steps quadratically."""
+
+    parts: list[tuple[int, np.ndarray, np.ndarray]]
+
+    def apply(self, u: np.ndarray) -> np.ndarray:
+        """u - (1 - f) rhat rhat^T u per measurement (a copy of u, (N,))."""
+        out = u.copy()
+        for row0, rhat, g in self.parts:
+            n, dim = rhat.shape
+            seg = out[row0 : row0 + n * dim].reshape(n, dim)
+            s = np.einsum("ij,ij->i", seg, rhat) * g
+            seg -= rhat * s[:, None]
+        return out
+
+
 def make_loss(kind: str, threshold: float) -> RobustLoss | None:
     """RobustLoss from config values ('none' gives None)."""
     return None if kind == "none" else RobustLoss(kind, threshold)
@@ -255,6 +295,24 @@ class Problem:
         del rows_all, cols_all, vals_all
         J = sp.csr_matrix((vals, (rows, cols)), shape=(row0, self.n_free))
         return J, np.concatenate(r_all) if r_all else np.zeros(0)
+
+    def radial_curvature(self, ev: Evaluation, floor: float = 0.1) -> RadialCurvature | None:
+        """The robust losses' radial curvature at ``ev`` for the rows of :meth:`assemble`
+        (:class:`RadialCurvature`); None when no measurement is beyond the quadratic range."""
+        parts = []
+        row0 = 0
+        for blk, lin, _w in ev.parts:
+            n, dim = lin.r.shape
+            if blk.loss is not None and n:
+                e = np.sqrt(np.sum(lin.r * lin.r, axis=1))
+                g = 1.0 - blk.loss.radial_factor(e, floor)
+                sel = np.flatnonzero(g > 0.0)
+                if sel.size:
+                    rhat = np.zeros((n, dim))
+                    rhat[sel] = lin.r[sel] / e[sel, None]
+                    parts.append((row0, rhat, g))
+            row0 += n * dim
+        return RadialCurvature(parts) if parts else None
 
     def retract(self, dx: np.ndarray) -> dict[str, ParameterBlock]:
         """New parameter blocks moved by the global step dx (n_free,); self is unchanged."""

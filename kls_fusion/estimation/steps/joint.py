@@ -651,6 +651,9 @@ def adjust_joint(
     lm_opts = lm.LmOptions(max_iterations=min(cfg.solver.max_iterations, max(1, lcfg.adjustment.round_max_iterations)),
                            tolerance=cfg.solver.tolerance, min_decrease=cfg.solver.min_cost_decrease,
                            cg_tolerance=_ROUND_CG_TOLERANCE, reuse_factor=True,
+                           # a round ends after round_max_iterations IRLS steps (its state only feeds the
+                           # re-association); the final solve takes the Newton steps that end the IRLS tail
+                           robust_curvature=False,
                            final_normal_equations=False)  # intermediate rounds need no information matrix
     t0 = time.perf_counter()
     assoc = _associate(model, params, feats, cfg) if len(feats) else _empty_association()
