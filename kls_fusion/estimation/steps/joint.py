@@ -655,7 +655,7 @@ def adjust_joint(
                       "and are ignored", JointWarning, stacklevel=2)
 
     loss = make_loss(lcfg.adjustment.robust_loss, lcfg.adjustment.robust_threshold)
-    ctrl_state = (attach_control(base, model, feats, *_georeferenced(model, params, feats), control, loss)
+    ctrl_state = (attach_control(base, model, feats, *_georeferenced(model, params, feats), control)
                   if control is not None else None)
     lm_opts = lm.LmOptions(max_iterations=min(cfg.solver.max_iterations, max(1, lcfg.adjustment.round_max_iterations)),
                            tolerance=cfg.solver.tolerance, min_decrease=cfg.solver.min_cost_decrease,

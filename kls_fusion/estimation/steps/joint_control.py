@@ -6,7 +6,10 @@ control surfaces (:func:`~kls_fusion.lidar.control_matching.match_control_planes
 least ``min_features`` matches enters the problem as point-to-plane rows
 (:class:`~kls_fusion.estimation.residuals.control_residuals.ControlPlaneBlock`) with one survey-offset
 unknown per surface and its prior ``N(0, max(sigma, sigma_floor)^2)``; the rows carry the features'
-offset sigma and the plane constraints' robust loss.  The other surfaces are reported as unmatched.
+offset sigma and no robust loss: the control is what the GNSS datum is moved to, and a robust loss on
+rows of sub-millimetre sigma would discount exactly the centimetre disagreement it is there to remove (a
+blunder shows as a survey offset beyond its sigma, :func:`~kls_fusion.evaluation.quality.control_checks`).
+The other surfaces are reported as unmatched.
 The GNSS bias process (``gnss.correlated``) is what the control moves: a constant datum error of the
 fixed epochs is a bias the planes and the GNSS cannot separate, the control surfaces can.
 
@@ -30,7 +33,7 @@ from kls_fusion.estimation.residuals.control_residuals import (
     ControlPlaneBlock,
     control_plane_rows,
 )
-from kls_fusion.estimation.solver.problem import ParameterBlock, PriorResidual, Problem, RobustLoss
+from kls_fusion.estimation.solver.problem import ParameterBlock, PriorResidual, Problem
 from kls_fusion.estimation.spline.trajectory import TrajectoryModel
 from kls_fusion.evaluation.quality import control_checks
 from kls_fusion.io.control import ControlPlanes, ControlSet
@@ -74,7 +77,7 @@ class ControlState:
 
 
 def attach_control(base: Problem, model: TrajectoryModel, feats: PlaneFeatures, c_map: np.ndarray,
-                   n_map: np.ndarray, ctrl: ControlInput, loss: RobustLoss | None) -> ControlState:
+                   n_map: np.ndarray, ctrl: ControlInput) -> ControlState:
     """Match ``feats`` (georeferenced centres / normals ``c_map``, ``n_map`` at the starting state) to the
     control surfaces and add the used surfaces' rows, offsets and priors to ``base`` (module docstring)."""
     planes = ctrl.control.planes
@@ -90,7 +93,7 @@ def attach_control(base: Problem, model: TrajectoryModel, feats: PlaneFeatures, 
     if np.any(used):
         base.add_parameter(ParameterBlock(CONTROL_PLANE_OFFSETS, np.zeros(q)))
         base.add_residual(PriorResidual(CONTROL_PRIOR, CONTROL_PLANE_OFFSETS, np.arange(q), np.zeros(q), sigma))
-        block = ControlPlaneBlock(model, control_plane_rows(feats, m, planes), loss)
+        block = ControlPlaneBlock(model, control_plane_rows(feats, m, planes), None)
         base.add_residual(block)
     return ControlState(ctrl, m, counts, used, sigma, block)
 
