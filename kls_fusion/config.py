@@ -434,7 +434,8 @@ class StandstillConfig:
     accel_threshold (m/s^2), GNSS horizontal speed across the run below speed_threshold (m/s); runs
     shorter than min_duration_s (s) are dropped and margin_s (s) is trimmed off each end.  Inside an
     interval: the base's velocity is N(0, zupt_sigma^2) (m/s, per axis), at sample_hz (Hz) in steps 3
-    and 6 and at every filter node in step 2.
+    and 6 and at every filter node in step 2; steps 3 and 6 estimate extrinsics.l_base_imu with the
+    1-sigma l_base_imu_sigma (m; 0 = held) from it.
     """
 
     enabled: bool = False
@@ -445,6 +446,7 @@ class StandstillConfig:
     min_duration_s: float = 2.0
     margin_s: float = 0.5
     zupt_sigma: float = 0.003
+    l_base_imu_sigma: float = 0.005
     sample_hz: float = 20.0
 
 

@@ -7,6 +7,7 @@ import pytest
 from support.jacobian_checks import check_block, knot_clear_times, random_problem  # noqa: E402
 
 from kls_fusion.errors import ConfigError
+from kls_fusion.estimation.residuals.zero_velocity import L_BASE_IMU as L_BASE
 from kls_fusion.estimation.residuals.zero_velocity import ZeroVelocityResidual, standstill_times
 from kls_fusion.estimation.solver.problem import ParameterBlock
 from kls_fusion.estimation.spline.bspline import fit_grid
@@ -22,6 +23,8 @@ L_BASE_IMU = np.array([0.037, -0.026, 0.01])
 def test_zero_velocity_jacobians(seed):
     model, params = random_problem(seed)
     t = knot_clear_times(model, 12, seed)
+    check_block(ZeroVelocityResidual(model, t, L_BASE_IMU, 0.003), params)
+    params[L_BASE] = ParameterBlock(L_BASE, L_BASE_IMU + 0.01)  # the lever as an unknown
     check_block(ZeroVelocityResidual(model, t, L_BASE_IMU, 0.003), params)
 
 
@@ -51,3 +54,22 @@ def test_sample_times_and_bad_keys():
         standstill_times(model, (), 0.0)
     with pytest.raises(ConfigError, match="standstill.zupt_sigma"):
         ZeroVelocityResidual(model, t, L_BASE_IMU, 0.0)
+
+
+def test_the_lever_across_the_axis_is_observable_at_standstill():
+    """A standing base with the nominal lever 3 mm off: one Gauss-Newton step on the lever alone
+    (the splines fixed) recovers its components across the axis."""
+    grid = fit_grid(0.0, 4.0, 0.0025)
+    model = TrajectoryModel(0, grid, fit_grid(0.0, 4.0, 1.0))
+    t = np.linspace(0.0, 4.0, 1601)
+    R = rz(2.6 * np.tanh(2.0 * (t - 2.0)))
+    p = np.array([1.0, 2.0, 0.5]) + R @ L_BASE_IMU
+    params = {POSITION: ParameterBlock(POSITION, fit_position_control(model, t, p, None, 0.0)),
+              ROTATION: ParameterBlock(ROTATION, fit_control_rotations(grid, t, R), manifold="so3"),
+              L_BASE: ParameterBlock(L_BASE, L_BASE_IMU + [0.003, -0.002, 0.004])}
+    blk = ZeroVelocityResidual(model, t[(t > 0.2) & (t < 3.8)], L_BASE_IMU, 0.003)
+    lin = blk.linearize(params, True)
+    J = next(b for b in lin.blocks if b.param == L_BASE).vals.reshape(-1, 3)
+    step, *_ = np.linalg.lstsq(J, -lin.r.reshape(-1), rcond=None)
+    est = params[L_BASE].value + step
+    assert np.abs(est[:2] - L_BASE_IMU[:2]).max() < 3e-4  # m

@@ -6,10 +6,15 @@ base's is (MATH.md symbols, omega the spline's body rate):
 
     v_base(t) = v(t) - R(t) (omega(t) x l),   r = v_base / sigma   (3 rows, map axes, m/s)
 
-at times t on the IMU clock (the splines' time base) inside each standstill interval.
+at times t on the IMU clock (the splines' time base) inside each standstill interval.  The head
+turns at 2.6 rad/s, so every millimetre of error in l is 2.6 mm/s of velocity: l is estimated
+(parameter block ``l_base_imu``, prior from ``extrinsics.l_base_imu`` with 1-sigma
+``standstill.l_base_imu_sigma``); its components across the axis are observable at standstill, the one
+along the axis is not (the prior holds it).
 
 Jacobians (right perturbations of the control rotations, ``y = omega x l``):
-``dr/dc_j = w'_j I / sigma`` (the velocity basis), ``dr/deps_j = (R [y]x J_R,j + R [l]x J_omega,j) / sigma``.
+``dr/dc_j = w'_j I / sigma`` (the velocity basis), ``dr/deps_j = (R [y]x J_R,j + R [l]x J_omega,j) / sigma``,
+``dr/dl = -R [omega]x / sigma``.
 """
 from __future__ import annotations
 
@@ -20,11 +25,19 @@ import numpy as np
 from kls_fusion.config import Config
 from kls_fusion.errors import ConfigError
 from kls_fusion.estimation.inertial.standstill import Standstill
-from kls_fusion.estimation.solver.problem import JacobianBlock, Linearization, ParameterBlock, RobustLoss
+from kls_fusion.estimation.solver.problem import (
+    JacobianBlock,
+    Linearization,
+    ParameterBlock,
+    PriorResidual,
+    Problem,
+    RobustLoss,
+)
 from kls_fusion.estimation.spline import trajectory as tm
 from kls_fusion.geometry import so3
 
 NS = 1_000_000_000
+L_BASE_IMU = "l_base_imu"  # the imu origin from the base origin on the axis, imu axes (m)
 
 
 class ZeroVelocityResidual:
@@ -49,7 +62,8 @@ class ZeroVelocityResidual:
         rot = self.model.rotation(params).evaluate(t, derivatives=1, jacobians=jacobians)
         start_p, ws, (_, v) = self.model.position(params).evaluate_all(t, 1)
         assert rot.omega is not None
-        y = np.cross(rot.omega, self.l)
+        lever = params[L_BASE_IMU].value.reshape(3) if L_BASE_IMU in params else self.l
+        y = np.cross(rot.omega, lever)
         v_base = v - np.einsum("nij,nj->ni", rot.R, y)
         r = v_base / self.sigma
         if not jacobians:
@@ -60,10 +74,13 @@ class ZeroVelocityResidual:
         vp = np.concatenate([w1[:, j, None, None] * eye for j in range(tm.POSITION_ORDER)], axis=2)
         assert rot.J_R is not None and rot.J_omega is not None
         A = rot.R @ so3.hat(y) / self.sigma
-        B = rot.R @ so3.hat(np.broadcast_to(self.l, (n, 3))) / self.sigma
+        B = rot.R @ so3.hat(np.broadcast_to(lever, (n, 3))) / self.sigma
         vr = np.concatenate([A @ rot.J_R[:, j] + B @ rot.J_omega[:, j] for j in range(tm.ROTATION_ORDER)], axis=2)
         blocks = [JacobianBlock(tm.POSITION, tm.spline_columns(start_p, tm.POSITION_ORDER), vp),
                   JacobianBlock(tm.ROTATION, tm.spline_columns(rot.start, tm.ROTATION_ORDER), vr)]
+        if L_BASE_IMU in params and not params[L_BASE_IMU].fixed:
+            vl = -rot.R @ so3.hat(rot.omega) / self.sigma
+            blocks.append(JacobianBlock(L_BASE_IMU, np.broadcast_to(np.arange(3), (n, 3)), vl))
         return Linearization(r, blocks, v_base)
 
 
@@ -82,13 +99,20 @@ def standstill_times(model: tm.TrajectoryModel, intervals: tuple[tuple[int, int]
     return out
 
 
-def standstill_residual(model: tm.TrajectoryModel, standstill: Standstill | None, cfg: Config) -> ZeroVelocityResidual | None:
-    """The zero-velocity block of the run's standstill intervals under ``standstill.*`` (None when
-    ``standstill.enabled`` is off or no interval lies in the knot grid)."""
+def add_standstill(prob: Problem, model: tm.TrajectoryModel, standstill: Standstill | None, cfg: Config) -> int:
+    """Add the zero-velocity block of the run's standstill intervals (``standstill.*``) to ``prob`` with
+    the ``l_base_imu`` block and its prior (fixed when ``standstill.l_base_imu_sigma`` is 0); nothing
+    when ``standstill.enabled`` is off or no interval lies in the knot grid.  Returns the samples added."""
     sc = cfg.standstill
     if standstill is None or not sc.enabled:
-        return None
+        return 0
     t = standstill_times(model, standstill.intervals, sc.sample_hz)
     if not len(t):
-        return None
-    return ZeroVelocityResidual(model, t, np.asarray(cfg.extrinsics.l_base_imu, dtype=float), sc.zupt_sigma)
+        return 0
+    l0 = np.asarray(cfg.extrinsics.l_base_imu, dtype=float)
+    sigma_l = float(sc.l_base_imu_sigma)
+    prob.add_parameter(ParameterBlock(L_BASE_IMU, l0.copy(), fixed=not sigma_l > 0))
+    if sigma_l > 0:
+        prob.add_residual(PriorResidual("l_base_imu_prior", L_BASE_IMU, np.arange(3), l0.copy(), np.full(3, sigma_l)))
+    prob.add_residual(ZeroVelocityResidual(model, t, l0, sc.zupt_sigma))
+    return len(t)

@@ -47,7 +47,7 @@ from kls_fusion.estimation.precision.pose_sigma import PoseMap, PoseSpread, pose
 from kls_fusion.estimation.residuals.gnss_bias import GaussMarkovPrior, gnss_bias_model
 from kls_fusion.estimation.residuals.gnss_residuals import GnssResidual, whitening
 from kls_fusion.estimation.residuals.imu_residuals import ImuResidual
-from kls_fusion.estimation.residuals.zero_velocity import standstill_residual
+from kls_fusion.estimation.residuals.zero_velocity import add_standstill
 from kls_fusion.estimation.solver import covariance as cov_mod
 from kls_fusion.estimation.solver import lm
 from kls_fusion.estimation.solver.coarse_space import coarse_space
@@ -298,9 +298,7 @@ def build_gnss_imu_problem(imu: ImuSamples, epochs: GnssEpochs, cfg: Config, loc
     lat0 = np.radians(local_frame.origin_lla[0])
     prob.add_residual(ImuResidual(model, t_imu, imu.gyro, imu.accel, sigma_g, sigma_a, earth_rate_enu(lat0),
                                   local_frame.origin_lla))
-    zupt = standstill_residual(model, standstill, cfg)
-    if zupt is not None:
-        prob.add_residual(zupt)
+    add_standstill(prob, model, standstill, cfg)
     bias = gnss_bias_model(cfg.gnss, t_g[use], epochs.cov[use], fixed) if frac > 0 else None
     if bias is not None:
         prob.add_parameter(bias.parameter())
