@@ -25,14 +25,7 @@ import numpy as np
 from kls_fusion.config import Config
 from kls_fusion.errors import ConfigError
 from kls_fusion.estimation.inertial.standstill import Standstill
-from kls_fusion.estimation.solver.problem import (
-    JacobianBlock,
-    Linearization,
-    ParameterBlock,
-    PriorResidual,
-    Problem,
-    RobustLoss,
-)
+from kls_fusion.estimation.solver import problem as pb
 from kls_fusion.estimation.spline import trajectory as tm
 from kls_fusion.geometry import so3
 
@@ -55,9 +48,9 @@ class ZeroVelocityResidual:
         self.l = np.asarray(l_base_imu, dtype=float).reshape(3)
         self.sigma = float(sigma)
         self.name = name
-        self.loss: RobustLoss | None = None
+        self.loss: pb.RobustLoss | None = None
 
-    def linearize(self, params: Mapping[str, ParameterBlock], jacobians: bool) -> Linearization:
+    def linearize(self, params: Mapping[str, pb.ParameterBlock], jacobians: bool) -> pb.Linearization:
         t = self.t_s
         rot = self.model.rotation(params).evaluate(t, derivatives=1, jacobians=jacobians)
         start_p, ws, (_, v) = self.model.position(params).evaluate_all(t, 1)
@@ -67,7 +60,7 @@ class ZeroVelocityResidual:
         v_base = v - np.einsum("nij,nj->ni", rot.R, y)
         r = v_base / self.sigma
         if not jacobians:
-            return Linearization(r, [], v_base)
+            return pb.Linearization(r, [], v_base)
         n = len(t)
         w1 = ws[1] / self.sigma  # (n, order): velocity basis
         eye = np.eye(3)
@@ -76,12 +69,12 @@ class ZeroVelocityResidual:
         A = rot.R @ so3.hat(y) / self.sigma
         B = rot.R @ so3.hat(np.broadcast_to(lever, (n, 3))) / self.sigma
         vr = np.concatenate([A @ rot.J_R[:, j] + B @ rot.J_omega[:, j] for j in range(tm.ROTATION_ORDER)], axis=2)
-        blocks = [JacobianBlock(tm.POSITION, tm.spline_columns(start_p, tm.POSITION_ORDER), vp),
-                  JacobianBlock(tm.ROTATION, tm.spline_columns(rot.start, tm.ROTATION_ORDER), vr)]
+        blocks = [pb.JacobianBlock(tm.POSITION, tm.spline_columns(start_p, tm.POSITION_ORDER), vp),
+                  pb.JacobianBlock(tm.ROTATION, tm.spline_columns(rot.start, tm.ROTATION_ORDER), vr)]
         if L_BASE_IMU in params and not params[L_BASE_IMU].fixed:
             vl = -rot.R @ so3.hat(rot.omega) / self.sigma
-            blocks.append(JacobianBlock(L_BASE_IMU, np.broadcast_to(np.arange(3), (n, 3)), vl))
-        return Linearization(r, blocks, v_base)
+            blocks.append(pb.JacobianBlock(L_BASE_IMU, np.broadcast_to(np.arange(3), (n, 3)), vl))
+        return pb.Linearization(r, blocks, v_base)
 
 
 def standstill_times(model: tm.TrajectoryModel, intervals: tuple[tuple[int, int], ...], rate_hz: float) -> np.ndarray:
@@ -99,7 +92,7 @@ def standstill_times(model: tm.TrajectoryModel, intervals: tuple[tuple[int, int]
     return out
 
 
-def add_standstill(prob: Problem, model: tm.TrajectoryModel, standstill: Standstill | None, cfg: Config) -> int:
+def add_standstill(prob: pb.Problem, model: tm.TrajectoryModel, standstill: Standstill | None, cfg: Config) -> int:
     """Add the zero-velocity block of the run's standstill intervals (``standstill.*``) to ``prob`` with
     the ``l_base_imu`` block and its prior (fixed when ``standstill.l_base_imu_sigma`` is 0); nothing
     when ``standstill.enabled`` is off or no interval lies in the knot grid.  Returns the samples added."""
@@ -111,8 +104,8 @@ def add_standstill(prob: Problem, model: tm.TrajectoryModel, standstill: Standst
         return 0
     l0 = np.asarray(cfg.extrinsics.l_base_imu, dtype=float)
     sigma_l = float(sc.l_base_imu_sigma)
-    prob.add_parameter(ParameterBlock(L_BASE_IMU, l0.copy(), fixed=not sigma_l > 0))
+    prob.add_parameter(pb.ParameterBlock(L_BASE_IMU, l0.copy(), fixed=not sigma_l > 0))
     if sigma_l > 0:
-        prob.add_residual(PriorResidual("l_base_imu_prior", L_BASE_IMU, np.arange(3), l0.copy(), np.full(3, sigma_l)))
+        prob.add_residual(pb.PriorResidual("l_base_imu_prior", L_BASE_IMU, np.arange(3), l0.copy(), np.full(3, sigma_l)))
     prob.add_residual(ZeroVelocityResidual(model, t, l0, sc.zupt_sigma))
     return len(t)
