@@ -106,6 +106,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--accept-quality", action="store_true",
                    help="end with exit code 0 even when quality control fails (the report still says fail)")
 
+    p = sub.add_parser("campaign", help="many runs over one area as Dask tasks, adjusted together and tiled")
+    p.add_argument("campaign", help="campaign YAML (runs with their bag and config; shared frame, control, tiling)")
+    p.add_argument("--out", help="campaign output folder (default: campaign.output in the file)")
+    p.add_argument("--workers", type=int, default=2, help="workers of the embedded Dask LocalCluster (default 2)")
+    p.add_argument("--scheduler", metavar="ADDRESS", help="an existing Dask scheduler (tcp://host:8786) instead")
+    p.add_argument("--resume", action="store_true", help="skip complete runs, resume unfinished ones")
+    p.add_argument("--overwrite", action="store_true", help="replace the campaign's results in --out")
+
     p = sub.add_parser("export", help="a finished output folder's cloud and trajectory in another CRS or format")
     p.add_argument("out", help="output folder of a complete kls-fusion process run")
     p.add_argument("--crs", required=True,
