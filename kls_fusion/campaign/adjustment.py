@@ -14,9 +14,10 @@ no control is given; a control plane (``n . x = d``, 1-sigma along the normal) t
 plane lies on adds ``n_p . c_q - d_p`` with weight ``1 / sigma_q^2``, tying the campaign to it.
 The problem is linear in the increments: a few Gauss-Newton iterations of one sparse solve each.
 
-The inter-run discrepancy of runs a and b on a shared plane p is the difference of their
-features' weighted mean offsets along ``n_p``; its RMS over the planes they share is reported
-per run pair before and after the adjustment.
+The inter-run discrepancy of runs a and b on a shared plane p is the mean offset along ``n_p``
+between their co-located features (each feature of a with the nearest of b on p within
+``match_radius_m``); its RMS over the planes they share is reported per run pair before and
+after the adjustment.
 """
 from __future__ import annotations
 
@@ -86,13 +87,16 @@ class RunCorrection:
 
 @dataclass(frozen=True, eq=False)
 class PairDiscrepancy:
-    """Runs a, b (indices): shared object planes and the RMS of their offset difference (m)."""
+    """Runs a, b (indices): shared object planes, the RMS and the median absolute value of their
+    offset difference (m) before and after."""
 
     a: int
     b: int
     n_planes: int
     rms_before_m: float
     rms_after_m: float
+    median_before_m: float = float("nan")
+    median_after_m: float = float("nan")
 
 
 @dataclass(frozen=True, eq=False)
@@ -119,25 +123,46 @@ class CampaignAdjustment:
         return float(np.sqrt(sum(p.n_planes * getattr(p, key) ** 2 for p in self.pairs) / n))
 
 
-def _group_means(offset: np.ndarray, w: np.ndarray, key: np.ndarray, n_keys: int) -> tuple[np.ndarray, np.ndarray]:
-    W = np.bincount(key, weights=w, minlength=n_keys)
-    return np.bincount(key, weights=w * offset, minlength=n_keys) / np.maximum(W, 1e-300), W
+def colocated_pairs(c: np.ndarray, run: np.ndarray, plane: np.ndarray, n_runs: int,
+                    radius: float) -> dict[tuple[int, int], tuple[np.ndarray, np.ndarray]]:
+    """Per run pair (a < b): feature indices (ia, ib) -- each feature of run a with the nearest
+    feature of run b on the same object plane within ``radius`` (m) -- so that a comparison of
+    the two runs sees the same part of a surface that is plane only approximately."""
+    from scipy.spatial import cKDTree
+
+    out: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
+    for b in range(n_runs):
+        ib_all = np.nonzero(run == b)[0]
+        if not len(ib_all):
+            continue
+        tree = cKDTree(c[ib_all])
+        for a in range(b):
+            ia = np.nonzero(run == a)[0]
+            dist, k = tree.query(c[ia], distance_upper_bound=radius)
+            ok = np.isfinite(dist)
+            ia, ib = ia[ok], ib_all[k[ok]]
+            same = plane[ia] == plane[ib]
+            if same.any():
+                out[(a, b)] = (ia[same], ib[same])
+    return out
 
 
-def pair_discrepancies(c: np.ndarray, n_plane: np.ndarray, w: np.ndarray, run: np.ndarray, plane: np.ndarray,
-                       n_runs: int, n_planes: int) -> dict[tuple[int, int], np.ndarray]:
-    """Per run pair (a < b): the offsets (k,) m between their mean positions along the normal of
-    each plane both observe; ``plane``, ``run``: per feature; ``n_plane``: (P, 3)."""
-    key = plane * n_runs + run
-    mean, W = _group_means(np.einsum("ij,ij->i", c, n_plane[plane]), w, key, n_planes * n_runs)
-    mean = mean.reshape(n_planes, n_runs)
-    seen = W.reshape(n_planes, n_runs) > 0
-    out: dict[tuple[int, int], np.ndarray] = {}
-    for a in range(n_runs):
-        for b in range(a + 1, n_runs):
-            both = seen[:, a] & seen[:, b]
-            if both.any():
-                out[(a, b)] = mean[both, a] - mean[both, b]
+def pair_offsets(c: np.ndarray, n_plane: np.ndarray, plane: np.ndarray,
+                 pairs: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]]
+                 ) -> dict[tuple[int, int], tuple[np.ndarray, np.ndarray]]:
+    """Per run pair: (mean, spread) of the offsets (m) along the plane normal between the
+    co-located features of run a and run b, one value each per object plane they share
+    (``n_plane``: (P, 3)); the spread (RMS about the mean) is large where the pairs do not see
+    one surface (two layers in one group), and a rigid correction leaves it unchanged."""
+    out: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
+    for key, (ia, ib) in pairs.items():
+        p = plane[ia]
+        delta = np.einsum("ij,ij->i", c[ia] - c[ib], n_plane[p])
+        _, inverse = np.unique(p, return_inverse=True)
+        count = np.bincount(inverse)
+        mean = np.bincount(inverse, weights=delta) / count
+        spread = np.sqrt(np.maximum(np.bincount(inverse, weights=delta**2) / count - mean**2, 0.0))
+        out[key] = (mean, spread)
     return out
 
 
@@ -172,7 +197,7 @@ def adjust_campaign(runs: list[RunFeatures], spec: AdjustmentSpec, lidar: LidarC
     run = np.concatenate([np.full(len(f), r, np.int64) for r, f in enumerate(runs)])
     c = np.concatenate([f.c for f in runs]).reshape(-1, 3).astype(float)
     n = np.concatenate([f.n for f in runs]).reshape(-1, 3).astype(float)
-    w = 1.0 / np.maximum(np.concatenate([f.sigma_d for f in runs]).astype(float), 1e-4) ** 2
+    w = 1.0 / np.maximum(np.concatenate([f.sigma_d for f in runs]).astype(float), spec.feature_sigma_floor_m) ** 2
     origins = [f.c.mean(axis=0) if len(f) else np.zeros(3) for f in runs]
     corrections = [RunCorrection.identity(o) for o in origins]
     if len(c) == 0:
@@ -182,6 +207,9 @@ def adjust_campaign(runs: list[RunFeatures], spec: AdjustmentSpec, lidar: LidarC
                                    max_angle_deg=spec.match_angle_deg, radius=spec.match_radius_m)
     w_n = np.full(len(c), 1.0 / np.deg2rad(1.0) ** 2)
     label = group_features(c, n, w, w_n, segment, dataclasses.replace(lidar, matching=matching))
+    if spec.max_plane_extent_m > 0:  # a road or facade is plane only piecewise: cubes of this size
+        cell = np.floor(c / spec.max_plane_extent_m).astype(np.int64)
+        label = np.unique(np.column_stack([label, cell]), axis=0, return_inverse=True)[1].ravel().astype(np.int64)
     # object planes seen by at least two runs
     n_groups = int(label.max()) + 1
     runs_per_group = np.bincount(np.unique(label * R + run) // R, minlength=n_groups)
@@ -204,7 +232,12 @@ def adjust_campaign(runs: list[RunFeatures], spec: AdjustmentSpec, lidar: LidarC
         xc, nc = _corrected(corrections, c, n, run)
         c0, n0 = fit_planes(xc, nc, w, w_n[: len(c)], plane, P)
         ties_p, ties_q = _control_ties(c0, n0, control, spec)
-        dx, sigma_t = _solve(xc, n0, w, run, plane, active, [corr.origin for corr in corrections], R, P,
+        # Cauchy weights on the whitened plane offsets: a feature of another surface loses its pull
+        r_white = np.einsum("ij,ij->i", xc - c0[plane], n0[plane]) * np.sqrt(w)
+        scale = 3.0 * max(1.4826 * float(np.median(np.abs(r_white))), 1e-9)
+        w_robust = w / (1.0 + (r_white / scale) ** 2)
+        current = np.concatenate([np.concatenate([corr.offset, corr.rotvec]) for corr in corrections])
+        dx, sigma_t = _solve(xc, n0, w_robust, run, plane, active, current, corrections, R, P,
                              spec, control, ties_p, ties_q)
         for r in np.nonzero(active)[0]:
             old = corrections[r]
@@ -216,12 +249,18 @@ def adjust_campaign(runs: list[RunFeatures], spec: AdjustmentSpec, lidar: LidarC
     if P:
         after_c, after_nf = _corrected(corrections, c, n, run)
         after_n = fit_planes(after_c, after_nf, w, w_n[: len(c)], plane, P)[1]
-        before = pair_discrepancies(c_before, n0_before, w, run, plane, R, P)
-        after = pair_discrepancies(after_c, after_n, w, run, plane, R, P)
-        for (a, b), d0 in before.items():
-            d1 = after[(a, b)]
+        colocated = colocated_pairs(c_before, run, plane, R, spec.match_radius_m)
+        before = pair_offsets(c_before, n0_before, plane, colocated)
+        after = pair_offsets(after_c, after_n, plane, colocated)
+        for (a, b), (d0, spread) in sorted(before.items()):
+            one_surface = spread <= spec.max_pair_spread_m
+            if not one_surface.any():
+                continue
+            d1 = after[(a, b)][0][one_surface]
+            d0 = d0[one_surface]
             pairs.append(PairDiscrepancy(a, b, int(len(d0)), float(np.sqrt(np.mean(d0**2))),
-                                         float(np.sqrt(np.mean(d1**2)))))
+                                         float(np.sqrt(np.mean(d1**2))), float(np.median(np.abs(d0))),
+                                         float(np.median(np.abs(d1)))))
     return CampaignAdjustment(corrections, shared, pairs, P, int(len(ties_p)), sigma_t, n_iter)
 
 
@@ -241,13 +280,14 @@ def _compose(dw: np.ndarray, rotvec: np.ndarray) -> np.ndarray:
 
 
 def _solve(xc: np.ndarray, n0: np.ndarray, w: np.ndarray, run: np.ndarray, plane: np.ndarray, active: np.ndarray,
-           origins: list[np.ndarray], R: int, P: int, spec: AdjustmentSpec, control: ControlPlanes | None,
-           ties_p: np.ndarray, ties_q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+           current: np.ndarray, corrections: list[RunCorrection], R: int, P: int, spec: AdjustmentSpec,
+           control: ControlPlanes | None, ties_p: np.ndarray, ties_q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """One linearised solve: the increments (6 R + P,) [dt_r, dw_r per run, d_p per plane] and the
-    offsets' 1-sigma (R, 3)."""
+    offsets' 1-sigma (R, 3); ``current``: (6 R,) the corrections so far (their priors act on the total)."""
     m = len(xc)
     npl = n0[plane]
-    arm = xc - np.asarray(origins)[run]
+    # the lever of a rotation increment: the point before the offset, about the run's origin
+    arm = xc - np.asarray([corr.origin + corr.offset for corr in corrections])[run]
     # e = n . (x + dt + dw x arm) - d: d e/d dt = n, d e/d dw = arm x n, d e/d d = -1
     blocks = [npl, np.cross(arm, npl)] if spec.model == "offset_rotation" else [npl]
     n_run = 3 * len(blocks)
@@ -260,8 +300,11 @@ def _solve(xc: np.ndarray, n0: np.ndarray, w: np.ndarray, run: np.ndarray, plane
     k = m
     if len(ties_p) and control is not None:
         c_plane = _plane_centres(xc, w, plane, P)
-        d_now = np.einsum("ij,ij->i", n0, c_plane)[ties_p]
-        target = np.einsum("ij,ij->i", n0[ties_p], control.centre[ties_q])
+        # the object plane's centre on the control plane: n_q . c_p - d_q along the control normal
+        # (n_q signed like n_p, so that a change of d_p moves the centre by +1 along it)
+        sign = np.where(np.einsum("ij,ij->i", control.normal[ties_q], n0[ties_p]) < 0.0, -1.0, 1.0)
+        d_now = sign * (np.einsum("ij,ij->i", control.normal[ties_q], c_plane[ties_p]) - control.d[ties_q])
+        target = np.zeros(len(ties_p))
         A_rows.append(k + np.arange(len(ties_p)))
         A_cols.append(6 * R + ties_p)
         A_vals.append(np.ones(len(ties_p)))
@@ -282,6 +325,7 @@ def _solve(xc: np.ndarray, n0: np.ndarray, w: np.ndarray, run: np.ndarray, plane
     prior[6 * R:] = 1e-6
     Nmat = (A.T @ W @ A + sp.diags(prior)).tocsc()
     rhs = A.T @ (W @ np.concatenate(b))
+    rhs[: 6 * R] -= np.where(prior[: 6 * R] < 1e11, prior[: 6 * R], 0.0) * current
     x = np.asarray(spsolve(Nmat, rhs), dtype=float)
     if not np.all(np.isfinite(x)):
         raise DataError("campaign adjustment: the normal equations are singular (the shared planes do not "

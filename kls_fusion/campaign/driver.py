@@ -1,8 +1,8 @@
 """The driver of ``kls-fusion campaign``: the runs as Dask tasks, the campaign adjustment, the outputs.
 
-1. Each run is one task (:func:`kls_fusion.campaign.runs.process_run`) on the cluster; inside it
-   the run's per-segment and per-batch work are tasks of the same cluster
-   (:mod:`kls_fusion.pipeline.workers`).  A task on a worker that dies is rescheduled by Dask
+1. Each run is one task (:func:`kls_fusion.campaign.runs.process_run`) on the cluster, at most one
+   per worker at a time (memory stays that of one run per worker); inside it the run's
+   per-segment and per-batch work are tasks of the same cluster (:mod:`kls_fusion.pipeline.workers`).  A task on a worker that dies is rescheduled by Dask
    (up to ``distributed.scheduler.allowed-failures`` times); a run that fails, or fails quality
    control, is reported and left out of the adjustment, the other runs go on.
 2. With ``resume``, a run whose workspace OUT/runs/<name> says complete is not run again, and an
@@ -43,6 +43,8 @@ class Client(Protocol):
     """The part of ``distributed.Client`` the driver uses."""
 
     def submit(self, fn: Callable[..., object], *args: object, pure: bool = ...) -> Future: ...
+
+    def scheduler_info(self) -> dict[str, dict[str, object]]: ...
 
 
 class CampaignTasks(NamedTuple):
@@ -96,15 +98,29 @@ def _gather_runs(client: Client, spec: CampaignSpec, out: Path, resume: bool, ov
     import distributed
 
     outcomes: dict[int, RunOutcome] = {}
-    futures: dict[object, int] = {}
+    todo: list[int] = []
     for i, run in enumerate(spec.runs):
         done = completed_outcome(i, run, out) if resume else None
         if done is not None:
             outcomes[i] = done
             log(f"[campaign] run {run.name}: complete in {done.out}, reused")
-            continue
-        futures[client.submit(tasks.process, spec, i, out, resume, overwrite, pure=False)] = i
-    for fut in distributed.as_completed(list(futures)):
+        else:
+            todo.append(i)
+    # at most one run per worker at a time (a run task waiting on its sub-tasks leaves the worker's
+    # thread pool, so the scheduler alone would start every run at once)
+    limit = max(1, len(client.scheduler_info().get("workers", {})))
+    futures: dict[object, int] = {}
+
+    def submit(i: int) -> object:
+        fut = client.submit(tasks.process, spec, i, out, resume, overwrite, pure=False)
+        futures[fut] = i
+        return fut
+
+    running = distributed.as_completed([submit(i) for i in todo[:limit]])
+    queue = todo[limit:]
+    for fut in running:
+        if queue:
+            running.add(submit(queue.pop(0)))
         i = futures[fut]
         try:
             result = fut.result()
@@ -251,7 +267,9 @@ def _report(spec: CampaignSpec, out: Path, outcomes: list[RunOutcome], used: lis
                 "discrepancy_rms_mm": {"before": round(1e3 * adjustment.rms("before"), 2),
                                        "after": round(1e3 * adjustment.rms("after"), 2)},
                 "pairs": [{"runs": [names[p.a], names[p.b]], "shared_planes": p.n_planes,
-                           "rms_before_mm": round(1e3 * p.rms_before_m, 2), "rms_after_mm": round(1e3 * p.rms_after_m, 2)}
+                           "rms_before_mm": round(1e3 * p.rms_before_m, 2), "rms_after_mm": round(1e3 * p.rms_after_m, 2),
+                           "median_before_mm": round(1e3 * p.median_before_m, 2),
+                           "median_after_mm": round(1e3 * p.median_after_m, 2)}
                           for p in adjustment.pairs]}
     return {"campaign": str(spec.source), "out": str(out), "origin_lla": list(spec.origin_lla or ()),
             "output_crs": spec.output_crs, "runs": runs, "excluded": excluded, "adjustment": adj,
@@ -272,12 +290,14 @@ def _html(report: dict[str, object]) -> str:
     pairs = adj.get("pairs", [])
     run_rows = [[r["name"], r["status"], r["quality"], r.get("excluded", ""),
                  (r.get("correction") or {}).get("offset_m", "")] for r in runs]
-    pair_rows = [[" / ".join(p["runs"]), p["shared_planes"], p["rms_before_mm"], p["rms_after_mm"]] for p in pairs]
+    pair_rows = [[" / ".join(p["runs"]), p["shared_planes"], p["rms_before_mm"], p["rms_after_mm"],
+                  p["median_before_mm"], p["median_after_mm"]] for p in pairs]
     return ("<!DOCTYPE html><html><head><meta charset='utf-8'><title>kls-fusion campaign</title>"
             "<style>td,th{padding:2px 8px;border:1px solid #ccc}table{border-collapse:collapse}</style></head><body>"
             f"<h1>Campaign {html.escape(str(report['campaign']))}</h1><h2>Runs</h2>"
             + table(["run", "status", "quality", "excluded", "offset (m)"], run_rows)
             + f"<h2>Inter-run discrepancy on shared planes ({html.escape(str(adj.get('discrepancy_rms_mm', '')))} mm)</h2>"
-            + table(["runs", "shared planes", "RMS before (mm)", "RMS after (mm)"], pair_rows)
+            + table(["runs", "shared planes", "RMS before (mm)", "RMS after (mm)", "median |d| before (mm)",
+                     "median |d| after (mm)"], pair_rows)
             + f"<h2>Tiles</h2><p>{html.escape(json.dumps(report['tiles']))}: tiles/index.csv, tiles/index.geojson</p>"
             "</body></html>")

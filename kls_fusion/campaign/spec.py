@@ -10,10 +10,14 @@
       control_crs: EPSG:4979        # the control file's CRS (default: the output CRS)
       tiling: {tile_size_m: 50.0}
       adjustment:
-        model: offset_rotation      # offset (3 per run) or offset_rotation (3 + 3 per run)
+        model: offset               # offset (3 per run) or offset_rotation (3 + 3 per run)
         datum_sigma_m: 0.05         # prior 1-sigma of a run's offset (its GNSS datum)
         rotation_sigma_deg: 0.05    # prior 1-sigma of a run's rotation
-        match_distance_m: 0.2       # planes of two runs farther apart along the normal are not matched
+        match_distance_m: 0.1       # features of two runs farther apart along the normal are not matched
+        feature_sigma_floor_m: 0.003  # a feature's 1-sigma along its normal is at least this
+        max_plane_extent_m: 8.0     # object planes are cut into cubes of this size (0 = no cut)
+        max_pair_spread_m: 0.01     # a shared plane is compared where two runs' co-located features agree
+                                    # about their mean offset within this RMS (one surface, not two layers)
         min_shared_planes: 3        # fewer shared planes: the run is adjusted by its prior alone
     runs:
       - name: car_morning           # unique; the run's folder OUT/runs/<name>
@@ -42,10 +46,13 @@ _RUN_KEYS = {"name", "bag", "config"}
 class AdjustmentSpec:
     """The campaign adjustment's settings (see the module docstring for the units)."""
 
-    model: str = "offset_rotation"
+    model: str = "offset"
     datum_sigma_m: float = 0.05
     rotation_sigma_deg: float = 0.05
-    match_distance_m: float = 0.2
+    match_distance_m: float = 0.1
+    feature_sigma_floor_m: float = 0.003
+    max_plane_extent_m: float = 8.0
+    max_pair_spread_m: float = 0.01
     match_angle_deg: float = 5.0
     match_radius_m: float = 1.5
     min_shared_planes: int = 3

@@ -69,7 +69,7 @@ def test_relative_run_corrections_are_recovered(model: str, rot_deg: float) -> N
     res = adjust_campaign(runs, spec, Config().lidar)
     assert res.n_planes >= 15 and len(res.pairs) == 6
     assert res.rms("before") > 0.02
-    assert res.rms("after") < 0.001
+    assert res.rms("after") < 0.002  # the noise of co-located feature pairs (2 mm each) averaged per plane
     # relative: every run's error at the scene's planes equals run 0's (the common datum is the gauge)
     err = [_truth_error(res.corrections[r], offsets[r], rotvecs[r], centre, c) for r in range(4)]
     for r in range(1, 4):
@@ -87,7 +87,7 @@ def test_control_planes_fix_the_absolute_datum() -> None:
     res = adjust_campaign(runs, AdjustmentSpec(model="offset"), Config().lidar, control)
     assert res.n_control >= 6
     for r in range(4):
-        np.testing.assert_allclose(res.corrections[r].offset, offsets[r], atol=0.0015)
+        np.testing.assert_allclose(res.corrections[r].offset, offsets[r], atol=0.001)
 
 
 def test_a_run_without_shared_planes_keeps_its_trajectory() -> None:
@@ -96,4 +96,4 @@ def test_a_run_without_shared_planes_keeps_its_trajectory() -> None:
     res = adjust_campaign(runs + [far], AdjustmentSpec(model="offset"), Config().lidar)
     assert res.n_shared[4] == 0
     np.testing.assert_array_equal(res.corrections[4].offset, 0.0)
-    assert res.rms("after") < 0.001
+    assert res.rms("after") < 0.002  # the noise of co-located feature pairs (2 mm each) averaged per plane

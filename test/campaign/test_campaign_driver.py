@@ -115,7 +115,7 @@ def test_a_failed_run_and_a_qc_failure_are_excluded_and_a_rerun_resumes(tmp_path
     assert set(report["excluded"]) == {"c", "d"}
     assert report["adjustment"]["runs"] == ["a", "b"]
     adj = report["adjustment"]
-    assert adj["discrepancy_rms_mm"]["before"] > 20 and adj["discrepancy_rms_mm"]["after"] < 1
+    assert adj["discrepancy_rms_mm"]["before"] > 20 and adj["discrepancy_rms_mm"]["after"] < 2  # pair noise
     dt = np.subtract(runs["a"]["correction"]["offset_m"], runs["b"]["correction"]["offset_m"])
     np.testing.assert_allclose(dt, OFFSETS[0] - OFFSETS[1], atol=1e-3)
     # outputs: only the adjusted runs, their points tagged with the run index
