@@ -121,7 +121,7 @@ def test_a_failed_run_and_a_qc_failure_are_excluded_and_a_rerun_resumes(tmp_path
     # outputs: only the adjusted runs, their points tagged with the run index
     assert sorted(p.name for p in (out / "trajectories").iterdir()) == ["a.tum", "b.tum"]
     moved = read_tum(out / "trajectories" / "b.tum").p - read_tum(run_folder(out, spec.runs[1]) / "trajectory.tum").p
-    np.testing.assert_allclose(moved, np.broadcast_to(runs["b"]["correction"]["offset_m"], moved.shape), atol=1e-6)
+    np.testing.assert_allclose(moved, np.broadcast_to(runs["b"]["correction"]["offset_m"], moved.shape), atol=2e-5)  # the report rounds to 10 um
     index = (out / "tiles" / "index.csv").read_text().splitlines()
     assert index[0].startswith("tile,file,points,runs") and len(index) == 4  # three tiles of 50 m
     tiles = [read_cloud(out / "tiles" / line.split(",")[1]) for line in index[1:]]
