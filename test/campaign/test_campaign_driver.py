@@ -150,6 +150,7 @@ def dying_process(spec, index, out, resume, overwrite) -> RunOutcome:
     return RunOutcome(spec.runs[index].name, index, out, "complete", quality="pass")
 
 
+@pytest.mark.slow  # two worker processes, one killed and restarted by its nanny
 def test_a_task_on_a_killed_worker_is_run_again(tmp_path: Path) -> None:
     import cloudpickle
 

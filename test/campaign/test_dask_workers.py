@@ -1,6 +1,7 @@
 """The per-segment map of steps 5 and 7 as Dask tasks when a Dask client is active."""
 from __future__ import annotations
 
+import sys
 import warnings
 
 import numpy as np
@@ -53,3 +54,27 @@ def _nested(context, item):
 def test_a_task_maps_its_items_as_tasks_of_the_same_cluster(client) -> None:
     out = client.gather([client.submit(_nested, (np.arange(10), 2), k, pure=False) for k in (4, 5)])
     assert out == [2 * sum(range(4)), 2 * sum(range(5))]
+
+
+def test_without_distributed_loaded_the_map_never_touches_dask(client, monkeypatch) -> None:
+    monkeypatch.delitem(sys.modules, "distributed")  # a `process` run that never imported Dask
+    with active_dask_client() as active:
+        assert active is None
+
+
+def test_the_campaign_client_connects_to_a_scheduler_address_and_names_the_extra(client, monkeypatch) -> None:
+    from kls_fusion.campaign.driver import start_client
+    from kls_fusion.errors import ConfigError
+
+    lines: list[str] = []
+    other, close = start_client(client.scheduler.address, 2, lines.append)
+    try:
+        assert other.submit(sum, [1, 2]).result() == 3
+    finally:
+        close()
+    assert "dashboard" in lines[0] and client.scheduler.address in lines[0]
+    with pytest.raises(ConfigError, match="--workers must be at least 1"):
+        start_client(None, 0, lines.append)
+    monkeypatch.setitem(sys.modules, "distributed", None)
+    with pytest.raises(ConfigError, match=r"kls_fusion\[campaign\]"):
+        start_client(None, 2, lines.append)
