@@ -9,6 +9,8 @@ error realisation) processed by ``kls-fusion campaign`` on 2 local workers and a
 2. ``kls-fusion campaign DATA/campaign.yaml --workers 2`` into DATA/out (kept; ``--rerun``
    replaces it): the inter-run discrepancy on shared planes before / after per run pair, and the
    campaign's wall time.
+   Against the simulator's truth: each run's mean trajectory position error (its datum) before and
+   after the correction, and the differences per run pair.
 3. Each run alone, ``kls-fusion process`` into DATA/single/<run> (kept unless ``--rerun``): the sum
    of the single-run wall times, against the campaign's.
 4. A projection for 100 runs on 8, 32 and 128 workers from the measured task times: 100 run tasks
@@ -80,6 +82,28 @@ def single_runs(data: Path, rerun: bool) -> dict[str, float]:
     return times
 
 
+def truth_datum(data: Path) -> dict[str, tuple[list[float], list[float]]]:
+    """Per run: its trajectory's mean position error against the simulator's truth (m, ENU),
+    before (OUT/runs/<run>/trajectory.tum) and after the campaign correction (OUT/trajectories/)."""
+    import numpy as np
+
+    from kls_fusion.io.tum import read_tum
+
+    out: dict[str, tuple[list[float], list[float]]] = {}
+    for name, *_ in RUNS:
+        after_path = data / "out" / "trajectories" / f"{name}.tum"
+        if not after_path.exists():
+            continue
+        truth = read_tum(data / name / "truth" / "trajectory.tum")
+        errs = []
+        for path in (data / "out" / "runs" / name / "trajectory.tum", after_path):
+            est = read_tum(path)
+            p = np.stack([np.interp(est.t_ns, truth.t_ns, truth.p[:, j]) for j in range(3)], axis=1)
+            errs.append([float(v) for v in np.mean(est.p - p, axis=0)])
+        out[name] = (errs[0], errs[1])
+    return out
+
+
 def makespan(task_s: list[float], workers: int) -> float:
     """Longest-first list scheduling of ``task_s`` on ``workers``: the finish time of the last task."""
     free = [0.0] * workers
@@ -109,6 +133,18 @@ def main() -> int:
     rms = adj.get("discrepancy_rms_mm", {})
     print(f"{'all pairs':<16} {adj.get('shared_planes', 0):>7} {rms.get('before', float('nan')):>8.2f} "
           f"{rms.get('after', float('nan')):>8.2f}")
+    datum = truth_datum(args.data)
+    names = list(datum)
+    print("\ntrajectory datum against the truth: mean position error (mm, E N U) and |difference| per run pair")
+    for name in names:
+        b, a = datum[name]
+        print(f"  {name:<8} before {' '.join(f'{1e3 * v:6.1f}' for v in b)}   after {' '.join(f'{1e3 * v:6.1f}' for v in a)}")
+    for k, label in ((0, "before"), (1, "after")):
+        diffs = [sum((x - y) ** 2 for x, y in zip(datum[p][k], datum[q][k])) ** 0.5
+                 for i, p in enumerate(names) for q in names[i + 1:]]
+        if diffs:
+            rms_d = (sum(d * d for d in diffs) / len(diffs)) ** 0.5
+            print(f"  pair differences {label}: {' '.join(f'{1e3 * d:.1f}' for d in diffs)} mm, RMS {1e3 * rms_d:.1f} mm")
     for r in rep["runs"]:  # type: ignore[union-attr]
         c = r.get("correction", {})
         print(f"  {r['name']:<8} quality {r['quality']}, offset {c.get('offset_m')} m, rotation {c.get('rotation_deg')} deg")
