@@ -11,6 +11,7 @@ kls_fusion:
       points: /scanner/points
     frame:
       output_crs: 0            # CRS of the output cloud: 0 = map ENU at the origin, an EPSG code or "EPSG:25832+7837"
+      trajectory_frame: imu    # trajectory files of the imu (rotating head) or base_link (the platform)
     extrinsics:
       l_gnss: [0.12, -0.08, 0.42]
       l_gnss_sigma: 0.05
@@ -59,3 +60,10 @@ kls_fusion:
         # no vehicle motion constraints on foot: a walker's base sways sideways and bobs up
         # and down (0.1-0.2 m/s, simulated walker), and may step sideways
         enabled: false
+    control:
+      # ground control in step 6: control surfaces (.csv / .geojson) or a static reference scan
+      # (.las / .laz / .ply, with scan_pose); "" = none.  process --control FILE sets it.
+      file: ""
+      crs: ""                  # the file's CRS; "" = the GeoJSON's own, else the map frame
+      check_ids: []            # items held out as check items: only evaluated, never adjusted
+      max_distance: 0.15       # m, feature-to-surface gate along the normal (covers the GNSS datum error)

@@ -11,6 +11,7 @@ kls_fusion:
       points: /scanner/points
     frame:
       output_crs: 0            # CRS of the output cloud: 0 = map ENU at the origin, an EPSG code or "EPSG:25832+7837"
+      trajectory_frame: imu    # trajectory files of the imu (rotating head) or base_link (the platform)
     extrinsics:
       l_gnss: [0.12, -0.08, 0.42]
       l_gnss_sigma: 0.05
@@ -66,3 +67,19 @@ kls_fusion:
         # measure it on the car (here: the axle 0.6 m ahead of and 1.75 m below the head,
         # the simulated car); at 0.9 rad/s of yaw every 0.1 m of error is 0.09 m/s sideways
         point_base: [0.6, 0.0, -1.75]
+    standstill:
+      # zero-velocity updates of the base at standstill (steps 2, 3, 6 and live); detected from the
+      # gyro less the encoder's head rate and the base-axes specific force, confirmed by the GNSS
+      enabled: false
+      zupt_sigma: 0.003           # m/s, the base's velocity at rest (1-sigma per axis)
+      rate_threshold: 0.01        # rad/s, RMS of the base's rate over window_s
+      accel_threshold: 0.08       # m/s^2, SD of the base-axes specific force over window_s
+      window_s: 1.0
+      min_duration_s: 2.0
+    control:
+      # ground control in step 6: control surfaces (.csv / .geojson) or a static reference scan
+      # (.las / .laz / .ply, with scan_pose); "" = none.  process --control FILE sets it.
+      file: ""
+      crs: ""                  # the file's CRS; "" = the GeoJSON's own, else the map frame
+      check_ids: []            # items held out as check items: only evaluated, never adjusted
+      max_distance: 0.15       # m, feature-to-surface gate along the normal (covers the GNSS datum error)

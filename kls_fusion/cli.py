@@ -81,6 +81,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--boresight-nominal", type=float, nargs=3, default=None, metavar=("ROLL", "PITCH", "YAW"),
                    help="the scanner's design boresight in deg (e.g. a 90 deg axis permutation), written to "
                         "the config; the truth adds the variant's error")
+    p.add_argument("--stops", type=int, default=None, metavar="N",
+                   help="N stops spread evenly over the run (default: the platform's random traffic stops)")
+    p.add_argument("--stop-s", type=float, default=None, metavar="S",
+                   help="length of each --stops stop, s (default 20); the head keeps rotating")
     p.add_argument("--float-period", type=float, nargs=2, action="append", metavar=("START", "LENGTH"),
                    help="GNSS float period START s after the beginning, LENGTH s long (repeatable)")
     p.add_argument("--out", required=True)
@@ -105,6 +109,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "the trajectory's error at those fixes beside a cubic interpolation of the kept ones")
     p.add_argument("--accept-quality", action="store_true",
                    help="end with exit code 0 even when quality control fails (the report still says fail)")
+    p.add_argument("--control", metavar="FILE",
+                   help="ground control for step 6 (config control.file): control points / surfaces (.csv, "
+                        ".geojson) or a static reference scan (.las, .laz, .ply)")
 
     p = sub.add_parser("campaign", help="many runs over one area as Dask tasks, adjusted together and tiled")
     p.add_argument("campaign", help="campaign YAML (runs with their bag and config; shared frame, control, tiling)")
@@ -159,6 +166,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=float, default=60.0)
     p.add_argument("--out", default="kls_demo")
     p.add_argument("--overwrite", action="store_true", help="replace an earlier demo in --out")
+    p.add_argument("--control", action="store_true",
+                   help="also process with control surfaces of the simulated scene (some held out as check "
+                        "surfaces) and print the results without and with control side by side")
+    p.add_argument("--seed", type=int, default=1, help="the simulation's seed")
 
     p = sub.add_parser("node", help="run a node without ROS, over a direct DDS transport")
     p.add_argument("which", choices=("fusion", "recorder"))

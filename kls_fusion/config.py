@@ -45,6 +45,9 @@ class FrameConfig:
     # CRS of the output cloud: 0 = map ENU at the origin; an EPSG code (25832) or a CRS string PROJ reads
     # ("EPSG:25832+7837" with gravity-related heights, WKT, PROJ JSON); see kls_fusion.io.crs
     output_crs: int | str = 0
+    # frame of trajectory.tum / .csv / .sbet / _smrmsg.out: "imu" (the rotating head) or "base_link" (the
+    # non-rotating platform through the head model, kls_fusion.pipeline.platform_frame)
+    trajectory_frame: str = "imu"
 
 
 @dataclass(frozen=True)
@@ -73,6 +76,8 @@ class ExtrinsicsConfig:
     encoder_offset_deg: float = 0.0  # deg, head angle at an encoder reading of 0
     encoder_sense: int = 1  # +1: the encoder counts about +z of the head frame, -1: the other way
     axis_tilt_deg: list[float] = field(default_factory=lambda: [0.0, 0.0])  # deg, imu tilt against the rotation axis (x, y)
+    axis_tilt_sigma_deg: float = 0.5  # deg, prior 1-sigma of axis_tilt_deg for its fit to the final trajectory
+    estimate_axis_tilt: bool = True  # base_link outputs use the tilt fitted to the final trajectory where observable
     l_base_imu: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])  # m, imu origin from the base origin on the head's axis, imu axes
 
 
@@ -425,6 +430,30 @@ class LiveConfig:
 
 
 @dataclass(frozen=True)
+class StandstillConfig:
+    """Standstill detection and zero-velocity updates (kls_fusion.estimation.inertial.standstill).
+
+    enabled: detect the intervals the vehicle stood still (IMU with the head's rotation removed by the
+    encoder, GNSS speed) and constrain them in steps 2, 3 and 6 and in the live smoother.  Detection
+    per window_s (s): RMS of the base rate below rate_threshold (rad/s), SD of |specific force| below
+    accel_threshold (m/s^2), GNSS horizontal speed across the run below speed_threshold (m/s); runs
+    shorter than min_duration_s (s) are dropped and margin_s (s) is trimmed off each end.  Inside an
+    interval: the base's velocity is N(0, zupt_sigma^2) (m/s, per axis), at sample_hz (Hz) in steps 3
+    and 6 and at every filter node in step 2.
+    """
+
+    enabled: bool = False
+    window_s: float = 1.0
+    rate_threshold: float = 0.01
+    accel_threshold: float = 0.08
+    speed_threshold: float = 0.05
+    min_duration_s: float = 2.0
+    margin_s: float = 0.5
+    zupt_sigma: float = 0.003
+    sample_hz: float = 20.0
+
+
+@dataclass(frozen=True)
 class SplitConfig:
     """Recorder splits: a new rosbag2 after size_mb (MB) or duration_s (s)."""
 
@@ -513,6 +542,35 @@ class RosConfig:
 
 
 @dataclass(frozen=True)
+class ControlConfig:
+    """Ground control in step 6 (docs/control.md; pipeline/control_input.py, estimation/steps/joint_control.py).
+
+    file: control items (.csv / .geojson: io/control.py) or a static reference scan (.las / .laz / .ply,
+    segmented into control surfaces); "" = no control.  crs: the file's CRS ("" = the GeoJSON's own or the
+    map frame).  check_ids: items held out as check items (only evaluated); check_every: in addition every
+    k-th item (file order, 0 = none).  Matching of plane features to control surfaces: max_angle_deg,
+    max_distance (m, along the normal), margin (m, beyond the outline); a surface with fewer than
+    min_features matched features is reported unmatched and not used.  sigma_floor: least 1-sigma (m) of a
+    surface along its normal.  scan_pose: the static scan's pose in the control CRS (x, y, z m, roll, pitch,
+    yaw deg; empty = points already in that CRS); scan_min_points / scan_max_rms (m): a segmented scan
+    plane's least point count and largest RMS off the plane.
+    """
+
+    file: str = ""
+    crs: str = ""
+    check_ids: list[str] = field(default_factory=list)
+    check_every: int = 0
+    max_angle_deg: float = 3.0
+    max_distance: float = 0.15
+    margin: float = 0.1
+    min_features: int = 2
+    sigma_floor: float = 0.001
+    scan_pose: list[float] = field(default_factory=list)
+    scan_min_points: int = 200
+    scan_max_rms: float = 0.01
+
+
+@dataclass(frozen=True)
 class Config:
     """The whole configuration."""
 
@@ -527,6 +585,8 @@ class Config:
     recorder: RecorderConfig = field(default_factory=RecorderConfig)
     inputs: InputsConfig = field(default_factory=InputsConfig)
     ros: RosConfig = field(default_factory=RosConfig)
+    standstill: StandstillConfig = field(default_factory=StandstillConfig)
+    control: ControlConfig = field(default_factory=ControlConfig)
 
 
 # fixed list lengths; every other list is free length
@@ -542,6 +602,7 @@ _LIST_LENGTHS = {
     "imu.gyro.bias_prior": (3,),
     "imu.gyro.bias_prior_sigma": (0, 3),
     "live.nhc.point_base": (3,),
+    "control.scan_pose": (0, 6),
 }
 _CHOICES = {
     "gnss.robust.loss": ("huber", "cauchy", "none"),
@@ -549,8 +610,9 @@ _CHOICES = {
     "lidar.point_time.convention": ("auto", "relative_s", "relative_ns", "absolute_s", "header"),
     "lidar.segments.sweep": ("half", "full"),
     "ros.odometry_child": ("base_link", "imu"),
+    "frame.trajectory_frame": ("imu", "base_link"),
 }
-_POSITIVE = {"live.nhc.sigma_lateral_mps", "live.nhc.sigma_vertical_mps", "lidar.workers",
+_POSITIVE = {"extrinsics.axis_tilt_sigma_deg", "live.nhc.sigma_lateral_mps", "live.nhc.sigma_vertical_mps", "lidar.workers",
              "gnss.correlated.time_s", "gnss.correlated.knot_spacing_s", "solver.pose_sigma.rate_hz",
              "solver.covariance_coarse_spacing_s",
              # rates, intervals and limits without a documented meaning of 0
@@ -564,7 +626,11 @@ _POSITIVE = {"live.nhc.sigma_lateral_mps", "live.nhc.sigma_vertical_mps", "lidar
              "gnss.fixed.max_sigma_h", "gnss.floating.max_sigma_h", "gnss.covariance.default_sigma_h",
              "gnss.covariance.default_sigma_v", "live.keyframe_rate_hz", "live.lag_s", "live.alignment.max_s",
              "live.max_factor_slots", "live.path.decimation", "recorder.split.size_mb",
-             "recorder.split.duration_s", "ros.imu_queue_depth"}  # > 0
+             "recorder.split.duration_s", "ros.imu_queue_depth",
+             "standstill.window_s", "standstill.rate_threshold", "standstill.accel_threshold",
+             "standstill.speed_threshold", "standstill.min_duration_s", "standstill.zupt_sigma",
+             "standstill.sample_hz", "control.max_angle_deg", "control.max_distance",
+             "control.min_features", "control.sigma_floor", "control.scan_min_points", "control.scan_max_rms"}  # > 0
 _UNIT_INTERVAL = {"gnss.correlated.fraction", "inputs.max_bad_fraction"}  # in [0, 1)
 # sections whose defaults describe no real system: a file without them is loaded with a warning
 # naming what is assumed (lever arms and mounting angles, the map origin, the IMU error model)
@@ -573,7 +639,7 @@ _ASSUMED_SECTIONS = {
     "frame": ("origin_lla", "output_crs"),
     "imu": ("gyro.noise_density", "accel.noise_density", "gyro.bias_instability", "accel.bias_instability"),
 }
-_NON_NEGATIVE = {"live.nhc.min_speed_mps", "solver.pose_sigma.samples"}  # >= 0, beside the suffixes below
+_NON_NEGATIVE = {"live.nhc.min_speed_mps", "solver.pose_sigma.samples", "control.check_every", "control.margin"}  # >= 0, beside the suffixes below
 _NON_NEGATIVE_SUFFIXES = ("_sigma", "_density", "_random_walk", "_instability", "_ppm", "_hz", "_s", "_mb")
 
 

@@ -1,5 +1,5 @@
 """``kls-fusion process BAG --config FILE --out DIR [--until STEP] [--resume | --overwrite] [--reference F]
-[--truth DIR] [--holdout-gnss K] [--accept-quality]``.
+[--truth DIR] [--holdout-gnss K] [--control FILE] [--accept-quality]``.
 
 Every run ends with its quality verdict (report.json / report.html ``quality``; the terminal
 summary): pass / warn / fail checks with reasons.  A failed verdict ends the command with
@@ -37,6 +37,8 @@ def run(args: argparse.Namespace) -> int:
         if holdout != 0 and holdout < 2:
             raise ConfigError(f"--holdout-gnss must be 0 (off) or at least 2, got {holdout}")
         cfg = replace(cfg, gnss={"holdout_every": int(holdout)})
+    if getattr(args, "control", None):
+        cfg = replace(cfg, control={"file": str(args.control)})
     truth = Path(args.truth) if args.truth else None
     reference = Path(args.reference) if args.reference else None
     if truth is not None and not truth.is_dir():
@@ -58,10 +60,13 @@ def run(args: argparse.Namespace) -> int:
         def evaluate(cloud: Path, trajectory: Path) -> dict[str, Any]:
             out = Path(args.out)
             traj_truth = truth / "trajectory.tum" if truth is not None else None
+            # trajectory.tum of base_link (frame.trajectory_frame) against the platform's truth
+            final_truth = (truth / "base_trajectory.tum" if truth is not None and cfg.frame.trajectory_frame == "base_link"
+                           else traj_truth)
             # read once for the final cloud and (with --gnss-imu-cloud) the step-3 one
             ref = prepare_reference(reference, cloud, mesh=mesh, viewpoints=viewpoints_of(read_tum(trajectory)))
             with atomic_output(out / "evaluation") as folder:  # the folder appears when complete
-                rep = evaluate_files(cloud, ref, trajectory=trajectory if traj_truth else None, truth=traj_truth,
+                rep = evaluate_files(cloud, ref, trajectory=trajectory if final_truth else None, truth=final_truth,
                                      out=folder)
             print(rep["text"])
             result = {k: v for k, v in rep.items() if k != "text"}

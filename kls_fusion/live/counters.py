@@ -30,6 +30,7 @@ class EngineCounters:
     gnss_clock_mismatch: int = 0
     timing_updates: int = 0
     nhc_factors: int = 0
+    zupt_factors: int = 0
 
 
 @dataclass

@@ -38,7 +38,9 @@ import scipy.sparse.linalg as spla
 
 from kls_fusion.config import Config
 from kls_fusion.errors import DataError, EstimationError
+from kls_fusion.estimation.calibration.priors import gyro_bias_prior, gyro_scale_prior
 from kls_fusion.estimation.inertial.preprocess import QUALITY_FIXED, QUALITY_NAMES, GnssEpochs
+from kls_fusion.estimation.inertial.standstill import Standstill
 from kls_fusion.estimation.precision import observability as obs_mod
 from kls_fusion.estimation.precision import step_checks as step_checks_mod
 from kls_fusion.estimation.precision import variance_components as vc_mod
@@ -46,6 +48,7 @@ from kls_fusion.estimation.precision.pose_sigma import PoseMap, PoseSpread, pose
 from kls_fusion.estimation.residuals.gnss_bias import GaussMarkovPrior, gnss_bias_model
 from kls_fusion.estimation.residuals.gnss_residuals import GnssResidual, whitening
 from kls_fusion.estimation.residuals.imu_residuals import ImuResidual
+from kls_fusion.estimation.residuals.zero_velocity import standstill_residual
 from kls_fusion.estimation.solver import covariance as cov_mod
 from kls_fusion.estimation.solver import lm
 from kls_fusion.estimation.solver.coarse_space import coarse_space
@@ -198,8 +201,9 @@ def _as_per_sample(x: Any, n: int, what: str) -> np.ndarray | None:
 
 
 def build_gnss_imu_problem(imu: ImuSamples, epochs: GnssEpochs, cfg: Config, local_frame: LocalFrame,
-                           init: Any) -> GnssImuSetup:
-    """The GNSS/IMU problem, initialized from ``init`` (see :func:`adjust_gnss_imu`)."""
+                           init: Any, standstill: Standstill | None = None) -> GnssImuSetup:
+    """The GNSS/IMU problem, initialized from ``init`` (see :func:`adjust_gnss_imu`); with the
+    zero-velocity block of ``standstill`` when ``standstill.enabled``."""
     poses: PoseSamples = init.poses
     if len(poses) < 2:
         raise DataError("initial trajectory: fewer than 2 poses")
@@ -259,10 +263,10 @@ def build_gnss_imu_problem(imu: ImuSamples, epochs: GnssEpochs, cfg: Config, loc
     t_fit = time.perf_counter() - t0
     tb = bgrid.control_times(BIAS_ORDER)
 
-    def bias_init(attr: str) -> np.ndarray:
+    def bias_init(attr: str, default: np.ndarray | None = None) -> np.ndarray:
         b = _as_per_sample(getattr(init, attr, None), len(poses), attr)
         if b is None:
-            return np.zeros((tb.shape[0], 3))
+            return np.tile(np.zeros(3) if default is None else default, (tb.shape[0], 1))
         b = np.asarray(b)[order]
         return np.column_stack([np.interp(tb, t_init, b[:, k]) for k in range(3)])
 
@@ -270,7 +274,8 @@ def build_gnss_imu_problem(imu: ImuSamples, epochs: GnssEpochs, cfg: Config, loc
     prob = Problem()
     prob.add_parameter(ParameterBlock(POSITION, ctrl_p, time_key=keys[POSITION]))
     prob.add_parameter(ParameterBlock(ROTATION, ctrl_R, manifold="so3", time_key=keys[ROTATION]))
-    prob.add_parameter(ParameterBlock(GYRO_BIAS, bias_init("gyro_bias"), time_key=keys[GYRO_BIAS]))
+    prob.add_parameter(ParameterBlock(GYRO_BIAS, bias_init("gyro_bias", gyro_bias_prior(cfg.imu.gyro)[0]),
+                                      time_key=keys[GYRO_BIAS]))
     prob.add_parameter(ParameterBlock(ACCEL_BIAS, bias_init("accel_bias"), time_key=keys[ACCEL_BIAS]))
     est_scale = bool(cfg.imu.estimate_scale)
 
@@ -283,7 +288,10 @@ def build_gnss_imu_problem(imu: ImuSamples, epochs: GnssEpochs, cfg: Config, loc
         x = np.asarray(x, dtype=float).reshape(default.shape)
         return x if np.all(np.isfinite(x)) else default
 
-    prob.add_parameter(ParameterBlock(GYRO_SCALE, start_value("gyro_scale", np.zeros(3), est_scale), fixed=not est_scale))
+    # the configured gyro priors (kls-fusion calibrate's per-axis values; estimation.calibration.priors)
+    gs_mean, gs_sigma = gyro_scale_prior(cfg.imu.gyro)
+    gb_mean, gb_sigma = gyro_bias_prior(cfg.imu.gyro)
+    prob.add_parameter(ParameterBlock(GYRO_SCALE, start_value("gyro_scale", gs_mean, est_scale), fixed=not est_scale))
     prob.add_parameter(ParameterBlock(ACCEL_SCALE, start_value("accel_scale", np.zeros(3), est_scale), fixed=not est_scale))
     prob.add_parameter(ParameterBlock(IMU_DELAY, np.array([delay0]), fixed=not cfg.imu.estimate_delay))
     l_g0 = np.array(cfg.extrinsics.l_gnss, float)
@@ -295,6 +303,9 @@ def build_gnss_imu_problem(imu: ImuSamples, epochs: GnssEpochs, cfg: Config, loc
     lat0 = np.radians(local_frame.origin_lla[0])
     prob.add_residual(ImuResidual(model, t_imu, imu.gyro, imu.accel, sigma_g, sigma_a, earth_rate_enu(lat0),
                                   local_frame.origin_lla))
+    zupt = standstill_residual(model, standstill, cfg)
+    if zupt is not None:
+        prob.add_residual(zupt)
     bias = gnss_bias_model(cfg.gnss, t_g[use], epochs.cov[use], fixed) if frac > 0 else None
     if bias is not None:
         prob.add_parameter(bias.parameter())
@@ -308,11 +319,11 @@ def build_gnss_imu_problem(imu: ImuSamples, epochs: GnssEpochs, cfg: Config, loc
         cfg.imu.gyro.bias_random_walk, cfg.imu.gyro.bias_instability)))
     prob.add_residual(random_walk_prior("accel_bias_random_walk", ACCEL_BIAS, bgrid, bias_process_density(
         cfg.imu.accel.bias_random_walk, cfg.imu.accel.bias_instability)))
-    prob.add_residual(turn_on_prior("gyro_bias_turn_on", GYRO_BIAS, cfg.imu.gyro.turn_on_bias_sigma))
+    prob.add_residual(PriorResidual("gyro_bias_turn_on", GYRO_BIAS, np.arange(3), gb_mean, np.maximum(gb_sigma, 1e-30)))
     prob.add_residual(turn_on_prior("accel_bias_turn_on", ACCEL_BIAS, cfg.imu.accel.turn_on_bias_sigma))
     if est_scale:
-        prob.add_residual(PriorResidual("gyro_scale_prior", GYRO_SCALE, np.arange(3), np.zeros(3),
-                                        np.full(3, max(cfg.imu.gyro.scale_sigma_ppm, 1e-3) * 1e-6)))
+        prob.add_residual(PriorResidual("gyro_scale_prior", GYRO_SCALE, np.arange(3), gs_mean,
+                                        np.maximum(gs_sigma, 1e-9)))
         prob.add_residual(PriorResidual("accel_scale_prior", ACCEL_SCALE, np.arange(3), np.zeros(3),
                                         np.full(3, max(cfg.imu.accel.scale_sigma_ppm, 1e-3) * 1e-6)))
     if cfg.imu.estimate_delay:
@@ -783,7 +794,8 @@ def _variance_components(prob: Problem, res: lm.LmResult, opts: lm.LmOptions, co
 
 
 def adjust_gnss_imu(imu: ImuSamples, epochs: GnssEpochs, cfg: Config, local_frame: LocalFrame, init: Any,
-                    on_iteration: Callable[[dict[str, Any]], None] | None = None) -> GnssImuResult:
+                    on_iteration: Callable[[dict[str, Any]], None] | None = None,
+                    standstill: Standstill | None = None) -> GnssImuResult:
     """Batch GNSS/IMU adjustment.
 
     Args:
@@ -798,9 +810,10 @@ def adjust_gnss_imu(imu: ImuSamples, epochs: GnssEpochs, cfg: Config, local_fram
             starting values -- e.g. a KalmanResult.  The adjustment covers the poses' time
             span; the control points are fitted to them by least squares.
         on_iteration: called with each LM iteration's history entry (progress display).
+        standstill: the run's standstill intervals (zero-velocity residuals when ``standstill.enabled``).
 
     Returns:
         GnssImuResult.
     """
-    setup = build_gnss_imu_problem(imu, epochs, cfg, local_frame, init)
+    setup = build_gnss_imu_problem(imu, epochs, cfg, local_frame, init, standstill)
     return solve_gnss_imu(setup, cfg, on_iteration=on_iteration)
