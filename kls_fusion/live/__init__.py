@@ -8,7 +8,9 @@ innovation gate); alignment_window (the initial alignment window) over alignment
 closed-form fit from any heading); smoother (the GTSAM fixed-lag smoother session, restarts,
 marginals); propagation (the IMU-rate output between keyframes); vehicle_constraint (the
 non-holonomic constraint); stamp_watch (time jumps, gaps, clock events); imu_timing (the IMU
-delay from the head's reversals); counters (event counts, keyframe records).  Helpers:
+delay from the head's reversals); counters (event counts, keyframe records); keyframe_step
+(one smoother step at a keyframe, the start, a new IMU delay); input_checks (input out of line);
+reports (why not aligned, the health summary); states (the state names and codes).  Helpers:
 factors (custom GTSAM factors: gyro-z scale, joint marginal prior, velocity constraint);
 covariance (GTSAM <-> ROS pose covariance); feed (run and time the engine over containers).
 """
