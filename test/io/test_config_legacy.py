@@ -34,7 +34,7 @@ def _load_recording(path: Path) -> tuple[Config, list[str]]:
 # keys that came after the flat layout (the fixture is that layout, so it cannot hold them)
 _NEWER = {"solver.observable_min_datum_correlation", "extrinsics.scanner_axes", "extrinsics.axis_tilt_deg",
           "extrinsics.encoder_sense", "frame.trajectory_frame", "extrinsics.axis_tilt_sigma_deg",
-          "extrinsics.estimate_axis_tilt"}
+          "extrinsics.estimate_axis_tilt", "lidar.adjustment.correlation_inflation"}
 _NEWER_SECTIONS = ("ros.", "control.", "standstill.")
 
 
