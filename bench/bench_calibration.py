@@ -59,7 +59,7 @@ def main() -> int:
                       f"{1e6 * ds:+8.1f} {1e6 * res.gyro_scale_z_sigma:6.1f} | {bz} | "
                       f"{1e3 * deg * db[0]:+6.2f} {1e3 * deg * db[1]:+6.2f} | "
                       f"{1e6 * dtilt[0]:+5.1f} {1e6 * dtilt[1]:+6.1f} | {dt:5.2f}")
-    print(f"worst: delay {1e6 * worst['delay']:.2f} us (brief: 100 us), "
+    print(f"worst: delay {1e6 * worst['delay']:.2f} us (target: 100 us), "
           f"scale {1e6 * worst['scale']:.1f} ppm (100 ppm), "
           f"static bias z {1e3 * deg * worst['bias_z']:.3f} mdeg/s (10 mdeg/s)")
     return 0

@@ -18,7 +18,7 @@ reported apart), the error at the end of the GNSS
 outage and its max during it, replay throughput (x real time, total incl. bag decoding and
 engine only), per-IMU-message processing time median/p99, smoother update per GNSS epoch
 median/p99 (wall, and CPU time of the engine's thread, which the load of other processes
-does not inflate), peak RSS and RSS growth over the replay.  Targets (brief): position <= 5 cm,
+does not inflate), peak RSS and RSS growth over the replay.  Targets: position <= 5 cm,
 heading <= 0.3 deg, outage 30 s <= 50 cm, replay >= 20x, per IMU median <= 0.2 ms /
 p99 <= 2 ms, update p99 <= 20 ms.  Note the machine it runs on: the figures scale with
 the load of other processes (``os.getloadavg()`` is printed).
