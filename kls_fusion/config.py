@@ -264,8 +264,9 @@ class AdjustmentConfig:
     round_max_iterations: int = 3
     variance_components: bool = False
     # after the first round, each component's variances times 1 + 2 sum(rho_k) of its whitened residuals'
-    # autocorrelation along each object plane (estimation/precision/plane_correlation.py)
-    correlation_inflation: bool = True
+    # autocorrelation along each object plane (estimation/precision/plane_correlation.py; measured in
+    # docs/results.md "Honest sigmas over randomized seeds")
+    correlation_inflation: bool = False
     reassociate_shift: float = 0.02  # m; re-associate when feature centres moved more (95th percentile) in a round; 0 = never
     max_extent: float = 8.0  # m; object planes are cut into cubes of this size; 0 = no cut
 

@@ -300,3 +300,22 @@ def test_helmert_variance_components_find_misstated_feature_sigmas(run: dict) ->
     after = {c["check"]: c["value"] for c in rep["checks"] if "residuals.plane" in c["check"]}
     assert 0.9 < after["joint.residuals.plane_tilt"] < 1.1, after
     assert after["joint.residuals.plane_offset"] < 0.65 * ref["joint.residuals.plane_offset"], after
+
+
+def test_correlation_inflation_leaves_independent_features_alone(run: dict) -> None:
+    """lidar.adjustment.correlation_inflation on features whose errors are independent (the generator
+    draws each feature's noise on its own): the measured inflation is near 1, the rounds report it, and
+    the calibration stays within 3 sigma of the truth with sigmas within 15 % of the default run's."""
+    ds, cfg = run["ds"], run["cfg"]
+    icfg = replace(cfg, lidar={"adjustment.correlation_inflation": True})
+    res = adjust_joint(ds.imu, ds.epochs, run["F"], icfg, ds.frame, run["step3"])
+    infl = res.lidar_report["correlation_inflation"]
+    assert 1.0 <= infl["offset"] < 1.3 and 1.0 <= infl["tilt"] < 1.3, infl
+    assert run["joint"].lidar_report["correlation_inflation"] == {"offset": 1.0, "tilt": 1.0}
+    assert [r["correlation_inflation"] for r in res.outer if "correlation_inflation" in r] == [
+        [infl["offset"], infl["tilt"]]]
+    cal, cal0 = res.to_report()["calibration"], run["joint"].to_report()["calibration"]
+    s_l, s_b = np.array(cal["l_scanner_sigma_m"]), np.radians(np.array(cal["boresight_sigma_deg"]))
+    assert np.all(np.abs(res.l_scanner - L_TRUE) < 3 * s_l)
+    assert np.all(np.abs(so3.log(run["M_true"].T @ res.boresight)) < 3 * s_b)
+    np.testing.assert_allclose(s_l, cal0["l_scanner_sigma_m"], rtol=0.15)
