@@ -77,12 +77,14 @@ def fit_head_rate(gyro: np.ndarray, encoder_rate: np.ndarray, encoder_accel: np.
     the head alone): ``a`` the rotation axis in imu axes (an uncalibrated axis tilt), ``c`` the encoder's
     lag behind the gyro times the axis (a few ms of IMU delay leave ``delay * encoder_accel`` at every
     reversal).  None with fewer than 100 rows or no head rate in them."""
-    A = np.column_stack([encoder_rate, encoder_accel])
+    A = np.column_stack([encoder_rate, encoder_accel, np.ones(len(encoder_rate))])
     if np.count_nonzero(rows) < 100 or float(np.mean(A[rows, 0] ** 2)) < 1e-6:
         return None
     cols = [0, 1] if float(np.ptp(A[rows, 1])) > 0.1 else [0]  # the lag only with reversals in the rows
-    coef, *_ = np.linalg.lstsq(A[rows][:, cols], np.asarray(gyro, dtype=float)[rows], rcond=None)
-    out: np.ndarray = A[:, cols] @ coef
+    # with a constant (the gyro's bias, left out of the head's rate): a head turning more one way than
+    # the other would otherwise take part of the bias into the axis
+    coef, *_ = np.linalg.lstsq(A[rows][:, cols + [2]], np.asarray(gyro, dtype=float)[rows], rcond=None)
+    out: np.ndarray = A[:, cols] @ coef[:-1]
     return out
 
 
