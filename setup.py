@@ -33,7 +33,7 @@ setup(
         "dds": ["cyclonedds>=11.0.1,<11.1"],
         "copc": ["copclib>=2.6"],  # kls-fusion export --format copc
         "campaign": ["dask[distributed]>=2026.11"],  # kls-fusion campaign
-        "test": ["pytest>=7", "hypothesis>=6", "cyclonedds>=11.0.1,<11.1", "ruff>=0.6", "mypy>=1.10", "copclib>=2.6",
+        "test": ["pytest>=7", "pytest-xdist>=3", "hypothesis>=6", "cyclonedds>=11.0.1,<11.1", "ruff>=0.6", "mypy>=1.10", "copclib>=2.6",
                  "dask[distributed]>=2026.11"],
     },
     zip_safe=True,

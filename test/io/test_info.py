@@ -113,7 +113,8 @@ def test_info_command_output(bag: Path, tmp_path: Path, capsys: pytest.CaptureFi
     out = captured.out
     assert "/imu/data [imu]" not in out and "FAIL  imu          configured topic topics.imu = /other/imu is not in" in out
     assert "checks: 1 configured topic(s) failed" in out and "checks: ok" not in out
-    assert "cannot be processed with config" in captured.err and "/other/imu" in captured.err
+    err = " ".join(captured.err.split())  # the message is wrapped to the terminal width
+    assert "cannot be processed with config" in err and "/other/imu" in err
 
 
 def test_info_command_bad_bag(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
