@@ -158,8 +158,15 @@ def test_a_task_on_a_killed_worker_is_run_again(tmp_path: Path) -> None:
     spec = load_campaign(_campaign(tmp_path, names=("a",)))
     out = tmp_path / "out"
     out.mkdir()
-    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None,
-                                  silence_logs=50) as cluster, distributed.Client(cluster) as c:
-        [outcome] = _gather_runs(c, spec, out, False, False, lambda s: None, CampaignTasks(dying_process, fake_features))
+    environ = dict(os.environ)  # the nannies set their workers' variables (OMP_NUM_THREADS, ...) in this process
+    try:
+        with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None,
+                                      silence_logs=50) as cluster, distributed.Client(cluster) as c:
+            [outcome] = _gather_runs(c, spec, out, False, False, lambda s: None,
+                                     CampaignTasks(dying_process, fake_features))
+    finally:
+        cloudpickle.unregister_pickle_by_value(sys.modules[__name__])
+        os.environ.clear()
+        os.environ.update(environ)
     assert (out / "attempt-0").exists()
     assert outcome.status == "complete"

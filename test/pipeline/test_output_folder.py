@@ -65,9 +65,12 @@ def dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 @pytest.fixture(scope="module")
 def reference(dataset: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """An uninterrupted run (never modified: tests copy it)."""
+    """An uninterrupted run (never modified: tests copy it), in a process of its own as the runs it is
+    compared with (bitwise equality is asked of runs in fresh processes, not of one after other tests)."""
     out = tmp_path_factory.mktemp("reference") / "run"
-    process(dataset / "bag", load_config(dataset / "config.yaml"), out, **QUIET)
+    proc = subprocess.run([sys.executable, "-m", "kls_fusion", *_args(dataset, out)], cwd=ROOT,
+                          capture_output=True, text=True, check=False)
+    assert proc.returncode in (0, 3) and (out / "report.json").exists(), proc.stderr
     return out
 
 
@@ -85,8 +88,18 @@ def _copy(reference: Path, tmp_path: Path) -> Path:
     return out
 
 
+def _first_difference(a: str, b: str) -> str:
+    """The first differing line of two texts (a short message, not a diff of megabytes)."""
+    la, lb = a.splitlines(), b.splitlines()
+    for i, (x, y) in enumerate(zip(la, lb)):
+        if x != y:
+            return f"line {i + 1}: {x!r} != {y!r}"
+    return f"{len(la)} lines != {len(lb)} lines"
+
+
 def _assert_same_results(out: Path, reference: Path) -> None:
-    assert (out / "trajectory.tum").read_text() == (reference / "trajectory.tum").read_text()
+    a_tum, b_tum = (out / "trajectory.tum").read_text(), (reference / "trajectory.tum").read_text()
+    assert a_tum == b_tum, _first_difference(a_tum, b_tum)
     assert (out / "trajectory.sbet").read_bytes() == (reference / "trajectory.sbet").read_bytes()
     a, b = read_cloud(out / "cloud.laz"), read_cloud(reference / "cloud.laz")
     assert len(a) == len(b) > 10_000
